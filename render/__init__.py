@@ -1,0 +1,9 @@
+"""Headless rendering of jaxhand meshes: cameras, a moderngl (EGL) rasterizer, animations."""
+
+from .camera import Camera as Camera
+from .camera import camera_from_world as camera_from_world
+from .camera import default_views as default_views
+from .camera import look_at as look_at
+from .camera import opengl_projection as opengl_projection
+from .camera import orbit as orbit
+from .camera import project as project
