@@ -1,0 +1,212 @@
+"""Natural posture: the equilibrium of springs, inner forces and direct inputs (paper eq. 7).
+
+``natural_posture`` solves ``(K + AᵀWA) θ = τ̂ + AᵀWc`` for a (sparse) direct input τ̂.
+``complete_posture`` predicts the whole hand from part of it: the minimum of the same total
+energy ``E(θ) = ½θᵀKθ + ½(Aθ − c)ᵀW(Aθ − c) − τ̂ᵀθ`` with the known angles held exactly, which
+is the Schur-complement solution ``θ_f = H_ff⁻¹ (b_f − H_fk θ_k)``. (The paper says only that
+"the unknown posture parameters ... can be determined by the known parameters and the dynamic
+model"; minimum energy with the known angles as constraints is our reading. The other reading,
+treating the known angles as driven by unknown direct inputs on those DOF only, gives the same
+answer: the inputs on the known DOF are the Lagrange multipliers of the constraints.)
+
+With ``limits=`` both return the box-constrained minimum of the same energy, found by a
+primal-dual active-set method (exact in finitely many steps for these small strictly convex
+problems); the solution is then re-solved with that active set held fixed, so values and
+gradients are those of an ordinary masked linear solve (exact, differentiable; the active set is
+locally constant). Without limits the result is exactly the linear solve.
+
+Masks are data, not static arguments: one compilation serves every mask, under jit and vmap.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from ._checks import check_finite, check_trailing_shape
+from .dynamics import Dynamics
+from .limits import JointLimits
+from .skeleton import N_DOF, dof_index
+
+_MAX_ACTIVE_SET_STEPS = 3 * N_DOF
+
+
+def _masked_solve(h, b, clamp, values):
+    """Minimise ``½θᵀHθ − bᵀθ`` with ``θ[clamp] = values[clamp]``: a 25x25 SPD solve.
+
+    The clamped rows and columns are replaced by the identity, so the system keeps its size
+    (static shapes) whatever the mask.
+    """
+    free = (~clamp).astype(h.dtype)
+    fixed = jnp.where(clamp, values, 0.0)
+    h_masked = h * free[:, None] * free[None, :] + jnp.diag(clamp.astype(h.dtype))
+    rhs = free * (b - h @ fixed) + fixed
+    chol = jnp.linalg.cholesky(h_masked)
+    return jsl.cho_solve((chol, True), rhs)
+
+
+def _box_minimum(h, b, known, known_values, lower, upper):
+    """Minimise ``½θᵀHθ − bᵀθ`` over ``lower <= θ <= upper`` with the known DOF held."""
+    sg = jax.lax.stop_gradient
+    h0, b0, kv0, lo0, hi0 = sg(h), sg(b), sg(known_values), sg(lower), sg(upper)
+    free = ~known
+
+    def solve(at_lo, at_hi, h_, b_, kv_, lo_, hi_):
+        clamp = known | at_lo | at_hi
+        values = jnp.where(known, kv_, jnp.where(at_lo, lo_, hi_))
+        return _masked_solve(h_, b_, clamp, values)
+
+    def step(at_lo, at_hi):
+        theta = solve(at_lo, at_hi, h0, b0, kv0, lo0, hi0)
+        grad = h0 @ theta - b0  # at a lower bound the minimum needs grad >= 0, at an upper grad <= 0
+        new_lo = free & jnp.where(at_lo, grad >= 0, ~at_hi & (theta < lo0))
+        new_hi = free & jnp.where(at_hi, grad <= 0, ~at_lo & (theta > hi0))
+        return new_lo, new_hi
+
+    def cond(state):
+        _, _, changed, it = state
+        return changed & (it < _MAX_ACTIVE_SET_STEPS)
+
+    def body(state):
+        at_lo, at_hi, _, it = state
+        new_lo, new_hi = step(at_lo, at_hi)
+        changed = jnp.any(new_lo != at_lo) | jnp.any(new_hi != at_hi)
+        return new_lo, new_hi, changed, it + 1
+
+    none = jnp.zeros(N_DOF, bool)
+    at_lo, at_hi, _, _ = jax.lax.while_loop(cond, body, (none, none, jnp.array(True), jnp.array(0)))
+    return solve(at_lo, at_hi, h, b, known_values, lower, upper)
+
+
+def _batched(fn, args, batch):
+    """vmap `fn` over the flattened `batch`, leaving un-batched (25,) arguments shared (so, for
+    instance, a shared mask is factorised once per call, not once per posture)."""
+    in_axes, flat = [], []
+    n = int(np.prod(batch)) if batch else 1
+    for a in args:
+        if a is None or a.ndim == 1:
+            in_axes.append(None)
+            flat.append(a)
+        else:
+            in_axes.append(0)
+            flat.append(jnp.broadcast_to(a, batch + a.shape[-1:]).reshape(n, a.shape[-1]))
+    if all(ax is None for ax in in_axes):
+        return fn(*flat).reshape(batch + (N_DOF,))
+    return jax.vmap(fn, in_axes=tuple(in_axes))(*flat).reshape(batch + (N_DOF,))
+
+
+def _prepare_limits(limits: JointLimits | None, dtype):
+    if limits is None:
+        return None, None
+    if not isinstance(limits, JointLimits):
+        raise ValueError(f"limits: expected a JointLimits or None, got {type(limits).__name__}")
+    limits = limits.checked()
+    return limits.lower.astype(dtype), limits.upper.astype(dtype)
+
+
+def natural_posture(
+    dyn: Dynamics,
+    tau_hat: Float[Array, "*batch 25"],
+    *,
+    limits: JointLimits | None = None,
+) -> Float[Array, "*batch 25"]:
+    """The natural posture under direct inputs τ̂: the equilibrium of eq. (7).
+
+    **Arguments:**
+
+    - `dyn`: the hand's `Dynamics` (K > 0, W >= 0 are checked, under jit too).
+    - `tau_hat`: (*batch, 25) direct inputs [N·m]; typically sparse.
+    - `limits`: optional `JointLimits`; then the box-constrained minimum of the same energy.
+
+    **Returns:** (*batch, 25) joint angles [rad] solving ``(K + AᵀWA)θ = τ̂ + AᵀWc``.
+    The system is factorised once per call, whatever the batch size.
+    """
+    tau_hat = jnp.asarray(tau_hat)
+    check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
+    dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
+    tau_hat = check_finite("tau_hat", tau_hat).astype(dtype)
+    dyn = dyn.checked()
+    h = dyn.hessian().astype(dtype)
+    b = dyn.rhs(tau_hat)
+    lower, upper = _prepare_limits(limits, dtype)
+    if lower is None:
+        # One Cholesky factorisation, then one (batch x 25) @ (25 x 25) product: the inverse of
+        # a 25x25 SPD matrix is cheap and exact to rounding, and a GEMM beats 10^5 triangular solves.
+        h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(N_DOF, dtype=dtype))
+        return b @ h_inv
+    none = jnp.zeros(N_DOF, bool)
+    zeros = jnp.zeros(N_DOF, dtype)
+    return _batched(lambda b_: _box_minimum(h, b_, none, zeros, lower, upper), [b], b.shape[:-1])
+
+
+def complete_posture(
+    dyn: Dynamics,
+    known_mask: Bool[Array, "*batch 25"],
+    known_values: Float[Array, "*batch 25"],
+    tau_hat: Float[Array, "*batch 25"] | None = None,
+    *,
+    limits: JointLimits | None = None,
+) -> Float[Array, "*batch 25"]:
+    """The whole posture from some known angles: minimum total energy with those held exactly.
+
+    **Arguments:**
+
+    - `dyn`: the hand's `Dynamics`.
+    - `known_mask`: (*batch, 25) bool, True where the angle is known. Data, not static: one
+      compilation serves every mask.
+    - `known_values`: (*batch, 25) the known angles [rad]; entries where the mask is False are
+      ignored (they may be NaN). Must have the same shape as `known_mask`.
+    - `tau_hat`: optional (*batch, 25) direct inputs [N·m] acting at the same time (default 0).
+    - `limits`: optional `JointLimits` for the free angles (known angles are held as given).
+
+    **Returns:** (*batch, 25) joint angles [rad]; ``theta[known_mask] == known_values[known_mask]``.
+    """
+    known_mask = jnp.asarray(known_mask)
+    known_values = jnp.asarray(known_values)
+    if known_mask.shape != known_values.shape:
+        raise ValueError(
+            f"known_mask and known_values must have the same shape, got {known_mask.shape} and {known_values.shape}"
+        )
+    check_trailing_shape("known_mask", known_mask, (N_DOF,))
+    if known_mask.dtype != jnp.bool_:
+        raise ValueError(f"known_mask: expected a boolean array, got dtype {known_mask.dtype}")
+    dtype = jnp.result_type(known_values.dtype, dyn.stiffness.dtype, float)
+    known_values = check_finite("known_values", jnp.where(known_mask, known_values, 0.0)).astype(dtype)
+    batch = known_mask.shape[:-1]
+    if tau_hat is None:
+        tau_hat = jnp.zeros(N_DOF, dtype)
+    else:
+        tau_hat = jnp.asarray(tau_hat)
+        check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
+        tau_hat = check_finite("tau_hat", tau_hat).astype(dtype)
+        batch = jnp.broadcast_shapes(batch, tau_hat.shape[:-1])
+    dyn = dyn.checked()
+    h = dyn.hessian().astype(dtype)
+    b = dyn.rhs(tau_hat)
+    lower, upper = _prepare_limits(limits, dtype)
+    if lower is None:
+        return _batched(lambda m, v, b_: _masked_solve(h, b_, m, v), [known_mask, known_values, b], batch)
+    return _batched(lambda m, v, b_: _box_minimum(h, b_, m, v, lower, upper), [known_mask, known_values, b], batch)
+
+
+def known_angles(angles: dict[str, float], dtype=None) -> tuple[Bool[Array, "25"], Float[Array, "25"]]:
+    """``(known_mask, known_values)`` for `complete_posture` from ``{dof_name: angle_rad}``."""
+    mask = np.zeros(N_DOF, bool)
+    values = np.zeros(N_DOF)
+    for name, value in angles.items():
+        i = dof_index(name)
+        mask[i], values[i] = True, value
+    return jnp.asarray(mask), jnp.asarray(values, dtype or jnp.result_type(float))
+
+
+def direct_inputs(inputs: dict[str, float], dtype=None) -> Float[Array, "25"]:
+    """A sparse τ̂ (25,) from ``{dof_name: input_Nm}``."""
+    tau = np.zeros(N_DOF)
+    for name, value in inputs.items():
+        tau[dof_index(name)] = value
+    return jnp.asarray(tau, dtype or jnp.result_type(float))
+
+

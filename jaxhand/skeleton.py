@@ -1,0 +1,304 @@
+"""The hand skeleton: rigid links, joints and their degrees of freedom (the paper's Fig. 1).
+
+Topology is static NumPy/Python data; geometry (offsets, rest orientations, tip offsets) is
+array leaves, so `jax.grad` reaches the bone lengths and rest frames too.
+
+**Joints.** Twenty joint frames: the wrist ``W`` (the root; its link is the palm), the thumb's
+``T1, T2, T3`` (CMC, MCP, IP) and ``I1..I4``, ``M1..M4``, ``R1..R4``, ``L1..L4`` (CMC, MCP, PIP,
+DIP) of the index, middle, ring and little fingers. Each finger ends in a tip
+(``T_tip .. L_tip``), carried by its last joint. Link ``j`` is the bone from joint ``j`` to its
+child (or tip), rigidly attached to joint frame ``j``.
+
+**Degrees of freedom.** Joint 1 of the thumb and joint 2 of every finger (the thumb included,
+as in the paper's "joint(2) of all fingers") have two DOF, flexion about local x and abduction
+about local z; every other joint has flexion only: 25 DOF, ordered by finger (T, I, M, R, L),
+then joint, then axis (x before z)::
+
+    T1x T1z T2x T2z T3x  I1x I2x I2z I3x I4x  M1x M2x M2z M3x M4x
+    R1x R2x R2z R3x R4x  L1x L2x L2z L3x L4x
+
+**Joint frames** follow the paper's convention: local +y runs along the bone toward the
+fingertip, local +z points out of the palm (palmar), x = y × z. Positive flexion (about +x)
+curls the finger toward the palm. Positive abduction (about +z) swings the finger toward the
+little-finger (ulnar) side of a right hand; a mirrored (left) skeleton flips the abduction
+axis so that an angle keeps its anatomical meaning on both hands. A two-DOF joint rotates as
+``R = Rz(abduction) @ Rx(flexion)``: the finger first swings in the palm plane, then flexes in
+its own plane.
+
+**The default hand** comes from the WebXR generic hand (``jaxhand/data/right.glb``, MIT). A WebXR
+joint's local −z points along the bone and its local +y out of the back of the hand, so our axes
+are ``x = −x_webxr``, ``y = −z_webxr``, ``z = −y_webxr``: WebXR's negative "curl" about x is our
+positive flexion, and its abduction about y is ours about z.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from importlib import resources
+from typing import Literal
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+FINGERS: tuple[str, ...] = ("T", "I", "M", "R", "L")
+FINGER_NAMES: dict[str, str] = {"T": "thumb", "I": "index", "M": "middle", "R": "ring", "L": "little"}
+_N_FINGER_JOINTS = {"T": 3, "I": 4, "M": 4, "R": 4, "L": 4}
+_TWO_DOF_JOINT = {"T": (1, 2), "I": (2,), "M": (2,), "R": (2,), "L": (2,)}
+
+
+def _build_topology():
+    names, parents = ["W"], [-1]
+    tip_parents = []
+    for finger in FINGERS:
+        for j in range(1, _N_FINGER_JOINTS[finger] + 1):
+            parents.append(0 if j == 1 else len(names) - 1)
+            names.append(f"{finger}{j}")
+        tip_parents.append(len(names) - 1)
+    dof_names, dof_joint, dof_axis = [], [], []
+    for finger in FINGERS:
+        for j in range(1, _N_FINGER_JOINTS[finger] + 1):
+            axes = ("x", "z") if j in _TWO_DOF_JOINT[finger] else ("x",)
+            for axis in axes:
+                dof_names.append(f"{finger}{j}{axis}")
+                dof_joint.append(names.index(f"{finger}{j}"))
+                dof_axis.append(axis)
+    return names, parents, tip_parents, dof_names, dof_joint, dof_axis
+
+
+_names, _parents, _tip_parents, _dof_names, _dof_joint, _dof_axis = _build_topology()
+
+JOINT_NAMES: tuple[str, ...] = tuple(_names)
+"""The 20 joint frames, the wrist first."""
+PARENTS: tuple[int, ...] = tuple(_parents)
+"""Parent joint index of each joint (−1 for the wrist)."""
+TIP_NAMES: tuple[str, ...] = tuple(f"{f}_tip" for f in FINGERS)
+TIP_PARENTS: tuple[int, ...] = tuple(_tip_parents)
+"""Index of the joint that carries each fingertip (T3, I4, M4, R4, L4)."""
+DOF_NAMES: tuple[str, ...] = tuple(_dof_names)
+"""The 25 degrees of freedom, in the order of every ``theta`` vector."""
+DOF_JOINT: tuple[int, ...] = tuple(_dof_joint)
+DOF_AXIS: tuple[str, ...] = tuple(_dof_axis)
+N_JOINTS = len(JOINT_NAMES)
+N_DOF = len(DOF_NAMES)
+N_TIPS = len(TIP_NAMES)
+N_KEYPOINTS = N_JOINTS + N_TIPS
+
+WEBXR_JOINT_NAMES: tuple[str, ...] = ("wrist",) + tuple(
+    f"{prefix}-{part}"
+    for prefix, parts in [
+        ("thumb", ("metacarpal", "phalanx-proximal", "phalanx-distal", "tip")),
+        *[
+            (f"{name}-finger", ("metacarpal", "phalanx-proximal", "phalanx-intermediate", "phalanx-distal", "tip"))
+            for name in ("index", "middle", "ring", "pinky")
+        ],
+    ]
+    for part in parts
+)
+"""The 25 WebXR hand joints, in the order of `Kinematics.keypoints`."""
+
+KEYPOINT_NAMES: tuple[str, ...] = ("W",) + tuple(
+    name for f in FINGERS for name in [f"{f}{j}" for j in range(1, _N_FINGER_JOINTS[f] + 1)] + [f"{f}_tip"]
+)
+"""Our names of the 25 keypoints (joints and tips), in WebXR order."""
+
+_keypoint_source = [("joint", JOINT_NAMES.index(n)) if not n.endswith("_tip") else ("tip", TIP_NAMES.index(n)) for n in KEYPOINT_NAMES]
+KEYPOINT_JOINT_INDEX: tuple[int, ...] = tuple(i for kind, i in _keypoint_source if kind == "joint")
+KEYPOINT_TIP_INDEX: tuple[int, ...] = tuple(i for kind, i in _keypoint_source if kind == "tip")
+
+# Frame change from a WebXR joint frame to ours (columns: our x, y, z in WebXR axes).
+WEBXR_FROM_OURS = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
+_MIRROR = np.diag([-1.0, 1.0, 1.0])  # the reflection that turns a right hand into a left one
+
+
+def dof_index(name_or_finger: str, joint: int | None = None, axis: str | None = None) -> int:
+    """Index of one DOF in ``theta``, by name (``"M2x"``) or by (finger, joint, axis).
+
+    **Arguments:**
+
+    - `name_or_finger`: a DOF name from `DOF_NAMES`, or a finger letter T, I, M, R, L.
+    - `joint`: the joint number (1 = CMC) when a finger is given.
+    - `axis`: ``"x"`` (flexion) or ``"z"`` (abduction) when a finger is given; default ``"x"``.
+
+    **Returns:** an int in ``[0, 25)``. Raises `ValueError` for an unknown DOF.
+    """
+    if joint is None:
+        name = name_or_finger
+    else:
+        name = f"{name_or_finger}{joint}{axis or 'x'}"
+    try:
+        return DOF_NAMES.index(name)
+    except ValueError:
+        raise ValueError(f"unknown DOF name {name!r}; expected one of {', '.join(DOF_NAMES)}") from None
+
+
+def dof_indices(names) -> np.ndarray:
+    """Indices of several DOF names (see `dof_index`)."""
+    return np.array([dof_index(n) for n in names], dtype=np.int32)
+
+
+class Skeleton(eqx.Module):
+    """Rigid links and joint frames of one hand.
+
+    **Fields:**
+
+    - `offsets`: (20, 3) origin of each joint frame in its parent's frame [m]; for the wrist,
+      in the world frame.
+    - `rest_rotations`: (20, 3, 3) rest orientation of each joint frame relative to its parent's
+      (columns are the joint's axes in parent coordinates); for the wrist, in the world frame.
+    - `tip_offsets`: (5, 3) each fingertip in the frame of the joint that carries it [m].
+    - `side`: ``"right"`` or ``"left"`` (static).
+    """
+
+    offsets: Float[Array, "20 3"]
+    rest_rotations: Float[Array, "20 3 3"]
+    tip_offsets: Float[Array, "5 3"]
+    side: Literal["right", "left"] = eqx.field(static=True, default="right")
+
+    def __check_init__(self):
+        for name, shape in (("offsets", (N_JOINTS, 3)), ("rest_rotations", (N_JOINTS, 3, 3)), ("tip_offsets", (N_TIPS, 3))):
+            if tuple(jnp.shape(getattr(self, name))) != shape:
+                raise ValueError(f"Skeleton.{name}: expected shape {shape}, got {tuple(jnp.shape(getattr(self, name)))}")
+        if self.side not in ("right", "left"):
+            raise ValueError(f"Skeleton.side: expected 'right' or 'left', got {self.side!r}")
+
+    @property
+    def abduction_sign(self) -> float:
+        """+1 for a right hand, −1 for a left one (see the module docstring)."""
+        return 1.0 if self.side == "right" else -1.0
+
+    def length(self) -> Array:
+        """Hand length at rest [m]: wrist to middle fingertip."""
+        from .kinematics import forward_kinematics
+
+        fk = forward_kinematics(self, jnp.zeros(N_DOF, self.offsets.dtype))
+        return jnp.linalg.norm(fk.tips[FINGERS.index("M")] - fk.positions[0])
+
+    def scaled(self, factor: float | None = None, *, length: float | None = None) -> "Skeleton":
+        """The same hand scaled about its wrist, by `factor` or to a hand `length` [m]
+        (wrist to middle fingertip). Angles keep their meaning."""
+        if (factor is None) == (length is None):
+            raise ValueError("scaled: give exactly one of factor= or length=")
+        if length is not None:
+            if not length > 0:
+                raise ValueError(f"scaled: length must be positive, got {length}")
+            factor = length / self.length()
+        elif not factor > 0:
+            raise ValueError(f"scaled: factor must be positive, got {factor}")
+        offsets = self.offsets.at[1:].multiply(factor)
+        return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, self.tip_offsets * factor))
+
+    def mirrored(self) -> "Skeleton":
+        """The mirror-image hand (right ↔ left) reflected through the world plane x = 0.
+
+        Frames stay right-handed (their x axis is negated after the reflection) and the
+        abduction sign flips with `side`, so the same ``theta`` gives the mirror-image posture.
+        """
+        s = jnp.asarray(_MIRROR, self.offsets.dtype)
+        offsets = jnp.concatenate([(s @ self.offsets[0])[None], self.offsets[1:] @ s], axis=0)
+        rest = jnp.concatenate([(s @ self.rest_rotations[0] @ s)[None], s @ self.rest_rotations[1:] @ s], axis=0)
+        return Skeleton(offsets, rest, self.tip_offsets @ s, side="left" if self.side == "right" else "right")
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def webxr_joint_frames(path) -> dict[str, np.ndarray]:
+    """World-frame 4x4 transforms of the WebXR-named joints of a glTF file's default scene.
+
+    Node transforms are composed through the node hierarchy (translation, rotation, scale or
+    ``matrix``). Raises `ValueError` naming the WebXR joints the file lacks.
+    """
+    import pygltflib
+
+    gltf = pygltflib.GLTF2().load(str(path))
+    parent = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
+
+    def local(n) -> np.ndarray:
+        if n.matrix is not None and len(n.matrix) == 16:
+            return np.asarray(n.matrix, float).reshape(4, 4).T  # glTF stores column-major
+        m = np.eye(4)
+        m[:3, :3] = _quat_to_matrix(n.rotation) if n.rotation is not None else np.eye(3)
+        m[:3, :3] = m[:3, :3] * np.asarray(n.scale if n.scale is not None else [1, 1, 1], float)
+        m[:3, 3] = n.translation if n.translation is not None else 0.0
+        return m
+
+    def world(i: int) -> np.ndarray:
+        m = local(gltf.nodes[i])
+        while i in parent:
+            i = parent[i]
+            m = local(gltf.nodes[i]) @ m
+        return m
+
+    by_name = {n.name: i for i, n in enumerate(gltf.nodes)}
+    missing = [n for n in WEBXR_JOINT_NAMES if n not in by_name]
+    if missing:
+        raise ValueError(f"glTF file {path}: missing WebXR hand joints {missing}")
+    frames = {}
+    for name in WEBXR_JOINT_NAMES:
+        m = world(by_name[name])
+        # Drop any scale (the file stores 0.99999994 and the like): joint frames are rigid.
+        u, _, vt = np.linalg.svd(m[:3, :3])
+        m[:3, :3] = u @ vt
+        frames[name] = m
+    return frames
+
+
+def skeleton_from_webxr_frames(frames: dict[str, np.ndarray], side: Literal["right", "left"] = "right") -> Skeleton:
+    """Build a `Skeleton` from world transforms of the 25 WebXR joints (see `webxr_joint_frames`).
+
+    Joint positions are taken exactly; each frame is the WebXR frame re-expressed in our axes
+    (``WEBXR_FROM_OURS``). A WebXR left hand's frames are the mirror images of a right hand's
+    with x negated, which is exactly our `Skeleton.mirrored` convention, so a left-hand file
+    needs only ``side="left"``.
+    """
+    keyed = dict(zip(KEYPOINT_NAMES, WEBXR_JOINT_NAMES))
+    world_r, world_p = {}, {}
+    for ours in JOINT_NAMES + TIP_NAMES:
+        m = frames[keyed[ours]]
+        r = m[:3, :3] @ WEBXR_FROM_OURS
+        world_r[ours], world_p[ours] = r, m[:3, 3]
+    offsets = np.zeros((N_JOINTS, 3))
+    rest = np.zeros((N_JOINTS, 3, 3))
+    for j, name in enumerate(JOINT_NAMES):
+        if PARENTS[j] < 0:
+            offsets[j], rest[j] = world_p[name], world_r[name]
+        else:
+            pname = JOINT_NAMES[PARENTS[j]]
+            offsets[j] = world_r[pname].T @ (world_p[name] - world_p[pname])
+            rest[j] = world_r[pname].T @ world_r[name]
+    tips = np.stack(
+        [world_r[JOINT_NAMES[p]].T @ (world_p[t] - world_p[JOINT_NAMES[p]]) for t, p in zip(TIP_NAMES, TIP_PARENTS)]
+    )
+    return Skeleton(jnp.asarray(offsets), jnp.asarray(rest), jnp.asarray(tips), side=side)
+
+
+def default_data_path(name: str = "right.glb"):
+    """Path of a file vendored in ``jaxhand/data`` (the WebXR generic hand, MIT)."""
+    return resources.files("jaxhand") / "data" / name
+
+
+@cache
+def _default_frames() -> dict[str, np.ndarray]:
+    return webxr_joint_frames(default_data_path("right.glb"))
+
+
+def default_skeleton(side: Literal["right", "left"] = "right") -> Skeleton:
+    """A realistic adult right hand (about 0.18 m wrist to middle tip), from the WebXR generic
+    hand: its joint positions exactly, in the file's world frame, so the skeleton sits inside
+    that mesh. ``side="left"`` returns its mirror image."""
+    skel = skeleton_from_webxr_frames(_default_frames())
+    if side == "left":
+        return skel.mirrored()
+    if side != "right":
+        raise ValueError(f"default_skeleton: side must be 'right' or 'left', got {side!r}")
+    return skel
