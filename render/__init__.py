@@ -7,3 +7,10 @@ from .camera import look_at as look_at
 from .camera import opengl_projection as opengl_projection
 from .camera import orbit as orbit
 from .camera import project as project
+from .rasterizer import MARKER_PALETTE as MARKER_PALETTE
+from .rasterizer import SKIN as SKIN
+from .rasterizer import EmptyViewWarning as EmptyViewWarning
+from .rasterizer import Renderer as Renderer
+from .rasterizer import RenderResult as RenderResult
+from .rasterizer import bones_from_parents as bones_from_parents
+from .rasterizer import vertex_normals as vertex_normals

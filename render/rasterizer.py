@@ -1,0 +1,809 @@
+"""Headless OpenGL rasterizer (moderngl on EGL) for hand meshes.
+
+One process-wide moderngl standalone context (``backend="egl"``, no display) is created the
+first time a :class:`Renderer` needs it and reused by every Renderer. A Renderer owns
+framebuffers of one image size and GPU buffers that are sized once and updated in place each
+frame; only when a mesh with more vertices or faces comes along are they grown (orphaned).
+
+Images follow the convention of :mod:`render.camera`: row 0 is the image top, pixel (row i,
+col j) is centred at ``(u, v) = (j + 0.5, i + 0.5)``, and the OpenGL projection reproduces
+:func:`render.camera.project` exactly (the framebuffer is drawn top row first, so read-backs
+need no flip).
+
+Outputs (all NumPy):
+
+- ``rgb``: (..., H, W, 3) uint8, a two-sided Lambert + Blinn-Phong skin material lit from the
+  camera (a key light above-left, a fill light, ambient), per-vertex normals recomputed from the
+  posed mesh (area-weighted face normals). Optional wireframe (mesh edges, hidden lines
+  removed), skeleton lines and joint markers drawn into the RGB image only.
+- ``depth``: (..., H, W) float32, the metric camera-frame z [m] of the nearest surface at each
+  pixel centre; ``+inf`` where no surface is seen (background).
+- ``mask``: (..., H, W) bool, True where the surface covers the pixel centre (the silhouette);
+  equal to ``isfinite(depth)``. Depth and mask are never anti-aliased (MSAA only smooths rgb).
+
+The leading axes ``...`` are the pose batch axis (if ``vertices`` is (B, V, 3)) followed by the
+view axis (if ``cameras`` is a list or a batched :class:`~render.camera.Camera`).
+
+The GL context is bound to the thread that created it: use a Renderer from one thread.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import glob
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .camera import Camera, opengl_projection
+
+__all__ = ["Renderer", "RenderResult", "EmptyViewWarning", "vertex_normals", "bones_from_parents", "SKIN"]
+
+#: Default skin tone (sRGB, 0..1) of the shaded material.
+SKIN = (0.89, 0.68, 0.56)
+
+_CONTEXT = None  # the process-wide moderngl context, created lazily
+
+
+class EmptyViewWarning(UserWarning):
+    """A view in which no part of the mesh is visible (the camera looks away from it)."""
+
+
+def _egl_help(err: BaseException) -> str:
+    lib = ctypes.util.find_library("EGL")
+    vendors = sorted(glob.glob("/usr/share/glvnd/egl_vendor.d/*.json") + glob.glob("/etc/glvnd/egl_vendor.d/*.json"))
+    dri = sorted(glob.glob("/usr/lib/*/dri/*_dri.so") + glob.glob("/usr/lib/dri/*_dri.so") + glob.glob("/usr/lib64/dri/*_dri.so"))
+    if lib is None:
+        missing = "the EGL library libEGL.so.1 was not found"
+    elif not vendors:
+        missing = "libEGL is present but no EGL vendor driver is registered (no /usr/share/glvnd/egl_vendor.d/*.json)"
+    elif not dri:
+        missing = "EGL is present but no Mesa DRI driver was found (no */dri/*_dri.so)"
+    else:
+        missing = "EGL and a driver are installed but the context could not be created"
+    return (
+        f"Could not create a headless OpenGL 3.3 context with EGL (moderngl backend='egl'): {missing}. "
+        f"Original error: {type(err).__name__}: {err}. "
+        "On Debian/Ubuntu install the Mesa EGL stack: `sudo apt-get install libegl1 libgl1-mesa-dri libegl-mesa0` "
+        "(Fedora: `dnf install mesa-libEGL mesa-dri-drivers`; conda: `conda install -c conda-forge libegl mesalib`); "
+        "on an NVIDIA machine the driver's libEGL_nvidia must be installed. In containers without a GPU, Mesa's "
+        "software rasterizer (llvmpipe) is used; `EGL_PLATFORM=surfaceless` can help when no display is present."
+    )
+
+
+def _context():
+    global _CONTEXT
+    if _CONTEXT is None:
+        import moderngl
+
+        try:
+            _CONTEXT = moderngl.create_standalone_context(backend="egl", require=330)
+        except Exception as err:  # moderngl/glcontext raise bare Exceptions
+            raise RuntimeError(_egl_help(err)) from err
+    return _CONTEXT
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry helpers (NumPy)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
+    """Area-weighted vertex normals of a triangle mesh (not normalised; zero for isolated vertices).
+
+    **Arguments:**
+
+    - ``vertices``: (V, 3) positions [m]; ``faces``: (F, 3) vertex indices.
+    - ``incidence``: optional precomputed (V, F) sparse vertex-face incidence matrix.
+
+    **Returns:** (V, 3) float32, the sum of the (twice-area-weighted) normals of the faces at
+    each vertex. Normalise before use; orientation follows the faces' winding.
+    """
+    v = np.asarray(vertices, dtype=np.float32)
+    f = np.asarray(faces)
+    v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    fn = np.cross(v1 - v0, v2 - v0)
+    if incidence is None:
+        incidence = _incidence(f, v.shape[0])
+    return np.asarray(incidence @ fn, dtype=np.float32)
+
+
+def _incidence(faces: np.ndarray, n_vertices: int):
+    import scipy.sparse as sp
+
+    f = np.asarray(faces, dtype=np.int64)
+    rows = f.reshape(-1)
+    cols = np.repeat(np.arange(f.shape[0]), 3)
+    data = np.ones(rows.shape[0], dtype=np.float32)
+    return sp.csr_matrix((data, (rows, cols)), shape=(n_vertices, f.shape[0]))
+
+
+def bones_from_parents(parents: Sequence[int]) -> np.ndarray:
+    """(E, 2) bone index pairs ``(parent, child)`` from a parent list (-1 marks a root)."""
+    return np.asarray([(p, i) for i, p in enumerate(parents) if p >= 0], dtype=np.int64).reshape(-1, 2)
+
+
+def _colors(colors, n: int, name: str) -> np.ndarray:
+    """Colours as float32 (n, 3) in [0, 1]: uint8-like integers 0..255 or floats in [0, 1]."""
+    c = np.asarray(colors)
+    if c.ndim == 1:
+        c = np.broadcast_to(c, (n, c.shape[0]))
+    if c.shape != (n, 3):
+        raise ValueError(f"{name} must have shape (3,) or ({n}, 3), got {np.shape(colors)}")
+    if np.issubdtype(c.dtype, np.integer):
+        if c.min(initial=0) < 0 or c.max(initial=0) > 255:
+            raise ValueError(f"{name}: integer colours must lie in 0..255")
+        return (c.astype(np.float32) / 255.0).astype(np.float32)
+    c = c.astype(np.float32)
+    if not np.all(np.isfinite(c)) or c.min(initial=0) < 0 or c.max(initial=0) > 1:
+        raise ValueError(f"{name}: float colours must lie in [0, 1] (use uint8 for 0..255)")
+    return c
+
+
+# Distinct, saturated marker colours (uint8); markers are drawn unlit, so these exact values
+# appear in the image (with samples=0).
+MARKER_PALETTE = np.array(
+    [
+        (255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0), (255, 0, 255), (0, 255, 255),
+        (255, 128, 0), (128, 0, 255), (0, 255, 128), (255, 0, 128), (128, 255, 0), (0, 128, 255),
+        (128, 0, 0), (0, 128, 0), (0, 0, 128), (128, 128, 0), (128, 0, 128), (0, 128, 128),
+        (255, 128, 128), (128, 255, 128), (128, 128, 255), (64, 64, 64), (192, 192, 0), (0, 192, 192),
+        (192, 0, 192),
+    ],
+    dtype=np.uint8,
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Shaders
+
+_VS_SURFACE = """
+#version 330
+uniform mat4 u_w2c;
+uniform mat4 u_proj;
+in vec3 in_pos;
+in vec3 in_normal;
+out vec3 v_pos;
+out vec3 v_nrm;
+void main() {
+    vec4 pc = u_w2c * vec4(in_pos, 1.0);
+    v_pos = pc.xyz;
+    v_nrm = mat3(u_w2c) * in_normal;
+    gl_Position = u_proj * pc;
+}
+"""
+
+_FS_SURFACE = """
+#version 330
+uniform vec3 u_color;
+uniform float u_shaded;
+in vec3 v_pos;
+in vec3 v_nrm;
+layout(location = 0) out vec4 f_color;
+layout(location = 1) out float f_depth;
+void main() {
+    vec3 vdir = normalize(-v_pos);
+    float len = length(v_nrm);
+    vec3 n = len > 0.0 ? v_nrm / len : vdir;
+    if (dot(n, vdir) < 0.0) n = -n;               // two-sided lighting
+    // camera frame: x right, y down, z forward; lights sit near the camera
+    vec3 key = normalize(vec3(-0.35, -0.55, -1.0));
+    vec3 fill = normalize(vec3(0.6, 0.25, -1.0));
+    float diff = max(dot(n, key), 0.0);
+    float diff2 = max(dot(n, fill), 0.0);
+    float spec = pow(max(dot(n, normalize(key + vdir)), 0.0), 40.0);
+    vec3 c = u_color * (0.22 + 0.68 * diff + 0.25 * diff2) + vec3(0.12 * spec);
+    f_color = vec4(mix(u_color, clamp(c, 0.0, 1.0), u_shaded), 1.0);
+    f_depth = v_pos.z;
+}
+"""
+
+_FS_DEPTH = """
+#version 330
+in vec3 v_pos;
+in vec3 v_nrm;
+layout(location = 0) out float f_depth;
+void main() { f_depth = v_pos.z; }
+"""
+
+_VS_POS = """
+#version 330
+uniform mat4 u_w2c;
+uniform mat4 u_proj;
+in vec3 in_pos;
+out float v_z;
+void main() {
+    vec4 pc = u_w2c * vec4(in_pos, 1.0);
+    v_z = pc.z;
+    gl_Position = u_proj * pc;
+}
+"""
+
+_FS_MASK = """
+#version 330
+layout(location = 0) out float f_mask;
+void main() { f_mask = 1.0 / 255.0; }  // stored as the byte 1, read back as bool True
+"""
+
+_FS_DEPTH_ONLY = """
+#version 330
+in float v_z;
+layout(location = 0) out float f_depth;
+void main() { f_depth = v_z; }
+"""
+
+_FS_FLAT = """
+#version 330
+uniform vec3 u_color;
+layout(location = 0) out vec4 f_color;
+void main() { f_color = vec4(u_color, 1.0); }
+"""
+
+_GS_WIDE_LINES = """
+#version 330
+layout(lines) in;
+layout(triangle_strip, max_vertices = 4) out;
+uniform vec2 u_viewport;
+uniform float u_width;
+void main() {
+    vec4 a = gl_in[0].gl_Position;
+    vec4 b = gl_in[1].gl_Position;
+    if (a.w <= 0.0 || b.w <= 0.0) return;          // behind the camera
+    vec2 pa = a.xy / a.w * 0.5 * u_viewport;
+    vec2 pb = b.xy / b.w * 0.5 * u_viewport;
+    vec2 d = pb - pa;
+    float len = length(d);
+    d = len > 0.0 ? d / len : vec2(1.0, 0.0);
+    vec2 off = vec2(-d.y, d.x) * (0.5 * u_width) / (0.5 * u_viewport);
+    gl_Position = vec4(a.xy + off * a.w, a.zw); EmitVertex();
+    gl_Position = vec4(a.xy - off * a.w, a.zw); EmitVertex();
+    gl_Position = vec4(b.xy + off * b.w, b.zw); EmitVertex();
+    gl_Position = vec4(b.xy - off * b.w, b.zw); EmitVertex();
+    EndPrimitive();
+}
+"""
+
+_VS_MARKER = """
+#version 330
+uniform mat4 u_w2c;
+uniform mat4 u_proj;
+uniform float u_focal;        // fy [px]
+uniform float u_size;         // diameter: pixels (u_metric = 0) or metres (u_metric = 1)
+uniform float u_metric;
+uniform float u_max_size;
+in vec3 in_pos;
+in vec3 in_color;
+out vec3 v_color;
+out float v_z;
+out float v_radius;           // [m], metric markers only
+void main() {
+    vec4 pc = u_w2c * vec4(in_pos, 1.0);
+    v_color = in_color;
+    v_z = pc.z;
+    v_radius = 0.5 * u_size;
+    float px = u_metric > 0.5 ? u_size * u_focal / max(pc.z, 1e-6) : u_size;
+    gl_PointSize = clamp(px, 1.0, u_max_size);
+    gl_Position = u_proj * pc;
+}
+"""
+
+_FS_MARKER = """
+#version 330
+uniform float u_metric;
+uniform vec2 u_depth_ab;      // NDC z = a + b / z_camera
+in vec3 v_color;
+in float v_z;
+in float v_radius;
+layout(location = 0) out vec4 f_color;
+void main() {
+    vec2 d = 2.0 * gl_PointCoord - 1.0;
+    float r2 = dot(d, d);
+    if (r2 > 1.0) discard;
+    float z = u_metric > 0.5 ? v_z - v_radius * sqrt(1.0 - r2) : v_z;  // front of the sphere
+    gl_FragDepth = 0.5 * (u_depth_ab.x + u_depth_ab.y / max(z, 1e-6)) + 0.5;
+    f_color = vec4(v_color, 1.0);
+}
+"""
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """Images of one :meth:`Renderer.render` call; ``...`` = (B,)? + (C,)? (poses, views).
+
+    **Fields:**
+
+    - ``rgb``: (..., H, W, 3) uint8 or None when not requested.
+    - ``depth``: (..., H, W) float32 camera-frame z [m], ``+inf`` on the background, or None.
+    - ``mask``: (..., H, W) bool silhouette, or None.
+    - ``empty``: (...) bool, True for the views that see no part of the mesh (an
+      :class:`EmptyViewWarning` is also issued for them).
+    """
+
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    mask: np.ndarray | None
+    empty: np.ndarray
+
+    def __getitem__(self, key: str) -> np.ndarray | None:
+        if key not in ("rgb", "depth", "mask", "empty"):
+            raise KeyError(key)
+        return getattr(self, key)
+
+
+_OUTPUTS = ("rgb", "depth", "mask")
+
+
+class Renderer:
+    """Headless rasterizer of triangle meshes at a fixed image size.
+
+    **Arguments:**
+
+    - ``width``, ``height``: image size [px] (every camera passed must have this size).
+    - ``samples``: MSAA samples for the rgb image (0 = off; 4 or 8 for smooth edges). Depth and
+      mask are always rendered without anti-aliasing.
+    - ``background``: rgb background, floats in [0, 1] or uint8 (default white).
+    - ``color``: surface colour (default :data:`SKIN`), floats in [0, 1] or uint8.
+
+    Use as a context manager (``with Renderer(512, 512) as r: ...``) or call :meth:`close`.
+    The first Renderer creates the process-wide EGL context; if EGL cannot start, a
+    ``RuntimeError`` says which library is missing and how to install it.
+    """
+
+    def __init__(self, width: int, height: int, *, samples: int = 0, background=(1.0, 1.0, 1.0), color=SKIN):
+        for name, x in (("width", width), ("height", height)):
+            if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+                raise ValueError(f"{name} must be an integer, got {x!r}")
+        if width <= 0 or height <= 0:
+            raise ValueError(f"image size must be positive: got width={width}, height={height} (zero-size image)")
+        if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:
+            raise ValueError(f"samples must be a non-negative integer, got {samples!r}")
+        self.width, self.height = int(width), int(height)
+        self.background = tuple(float(x) for x in _colors(background, 1, "background")[0])
+        self.color = tuple(float(x) for x in _colors(color, 1, "color")[0])
+        ctx = _context()
+        if max(self.width, self.height) > ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384):
+            raise ValueError(f"image size {width}x{height} exceeds GL_MAX_RENDERBUFFER_SIZE")
+        if samples > ctx.max_samples:
+            raise ValueError(f"samples={samples} exceeds this driver's maximum of {ctx.max_samples}")
+        self.samples = int(samples)
+        self.ctx = ctx
+        self._closed = False
+        self._objects: list[Any] = []
+        size = (self.width, self.height)
+
+        def keep(obj):
+            self._objects.append(obj)
+            return obj
+
+        self._rgb_rb = keep(ctx.renderbuffer(size, components=4))
+        self._z_rb = keep(ctx.renderbuffer(size, components=1, dtype="f4"))
+        self._mask_rb = keep(ctx.renderbuffer(size, components=1))
+        self._depth_rb = keep(ctx.depth_renderbuffer(size))
+        self._fbo_main = keep(ctx.framebuffer([self._rgb_rb, self._z_rb], self._depth_rb))
+        self._fbo_rgb = keep(ctx.framebuffer([self._rgb_rb], self._depth_rb))
+        self._fbo_z = keep(ctx.framebuffer([self._z_rb], self._depth_rb))
+        self._fbo_mask = keep(ctx.framebuffer([self._mask_rb]))
+        if self.samples:
+            self._rgb_ms = keep(ctx.renderbuffer(size, components=4, samples=self.samples))
+            self._depth_ms = keep(ctx.depth_renderbuffer(size, samples=self.samples))
+            self._fbo_ms = keep(ctx.framebuffer([self._rgb_ms], self._depth_ms))
+            self._fbo_resolve = keep(ctx.framebuffer([self._rgb_rb]))
+
+        self._prog_surface = keep(ctx.program(vertex_shader=_VS_SURFACE, fragment_shader=_FS_SURFACE))
+        self._prog_depth = keep(ctx.program(vertex_shader=_VS_POS, fragment_shader=_FS_DEPTH_ONLY))
+        self._prog_mask = keep(ctx.program(vertex_shader=_VS_POS, fragment_shader=_FS_MASK))
+        self._prog_lines = keep(ctx.program(vertex_shader=_VS_POS, fragment_shader=_FS_FLAT))
+        self._prog_wide = keep(
+            ctx.program(vertex_shader=_VS_POS, geometry_shader=_GS_WIDE_LINES, fragment_shader=_FS_FLAT)
+        )
+        self._prog_marker = keep(ctx.program(vertex_shader=_VS_MARKER, fragment_shader=_FS_MARKER))
+        self._prog_wide["u_viewport"].value = (float(self.width), float(self.height))
+        self._prog_marker["u_max_size"].value = float(ctx.info.get("GL_POINT_SIZE_RANGE", (1.0, 255.0))[1])
+        self._query = ctx.query(samples=True)  # counts the fragments of a mesh draw
+
+        # Mesh buffers: grown (orphaned) only when a bigger mesh comes along.
+        self._n_vertices = 0
+        self._n_faces = 0
+        self._faces: np.ndarray | None = None
+        self._vbo_pos = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
+        self._vbo_nrm = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
+        self._ibo = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
+        self._ibo_edges = keep(ctx.buffer(reserve=8 * 1024, dynamic=True))
+        self._n_edges = 0
+        self._incidence = None
+        self._pos32 = np.empty((0, 3), np.float32)
+        v, i = self._vbo_pos, self._ibo
+        self._vao_surface = keep(
+            ctx.vertex_array(self._prog_surface, [(v, "3f", "in_pos"), (self._vbo_nrm, "3f", "in_normal")], i)
+        )
+        self._vao_depth = keep(ctx.vertex_array(self._prog_depth, [(v, "3f", "in_pos")], i))
+        self._vao_mask = keep(ctx.vertex_array(self._prog_mask, [(v, "3f", "in_pos")], i))
+        self._vao_edges = keep(ctx.vertex_array(self._prog_lines, [(v, "3f", "in_pos")], self._ibo_edges))
+        # Overlay buffers (joints, bones).
+        self._vbo_joints = keep(ctx.buffer(reserve=12 * 64, dynamic=True))
+        self._vbo_jcolor = keep(ctx.buffer(reserve=12 * 64, dynamic=True))
+        self._ibo_bones = keep(ctx.buffer(reserve=8 * 64, dynamic=True))
+        self._vao_markers = keep(
+            ctx.vertex_array(
+                self._prog_marker, [(self._vbo_joints, "3f", "in_pos"), (self._vbo_jcolor, "3f", "in_color")]
+            )
+        )
+        self._vao_bones = keep(ctx.vertex_array(self._prog_wide, [(self._vbo_joints, "3f", "in_pos")], self._ibo_bones))
+
+    # ---------------------------------------------------------------------------- lifecycle
+
+    def close(self) -> None:
+        """Release this Renderer's GL objects (the shared context stays alive)."""
+        if self._closed:
+            return
+        for obj in reversed(self._objects):
+            if hasattr(obj, "release"):
+                obj.release()
+        self._objects.clear()
+        self._closed = True
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Renderer(width={self.width}, height={self.height}, samples={self.samples})"
+
+    # ---------------------------------------------------------------------------- inputs
+
+    def _check_open(self):
+        if self._closed:
+            raise RuntimeError("this Renderer has been closed")
+
+    def _cameras(self, cameras) -> tuple[list[Camera], bool]:
+        if isinstance(cameras, Camera):
+            cams, has_axis = cameras.views(), bool(cameras.batch_shape)
+            if len(cameras.batch_shape) > 1:
+                raise ValueError(f"a batched Camera must have one batch axis, got {cameras.batch_shape}")
+        elif isinstance(cameras, Sequence) and not isinstance(cameras, (str, bytes)):
+            cams, has_axis = list(cameras), True
+            if not cams:
+                raise ValueError("cameras must be a Camera or a non-empty sequence of Cameras")
+            for c in cams:
+                if not isinstance(c, Camera) or c.batch_shape:
+                    raise ValueError("cameras must be a Camera or a sequence of unbatched Cameras")
+        else:
+            raise ValueError(f"cameras must be a Camera or a sequence of Cameras, got {type(cameras).__name__}")
+        for c in cams:
+            if (c.width, c.height) != (self.width, self.height):
+                raise ValueError(
+                    f"camera image size {c.width}x{c.height} does not match the Renderer's {self.width}x{self.height}"
+                )
+        return cams, has_axis
+
+    def _vertices(self, vertices) -> tuple[np.ndarray, bool]:
+        v = np.asarray(vertices)
+        if v.ndim not in (2, 3) or v.shape[-1] != 3:
+            raise ValueError(f"vertices must have shape (V, 3) or (B, V, 3), got {v.shape}")
+        if v.shape[-2] == 0 or (v.ndim == 3 and v.shape[0] == 0):
+            raise ValueError(f"vertices must be non-empty, got shape {v.shape}")
+        if not np.issubdtype(v.dtype, np.floating):
+            v = v.astype(np.float32)
+        if not np.all(np.isfinite(v)):
+            raise ValueError("vertices contain NaN or inf")
+        batched = v.ndim == 3
+        return (v if batched else v[None]), batched
+
+    def _set_faces(self, faces, n_vertices: int) -> None:
+        f = np.asarray(faces)
+        if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+            raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {f.shape}")
+        if not np.issubdtype(f.dtype, np.integer):
+            raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
+        same = (
+            self._faces is not None
+            and self._faces.shape == f.shape
+            and n_vertices == self._n_vertices
+            and np.array_equal(self._faces, f)
+        )
+        if same:
+            return
+        lo, hi = int(f.min()), int(f.max())
+        if lo < 0 or hi >= n_vertices:
+            raise ValueError(f"faces index out of range: indices span [{lo}, {hi}] but there are {n_vertices} vertices")
+        f32 = np.ascontiguousarray(f, dtype=np.uint32)
+        self._grow(self._ibo, f32.nbytes)
+        self._ibo.write(f32)
+        edges = np.sort(f32[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        edges = np.unique(edges, axis=0).astype(np.uint32)
+        self._grow(self._ibo_edges, edges.nbytes)
+        self._ibo_edges.write(edges)
+        self._n_edges = edges.shape[0]
+        for buf in (self._vbo_pos, self._vbo_nrm):
+            self._grow(buf, 12 * n_vertices)
+        self._pos32 = np.empty((n_vertices, 3), np.float32)
+        self._incidence = _incidence(f32, n_vertices)
+        self._faces = f.copy()
+        self._n_faces = f.shape[0]
+        self._n_vertices = n_vertices
+
+    @staticmethod
+    def _grow(buf, nbytes: int) -> None:
+        if nbytes > buf.size:
+            buf.orphan(max(nbytes, 2 * buf.size))
+
+    def _upload(self, vertices: np.ndarray, normals: bool) -> None:
+        np.copyto(self._pos32, vertices, casting="same_kind")
+        self._vbo_pos.write(self._pos32)
+        if normals:
+            n = self._incidence @ _face_normals(self._pos32, self._faces)
+            self._vbo_nrm.write(np.ascontiguousarray(n, dtype=np.float32))
+
+    def _camera_uniforms(self, cams: list[Camera]) -> list[tuple[bytes, bytes, float, tuple[float, float]]]:
+        out = []
+        for c in cams:
+            w2c = np.asarray(c.world_to_camera, dtype=np.float64)
+            proj = opengl_projection(c)
+            fy = float(np.asarray(c.intrinsics)[1])
+            n, f = c.near, c.far
+            ab = ((f + n) / (f - n), -2.0 * f * n / (f - n))
+            out.append((w2c.T.astype("f4").tobytes(), proj.T.astype("f4").tobytes(), fy, ab))
+        return out
+
+    # ---------------------------------------------------------------------------- drawing
+
+    def _draw_mesh(self, vao, prog, u) -> bool:
+        prog["u_w2c"].write(u[0])
+        prog["u_proj"].write(u[1])
+        with self._query:
+            vao.render(vertices=3 * self._n_faces)
+        return bool(self._query.samples)
+
+    def render(
+        self,
+        vertices,
+        faces,
+        cameras,
+        *,
+        outputs: Sequence[str] = ("rgb", "depth", "mask"),
+        shading: bool = True,
+        wireframe: bool = False,
+        edge_color=(0.15, 0.15, 0.15),
+        joints=None,
+        joint_colors=None,
+        marker_size: float = 8.0,
+        marker_units: str = "px",
+        bones=None,
+        bone_color=(0.1, 0.1, 0.1),
+        bone_width: float = 2.0,
+        overlay_on_top: bool = True,
+    ) -> RenderResult:
+        """Render a mesh (or a batch of posed meshes) from one or several cameras.
+
+        **Arguments:**
+
+        - ``vertices``: (V, 3) or (B, V, 3) world positions [m], NumPy or JAX.
+        - ``faces``: (F, 3) integer vertex indices (any winding; lighting is two-sided).
+        - ``cameras``: a :class:`Camera` (no view axis in the outputs), or a sequence of C
+          Cameras / a Camera with batch shape (C,) (a view axis of length C).
+        - ``outputs``: any of ``"rgb"``, ``"depth"``, ``"mask"``.
+        - ``shading``: False fills the surface with the background colour (with
+          ``wireframe=True``: a hidden-line drawing like the paper's Fig. 5).
+        - ``wireframe``: draw the visible mesh edges in ``edge_color`` (1 px).
+        - ``joints``: (J, 3) or (B, J, 3) world points [m] drawn as round markers, unlit in
+          ``joint_colors`` ((3,) or (J, 3), uint8 0..255 or floats in [0, 1]; default a
+          distinct palette :data:`MARKER_PALETTE`). With ``samples=0`` every marker pixel has
+          exactly its colour.
+        - ``marker_size``: marker diameter, in pixels (``marker_units="px"``) or metres
+          (``"m"``: spheres of that diameter, perspective-scaled).
+        - ``bones``: (E, 2) index pairs into ``joints`` drawn as lines ``bone_width`` px wide in
+          ``bone_color`` (see :func:`bones_from_parents`).
+        - ``overlay_on_top``: True draws bones and markers over the surface; False depth-tests
+          them against it (metric markers are then spheres that poke out of the surface).
+
+        **Returns:** a :class:`RenderResult` (overlays appear only in ``rgb``).
+        """
+        self._check_open()
+        outputs = tuple(outputs)
+        for o in outputs:
+            if o not in _OUTPUTS:
+                raise ValueError(f"outputs must be a subset of {_OUTPUTS}, got {o!r}")
+        if not outputs:
+            raise ValueError("outputs must name at least one of 'rgb', 'depth', 'mask'")
+        if marker_units not in ("px", "m"):
+            raise ValueError(f"marker_units must be 'px' or 'm', got {marker_units!r}")
+        if not (marker_size > 0 and math.isfinite(marker_size)):
+            raise ValueError(f"marker_size must be positive, got {marker_size}")
+        if not (bone_width > 0 and math.isfinite(bone_width)):
+            raise ValueError(f"bone_width must be positive [px], got {bone_width}")
+        v, batched = self._vertices(vertices)
+        cams, has_views = self._cameras(cameras)
+        self._set_faces(faces, v.shape[1])
+        want_rgb, want_depth, want_mask = ("rgb" in outputs), ("depth" in outputs), ("mask" in outputs)
+        if not want_rgb and not want_depth:
+            mask = self._silhouette(v, cams)
+            empty = ~mask.any(axis=(-2, -1))
+            return self._finish(None, None, mask, empty, batched, has_views)
+
+        B, C, H, W = v.shape[0], len(cams), self.height, self.width
+        jts, jcol, bone_idx = self._overlays(joints, joint_colors, bones, B) if want_rgb else (None, None, None)
+        edge = _colors(edge_color, 1, "edge_color")[0]
+        bone_rgb = _colors(bone_color, 1, "bone_color")[0]
+        rgb = np.empty((B, C, H, W, 3), np.uint8) if want_rgb else None
+        depth = np.empty((B, C, H, W), np.float32) if (want_depth or want_mask) else None
+        empty = np.zeros((B, C), bool)
+        uniforms = self._camera_uniforms(cams)
+        ctx = self.ctx
+        bg = self.background
+        inf = float("inf")
+        ps = self._prog_surface
+        ps["u_color"].value = self.color if shading else bg
+        ps["u_shaded"].value = 1.0 if shading else 0.0
+        one_pass = want_rgb and not self.samples  # rgb and depth from the same draw
+        for b in range(B):
+            self._upload(v[b], normals=want_rgb)
+            if jts is not None:
+                self._vbo_joints.write(jts[b])
+            for c, u in enumerate(uniforms):
+                if want_rgb:
+                    ctx.enable(ctx.DEPTH_TEST)
+                    target = self._fbo_ms if self.samples else self._fbo_main
+                    target.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
+                    if one_pass and depth is not None:
+                        self._fbo_z.clear(inf, inf, inf, inf)
+                    target.use()
+                    if wireframe:
+                        ctx.polygon_offset = (1.0, 1.0)
+                    seen = self._draw_mesh(self._vao_surface, ps, u)
+                    ctx.polygon_offset = (0.0, 0.0)
+                    overlay_fbo = self._fbo_ms if self.samples else self._fbo_rgb
+                    overlay_fbo.use()
+                    if wireframe:
+                        self._draw_edges(u, edge)
+                    if jts is not None:
+                        self._draw_overlays(u, bone_idx, bone_rgb, bone_width, marker_size, marker_units, overlay_on_top)
+                    if self.samples:
+                        ctx.copy_framebuffer(self._fbo_resolve, self._fbo_ms)
+                    self._fbo_rgb.read_into(rgb[b, c], components=3, alignment=1)
+                    empty[b, c] = not seen
+                if depth is not None and not one_pass:
+                    ctx.enable(ctx.DEPTH_TEST)
+                    self._fbo_z.clear(inf, inf, inf, inf, depth=1.0)
+                    self._fbo_z.use()
+                    seen = self._draw_mesh(self._vao_depth, self._prog_depth, u)
+                    empty[b, c] = not seen
+                if depth is not None:
+                    self._fbo_z.read_into(depth[b, c], components=1, dtype="f4", alignment=1)
+        mask = np.isfinite(depth) if want_mask else None
+        return self._finish(rgb, depth if want_depth else None, mask, empty, batched, has_views)
+
+    def _finish(self, rgb, depth, mask, empty, batched, has_views) -> RenderResult:
+        if empty.any():
+            n = int(empty.sum())
+            warnings.warn(
+                f"{n} of {empty.size} views see no part of the mesh (empty mask): the camera looks away from it "
+                "or the mesh lies outside [near, far]",
+                EmptyViewWarning,
+                stacklevel=3,
+            )
+
+        def shape(x):
+            if x is None:
+                return None
+            if not has_views:
+                x = x[:, 0]
+            if not batched:
+                x = x[0]
+            return x
+
+        return RenderResult(rgb=shape(rgb), depth=shape(depth), mask=shape(mask), empty=shape(empty))
+
+    def _overlays(self, joints, joint_colors, bones, B):
+        if joints is None:
+            if bones is not None or joint_colors is not None:
+                raise ValueError("bones and joint_colors need joints")
+            return None, None, None
+        j = np.asarray(joints)
+        if j.ndim not in (2, 3) or j.shape[-1] != 3 or j.shape[-2] == 0:
+            raise ValueError(f"joints must have shape (J, 3) or (B, J, 3), got {j.shape}")
+        if j.ndim == 3 and j.shape[0] != B:
+            raise ValueError(f"joints batch size {j.shape[0]} does not match the vertices batch size {B}")
+        if not np.all(np.isfinite(j)):
+            raise ValueError("joints contain NaN or inf")
+        J = j.shape[-2]
+        jts = np.ascontiguousarray(np.broadcast_to(j, (B, J, 3)), dtype=np.float32)
+        if joint_colors is None:
+            joint_colors = MARKER_PALETTE[np.arange(J) % len(MARKER_PALETTE)]
+        jcol = _colors(joint_colors, J, "joint_colors")
+        self._grow(self._vbo_joints, jts[0].nbytes)
+        self._grow(self._vbo_jcolor, jcol.nbytes)
+        self._vbo_jcolor.write(jcol)
+        self._n_joints = J
+        bone_idx = None
+        if bones is not None:
+            e = np.asarray(bones)
+            if e.ndim != 2 or e.shape[1] != 2 or not np.issubdtype(e.dtype, np.integer):
+                raise ValueError(f"bones must be integer index pairs of shape (E, 2), got {e.shape} {e.dtype}")
+            if e.size and (e.min() < 0 or e.max() >= J):
+                raise ValueError(f"bones index out of range: {J} joints")
+            e32 = np.ascontiguousarray(e, dtype=np.uint32)
+            self._grow(self._ibo_bones, max(e32.nbytes, 8))
+            if e32.size:
+                self._ibo_bones.write(e32)
+            bone_idx = e32.shape[0]
+        return jts, jcol, bone_idx
+
+    def _draw_edges(self, u, edge) -> None:
+        pl = self._prog_lines
+        pl["u_w2c"].write(u[0])
+        pl["u_proj"].write(u[1])
+        pl["u_color"].value = tuple(float(x) for x in edge)
+        self.ctx.depth_func = "<="
+        self._vao_edges.render(mode=self.ctx.LINES, vertices=2 * self._n_edges)
+        self.ctx.depth_func = "<"
+
+    def _draw_overlays(self, u, n_bones, bone_rgb, bone_width, size, units, on_top) -> None:
+        ctx = self.ctx
+        if on_top:
+            ctx.disable(ctx.DEPTH_TEST)
+        if n_bones:
+            pw = self._prog_wide
+            pw["u_w2c"].write(u[0])
+            pw["u_proj"].write(u[1])
+            pw["u_color"].value = tuple(float(x) for x in bone_rgb)
+            pw["u_width"].value = float(bone_width)
+            self._vao_bones.render(mode=ctx.LINES, vertices=2 * n_bones)
+        pm = self._prog_marker
+        pm["u_w2c"].write(u[0])
+        pm["u_proj"].write(u[1])
+        pm["u_focal"].value = u[2]
+        pm["u_depth_ab"].value = u[3]
+        pm["u_size"].value = float(size)
+        pm["u_metric"].value = 1.0 if units == "m" else 0.0
+        ctx.enable(ctx.PROGRAM_POINT_SIZE)
+        self._vao_markers.render(mode=ctx.POINTS, vertices=self._n_joints)
+        ctx.disable(ctx.PROGRAM_POINT_SIZE)
+        ctx.enable(ctx.DEPTH_TEST)
+
+    # ---------------------------------------------------------------------------- fast paths
+
+    def _silhouette(self, v: np.ndarray, cams: list[Camera]) -> np.ndarray:
+        B, C = v.shape[0], len(cams)
+        out = np.empty((B, C, self.height, self.width), np.uint8)
+        uniforms = self._camera_uniforms(cams)
+        ctx = self.ctx
+        ctx.disable(ctx.DEPTH_TEST)  # any fragment marks the pixel: no depth test needed
+        fbo = self._fbo_mask
+        for b in range(B):
+            self._upload(v[b], normals=False)
+            for c, u in enumerate(uniforms):
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+                fbo.use()
+                self._draw_mesh(self._vao_mask, self._prog_mask, u)
+                fbo.read_into(out[b, c], components=1, alignment=1)
+        ctx.enable(ctx.DEPTH_TEST)
+        return out.view(np.bool_)
+
+    def silhouette(self, vertices, faces, cameras) -> np.ndarray:
+        """Boolean silhouette masks only (the fastest path); shapes as in :meth:`render`.
+
+        **Returns:** (..., H, W) bool, True where the mesh covers the pixel centre. Views that
+        see nothing issue an :class:`EmptyViewWarning`.
+        """
+        return self.render(vertices, faces, cameras, outputs=("mask",)).mask
+
+    def depth(self, vertices, faces, cameras) -> np.ndarray:
+        """Metric depth maps only: (..., H, W) float32 camera-frame z [m], +inf on the background."""
+        return self.render(vertices, faces, cameras, outputs=("depth",)).depth
+
+    def rgb(self, vertices, faces, cameras, **kwargs) -> np.ndarray:
+        """Shaded images only: (..., H, W, 3) uint8; keyword arguments as in :meth:`render`."""
+        return self.render(vertices, faces, cameras, outputs=("rgb",), **kwargs).rgb
+
+
+def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    v0 = v[f[:, 0]]
+    return np.cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)
