@@ -14,3 +14,6 @@ from .rasterizer import Renderer as Renderer
 from .rasterizer import RenderResult as RenderResult
 from .rasterizer import bones_from_parents as bones_from_parents
 from .rasterizer import vertex_normals as vertex_normals
+from .animation import write_gif as write_gif
+from .animation import write_mp4 as write_mp4
+from .animation import write_png as write_png
