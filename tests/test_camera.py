@@ -1,0 +1,178 @@
+"""Camera convention, constructors, the OpenGL projection, gradients and input checks."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from render import Camera, camera_from_world, default_views, look_at, opengl_projection, orbit, project
+
+
+def _camera(dtype=jnp.float64):
+    cam = look_at((0.3, -0.2, 0.25), (0.0, 0.01, 0.02), width=80, height=60, focal=(70.0, 65.0),
+                  principal_point=(41.0, 29.5), near=0.05, far=2.0)
+    return Camera(cam.intrinsics.astype(dtype), cam.world_to_camera.astype(dtype), 80, 60, 0.05, 2.0)
+
+
+def test_project_formula_and_frame():
+    cam = _camera()
+    pts = np.random.default_rng(0).normal(scale=0.05, size=(7, 3))
+    uv, depth = project(cam, pts)
+    w2c = np.asarray(cam.world_to_camera)
+    pc = pts @ w2c[:3, :3].T + w2c[:3, 3]
+    np.testing.assert_allclose(camera_from_world(cam, pts), pc, atol=1e-14)
+    fx, fy, cx, cy = np.asarray(cam.intrinsics)
+    np.testing.assert_allclose(uv[:, 0], fx * pc[:, 0] / pc[:, 2] + cx, atol=1e-10)
+    np.testing.assert_allclose(uv[:, 1], fy * pc[:, 1] / pc[:, 2] + cy, atol=1e-10)
+    np.testing.assert_allclose(depth, pc[:, 2], atol=1e-14)
+    assert uv.shape == (7, 2) and depth.shape == (7,)
+
+
+def test_look_at_orientation():
+    cam = look_at((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), width=64, height=48)
+    rot = np.asarray(cam.world_to_camera[:3, :3])
+    np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(rot) == pytest.approx(1.0)
+    np.testing.assert_allclose(cam.position, [1.0, 0.0, 0.0], atol=1e-12)
+    uv, depth = project(cam, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.1], [0.0, 0.1, 0.0]]))
+    np.testing.assert_allclose(uv[0], [32.0, 24.0])  # target at the image centre
+    assert depth[0] == pytest.approx(1.0)
+    assert uv[1, 1] < 24.0  # world up appears toward row 0 (v grows downward)
+    assert uv[2, 0] > 32.0  # looking along -x with z up, +y is to the right
+    # default fov_y = 40 degrees
+    assert float(cam.intrinsics[1]) == pytest.approx(24.0 / math.tan(math.radians(20.0)))
+
+
+def test_camera_to_world_and_K():
+    cam = _camera()
+    np.testing.assert_allclose(cam.camera_to_world @ cam.world_to_camera, np.eye(4), atol=1e-12)
+    K = np.asarray(cam.K)
+    assert K[0, 0] == 70.0 and K[1, 1] == 65.0 and K[0, 2] == 41.0 and K[1, 2] == 29.5 and K[2, 2] == 1.0
+
+
+@pytest.mark.parametrize("origin", ["top", "bottom"])
+def test_opengl_projection_matches_project(origin):
+    cam = _camera()
+    pts = np.random.default_rng(1).normal(scale=0.05, size=(20, 3))
+    pc = np.asarray(camera_from_world(cam, pts))
+    clip = np.c_[pc, np.ones(len(pc))] @ opengl_projection(cam, origin=origin).T
+    ndc = clip[:, :3] / clip[:, 3:]
+    win_x = (ndc[:, 0] + 1) / 2 * cam.width
+    win_y = (ndc[:, 1] + 1) / 2 * cam.height
+    uv, depth = project(cam, pts)
+    np.testing.assert_allclose(clip[:, 3], depth, atol=1e-12)
+    np.testing.assert_allclose(win_x, uv[:, 0], atol=1e-9)
+    np.testing.assert_allclose(win_y, uv[:, 1] if origin == "top" else cam.height - uv[:, 1], atol=1e-9)
+    # near and far map to the ends of the NDC depth range
+    P = opengl_projection(cam)
+    for z, expect in ((cam.near, -1.0), (cam.far, 1.0)):
+        c = P @ np.array([0.0, 0.0, z, 1.0])
+        assert c[2] / c[3] == pytest.approx(expect)
+
+
+def test_orbit_and_default_views():
+    target = np.array([0.01, -0.02, 0.03])
+    cams = orbit(target, 0.5, np.linspace(0, 2 * np.pi, 5, endpoint=False), math.radians(30), width=32, height=32)
+    assert len(cams) == 5
+    for c in cams:
+        assert np.linalg.norm(np.asarray(c.position) - target) == pytest.approx(0.5)
+        uv, depth = project(c, target)
+        np.testing.assert_allclose(uv, [16.0, 16.0], atol=1e-9)
+        assert float(depth) == pytest.approx(0.5)
+        assert (np.asarray(c.position) - target)[2] == pytest.approx(0.5 * math.sin(math.radians(30)))
+    pts = np.random.default_rng(2).uniform(-0.1, 0.1, size=(200, 3)) * [0.5, 1.0, 0.7]
+    for c in default_views(pts, 4, 96, 64):
+        uv, depth = project(c, pts)
+        uv = np.asarray(uv)
+        assert np.all((uv >= 0) & (uv <= [96, 64])) and np.all((depth > c.near) & (depth < c.far))
+
+
+def test_stack_and_vmap():
+    cams = orbit((0.0, 0.0, 0.0), 1.0, [0.0, 1.0, 2.0], width=16, height=16)
+    stacked = Camera.stack(cams)
+    assert stacked.batch_shape == (3,)
+    pts = np.array([[0.1, 0.0, 0.05], [0.0, 0.02, 0.0]])
+    uv, depth = jax.vmap(project, in_axes=(0, None))(stacked, pts)
+    for i, c in enumerate(stacked.views()):
+        u1, d1 = project(c, pts)
+        np.testing.assert_allclose(uv[i], u1, atol=1e-12)
+        np.testing.assert_allclose(depth[i], d1, atol=1e-12)
+    uv_jit, _ = jax.jit(project)(cams[0], pts)
+    np.testing.assert_allclose(uv_jit, project(cams[0], pts)[0], atol=1e-12)
+
+
+def test_project_gradients():
+    cam = _camera()
+    pts = jnp.asarray(np.random.default_rng(3).normal(scale=0.05, size=(4, 3)))
+
+    def f(intr, w2c, p):
+        uv, d = project(Camera(intr, w2c, 80, 60, 0.05, 2.0), p)
+        return jnp.concatenate([uv.reshape(-1), d])
+
+    check_grads(f, (cam.intrinsics, cam.world_to_camera, pts), order=1, modes=["fwd", "rev"], atol=1e-5, rtol=1e-5)
+
+
+def test_look_at_gradient():
+    def f(eye, target):
+        return project(look_at(eye, target, width=32, height=32), jnp.array([0.01, 0.02, -0.01]))[0]
+
+    check_grads(f, (jnp.array([0.4, -0.3, 0.2]), jnp.array([0.0, 0.01, 0.0])), order=1, modes=["rev"], atol=1e-5, rtol=1e-5)
+
+
+def test_project_at_camera_plane_is_finite():
+    cam = look_at((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=16, height=16)
+    on_plane = jnp.array([0.3, 0.1, 1.0])  # z_camera == 0
+    uv, depth = project(cam, on_plane)
+    assert np.all(np.isfinite(uv)) and float(depth) == pytest.approx(0.0)
+    g = jax.grad(lambda p: project(cam, p)[0].sum())(on_plane)
+    assert np.all(np.isfinite(g))
+
+
+def test_float32():
+    cam = _camera(jnp.float32)
+    pts = np.random.default_rng(4).normal(scale=0.05, size=(5, 3)).astype(np.float32)
+    uv, depth = project(cam, jnp.asarray(pts))
+    assert uv.dtype == jnp.float32
+    uv64, _ = project(_camera(), pts.astype(np.float64))
+    np.testing.assert_allclose(uv, uv64, atol=1e-3)
+
+
+def test_bad_inputs():
+    eye, tgt = (1.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="focal lengths .* must be positive"):
+        Camera([0.0, 10.0, 5.0, 5.0], np.eye(4), 10, 10)
+    with pytest.raises(ValueError, match="focal must be positive"):
+        look_at(eye, tgt, width=10, height=10, focal=-3.0)
+    with pytest.raises(ValueError, match="zero-size image"):
+        Camera([10.0, 10.0, 5.0, 5.0], np.eye(4), 0, 10)
+    with pytest.raises(ValueError, match="zero-size image"):
+        look_at(eye, tgt, width=10, height=0)
+    with pytest.raises(ValueError, match="near < far"):
+        Camera([10.0, 10.0, 5.0, 5.0], np.eye(4), 10, 10, near=1.0, far=1.0)
+    with pytest.raises(ValueError, match="near < far"):
+        look_at(eye, tgt, width=10, height=10, near=0.0)
+    with pytest.raises(ValueError, match="eye and target must differ"):
+        look_at(tgt, tgt, width=10, height=10)
+    with pytest.raises(ValueError, match="up must not be parallel"):
+        look_at((0.0, 0.0, 1.0), tgt, up=(0.0, 0.0, 1.0), width=10, height=10)
+    with pytest.raises(ValueError, match="either fov_y or focal"):
+        look_at(eye, tgt, width=10, height=10, fov_y=0.5, focal=10.0)
+    with pytest.raises(ValueError, match="fov_y must be in"):
+        look_at(eye, tgt, width=10, height=10, fov_y=4.0)
+    with pytest.raises(ValueError, match="intrinsics must have shape"):
+        Camera([1.0, 1.0, 1.0], np.eye(4), 10, 10)
+    with pytest.raises(ValueError, match="world_to_camera must have shape"):
+        Camera([1.0, 1.0, 1.0, 1.0], np.eye(3), 10, 10)
+    with pytest.raises(ValueError, match="points must have shape"):
+        project(_camera(), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="radius must be positive"):
+        orbit(tgt, 0.0, [0.0], width=10, height=10)
+    with pytest.raises(ValueError, match="elevation must be in"):
+        orbit(tgt, 1.0, [0.0], math.pi / 2, width=10, height=10)
+    with pytest.raises(ValueError, match="vertices contain NaN"):
+        default_views(np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="share width, height"):
+        Camera.stack([look_at(eye, tgt, width=10, height=10), look_at(eye, tgt, width=12, height=10)])
