@@ -136,8 +136,8 @@ def _colors(colors, n: int, name: str) -> np.ndarray:
     if np.issubdtype(c.dtype, np.integer):
         if c.min(initial=0) < 0 or c.max(initial=0) > 255:
             raise ValueError(f"{name}: integer colours must lie in 0..255")
-        return (c.astype(np.float32) / 255.0).astype(np.float32)
-    c = c.astype(np.float32)
+        return np.ascontiguousarray(c, dtype=np.float32) / np.float32(255.0)
+    c = np.ascontiguousarray(c, dtype=np.float32)
     if not np.all(np.isfinite(c)) or c.min(initial=0) < 0 or c.max(initial=0) > 1:
         raise ValueError(f"{name}: float colours must lie in [0, 1] (use uint8 for 0..255)")
     return c

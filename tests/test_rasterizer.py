@@ -1,0 +1,291 @@
+"""The moderngl rasterizer against an independent ray cast (trimesh + embree), and its contract."""
+
+import math
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import render
+import render.rasterizer as rasterizer
+from render import (
+    Camera,
+    EmptyViewWarning,
+    Renderer,
+    bones_from_parents,
+    default_views,
+    look_at,
+    project,
+    vertex_normals,
+)
+
+W = H = 96
+GLB = "jaxhand/data/right.glb"
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / GLB
+    return trimesh.load(path, force="mesh")
+
+
+@pytest.fixture(scope="module")
+def joints():
+    """The 25 WebXR joint positions of the file (nodes under an identity armature)."""
+    import pygltflib
+    from pathlib import Path
+
+    g = pygltflib.GLTF2().load(str(Path(__file__).resolve().parents[1] / GLB))
+    names = [n.name for n in g.nodes]
+    armature = g.nodes[names.index("Armature")]
+    assert armature.matrix is None and armature.translation is None and armature.rotation is None
+    return np.array([g.nodes[i].translation for i in range(25)])
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    with Renderer(W, H) as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def cams(mesh):
+    return default_views(mesh.vertices, 3, W, H)
+
+
+def _raycast(mesh, cam):
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    c2w = np.asarray(cam.camera_to_world)
+    fx, fy, cx, cy = np.asarray(cam.intrinsics)
+    jj, ii = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)  # pixel centres
+    d = np.stack([(jj - cx) / fx, (ii - cy) / fy, np.ones_like(jj)], -1).reshape(-1, 3)
+    dirs = d @ c2w[:3, :3].T
+    origins = np.broadcast_to(c2w[:3, 3], dirs.shape)
+    loc, idx, _ = RayMeshIntersector(mesh).intersects_location(origins, dirs, multiple_hits=False)
+    w2c = np.asarray(cam.world_to_camera)
+    mask = np.zeros(len(dirs), bool)
+    mask[idx] = True
+    depth = np.full(len(dirs), np.inf)
+    depth[idx] = (loc @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+    return mask.reshape(cam.height, cam.width), depth.reshape(cam.height, cam.width)
+
+
+def test_mesh_is_in_the_file_frame(mesh, joints):
+    # trimesh returns the bind-pose vertices as stored: the mesh node and the armature carry no
+    # transform, so the mesh and the joints share the file's world frame (fingers along -y).
+    lo, hi = mesh.bounds
+    inner = np.delete(joints, [4, 9, 14, 19, 24], axis=0)  # tips lie on the surface
+    assert np.all((inner > lo) & (inner < hi))
+    assert joints[14, 1] < joints[0, 1] - 0.1  # middle tip 10+ cm from the wrist along -y
+
+
+def test_silhouette_and_depth_match_ray_cast(renderer, mesh, cams):
+    res = renderer.render(mesh.vertices, mesh.faces, cams)
+    assert res.rgb.shape == (3, H, W, 3) and res.rgb.dtype == np.uint8
+    assert res.depth.shape == (3, H, W) and res.depth.dtype == np.float32
+    assert res.mask.shape == (3, H, W) and res.mask.dtype == np.bool_
+    assert not res.empty.any()
+    for k, cam in enumerate(cams):
+        mask, depth = _raycast(mesh, cam)
+        iou = (mask & res.mask[k]).sum() / (mask | res.mask[k]).sum()
+        assert iou >= 0.99
+        both = mask & res.mask[k]
+        np.testing.assert_allclose(res.depth[k][both], depth[both], rtol=1e-3)
+        assert np.all(np.isinf(res.depth[k][~res.mask[k]]))
+        np.testing.assert_array_equal(res.mask[k], np.isfinite(res.depth[k]))
+        # shading: background exactly white, the hand is not
+        assert np.all(res.rgb[k][~res.mask[k]] == 255)
+        assert np.all(res.rgb[k][res.mask[k]].min(axis=-1) < 250)
+
+
+def test_fast_paths_equal_render(renderer, mesh, cams):
+    res = renderer.render(mesh.vertices, mesh.faces, cams)
+    np.testing.assert_array_equal(renderer.silhouette(mesh.vertices, mesh.faces, cams), res.mask)
+    np.testing.assert_array_equal(renderer.depth(mesh.vertices, mesh.faces, cams), res.depth)
+    np.testing.assert_array_equal(renderer.rgb(mesh.vertices, mesh.faces, cams), res.rgb)
+    assert res["rgb"] is res.rgb
+
+
+def test_deterministic_bytes(renderer, mesh, cams):
+    a = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    b = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    assert a.rgb.tobytes() == b.rgb.tobytes() and a.depth.tobytes() == b.depth.tobytes()
+
+
+def test_batches_equal_single_renders(renderer, mesh, cams):
+    v = np.asarray(mesh.vertices)
+    poses = np.stack([v, v + [0.01, 0.0, 0.0], v * 0.9])
+    batch = renderer.render(poses, mesh.faces, cams)
+    assert batch.rgb.shape == (3, 3, H, W, 3) and batch.empty.shape == (3, 3)
+    for b in range(3):
+        for c in range(3):
+            one = renderer.render(poses[b], mesh.faces, cams[c])
+            assert one.rgb.shape == (H, W, 3) and one.empty.shape == ()
+            np.testing.assert_array_equal(batch.rgb[b, c], one.rgb)
+            np.testing.assert_array_equal(batch.depth[b, c], one.depth)
+    # a batched Camera is a list of views; JAX vertices work like NumPy ones
+    stacked = renderer.render(jnp.asarray(poses[1]), mesh.faces, Camera.stack(cams))
+    np.testing.assert_array_equal(stacked.rgb, batch.rgb[1])
+    one_pose = renderer.render(poses[2], mesh.faces, cams)
+    np.testing.assert_array_equal(one_pose.depth, batch.depth[2])
+
+
+def test_markers_land_on_projected_joints(renderer, mesh, joints, cams):
+    cam = cams[0]
+    colors = render.MARKER_PALETTE[:25]
+    res = renderer.render(mesh.vertices, mesh.faces, cam, outputs=("rgb",), joints=joints, joint_colors=colors,
+                          marker_size=3.0)
+    uv = np.asarray(project(cam, joints)[0])
+    far_apart = [j for j in range(25) if np.sort(np.linalg.norm(uv - uv[j], axis=1))[1] > 4.0]
+    assert len(far_apart) >= 10
+    for j in far_apart:
+        hit = np.all(res.rgb == colors[j], axis=-1)
+        rows, cols = np.nonzero(hit)
+        assert hit.sum() >= 4, j
+        np.testing.assert_allclose([cols.mean() + 0.5, rows.mean() + 0.5], uv[j], atol=0.75)
+        assert hit[int(uv[j, 1]), int(uv[j, 0])]  # the pixel containing the projection
+
+
+def test_marker_sizes_and_occlusion(renderer, mesh, joints, cams):
+    cam = cams[0]
+    inner = np.delete(joints, [4, 9, 14, 19, 24], axis=0)
+    colors = np.tile(np.array([[0, 0, 255]], np.uint8), (len(inner), 1))
+    # joints lie inside the hand: depth-tested pixel markers are hidden, on-top ones are not
+    hidden = renderer.rgb(mesh.vertices, mesh.faces, cam, joints=inner, joint_colors=colors, overlay_on_top=False,
+                          marker_size=1.0)
+    shown = renderer.rgb(mesh.vertices, mesh.faces, cam, joints=inner, joint_colors=colors)
+    assert not np.all(hidden == [0, 0, 255], axis=-1).any()
+    assert np.all(shown == [0, 0, 255], axis=-1).sum() > 20
+    # a metric marker in empty space: its diameter in pixels is size * f / z
+    point = np.asarray(cam.camera_to_world)[:3, :3] @ [0.0, 0.0, 0.4] + np.asarray(cam.position)
+    out = renderer.rgb(mesh.vertices, mesh.faces, cam, joints=point[None],
+                       joint_colors=(1.0, 0.0, 0.0), marker_size=0.02, marker_units="m")
+    area = np.all(out == [255, 0, 0], axis=-1).sum()
+    d_px = 0.02 * float(cam.intrinsics[1]) / 0.4
+    assert area == pytest.approx(math.pi * d_px**2 / 4, rel=0.2)
+
+
+def test_bones_and_wireframe(renderer, mesh, joints, cams):
+    cam = cams[0]
+    res = renderer.render(mesh.vertices, mesh.faces, cam, outputs=("rgb", "mask"), joints=joints[:2],
+                          joint_colors=(0, 255, 0), marker_size=2.0, bones=np.array([[0, 1]]),
+                          bone_color=(255, 0, 255), bone_width=3.0)
+    uv = np.asarray(project(cam, joints[:2])[0])
+    mid = uv.mean(axis=0)
+    i, j = int(mid[1]), int(mid[0])
+    assert np.all(res.rgb[i - 1:i + 2, j - 1:j + 2] == [255, 0, 255], axis=-1).any()
+    np.testing.assert_array_equal(bones_from_parents([-1, 0, 1, 0]), [[0, 1], [1, 2], [0, 3]])
+    # hidden-line wireframe (the paper's Fig. 5): only background and edge colours appear
+    wire = renderer.render(mesh.vertices, mesh.faces, cam, outputs=("rgb", "mask"), wireframe=True, shading=False,
+                           edge_color=(0, 0, 0))
+    colours = np.unique(wire.rgb.reshape(-1, 3), axis=0)
+    np.testing.assert_array_equal(colours, [[0, 0, 0], [255, 255, 255]])
+    edges = np.all(wire.rgb == 0, axis=-1)
+    assert 0.1 < edges[wire.mask].mean() < 0.99 and edges[~wire.mask].mean() < 0.02
+    shaded = renderer.rgb(mesh.vertices, mesh.faces, cam, wireframe=True)
+    assert np.all(shaded == 38, axis=-1).sum() > 100  # edge_color 0.15 -> 38
+
+
+def test_normals_follow_the_pose(renderer, mesh, cams):
+    # moving the mesh and the camera together rigidly gives the same image: normals are
+    # recomputed from the posed vertices
+    cam = cams[1]
+    angle = 0.7
+    rot = np.array([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rot, [0.05, -0.02, 0.01]
+    moved = np.asarray(mesh.vertices) @ rot.T + T[:3, 3]
+    cam2 = Camera(cam.intrinsics, np.asarray(cam.world_to_camera) @ np.linalg.inv(T), W, H, cam.near, cam.far)
+    a = renderer.rgb(mesh.vertices, mesh.faces, cam).astype(int)
+    b = renderer.rgb(moved, mesh.faces, cam2).astype(int)
+    assert np.mean(np.abs(a - b).max(axis=-1) <= 2) > 0.99
+    # the area-weighted normals against a plain loop
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    ref = np.zeros_like(v)
+    for tri in f:
+        n = np.cross(v[tri[1]] - v[tri[0]], v[tri[2]] - v[tri[0]])
+        ref[tri] += n
+    np.testing.assert_allclose(vertex_normals(v, f), ref, atol=1e-7)
+
+
+def test_msaa(mesh, cams):
+    with Renderer(W, H, samples=4) as r, Renderer(W, H) as plain:
+        a = r.render(mesh.vertices, mesh.faces, cams[0])
+        b = plain.render(mesh.vertices, mesh.faces, cams[0])
+    np.testing.assert_array_equal(a.depth, b.depth)  # depth and mask are never anti-aliased
+    np.testing.assert_array_equal(a.mask, b.mask)
+    edge_colours = len(np.unique(a.rgb[~b.mask].reshape(-1, 3), axis=0))
+    assert edge_colours > 3  # blended edge pixels outside the aliased silhouette
+    from scipy.ndimage import binary_erosion
+
+    interior = binary_erosion(b.mask, iterations=2)
+    assert np.mean(np.abs(a.rgb.astype(int) - b.rgb)[interior] <= 3) > 0.95
+
+
+def test_empty_view_is_reported(renderer, mesh):
+    centre = np.asarray(mesh.vertices).mean(axis=0)
+    away = look_at(centre + [0.5, 0.0, 0.0], centre + [1.5, 0.0, 0.0], width=W, height=H)
+    with pytest.warns(EmptyViewWarning, match="see no part of the mesh"):
+        res = renderer.render(mesh.vertices, mesh.faces, away)
+    assert bool(res.empty) and not res.mask.any() and np.all(np.isinf(res.depth))
+    with pytest.warns(EmptyViewWarning):
+        assert not renderer.silhouette(mesh.vertices, mesh.faces, away).any()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        renderer.silhouette(mesh.vertices, mesh.faces, default_views(mesh.vertices, 1, W, H))
+
+
+def test_bad_inputs(renderer, mesh, cams):
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    with pytest.raises(ValueError, match="faces index out of range"):
+        renderer.render(v, np.vstack([f, [[0, 1, len(v)]]]), cams[0])
+    with pytest.raises(ValueError, match="faces index out of range"):
+        renderer.render(v, np.vstack([f, [[0, 1, -1]]]), cams[0])
+    with pytest.raises(ValueError, match="faces must be integer"):
+        renderer.render(v, f.astype(float), cams[0])
+    with pytest.raises(ValueError, match="faces must have shape"):
+        renderer.render(v, f[:, :2], cams[0])
+    bad = v.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(ValueError, match="vertices contain NaN"):
+        renderer.render(bad, f, cams[0])
+    with pytest.raises(ValueError, match="vertices must have shape"):
+        renderer.render(v[:, :2], f, cams[0])
+    with pytest.raises(ValueError, match="zero-size image"):
+        Renderer(0, 16)
+    with pytest.raises(ValueError, match="does not match the Renderer"):
+        renderer.render(v, f, look_at((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), width=W + 1, height=H))
+    with pytest.raises(ValueError, match="outputs must be a subset"):
+        renderer.render(v, f, cams[0], outputs=("normals",))
+    with pytest.raises(ValueError, match="joints must have shape"):
+        renderer.render(v, f, cams[0], joints=np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="bones index out of range"):
+        renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), bones=np.array([[0, 3]]))
+    with pytest.raises(ValueError, match="joint_colors must have shape"):
+        renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), joint_colors=np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="marker_units"):
+        renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), marker_units="in")
+    with pytest.raises(ValueError, match="cameras must be"):
+        renderer.render(v, f, [])
+    closed = Renderer(8, 8)
+    closed.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        closed.silhouette(v, f, look_at((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), width=8, height=8))
+
+
+def test_egl_failure_is_explained(monkeypatch):
+    import moderngl
+
+    def fail(*args, **kwargs):
+        raise Exception("libEGL.so.1: cannot open shared object file: No such file or directory")
+
+    monkeypatch.setattr(rasterizer, "_CONTEXT", None)
+    monkeypatch.setattr(moderngl, "create_standalone_context", fail)
+    with pytest.raises(RuntimeError, match=r"EGL.*libegl1 libgl1-mesa-dri libegl-mesa0") as info:
+        Renderer(16, 16)
+    assert "libEGL.so.1: cannot open" in str(info.value)
