@@ -168,7 +168,9 @@ def export_mesh(
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=ext + ".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            mesh.export(fh, file_type=ext[1:], **({"include_normals": True} if normals is not None else {}))
+            with_normals = normals is not None
+            options = {".obj": {"include_normals": with_normals}, ".ply": {"vertex_normal": with_normals}, ".glb": {"include_normals": with_normals}}
+            mesh.export(fh, file_type=ext[1:], **options[ext])
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

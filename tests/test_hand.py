@@ -1,0 +1,169 @@
+"""Hand (skeleton + dynamics + surface), export and the cached default hand (issue 3)."""
+
+import os
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import jaxhand.hand as hand_mod
+from jaxhand.equilibrium import complete_posture, natural_posture
+from jaxhand.gltf import load_gltf_hand
+from jaxhand.hand import Hand, default_hand, export_mesh
+from jaxhand.skeleton import default_data_path, dof_index
+from jaxhand.surface import Surface
+
+
+@pytest.fixture(scope="module")
+def glb_hand():
+    return load_gltf_hand(default_data_path("right.glb"))
+
+
+@pytest.fixture(scope="module")
+def small_hand(glb_hand):
+    """The glb hand cut down to a few hundred vertices, for the gradient checks."""
+    keep = np.arange(0, glb_hand.surface.num_vertices, 7)
+    faces = np.asarray(glb_hand.faces)
+    remap = -np.ones(glb_hand.surface.num_vertices, int)
+    remap[keep] = np.arange(len(keep))
+    f = remap[faces]
+    f = f[(f >= 0).all(1)]
+    if len(f) == 0:  # make sure there are some faces: chain consecutive kept vertices
+        f = np.stack([np.arange(len(keep) - 2), np.arange(1, len(keep) - 1), np.arange(2, len(keep))], 1)
+    s = Surface(glb_hand.surface.vertices[keep], f, glb_hand.surface.weights[keep])
+    return Hand(glb_hand.skeleton, glb_hand.dynamics, glb_hand.limits, s)
+
+
+def _theta(seed=0, scale=0.4):
+    return jnp.asarray(np.random.default_rng(seed).uniform(-scale, scale, 25))
+
+
+def test_pose_batched_and_jit(glb_hand):
+    theta = jnp.stack([_theta(0), _theta(1), jnp.zeros(25)]).reshape(3, 1, 25)
+    v, n = jax.jit(lambda h, t: h.pose(t))(glb_hand, theta)
+    V = glb_hand.surface.num_vertices
+    assert v.shape == n.shape == (3, 1, V, 3)
+    v0, n0 = glb_hand.pose(theta[0, 0])
+    np.testing.assert_allclose(np.asarray(v[0, 0]), np.asarray(v0), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(n[0, 0]), np.asarray(n0), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(v[2, 0]), np.asarray(glb_hand.surface.vertices), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(n), axis=-1), 1.0, atol=1e-9)
+
+
+def test_root_moves_the_whole_hand_rigidly(glb_hand):
+    from scipy.spatial.transform import Rotation
+
+    root = np.eye(4)
+    root[:3, :3] = Rotation.from_rotvec([0.3, -1.0, 0.5]).as_matrix()
+    root[:3, 3] = [0.1, -0.2, 0.3]
+    theta = _theta(2)
+    v, n = glb_hand.pose(theta)
+    vr, nr = glb_hand.pose(theta, jnp.asarray(root))
+    np.testing.assert_allclose(np.asarray(vr), np.asarray(v) @ root[:3, :3].T + root[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(nr), np.asarray(n) @ root[:3, :3].T, atol=1e-10)
+
+
+@pytest.mark.parametrize("at_zero", [True, False])
+def test_pose_gradient_wrt_theta(small_hand, at_zero):
+    theta = jnp.zeros(25) if at_zero else _theta(3)
+    check_grads(jax.jit(lambda t: small_hand.pose(t)), (theta,), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+def test_pose_gradient_wrt_root(small_hand):
+    root = jnp.eye(4).at[:3, 3].set(jnp.array([0.01, 0.02, -0.03]))
+    check_grads(jax.jit(lambda r: small_hand.posed_vertices(_theta(4), r)), (root,), order=1, modes=("rev",), eps=1e-6)
+
+
+def test_natural_and_complete_delegate(glb_hand):
+    tau = jnp.zeros(25).at[dof_index("I3x")].set(0.05)
+    np.testing.assert_allclose(
+        np.asarray(glb_hand.natural(tau)), np.asarray(natural_posture(glb_hand.dynamics, tau, limits=glb_hand.limits))
+    )
+    mask = jnp.zeros(25, bool).at[dof_index("M3x")].set(True)
+    values = jnp.zeros(25).at[dof_index("M3x")].set(0.8)
+    theta = glb_hand.complete(mask, values)
+    np.testing.assert_allclose(
+        np.asarray(theta), np.asarray(complete_posture(glb_hand.dynamics, mask, values, limits=glb_hand.limits))
+    )
+    assert float(theta[dof_index("M3x")]) == pytest.approx(0.8)
+
+
+def test_mirrored_hand_is_the_mirror_image(glb_hand):
+    theta = _theta(5)
+    left = glb_hand.mirrored()
+    assert left.skeleton.side == "left"
+    v, n = glb_hand.pose(theta)
+    vl, nl = left.pose(theta)
+    flip = np.array([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(vl), np.asarray(v) * flip, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(nl), np.asarray(n) * flip, atol=1e-10)  # still outward
+
+
+def test_scaled_hand(glb_hand):
+    big = glb_hand.scaled(1.5)
+    wrist = np.asarray(glb_hand.skeleton.offsets[0])
+    theta = _theta(6)
+    np.testing.assert_allclose(
+        np.asarray(big.posed_vertices(theta)) - wrist, 1.5 * (np.asarray(glb_hand.posed_vertices(theta)) - wrist), atol=1e-12
+    )
+    with pytest.raises(ValueError, match="factor must be positive"):
+        glb_hand.scaled(0.0)
+
+
+@pytest.mark.parametrize("ext", [".obj", ".ply", ".glb"])
+def test_export_round_trip(glb_hand, tmp_path, ext):
+    import trimesh
+
+    v, n = glb_hand.pose(_theta(7))
+    path = export_mesh(tmp_path / f"posed{ext}", v, glb_hand.faces, n)
+    assert sorted(os.listdir(tmp_path)) == [f"posed{ext}"]  # no temporary left behind
+    mesh = trimesh.load(path, force="mesh", process=False)
+    assert len(mesh.vertices) == v.shape[0]
+    assert len(mesh.faces) == glb_hand.faces.shape[0]
+    np.testing.assert_allclose(mesh.vertices, np.asarray(v), atol=1e-6)
+
+
+def test_export_errors(glb_hand, tmp_path):
+    v = glb_hand.surface.vertices
+    with pytest.raises(ValueError, match=r"unsupported file extension '\.stl'"):
+        export_mesh(tmp_path / "x.stl", v, glb_hand.faces)
+    with pytest.raises(ValueError, match=r"vertices must have shape \(V, 3\)"):
+        export_mesh(tmp_path / "x.obj", v[None], glb_hand.faces)
+    with pytest.raises(ValueError, match=r"normals must have shape"):
+        export_mesh(tmp_path / "x.obj", v, glb_hand.faces, v[:3])
+    assert os.listdir(tmp_path) == []
+
+
+def test_default_hand_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    first = default_hand(source="gltf")
+    files = [f for f in os.listdir(tmp_path) if f.endswith(".npz")]
+    assert len(files) == 1
+    assert [f for f in os.listdir(tmp_path) if f.endswith(".tmp")] == []
+
+    def no_build():
+        raise AssertionError("cache miss")
+
+    monkeypatch.setattr(hand_mod, "_glb_surface", no_build)
+    second = default_hand(source="gltf")  # a hit: the builder is never called
+    np.testing.assert_array_equal(np.asarray(second.surface.vertices), np.asarray(first.surface.vertices))
+    np.testing.assert_array_equal(np.asarray(second.faces), np.asarray(first.faces))
+
+    # a corrupted cache file is rebuilt, with a warning, not a crash
+    monkeypatch.undo()
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    (tmp_path / files[0]).write_bytes(b"not an npz")
+    with pytest.warns(UserWarning, match="ignoring unreadable cache file"):
+        third = default_hand(source="gltf")
+    np.testing.assert_array_equal(np.asarray(third.surface.vertices), np.asarray(first.surface.vertices))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        default_hand(source="gltf")  # the rewritten file reads cleanly
+
+
+def test_default_hand_bad_options():
+    with pytest.raises(ValueError, match="source must be 'scan' or 'gltf'"):
+        default_hand(source="cad")
