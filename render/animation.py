@@ -44,6 +44,8 @@ def _check_destination(path) -> Path:
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():
         raise IsADirectoryError(f"cannot write {str(path)!r}: it is a directory")
+    if parent.exists() and not parent.is_dir():
+        raise NotADirectoryError(f"cannot write {str(path)!r}: {str(parent)!r} is a file, not a folder")
     if not parent.is_dir():
         raise FileNotFoundError(f"cannot write {str(path)!r}: the folder {str(parent)!r} does not exist")
     if not os.access(parent, os.W_OK | os.X_OK):
@@ -67,6 +69,19 @@ def _atomic(path: Path, suffix: str) -> Iterator[str]:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def _closing(writer) -> Iterator[None]:
+    # imageio's writers do not close (flush) when the body raises; close them ourselves so that
+    # no encoder finishes a file after we removed it
+    try:
+        yield
+    except BaseException:
+        with contextlib.suppress(Exception):  # keep the original error
+            writer.close()
+        raise
+    writer.close()
 
 
 def _progress(frames, progress: bool, desc: str, total: int | None):
@@ -136,7 +151,8 @@ def write_gif(
     with _atomic(path, ".gif") as tmp:
         n = 0
         shape = None
-        with iio2.get_writer(tmp, format="GIF", mode="I", duration=1000.0 / fps, loop=loop) as writer:
+        writer = iio2.get_writer(tmp, format="GIF", mode="I", duration=1000.0 / fps, loop=loop)
+        with _closing(writer):
             for i, im in enumerate(_progress(frames, progress, f"GIF {path.name}", total)):
                 frame = _as_frame(im, f"frames[{i}]")
                 if shape is None:
@@ -182,9 +198,10 @@ def write_mp4(
     with _atomic(path, ".mp4") as tmp:
         n = 0
         shape = None
-        with iio2.get_writer(
+        writer = iio2.get_writer(
             tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=quality, pixelformat="yuv420p"
-        ) as writer:
+        )
+        with _closing(writer):
             for i, im in enumerate(_progress(frames, progress, f"MP4 {path.name}", total)):
                 frame = _as_frame(im, f"frames[{i}]")
                 if frame.ndim == 2:

@@ -1,0 +1,95 @@
+"""PNG / GIF / MP4 writers: round trips, atomic writes, unwritable destinations."""
+
+import os
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from render import write_gif, write_mp4, write_png
+
+
+def _frames(n=4, h=32, w=48):
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = np.stack([4 * xx, 6 * yy, 128 + 0 * xx], axis=-1).astype(np.uint8)  # smooth ramps
+    return np.stack([np.roll(base, 3 * i, axis=1) for i in range(n)])
+
+
+def _leftovers(folder):
+    return [p for p in os.listdir(folder) if ".tmp" in p]
+
+
+def test_png_round_trip(tmp_path):
+    img = _frames(1)[0]
+    out = write_png(tmp_path / "a.png", img)
+    np.testing.assert_array_equal(iio.imread(out), img)
+    write_png(tmp_path / "f.png", np.linspace(0, 1, 12).reshape(3, 4))  # float grey in [0, 1]
+    assert iio.imread(tmp_path / "f.png").tolist()[0] == [0, 23, 46, 70]
+    write_png(tmp_path / "m.png", np.eye(3, dtype=bool))
+    assert iio.imread(tmp_path / "m.png").max() == 255
+    assert not _leftovers(tmp_path)
+
+
+def test_gif_and_mp4(tmp_path):
+    frames = _frames()
+    gif = write_gif(tmp_path / "a.gif", frames, fps=5, progress=True)
+    back = iio.imread(gif, index=None)
+    assert back.shape[:3] == (4, 32, 48)
+    assert iio.immeta(gif)["duration"] == 200  # ms per frame
+    mp4 = write_mp4(tmp_path / "a.mp4", iter(list(frames)), fps=10)
+    video = iio.imread(mp4, index=None)
+    assert video.shape == (4, 32, 48, 3)
+    assert np.abs(video.astype(int) - frames).mean() < 8  # lossy, but the same pictures
+    assert not _leftovers(tmp_path)
+
+
+def test_failure_leaves_no_file(tmp_path):
+    frames = list(_frames(3))
+    frames[2] = frames[2][:16]  # a frame of another size fails half way
+    for writer, name in ((write_gif, "bad.gif"), (write_mp4, "bad.mp4")):
+        with pytest.raises(ValueError, match=r"frames\[2\] has shape"):
+            writer(tmp_path / name, frames)
+        assert not (tmp_path / name).exists()
+    # an existing file is kept intact when a rewrite fails
+    good = write_gif(tmp_path / "keep.gif", _frames(2))
+    before = good.read_bytes()
+    with pytest.raises(ValueError):
+        write_gif(good, frames)
+    assert good.read_bytes() == before
+    assert not _leftovers(tmp_path)
+
+
+def test_unwritable_destinations(tmp_path):
+    img = _frames(1)[0]
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        write_png(tmp_path / "missing" / "a.png", img)
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        write_gif(tmp_path, _frames(2))
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NotADirectoryError, match="is a file, not a folder"):
+        write_mp4(tmp_path / "file" / "a.mp4", _frames(2))
+    if os.geteuid() != 0:  # root ignores permission bits
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        try:
+            with pytest.raises(PermissionError, match="not writable"):
+                write_png(ro / "a.png", img)
+        finally:
+            ro.chmod(0o700)
+
+
+def test_bad_inputs(tmp_path):
+    with pytest.raises(ValueError, match="at least one frame"):
+        write_gif(tmp_path / "a.gif", [])
+    with pytest.raises(ValueError, match="at least one frame"):
+        write_mp4(tmp_path / "a.mp4", np.zeros((0, 8, 8, 3), np.uint8))
+    with pytest.raises(ValueError, match="fps must be positive"):
+        write_gif(tmp_path / "a.gif", _frames(2), fps=0)
+    with pytest.raises(ValueError, match="image must have shape"):
+        write_png(tmp_path / "a.png", np.zeros((4, 4, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        write_png(tmp_path / "a.png", np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="image must be non-empty"):
+        write_png(tmp_path / "a.png", np.zeros((0, 4, 3), np.uint8))
+    assert not list(tmp_path.iterdir())
