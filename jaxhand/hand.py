@@ -123,6 +123,13 @@ class Hand(eqx.Module):
 # ------------------------------------------------------------------------------------------
 
 
+def _umask_mode() -> int:
+    # mkstemp creates 0600 files; give outputs the permissions an ordinary open() would.
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def export_mesh(
     path: str | os.PathLike,
     vertices: Float[Array, "V 3"],
@@ -171,6 +178,7 @@ def export_mesh(
             with_normals = normals is not None
             options = {".obj": {"include_normals": with_normals}, ".ply": {"vertex_normal": with_normals}, ".glb": {"include_normals": with_normals}}
             mesh.export(fh, file_type=ext[1:], **options[ext])
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -235,6 +243,7 @@ def _save_cached(file: Path, v, f, w, meta: dict) -> None:
         try:
             with os.fdopen(fd, "wb") as fh:
                 np.savez(fh, vertices=v, faces=f, weights=w, meta=np.array(json.dumps(meta, default=repr)))
+            os.chmod(tmp, _umask_mode())
             os.replace(tmp, file)
         except BaseException:
             if os.path.exists(tmp):
@@ -245,21 +254,13 @@ def _save_cached(file: Path, v, f, w, meta: dict) -> None:
 
 
 def _builder():
-    """The range-scan surface builder, if this installation has it (None otherwise)."""
+    """`surface_from_scans` of the range-scan pipeline, or None where this installation lacks it."""
     try:
-        from . import scan as _scan  # noqa: F401
         from .scan import scan_replica  # noqa: F401
+        from .surface_build import surface_from_scans
     except ImportError:
         return None
-    for module in ("surface_build", "polygonize", "reconstruction", "build", "scan"):
-        try:
-            mod = __import__(f"{__package__}.{module}", fromlist=["surface_from_scans"])
-        except ImportError:
-            continue
-        fn = getattr(mod, "surface_from_scans", None)
-        if fn is not None:
-            return fn
-    return None
+    return surface_from_scans
 
 
 def _build_surface(method: str | None, settings: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:

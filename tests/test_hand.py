@@ -167,3 +167,24 @@ def test_default_hand_cache(tmp_path, monkeypatch):
 def test_default_hand_bad_options():
     with pytest.raises(ValueError, match="source must be 'scan' or 'gltf'"):
         default_hand(source="cad")
+
+
+def test_default_hand_from_scans(tmp_path, monkeypatch):
+    pytest.importorskip("jaxhand.surface_build")
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    hand = default_hand()
+    s = hand.surface
+    assert s.num_vertices > 1000 and s.num_faces > 2000
+    np.testing.assert_allclose(np.asarray(s.weights).sum(1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(hand.posed_vertices(jnp.zeros(25))), np.asarray(s.vertices), atol=1e-12)
+    monkeypatch.setattr(hand_mod, "_build_surface", lambda *a, **k: (_ for _ in ()).throw(AssertionError("miss")))
+    again = default_hand()  # served from the cache
+    np.testing.assert_array_equal(np.asarray(again.surface.weights), np.asarray(s.weights))
+
+
+def test_default_hand_falls_back_without_the_builder(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(hand_mod, "_builder", lambda: None)
+    with pytest.warns(UserWarning, match="range-scan surface builder is not available"):
+        hand = default_hand()
+    assert hand.surface.num_vertices == 1360  # the glb's own mesh
