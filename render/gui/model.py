@@ -1,0 +1,243 @@
+"""The editor's model side: the hand, its solvers compiled once, and the posed mesh per request.
+
+`EditorModel` wraps a hand (anything with ``pose(theta) -> (vertices, normals)``, ``faces``,
+``kinematics(theta)``, ``dynamics`` and ``limits``, i.e. a `jaxhand.hand.Hand`) and compiles two
+functions once, with the mask as data:
+
+- ``pinned(mask, values, tau)``: ``complete_posture`` (the free angles follow the pinned ones),
+  then the posed mesh;
+- ``driven(tau)``: ``natural_posture`` under direct inputs, then the posed mesh.
+
+Both run within the joint limits (the free angles are box-constrained; pinned angles are clamped
+by the session before they get here). A batched variant serves keyframe animations.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand.dynamics import default_dynamics
+from jaxhand.equilibrium import complete_posture, natural_posture
+from jaxhand.limits import default_limits
+from jaxhand.skeleton import DOF_NAMES, N_DOF, PARENTS, KEYPOINT_NAMES
+
+N_KEYPOINTS = len(KEYPOINT_NAMES)
+
+
+def keypoint_bones() -> np.ndarray:
+    """(24, 2) index pairs into the 25 keypoints (WebXR order): the skeleton drawn on the page."""
+    bones = []
+    for i, name in enumerate(KEYPOINT_NAMES):
+        if name == "W":
+            continue
+        if name.endswith("1"):
+            bones.append((0, i))
+        else:
+            bones.append((i - 1, i))
+    return np.asarray(bones, np.int32)
+
+
+class _GlbHand(eqx.Module):
+    """Stand-in for `jaxhand.hand.Hand` built straight from the vendored glTF (only used when
+    `jaxhand.hand` is not importable): the file's own mesh and skinning weights."""
+
+    skeleton: object
+    dynamics: object
+    limits: object
+    surface: object
+
+    @property
+    def faces(self):
+        return self.surface.faces
+
+    def kinematics(self, theta):
+        from jaxhand.kinematics import forward_kinematics
+
+        return forward_kinematics(self.skeleton, theta)
+
+    def pose(self, theta):
+        from jaxhand.kinematics import skinning_transforms
+        from jaxhand.skinning import skin
+        from jaxhand.surface import vertex_normals
+
+        v = skin(self.surface, skinning_transforms(self.skeleton, theta))
+        return v, vertex_normals(v, self.surface.faces)
+
+
+def _glb_hand() -> _GlbHand:
+    import pygltflib
+
+    from jaxhand.skeleton import JOINT_NAMES, TIP_NAMES, TIP_PARENTS, WEBXR_JOINT_NAMES, default_data_path, default_skeleton
+    from jaxhand.surface import Surface
+
+    path = default_data_path("right.glb")
+    g = pygltflib.GLTF2().load(str(path))
+    blob = g.binary_blob()
+    dtypes = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+    widths = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+    def read(i):
+        a = g.accessors[i]
+        bv = g.bufferViews[a.bufferView]
+        dt = np.dtype(dtypes[a.componentType])
+        n = widths[a.type]
+        start = (bv.byteOffset or 0) + (a.byteOffset or 0)
+        stride = bv.byteStride or dt.itemsize * n
+        raw = np.frombuffer(blob, np.uint8, count=stride * (a.count - 1) + dt.itemsize * n, offset=start)
+        out = np.lib.stride_tricks.as_strided(raw, (a.count, n * dt.itemsize), (stride, 1)).copy()
+        return out.view(dt).reshape(a.count, n)
+
+    prim = g.meshes[0].primitives[0]
+    import trimesh
+
+    mesh = trimesh.load(str(path), force="mesh", process=False)
+    joints = read(prim.attributes.JOINTS_0).astype(int)
+    weights = read(prim.attributes.WEIGHTS_0).astype(np.float64)
+    skin_names = [g.nodes[j].name for j in g.skins[0].joints]
+    ours = dict(zip(WEBXR_JOINT_NAMES, KEYPOINT_NAMES))
+    frame_of = []
+    for name in skin_names:
+        k = ours[name]
+        frame_of.append(TIP_PARENTS[TIP_NAMES.index(k)] if k.endswith("_tip") else JOINT_NAMES.index(k))
+    w = np.zeros((len(weights), len(JOINT_NAMES)))
+    for c in range(4):
+        np.add.at(w, (np.arange(len(w)), np.asarray(frame_of)[joints[:, c]]), weights[:, c])
+    w /= w.sum(axis=1, keepdims=True)
+    surface = Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), w)
+    return _GlbHand(default_skeleton(), default_dynamics(), default_limits(), surface)
+
+
+def load_default_hand():
+    """`jaxhand.hand.default_hand()` when available, else the glTF stand-in."""
+    try:
+        from jaxhand.hand import default_hand
+    except ImportError:
+        return _glb_hand()
+    return default_hand()
+
+
+def _bucket(n: int) -> int:
+    return max(8, 1 << max(0, int(n) - 1).bit_length())
+
+
+@dataclass
+class Posed:
+    """One solved frame: angles [rad] and the posed mesh (float32, world frame [m])."""
+
+    theta: np.ndarray  # (25,) float64
+    vertices: np.ndarray  # (V, 3) float32
+    normals: np.ndarray  # (V, 3) float32
+    keypoints: np.ndarray  # (25, 3) float32
+    solve_s: float  # wall time of the solve + pose [s]
+
+
+class EditorModel:
+    """A hand with its two solvers compiled once.
+
+    **Arguments:**
+
+    - `hand`: a `jaxhand.hand.Hand` (default: `load_default_hand()`). Its `dynamics` and
+      `limits` are used (default dynamics/limits when the hand has none).
+    """
+
+    def __init__(self, hand=None):
+        self.hand = hand if hand is not None else load_default_hand()
+        dyn = getattr(self.hand, "dynamics", None) or default_dynamics()
+        limits = getattr(self.hand, "limits", None) or default_limits()
+        self.dynamics, self.limits = dyn, limits
+        self.lower = np.asarray(limits.lower, np.float64)
+        self.upper = np.asarray(limits.upper, np.float64)
+        self.faces = np.asarray(self.hand.faces, np.int32)
+        self.dtype = jnp.result_type(float)
+        hand_ = self.hand
+
+        def mesh(theta):
+            v, n = hand_.pose(theta)
+            kp = hand_.kinematics(theta).keypoints
+            return theta, v.astype(jnp.float32), n.astype(jnp.float32), kp.astype(jnp.float32)
+
+        def pinned(mask, values, tau):
+            return mesh(complete_posture(dyn, mask, values, tau, limits=limits))
+
+        def driven(tau):
+            return mesh(natural_posture(dyn, tau, limits=limits))
+
+        def pinned_batch(mask, values):
+            theta = complete_posture(dyn, mask, values, limits=limits)
+            v, _ = hand_.pose(theta)
+            return theta, v.astype(jnp.float32)
+
+        self._pinned = jax.jit(pinned)
+        self._driven = jax.jit(driven)
+        self._pinned_theta = jax.jit(lambda m, v, t: complete_posture(dyn, m, v, t, limits=limits))
+        self._pose_batch = jax.jit(lambda th: hand_.pose(th)[0].astype(jnp.float32))
+        self._lock = threading.Lock()
+        self.compile_s = self._warm_up()
+
+    def _warm_up(self) -> float:
+        start = time.perf_counter()
+        z = np.zeros(N_DOF)
+        self.solve_pinned(np.zeros(N_DOF, bool), z, z)
+        self.solve_driven(z)
+        self.complete_theta(np.zeros((1, N_DOF), bool), np.zeros((1, N_DOF)))
+        return time.perf_counter() - start
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.faces.max()) + 1 if self.faces.size else 0
+
+    def _finish(self, out, start) -> Posed:
+        theta, v, n, kp = jax.block_until_ready(out)
+        return Posed(np.asarray(theta, np.float64), np.asarray(v), np.asarray(n), np.asarray(kp), time.perf_counter() - start)
+
+    def solve_pinned(self, mask, values, tau=None) -> Posed:
+        """`complete_posture` with `mask` (25,) bool pinned at `values` (25,) [rad]."""
+        start = time.perf_counter()
+        tau = np.zeros(N_DOF) if tau is None else tau
+        with self._lock:
+            out = self._pinned(
+                jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.asarray(tau, self.dtype)
+            )
+            return self._finish(out, start)
+
+    def solve_driven(self, tau) -> Posed:
+        """`natural_posture` under direct inputs `tau` (25,) [N·m]."""
+        start = time.perf_counter()
+        with self._lock:
+            return self._finish(self._driven(jnp.asarray(tau, self.dtype)), start)
+
+    def complete_theta(self, mask, values) -> np.ndarray:
+        """Only the angles of `complete_posture`, for (N, 25) masks and values.
+
+        Batches are padded to a power of two (at least 8), so a handful of compilations serve
+        every number of keyframes or animation frames.
+        """
+        mask, values = np.atleast_2d(mask), np.atleast_2d(values)
+        n = len(mask)
+        m = _bucket(n)
+        mask = np.concatenate([mask, np.zeros((m - n, N_DOF), bool)])
+        values = np.concatenate([values, np.zeros((m - n, N_DOF))])
+        with self._lock:
+            out = self._pinned_theta(jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.zeros(N_DOF, self.dtype))
+            return np.asarray(out, np.float64)[:n]
+
+    def pose_vertices(self, theta) -> np.ndarray:
+        """(N, V, 3) float32 posed vertices of (N, 25) angles (padded like `complete_theta`)."""
+        theta = np.atleast_2d(theta)
+        n = len(theta)
+        theta = np.concatenate([theta, np.zeros((_bucket(n) - n, N_DOF))])
+        with self._lock:
+            return np.asarray(self._pose_batch(jnp.asarray(theta, self.dtype)))[:n]
+
+    def limits_dict(self) -> dict[str, tuple[float, float]]:
+        return {n: (float(lo), float(hi)) for n, lo, hi in zip(DOF_NAMES, self.lower, self.upper)}
+
+
+__all__ = ["EditorModel", "Posed", "load_default_hand", "keypoint_bones", "PARENTS"]
