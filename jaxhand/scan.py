@@ -325,10 +325,14 @@ def place_markers(
     v = np.asarray(mesh.vertices, dtype=np.float64)
     local = v @ frame.T
     hull = ConvexHull(local[:, :2])
-    idx = hull.vertices  # counter-clockwise
-    if len(idx) < n_markers:
-        raise ValueError(f"the replica's outline has only {len(idx)} hull vertices for {n_markers} markers")
-    p2 = local[idx, :2]
+    cand = local[hull.vertices]  # counter-clockwise
+    if len(cand) < 2 * n_markers:
+        # A coarse outline (a box): also use points along the hull's edges (on the surface of
+        # a convex replica), four per edge.
+        nxt = np.roll(cand, -1, axis=0)
+        t = np.arange(4)[None, :, None] / 4.0
+        cand = (cand[:, None] + t * (nxt - cand)[:, None]).reshape(-1, 3)
+    p2 = cand[:, :2]
     # Outward 2-D normal at each hull vertex: bisector of the two adjacent edge normals.
     prev_e = p2 - np.roll(p2, 1, axis=0)
     next_e = np.roll(p2, -1, axis=0) - p2
@@ -346,7 +350,7 @@ def place_markers(
         chosen.append(k)
         dist = np.minimum(dist, np.linalg.norm(p2 - p2[k], axis=1))
     chosen = np.array(sorted(chosen))
-    centres_local = local[idx[chosen]].copy()
+    centres_local = cand[chosen].copy()
     centres_local[:, :2] += 0.5 * radius * outward[chosen]
     return centres_local @ frame  # back to the object frame
 
@@ -535,27 +539,54 @@ def _check_scan(scan, name="scan"):
         raise ValueError(f"`{name}` has NaN or infinite intensity at valid pixels")
 
 
-def remove_platform(scan: RangeScan, threshold: float = 0.002, *, name: str = "scan") -> Bool[np.ndarray, "H W"]:
+def remove_platform(
+    scan: RangeScan, threshold: float = 0.002, *, min_region: int = 64, name: str = "scan"
+) -> Bool[np.ndarray, "H W"]:
     """The hand's pixels: valid returns higher than `threshold` [m] above the platform top.
+
+    Connected regions (8-connectivity) of fewer than `min_region` pixels are dropped too: they
+    are platform returns lifted over the threshold by range noise, not the replica.
 
     **Returns:** (H, W) bool mask of the hand (markers included).
     Raises `ValueError` when nothing is left (a scan that is all platform) or on NaN points.
     """
+    from skimage.measure import label
+
     _check_scan(scan, name)
     hand = scan.mask & (scan.points[..., 2] > threshold)
+    if min_region > 1 and hand.any():
+        labels = label(hand, connectivity=2)
+        sizes = np.bincount(labels.ravel())
+        big = sizes >= min_region
+        big[0] = False
+        hand = big[labels]
     if not hand.any():
         raise ValueError(
-            f"`{name}` is all platform: no valid point higher than threshold={threshold} m"
+            f"`{name}` is all platform: no valid region higher than threshold={threshold} m"
         )
     return hand
 
 
-def _fit_sphere(p):
-    """Least-squares sphere centre (algebraic fit: |p|^2 = 2 c.p + d)."""
+def _fit_sphere(p, radius=None):
+    """Least-squares sphere centre: the algebraic fit |p|^2 = 2 c.p + d, then, for a known
+    `radius`, Gauss-Newton on sum (|p - c| - radius)^2 (much better conditioned on a cap)."""
     a = np.concatenate([2.0 * p, np.ones((len(p), 1))], axis=1)
     b = np.sum(p * p, axis=1)
     sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-    return sol[:3]
+    c = sol[:3]
+    if radius is None:
+        return c
+    for _ in range(20):
+        d = p - c
+        dist = np.linalg.norm(d, axis=1)
+        ok = dist > 0
+        jac = -d[ok] / dist[ok, None]  # d(|p - c|)/dc
+        res = dist[ok] - radius
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        c = c + step
+        if np.linalg.norm(step) < 1e-12:
+            break
+    return c
 
 
 def find_markers(
@@ -564,6 +595,7 @@ def find_markers(
     intensity_threshold: float = 0.8,
     min_pixels: int = 6,
     fit: Literal["sphere", "centroid"] = "sphere",
+    marker_radius: float | None = 0.002,
     hand: Bool[np.ndarray, "H W"] | None = None,
     name: str = "scan",
 ) -> Float[np.ndarray, "M 3"]:
@@ -574,7 +606,9 @@ def find_markers(
     each region, in the order of `skimage.measure.regionprops` (by label, i.e. raster order),
     the least-squares sphere centre of its 3-D points (`fit="sphere"`: exact for the simulated
     spherical markers, whatever part of them is seen) or their 3-D centroid (`fit="centroid"`,
-    the paper's, right for flat stickers). `hand` (H, W), if given, limits the search.
+    the paper's, right for flat stickers). The sphere fit uses the known `marker_radius` [m]
+    (the simulator's default, 2 mm); `None` fits the radius too (exact without noise, but far
+    more sensitive to range noise on a small cap). `hand` (H, W), if given, limits the search.
 
     **Returns:** (M, 3) marker positions.
     """
@@ -594,7 +628,7 @@ def find_markers(
         rr, cc = region.coords[:, 0], region.coords[:, 1]
         pts = scan.points[rr, cc]
         if fit == "sphere" and len(pts) >= 8:
-            out.append(_fit_sphere(pts))
+            out.append(_fit_sphere(pts, marker_radius))
         else:
             out.append(pts.mean(axis=0))
     return np.asarray(out, dtype=np.float64).reshape(-1, 3)
@@ -693,11 +727,11 @@ def _grid_normals(points, valid):
     return n
 
 
-def _hand_points(scan, threshold, intensity_threshold, name):
+def _hand_points(scan, threshold, intensity_threshold, min_region, name):
     """Hand points (markers excluded) and their normals; also the marker-free hand mask."""
     from scipy.ndimage import binary_dilation
 
-    hand = remove_platform(scan, threshold, name=name)
+    hand = remove_platform(scan, threshold, min_region=min_region, name=name)
     bright = scan.mask & (scan.intensity >= intensity_threshold)
     keep = hand & ~binary_dilation(bright, iterations=1)
     # Normals from neighbours that are themselves hand points: replace others by the pixel.
@@ -723,6 +757,8 @@ def merge_scans(
     intensity_threshold: float = 0.8,
     min_pixels: int = 6,
     fit: Literal["sphere", "centroid"] = "sphere",
+    marker_radius: float | None = 0.002,
+    min_region: int = 64,
     collinear_tol: float = 1e-3,
 ) -> MergedScan:
     """Merge the palm and back scans into one cloud of the whole hand, in the palm frame.
@@ -741,12 +777,12 @@ def merge_scans(
 
     timings = {}
     t0 = time.perf_counter()
-    p_pts, p_nrm, p_keep = _hand_points(palm, threshold, intensity_threshold, "palm")
-    b_pts, b_nrm, b_keep = _hand_points(back, threshold, intensity_threshold, "back")
+    p_pts, p_nrm, p_keep = _hand_points(palm, threshold, intensity_threshold, min_region, "palm")
+    b_pts, b_nrm, b_keep = _hand_points(back, threshold, intensity_threshold, min_region, "back")
     timings["platform_removal"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    mk = dict(intensity_threshold=intensity_threshold, min_pixels=min_pixels, fit=fit)
+    mk = dict(intensity_threshold=intensity_threshold, min_pixels=min_pixels, fit=fit, marker_radius=marker_radius)
     m_palm = find_markers(palm, **mk, name="palm")
     m_back = find_markers(back, **mk, name="back")
     timings["markers"] = time.perf_counter() - t0
