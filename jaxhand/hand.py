@@ -212,9 +212,19 @@ def _package_version() -> str:
 
 
 def _data_digest() -> str:
+    """Digest of what the built surface depends on besides the settings: the vendored replica
+    and the source of the scan and surface-building code (so a changed builder never serves a
+    stale cache, even between releases)."""
     from .skeleton import default_data_path
 
-    return hashlib.sha256(default_data_path("right.glb").read_bytes()).hexdigest()[:16]
+    h = hashlib.sha256(default_data_path("right.glb").read_bytes())
+    here = Path(__file__).resolve().parent
+    for name in ("scan.py", "surface_build.py", "gltf.py", "skeleton.py"):
+        try:
+            h.update((here / name).read_bytes())
+        except OSError:
+            h.update(name.encode())
+    return h.hexdigest()[:16]
 
 
 def _cache_key(settings: dict[str, Any]) -> str:
@@ -309,8 +319,9 @@ def default_hand(
     `default_skeleton()`, `default_dynamics()` and `default_limits()`.
 
     The built surface is cached on disk (`cache_dir()`, overridable with ``$JAXHAND_CACHE_DIR``),
-    keyed by the settings, the package version and the vendored file, so a second call (in any
-    process) only reads a small ``.npz``. A corrupted cache file is rebuilt (with a warning).
+    keyed by the settings, the package version, the vendored file and the source of the builder,
+    so a second call (in any process) only reads a small ``.npz``. A corrupted cache file is
+    rebuilt (with a warning).
 
     **Arguments:**
 

@@ -137,8 +137,20 @@ def test_export_errors(glb_hand, tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+_GLB_SURFACE = hand_mod._glb_surface
+
+
+def test_cache_key_depends_on_settings_and_sources(monkeypatch):
+    k = hand_mod._cache_key({"source": "scan", "method": None})
+    assert k == hand_mod._cache_key({"method": None, "source": "scan"})
+    assert k != hand_mod._cache_key({"source": "scan", "method": "paper"})
+    monkeypatch.setattr(hand_mod, "_package_version", lambda: "9.9.9")
+    assert k != hand_mod._cache_key({"source": "scan", "method": None})
+
+
 def test_default_hand_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(hand_mod, "_data_digest", lambda: "fixed")  # sources may change mid-test
     first = default_hand(source="gltf")
     files = [f for f in os.listdir(tmp_path) if f.endswith(".npz")]
     assert len(files) == 1
@@ -153,8 +165,7 @@ def test_default_hand_cache(tmp_path, monkeypatch):
     np.testing.assert_array_equal(np.asarray(second.faces), np.asarray(first.faces))
 
     # a corrupted cache file is rebuilt, with a warning, not a crash
-    monkeypatch.undo()
-    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(hand_mod, "_glb_surface", _GLB_SURFACE)
     (tmp_path / files[0]).write_bytes(b"not an npz")
     with pytest.warns(UserWarning, match="ignoring unreadable cache file"):
         third = default_hand(source="gltf")
@@ -172,6 +183,7 @@ def test_default_hand_bad_options():
 def test_default_hand_from_scans(tmp_path, monkeypatch):
     pytest.importorskip("jaxhand.surface_build")
     monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(hand_mod, "_data_digest", lambda: "fixed")
     hand = default_hand()
     s = hand.surface
     assert s.num_vertices > 1000 and s.num_faces > 2000
