@@ -29,6 +29,7 @@ The GL context is bound to the thread that created it: use a Renderer from one t
 
 from __future__ import annotations
 
+import ctypes
 import ctypes.util
 import glob
 import math
@@ -73,6 +74,35 @@ def _egl_help(err: BaseException) -> str:
         "on an NVIDIA machine the driver's libEGL_nvidia must be installed. In containers without a GPU, Mesa's "
         "software rasterizer (llvmpipe) is used; `EGL_PLATFORM=surfaceless` can help when no display is present."
     )
+
+
+_CLEAR_BUFFER: Any = False  # False: not looked up yet; None: unavailable
+
+
+def _clear_buffer():
+    """``glClearBufferfv`` of the current EGL context plus its argument buffers, or None.
+
+    moderngl clears every colour attachment with one value; clearing the rgb and z attachments
+    separately through it costs a second framebuffer pass on software rasterizers."""
+    global _CLEAR_BUFFER
+    if _CLEAR_BUFFER is False:
+        _CLEAR_BUFFER = None
+        try:
+            egl = ctypes.CDLL(ctypes.util.find_library("EGL") or "libEGL.so.1")
+            egl.eglGetProcAddress.restype = ctypes.c_void_p
+            egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+            addr = egl.eglGetProcAddress(b"glClearBufferfv")
+            if addr:
+                proto = ctypes.CFUNCTYPE(None, ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_float))
+                _CLEAR_BUFFER = (
+                    proto(addr),
+                    (ctypes.c_float * 4)(),
+                    (ctypes.c_float * 4)(*([math.inf] * 4)),
+                    (ctypes.c_float * 1)(1.0),
+                )
+        except (OSError, AttributeError):
+            _CLEAR_BUFFER = None
+    return _CLEAR_BUFFER
 
 
 def _context():
@@ -160,7 +190,63 @@ MARKER_PALETTE = np.array(
 # --------------------------------------------------------------------------------------------
 # Shaders
 
-_VS_SURFACE = """
+_SHADE = """
+uniform vec3 u_color;
+uniform float u_shaded;
+// Two-sided Lambert + Blinn-Phong in the camera frame (x right, y down, z forward), lit by a key
+// light above-left of the camera, a fill light to the right and an ambient term.
+vec3 shade(vec3 nrm, vec3 pos) {
+    vec3 vdir = normalize(-pos);
+    float len = length(nrm);
+    vec3 n = len > 0.0 ? nrm / len : vdir;
+    if (dot(n, vdir) < 0.0) n = -n;
+    const vec3 key = vec3(-0.29320, -0.46074, -0.83771);   // normalize(-0.35, -0.55, -1)
+    const vec3 fill = vec3(0.50307, 0.20961, -0.83844);    // normalize(0.6, 0.25, -1)
+    float diff = max(dot(n, key), 0.0);
+    float diff2 = max(dot(n, fill), 0.0);
+    float spec = pow(max(dot(n, normalize(key + vdir)), 0.0), 40.0);
+    vec3 c = u_color * (0.22 + 0.68 * diff + 0.25 * diff2) + vec3(0.12 * spec);
+    return mix(u_color, clamp(c, 0.0, 1.0), u_shaded);
+}
+"""
+
+# Per-vertex lighting (Gouraud): the fragment stage only interpolates, which matters on software
+# rasterizers (llvmpipe) where fragment work dominates.
+_VS_SURFACE_VERTEX = (
+    """
+#version 330
+uniform mat4 u_w2c;
+uniform mat4 u_proj;
+in vec3 in_pos;
+in vec3 in_normal;
+out vec3 v_color;
+out float v_z;
+"""
+    + _SHADE
+    + """
+void main() {
+    vec4 pc = u_w2c * vec4(in_pos, 1.0);
+    v_z = pc.z;
+    v_color = shade(mat3(u_w2c) * in_normal, pc.xyz);
+    gl_Position = u_proj * pc;
+}
+"""
+)
+
+_FS_SURFACE_VERTEX = """
+#version 330
+in vec3 v_color;
+in float v_z;
+layout(location = 0) out vec4 f_color;
+layout(location = 1) out float f_depth;
+void main() {
+    f_color = vec4(v_color, 1.0);
+    f_depth = v_z;
+}
+"""
+
+# Per-pixel lighting (Phong shading).
+_VS_SURFACE_PIXEL = """
 #version 330
 uniform mat4 u_w2c;
 uniform mat4 u_proj;
@@ -176,38 +262,22 @@ void main() {
 }
 """
 
-_FS_SURFACE = """
+_FS_SURFACE_PIXEL = (
+    """
 #version 330
-uniform vec3 u_color;
-uniform float u_shaded;
 in vec3 v_pos;
 in vec3 v_nrm;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_depth;
+"""
+    + _SHADE
+    + """
 void main() {
-    vec3 vdir = normalize(-v_pos);
-    float len = length(v_nrm);
-    vec3 n = len > 0.0 ? v_nrm / len : vdir;
-    if (dot(n, vdir) < 0.0) n = -n;               // two-sided lighting
-    // camera frame: x right, y down, z forward; lights sit near the camera
-    vec3 key = normalize(vec3(-0.35, -0.55, -1.0));
-    vec3 fill = normalize(vec3(0.6, 0.25, -1.0));
-    float diff = max(dot(n, key), 0.0);
-    float diff2 = max(dot(n, fill), 0.0);
-    float spec = pow(max(dot(n, normalize(key + vdir)), 0.0), 40.0);
-    vec3 c = u_color * (0.22 + 0.68 * diff + 0.25 * diff2) + vec3(0.12 * spec);
-    f_color = vec4(mix(u_color, clamp(c, 0.0, 1.0), u_shaded), 1.0);
+    f_color = vec4(shade(v_nrm, v_pos), 1.0);
     f_depth = v_pos.z;
 }
 """
-
-_FS_DEPTH = """
-#version 330
-in vec3 v_pos;
-in vec3 v_nrm;
-layout(location = 0) out float f_depth;
-void main() { f_depth = v_pos.z; }
-"""
+)
 
 _VS_POS = """
 #version 330
@@ -355,7 +425,16 @@ class Renderer:
     ``RuntimeError`` says which library is missing and how to install it.
     """
 
-    def __init__(self, width: int, height: int, *, samples: int = 0, background=(1.0, 1.0, 1.0), color=SKIN):
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        *,
+        samples: int = 0,
+        background=(1.0, 1.0, 1.0),
+        color=SKIN,
+        lighting: str = "vertex",
+    ):
         for name, x in (("width", width), ("height", height)):
             if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
                 raise ValueError(f"{name} must be an integer, got {x!r}")
@@ -363,25 +442,34 @@ class Renderer:
             raise ValueError(f"image size must be positive: got width={width}, height={height} (zero-size image)")
         if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:
             raise ValueError(f"samples must be a non-negative integer, got {samples!r}")
+        if lighting not in ("vertex", "pixel"):
+            raise ValueError(f"lighting must be 'vertex' or 'pixel', got {lighting!r}")
+        self.lighting = lighting
         self.width, self.height = int(width), int(height)
         self.background = tuple(float(x) for x in _colors(background, 1, "background")[0])
         self.color = tuple(float(x) for x in _colors(color, 1, "color")[0])
         ctx = _context()
-        if max(self.width, self.height) > ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384):
-            raise ValueError(f"image size {width}x{height} exceeds GL_MAX_RENDERBUFFER_SIZE")
-        if samples > ctx.max_samples:
-            raise ValueError(f"samples={samples} exceeds this driver's maximum of {ctx.max_samples}")
         self.samples = int(samples)
         self.ctx = ctx
-        self._closed = False
+        self._closed = True
         self._objects: list[Any] = []
+        with ctx:  # make our context current (another GL library may have switched it)
+            if max(self.width, self.height) > ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384):
+                raise ValueError(f"image size {width}x{height} exceeds GL_MAX_RENDERBUFFER_SIZE")
+            if samples > ctx.max_samples:
+                raise ValueError(f"samples={samples} exceeds this driver's maximum of {ctx.max_samples}")
+            self._create_objects()
+        self._closed = False
+
+    def _create_objects(self) -> None:
+        ctx = self.ctx
         size = (self.width, self.height)
 
         def keep(obj):
             self._objects.append(obj)
             return obj
 
-        self._rgb_rb = keep(ctx.renderbuffer(size, components=4))
+        self._rgb_rb = keep(ctx.renderbuffer(size, components=3))  # RGB8: read back without conversion
         self._z_rb = keep(ctx.renderbuffer(size, components=1, dtype="f4"))
         self._mask_rb = keep(ctx.renderbuffer(size, components=1))
         self._depth_rb = keep(ctx.depth_renderbuffer(size))
@@ -390,12 +478,16 @@ class Renderer:
         self._fbo_z = keep(ctx.framebuffer([self._z_rb], self._depth_rb))
         self._fbo_mask = keep(ctx.framebuffer([self._mask_rb]))
         if self.samples:
-            self._rgb_ms = keep(ctx.renderbuffer(size, components=4, samples=self.samples))
+            self._rgb_ms = keep(ctx.renderbuffer(size, components=3, samples=self.samples))
             self._depth_ms = keep(ctx.depth_renderbuffer(size, samples=self.samples))
             self._fbo_ms = keep(ctx.framebuffer([self._rgb_ms], self._depth_ms))
             self._fbo_resolve = keep(ctx.framebuffer([self._rgb_rb]))
 
-        self._prog_surface = keep(ctx.program(vertex_shader=_VS_SURFACE, fragment_shader=_FS_SURFACE))
+        if self.lighting == "vertex":
+            vs, fs = _VS_SURFACE_VERTEX, _FS_SURFACE_VERTEX
+        else:
+            vs, fs = _VS_SURFACE_PIXEL, _FS_SURFACE_PIXEL
+        self._prog_surface = keep(ctx.program(vertex_shader=vs, fragment_shader=fs))
         self._prog_depth = keep(ctx.program(vertex_shader=_VS_POS, fragment_shader=_FS_DEPTH_ONLY))
         self._prog_mask = keep(ctx.program(vertex_shader=_VS_POS, fragment_shader=_FS_MASK))
         self._prog_lines = keep(ctx.program(vertex_shader=_VS_POS, fragment_shader=_FS_FLAT))
@@ -442,9 +534,10 @@ class Renderer:
         """Release this Renderer's GL objects (the shared context stays alive)."""
         if self._closed:
             return
-        for obj in reversed(self._objects):
-            if hasattr(obj, "release"):
-                obj.release()
+        with self.ctx:
+            for obj in reversed(self._objects):
+                if hasattr(obj, "release"):
+                    obj.release()
         self._objects.clear()
         self._closed = True
 
@@ -526,6 +619,9 @@ class Renderer:
             self._grow(buf, 12 * n_vertices)
         self._pos32 = np.empty((n_vertices, 3), np.float32)
         self._incidence = _incidence(f32, n_vertices)
+        self._corners = tuple(np.ascontiguousarray(f32[:, k], dtype=np.intp) for k in range(3))
+        n_f = f32.shape[0]
+        self._scratch = tuple(np.empty((n_f, 3), np.float32) for _ in range(4)) + (np.empty(n_f, np.float32),)
         self._faces = f.copy()
         self._n_faces = f.shape[0]
         self._n_vertices = n_vertices
@@ -539,8 +635,24 @@ class Renderer:
         np.copyto(self._pos32, vertices, casting="same_kind")
         self._vbo_pos.write(self._pos32)
         if normals:
-            n = self._incidence @ _face_normals(self._pos32, self._faces)
-            self._vbo_nrm.write(np.ascontiguousarray(n, dtype=np.float32))
+            self._vbo_nrm.write(np.ascontiguousarray(self._incidence @ self._face_normals(), dtype=np.float32))
+
+    def _face_normals(self) -> np.ndarray:
+        """(F, 3) float32 face normals (twice the area) of the uploaded vertices, without
+        per-frame allocations."""
+        a, b, c, fn, tmp = self._scratch
+        v = self._pos32
+        i0, i1, i2 = self._corners
+        np.take(v, i0, axis=0, out=a)
+        np.take(v, i1, axis=0, out=b)
+        np.take(v, i2, axis=0, out=c)
+        np.subtract(b, a, out=b)
+        np.subtract(c, a, out=c)
+        for k, (p, q) in enumerate(((1, 2), (2, 0), (0, 1))):  # (b x c)_k = b_p c_q - b_q c_p
+            np.multiply(b[:, p], c[:, q], out=fn[:, k])
+            np.multiply(b[:, q], c[:, p], out=tmp)
+            np.subtract(fn[:, k], tmp, out=fn[:, k])
+        return fn
 
     def _camera_uniforms(self, cams: list[Camera]) -> list[tuple[bytes, bytes, float, tuple[float, float]]]:
         out = []
@@ -555,12 +667,36 @@ class Renderer:
 
     # ---------------------------------------------------------------------------- drawing
 
-    def _draw_mesh(self, vao, prog, u) -> bool:
+    def _draw_mesh(self, vao, prog, u, count: bool) -> bool:
+        """Draw the mesh; with ``count``, return whether any fragment was produced."""
         prog["u_w2c"].write(u[0])
         prog["u_proj"].write(u[1])
+        if not count:
+            vao.render(vertices=3 * self._n_faces)
+            return True
         with self._query:
             vao.render(vertices=3 * self._n_faces)
         return bool(self._query.samples)
+
+    def _clear_main(self, values) -> None:
+        """Bind the rgb + z framebuffer and clear rgb to the background, z to +inf and the depth
+        buffer to 1, in one framebuffer binding (``glClearBufferfv``, found through EGL), or with
+        two ordinary clears where that entry point is unavailable."""
+        fbo = self._fbo_main
+        fbo.use()
+        clear = _clear_buffer()
+        if clear is None:
+            (r, g, b, a), (z, *_) = values
+            fbo.clear(r, g, b, a, depth=1.0)
+            self._fbo_z.clear(z, z, z, z)
+            fbo.use()
+            return
+        fn, rgba, zzzz, one = clear
+        rgba[:] = values[0]
+        clear_color, clear_depth = 0x1800, 0x1801  # GL_COLOR, GL_DEPTH
+        fn(clear_color, 0, rgba)
+        fn(clear_color, 1, zzzz)
+        fn(clear_depth, 0, one)
 
     def render(
         self,
@@ -607,6 +743,18 @@ class Renderer:
         **Returns:** a :class:`RenderResult` (overlays appear only in ``rgb``).
         """
         self._check_open()
+        with self.ctx:  # current for this call, the previous context restored afterwards
+            return self._render(
+                vertices, faces, cameras, outputs=outputs, shading=shading, wireframe=wireframe,
+                edge_color=edge_color, joints=joints, joint_colors=joint_colors, marker_size=marker_size,
+                marker_units=marker_units, bones=bones, bone_color=bone_color, bone_width=bone_width,
+                overlay_on_top=overlay_on_top,
+            )
+
+    def _render(
+        self, vertices, faces, cameras, *, outputs, shading, wireframe, edge_color, joints, joint_colors,
+        marker_size, marker_units, bones, bone_color, bone_width, overlay_on_top,
+    ) -> RenderResult:
         outputs = tuple(outputs)
         for o in outputs:
             if o not in _OUTPUTS:
@@ -643,6 +791,9 @@ class Renderer:
         ps["u_color"].value = self.color if shading else bg
         ps["u_shaded"].value = 1.0 if shading else 0.0
         one_pass = want_rgb and not self.samples  # rgb and depth from the same draw
+        count = depth is None  # without a depth read-back, count fragments to detect empty views
+        overlays = wireframe or jts is not None
+        clear_rgbz = (bg[0], bg[1], bg[2], 1.0), (inf, inf, inf, inf)
         for b in range(B):
             self._upload(v[b], normals=want_rgb)
             if jts is not None:
@@ -650,33 +801,42 @@ class Renderer:
             for c, u in enumerate(uniforms):
                 if want_rgb:
                     ctx.enable(ctx.DEPTH_TEST)
-                    target = self._fbo_ms if self.samples else self._fbo_main
-                    target.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
-                    if one_pass and depth is not None:
-                        self._fbo_z.clear(inf, inf, inf, inf)
-                    target.use()
+                    if self.samples:
+                        target = self._fbo_ms
+                        target.use()
+                        target.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
+                    else:
+                        target = self._fbo_main
+                        self._clear_main(clear_rgbz)
                     if wireframe:
                         ctx.polygon_offset = (1.0, 1.0)
-                    seen = self._draw_mesh(self._vao_surface, ps, u)
+                    seen = self._draw_mesh(self._vao_surface, ps, u, count)
                     ctx.polygon_offset = (0.0, 0.0)
-                    overlay_fbo = self._fbo_ms if self.samples else self._fbo_rgb
-                    overlay_fbo.use()
-                    if wireframe:
-                        self._draw_edges(u, edge)
-                    if jts is not None:
-                        self._draw_overlays(u, bone_idx, bone_rgb, bone_width, marker_size, marker_units, overlay_on_top)
+                    if overlays:
+                        # overlays write colour only: draw them into an rgb-only framebuffer
+                        (self._fbo_ms if self.samples else self._fbo_rgb).use()
+                        if wireframe:
+                            self._draw_edges(u, edge)
+                        if jts is not None:
+                            self._draw_overlays(
+                                u, bone_idx, bone_rgb, bone_width, marker_size, marker_units, overlay_on_top
+                            )
                     if self.samples:
                         ctx.copy_framebuffer(self._fbo_resolve, self._fbo_ms)
-                    self._fbo_rgb.read_into(rgb[b, c], components=3, alignment=1)
+                        self._fbo_resolve.read_into(rgb[b, c], components=3, alignment=1)
+                    else:
+                        target.read_into(rgb[b, c], components=3, attachment=0, alignment=1)
                     empty[b, c] = not seen
                 if depth is not None and not one_pass:
                     ctx.enable(ctx.DEPTH_TEST)
-                    self._fbo_z.clear(inf, inf, inf, inf, depth=1.0)
                     self._fbo_z.use()
-                    seen = self._draw_mesh(self._vao_depth, self._prog_depth, u)
-                    empty[b, c] = not seen
+                    self._fbo_z.clear(inf, inf, inf, inf, depth=1.0)
+                    self._draw_mesh(self._vao_depth, self._prog_depth, u, False)
                 if depth is not None:
-                    self._fbo_z.read_into(depth[b, c], components=1, dtype="f4", alignment=1)
+                    src, att = (self._fbo_main, 1) if one_pass else (self._fbo_z, 0)
+                    src.read_into(depth[b, c], components=1, attachment=att, dtype="f4", alignment=1)
+        if depth is not None:
+            empty = ~np.isfinite(depth).any(axis=(-2, -1))
         mask = np.isfinite(depth) if want_mask else None
         return self._finish(rgb, depth if want_depth else None, mask, empty, batched, has_views)
 
@@ -780,9 +940,9 @@ class Renderer:
         for b in range(B):
             self._upload(v[b], normals=False)
             for c, u in enumerate(uniforms):
-                fbo.clear(0.0, 0.0, 0.0, 0.0)
                 fbo.use()
-                self._draw_mesh(self._vao_mask, self._prog_mask, u)
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+                self._draw_mesh(self._vao_mask, self._prog_mask, u, False)
                 fbo.read_into(out[b, c], components=1, alignment=1)
         ctx.enable(ctx.DEPTH_TEST)
         return out.view(np.bool_)
@@ -803,7 +963,3 @@ class Renderer:
         """Shaded images only: (..., H, W, 3) uint8; keyword arguments as in :meth:`render`."""
         return self.render(vertices, faces, cameras, outputs=("rgb",), **kwargs).rgb
 
-
-def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    v0 = v[f[:, 0]]
-    return np.cross(v[f[:, 1]] - v0, v[f[:, 2]] - v0)

@@ -289,3 +289,10 @@ def test_egl_failure_is_explained(monkeypatch):
     with pytest.raises(RuntimeError, match=r"EGL.*libegl1 libgl1-mesa-dri libegl-mesa0") as info:
         Renderer(16, 16)
     assert "libEGL.so.1: cannot open" in str(info.value)
+
+
+def test_clear_fallback_gives_the_same_frame(renderer, mesh, cams, monkeypatch):
+    a = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    monkeypatch.setattr(rasterizer, "_CLEAR_BUFFER", None)  # no glClearBufferfv: two plain clears
+    b = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    assert a.rgb.tobytes() == b.rgb.tobytes() and a.depth.tobytes() == b.depth.tobytes()
