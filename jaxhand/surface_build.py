@@ -163,32 +163,56 @@ def link_weights(
     vertices: Float[np.ndarray, "V 3"],
     skeleton: Skeleton,
     *,
-    blend: float = 0.002,
+    faces: Int[np.ndarray, "F 3"] | None = None,
+    blend: float = 0.0015,
     max_influences: int = 4,
+    smooth_iterations: int = 3,
 ) -> Float[np.ndarray, "V 20"]:
     """Skinning weights from the distances to the 20 link segments at rest.
 
-    w_j ∝ exp(−(d_j − min_k d_k) / `blend`) with d_j the distance of a vertex to link j [m];
-    only the `max_influences` largest are kept, then rows are normalised. Continuous in the
-    vertex position; rigid per link away from the joints, blended over a few `blend` lengths
-    where two links are about equally near (at the joints and in the finger webs).
+    w_j ∝ exp(−(d_j − min_k d_k) / `blend`) with d_j the distance of a vertex to link j [m]:
+    continuous in the vertex position, rigid per link away from the joints, blended over a few
+    `blend` lengths where two links are about equally near (at the joints and in the webs
+    between fingers). With `faces`, the weights are then diffused `smooth_iterations` times
+    over the mesh (each vertex halfway toward the mean of its neighbours), which spreads the
+    quick change across a finger web over a few edges instead of one. Finally only the
+    `max_influences` largest are kept (and none under 1e-6) and rows are normalised.
 
     **Returns:** (V, 20) float64, rows >= 0 summing to 1.
     """
     starts, ends = skeleton_links(skeleton)
-    return _link_weights(np.asarray(vertices, dtype=np.float64), starts, ends, blend, max_influences)
+    return _link_weights(
+        np.asarray(vertices, dtype=np.float64), starts, ends, blend, max_influences,
+        faces=faces, smooth_iterations=smooth_iterations,
+    )
 
 
-def _link_weights(vertices, starts, ends, blend, max_influences):
+def _link_weights(vertices, starts, ends, blend, max_influences, faces=None, smooth_iterations=0):
     if blend <= 0:
         raise ValueError(f"`blend` must be > 0 [m], got {blend}")
     if not 1 <= max_influences <= len(starts):
         raise ValueError(f"`max_influences` must be in [1, {len(starts)}], got {max_influences}")
     d, _ = _segment_distances(vertices, starts, ends)
     w = np.exp(-(d - d.min(axis=1, keepdims=True)) / blend)
+    w /= w.sum(axis=1, keepdims=True)
+    if faces is not None and smooth_iterations > 0:
+        import scipy.sparse as sp
+
+        f = np.asarray(faces, dtype=np.int64)
+        rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+        cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+        adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(vertices),) * 2)
+        adj.data[:] = 1.0  # duplicates (each edge is in two triangles) count once
+        deg = np.asarray(adj.sum(axis=1)).ravel()
+        mean = sp.diags(1.0 / np.where(deg > 0, deg, 1.0)) @ adj
+        for _ in range(smooth_iterations):
+            w = 0.5 * w + 0.5 * (mean @ w)
     if max_influences < w.shape[1]:
-        cut = np.partition(w, -max_influences, axis=1)[:, -max_influences][:, None]
-        w = np.where(w >= cut, w, 0.0)
+        top = np.argpartition(-w, max_influences - 1, axis=1)[:, :max_influences]
+        kept = np.zeros_like(w)
+        np.put_along_axis(kept, top, np.take_along_axis(w, top, axis=1), axis=1)
+        w = kept
+    w = np.where(w >= 1e-6, w, 0.0)  # negligible influences out (sparser skinning)
     return w / w.sum(axis=1, keepdims=True)
 
 
@@ -524,8 +548,9 @@ def build_surface(
     target_triangles: int = 8000,
     voxel_size: float | None = None,
     min_points: int | None = None,
-    blend: float = 0.002,
+    blend: float = 0.0015,
     max_influences: int = 4,
+    smooth_weights: int = 3,
 ) -> SurfaceBuild:
     """The rest surface of the hand from a cloud of its whole shape and the skeleton.
 
@@ -545,7 +570,7 @@ def build_surface(
     - `min_points`: fewest points for a section of one link (paper method); sparser ones are
       filled from neighbouring sections, with a warning and an entry in `report["fill_ins"]`.
       `None` = `n_angles`.
-    - `blend`, `max_influences`: see `link_weights`.
+    - `blend`, `max_influences`, `smooth_weights` (its `smooth_iterations`): see `link_weights`.
 
     **Returns:** a `SurfaceBuild` (vertices, faces, weights (V, 20), report).
     """
@@ -618,7 +643,9 @@ def build_surface(
     timings["polygonization"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    weights = _link_weights(vertices, starts, ends, blend, max_influences)
+    weights = _link_weights(
+        vertices, starts, ends, blend, max_influences, faces=faces, smooth_iterations=smooth_weights
+    )
     timings["weights"] = time.perf_counter() - t0
 
     import trimesh
@@ -635,10 +662,10 @@ def build_surface(
 
 # Marching cubes gives about this many triangles per (area / voxel_size^2) on a hand
 # (measured on the default replica; the count lands within about 10 % of the target).
-_TRIANGLES_PER_AREA_H2 = 2.43
+_TRIANGLES_PER_AREA_H2 = 3.09
 
 
-def _estimate_area(points, h=0.004):
+def _estimate_area(points, h=0.01):
     """Surface area of the sampled shape from the number of voxels its points occupy: a
     surface of area A crosses about 1.5 A / h^2 voxels of size h (mean of |nx|+|ny|+|nz|)."""
     keys = np.floor((points - points.min(axis=0)) / h).astype(np.int64)
