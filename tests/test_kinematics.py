@@ -1,0 +1,120 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhand as jh
+from jaxhand.skeleton import WEBXR_JOINT_NAMES, default_data_path, webxr_joint_frames
+
+from reference import forward_kinematics_np
+
+
+@pytest.fixture(scope="module")
+def skel():
+    return jh.default_skeleton()
+
+
+def _ref(skel, theta):
+    return forward_kinematics_np(skel.offsets, skel.rest_rotations, skel.tip_offsets, theta, skel.abduction_sign)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_against_numpy_reference_on_random_postures(skel, side):
+    if side == "left":
+        skel = skel.mirrored()
+    rng = np.random.default_rng(1)
+    thetas = rng.uniform(-1.2, 1.2, (6, 25))
+    fk = jh.forward_kinematics(skel, jnp.asarray(thetas))
+    for i, theta in enumerate(thetas):
+        world, tips = _ref(skel, theta)
+        np.testing.assert_allclose(np.asarray(fk.transforms[i]), world, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(fk.tips[i]), tips, atol=1e-13)
+
+
+def test_rest_pose_reproduces_webxr_joint_positions(skel):
+    frames = webxr_joint_frames(default_data_path("right.glb"))
+    expected = np.array([frames[n][:3, 3] for n in WEBXR_JOINT_NAMES])
+    got = np.asarray(jh.forward_kinematics(skel, jnp.zeros(25)).keypoints)
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+
+
+def test_positive_flexion_closes_the_hand_and_abduction_is_ulnar(skel):
+    rest = jh.forward_kinematics(skel, jnp.zeros(25))
+    palmar = np.asarray(rest.transforms[0, :3, 2])
+    ulnar = np.asarray(rest.tips[4] - rest.tips[1])
+    for f, finger in enumerate("IMRL", start=1):
+        for joint in (2, 3, 4):
+            theta = jnp.zeros(25).at[jh.dof_index(finger, joint, "x")].set(0.4)
+            moved = np.asarray(jh.forward_kinematics(skel, theta).tips[f] - rest.tips[f])
+            assert moved @ palmar > 0, (finger, joint)
+        theta = jnp.zeros(25).at[jh.dof_index(finger, 2, "z")].set(0.2)
+        assert np.asarray(jh.forward_kinematics(skel, theta).tips[f] - rest.tips[f]) @ ulnar > 0
+
+
+def test_batch_shapes_and_root(skel):
+    theta = jnp.zeros((2, 3, 25))
+    fk = jh.forward_kinematics(skel, theta)
+    assert fk.transforms.shape == (2, 3, 20, 4, 4) and fk.tips.shape == (2, 3, 5, 3)
+    assert fk.keypoints.shape == (2, 3, 25, 3)
+    root = np.eye(4)
+    root[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    root[:3, 3] = [0.1, 0.2, 0.3]
+    moved = jh.forward_kinematics(skel, theta[0, 0], jnp.asarray(root))
+    base = jh.forward_kinematics(skel, theta[0, 0])
+    np.testing.assert_allclose(np.asarray(moved.transforms), root @ np.asarray(base.transforms), atol=1e-14)
+
+
+def test_skinning_transforms_are_identity_at_rest(skel):
+    t = jh.skinning_transforms(skel, jnp.zeros(25))
+    np.testing.assert_allclose(np.asarray(t), np.broadcast_to(np.eye(4), (20, 4, 4)), atol=1e-14)
+
+
+def test_jit_vmap_agree(skel):
+    theta = jnp.asarray(np.random.default_rng(2).normal(size=(4, 25)))
+    a = jax.jit(jh.forward_kinematics)(skel, theta).transforms
+    b = jax.vmap(lambda t: jh.forward_kinematics(skel, t).transforms)(theta)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-14)
+
+
+@pytest.mark.parametrize("at_zero", [True, False])
+def test_gradients_match_finite_differences(skel, at_zero):
+    rng = np.random.default_rng(3)
+    theta0 = np.zeros(25) if at_zero else rng.uniform(-0.8, 0.8, 25)
+    weights = rng.normal(size=(5, 3))
+
+    def loss(theta, skel):
+        return jnp.sum(jh.forward_kinematics(skel, theta).tips * weights)
+
+    g_rev = jax.grad(loss)(jnp.asarray(theta0), skel)
+    g_fwd = jax.jacfwd(loss)(jnp.asarray(theta0), skel)
+    eps = 1e-6
+    fd = np.array([(loss(jnp.asarray(theta0 + eps * e), skel) - loss(jnp.asarray(theta0 - eps * e), skel)) / (2 * eps) for e in np.eye(25)])
+    assert np.all(np.isfinite(np.asarray(g_rev)))
+    np.testing.assert_allclose(np.asarray(g_rev), fd, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(g_fwd), fd, atol=1e-8)
+    # gradients reach the geometry leaves too
+    g_skel = jax.grad(loss, argnums=1)(jnp.asarray(theta0), skel)
+    d = np.zeros((20, 3))
+    d[7, 1] = eps
+    bump = lambda s: eqx.tree_at(lambda k: k.offsets, skel, skel.offsets + s * d)  # noqa: E731
+    fd_off = (loss(jnp.asarray(theta0), bump(1)) - loss(jnp.asarray(theta0), bump(-1))) / (2 * eps)
+    np.testing.assert_allclose(float(g_skel.offsets[7, 1]), float(fd_off), atol=1e-8)
+
+
+def test_float32_agrees_with_float64(skel):
+    theta = np.random.default_rng(4).uniform(-1, 1, (8, 25))
+    skel32 = jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), skel)
+    a = jh.forward_kinematics(skel32, jnp.asarray(theta, jnp.float32)).tips
+    b = jh.forward_kinematics(skel, jnp.asarray(theta)).tips
+    assert a.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-6)
+
+
+def test_bad_input(skel):
+    with pytest.raises(ValueError, match=r"theta: expected shape \(\*batch, 25\), got \(24,\)"):
+        jh.forward_kinematics(skel, jnp.zeros(24))
+    with pytest.raises(ValueError, match=r"root: expected shape \(\*batch, 4, 4\)"):
+        jh.forward_kinematics(skel, jnp.zeros(25), jnp.eye(3))
+    with pytest.raises(Exception, match="theta contains NaN or inf"):
+        jax.jit(jh.forward_kinematics)(skel, jnp.full(25, jnp.nan))

@@ -1,0 +1,99 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhand as jh
+from jaxhand.skeleton import (
+    DOF_AXIS,
+    DOF_NAMES,
+    JOINT_NAMES,
+    KEYPOINT_NAMES,
+    WEBXR_JOINT_NAMES,
+    default_data_path,
+    skeleton_from_webxr_frames,
+    webxr_joint_frames,
+)
+
+
+def test_dof_layout_matches_paper():
+    assert len(DOF_NAMES) == 25
+    assert DOF_NAMES[:10] == ("T1x", "T1z", "T2x", "T2z", "T3x", "I1x", "I2x", "I2z", "I3x", "I4x")
+    two_dof = sorted({n[:2] for n, a in zip(DOF_NAMES, DOF_AXIS) if a == "z"})
+    assert two_dof == ["I2", "L2", "M2", "R2", "T1", "T2"]
+    assert len(JOINT_NAMES) == 20 and JOINT_NAMES[0] == "W"
+    assert len(KEYPOINT_NAMES) == len(WEBXR_JOINT_NAMES) == 25
+
+
+def test_dof_lookup_by_name_and_by_parts():
+    assert jh.dof_index("M2z") == DOF_NAMES.index("M2z")
+    assert jh.dof_index("T", 1, "z") == 1
+    assert jh.dof_index("L", 4) == 24
+    np.testing.assert_array_equal(jh.dof_indices(["T1x", "L4x"]), [0, 24])
+
+
+@pytest.mark.parametrize("bad", ["X9x", "T4x", "I2y", ""])
+def test_unknown_dof_name(bad):
+    with pytest.raises(ValueError, match="unknown DOF name"):
+        jh.dof_index(bad)
+
+
+def test_default_skeleton_bones_run_along_local_y():
+    skel = jh.default_skeleton()
+    off = np.asarray(skel.offsets)
+    for j, name in enumerate(JOINT_NAMES):
+        if name[1:] in ("2", "3", "4"):  # bones between finger joints
+            assert off[j, 1] > 0.015 and np.hypot(off[j, 0], off[j, 2]) < 0.35 * off[j, 1], name
+    assert np.all(np.asarray(skel.tip_offsets)[:, 1] > 0.01)
+    assert 0.16 < float(skel.length()) < 0.20
+
+
+def test_skeleton_shape_errors():
+    skel = jh.default_skeleton()
+    with pytest.raises(ValueError, match=r"Skeleton.offsets: expected shape \(20, 3\)"):
+        jh.Skeleton(skel.offsets[:5], skel.rest_rotations, skel.tip_offsets)
+    with pytest.raises(ValueError, match="Skeleton.side"):
+        jh.Skeleton(skel.offsets, skel.rest_rotations, skel.tip_offsets, side="middle")
+
+
+def test_scaled_to_length():
+    skel = jh.default_skeleton()
+    big = skel.scaled(length=0.2)
+    np.testing.assert_allclose(float(big.length()), 0.2, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(skel.scaled(2.0).tip_offsets), 2 * np.asarray(skel.tip_offsets))
+    with pytest.raises(ValueError, match="exactly one of"):
+        skel.scaled()
+    with pytest.raises(ValueError, match="factor must be positive"):
+        skel.scaled(-1.0)
+
+
+def test_mirrored_hand_is_mirror_image_with_same_angle_meaning(rng=np.random.default_rng(0)):
+    right = jh.default_skeleton()
+    left = right.mirrored()
+    assert left.side == "left" and left.mirrored().side == "right"
+    s = np.diag([-1.0, 1.0, 1.0])
+    for _ in range(3):
+        theta = jnp.asarray(rng.uniform(-0.6, 0.6, 25))
+        fr, fl = jh.forward_kinematics(right, theta), jh.forward_kinematics(left, theta)
+        np.testing.assert_allclose(np.asarray(fl.keypoints), np.asarray(fr.keypoints) @ s, atol=1e-12)
+        # frames stay proper rotations
+        np.testing.assert_allclose(np.linalg.det(np.asarray(fl.transforms)[:, :3, :3]), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(left.mirrored().offsets), np.asarray(right.offsets), atol=1e-15)
+
+
+def test_left_glb_is_close_to_mirrored_right():
+    left_file = skeleton_from_webxr_frames(webxr_joint_frames(default_data_path("left.glb")), side="left")
+    mirrored = jh.default_skeleton().mirrored()
+    zero = jnp.zeros(25)
+    a = np.asarray(jh.forward_kinematics(left_file, zero).keypoints)
+    b = np.asarray(jh.forward_kinematics(mirrored, zero).keypoints)
+    assert np.abs(a - b).max() < 0.01  # the two files are near-mirror images (within a cm)
+
+
+def test_gltf_without_joints(tmp_path):
+    import pygltflib
+
+    path = tmp_path / "empty.glb"
+    g = pygltflib.GLTF2(nodes=[pygltflib.Node(name="wrist")], scenes=[pygltflib.Scene(nodes=[0])], scene=0)
+    g.save(str(path))
+    with pytest.raises(ValueError, match="missing WebXR hand joints"):
+        webxr_joint_frames(path)
