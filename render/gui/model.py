@@ -9,7 +9,7 @@ functions once, with the mask as data:
 - ``driven(tau)``: ``natural_posture`` under direct inputs, then the posed mesh.
 
 Both run within the joint limits (the free angles are box-constrained; pinned angles are clamped
-by the session before they get here). A batched variant serves keyframe animations.
+by the session before they get here). Batched variants serve keyframes and animations.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import threading
 import time
 from dataclasses import dataclass
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,7 +25,7 @@ import numpy as np
 from jaxhand.dynamics import default_dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
 from jaxhand.limits import default_limits
-from jaxhand.skeleton import DOF_NAMES, N_DOF, PARENTS, KEYPOINT_NAMES
+from jaxhand.skeleton import DOF_NAMES, KEYPOINT_NAMES, N_DOF
 
 N_KEYPOINTS = len(KEYPOINT_NAMES)
 
@@ -44,82 +43,10 @@ def keypoint_bones() -> np.ndarray:
     return np.asarray(bones, np.int32)
 
 
-class _GlbHand(eqx.Module):
-    """Stand-in for `jaxhand.hand.Hand` built straight from the vendored glTF (only used when
-    `jaxhand.hand` is not importable): the file's own mesh and skinning weights."""
-
-    skeleton: object
-    dynamics: object
-    limits: object
-    surface: object
-
-    @property
-    def faces(self):
-        return self.surface.faces
-
-    def kinematics(self, theta):
-        from jaxhand.kinematics import forward_kinematics
-
-        return forward_kinematics(self.skeleton, theta)
-
-    def pose(self, theta):
-        from jaxhand.kinematics import skinning_transforms
-        from jaxhand.skinning import skin
-        from jaxhand.surface import vertex_normals
-
-        v = skin(self.surface, skinning_transforms(self.skeleton, theta))
-        return v, vertex_normals(v, self.surface.faces)
-
-
-def _glb_hand() -> _GlbHand:
-    import pygltflib
-
-    from jaxhand.skeleton import JOINT_NAMES, TIP_NAMES, TIP_PARENTS, WEBXR_JOINT_NAMES, default_data_path, default_skeleton
-    from jaxhand.surface import Surface
-
-    path = default_data_path("right.glb")
-    g = pygltflib.GLTF2().load(str(path))
-    blob = g.binary_blob()
-    dtypes = {5121: np.uint8, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
-    widths = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
-
-    def read(i):
-        a = g.accessors[i]
-        bv = g.bufferViews[a.bufferView]
-        dt = np.dtype(dtypes[a.componentType])
-        n = widths[a.type]
-        start = (bv.byteOffset or 0) + (a.byteOffset or 0)
-        stride = bv.byteStride or dt.itemsize * n
-        raw = np.frombuffer(blob, np.uint8, count=stride * (a.count - 1) + dt.itemsize * n, offset=start)
-        out = np.lib.stride_tricks.as_strided(raw, (a.count, n * dt.itemsize), (stride, 1)).copy()
-        return out.view(dt).reshape(a.count, n)
-
-    prim = g.meshes[0].primitives[0]
-    import trimesh
-
-    mesh = trimesh.load(str(path), force="mesh", process=False)
-    joints = read(prim.attributes.JOINTS_0).astype(int)
-    weights = read(prim.attributes.WEIGHTS_0).astype(np.float64)
-    skin_names = [g.nodes[j].name for j in g.skins[0].joints]
-    ours = dict(zip(WEBXR_JOINT_NAMES, KEYPOINT_NAMES))
-    frame_of = []
-    for name in skin_names:
-        k = ours[name]
-        frame_of.append(TIP_PARENTS[TIP_NAMES.index(k)] if k.endswith("_tip") else JOINT_NAMES.index(k))
-    w = np.zeros((len(weights), len(JOINT_NAMES)))
-    for c in range(4):
-        np.add.at(w, (np.arange(len(w)), np.asarray(frame_of)[joints[:, c]]), weights[:, c])
-    w /= w.sum(axis=1, keepdims=True)
-    surface = Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces), w)
-    return _GlbHand(default_skeleton(), default_dynamics(), default_limits(), surface)
-
-
 def load_default_hand():
-    """`jaxhand.hand.default_hand()` when available, else the glTF stand-in."""
-    try:
-        from jaxhand.hand import default_hand
-    except ImportError:
-        return _glb_hand()
+    """The editor's default hand: `jaxhand.hand.default_hand()` (its surface cached on disk)."""
+    from jaxhand.hand import default_hand
+
     return default_hand()
 
 
@@ -240,4 +167,4 @@ class EditorModel:
         return {n: (float(lo), float(hi)) for n, lo, hi in zip(DOF_NAMES, self.lower, self.upper)}
 
 
-__all__ = ["EditorModel", "Posed", "load_default_hand", "keypoint_bones", "PARENTS"]
+__all__ = ["EditorModel", "Posed", "load_default_hand", "keypoint_bones"]

@@ -25,6 +25,7 @@ const hook = {
   playing: false,
   playTimes: [], // view_time of each frame drawn while playing
   send: (msg) => send(msg),
+  lastSeq: () => seq, // the seq of the last message sent (frames answer with ack >= seq)
   canvasStats: () => canvasStats(),
 };
 window.__jaxhandGui = hook;
