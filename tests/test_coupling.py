@@ -1,0 +1,178 @@
+"""Coupling lines from joint-angle sequences (issue 5, paper §2.4) and the synthetic recordings."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fitting.coupling import estimate_coupling, plot_coupling
+from fitting.synthetic import FLEXION_DOF, flexion_cycles, sample_dynamics, sample_postures
+from jaxhand.dynamics import coupling_row, default_dynamics
+from jaxhand.equilibrium import natural_posture
+from jaxhand.skeleton import DOF_NAMES, FINGERS, dof_index
+
+PAIRS = (("I3x", "I4x"), ("I2x", "M2x"), ("T2x", "T3x"))
+
+
+def _line_data(rng, slopes, intercepts, noise_deg, n=200):
+    """Angles along known lines in each pair's plane, noise on both angles."""
+    theta = np.zeros((n, 25))
+    for (a, b), s, q in zip(PAIRS, slopes, intercepts):
+        x = rng.uniform(0.0, 1.4, n)
+        theta[:, dof_index(a)] = x
+        theta[:, dof_index(b)] = s * x + q
+    return theta + np.deg2rad(noise_deg) * rng.standard_normal(theta.shape)
+
+
+def test_noise_free_lines_exact_and_match_coupling_row():
+    # The pairs share no DOF here, so each line is exact.
+    theta = _line_data(np.random.default_rng(0), [0.67, 0.4, 1.2], [0.0, 0.05, -0.1], 0.0)
+    est = estimate_coupling(theta, PAIRS, through_origin=False)
+    np.testing.assert_allclose(np.asarray(est.slopes), [0.67, 0.4, 1.2], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(est.intercepts), [0.0, 0.05, -0.1], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(est.dispersions), 0.0, atol=1e-24)
+    for k, ((a, b), s) in enumerate(zip(PAIRS, [0.67, 0.4, 1.2])):
+        np.testing.assert_allclose(np.asarray(est.coupling[k]), coupling_row(a, b, s), atol=1e-12)
+    # Θ = Aθ − c vanishes on every sample: the offset is the line's intercept.
+    big_theta = theta @ np.asarray(est.coupling).T - np.asarray(est.offset)
+    np.testing.assert_allclose(big_theta, 0.0, atol=1e-12)
+    assert est.n_samples.tolist() == [200] * 3
+
+
+def test_noisy_lines_slopes_within_005_and_dispersion_is_noise():
+    # 200 frames, 2 degrees of noise on every angle (the issue's setting).
+    rng = np.random.default_rng(1)
+    slopes = [2 / 3, 0.4, 1.0]
+    theta = _line_data(rng, slopes, [0.0, 0.0, 0.0], 2.0)
+    est = estimate_coupling(theta, PAIRS)
+    assert np.max(np.abs(np.asarray(est.slopes) - slopes)) < 0.05
+    # Orthogonal distances of isotropic noise: dispersion ≈ σ².
+    np.testing.assert_allclose(np.asarray(est.dispersions), np.deg2rad(2.0) ** 2, rtol=0.3)
+    origin = estimate_coupling(theta, PAIRS, through_origin=True)
+    assert np.max(np.abs(np.asarray(origin.slopes) - slopes)) < 0.05
+    np.testing.assert_array_equal(np.asarray(origin.offset), 0.0)
+
+
+def test_weightings_paper_vs_inverse_variance():
+    rng = np.random.default_rng(2)
+    theta = np.zeros((300, 25))
+    for (a, b), noise in zip(PAIRS, (0.5, 2.0, 4.0)):  # tight, medium, loose coupling
+        x = rng.uniform(0, 1.2, 300)
+        theta[:, dof_index(a)] = x
+        theta[:, dof_index(b)] = 0.8 * x + np.deg2rad(noise) * rng.standard_normal(300)
+    paper = estimate_coupling(theta, PAIRS, "paper")
+    inv = estimate_coupling(theta, PAIRS, "inverse_variance")
+    d = np.asarray(paper.dispersions)
+    # eq. 8 as printed: normalised dispersion, so the loosest pair gets the largest weight.
+    np.testing.assert_allclose(np.asarray(paper.gains), d / d.max())
+    assert np.argmax(np.asarray(paper.gains)) == 2
+    np.testing.assert_allclose(np.asarray(inv.gains), d.min() / d)
+    assert np.argmax(np.asarray(inv.gains)) == 0
+    scaled = estimate_coupling(theta, PAIRS, "inverse_variance", gain_scale=3.0)
+    np.testing.assert_allclose(np.asarray(scaled.gains), 3.0 * np.asarray(inv.gains))
+
+
+def test_missing_angles_nan_and_mask():
+    rng = np.random.default_rng(3)
+    theta = _line_data(rng, [0.67, 0.4, 1.2], [0, 0, 0], 0.0, n=50)
+    theta[:10, dof_index("I4x")] = np.nan
+    mask = np.ones_like(theta, bool)
+    mask[10:15, dof_index("I2x")] = False
+    est = estimate_coupling(theta, PAIRS, mask=mask)
+    assert est.n_samples.tolist() == [40, 45, 50]
+    np.testing.assert_allclose(np.asarray(est.slopes), [0.67, 0.4, 1.2], atol=1e-12)
+
+
+def test_to_dynamics_and_default_pairs():
+    dyn = default_dynamics()
+    session = flexion_cycles(dyn, 2, 20, jax.random.key(0))
+    est = estimate_coupling(session.theta, dyn, "inverse_variance")
+    assert est.pair_names == dyn.pair_names
+    out = est.to_dynamics(dyn.stiffness, gain_scale=2.0)
+    np.testing.assert_allclose(np.asarray(out.gains), 2.0 * np.asarray(est.gains))
+    assert out.pair_names == dyn.pair_names
+    theta = natural_posture(out, jnp.zeros(25).at[dof_index("I2x")].set(1.0))
+    assert np.all(np.isfinite(np.asarray(theta)))
+    with pytest.raises(ValueError, match="stiffness: expected shape"):
+        est.to_dynamics(jnp.ones(24))
+
+
+def test_bad_inputs():
+    rng = np.random.default_rng(4)
+    theta = _line_data(rng, [0.67, 0.4, 1.2], [0, 0, 0], 1.0, n=30)
+    with pytest.raises(ValueError, match="unknown DOF name 'I9x'"):
+        estimate_coupling(theta, [("I3x", "I9x")])
+    with pytest.raises(ValueError, match="weighting: expected one of"):
+        estimate_coupling(theta, PAIRS, "median")
+    few = theta.copy()
+    few[2:, dof_index("T3x")] = np.nan
+    with pytest.raises(ValueError, match=r"pair \(T2x, T3x\): only 2 valid frames, too few frames"):
+        estimate_coupling(few, PAIRS)
+    still = theta.copy()
+    still[:, dof_index("I3x")] = 0.3
+    still[:, dof_index("I4x")] = 0.2
+    with pytest.raises(ValueError, match=r"pair \(I3x, I4x\) never moves"):
+        estimate_coupling(still, PAIRS)
+    with pytest.raises(ValueError, match="all angles are missing"):
+        estimate_coupling(np.full((30, 25), np.nan), PAIRS)
+    with pytest.raises(ValueError, match="data arrays of different lengths"):
+        estimate_coupling(theta, PAIRS, mask=np.ones((29, 25), bool))
+    with pytest.raises(ValueError, match=r"angles: expected shape \(n_frames, 25\)"):
+        estimate_coupling(theta[:, :24], PAIRS)
+    with pytest.raises(ValueError, match="mask: expected a boolean array"):
+        estimate_coupling(theta, PAIRS, mask=np.ones((30, 25)))
+
+
+def test_plot_coupling_writes_atomically(tmp_path):
+    theta = _line_data(np.random.default_rng(5), [0.67, 0.4, 1.2], [0, 0, 0], 2.0, n=60)
+    est = estimate_coupling(theta, PAIRS)
+    path = tmp_path / "pairs.png"
+    fig = plot_coupling(est, theta, path)
+    assert len(fig.axes) == 3
+    assert path.stat().st_size > 1000
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.png"]  # no temporary left behind
+    assert fig.axes[0].get_xlabel() == "I3x [deg]"
+
+
+def test_sample_postures_dense_sparse_and_noise():
+    dyn = default_dynamics()
+    tau, obs, true = sample_postures(dyn, 64, jax.random.key(1), noise_deg=2.0)
+    assert tau.shape == obs.shape == true.shape == (64, 25)
+    np.testing.assert_allclose(np.asarray(true), np.asarray(natural_posture(dyn, tau)), atol=1e-12)
+    noise = np.rad2deg(np.asarray(obs - true))
+    assert 1.7 < noise.std() < 2.3
+    tau_sparse, _, _ = sample_postures(dyn, 400, jax.random.key(2), density=0.2)
+    frac = np.mean(np.asarray(tau_sparse) != 0)
+    assert 0.15 < frac < 0.25
+    with pytest.raises(ValueError, match="density: expected a value in"):
+        sample_postures(dyn, 4, jax.random.key(0), density=0.0)
+
+
+def test_flexion_cycles_protocol():
+    dyn = sample_dynamics(default_dynamics(), jax.random.key(3))
+    s = flexion_cycles(dyn, 2, (10, 30), jax.random.key(4), noise_deg=0.0)
+    cycles = np.asarray(s.cycle)
+    lengths = np.bincount(cycles)
+    assert len(lengths) == 2 * len(FINGERS) and lengths.min() >= 10 and lengths.max() <= 30
+    tau = np.asarray(s.tau_hat)
+    for c in range(len(lengths)):
+        rows = cycles == c
+        f = FINGERS[int(np.asarray(s.finger)[rows][0])]
+        driven = [dof_index(d) for d in FLEXION_DOF[f]]
+        others = [i for i in range(25) if DOF_NAMES[i][0] != f]
+        assert np.all(tau[rows][:, others] == 0)  # one finger at a time
+        ramp = tau[rows][:, driven].sum(axis=1)
+        assert abs(ramp[0]) < 1e-9 and abs(ramp[-1]) < 1e-9 and ramp.max() > 0  # up and down
+    np.testing.assert_allclose(np.asarray(s.theta), np.asarray(s.theta_true))
+    with pytest.raises(ValueError, match=r"frames_per_cycle: expected a count \(or range\) within \[10, 30\]"):
+        flexion_cycles(dyn, 1, 40, jax.random.key(0))
+    with pytest.raises(ValueError, match="fingers: unknown finger 'X'"):
+        flexion_cycles(dyn, 1, 12, jax.random.key(0), fingers=("X",))
+
+
+def test_sample_dynamics_keeps_unit_rows():
+    ref = default_dynamics()
+    sub = sample_dynamics(ref, jax.random.key(5))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(sub.coupling), axis=1), 1.0, atol=1e-12)
+    assert np.all(np.asarray(sub.stiffness) > 0) and sub.pair_names == ref.pair_names
+    assert np.all((np.asarray(sub.coupling) != 0) == (np.asarray(ref.coupling) != 0))
