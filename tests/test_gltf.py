@@ -143,3 +143,30 @@ def test_gltf_without_the_joints(tmp_path):
 def test_bad_side():
     with pytest.raises(ValueError, match="side must be 'right', 'left' or None"):
         load_gltf_hand(RIGHT, side="both")
+
+
+def test_posed_matches_gltf_skinning_of_the_posed_joints():
+    """Pose our hand, put each WebXR joint node where our frame went (re-expressed in WebXR
+    axes), and let glTF skinning (jointWorld @ IBM per influence) place the vertices."""
+    from jaxhand.skeleton import KEYPOINT_NAMES, TIP_NAMES, TIP_PARENTS, WEBXR_FROM_OURS, WEBXR_JOINT_NAMES, dof_index
+
+    hand = load_gltf_hand(RIGHT)
+    s = read_gltf_skin(RIGHT)
+    theta = jnp.zeros(25).at[dof_index("T1z")].set(0.4).at[dof_index("I2x")].set(0.9).at[dof_index("L3x")].set(1.1)
+    posed = np.asarray(hand.kinematics(theta).transforms)
+    rest = np.asarray(hand.kinematics(jnp.zeros(25)).transforms)
+    to_webxr = np.eye(4)
+    to_webxr[:3, :3] = WEBXR_FROM_OURS.T
+    world = {}
+    for webxr in s.joint_names:
+        ours = KEYPOINT_NAMES[WEBXR_JOINT_NAMES.index(webxr)]
+        j = TIP_PARENTS[TIP_NAMES.index(ours)] if ours in TIP_NAMES else JOINT_NAMES.index(ours)
+        # a tip node rides rigidly on its parent joint's frame
+        world[webxr] = posed[j] @ np.linalg.inv(rest[j]) @ s.frames[webxr]
+        if ours not in TIP_NAMES:  # our frame is the file's node frame in our axes
+            np.testing.assert_allclose(rest[j] @ to_webxr, s.frames[webxr], atol=1e-6)
+    bind = np.stack([world[n] @ s.inverse_bind[k] for k, n in enumerate(s.joint_names)])
+    vh = np.concatenate([s.positions, np.ones((len(s.positions), 1))], 1)
+    w = s.joint_weights / s.joint_weights.sum(1, keepdims=True)
+    gltf_posed = np.einsum("vk,vkab,vb->va", w, bind[s.joints], vh)[:, :3]
+    np.testing.assert_allclose(np.asarray(hand.posed_vertices(theta)), gltf_posed, atol=1e-6)
