@@ -83,7 +83,7 @@ def setup_ours(v, f, cam):
 
 def setup_ceiling(v, f, cam):
     """A bare moderngl loop: static buffers, constant colour + camera z, one clear, one draw,
-    the same two read-backs (RGB8 and R32F) into preallocated arrays."""
+    the same two read-backs (RGBA8 and R32F) into preallocated arrays."""
     from render.camera import opengl_projection
     from render.rasterizer import _context
 
@@ -110,10 +110,10 @@ def setup_ceiling(v, f, cam):
         vao = ctx.vertex_array(prog, [(vbo, "3f", "in_pos")], ibo)
         size = (SIZE, SIZE)
         fbo = ctx.framebuffer(
-            [ctx.renderbuffer(size, 3), ctx.renderbuffer(size, 1, dtype="f4")], ctx.depth_renderbuffer(size)
+            [ctx.renderbuffer(size, 4), ctx.renderbuffer(size, 1, dtype="f4")], ctx.depth_renderbuffer(size)
         )
         mask_fbo = ctx.framebuffer([ctx.renderbuffer(size, 1)])
-        rgb = np.empty((SIZE, SIZE, 3), np.uint8)
+        rgba = np.empty((SIZE, SIZE, 4), np.uint8)  # read as RGBA like ours (the fastest read)
         depth = np.empty((SIZE, SIZE), np.float32)
         mask = np.empty((SIZE, SIZE), np.uint8)
 
@@ -123,7 +123,7 @@ def setup_ceiling(v, f, cam):
             fbo.use()
             fbo.clear(1.0, 1.0, 1.0, 1.0, depth=1.0)
             vao.render()
-            fbo.read_into(rgb, components=3)
+            fbo.read_into(rgba, components=4)
             fbo.read_into(depth, components=1, attachment=1, dtype="f4")
 
     def sil():

@@ -12,7 +12,8 @@ need no flip).
 
 Outputs (all NumPy):
 
-- ``rgb``: (..., H, W, 3) uint8, a two-sided Lambert + Blinn-Phong skin material lit from the
+- ``rgb``: (..., H, W, 3) uint8 (a view of the RGBA read-back buffer, so not C-contiguous;
+  ``np.ascontiguousarray`` packs it), a two-sided Lambert + Blinn-Phong skin material lit from the
   camera (a key light above-left, a fill light, ambient), per-vertex normals recomputed from the
   posed mesh (area-weighted face normals). Optional wireframe (mesh edges, hidden lines
   removed), skeleton lines and joint markers drawn into the RGB image only.
@@ -388,7 +389,8 @@ class RenderResult:
 
     **Fields:**
 
-    - ``rgb``: (..., H, W, 3) uint8 or None when not requested.
+    - ``rgb``: (..., H, W, 3) uint8 or None when not requested; a view of an RGBA buffer
+      (``rgb.base``), not C-contiguous.
     - ``depth``: (..., H, W) float32 camera-frame z [m], ``+inf`` on the background, or None.
     - ``mask``: (..., H, W) bool silhouette, or None.
     - ``empty``: (...) bool, True for the views that see no part of the mesh (an
@@ -469,7 +471,8 @@ class Renderer:
             self._objects.append(obj)
             return obj
 
-        self._rgb_rb = keep(ctx.renderbuffer(size, components=3))  # RGB8: read back without conversion
+        # RGBA8, read back as RGBA (a plain copy; packing to RGB costs the driver a conversion pass)
+        self._rgb_rb = keep(ctx.renderbuffer(size, components=4))
         self._z_rb = keep(ctx.renderbuffer(size, components=1, dtype="f4"))
         self._mask_rb = keep(ctx.renderbuffer(size, components=1))
         self._depth_rb = keep(ctx.depth_renderbuffer(size))
@@ -478,7 +481,7 @@ class Renderer:
         self._fbo_z = keep(ctx.framebuffer([self._z_rb], self._depth_rb))
         self._fbo_mask = keep(ctx.framebuffer([self._mask_rb]))
         if self.samples:
-            self._rgb_ms = keep(ctx.renderbuffer(size, components=3, samples=self.samples))
+            self._rgb_ms = keep(ctx.renderbuffer(size, components=4, samples=self.samples))
             self._depth_ms = keep(ctx.depth_renderbuffer(size, samples=self.samples))
             self._fbo_ms = keep(ctx.framebuffer([self._rgb_ms], self._depth_ms))
             self._fbo_resolve = keep(ctx.framebuffer([self._rgb_rb]))
@@ -780,7 +783,7 @@ class Renderer:
         jts, jcol, bone_idx = self._overlays(joints, joint_colors, bones, B) if want_rgb else (None, None, None)
         edge = _colors(edge_color, 1, "edge_color")[0]
         bone_rgb = _colors(bone_color, 1, "bone_color")[0]
-        rgb = np.empty((B, C, H, W, 3), np.uint8) if want_rgb else None
+        rgba = np.empty((B, C, H, W, 4), np.uint8) if want_rgb else None
         depth = np.empty((B, C, H, W), np.float32) if (want_depth or want_mask) else None
         empty = np.zeros((B, C), bool)
         uniforms = self._camera_uniforms(cams)
@@ -808,10 +811,11 @@ class Renderer:
                     else:
                         target = self._fbo_main
                         self._clear_main(clear_rgbz)
-                    if wireframe:
+                    if wireframe:  # push the fill back so that the edges win the depth test
                         ctx.polygon_offset = (1.0, 1.0)
                     seen = self._draw_mesh(self._vao_surface, ps, u, count)
-                    ctx.polygon_offset = (0.0, 0.0)
+                    if wireframe:
+                        ctx.polygon_offset = (0.0, 0.0)
                     if overlays:
                         # overlays write colour only: draw them into an rgb-only framebuffer
                         (self._fbo_ms if self.samples else self._fbo_rgb).use()
@@ -823,9 +827,9 @@ class Renderer:
                             )
                     if self.samples:
                         ctx.copy_framebuffer(self._fbo_resolve, self._fbo_ms)
-                        self._fbo_resolve.read_into(rgb[b, c], components=3, alignment=1)
+                        self._fbo_resolve.read_into(rgba[b, c], components=4, alignment=1)
                     else:
-                        target.read_into(rgb[b, c], components=3, attachment=0, alignment=1)
+                        target.read_into(rgba[b, c], components=4, attachment=0, alignment=1)
                     empty[b, c] = not seen
                 if depth is not None and not one_pass:
                     ctx.enable(ctx.DEPTH_TEST)
@@ -838,6 +842,7 @@ class Renderer:
         if depth is not None:
             empty = ~np.isfinite(depth).any(axis=(-2, -1))
         mask = np.isfinite(depth) if want_mask else None
+        rgb = None if rgba is None else rgba[..., :3]  # a view: no copy
         return self._finish(rgb, depth if want_depth else None, mask, empty, batched, has_views)
 
     def _finish(self, rgb, depth, mask, empty, batched, has_views) -> RenderResult:

@@ -235,6 +235,11 @@ def test_empty_view_is_reported(renderer, mesh):
     assert bool(res.empty) and not res.mask.any() and np.all(np.isinf(res.depth))
     with pytest.warns(EmptyViewWarning):
         assert not renderer.silhouette(mesh.vertices, mesh.faces, away).any()
+    with pytest.warns(EmptyViewWarning):  # rgb only: reported by an occlusion query
+        only = renderer.render(mesh.vertices, mesh.faces, [away, default_views(mesh.vertices, 1, W, H)[0]],
+                               outputs=("rgb",))
+    np.testing.assert_array_equal(only.empty, [True, False])
+    assert np.all(only.rgb[0] == 255)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         renderer.silhouette(mesh.vertices, mesh.faces, default_views(mesh.vertices, 1, W, H))
