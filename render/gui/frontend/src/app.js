@@ -27,6 +27,8 @@ const hook = {
   send: (msg) => send(msg),
   lastSeq: () => seq, // the seq of the last message sent (frames answer with ack >= seq)
   canvasStats: () => canvasStats(),
+  syncTiming: true, // finish drawing (read one pixel back) before a latency is taken
+  stageMs: [], // per frame: [decode+upload, draw] in ms
 };
 window.__jaxhandGui = hook;
 
@@ -50,8 +52,10 @@ function say(level, text) {
 // ------------------------------------------------------------------ 3-D view
 
 const canvas = $("view");
-const renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
-renderer.setPixelRatio(window.devicePixelRatio || 1);
+// No MSAA and no preserved drawing buffer: with software WebGL they cost more than the rest of a
+// frame together. Exports and the test hook draw and read back in the same task instead.
+const renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDrawingBuffer: false });
+renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
 renderer.setClearColor(0xffffff, 1);
 const scene = new THREE.Scene();
 const camera = new THREE.PerspectiveCamera(40, 1, 0.005, 20);
@@ -65,7 +69,7 @@ key.position.set(-0.5, 1, 0.8);
 scene.add(camera);
 
 const geometry = new THREE.BufferGeometry();
-const skin = new THREE.MeshStandardMaterial({ color: 0xe3ad8f, roughness: 0.75, metalness: 0.0, side: THREE.DoubleSide });
+const skin = new THREE.MeshLambertMaterial({ color: 0xe3ad8f, side: THREE.DoubleSide });
 const mesh = new THREE.Mesh(geometry, skin);
 const wire = new THREE.Mesh(
   geometry,
@@ -222,7 +226,10 @@ function onText(msg) {
   }
 }
 
+const onePixel = new Uint8Array(4);
+
 function onBinary(buf) {
+  const t0 = performance.now();
   const [header, start] = unpack(buf);
   if (header.type === "faces") {
     geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(buf, start, header.count * 3), 1));
@@ -245,8 +252,15 @@ function onBinary(buf) {
   nrm.array.set(normals);
   nrm.needsUpdate = true;
   updateSkeleton(keypoints);
+  const t1 = performance.now();
   draw();
+  if (hook.syncTiming) {
+    const gl = renderer.getContext();
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, onePixel);
+  }
   const now = performance.now();
+  hook.stageMs.push([t1 - t0, now - t1]);
+  if (hook.stageMs.length > 1000) hook.stageMs.splice(0, 500);
   if (header.ack != null) {
     for (const [s, t0] of [...pending.entries()]) {
       if (s <= header.ack) {
