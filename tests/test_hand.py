@@ -37,6 +37,10 @@ def small_hand(glb_hand):
     return Hand(glb_hand.skeleton, glb_hand.dynamics, glb_hand.limits, s)
 
 
+_pose = jax.jit(lambda h, theta, root=None: h.pose(theta, root))
+_posed_vertices = jax.jit(lambda h, theta, root=None: h.posed_vertices(theta, root))
+
+
 def _theta(seed=0, scale=0.4):
     return jnp.asarray(np.random.default_rng(seed).uniform(-scale, scale, 25))
 
@@ -46,7 +50,7 @@ def test_pose_batched_and_jit(glb_hand):
     v, n = jax.jit(lambda h, t: h.pose(t))(glb_hand, theta)
     V = glb_hand.surface.num_vertices
     assert v.shape == n.shape == (3, 1, V, 3)
-    v0, n0 = glb_hand.pose(theta[0, 0])
+    v0, n0 = _pose(glb_hand, theta[0, 0])
     np.testing.assert_allclose(np.asarray(v[0, 0]), np.asarray(v0), atol=1e-12)
     np.testing.assert_allclose(np.asarray(n[0, 0]), np.asarray(n0), atol=1e-12)
     np.testing.assert_allclose(np.asarray(v[2, 0]), np.asarray(glb_hand.surface.vertices), atol=1e-12)
@@ -60,8 +64,8 @@ def test_root_moves_the_whole_hand_rigidly(glb_hand):
     root[:3, :3] = Rotation.from_rotvec([0.3, -1.0, 0.5]).as_matrix()
     root[:3, 3] = [0.1, -0.2, 0.3]
     theta = _theta(2)
-    v, n = glb_hand.pose(theta)
-    vr, nr = glb_hand.pose(theta, jnp.asarray(root))
+    v, n = _pose(glb_hand, theta)
+    vr, nr = _pose(glb_hand, theta, jnp.asarray(root))
     np.testing.assert_allclose(np.asarray(vr), np.asarray(v) @ root[:3, :3].T + root[:3, 3], atol=1e-12)
     np.testing.assert_allclose(np.asarray(nr), np.asarray(n) @ root[:3, :3].T, atol=1e-10)
 
@@ -69,7 +73,7 @@ def test_root_moves_the_whole_hand_rigidly(glb_hand):
 @pytest.mark.parametrize("at_zero", [True, False])
 def test_pose_gradient_wrt_theta(small_hand, at_zero):
     theta = jnp.zeros(25) if at_zero else _theta(3)
-    check_grads(jax.jit(lambda t: small_hand.pose(t)), (theta,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(jax.jit(lambda t: _pose(small_hand, t)), (theta,), order=1, modes=("fwd", "rev"), eps=1e-6)
 
 
 def test_pose_gradient_wrt_root(small_hand):
@@ -95,8 +99,8 @@ def test_mirrored_hand_is_the_mirror_image(glb_hand):
     theta = _theta(5)
     left = glb_hand.mirrored()
     assert left.skeleton.side == "left"
-    v, n = glb_hand.pose(theta)
-    vl, nl = left.pose(theta)
+    v, n = _pose(glb_hand, theta)
+    vl, nl = _pose(left, theta)
     flip = np.array([-1.0, 1.0, 1.0])
     np.testing.assert_allclose(np.asarray(vl), np.asarray(v) * flip, atol=1e-12)
     np.testing.assert_allclose(np.asarray(nl), np.asarray(n) * flip, atol=1e-10)  # still outward
@@ -107,7 +111,7 @@ def test_scaled_hand(glb_hand):
     wrist = np.asarray(glb_hand.skeleton.offsets[0])
     theta = _theta(6)
     np.testing.assert_allclose(
-        np.asarray(big.posed_vertices(theta)) - wrist, 1.5 * (np.asarray(glb_hand.posed_vertices(theta)) - wrist), atol=1e-12
+        np.asarray(_posed_vertices(big, theta)) - wrist, 1.5 * (np.asarray(_posed_vertices(glb_hand, theta)) - wrist), atol=1e-12
     )
     with pytest.raises(ValueError, match="factor must be positive"):
         glb_hand.scaled(0.0)
@@ -117,7 +121,7 @@ def test_scaled_hand(glb_hand):
 def test_export_round_trip(glb_hand, tmp_path, ext):
     import trimesh
 
-    v, n = glb_hand.pose(_theta(7))
+    v, n = _pose(glb_hand, _theta(7))
     path = export_mesh(tmp_path / f"posed{ext}", v, glb_hand.faces, n)
     assert sorted(os.listdir(tmp_path)) == [f"posed{ext}"]  # no temporary left behind
     mesh = trimesh.load(path, force="mesh", process=False)
@@ -188,7 +192,7 @@ def test_default_hand_from_scans(tmp_path, monkeypatch):
     s = hand.surface
     assert s.num_vertices > 1000 and s.num_faces > 2000
     np.testing.assert_allclose(np.asarray(s.weights).sum(1), 1.0, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(hand.posed_vertices(jnp.zeros(25))), np.asarray(s.vertices), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(_posed_vertices(hand, jnp.zeros(25))), np.asarray(s.vertices), atol=1e-12)
     monkeypatch.setattr(hand_mod, "_build_surface", lambda *a, **k: (_ for _ in ()).throw(AssertionError("miss")))
     again = default_hand()  # served from the cache
     np.testing.assert_array_equal(np.asarray(again.surface.weights), np.asarray(s.weights))
@@ -200,3 +204,29 @@ def test_default_hand_falls_back_without_the_builder(tmp_path, monkeypatch):
     with pytest.warns(UserWarning, match="range-scan surface builder is not available"):
         hand = default_hand()
     assert hand.surface.num_vertices == 1360  # the glb's own mesh
+
+
+def test_float32_pose():
+    h32 = load_gltf_hand(default_data_path("right.glb"), dtype=jnp.float32)
+    h64 = load_gltf_hand(default_data_path("right.glb"))
+    theta = _theta(8)
+    v32, n32 = _pose(h32, theta.astype(jnp.float32))
+    assert v32.dtype == n32.dtype == jnp.float32
+    v64, n64 = _pose(h64, theta)
+    np.testing.assert_allclose(np.asarray(v32), np.asarray(v64), atol=2e-6)
+    np.testing.assert_allclose(np.asarray(n32), np.asarray(n64), atol=1e-3)
+
+
+def test_grad_reaches_model_parameters(small_hand):
+    import equinox as eqx
+
+    target = small_hand.posed_vertices(_theta(9)) + 0.01
+
+    @eqx.filter_jit
+    @eqx.filter_grad
+    def loss_grad(h):
+        return jnp.sum((h.posed_vertices(_theta(9)) - target) ** 2)
+
+    g = loss_grad(small_hand)
+    for leaf in (g.skeleton.offsets, g.skeleton.rest_rotations, g.surface.vertices, g.surface.weights):
+        assert np.all(np.isfinite(np.asarray(leaf))) and np.abs(np.asarray(leaf)).max() > 0
