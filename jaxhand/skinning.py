@@ -40,6 +40,9 @@ def skin(surface: Surface, transforms: Float[Array, "*batch 20 4 4"]) -> Float[A
 
     Pure and differentiable in the surface (vertices, weights) and the transforms; jit and vmap
     freely. Leading batch axes of `transforms` give a batch of posed meshes of the same surface.
+    Computed as ``v + sum_j w_j (T_j - I) v``, which equals ``sum_j w_j T_j v`` when the weight
+    rows sum to 1 (as `Surface` checks; if you optimize weights, normalize them, e.g. by a
+    softmax) and gives the rest vertices back exactly for identity transforms.
 
     **Arguments:**
 
