@@ -170,3 +170,15 @@ def test_posed_matches_gltf_skinning_of_the_posed_joints():
     w = s.joint_weights / s.joint_weights.sum(1, keepdims=True)
     gltf_posed = np.einsum("vk,vkab,vb->va", w, bind[s.joints], vh)[:, :3]
     np.testing.assert_allclose(np.asarray(hand.posed_vertices(theta)), gltf_posed, atol=1e-6)
+
+
+def test_reads_gltf_json_with_embedded_buffers(tmp_path):
+    import pygltflib
+
+    g = pygltflib.GLTF2().load(str(RIGHT))
+    g.convert_buffers(pygltflib.BufferFormat.DATAURI)
+    g.save(str(tmp_path / "right.gltf"))
+    a, b = read_gltf_skin(tmp_path / "right.gltf"), read_gltf_skin(RIGHT)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_array_equal(a.frame_weights(), b.frame_weights())
