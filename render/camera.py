@@ -138,6 +138,10 @@ class Camera(eqx.Module):
         rows = [jnp.stack([fx, zero, cx], -1), jnp.stack([zero, fy, cy], -1), jnp.stack([zero, zero, one], -1)]
         return jnp.stack(rows, -2)
 
+    def opengl_projection(self, *, origin: str = "top") -> np.ndarray:
+        """The (4, 4) OpenGL projection matching these intrinsics (see :func:`opengl_projection`)."""
+        return opengl_projection(self, origin=origin)
+
     def views(self) -> list["Camera"]:
         """The cameras of a batched Camera as a flat list (a single camera gives ``[self]``)."""
         if not self.batch_shape:

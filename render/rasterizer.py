@@ -781,8 +781,8 @@ class Renderer:
 
         B, C, H, W = v.shape[0], len(cams), self.height, self.width
         jts, jcol, bone_idx = self._overlays(joints, joint_colors, bones, B) if want_rgb else (None, None, None)
-        edge = _colors(edge_color, 1, "edge_color")[0]
-        bone_rgb = _colors(bone_color, 1, "bone_color")[0]
+        edge = _colors(edge_color, 1, "edge_color")[0] if wireframe else None
+        bone_rgb = _colors(bone_color, 1, "bone_color")[0] if bones is not None else None
         rgba = np.empty((B, C, H, W, 4), np.uint8) if want_rgb else None
         depth = np.empty((B, C, H, W), np.float32) if (want_depth or want_mask) else None
         empty = np.zeros((B, C), bool)
@@ -840,7 +840,7 @@ class Renderer:
                     src, att = (self._fbo_main, 1) if one_pass else (self._fbo_z, 0)
                     src.read_into(depth[b, c], components=1, attachment=att, dtype="f4", alignment=1)
         if depth is not None:
-            empty = ~np.isfinite(depth).any(axis=(-2, -1))
+            empty = depth.min(axis=(-2, -1)) == np.inf  # cheaper than isfinite(...).any()
         mask = np.isfinite(depth) if want_mask else None
         rgb = None if rgba is None else rgba[..., :3]  # a view: no copy
         return self._finish(rgb, depth if want_depth else None, mask, empty, batched, has_views)

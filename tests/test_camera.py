@@ -68,6 +68,7 @@ def test_opengl_projection_matches_project(origin):
     np.testing.assert_allclose(win_y, uv[:, 1] if origin == "top" else cam.height - uv[:, 1], atol=1e-9)
     # near and far map to the ends of the NDC depth range
     P = opengl_projection(cam)
+    np.testing.assert_array_equal(cam.opengl_projection(), P)
     for z, expect in ((cam.near, -1.0), (cam.far, 1.0)):
         c = P @ np.array([0.0, 0.0, z, 1.0])
         assert c[2] / c[3] == pytest.approx(expect)

@@ -227,6 +227,16 @@ def test_msaa(mesh, cams):
     assert np.mean(np.abs(a.rgb.astype(int) - b.rgb)[interior] <= 3) > 0.95
 
 
+def test_pixel_lighting_looks_like_vertex_lighting(renderer, mesh, cams):
+    with Renderer(W, H, lighting="pixel") as r:
+        a = r.render(mesh.vertices, mesh.faces, cams[0])
+    b = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    np.testing.assert_array_equal(a.depth, b.depth)
+    assert np.abs(a.rgb.astype(int) - b.rgb)[b.mask].mean() < 4.0
+    with pytest.raises(ValueError, match="lighting must be"):
+        Renderer(W, H, lighting="flat")
+
+
 def test_empty_view_is_reported(renderer, mesh):
     centre = np.asarray(mesh.vertices).mean(axis=0)
     away = look_at(centre + [0.5, 0.0, 0.0], centre + [1.5, 0.0, 0.0], width=W, height=H)
