@@ -766,7 +766,16 @@ def merge_scans(
     Removes the platform of each scan (`remove_platform`), finds the markers (`find_markers`),
     matches them (`match_markers`), fits the rigid motion back -> palm (`rigid_align`) and
     moves the back scan's hand points and normals by it. Marker pixels (and a one-pixel
-    border) are left out of the cloud.
+    border) are left out of the cloud. Normals come from the range grid (central differences
+    of neighbouring hand pixels), facing each scanner, then rotated with the back scan.
+
+    **Arguments:**
+
+    - `palm`, `back`: the two `RangeScan`s (their `scanner_from_object` is never read).
+    - `threshold`: platform height threshold [m]; `min_region`: smallest hand region [pixels]
+      (see `remove_platform`).
+    - `intensity_threshold`, `min_pixels`, `fit`, `marker_radius`: see `find_markers`.
+    - `collinear_tol`: see `rigid_align`.
 
     **Returns:** `MergedScan` (points, normals, side labels, the transform, a report).
 

@@ -282,9 +282,12 @@ def _implicit_mesh(points, normals, voxel_size, k, sigma, band_voxels, smooth_it
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     fld = _Field(points, normals, k, sigma)
     band = band_voxels * h
-    # Nearest-point distance first (cheap, bounded); the k-neighbour field only near the cloud.
-    nearest, _ = fld.tree.query(grid, k=1, distance_upper_bound=band, workers=-1)
-    near = np.isfinite(nearest)
+    # Which grid nodes are near the cloud: a distance transform of the voxelised cloud (fast);
+    # the k-neighbour field is evaluated only there.
+    occupied = np.zeros(shape, dtype=bool)
+    cell = np.clip(np.rint((points - lo) / h).astype(np.int64), 0, shape - 1)
+    occupied[cell[:, 0], cell[:, 1], cell[:, 2]] = True
+    near = (ndimage.distance_transform_edt(~occupied) <= band_voxels).ravel()
     f = np.full(len(grid), band)
     f[near], _ = fld(grid[near])
     far = (~near).reshape(shape)

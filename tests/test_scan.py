@@ -251,3 +251,13 @@ def test_centroid_markers_are_biased_but_found(scans):
     s = find_markers(scans[0])
     assert len(m) == len(s) == 9
     assert 1e-5 < np.abs(m - s).max() < 2e-3  # the visible cap's centroid is off the centre
+
+
+def test_any_mesh_scans_and_aligns():
+    body = trimesh.creation.capsule(height=0.08, radius=0.015)
+    body.apply_scale([1.0, 0.7, 1.0])  # flattened: a clear thinnest axis to lay it down on
+    palm, back = scan_replica(body, resolution=256, seed=4)
+    merged = merge_scans(palm, back)
+    assert merged.report["markers_palm"] == 9
+    t = _truth(palm, back)
+    np.testing.assert_allclose(merged.back_to_palm.matrix, t, atol=1e-6)
