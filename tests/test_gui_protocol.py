@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
+import re
 import urllib.error
 import urllib.request
 
@@ -222,13 +224,13 @@ def test_out_of_limits_angles_are_clamped_and_reported(client, model):
         ('{"type": "export", "format": "obj", "width": 5000}', "width must be an integer in"),
     ],
 )
-def test_bad_messages_get_a_clear_error_and_the_server_goes_on(client, model, raw, match):
+def test_bad_messages_get_a_clear_error_and_the_server_goes_on(client, model, raw, match, caplog):
+    caplog.set_level(logging.WARNING, logger="render.gui")
     client.send(raw)
     err = client.text("error")
     assert err["type"] == "error"
-    import re
-
     assert re.search(match, err["message"]), err["message"]
+    assert any(re.search(match, r.getMessage()) for r in caplog.records if r.name == "render.gui")  # and in the log
     f = client.request({"type": "set", "name": "L2x", "value": 0.4})  # still answering, state intact
     assert f["theta"][dof_index("L2x")] == pytest.approx(0.4, abs=1e-12)
 
@@ -344,6 +346,7 @@ def test_keyframes_add_replace_move_delete_and_scrub(client, model):
     f = client.request({"type": "scrub", "time": 0.5})
     assert f["view_time"] == 0.5
     mask = np.array([n in PRESETS["open"] or n in PRESETS["fist"] for n in DOF_NAMES])
+    assert f["shown_pinned"] == mask.tolist() and f["pinned"] == [n in PRESETS["fist"] for n in DOF_NAMES]
     mid = 0.5 * (np.asarray(open_["theta"]) + np.asarray(fist["theta"]))
     np.testing.assert_allclose(np.asarray(f["theta"])[mask], mid[mask], atol=1e-10)
     np.testing.assert_allclose(f["theta"], _completed(model, mask, np.where(mask, mid, 0.0)), atol=1e-10)

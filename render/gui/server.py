@@ -378,6 +378,8 @@ class EditorServer:
         self.solve_times.append(posed.solve_s)
         session.set_displayed(posed.theta)
         s = session.state
+        # While an animation frame is shown, the page marks the angles pinned in that frame.
+        shown_pins = session.pins_at(session.view_time)[0] if session.view_time is not None else s.pinned
         header = {
             "type": "frame",
             "ack": ack,
@@ -385,6 +387,7 @@ class EditorServer:
             "theta": posed.theta.tolist(),
             "values": s.values.tolist(),
             "pinned": s.pinned.tolist(),
+            "shown_pinned": shown_pins.tolist(),
             "tau": s.tau.tolist(),
             "keys": [k.to_json() for k in s.keys],
             "duration": session.duration,
@@ -545,7 +548,8 @@ def serve(host: str = "127.0.0.1", port: int = DEFAULT_PORT, open_browser: bool 
     - `hand`: a `jaxhand.hand.Hand` (default: `default_hand()`).
     """
     if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+        log.setLevel(logging.INFO)
     print("jaxhand gui: compiling the solver ...", flush=True)
     model = EditorModel(hand)
 

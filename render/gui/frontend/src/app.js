@@ -409,7 +409,7 @@ function updatePanel(h) {
   for (let i = 0; i < init.dofs.length; i++) {
     const name = init.dofs[i].name;
     const r = rows[name];
-    const pinned = h.pinned[i];
+    const pinned = (h.shown_pinned || h.pinned)[i];
     r.pin.checked = pinned;
     r.row.classList.toggle("free", h.mode === "pin" && !pinned);
     const v = h.mode === "drive" ? h.tau[i] : h.theta[i] / DEG;
