@@ -92,6 +92,8 @@ def main() -> None:
         _, vjp = jax.vjp(lambda t: skin(s, t), t)
         return vjp(g)[0]
 
+    pose_normals_jit = jax.jit(lambda h, t: h.pose(t))
+
     @jax.jit
     def pose_grad(h, theta, g):
         _, vjp = jax.vjp(lambda th: h.posed_vertices(th), theta)
@@ -119,6 +121,7 @@ def main() -> None:
         t_pose, c_pose = jt(lambda: pose_jit(hand, theta))
         t_skin_g, c_skin_g = jt(lambda: skin_grad(surface, transforms, cot))
         t_pose_g, c_pose_g = jt(lambda: pose_grad(hand, theta, cot))
+        t_pose_n, c_pose_n = jt(lambda: pose_normals_jit(hand, theta))
 
         with torch.no_grad():
             t_step = tt(lambda: torch_step(a_t))
@@ -169,11 +172,15 @@ def main() -> None:
             row("skin vs torch LBS step", "gradient", "vjp skin wrt transforms", t_skin_g, "torch LBS step backward wrt transforms", t_step_g, c_skin_g),
             row("pose vs smplx lbs", "gradient", "vjp posed_vertices wrt theta", t_pose_g, "smplx lbs backward wrt rotations", t_lbs_g, c_pose_g),
         ]
-        for r in rows[-6:]:
-            print(f"{r['case']:24s} {r['mode']:8s} B={batch:3d}  jaxhand {r['jaxhand_ms']:8.3f} ms  "
-                  f"{r['peer']:40s} {r['peer_ms']:8.3f} ms  x{r['speedup']:.2f}  (compile {r['jax_compile_s']:.2f} s)")
+        info = row("pose with normals (no peer)", "forward", "hand.pose(theta) -> (vertices, normals)", t_pose_n, None, float("nan"), c_pose_n)
+        info.update(peer_ms=None, speedup=None, peer_meshes_per_s=None)
+        rows.append(info)
+        for r in rows[-7:]:
+            peer = f"{r['peer']:40s} {r['peer_ms']:8.3f} ms  x{r['speedup']:.2f}" if r["peer"] else " " * 60
+            print(f"{r['case']:28s} {r['mode']:8s} B={batch:3d}  jaxhand {r['jaxhand_ms']:8.3f} ms  {peer}"
+                  f"  (compile {r['jax_compile_s']:.2f} s)")
 
-    at_256 = {(r["case"], r["mode"]): r["speedup"] for r in rows if r["batch"] == 256}
+    at_256 = {(r["case"], r["mode"]): r["speedup"] for r in rows if r["batch"] == 256 and r["speedup"] is not None}
     verdict = "; ".join(
         f"{case} {mode} at batch 256: x{s:.2f} ({'met' if s >= TARGET else 'NOT met'})" for (case, mode), s in at_256.items()
     )
@@ -182,7 +189,9 @@ def main() -> None:
         f"frames; float32 on CPU (jax {jax.__version__}, torch {torch.__version__}, torch threads "
         f"{torch.get_num_threads()}). speedup = peer time / jaxhand time. Target: at least x{TARGET:g} against smplx "
         f"`lbs` at batch 256. {verdict}. Consistency: {checks}. Times are the best of 5 rounds after a warm-up; "
-        "the machine is shared, so absolute times are noisy; ratios are measured in the same run."
+        "the machine is shared, so absolute times are noisy; ratios are measured in the same run. "
+        "The 'pose with normals' rows show what the area-weighted vertex normals add (scatter-adds, "
+        "slow on XLA's CPU backend); smplx computes no normals, so they have no peer."
     )
     path = write_results("skinning", rows, title="Linear-blend skinning: jaxhand.skin vs smplx lbs (CPU)", notes=notes,
                          extra={"target_speedup": TARGET, "source": source, "vertices": n_vert, "checks": checks})

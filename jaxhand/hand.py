@@ -286,16 +286,9 @@ def _build_surface(method: str | None, settings: dict[str, Any]) -> tuple[np.nda
     build_kw = {k: v for k, v in settings.items() if k not in scan_kw}
     if method is not None:
         build_kw["method"] = method
-    out = surface_from_scans(palm, back, default_skeleton(), **build_kw)
-    if isinstance(out, Surface):
-        v, f, w, report = out.vertices, out.faces, out.weights, {}
-    elif isinstance(out, tuple):
-        v, f, w = out[:3]
-        report = out[3] if len(out) > 3 and isinstance(out[3], dict) else {}
-    else:  # a result object with fields
-        v, f, w = out.vertices, out.faces, out.weights
-        report = dict(getattr(out, "report", {}) or {})
-    return np.asarray(v, np.float64), np.asarray(f, np.int32), np.asarray(w, np.float64), {"source": "scan", "report": report}
+    build = surface_from_scans(palm, back, default_skeleton(), **build_kw)  # a SurfaceBuild
+    meta = {"source": "scan", "report": dict(build.report)}
+    return np.asarray(build.vertices, np.float64), np.asarray(build.faces, np.int32), np.asarray(build.weights, np.float64), meta
 
 
 def _glb_surface() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
