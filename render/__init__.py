@@ -17,3 +17,7 @@ from .rasterizer import vertex_normals as vertex_normals
 from .animation import write_gif as write_gif
 from .animation import write_mp4 as write_mp4
 from .animation import write_png as write_png
+from .soft_silhouette import soft_silhouette as soft_silhouette
+from .soft_silhouette import dense_soft_silhouette as dense_soft_silhouette
+from .soft_silhouette import silhouette_loss as silhouette_loss
+from .soft_silhouette import silhouette_pairs_needed as silhouette_pairs_needed

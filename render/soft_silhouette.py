@@ -1,0 +1,558 @@
+"""A differentiable soft silhouette in pure JAX (SoftRas-style), and a loss to fit it.
+
+For every pixel centre ``p`` and projected triangle ``f`` (Liu et al., Soft Rasterizer, 2019)::
+
+    D(p, f) = sigmoid(s * d(p, f)^2 / sigma),    s = +1 if p is inside f, -1 outside,
+    silhouette(p) = 1 - prod_f (1 - D(p, f)),
+
+with ``d`` the 2-D distance from ``p`` to the boundary of the projected triangle, in pixels.
+The product is taken in log space, ``log(1 - D) = -softplus(s d^2 / sigma)``, so it neither
+underflows nor produces ``log(0)`` deep inside the mesh: ``silhouette = -expm1(sum_f
+-softplus(...))``.
+
+**Units.** ``sigma`` is in *squared pixels* of the rendered image: a pixel centre ``sqrt(sigma)``
+pixels outside an isolated edge gets ``D = sigmoid(-1) = 0.27``; at ``2 sqrt(sigma)``, 0.018.
+Small ``sigma`` (<= 0.1) approaches the hard (rasterized) silhouette; large ``sigma`` (1 to 20)
+gives gradients that reach farther, for a coarse-to-fine fit.
+
+**Conventions** are those of :mod:`render.camera` (OpenCV camera frame, pixel (row i, col j)
+centred at ``(u, v) = (j + 0.5, i + 0.5)``, row 0 at the top). Faces are two-sided (a silhouette
+does not care about winding).
+
+**Clipping.** Faces with any vertex at camera depth ``z <= near`` or ``z >= far`` are dropped
+(not clipped), so geometry behind or at the camera never explodes; their projection is computed
+with a guarded (double ``where``) division, so values and gradients stay finite.
+
+**Degenerate triangles.** A zero-area projected triangle has no inside: it contributes as a
+segment (``D <= 1/2`` on it), as in SoftRas, so the image is continuous when a triangle flattens.
+Zero-length edges are guarded with a double ``where``; values and gradients are finite.
+
+**How memory stays bounded** (:func:`soft_silhouette`): the image is cut into square tiles of
+``tile_size`` pixels. Each face's screen bounding box, dilated by ``sqrt(20 sigma)`` pixels
+(beyond which ``D < e^-20 = 2e-9``), lists the tiles it overlaps; the (face, tile) pairs of all
+faces are enumerated into a fixed-size list of ``max_pairs`` entries (an exclusive cumulative
+sum of per-face tile counts and a ``searchsorted``: no sort, no per-tile cap), every pair is
+evaluated on the ``tile_size**2`` pixels of its tile, and ``segment_sum`` adds the log terms into
+the tiles. Work and memory are ``O(max_pairs * tile_size**2)`` instead of
+``O(faces * pixels)``; the pair kernel has a hand-written JVP (reverse mode by transposition)
+whose residuals are a few arrays of the same size, so the gradient's memory is of the same order
+(about 120 MB for 8000 faces at 128 x 128 in float32). Several images (a batch of meshes, several
+views) are rendered one after the other (``lax.map``), so memory does not grow with their number.
+The result equals the dense formula up to the dropped ``< 2e-9`` tails. If a frame needs more pairs than ``max_pairs`` (a mesh very close
+to the camera, a huge ``sigma``), the call raises (``eqx.error_if``) instead of returning a
+silhouette with faces missing; :func:`silhouette_pairs_needed` tells how many a frame needs.
+
+:func:`dense_soft_silhouette` evaluates all (pixel, face) pairs at once: the reference, and the
+benchmark's peer; its memory is ``O(faces * pixels)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from .camera import Camera
+
+__all__ = [
+    "soft_silhouette",
+    "dense_soft_silhouette",
+    "silhouette_loss",
+    "silhouette_pairs_needed",
+]
+
+# Bounding boxes are dilated until D = sigmoid(-d^2 / sigma) < sigmoid(-_CUTOFF) ~ e^-20.
+_CUTOFF = 20.0
+
+DEFAULT_SIGMA = 0.5  # [px^2]
+
+
+# ----------------------------------------------------------------------------------------------
+# Input handling (trace-time checks, camera stacking, the image size).
+
+
+def _as_camera(camera) -> tuple[Camera, bool]:
+    """A (C,)-batched Camera and whether the caller gave a single (unbatched) camera."""
+    if isinstance(camera, Camera):
+        if not camera.batch_shape:
+            return Camera.stack([camera]), True
+        return camera, False
+    if isinstance(camera, Sequence) and not isinstance(camera, (str, bytes)):
+        if len(camera) == 0:
+            raise ValueError("camera must be a Camera or a non-empty list of Cameras, got an empty list")
+        if not all(isinstance(c, Camera) for c in camera):
+            raise ValueError("camera must be a Camera or a list of Cameras")
+        if any(c.batch_shape for c in camera):
+            raise ValueError("a list of cameras must hold unbatched Cameras (or pass one batched Camera)")
+        return Camera.stack(list(camera)), False
+    raise ValueError(f"camera must be a render.camera.Camera or a list of them, got {type(camera).__name__}")
+
+
+def _image_size(camera: Camera, size) -> tuple[int, int]:
+    if size is None:
+        return camera.height, camera.width
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        hw = (int(size), int(size))
+    else:
+        try:
+            hw = tuple(size)
+        except TypeError:
+            raise ValueError(f"size must be None, an int or (height, width), got {size!r}") from None
+        if len(hw) != 2 or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in hw):
+            raise ValueError(f"size must be None, an int or (height, width) integers, got {size!r}")
+        hw = (int(hw[0]), int(hw[1]))
+    if hw[0] <= 0 or hw[1] <= 0:
+        raise ValueError(f"size must be positive (height, width) [px], got {hw} (zero-size image)")
+    return hw
+
+
+def _check_sigma(sigma):
+    if isinstance(sigma, (int, float, np.floating, np.integer)):
+        if not (float(sigma) > 0 and math.isfinite(float(sigma))):
+            raise ValueError(f"sigma must be positive and finite [px^2], got {sigma}")
+        return sigma
+    sigma = jnp.asarray(sigma)
+    if sigma.shape != ():
+        raise ValueError(f"sigma must be a scalar [px^2], got shape {sigma.shape}")
+    if not isinstance(sigma, jax.core.Tracer):
+        if not (float(sigma) > 0 and math.isfinite(float(sigma))):
+            raise ValueError(f"sigma must be positive and finite [px^2], got {float(sigma)}")
+        return sigma
+    return eqx.error_if(sigma, ~(sigma > 0) | ~jnp.isfinite(sigma), "sigma must be positive and finite [px^2]")
+
+
+def _check_mesh(vertices, faces):
+    vertices = jnp.asarray(vertices)
+    if vertices.ndim < 2 or vertices.shape[-1] != 3 or vertices.shape[-2] == 0:
+        raise ValueError(f"vertices must have shape (*batch, V, 3) with V >= 1, got {vertices.shape}")
+    if not jnp.issubdtype(vertices.dtype, jnp.floating):
+        vertices = vertices.astype(float)
+    if isinstance(faces, jax.core.Tracer):
+        if faces.ndim != 2 or faces.shape[-1] != 3 or not jnp.issubdtype(faces.dtype, jnp.integer):
+            raise ValueError(f"faces must be an (F, 3) integer array, got {faces.shape} {faces.dtype}")
+        return vertices, faces
+    faces_np = np.asarray(faces)
+    if faces_np.ndim != 2 or faces_np.shape[-1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {faces_np.shape}")
+    if faces_np.size and not np.issubdtype(faces_np.dtype, np.integer):
+        raise ValueError(f"faces must hold integer vertex indices, got dtype {faces_np.dtype}")
+    n_vertices = vertices.shape[-2]
+    if faces_np.size and (faces_np.min() < 0 or faces_np.max() >= n_vertices):
+        raise ValueError(f"faces index vertices out of range [0, {n_vertices}): min {faces_np.min()}, max {faces_np.max()}")
+    return vertices, jnp.asarray(faces_np.astype(np.int32))
+
+
+def _scaled_intrinsics(camera: Camera, height: int, width: int) -> Array:
+    """Intrinsics for rendering ``camera``'s field of view at ``(height, width)`` pixels."""
+    sx, sy = width / camera.width, height / camera.height
+    scale = jnp.asarray([sx, sy, sx, sy], dtype=camera.intrinsics.dtype)
+    return camera.intrinsics * scale
+
+
+# ----------------------------------------------------------------------------------------------
+# The per-face geometry and the per-pixel kernel, shared by the tiled and the dense versions.
+
+
+def _project_faces(vertices, faces, intrinsics, world_to_camera, near, far):
+    """Projected triangles (F, 3, 2) [px] and a (F,) mask of faces inside the depth range."""
+    p = vertices @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+    z = p[:, 2]
+    ok = (z > near) & (z < far)
+    z_safe = jnp.where(ok, z, 1.0)  # double where: no inf/NaN (nor NaN gradient) behind the camera
+    fx, fy, cx, cy = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3]
+    u = jnp.where(ok, fx * p[:, 0] / z_safe, 0.0) + cx
+    v = jnp.where(ok, fy * p[:, 1] / z_safe, 0.0) + cy
+    uv = jnp.stack([u, v], axis=-1)
+    return uv[faces], jnp.all(ok[faces], axis=-1)
+
+
+def _edge_data(tri):
+    """Per-face constants of the pixel kernel: tri (..., 3, 2) -> a list of three edges.
+
+    Each edge is ``(ox, oy, ex, ey, inv_len2)`` of shape (...,): its origin, its vector, and
+    ``1 / |e|^2`` (0 for a zero-length edge: double ``where``, so no NaN value or gradient).
+    """
+    edges = []
+    for k in range(3):
+        o, q = tri[..., k, :], tri[..., (k + 1) % 3, :]
+        ex, ey = q[..., 0] - o[..., 0], q[..., 1] - o[..., 1]
+        len2 = ex * ex + ey * ey
+        nonzero = len2 > 0
+        inv_len2 = jnp.where(nonzero, 1.0 / jnp.where(nonzero, len2, 1.0), 0.0)
+        edges.append((o[..., 0], o[..., 1], ex, ey, inv_len2))
+    return tuple(edges)
+
+
+def _geometry(px, py, edges):
+    """Squared distance to the boundary [px^2], inside flag, and the nearest edge's data.
+
+    **Returns:** ``(d2, inside, best, t, qx, qy)``: ``best`` the index (0, 1, 2) of the nearest
+    edge (the first on ties), ``t`` the clamped position of the closest point on it and
+    ``(qx, qy)`` the pixel minus that point.
+    """
+    d2 = best = pos = neg = None
+    for k, (ox, oy, ex, ey, inv_len2) in enumerate(edges):
+        dx, dy = px - ox, py - oy
+        cross = ex * dy - ey * dx  # edge function
+        t = jnp.clip((dx * ex + dy * ey) * inv_len2, 0.0, 1.0)  # closest point on the segment
+        qx, qy = dx - t * ex, dy - t * ey
+        q2 = qx * qx + qy * qy
+        if d2 is None:
+            d2, best, tb, qxb, qyb = q2, jnp.zeros(q2.shape, jnp.int8), t, qx, qy
+        else:
+            closer = q2 < d2
+            best = jnp.where(closer, jnp.int8(k), best)
+            tb, qxb, qyb = jnp.where(closer, t, tb), jnp.where(closer, qx, qxb), jnp.where(closer, qy, qyb)
+            d2 = jnp.minimum(d2, q2)
+        pos = cross > 0 if pos is None else pos & (cross > 0)
+        neg = cross < 0 if neg is None else neg & (cross < 0)
+    return d2, pos | neg, best, tb, qxb, qyb
+
+
+def _log_one_minus_d(px, py, edges, sigma):
+    """log(1 - D) for pixel centres ``(px, py)`` against triangles given by :func:`_edge_data`.
+
+    All arguments broadcast together (e.g. pixels (P, B*B) against edges (P, 1)); the three edges
+    are unrolled so that every intermediate is a plain 2-D array (fast on CPU). Plain autodiff.
+    """
+    d2, inside = _geometry(px, py, edges)[:2]
+    return -jax.nn.softplus(jnp.where(inside, d2, -d2) / sigma)  # log(1 - sigmoid(x)), any x
+
+
+def _materialise(tree, probe):
+    """``tree``, computed once into memory: XLA cannot fuse its producers into the consumers.
+
+    ``optimization_barrier`` does not survive XLA:CPU's pipeline; a ``cond`` on a run-time
+    predicate (always true: ``probe`` is finite) does. Without it XLA recomputes the whole
+    pixel geometry inside every reduction of the reverse-mode rule (several times the cost).
+    """
+    keep = jnp.isfinite(probe.reshape(-1)[0])
+    return jax.lax.cond(keep, lambda x: x, lambda x: jax.tree_util.tree_map(jnp.zeros_like, x), tree)
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
+
+
+@jax.custom_jvp
+def _log_one_minus_d_fast(px, py, edges, sigma):
+    """:func:`_log_one_minus_d` with a hand-written JVP (reverse mode by transposition).
+
+    Autodiff of the clamp / min / where chain is several times slower than the value on CPU.
+    The rule uses that the closest point is optimal: with ``q = p - o - t e`` and ``t`` the
+    clamped minimiser, ``d(q^2) = 2 q . (dp - do - t de)`` (the ``dt`` term vanishes: ``q . e =
+    0`` at an interior ``t``, ``dt = 0`` at a clamped one), so ``1/|e|^2`` has no partial
+    derivative of its own as long as it equals ``1/|e|^2`` (as :func:`_edge_data` makes it).
+    """
+    return _log_one_minus_d(px, py, edges, sigma)
+
+
+@functools.partial(_log_one_minus_d_fast.defjvp, symbolic_zeros=True)
+def _log_one_minus_d_jvp(primals, tangents):
+    px, py, edges, sigma = primals
+    dpx, dpy, dedges, dsigma = tangents
+    # Materialise the geometry and (below) the coefficients once: otherwise XLA re-fuses the
+    # whole geometry into each of them, several times the cost of the value on CPU.
+    d2, inside, best, t, qx, qy = _materialise(_geometry(px, py, edges), px)
+    x = jnp.where(inside, d2, -d2) / sigma
+    out = -jax.nn.softplus(x)
+    sig = jax.nn.sigmoid(x)
+    # d out = coef * d(d2), d(d2) = 2 q . (dp - do - t de) along the nearest edge.
+    coef = jnp.where(inside, -2.0, 2.0) * sig / sigma
+    cx, cy = coef * qx, coef * qy
+    masks = [(best == k).astype(out.dtype) for k in range(3)]
+    dsig = sig * x / sigma
+    out, cx, cy, t, masks, dsig = _materialise((out, cx, cy, t, masks, dsig), px)
+    # Products with float masks fuse into the transposed rule's reductions (cheap; a compare
+    # there is not).
+    gx, gy = [cx * m for m in masks], [cy * m for m in masks]
+    hx, hy = [g * t for g in gx], [g * t for g in gy]
+    terms = []
+    if not _is_zero(dpx):
+        terms.append(cx * dpx)
+    if not _is_zero(dpy):
+        terms.append(cy * dpy)
+    for k, (dox, doy, dex, dey, _) in enumerate(dedges):
+        for g, dv in ((gx[k], dox), (gy[k], doy), (hx[k], dex), (hy[k], dey)):
+            if not _is_zero(dv):
+                terms.append(-g * dv)
+    if not _is_zero(dsigma):
+        terms.append(dsig * dsigma)
+    dout = functools.reduce(jnp.add, terms) if terms else jnp.zeros_like(out)
+    return out, jnp.broadcast_to(dout, out.shape).astype(out.dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# The tiled (bounded-memory) kernel for one mesh and one camera.
+
+
+def _tile_ranges(tri, valid, sigma, height, width, tile_size):
+    """Per-face tile ranges ``(tx0, ty0, nx, ny)`` (int32, (F,)) of the dilated bounding box."""
+    radius = jnp.sqrt(_CUTOFF * sigma)
+    lo = jnp.min(tri, axis=-2) - radius  # (F, 2) u, v
+    hi = jnp.max(tri, axis=-2) + radius
+    # Pixel centres j + 0.5 inside [lo, hi]: j in [ceil(lo - 0.5), floor(hi - 0.5)].
+    size = jnp.asarray([width, height], dtype=tri.dtype)
+    first = jnp.ceil(lo - 0.5)
+    last = jnp.floor(hi - 0.5)
+    empty = jnp.any((first > last) | (last < 0) | (first > size - 1), axis=-1) | ~valid
+    first = jnp.clip(first, 0, size - 1).astype(jnp.int32) // tile_size
+    last = jnp.clip(last, 0, size - 1).astype(jnp.int32) // tile_size
+    n = jnp.where(empty[:, None], 0, last - first + 1)
+    return first[:, 0], first[:, 1], n[:, 0], n[:, 1]
+
+
+def _pair_list(tri, valid, sigma, height, width, tile_size, max_pairs):
+    """The (face, tile) pairs, padded to ``max_pairs``: face (P,), tile (P,), used (P,), total."""
+    ntx = -(-width // tile_size)
+    tx0, ty0, nx, ny = _tile_ranges(tri, valid, sigma, height, width, tile_size)
+    counts = nx * ny
+    ends = jnp.cumsum(counts)
+    total = ends[-1]
+    pair = jnp.arange(max_pairs, dtype=ends.dtype)
+    face = jnp.minimum(jnp.searchsorted(ends, pair, side="right"), counts.shape[0] - 1)
+    local = pair - (ends[face] - counts[face])
+    nx_f = jnp.maximum(nx[face], 1)
+    tile = (ty0[face] + local // nx_f) * ntx + tx0[face] + local % nx_f
+    used = pair < total
+    return face, jnp.where(used, tile, 0), used, total
+
+
+def _tiled_one(vertices, faces, intrinsics, world_to_camera, sigma, *, height, width, near, far, tile_size, max_pairs):
+    tri, valid = _project_faces(vertices, faces, intrinsics, world_to_camera, near, far)
+    edges = _edge_data(tri)
+    face, tile, used, total = _pair_list(
+        jax.lax.stop_gradient(tri), valid, jax.lax.stop_gradient(sigma), height, width, tile_size, max_pairs
+    )
+    ntx, nty = -(-width // tile_size), -(-height // tile_size)
+    n_tiles = ntx * nty
+    local = jnp.arange(tile_size * tile_size)
+    off_x = (local % tile_size).astype(tri.dtype) + 0.5
+    off_y = (local // tile_size).astype(tri.dtype) + 0.5
+
+    def pair_terms(edges_p, tile_p, used_p):
+        px = ((tile_p % ntx) * tile_size).astype(tri.dtype)[:, None] + off_x  # (P, B*B)
+        py = ((tile_p // ntx) * tile_size).astype(tri.dtype)[:, None] + off_y
+        edges_p = jax.tree_util.tree_map(lambda x: x[:, None], edges_p)
+        terms = _log_one_minus_d_fast(px, py, edges_p, sigma)
+        return jnp.where(used_p[:, None], terms, 0.0)
+
+    edges_p = jax.tree_util.tree_map(lambda x: x[face], edges)
+    terms = pair_terms(edges_p, tile, used)
+    log_empty = jax.ops.segment_sum(terms, tile, num_segments=n_tiles)  # (T, B*B)
+    log_empty = log_empty.reshape(nty, ntx, tile_size, tile_size).transpose(0, 2, 1, 3)
+    log_empty = log_empty.reshape(nty * tile_size, ntx * tile_size)[:height, :width]
+    return -jnp.expm1(log_empty), total
+
+
+def _dense_one(vertices, faces, intrinsics, world_to_camera, sigma, *, height, width, near, far, fast=True):
+    tri, valid = _project_faces(vertices, faces, intrinsics, world_to_camera, near, far)
+    edges = jax.tree_util.tree_map(lambda x: x[None], _edge_data(tri))  # (1, F)
+    jj, ii = jnp.meshgrid(jnp.arange(width), jnp.arange(height))
+    px = (jj.reshape(-1) + 0.5).astype(tri.dtype)[:, None]  # (H*W, 1)
+    py = (ii.reshape(-1) + 0.5).astype(tri.dtype)[:, None]
+    terms = (_log_one_minus_d_fast if fast else _log_one_minus_d)(px, py, edges, sigma)  # (H*W, F)
+    log_empty = jnp.sum(jnp.where(valid[None], terms, 0.0), axis=-1)
+    return -jnp.expm1(log_empty).reshape(height, width)
+
+
+def _default_max_pairs(n_faces: int, height: int, width: int, tile_size: int) -> int:
+    n_tiles = -(-height // tile_size) * -(-width // tile_size)
+    return int(min(n_faces * n_tiles, 6 * n_faces + 2 * n_tiles))
+
+
+def _render(kernel, vertices, faces, camera, size, sigma):
+    """Map ``kernel(vertices (V,3), faces, intrinsics, w2c, sigma)`` over the batch and views."""
+    cams, single = _as_camera(camera)
+    height, width = _image_size(cams, size)
+    intr = _scaled_intrinsics(cams, height, width)
+    cam_batch = cams.batch_shape
+    intr = intr.reshape(-1, 4)
+    w2c = cams.world_to_camera.reshape(-1, 4, 4)
+    batch = vertices.shape[:-2]
+    verts = vertices.reshape((-1,) + vertices.shape[-2:])
+    dtype = jnp.result_type(verts.dtype, intr.dtype)
+    verts, intr, w2c = verts.astype(dtype), intr.astype(dtype), w2c.astype(dtype)
+    n_mesh, n_view = verts.shape[0], intr.shape[0]
+    if n_mesh * n_view == 1:
+        out = jax.tree_util.tree_map(lambda x: x[None, None], kernel(verts[0], faces, intr[0], w2c[0], sigma))
+    else:
+        # One image at a time (a scan, not a vmap): memory stays that of one image, and XLA:CPU
+        # runs each image's kernels at full width anyway.
+        def one(k):
+            return kernel(verts[k // n_view], faces, intr[k % n_view], w2c[k % n_view], sigma)
+
+        out = jax.lax.map(one, jnp.arange(n_mesh * n_view))
+        out = jax.tree_util.tree_map(lambda x: x.reshape((n_mesh, n_view) + x.shape[1:]), out)
+    view_shape = () if single else cam_batch
+    reshape = lambda x: x.reshape(batch + view_shape + x.shape[2:])  # noqa: E731
+    return jax.tree_util.tree_map(reshape, out), (height, width, cams)
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API.
+
+
+def soft_silhouette(
+    vertices: Float[ArrayLike, "*batch V 3"],
+    faces: Int[ArrayLike, "F 3"],
+    camera: Camera | Sequence[Camera],
+    size: int | tuple[int, int] | None = None,
+    sigma: float | Float[ArrayLike, ""] = DEFAULT_SIGMA,
+    *,
+    tile_size: int = 8,
+    max_pairs: int | None = None,
+) -> Float[Array, "*batch *views H W"]:
+    """Differentiable soft silhouette of a triangle mesh, tiled for bounded memory.
+
+    ``1 - prod_f (1 - sigmoid(s d^2 / sigma))`` per pixel (see the module docstring for the
+    formula, the conventions and how the tiling bounds memory). Differentiable (reverse and
+    forward mode) in ``vertices``, the camera's leaves and ``sigma``; works under ``jit``/``vmap``.
+
+    **Arguments:**
+
+    - ``vertices``: (*batch, V, 3) world positions [m].
+    - ``faces``: (F, 3) integer vertex indices (winding does not matter).
+    - ``camera``: a :class:`render.camera.Camera`; a Camera batched over views (leaves
+      (*views, 4) and (*views, 4, 4)); or a list of unbatched Cameras of one size (stacked).
+    - ``size``: ``(height, width)`` [px] or an int for a square image; default the camera's own.
+      Another size renders the same field of view (intrinsics scaled by ``size / camera size``),
+      e.g. for a coarse-to-fine schedule.
+    - ``sigma``: sharpness [px^2, squared pixels of the rendered image], > 0; a Python float or a
+      (traced) scalar. Default 0.5.
+    - ``tile_size``: tile edge [px] (static).
+    - ``max_pairs``: static capacity of the (face, tile) pair list; default
+      ``min(F * tiles, 6 F + 2 tiles)``. Raises at run time (``eqx.error_if``) when a frame
+      needs more (see :func:`silhouette_pairs_needed`).
+
+    **Returns:** (*batch, H, W) for a single camera, (*batch, *views, H, W) for several; values in
+    [0, 1], row 0 at the top of the image. Faces with a vertex outside ``(near, far)`` are dropped.
+    """
+    vertices, faces = _check_mesh(vertices, faces)
+    sigma = _check_sigma(sigma)
+    if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
+        raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
+    cams, _ = _as_camera(camera)
+    height, width = _image_size(cams, size)
+    tile_size = int(min(tile_size, max(height, width)))
+    n_faces = faces.shape[0]
+    if n_faces == 0:
+        out, _ = _render(lambda *a: jnp.zeros((height, width)), vertices, faces, camera, size, sigma)
+        return out.astype(vertices.dtype)
+    if max_pairs is None:
+        max_pairs = _default_max_pairs(n_faces, height, width, tile_size)
+    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
+        raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    kernel = lambda v, f, i, w, s: _tiled_one(  # noqa: E731
+        v, f, i, w, s, height=height, width=width, near=cams.near, far=cams.far, tile_size=tile_size,
+        max_pairs=int(max_pairs),
+    )
+    (out, total), _ = _render(kernel, vertices, faces, camera, size, sigma)
+    return eqx.error_if(
+        out,
+        jnp.any(total > max_pairs),
+        "soft_silhouette: the frame needs more (face, tile) pairs than max_pairs; pass a larger "
+        "max_pairs (see silhouette_pairs_needed), a larger tile_size or a smaller sigma",
+    )
+
+
+def dense_soft_silhouette(
+    vertices: Float[ArrayLike, "*batch V 3"],
+    faces: Int[ArrayLike, "F 3"],
+    camera: Camera | Sequence[Camera],
+    size: int | tuple[int, int] | None = None,
+    sigma: float | Float[ArrayLike, ""] = DEFAULT_SIGMA,
+) -> Float[Array, "*batch *views H W"]:
+    """The same soft silhouette as :func:`soft_silhouette`, all (pixel, face) pairs at once.
+
+    The reference formulation (no culling, no tiling): memory ``O(H W F)`` per image, so use it
+    for small meshes and images only. Arguments and returns as :func:`soft_silhouette`.
+    """
+    vertices, faces = _check_mesh(vertices, faces)
+    sigma = _check_sigma(sigma)
+    cams, _ = _as_camera(camera)
+    height, width = _image_size(cams, size)
+    if faces.shape[0] == 0:
+        out, _ = _render(lambda *a: jnp.zeros((height, width)), vertices, faces, camera, size, sigma)
+        return out.astype(vertices.dtype)
+    kernel = lambda v, f, i, w, s: _dense_one(  # noqa: E731
+        v, f, i, w, s, height=height, width=width, near=cams.near, far=cams.far
+    )
+    out, _ = _render(kernel, vertices, faces, camera, size, sigma)
+    return out
+
+
+def silhouette_pairs_needed(
+    vertices: Float[ArrayLike, "*batch V 3"],
+    faces: Int[ArrayLike, "F 3"],
+    camera: Camera | Sequence[Camera],
+    size: int | tuple[int, int] | None = None,
+    sigma: float = DEFAULT_SIGMA,
+    *,
+    tile_size: int = 8,
+) -> int:
+    """The ``max_pairs`` that :func:`soft_silhouette` needs for these frames (eager, not jittable).
+
+    **Returns:** the largest number of (face, tile) pairs over the batch and the views (an int);
+    pass at least this (with a margin for motion) as ``max_pairs``.
+    """
+    vertices, faces = _check_mesh(vertices, faces)
+    sigma = _check_sigma(sigma)
+    cams, _ = _as_camera(camera)
+    height, width = _image_size(cams, size)
+    tile_size = int(min(tile_size, max(height, width)))
+
+    def kernel(v, f, i, w, s):
+        tri, valid = _project_faces(v, f, i, w, cams.near, cams.far)
+        _, _, nx, ny = _tile_ranges(tri, valid, s, height, width, tile_size)
+        return jnp.sum(nx * ny)
+
+    totals, _ = _render(kernel, vertices, faces, camera, size, sigma)
+    return int(np.max(np.asarray(totals))) if faces.shape[0] else 0
+
+
+def silhouette_loss(
+    pred: Float[ArrayLike, "*batch H W"],
+    target: Float[ArrayLike, "*batch H W"],
+    *,
+    kind: str = "mse",
+) -> Float[Array, " *batch"]:
+    """A differentiable mismatch between soft silhouettes and target masks, per image.
+
+    **Arguments:**
+
+    - ``pred``: (*batch, H, W) predicted silhouettes in [0, 1] (e.g. :func:`soft_silhouette`).
+    - ``target``: (*batch, H, W) target masks (bool or float in [0, 1]); leading axes broadcast
+      against ``pred``'s, the image size must match.
+    - ``kind``: ``"mse"``: mean over pixels of ``(pred - target)^2``; ``"iou"``: the soft IoU
+      loss ``1 - sum(p t) / sum(p + t - p t)`` (0 when both images are empty; NaN-safe).
+
+    **Returns:** (*batch,) one loss per image (sum or average them for several views).
+    """
+    pred = jnp.asarray(pred)
+    target = jnp.asarray(target)
+    if pred.ndim < 2 or target.ndim < 2:
+        raise ValueError(f"pred and target must be (*batch, H, W) images, got {pred.shape} and {target.shape}")
+    if pred.shape[-2:] != target.shape[-2:]:
+        raise ValueError(f"target mask of the wrong size: pred is {pred.shape[-2:]} (H, W), target {target.shape[-2:]}")
+    try:
+        np.broadcast_shapes(pred.shape, target.shape)
+    except ValueError:
+        raise ValueError(f"pred {pred.shape} and target {target.shape} batch axes do not broadcast") from None
+    if not jnp.issubdtype(pred.dtype, jnp.floating):
+        pred = pred.astype(float)
+    target = target.astype(pred.dtype)
+    if kind == "mse":
+        return jnp.mean(jnp.square(pred - target), axis=(-2, -1))
+    if kind == "iou":
+        inter = jnp.sum(pred * target, axis=(-2, -1))
+        union = jnp.sum(pred + target - pred * target, axis=(-2, -1))
+        nonempty = union > 0
+        return jnp.where(nonempty, 1.0 - inter / jnp.where(nonempty, union, 1.0), 0.0)
+    raise ValueError(f"kind must be 'mse' or 'iou', got {kind!r}")
