@@ -35,8 +35,8 @@ from benchmarks._common import best_time, timed, write_results  # noqa: E402
 
 SIZE = 512
 QUICK = bool(os.environ.get("BENCH_QUICK"))
-REPEAT = 3 if QUICK else 9  # interleaved rounds
-MIN_TIME = 0.4 if QUICK else 1.2  # seconds per round and contender, times 4
+REPEAT = 4 if QUICK else 25  # interleaved rounds
+BLOCK_S = 0.05 if QUICK else 0.08  # seconds per contender and round
 
 
 def load_mesh() -> tuple[np.ndarray, np.ndarray, str]:
@@ -178,18 +178,24 @@ def setup_pyrender(v, f, cam):
         return None, {}, f"pyrender failed on EGL: {type(err).__name__}: {err}"
 
 
-def interleaved_best(fns: dict, rounds: int, block_s: float) -> dict[str, float]:
-    """Best seconds per call of each function, measured in interleaved rounds so that every
-    contender sees the same machine load (the machine is shared)."""
+def interleaved_best(fns: dict, rounds: int, block_s: float) -> tuple[dict[str, float], dict[str, float]]:
+    """Best wall and best CPU seconds per call of each function, measured in interleaved rounds
+    so that every contender sees the same machine load (the machine is shared).
+
+    CPU time is that of the whole process (the GL driver's worker threads included): on a
+    loaded machine it measures the work a frame costs far more stably than wall time.
+    """
     number = {}
     for name, fn in fns.items():  # calibrate a block of about block_s seconds
-        t = best_time(fn, repeat=1, number=1)
-        number[name] = max(1, int(block_s / max(t, 1e-6)))
-    best = {name: float("inf") for name in fns}
+        number[name] = max(1, int(block_s / max(best_time(fn, repeat=1, number=1), 1e-6)))
+    wall = {name: float("inf") for name in fns}
+    cpu = {name: float("inf") for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
-            best[name] = min(best[name], best_time(fn, repeat=1, number=number[name]))
-    return best
+            c0 = time.process_time()
+            wall[name] = min(wall[name], best_time(fn, repeat=1, number=number[name]))
+            cpu[name] = min(cpu[name], (time.process_time() - c0) / number[name])
+    return wall, cpu
 
 
 def main() -> None:
@@ -204,93 +210,99 @@ def main() -> None:
     fns.update(setup_ceiling(v, f, cam))
     py_renderer, py_fns, peer = setup_pyrender(v, f, cam)
     fns.update(py_fns)
-    t = interleaved_best(fns, rounds=REPEAT, block_s=MIN_TIME / 4)
+    t, cpu = interleaved_best(fns, rounds=REPEAT, block_s=BLOCK_S)
     t["ours_views"] /= 8
+    cpu["ours_views"] /= 8
     res = renderer.render(v, f, cam)
     renderer.close()
     if py_renderer is not None:
         py_renderer.delete()
-    ours = {"setup": setup_ours_s, "rgbd": t["ours_rgbd"], "full": t["ours_full"], "sil": t["ours_sil"],
-            "views": t["ours_views"], "result": res}
-    ceiling = {"rgbd": t["ceiling_rgbd"], "sil": t["ceiling_sil"]}
-    if isinstance(peer, str):
-        peer = {"error": peer}
-    else:
-        peer.update(rgbd=t["pyrender_rgbd"], rgbd_new_mesh=t["pyrender_new_mesh"], sil=t["pyrender_depth"])
 
+    labels = {
+        "ours_rgbd": ("jaxhand Renderer", "rgb + depth"),
+        "ours_full": ("jaxhand Renderer", "rgb + depth + mask"),
+        "ours_views": ("jaxhand Renderer, 8 views per call", "rgb + depth"),
+        "ours_sil": ("jaxhand Renderer", "silhouette (bool)"),
+        "ceiling_rgbd": ("bare moderngl loop (ceiling)", "rgb + depth"),
+        "ceiling_sil": ("bare moderngl loop (ceiling)", "silhouette (uint8)"),
+        "pyrender_rgbd": ("pyrender, static scene", "rgb + depth"),
+        "pyrender_new_mesh": ("pyrender, new mesh per frame", "rgb + depth"),
+        "pyrender_depth": ("pyrender, static, DEPTH_ONLY", "depth (silhouette = depth > 0)"),
+    }
     rows = [
-        {"contender": "jaxhand Renderer", "output": "rgb + depth", "fps": fps(ours["rgbd"]), "ms_per_frame": 1e3 * ours["rgbd"]},
-        {"contender": "jaxhand Renderer", "output": "rgb + depth + mask", "fps": fps(ours["full"]), "ms_per_frame": 1e3 * ours["full"]},
-        {"contender": "jaxhand Renderer, 8 views/call", "output": "rgb + depth", "fps": fps(ours["views"]), "ms_per_frame": 1e3 * ours["views"]},
-        {"contender": "jaxhand Renderer", "output": "silhouette (bool)", "fps": fps(ours["sil"]), "ms_per_frame": 1e3 * ours["sil"]},
-        {"contender": "bare moderngl (ceiling)", "output": "rgb + depth", "fps": fps(ceiling["rgbd"]), "ms_per_frame": 1e3 * ceiling["rgbd"]},
-        {"contender": "bare moderngl (ceiling)", "output": "silhouette (uint8)", "fps": fps(ceiling["sil"]), "ms_per_frame": 1e3 * ceiling["sil"]},
+        {"contender": labels[k][0], "output": labels[k][1], "fps": fps(t[k]), "ms_per_frame": 1e3 * t[k],
+         "cpu_ms_per_frame": 1e3 * cpu[k]}
+        for k in labels
+        if k in t
     ]
     extra = {
         "mesh": {"source": source, "vertices": int(len(v)), "faces": int(len(f))},
         "resolution": [SIZE, SIZE],
-        "setup_s": {"jaxhand (context + shaders + first frame)": ours["setup"]},
+        "setup_s": {"jaxhand (context + shaders + first frame)": setup_ours_s},
+        "wall_s": t,
+        "cpu_s": cpu,
     }
-    ratio = {
-        "ours_vs_ceiling_rgbd": ceiling["rgbd"] / ours["rgbd"],
-        "ours_vs_ceiling_silhouette": ceiling["sil"] / ours["sil"],
+    pairs = {
+        "ours_vs_ceiling_rgbd": ("ceiling_rgbd", "ours_rgbd"),
+        "ours_vs_ceiling_silhouette": ("ceiling_sil", "ours_sil"),
+        "ours_vs_pyrender_static": ("pyrender_rgbd", "ours_rgbd"),
+        "ours_vs_pyrender_new_mesh": ("pyrender_new_mesh", "ours_rgbd"),
+        "ours_silhouette_vs_pyrender_depth_only": ("pyrender_depth", "ours_sil"),
     }
-    if "error" in peer:
-        notes_peer = f"pyrender was not measured: {peer['error']}."
+    ratio = {k: t[a] / t[b] for k, (a, b) in pairs.items() if a in t}
+    ratio_cpu = {k: cpu[a] / cpu[b] for k, (a, b) in pairs.items() if a in t}
+    extra["ratios_wall"] = ratio
+    extra["ratios_cpu"] = ratio_cpu
+    if isinstance(peer, str):
+        notes_peer = f"pyrender was not measured: {peer}."
     else:
-        rows += [
-            {"contender": "pyrender (static scene)", "output": "rgb + depth", "fps": fps(peer["rgbd"]), "ms_per_frame": 1e3 * peer["rgbd"]},
-            {"contender": "pyrender (new mesh per frame)", "output": "rgb + depth", "fps": fps(peer["rgbd_new_mesh"]), "ms_per_frame": 1e3 * peer["rgbd_new_mesh"]},
-            {"contender": "pyrender (static, DEPTH_ONLY)", "output": "depth (silhouette = depth > 0)", "fps": fps(peer["sil"]), "ms_per_frame": 1e3 * peer["sil"]},
-        ]
         extra["setup_s"]["pyrender (renderer + scene + first frame)"] = peer["setup"]
-        ratio.update(
-            ours_vs_pyrender_static=peer["rgbd"] / ours["rgbd"],
-            ours_vs_pyrender_new_mesh=peer["rgbd_new_mesh"] / ours["rgbd"],
-            ours_silhouette_vs_pyrender_depth_only=peer["sil"] / ours["sil"],
-        )
-        res = ours["result"]
         peer_mask = peer["depth"] > 0
         iou = float((peer_mask & res.mask).sum() / max((peer_mask | res.mask).sum(), 1))
         both = peer_mask & res.mask
         rel = float(np.median(np.abs(peer["depth"][both] - res.depth[both]) / res.depth[both])) if both.any() else float("nan")
         extra["agreement_with_pyrender"] = {"mask_iou": iou, "median_relative_depth_difference": rel}
         notes_peer = (
-            f"Agreement with pyrender on this camera: mask IoU {iou:.4f}, median relative depth difference {rel:.2e}."
+            f"Same picture as pyrender: mask IoU {iou:.4f}, median relative depth difference {rel:.2e} "
+            "(pyrender reads its depth buffer back and linearises it; ours writes camera z to a float target)."
         )
-    extra["ratios"] = ratio
+
+    def verdict(key, target, pct=False):
+        w, c = ratio[key], ratio_cpu[key]
+        fmt = (lambda x: f"{100 * x:.0f}%") if pct else (lambda x: f"{x:.2f}x")
+        ok = "met" if min(w, c) >= target else ("met by one measure only" if max(w, c) >= target else "NOT met")
+        return f"{fmt(w)} by wall time, {fmt(c)} by CPU time: {ok}"
+
     targets = []
     if "ours_vs_pyrender_static" in ratio:
-        r8 = ratio["ours_vs_pyrender_static"]
-        targets.append(f"**>= 8x pyrender** (static scene, its best case): {r8:.2f}x, {'met' if r8 >= 8 else 'NOT met'}"
-                       f" (against pyrender re-posing a mesh per frame: {ratio['ours_vs_pyrender_new_mesh']:.1f}x)")
-    rc = ratio["ours_vs_ceiling_rgbd"]
-    targets.append(f"**>= 70% of the bare moderngl ceiling**: {100 * rc:.0f}%, {'met' if rc >= 0.7 else 'NOT met'}")
+        targets.append("**>= 8x pyrender** (static scene, pyrender's best case): " + verdict("ours_vs_pyrender_static", 8))
+        targets.append("vs pyrender re-posing (a new mesh per frame, as posing needs): " + verdict("ours_vs_pyrender_new_mesh", 8))
+    targets.append("**>= 70% of the bare moderngl ceiling** (rgb + depth): " + verdict("ours_vs_ceiling_rgbd", 0.7, pct=True))
+    targets.append("silhouette vs the bare silhouette loop: " + verdict("ours_vs_ceiling_silhouette", 0.7, pct=True))
+    if "ours_silhouette_vs_pyrender_depth_only" in ratio:
+        targets.append("silhouette vs pyrender DEPTH_ONLY: " + verdict("ours_silhouette_vs_pyrender_depth_only", 8))
     import moderngl
 
     from render.rasterizer import _context
 
     with _context() as ctx:
         gl = f"{ctx.info['GL_RENDERER']} / {ctx.info['GL_VERSION']}"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     notes = "\n".join(
         [
             f"Mesh: {source}, {len(v)} vertices, {len(f)} faces; {SIZE}x{SIZE}; camera `default_views(v, 1, {SIZE}, {SIZE})[0]`.",
-            f"GL: {gl} (moderngl {moderngl.__version__}, EGL).",
-            "Ours re-uploads the vertices and recomputes normals every frame (a posed hand); best of "
-            f"{REPEAT} interleaved rounds (every contender measured in each round, so all see the same load "
-            "on this shared machine). Setup (context, shaders, first frame) is excluded from frames/s: "
-            + ", ".join(f"{k}: {s:.3f} s" for k, s in extra["setup_s"].items())
+            f"GL: {gl} (moderngl {moderngl.__version__}, EGL). Load average at the end: {load:.1f} on {os.cpu_count()} CPUs.",
+            "Ours re-uploads the vertices and recomputes normals every frame (a posed hand). "
+            f"fps = 1 / best wall time per frame over {REPEAT} interleaved rounds (each contender timed in every "
+            "round, so all see the same load on a shared machine); cpu_ms_per_frame = best process CPU time "
+            "per frame (all threads, the software rasterizer's workers included), the steadier measure under load. "
+            "Setup (context, shaders, first frame) is excluded: "
+            + ", ".join(f"{k}: {x:.3f} s" for k, x in extra["setup_s"].items())
             + ".",
             notes_peer,
             "",
             "Targets:",
-            *[f"- {t}" for t in targets],
-            f"- silhouette vs bare silhouette ceiling: {100 * ratio['ours_vs_ceiling_silhouette']:.0f}%"
-            + (
-                f"; vs pyrender DEPTH_ONLY: {ratio['ours_silhouette_vs_pyrender_depth_only']:.2f}x"
-                if "ours_silhouette_vs_pyrender_depth_only" in ratio
-                else ""
-            ),
+            *[f"- {x}" for x in targets],
         ]
     )
     path = write_results("render", rows, title="Headless rendering at 512x512: frames/s", notes=notes, extra=extra)

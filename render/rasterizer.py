@@ -36,7 +36,7 @@ import glob
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -401,6 +401,7 @@ class RenderResult:
     depth: np.ndarray | None
     mask: np.ndarray | None
     empty: np.ndarray
+    _rgba: np.ndarray | None = field(default=None, repr=False, compare=False)  # rgb's buffer
 
     def __getitem__(self, key: str) -> np.ndarray | None:
         if key not in ("rgb", "depth", "mask", "empty"):
@@ -511,6 +512,7 @@ class Renderer:
         self._ibo = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
         self._ibo_edges = keep(ctx.buffer(reserve=8 * 1024, dynamic=True))
         self._n_edges = 0
+        self._scratch_depth = None
         self._incidence = None
         self._pos32 = np.empty((0, 3), np.float32)
         v, i = self._vbo_pos, self._ibo
@@ -719,6 +721,7 @@ class Renderer:
         bone_color=(0.1, 0.1, 0.1),
         bone_width: float = 2.0,
         overlay_on_top: bool = True,
+        out: RenderResult | None = None,
     ) -> RenderResult:
         """Render a mesh (or a batch of posed meshes) from one or several cameras.
 
@@ -742,6 +745,9 @@ class Renderer:
           ``bone_color`` (see :func:`bones_from_parents`).
         - ``overlay_on_top``: True draws bones and markers over the surface; False depth-tests
           them against it (metric markers are then spheres that poke out of the surface).
+        - ``out``: a :class:`RenderResult` of an earlier call with the same outputs and shapes:
+          its arrays are overwritten in place instead of allocating new ones (an animation
+          loop: ``res = r.render(...); for ...: res = r.render(..., out=res)``).
 
         **Returns:** a :class:`RenderResult` (overlays appear only in ``rgb``).
         """
@@ -751,12 +757,12 @@ class Renderer:
                 vertices, faces, cameras, outputs=outputs, shading=shading, wireframe=wireframe,
                 edge_color=edge_color, joints=joints, joint_colors=joint_colors, marker_size=marker_size,
                 marker_units=marker_units, bones=bones, bone_color=bone_color, bone_width=bone_width,
-                overlay_on_top=overlay_on_top,
+                overlay_on_top=overlay_on_top, out=out,
             )
 
     def _render(
         self, vertices, faces, cameras, *, outputs, shading, wireframe, edge_color, joints, joint_colors,
-        marker_size, marker_units, bones, bone_color, bone_width, overlay_on_top,
+        marker_size, marker_units, bones, bone_color, bone_width, overlay_on_top, out,
     ) -> RenderResult:
         outputs = tuple(outputs)
         for o in outputs:
@@ -774,17 +780,47 @@ class Renderer:
         cams, has_views = self._cameras(cameras)
         self._set_faces(faces, v.shape[1])
         want_rgb, want_depth, want_mask = ("rgb" in outputs), ("depth" in outputs), ("mask" in outputs)
+        B, C, H, W = v.shape[0], len(cams), self.height, self.width
+        lead = ((B,) if batched else ()) + ((C,) if has_views else ())
+        if out is not None and not isinstance(out, RenderResult):
+            raise ValueError(f"out must be a RenderResult of an earlier render() call, got {type(out).__name__}")
+
+        def buffer(name, tail, dtype, wanted):
+            if not wanted:
+                return None
+            if out is None:
+                return np.empty((B, C) + tail, dtype)
+            arr = getattr(out, name)
+            if arr is None:
+                raise ValueError(
+                    f"out has no {name.lstrip('_').replace('rgba', 'rgb')} array: pass the result of a call with the same outputs"
+                )
+            if arr.shape != lead + tail or arr.dtype != dtype or not arr.flags.c_contiguous:
+                shown, got = (lead + tail, arr.shape) if name != "_rgba" else (lead + (H, W, 3), arr.shape[:-1] + (3,))
+                raise ValueError(
+                    f"out.{name.lstrip('_').replace('rgba', 'rgb')} must come from a call with the same outputs "
+                    f"and shapes: expected {np.dtype(dtype).name} {shown}, got {arr.dtype.name} {got}"
+                )
+            return arr.reshape((B, C) + tail)
+
         if not want_rgb and not want_depth:
-            mask = self._silhouette(v, cams)
+            mask = self._silhouette(v, cams, buffer("mask", (H, W), np.bool_, True))
             empty = ~mask.any(axis=(-2, -1))
             return self._finish(None, None, mask, empty, batched, has_views)
 
-        B, C, H, W = v.shape[0], len(cams), self.height, self.width
         jts, jcol, bone_idx = self._overlays(joints, joint_colors, bones, B) if want_rgb else (None, None, None)
         edge = _colors(edge_color, 1, "edge_color")[0] if wireframe else None
         bone_rgb = _colors(bone_color, 1, "bone_color")[0] if bones is not None else None
-        rgba = np.empty((B, C, H, W, 4), np.uint8) if want_rgb else None
-        depth = np.empty((B, C, H, W), np.float32) if (want_depth or want_mask) else None
+        rgba = buffer("_rgba", (H, W, 4), np.uint8, want_rgb)
+        if want_depth:
+            depth = buffer("depth", (H, W), np.float32, True)
+        elif want_mask:  # depth only as a scratch for the mask: keep one, never returned
+            if self._scratch_depth is None or self._scratch_depth.shape != (B, C, H, W):
+                self._scratch_depth = np.empty((B, C, H, W), np.float32)
+            depth = self._scratch_depth
+        else:
+            depth = None
+        mask_out = buffer("mask", (H, W), np.bool_, want_mask)
         empty = np.zeros((B, C), bool)
         uniforms = self._camera_uniforms(cams)
         ctx = self.ctx
@@ -841,11 +877,10 @@ class Renderer:
                     src.read_into(depth[b, c], components=1, attachment=att, dtype="f4", alignment=1)
         if depth is not None:
             empty = depth.min(axis=(-2, -1)) == np.inf  # cheaper than isfinite(...).any()
-        mask = np.isfinite(depth) if want_mask else None
-        rgb = None if rgba is None else rgba[..., :3]  # a view: no copy
-        return self._finish(rgb, depth if want_depth else None, mask, empty, batched, has_views)
+        mask = np.isfinite(depth, out=mask_out) if want_mask else None
+        return self._finish(rgba, depth if want_depth else None, mask, empty, batched, has_views)
 
-    def _finish(self, rgb, depth, mask, empty, batched, has_views) -> RenderResult:
+    def _finish(self, rgba, depth, mask, empty, batched, has_views) -> RenderResult:
         if empty.any():
             n = int(empty.sum())
             warnings.warn(
@@ -864,7 +899,9 @@ class Renderer:
                 x = x[0]
             return x
 
-        return RenderResult(rgb=shape(rgb), depth=shape(depth), mask=shape(mask), empty=shape(empty))
+        rgba = shape(rgba)
+        rgb = None if rgba is None else rgba[..., :3]  # a view: no copy
+        return RenderResult(rgb=rgb, depth=shape(depth), mask=shape(mask), empty=shape(empty), _rgba=rgba)
 
     def _overlays(self, joints, joint_colors, bones, B):
         if joints is None:
@@ -935,9 +972,8 @@ class Renderer:
 
     # ---------------------------------------------------------------------------- fast paths
 
-    def _silhouette(self, v: np.ndarray, cams: list[Camera]) -> np.ndarray:
-        B, C = v.shape[0], len(cams)
-        out = np.empty((B, C, self.height, self.width), np.uint8)
+    def _silhouette(self, v: np.ndarray, cams: list[Camera], out: np.ndarray) -> np.ndarray:
+        B = v.shape[0]
         uniforms = self._camera_uniforms(cams)
         ctx = self.ctx
         ctx.disable(ctx.DEPTH_TEST)  # any fragment marks the pixel: no depth test needed
@@ -948,21 +984,28 @@ class Renderer:
                 fbo.use()
                 fbo.clear(0.0, 0.0, 0.0, 0.0)
                 self._draw_mesh(self._vao_mask, self._prog_mask, u, False)
-                fbo.read_into(out[b, c], components=1, alignment=1)
+                fbo.read_into(out[b, c], components=1, alignment=1)  # bytes 0/1 = bool
         ctx.enable(ctx.DEPTH_TEST)
-        return out.view(np.bool_)
+        return out
 
-    def silhouette(self, vertices, faces, cameras) -> np.ndarray:
+    def silhouette(self, vertices, faces, cameras, *, out: np.ndarray | None = None) -> np.ndarray:
         """Boolean silhouette masks only (the fastest path); shapes as in :meth:`render`.
+
+        ``out``: an earlier result (a C-contiguous bool array of the output shape) to overwrite.
 
         **Returns:** (..., H, W) bool, True where the mesh covers the pixel centre. Views that
         see nothing issue an :class:`EmptyViewWarning`.
         """
-        return self.render(vertices, faces, cameras, outputs=("mask",)).mask
+        prev = None if out is None else RenderResult(None, None, out, np.zeros(()))
+        return self.render(vertices, faces, cameras, outputs=("mask",), out=prev).mask
 
-    def depth(self, vertices, faces, cameras) -> np.ndarray:
-        """Metric depth maps only: (..., H, W) float32 camera-frame z [m], +inf on the background."""
-        return self.render(vertices, faces, cameras, outputs=("depth",)).depth
+    def depth(self, vertices, faces, cameras, *, out: np.ndarray | None = None) -> np.ndarray:
+        """Metric depth maps only: (..., H, W) float32 camera-frame z [m], +inf on the background.
+
+        ``out``: an earlier result (a C-contiguous float32 array of the output shape) to overwrite.
+        """
+        prev = None if out is None else RenderResult(None, out, None, np.zeros(()))
+        return self.render(vertices, faces, cameras, outputs=("depth",), out=prev).depth
 
     def rgb(self, vertices, faces, cameras, **kwargs) -> np.ndarray:
         """Shaded images only: (..., H, W, 3) uint8; keyword arguments as in :meth:`render`."""

@@ -311,3 +311,28 @@ def test_clear_fallback_gives_the_same_frame(renderer, mesh, cams, monkeypatch):
     monkeypatch.setattr(rasterizer, "_CLEAR_BUFFER", None)  # no glClearBufferfv: two plain clears
     b = renderer.render(mesh.vertices, mesh.faces, cams[0])
     assert a.rgb.tobytes() == b.rgb.tobytes() and a.depth.tobytes() == b.depth.tobytes()
+
+
+def test_out_buffers_are_reused(renderer, mesh, cams):
+    v = np.asarray(mesh.vertices)
+    first = renderer.render(v, mesh.faces, cams)
+    moved = v + [0.005, 0.0, 0.0]
+    again = renderer.render(moved, mesh.faces, cams, out=first)
+    for name in ("rgb", "depth", "mask"):
+        assert np.shares_memory(getattr(again, name), getattr(first, name))
+    fresh = renderer.render(moved, mesh.faces, cams)
+    np.testing.assert_array_equal(again.rgb, fresh.rgb)
+    np.testing.assert_array_equal(again.depth, fresh.depth)
+    np.testing.assert_array_equal(again.mask, fresh.mask)
+    sil = renderer.silhouette(v, mesh.faces, cams[0])
+    sil2 = renderer.silhouette(moved, mesh.faces, cams[0], out=sil)
+    assert sil2 is not None and np.shares_memory(sil, sil2)
+    np.testing.assert_array_equal(sil2, fresh.mask[0])
+    d = renderer.depth(moved, mesh.faces, cams[1], out=np.empty((H, W), np.float32))
+    np.testing.assert_array_equal(d, fresh.depth[1])
+    with pytest.raises(ValueError, match=r"out.rgb must come from a call with the same outputs and shapes: expected uint8 \(96, 96, 3\)"):
+        renderer.render(v, mesh.faces, cams[0], out=first)
+    with pytest.raises(ValueError, match=r"out.depth must .* expected float32 \(96, 96\), got float32 \(3, 96, 96\)"):
+        renderer.render(v, mesh.faces, cams[0], outputs=("depth",), out=first)
+    with pytest.raises(ValueError, match="out has no rgb array"):
+        renderer.render(v, mesh.faces, cams, out=renderer.render(v, mesh.faces, cams, outputs=("depth",)))
