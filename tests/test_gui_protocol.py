@@ -11,6 +11,8 @@ import json
 import logging
 import math
 import re
+import threading
+import time
 import urllib.error
 import urllib.request
 
@@ -311,24 +313,38 @@ def test_presets_and_reset(client, model):
 
 
 def test_moves_that_pile_up_are_solved_once(client, server, model):
-    # Keep the solver thread busy with an export, then send a burst of moves: they queue up,
-    # and only the state after the last one is solved.
-    client.request({"type": "key_add"})
-    client.request({"type": "key_add", "time": 2.0})
-    client.send({"type": "export", "format": "gif", "width": 64, "height": 64, "fps": 12})
+    # Hold the solver thread, send a burst of moves: they queue up behind the first one, and
+    # only the state after the last one is solved.
+    gate = threading.Event()
+    server.server._solver.submit(gate.wait, 30)
     seqs = [client.send({"type": "set", "name": "M2x", "value": 0.01 * k, "gesture": "burst"}) for k in range(40)]
+    time.sleep(0.5)
+    gate.set()
     frames = []
     while True:
         f = client.frame()
         frames.append(f)
         if f["ack"] == seqs[-1]:
             break
-    assert len(frames) < 20
+    assert len(frames) <= 2  # the first move (already being solved when the rest came), then the last
     assert f["theta"][dof_index("M2x")] == pytest.approx(0.39, abs=1e-12)
     _check_mesh(model, f)
-    client.text("export")
     f = client.request({"type": "undo"})  # the whole burst was one gesture
     assert f["theta"][dof_index("M2x")] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_editor_stays_live_during_an_animation_export(client, server):
+    client.request({"type": "key_add"})
+    client.request({"type": "preset", "name": "fist"})
+    client.request({"type": "key_add", "time": 3.0})
+    gate = threading.Event()
+    server.server._render.pool.submit(gate.wait, 30)  # the render thread is busy
+    seq = client.send({"type": "export", "format": "gif", "width": 64, "height": 64, "fps": 4})
+    f = client.request({"type": "set", "name": "I2x", "value": 0.5})  # answered meanwhile
+    assert f["theta"][dof_index("I2x")] == pytest.approx(0.5)
+    assert not [m for m in client.texts if m["type"] == "export"]
+    gate.set()
+    assert client.text("export", seq)["frames"] == 13
 
 
 # ------------------------------------------------------------------------------ keyframes

@@ -114,11 +114,13 @@ def camera_from_dict(cam: dict[str, Any], width: int, height: int):
 
 
 class _RenderThread:
-    """One dedicated thread that owns the EGL context and the moderngl `Renderer`s."""
+    """One dedicated thread that owns the EGL context and the moderngl `Renderer`s: every GL
+    call of the server is made from `pool`'s single worker."""
 
     def __init__(self):
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxhand-gui-render")
+        self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxhand-gui-render")
         self._renderers: dict[tuple[int, int], Any] = {}
+        self._thread: threading.Thread | None = None
 
     def _renderer(self, width: int, height: int):
         from render.rasterizer import Renderer
@@ -128,17 +130,19 @@ class _RenderThread:
             self._renderers[key] = Renderer(width, height, samples=4)
         return self._renderers[key]
 
-    def render_frames(self, vertices: np.ndarray, faces: np.ndarray, cam: dict, width: int, height: int, **kw) -> np.ndarray:
-        def job():
-            import warnings
+    def render_frames(self, vertices: np.ndarray, faces: np.ndarray, cam: dict, width: int, height: int) -> np.ndarray:
+        """(N, H, W, 3) uint8 images of (N, V, 3) posed vertices. Call it on the render thread."""
+        import warnings
 
-            camera = camera_from_dict(cam, width, height)
-            r = self._renderer(width, height)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                return np.stack([r.render(v, faces, camera, outputs=("rgb",), **kw).rgb for v in vertices])
-
-        return self._pool.submit(job).result()
+        if self._thread is None:
+            self._thread = threading.current_thread()
+        if threading.current_thread() is not self._thread:
+            raise RuntimeError("render_frames must run on the editor's render thread")
+        camera = camera_from_dict(cam, width, height)
+        r = self._renderer(width, height)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return np.stack([r.render(v, faces, camera, outputs=("rgb",)).rgb for v in vertices])
 
     def close(self):
         def job():
@@ -147,10 +151,10 @@ class _RenderThread:
             self._renderers.clear()
 
         try:
-            self._pool.submit(job).result(timeout=10)
+            self.pool.submit(job).result(timeout=10)
         except Exception:  # noqa: BLE001 - closing is best effort
             pass
-        self._pool.shutdown(wait=False)
+        self.pool.shutdown(wait=False)
 
 
 class EditorServer:
@@ -430,17 +434,20 @@ class EditorServer:
             snap = session.shown.copy()
         return fmt, snap, cam, size[0], size[1], float(fps)
 
-    def _export_bytes(self, fmt, snap, cam, width, height, fps) -> tuple[str, bytes, str, dict]:
+    def _export_meshes(self, fmt, snap):
+        """The JAX part of an export (on the solver thread): posed vertices, (N, V, 3) float32."""
         m = self.model
-        if fmt == "session":
-            return "session.json", json.dumps(snap, indent=1).encode(), "application/json", {}
         if fmt in ("obj", "glb"):
-            v = m.pose_vertices(snap[None])[0]
-            return f"hand.{fmt}", _mesh_bytes(fmt, v, m.faces), "model/gltf-binary" if fmt == "glb" else "text/plain", {}
+            return m.pose_vertices(snap[None])
         mask, values = snap
-        theta = m.complete_theta(mask, values)
-        verts = m.pose_vertices(theta)
-        rgb = self._render.render_frames(verts, m.faces, cam, width, height)
+        return m.pose_vertices(m.complete_theta(mask, values))
+
+    def _export_file(self, fmt, verts, cam, width, height, fps) -> tuple[str, bytes, str, dict]:
+        """The rest of an export (on the render thread): GL rendering, encoding, mesh files."""
+        faces = self.model.faces
+        if fmt in ("obj", "glb"):
+            return f"hand.{fmt}", _mesh_bytes(fmt, verts[0], faces), "model/gltf-binary" if fmt == "glb" else "text/plain", {}
+        rgb = self._render.render_frames(verts, faces, cam, width, height)
         from render.animation import write_gif, write_mp4
 
         with tempfile.TemporaryDirectory(prefix="jaxhand-gui-") as tmp:
@@ -452,8 +459,15 @@ class EditorServer:
     async def _export(self, ws, loop, fmt, snap, cam, width, height, fps, seq) -> None:
         start = time.perf_counter()
         try:
-            # JAX work on the solver thread (in turn with live solves), GL on the render thread.
-            name, body, mime, extra = await loop.run_in_executor(self._solver, self._export_bytes, fmt, snap, cam, width, height, fps)
+            if fmt == "session":
+                name, body, mime, extra = "session.json", json.dumps(snap, indent=1).encode(), "application/json", {}
+            else:
+                # JAX on the solver thread (a moment, between live solves); GL and encoding on the
+                # render thread, so the editor stays live while a long animation is written.
+                verts = await loop.run_in_executor(self._solver, self._export_meshes, fmt, snap)
+                name, body, mime, extra = await loop.run_in_executor(
+                    self._render.pool, self._export_file, fmt, verts, cam, width, height, fps
+                )
         except Exception as err:  # noqa: BLE001 - reported to the page, the server goes on
             log.exception("export %s failed", fmt)
             await self._error(ws, f"export {fmt} failed: {type(err).__name__}: {err}", seq)
