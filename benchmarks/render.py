@@ -72,11 +72,20 @@ def setup_ours(v, f, cam):
     r.render(v, f, cam, outputs=("rgb", "depth"))
     setup = time.perf_counter() - start
     views = [cam] * 8
+    # the animation-loop form: each frame overwrites the previous result (out=), no allocation
+    prev = {
+        "rgbd": r.render(v, f, cam, outputs=("rgb", "depth")),
+        "full": r.render(v, f, cam),
+        "views": r.render(v, f, views, outputs=("rgb", "depth")),
+        "sil": r.silhouette(v, f, cam),
+    }
     fns = {
-        "ours_rgbd": lambda: r.render(v, f, cam, outputs=("rgb", "depth")),
-        "ours_full": lambda: r.render(v, f, cam),
-        "ours_views": lambda: r.render(v, f, views, outputs=("rgb", "depth")),
-        "ours_sil": lambda: r.silhouette(v, f, cam),
+        "ours_rgbd": lambda: r.render(v, f, cam, outputs=("rgb", "depth"), out=prev["rgbd"]),
+        "ours_rgbd_alloc": lambda: r.render(v, f, cam, outputs=("rgb", "depth")),
+        "ours_full": lambda: r.render(v, f, cam, out=prev["full"]),
+        "ours_views": lambda: r.render(v, f, views, outputs=("rgb", "depth"), out=prev["views"]),
+        "ours_sil": lambda: r.silhouette(v, f, cam, out=prev["sil"]),
+        "ours_sil_alloc": lambda: r.silhouette(v, f, cam),
     }
     return r, fns, setup
 
@@ -219,10 +228,12 @@ def main() -> None:
         py_renderer.delete()
 
     labels = {
-        "ours_rgbd": ("jaxhand Renderer", "rgb + depth"),
-        "ours_full": ("jaxhand Renderer", "rgb + depth + mask"),
-        "ours_views": ("jaxhand Renderer, 8 views per call", "rgb + depth"),
-        "ours_sil": ("jaxhand Renderer", "silhouette (bool)"),
+        "ours_rgbd": ("jaxhand Renderer (out=)", "rgb + depth"),
+        "ours_rgbd_alloc": ("jaxhand Renderer (new arrays)", "rgb + depth"),
+        "ours_full": ("jaxhand Renderer (out=)", "rgb + depth + mask"),
+        "ours_views": ("jaxhand Renderer (out=), 8 views per call", "rgb + depth"),
+        "ours_sil": ("jaxhand Renderer.silhouette (out=)", "silhouette (bool)"),
+        "ours_sil_alloc": ("jaxhand Renderer.silhouette (new array)", "silhouette (bool)"),
         "ceiling_rgbd": ("bare moderngl loop (ceiling)", "rgb + depth"),
         "ceiling_sil": ("bare moderngl loop (ceiling)", "silhouette (uint8)"),
         "pyrender_rgbd": ("pyrender, static scene", "rgb + depth"),
@@ -244,6 +255,8 @@ def main() -> None:
     }
     pairs = {
         "ours_vs_ceiling_rgbd": ("ceiling_rgbd", "ours_rgbd"),
+        "ours_new_arrays_vs_ceiling_rgbd": ("ceiling_rgbd", "ours_rgbd_alloc"),
+        "ours_new_arrays_vs_pyrender_static": ("pyrender_rgbd", "ours_rgbd_alloc"),
         "ours_vs_ceiling_silhouette": ("ceiling_sil", "ours_sil"),
         "ours_vs_pyrender_static": ("pyrender_rgbd", "ours_rgbd"),
         "ours_vs_pyrender_new_mesh": ("pyrender_new_mesh", "ours_rgbd"),
@@ -277,10 +290,19 @@ def main() -> None:
     if "ours_vs_pyrender_static" in ratio:
         targets.append("**>= 8x pyrender** (static scene, pyrender's best case): " + verdict("ours_vs_pyrender_static", 8))
         targets.append("vs pyrender re-posing (a new mesh per frame, as posing needs): " + verdict("ours_vs_pyrender_new_mesh", 8))
+        targets.append("the same with new output arrays each frame (no out=): "
+                       + verdict("ours_new_arrays_vs_pyrender_static", 8))
     targets.append("**>= 70% of the bare moderngl ceiling** (rgb + depth): " + verdict("ours_vs_ceiling_rgbd", 0.7, pct=True))
-    targets.append("silhouette vs the bare silhouette loop: " + verdict("ours_vs_ceiling_silhouette", 0.7, pct=True))
+    targets.append("the same with new output arrays each frame (no out=): "
+                   + verdict("ours_new_arrays_vs_ceiling_rgbd", 0.7, pct=True))
+
+    def info(key, pct=False):
+        fmt = (lambda x: f"{100 * x:.0f}%") if pct else (lambda x: f"{x:.2f}x")
+        return f"{fmt(ratio[key])} by wall time, {fmt(ratio_cpu[key])} by CPU time"
+
+    targets.append("(no target) silhouette vs the bare silhouette loop: " + info("ours_vs_ceiling_silhouette", pct=True))
     if "ours_silhouette_vs_pyrender_depth_only" in ratio:
-        targets.append("silhouette vs pyrender DEPTH_ONLY: " + verdict("ours_silhouette_vs_pyrender_depth_only", 8))
+        targets.append("(no target) silhouette vs pyrender DEPTH_ONLY: " + info("ours_silhouette_vs_pyrender_depth_only"))
     import moderngl
 
     from render.rasterizer import _context
@@ -292,7 +314,9 @@ def main() -> None:
         [
             f"Mesh: {source}, {len(v)} vertices, {len(f)} faces; {SIZE}x{SIZE}; camera `default_views(v, 1, {SIZE}, {SIZE})[0]`.",
             f"GL: {gl} (moderngl {moderngl.__version__}, EGL). Load average at the end: {load:.1f} on {os.cpu_count()} CPUs.",
-            "Ours re-uploads the vertices and recomputes normals every frame (a posed hand). "
+            "Ours re-uploads the vertices and recomputes normals every frame (a posed hand); `out=` passes the "
+            "previous frame's RenderResult to be overwritten (the animation-loop form), `new arrays` allocates "
+            "fresh outputs every frame (the default call). "
             f"fps = 1 / best wall time per frame over {REPEAT} interleaved rounds (each contender timed in every "
             "round, so all see the same load on a shared machine); cpu_ms_per_frame = best process CPU time "
             "per frame (all threads, the software rasterizer's workers included), the steadier measure under load. "

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -195,7 +196,9 @@ def write_mp4(
         raise ValueError(f"quality must be in [0, 10], got {quality}")
     frames, total = _frames_list(frames)
     path = _check_destination(path)
-    with _atomic(path, ".mp4") as tmp:
+    with _atomic(path, ".mp4") as tmp, warnings.catch_warnings():
+        # ffmpeg runs as a subprocess (fork + exec at once); JAX's fork warning does not apply
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
         n = 0
         shape = None
         writer = iio2.get_writer(
