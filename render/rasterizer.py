@@ -422,6 +422,14 @@ class Renderer:
       mask are always rendered without anti-aliasing.
     - ``background``: rgb background, floats in [0, 1] or uint8 (default white).
     - ``color``: surface colour (default :data:`SKIN`), floats in [0, 1] or uint8.
+    - ``lighting``: ``"vertex"`` (default: the Lambert + Blinn-Phong model evaluated per vertex
+      and interpolated, Gouraud; the fragment stage stays trivial, which is what a software
+      rasterizer such as llvmpipe is fast at) or ``"pixel"`` (the same model per pixel, Phong
+      shading; about 1.5x slower on llvmpipe, visually the same on the hand mesh).
+
+    Every method takes NumPy or JAX inputs and returns NumPy arrays; the GPU buffers are sized
+    once and overwritten each frame (grown only for a bigger mesh); pass ``out=`` to also reuse
+    the output arrays across frames.
 
     Use as a context manager (``with Renderer(512, 512) as r: ...``) or call :meth:`close`.
     The first Renderer creates the process-wide EGL context; if EGL cannot start, a
