@@ -20,6 +20,7 @@ Masks are data, not static arguments: one compilation serves every mask, under j
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
@@ -127,16 +128,20 @@ def natural_posture(
     tau_hat = jnp.asarray(tau_hat)
     check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
     dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
-    tau_hat = check_finite("tau_hat", tau_hat).astype(dtype)
+    tau_hat = tau_hat.astype(dtype)
     dyn = dyn.checked()
     h = dyn.hessian().astype(dtype)
-    b = dyn.rhs(tau_hat)
     lower, upper = _prepare_limits(limits, dtype)
     if lower is None:
-        # One Cholesky factorisation, then one (batch x 25) @ (25 x 25) product: the inverse of
-        # a 25x25 SPD matrix is cheap and exact to rounding, and a GEMM beats 10^5 triangular solves.
+        # One Cholesky factorisation, then one (batch x 25) @ (25 x 25) product plus a constant:
+        # the inverse of a 25x25 SPD matrix is cheap and exact to rounding, and one GEMM over the
+        # batch beats 10^5 triangular solves. NaN/inf in τ̂ always reach θ (H⁻¹ has a nonzero
+        # diagonal), so the finiteness check reads the output, saving a pass over the batch.
         h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(N_DOF, dtype=dtype))
-        return b @ h_inv
+        theta = tau_hat @ h_inv + h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype))
+        return eqx.error_if(theta, ~jnp.isfinite(jnp.sum(theta)), "tau_hat contains NaN or inf")
+    tau_hat = check_finite("tau_hat", tau_hat)
+    b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)
     zeros = jnp.zeros(N_DOF, dtype)
     return _batched(lambda b_: _box_minimum(h, b_, none, zeros, lower, upper), [b], b.shape[:-1])

@@ -1,8 +1,9 @@
 """Forward kinematics: joint angles to world transforms of every joint frame and fingertip.
 
-A pure function of (skeleton, theta). The kernel is written for one hand and vmapped over any
-leading batch shape; the chain is composed level by level (wrist, then all CMCs, then all
-MCPs, ...), so a batch of hands costs five small batched matrix products, not twenty.
+A pure function of (skeleton, theta), for any leading batch shape. Inside, the batch is the
+minor axis (arrays of shape (joints, 3, 3, batch)) so that XLA fuses the whole chain into a few
+loops vectorised over hands, and the chain is composed level by level (wrist, then all CMCs,
+then all MCPs, ...): five fused steps, not twenty dependent 3x3 products per hand.
 """
 
 from __future__ import annotations
@@ -77,41 +78,73 @@ class Kinematics(eqx.Module):
         return points[..., _KEYPOINT_GATHER, :]
 
 
-def _axis_rotations(theta: Float[Array, "25"], abduction_sign: float) -> Float[Array, "20 3 3"]:
-    """Per-joint DOF rotation ``Rz(abduction) @ Rx(flexion)`` (identity for joints without DOF)."""
-    flex = jnp.zeros(N_JOINTS, theta.dtype).at[_X_JOINT].set(theta[_X_DOF])
-    abd = jnp.zeros(N_JOINTS, theta.dtype).at[_Z_JOINT].set(abduction_sign * theta[_Z_DOF])
+def _dof_source() -> tuple[np.ndarray, np.ndarray]:
+    """For each joint, the index in a zero-padded theta (26 rows) of its flexion and abduction."""
+    flex_src = np.full(N_JOINTS, N_DOF)
+    abd_src = np.full(N_JOINTS, N_DOF)
+    flex_src[_X_JOINT], abd_src[_Z_JOINT] = _X_DOF, _Z_DOF
+    return flex_src, abd_src
+
+
+_FLEX_SRC, _ABD_SRC = _dof_source()
+
+
+def _mm(a, b):
+    """Products of 3x3 matrices stored (n, 3, 3, B), batch minor: multiply-and-sum that XLA fuses
+    and vectorises over the batch (tiny matmuls with a 3-wide minor axis do not vectorise)."""
+    rows = [[a[:, i, 0] * b[:, 0, k] + a[:, i, 1] * b[:, 1, k] + a[:, i, 2] * b[:, 2, k] for k in range(3)] for i in range(3)]
+    return jnp.stack([jnp.stack(r, axis=1) for r in rows], axis=1)
+
+
+def _mv(a, v):
+    """(n, 3, 3, B) matrices times (n, 3, B) vectors."""
+    return jnp.stack([a[:, i, 0] * v[:, 0] + a[:, i, 1] * v[:, 1] + a[:, i, 2] * v[:, 2] for i in range(3)], axis=1)
+
+
+def _level_parents() -> list[np.ndarray]:
+    """For each level after the wrist, the index of each joint's parent within the level above."""
+    out = []
+    for above, level in zip(_LEVELS[:-1], _LEVELS[1:]):
+        position = {j: i for i, j in enumerate(above)}
+        out.append(np.array([position[_PARENTS[j]] for j in level]))
+    return out
+
+
+_LEVEL_PARENTS = _level_parents()
+_LEVEL_ORDER = np.concatenate(_LEVELS)
+_JOINT_FROM_LEVEL_ORDER = np.argsort(_LEVEL_ORDER)
+_TIP_IN_LEVEL_ORDER = np.array([int(np.flatnonzero(_LEVEL_ORDER == p)[0]) for p in TIP_PARENTS])
+
+
+def _fk_kernel(skeleton: Skeleton, theta: Float[Array, "25 B"], root: Float[Array, "4 4 B"] | None):
+    """Forward kinematics of B hands with the batch as the minor axis (see `_mm`)."""
+    n_batch = theta.shape[-1]
+    padded = jnp.concatenate([theta, jnp.zeros((1, n_batch), theta.dtype)], axis=0)
+    flex, abd = padded[_FLEX_SRC], skeleton.abduction_sign * padded[_ABD_SRC]  # (20, B)
     cx, sx, cz, sz = jnp.cos(flex), jnp.sin(flex), jnp.cos(abd), jnp.sin(abd)
     zero = jnp.zeros_like(flex)
-    # Rz @ Rx, written out: rows of [[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]] @ [[1, 0, 0], [0, cx, -sx], [0, sx, cx]].
-    rows = [
-        [cz, -sz * cx, sz * sx],
-        [sz, cz * cx, -cz * sx],
-        [zero, sx, cx],
-    ]
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
-
-
-def _fk_single(skeleton: Skeleton, theta: Float[Array, "25"], root: Float[Array, "4 4"] | None):
-    local_r = skeleton.rest_rotations @ _axis_rotations(theta, skeleton.abduction_sign)
-    world_r = jnp.zeros_like(local_r)
-    world_t = jnp.zeros_like(skeleton.offsets)
-    if root is None:
-        world_r = world_r.at[0].set(local_r[0])
-        world_t = world_t.at[0].set(skeleton.offsets[0])
-    else:
-        world_r = world_r.at[0].set(root[:3, :3] @ local_r[0])
-        world_t = world_t.at[0].set(root[:3, :3] @ skeleton.offsets[0] + root[:3, 3])
-    for level in _LEVELS[1:]:
-        parent = _PARENTS[level]
-        pr = world_r[parent]
-        world_r = world_r.at[level].set(pr @ local_r[level])
-        world_t = world_t.at[level].set(jnp.einsum("jab,jb->ja", pr, skeleton.offsets[level]) + world_t[parent])
-    tp = np.array(TIP_PARENTS)
-    tips = jnp.einsum("jab,jb->ja", world_r[tp], skeleton.tip_offsets) + world_t[tp]
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], theta.dtype), (N_JOINTS, 1, 4))
-    transforms = jnp.concatenate([jnp.concatenate([world_r, world_t[:, :, None]], axis=-1), bottom], axis=-2)
-    return transforms, tips
+    # Rz(abduction) @ Rx(flexion), written out.
+    dof_r = jnp.stack(
+        [jnp.stack(row, axis=1) for row in ([cz, -sz * cx, sz * sx], [sz, cz * cx, -cz * sx], [zero, sx, cx])], axis=1
+    )  # (20, 3, 3, B)
+    local_r = _mm(skeleton.rest_rotations[..., None], dof_r)
+    offsets = jnp.broadcast_to(skeleton.offsets[:, :, None], (N_JOINTS, 3, n_batch))
+    r0, t0 = local_r[:1], offsets[:1]
+    if root is not None:
+        r0, t0 = _mm(root[None, :3, :3], r0), _mv(root[None, :3, :3], t0) + root[None, :3, 3]
+    rs, ts = [r0], [t0]
+    for level, parent in zip(_LEVELS[1:], _LEVEL_PARENTS):
+        pr, pt = rs[-1][parent], ts[-1][parent]
+        rs.append(_mm(pr, local_r[level]))
+        ts.append(_mv(pr, offsets[level]) + pt)
+    world_r = jnp.concatenate(rs, axis=0)  # level order
+    world_t = jnp.concatenate(ts, axis=0)
+    tip_offsets = jnp.broadcast_to(skeleton.tip_offsets[:, :, None], (len(TIP_PARENTS), 3, n_batch))
+    tips = _mv(world_r[_TIP_IN_LEVEL_ORDER], tip_offsets) + world_t[_TIP_IN_LEVEL_ORDER]
+    world_r, world_t = world_r[_JOINT_FROM_LEVEL_ORDER], world_t[_JOINT_FROM_LEVEL_ORDER]
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], theta.dtype)[None, None, :, None], (N_JOINTS, 1, 4, n_batch))
+    transforms = jnp.concatenate([jnp.concatenate([world_r, world_t[:, :, None]], axis=2), bottom], axis=1)
+    return jnp.moveaxis(transforms, -1, 0), jnp.moveaxis(tips, -1, 0)
 
 
 def forward_kinematics(
@@ -135,14 +168,12 @@ def forward_kinematics(
     theta = check_finite("theta", theta)
     theta = theta.astype(jnp.result_type(theta.dtype, skeleton.offsets.dtype, float))
     batch = theta.shape[:-1]
-    flat = theta.reshape(-1, N_DOF)
-    if root is None:
-        transforms, tips = jax.vmap(lambda t: _fk_single(skeleton, t, None))(flat)
-    else:
+    flat = theta.reshape(-1, N_DOF).T
+    if root is not None:
         root = jnp.asarray(root, theta.dtype)
         check_trailing_shape("root", root, (4, 4))
-        root = jnp.broadcast_to(root, batch + (4, 4)).reshape(-1, 4, 4)
-        transforms, tips = jax.vmap(lambda t, r: _fk_single(skeleton, t, r))(flat, root)
+        root = jnp.moveaxis(jnp.broadcast_to(root, batch + (4, 4)).reshape(-1, 4, 4), 0, -1)
+    transforms, tips = _fk_kernel(skeleton, flat, root)
     return Kinematics(transforms.reshape(batch + (N_JOINTS, 4, 4)), tips.reshape(batch + (5, 3)))
 
 
