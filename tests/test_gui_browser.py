@@ -280,6 +280,22 @@ def test_bad_input_is_reported_on_the_page_and_the_server_goes_on(page, tmp_path
     assert page.inner_text("#status") == "connected"
 
 
+def test_drive_mode_sets_direct_inputs(page, model):
+    from jaxhand.equilibrium import natural_posture
+
+    h = act(page, lambda: page.check("input[name=mode][value=drive]"))
+    assert h["mode"] == "drive"
+    assert page.get_attribute('input[data-dof="I3x"]', "max") == "2"  # the sliders now span τ̂ [N·m]
+    h = act(page, lambda: page.fill('input[data-dof="I3x"]', "1.5"))
+    tau = np.asarray(h["tau"])
+    assert tau[dof_index("I3x")] == pytest.approx(1.5)
+    expected = np.asarray(natural_posture(model.dynamics, jnp.asarray(tau), limits=model.limits))
+    np.testing.assert_allclose(h["theta"], expected, atol=1e-9)
+    np.testing.assert_allclose(vertices(page), pose(model, h["theta"]), atol=1e-5)
+    h = act(page, lambda: page.check("input[name=mode][value=pin]"))
+    assert h["mode"] == "pin"
+
+
 def test_toggles_change_the_drawing(page):
     plain = page.evaluate("() => window.__jaxhandGui.canvasStats()")
     page.check("#show-wireframe")
