@@ -133,6 +133,9 @@ def test_batches_equal_single_renders(renderer, mesh, cams):
     np.testing.assert_array_equal(stacked.rgb, batch.rgb[1])
     one_pose = renderer.render(poses[2], mesh.faces, cams)
     np.testing.assert_array_equal(one_pose.depth, batch.depth[2])
+    # float32 inputs (what users run) give the same frame: the GPU works in float32 anyway
+    f32 = renderer.render(jnp.asarray(poses[0], jnp.float32), mesh.faces.astype(np.int32), cams)
+    np.testing.assert_array_equal(f32.depth, batch.depth[0])
 
 
 def test_markers_land_on_projected_joints(renderer, mesh, joints, cams):
