@@ -1,0 +1,7 @@
+"""``python -m render.gui [--host H] [--port P] [--open]``: the pose editor (as ``jaxhand gui``)."""
+
+import sys
+
+from .server import main
+
+sys.exit(main())
