@@ -27,6 +27,9 @@ def test_png_round_trip(tmp_path):
     assert iio.imread(tmp_path / "f.png").tolist()[0] == [0, 23, 46, 70]
     write_png(tmp_path / "m.png", np.eye(3, dtype=bool))
     assert iio.imread(tmp_path / "m.png").max() == 255
+    rgba = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=-1)
+    write_png(tmp_path / "v.png", rgba[..., :3])  # a strided view, as Renderer returns rgb
+    np.testing.assert_array_equal(iio.imread(tmp_path / "v.png"), img)
     assert not _leftovers(tmp_path)
 
 
