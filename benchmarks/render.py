@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from benchmarks._common import best_time, timed, write_results  # noqa: E402
+from benchmarks._common import best_time, write_results  # noqa: E402
 
 SIZE = 512
 QUICK = bool(os.environ.get("BENCH_QUICK"))
