@@ -25,7 +25,9 @@ Outputs (all NumPy):
 The leading axes ``...`` are the pose batch axis (if ``vertices`` is (B, V, 3)) followed by the
 view axis (if ``cameras`` is a list or a batched :class:`~render.camera.Camera`).
 
-The GL context is bound to the thread that created it: use a Renderer from one thread.
+Each call makes the shared context current on the calling thread and restores the previous
+one afterwards (so other GL libraries in the process, e.g. pyrender, are undisturbed), and a
+Renderer may be used from any thread, one call at a time; calls must not run concurrently.
 """
 
 from __future__ import annotations
