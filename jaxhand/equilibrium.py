@@ -108,6 +108,7 @@ def _prepare_limits(limits: JointLimits | None, dtype):
     return limits.lower.astype(dtype), limits.upper.astype(dtype)
 
 
+@eqx.filter_jit
 def natural_posture(
     dyn: Dynamics,
     tau_hat: Float[Array, "*batch 25"],
@@ -147,6 +148,7 @@ def natural_posture(
     return _batched(lambda b_: _box_minimum(h, b_, none, zeros, lower, upper), [b], b.shape[:-1])
 
 
+@eqx.filter_jit
 def complete_posture(
     dyn: Dynamics,
     known_mask: Bool[Array, "*batch 25"],

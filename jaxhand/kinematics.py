@@ -147,6 +147,7 @@ def _fk_kernel(skeleton: Skeleton, theta: Float[Array, "25 B"], root: Float[Arra
     return jnp.moveaxis(transforms, -1, 0), jnp.moveaxis(tips, -1, 0)
 
 
+@eqx.filter_jit
 def forward_kinematics(
     skeleton: Skeleton,
     theta: Float[Array, "*batch 25"],
