@@ -184,7 +184,11 @@ def main() -> None:
     verdict = "; ".join(
         f"{case} {mode} at batch 256: x{s:.2f} ({'met' if s >= TARGET else 'NOT met'})" for (case, mode), s in at_256.items()
     )
+    load = os.getloadavg()
     notes = (
+        f"Load average during the run (1, 5, 15 min): {load[0]:.1f}, {load[1]:.1f}, {load[2]:.1f} on "
+        f"{os.cpu_count()} CPUs; every timing round lasts at least 0.2 s so that contention is averaged alike "
+        "on both sides. "
         f"Mesh: default hand surface from `{source}`, {n_vert} vertices, {surface.num_faces} triangles, 20 joint "
         f"frames; float32 on CPU (jax {jax.__version__}, torch {torch.__version__}, torch threads "
         f"{torch.get_num_threads()}). speedup = peer time / jaxhand time. Target: at least x{TARGET:g} against smplx "
@@ -194,7 +198,8 @@ def main() -> None:
         "slow on XLA's CPU backend); smplx computes no normals, so they have no peer."
     )
     path = write_results("skinning", rows, title="Linear-blend skinning: jaxhand.skin vs smplx lbs (CPU)", notes=notes,
-                         extra={"target_speedup": TARGET, "source": source, "vertices": n_vert, "checks": checks})
+                         extra={"target_speedup": TARGET, "source": source, "vertices": n_vert, "checks": checks,
+                                "load_average": list(load)})
     print(notes)
     print(f"wrote {path}")
 
