@@ -100,6 +100,16 @@ class Hand(eqx.Module):
         dynamics and limits). **Returns:** theta (*batch, 25) [rad]."""
         return complete_posture(self.dynamics, known_mask, known_values, tau_hat, limits=self.limits)
 
+    def export(self, path: str | os.PathLike, theta: Float[Array, "25"] | None = None, root=None) -> Path:
+        """Write the hand posed at `theta` (default: rest) as OBJ, PLY or GLB, with its vertex
+        normals (see `export_mesh`). **Returns:** the path written."""
+        if theta is None:
+            theta = jnp.zeros(25, self.surface.vertices.dtype)
+        if jnp.ndim(theta) != 1:
+            raise ValueError(f"export: theta must have shape (25,) (one posture), got {jnp.shape(theta)}")
+        vertices, normals = self.pose(theta, root)
+        return export_mesh(path, vertices, self.surface.faces, normals)
+
     def scaled(self, factor: float) -> "Hand":
         """The same hand scaled by `factor` about its wrist (skeleton and surface together)."""
         if not factor > 0:

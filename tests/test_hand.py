@@ -130,6 +130,16 @@ def test_export_round_trip(glb_hand, tmp_path, ext):
     np.testing.assert_allclose(mesh.vertices, np.asarray(v), atol=1e-6)
 
 
+def test_hand_export(small_hand, tmp_path):
+    import trimesh
+
+    path = small_hand.export(tmp_path / "rest.ply")
+    mesh = trimesh.load(path, process=False)
+    np.testing.assert_allclose(mesh.vertices, np.asarray(small_hand.surface.vertices), atol=1e-6)
+    with pytest.raises(ValueError, match=r"theta must have shape \(25,\)"):
+        small_hand.export(tmp_path / "x.obj", jnp.zeros((2, 25)))
+
+
 def test_export_errors(glb_hand, tmp_path):
     v = glb_hand.surface.vertices
     with pytest.raises(ValueError, match=r"unsupported file extension '\.stl'"):
