@@ -1,0 +1,15 @@
+from .coupling import CouplingEstimate as CouplingEstimate
+from .coupling import estimate_coupling as estimate_coupling
+from .coupling import plot_coupling as plot_coupling
+from .fit import FitResult as FitResult
+from .fit import Identifiability as Identifiability
+from .fit import PostureData as PostureData
+from .fit import fit_dynamics as fit_dynamics
+from .fit import fit_dynamics_batch as fit_dynamics_batch
+from .fit import fitting_loss as fitting_loss
+from .fit import posture_residuals as posture_residuals
+from .fit import predict_postures as predict_postures
+from .synthetic import FlexionSession as FlexionSession
+from .synthetic import flexion_cycles as flexion_cycles
+from .synthetic import sample_dynamics as sample_dynamics
+from .synthetic import sample_postures as sample_postures
