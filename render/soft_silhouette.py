@@ -71,6 +71,7 @@ __all__ = [
 _CUTOFF = 20.0
 
 DEFAULT_SIGMA = 0.5  # [px^2]
+_TRACED_SIGMA_BOUND = 4.0  # [px^2] the default max_pairs assumes this when sigma is traced
 
 
 # ----------------------------------------------------------------------------------------------
@@ -362,15 +363,18 @@ def _dense_one(vertices, faces, intrinsics, world_to_camera, sigma, *, height, w
     return -jnp.expm1(log_empty).reshape(height, width)
 
 
-def _default_max_pairs(n_faces: int, height: int, width: int, tile_size: int) -> int:
+def _default_max_pairs(n_faces: int, height: int, width: int, tile_size: int, sigma) -> int:
+    """1.5 x the tiles a face of 2 px overlaps once dilated (``(1 + (2 r + 2) / B)^2``), + 2 T."""
+    if isinstance(sigma, jax.core.Tracer):
+        sigma = _TRACED_SIGMA_BOUND
+    radius = math.sqrt(_CUTOFF * float(sigma))
     n_tiles = -(-height // tile_size) * -(-width // tile_size)
-    return int(min(n_faces * n_tiles, 6 * n_faces + 2 * n_tiles))
+    per_face = 1.5 * (1.0 + (2.0 * radius + 2.0) / tile_size) ** 2
+    return int(min(n_faces * n_tiles, math.ceil(n_faces * per_face) + 2 * n_tiles))
 
 
-def _render(kernel, vertices, faces, camera, size, sigma):
+def _render(kernel, vertices, faces, cams, single, height, width, sigma):
     """Map ``kernel(vertices (V,3), faces, intrinsics, w2c, sigma)`` over the batch and views."""
-    cams, single = _as_camera(camera)
-    height, width = _image_size(cams, size)
     intr = _scaled_intrinsics(cams, height, width)
     cam_batch = cams.batch_shape
     intr = intr.reshape(-1, 4)
@@ -392,7 +396,34 @@ def _render(kernel, vertices, faces, camera, size, sigma):
         out = jax.tree_util.tree_map(lambda x: x.reshape((n_mesh, n_view) + x.shape[1:]), out)
     view_shape = () if single else cam_batch
     reshape = lambda x: x.reshape(batch + view_shape + x.shape[2:])  # noqa: E731
-    return jax.tree_util.tree_map(reshape, out), (height, width, cams)
+    return jax.tree_util.tree_map(reshape, out)
+
+
+@eqx.filter_jit
+def _tiled(vertices, faces, cams, single, height, width, sigma, tile_size, max_pairs):
+    if faces.shape[0] == 0:
+        return _render(lambda *a: jnp.zeros((height, width)), vertices, faces, cams, single, height, width, sigma)
+    kernel = lambda v, f, i, w, s: _tiled_one(  # noqa: E731
+        v, f, i, w, s, height=height, width=width, near=cams.near, far=cams.far, tile_size=tile_size,
+        max_pairs=max_pairs,
+    )
+    out, total = _render(kernel, vertices, faces, cams, single, height, width, sigma)
+    return eqx.error_if(
+        out,
+        jnp.any(total > max_pairs),
+        "soft_silhouette: the frame needs more (face, tile) pairs than max_pairs; pass a larger "
+        "max_pairs (see silhouette_pairs_needed), a larger tile_size or a smaller sigma",
+    )
+
+
+@eqx.filter_jit
+def _dense(vertices, faces, cams, single, height, width, sigma, fast=True):
+    if faces.shape[0] == 0:
+        return _render(lambda *a: jnp.zeros((height, width)), vertices, faces, cams, single, height, width, sigma)
+    kernel = lambda v, f, i, w, s: _dense_one(  # noqa: E731
+        v, f, i, w, s, height=height, width=width, near=cams.near, far=cams.far, fast=fast
+    )
+    return _render(kernel, vertices, faces, cams, single, height, width, sigma)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -427,9 +458,13 @@ def soft_silhouette(
     - ``sigma``: sharpness [px^2, squared pixels of the rendered image], > 0; a Python float or a
       (traced) scalar. Default 0.5.
     - ``tile_size``: tile edge [px] (static).
-    - ``max_pairs``: static capacity of the (face, tile) pair list; default
-      ``min(F * tiles, 6 F + 2 tiles)``. Raises at run time (``eqx.error_if``) when a frame
-      needs more (see :func:`silhouette_pairs_needed`).
+    - ``max_pairs``: static capacity of the (face, tile) pair list. The default,
+      ``1.5 F (1 + (2 sqrt(20 sigma) + 2) / tile_size)^2 + 2 tiles``, fits meshes whose faces
+      span up to ~2 px, like the default hand seen whole at 32 to 256 px (with 1.5x to 2x
+      room); a traced ``sigma`` is assumed <= 4 px^2 for it. A frame that needs more raises at
+      run time (``eqx.error_if``); for close-ups, coarse meshes or a traced sigma schedule,
+      pass ``max_pairs`` from :func:`silhouette_pairs_needed` (times a margin for motion).
+      Run time is proportional to it.
 
     **Returns:** (*batch, H, W) for a single camera, (*batch, *views, H, W) for several; values in
     [0, 1], row 0 at the top of the image. Faces with a vertex outside ``(near, far)`` are dropped.
@@ -438,28 +473,15 @@ def soft_silhouette(
     sigma = _check_sigma(sigma)
     if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
         raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
-    cams, _ = _as_camera(camera)
+    cams, single = _as_camera(camera)
     height, width = _image_size(cams, size)
     tile_size = int(min(tile_size, max(height, width)))
-    n_faces = faces.shape[0]
-    if n_faces == 0:
-        out, _ = _render(lambda *a: jnp.zeros((height, width)), vertices, faces, camera, size, sigma)
-        return out.astype(vertices.dtype)
     if max_pairs is None:
-        max_pairs = _default_max_pairs(n_faces, height, width, tile_size)
+        max_pairs = _default_max_pairs(max(faces.shape[0], 1), height, width, tile_size, sigma)
     if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
         raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
-    kernel = lambda v, f, i, w, s: _tiled_one(  # noqa: E731
-        v, f, i, w, s, height=height, width=width, near=cams.near, far=cams.far, tile_size=tile_size,
-        max_pairs=int(max_pairs),
-    )
-    (out, total), _ = _render(kernel, vertices, faces, camera, size, sigma)
-    return eqx.error_if(
-        out,
-        jnp.any(total > max_pairs),
-        "soft_silhouette: the frame needs more (face, tile) pairs than max_pairs; pass a larger "
-        "max_pairs (see silhouette_pairs_needed), a larger tile_size or a smaller sigma",
-    )
+    out = _tiled(vertices, faces, cams, single, height, width, sigma, tile_size, int(max_pairs))
+    return out.astype(vertices.dtype) if faces.shape[0] == 0 else out
 
 
 def dense_soft_silhouette(
@@ -476,16 +498,10 @@ def dense_soft_silhouette(
     """
     vertices, faces = _check_mesh(vertices, faces)
     sigma = _check_sigma(sigma)
-    cams, _ = _as_camera(camera)
+    cams, single = _as_camera(camera)
     height, width = _image_size(cams, size)
-    if faces.shape[0] == 0:
-        out, _ = _render(lambda *a: jnp.zeros((height, width)), vertices, faces, camera, size, sigma)
-        return out.astype(vertices.dtype)
-    kernel = lambda v, f, i, w, s: _dense_one(  # noqa: E731
-        v, f, i, w, s, height=height, width=width, near=cams.near, far=cams.far
-    )
-    out, _ = _render(kernel, vertices, faces, camera, size, sigma)
-    return out
+    out = _dense(vertices, faces, cams, single, height, width, sigma)
+    return out.astype(vertices.dtype) if faces.shape[0] == 0 else out
 
 
 def silhouette_pairs_needed(
@@ -504,17 +520,19 @@ def silhouette_pairs_needed(
     """
     vertices, faces = _check_mesh(vertices, faces)
     sigma = _check_sigma(sigma)
-    cams, _ = _as_camera(camera)
+    cams, single = _as_camera(camera)
     height, width = _image_size(cams, size)
     tile_size = int(min(tile_size, max(height, width)))
+    if faces.shape[0] == 0:
+        return 0
 
     def kernel(v, f, i, w, s):
         tri, valid = _project_faces(v, f, i, w, cams.near, cams.far)
         _, _, nx, ny = _tile_ranges(tri, valid, s, height, width, tile_size)
         return jnp.sum(nx * ny)
 
-    totals, _ = _render(kernel, vertices, faces, camera, size, sigma)
-    return int(np.max(np.asarray(totals))) if faces.shape[0] else 0
+    totals = eqx.filter_jit(_render)(kernel, vertices, faces, cams, single, height, width, sigma)
+    return int(np.max(np.asarray(totals)))
 
 
 def silhouette_loss(
