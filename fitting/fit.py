@@ -24,9 +24,9 @@ nonzero input, else ``"geometric_mean"``.
 
 **The posture model and its derivative.** The residual solves the same equations as
 `jaxhand.equilibrium` (tested against it to rounding), through a Cholesky solve with a custom
-JVP ``dθ = H⁻¹(db − dH θ)`` that reuses the factor. Forward-mode Jacobians through
-``jnp.linalg.cholesky``'s own JVP rule cost ~30x more on CPU, so the optimiser's Jacobian uses
-this one; ``implementation="core"`` differentiates through `natural_posture` /
+JVP ``dθ = H⁻¹(db − dH θ)`` evaluated with the saved inverse (matrix products only).
+Forward-mode Jacobians through ``jnp.linalg.cholesky``/``cho_solve``'s own rules run batched
+triangular solves, which cost ~30x more on CPU, so the optimiser's Jacobian uses this one; ``implementation="core"`` differentiates through `natural_posture` /
 `complete_posture` themselves instead (slower, same numbers). The default linear solver of the
 Levenberg–Marquardt steps is ``lineax.Normal(lineax.Cholesky())`` (the p×p normal equations)
 rather than QR of the (n·25)×p Jacobian, which XLA's CPU QR makes ~20x slower.
@@ -130,19 +130,26 @@ class PostureData(eqx.Module):
 # The posture model with a cheap forward-mode derivative
 
 
+def _spd_inverse(h: Float[Array, "25 25"]) -> Float[Array, "25 25"]:
+    # Exact to rounding for these small SPD systems; one factorisation, then GEMMs only.
+    return jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(h.shape[-1], dtype=h.dtype))
+
+
 @jax.custom_jvp
 def _spd_solve(h: Float[Array, "25 25"], b: Float[Array, "25 k"]) -> Float[Array, "25 k"]:
-    return jsl.cho_solve((jnp.linalg.cholesky(h), True), b)
+    return _spd_inverse(h) @ b
 
 
 @_spd_solve.defjvp
 def _spd_solve_jvp(primals, tangents):
+    # dx = H⁻¹(db − dH x): matrix products with the saved inverse, so the optimiser's
+    # forward-mode Jacobian (p tangents at once) needs no batched triangular solves, which
+    # XLA's CPU backend runs very slowly.
     h, b = primals
     dh, db = tangents
-    chol = jnp.linalg.cholesky(h)
-    x = jsl.cho_solve((chol, True), b)
-    dx = jsl.cho_solve((chol, True), db - dh @ x)
-    return x, dx
+    h_inv = _spd_inverse(h)
+    x = h_inv @ b
+    return x, h_inv @ (db - dh @ x)
 
 
 def _posture_model(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:
