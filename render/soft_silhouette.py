@@ -71,6 +71,7 @@ __all__ = [
 _CUTOFF = 20.0
 
 DEFAULT_SIGMA = 0.5  # [px^2]
+DEFAULT_TILE_SIZE = 4  # [px] fastest of 4, 8, 16 for the default hand at 128 and 256 px on CPU
 _TRACED_SIGMA_BOUND = 4.0  # [px^2] the default max_pairs assumes this when sigma is traced
 
 
@@ -437,7 +438,7 @@ def soft_silhouette(
     size: int | tuple[int, int] | None = None,
     sigma: float | Float[ArrayLike, ""] = DEFAULT_SIGMA,
     *,
-    tile_size: int = 8,
+    tile_size: int = DEFAULT_TILE_SIZE,
     max_pairs: int | None = None,
 ) -> Float[Array, "*batch *views H W"]:
     """Differentiable soft silhouette of a triangle mesh, tiled for bounded memory.
@@ -511,7 +512,7 @@ def silhouette_pairs_needed(
     size: int | tuple[int, int] | None = None,
     sigma: float = DEFAULT_SIGMA,
     *,
-    tile_size: int = 8,
+    tile_size: int = DEFAULT_TILE_SIZE,
 ) -> int:
     """The ``max_pairs`` that :func:`soft_silhouette` needs for these frames (eager, not jittable).
 

@@ -71,16 +71,16 @@ def test_matches_moderngl_as_sigma_shrinks():
     assert ious[-1].min() >= 0.97, ious
 
 
-@pytest.mark.parametrize("sigma", [0.3, 2.0])
-def test_equals_dense(sigma):
+def test_equals_dense():
     v, f = _small_mesh()
     batch = np.stack([v, v + np.array([0.004, 0.0, -0.003])])
     cams = _cams()
-    tiled = soft_silhouette(batch, f, cams, sigma=sigma, tile_size=8)
-    dense = dense_soft_silhouette(batch, f, cams, sigma=sigma)
-    assert tiled.shape == dense.shape == (2, 2, 21, 28)
-    assert 0.05 < float(tiled.mean()) < 0.9
-    np.testing.assert_allclose(tiled, dense, atol=1e-6)
+    for sigma, tile_size in ((2.0, 8), (0.3, 4)):
+        tiled = soft_silhouette(batch, f, cams, sigma=sigma, tile_size=tile_size)
+        dense = dense_soft_silhouette(batch, f, cams, sigma=sigma)
+        assert tiled.shape == dense.shape == (2, 2, 21, 28)
+        assert 0.05 < float(tiled.mean()) < 0.9
+        np.testing.assert_allclose(tiled, dense, atol=1e-6)
     # gradients, against plain autodiff of the dense formula (no hand-written derivative)
     w = jnp.asarray(np.random.default_rng(0).normal(size=tiled.shape))
 
@@ -188,8 +188,8 @@ def test_float32():
 
 def test_camera_that_does_not_see_the_mesh():
     v, f = _small_mesh()
-    away = look_at((0.25, 0.0, 0.0), (0.6, 0.0, 0.0), width=16, height=12)  # looks away
-    inside = look_at((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), width=16, height=12, near=0.01)  # at the centre
+    away = look_at((0.25, 0.0, 0.0), (0.6, 0.0, 0.0), width=28, height=21)  # looks away
+    inside = look_at((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), width=28, height=21)  # at the centre
     for cam in (away, inside):
         out, grad = jax.value_and_grad(lambda x: jnp.sum(soft_silhouette(x, f, cam)))(jnp.asarray(v))
         assert bool(jnp.all(jnp.isfinite(grad)))
