@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +40,11 @@ from .skeleton import (
     webxr_joint_frames,
 )
 from .surface import NUM_FRAMES, Surface
+
+if TYPE_CHECKING:
+    from .dynamics import Dynamics
+    from .hand import Hand
+    from .limits import JointLimits
 
 __all__ = ["GltfSkin", "read_gltf_skin", "load_gltf_hand", "webxr_joint_to_frame", "gltf_rest_vertices"]
 
@@ -240,7 +246,14 @@ def _detect_side(frames: dict[str, np.ndarray]) -> str:
     return "right" if thumb[0] > pinky[0] else "left"
 
 
-def load_gltf_hand(path: str | os.PathLike, *, side: str | None = None, dynamics=None, limits="default", dtype=None):
+def load_gltf_hand(
+    path: str | os.PathLike,
+    *,
+    side: str | None = None,
+    dynamics: "Dynamics | None" = None,
+    limits: "JointLimits | str | None" = "default",
+    dtype=None,
+) -> "Hand":
     """A `Hand` from a rigged glTF hand with WebXR joint names (e.g. ``jaxhand/data/right.glb``).
 
     The skeleton is built from the file's joint nodes (`skeleton_from_webxr_frames`), the surface

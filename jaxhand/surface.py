@@ -16,7 +16,9 @@ from jaxtyping import Array, Float, Int
 
 __all__ = ["Surface", "vertex_normals", "NUM_FRAMES"]
 
-NUM_FRAMES = 20
+from .skeleton import N_JOINTS
+
+NUM_FRAMES = N_JOINTS
 """Number of joint frames a `Surface`'s weights run over (wrist, 3 thumb joints, 4 x 4 fingers)."""
 
 _WEIGHT_SUM_TOL = 1e-4  # loose enough for float32 weights read from files
