@@ -445,13 +445,17 @@ class FitResult(eqx.Module):
 # The solve
 
 
-def _residual_fn(layout: _Layout, implementation: str):
+_SOLVER_SCALE = float(np.rad2deg(1.0))
+
+
+def _residual_fn(layout: _Layout, implementation: str, scale: float = 1.0):
     model = _posture_model if implementation == "fast" else _posture_model_core
 
     def fn(y, args):
         template, data = args
         dyn = layout.unpack(y, template)
-        return jnp.where(data.observed_mask, model(dyn, data) - data.theta, 0.0).reshape(-1)
+        r = jnp.where(data.observed_mask, model(dyn, data) - data.theta, 0.0).reshape(-1)
+        return r if scale == 1.0 else scale * r
 
     return fn
 
@@ -497,7 +501,10 @@ def _finish_report(result: "FitResult", noise_std, threshold) -> "FitResult":
 
 def _fit_one(y0, template, data, *, layout, solver, max_steps, throw, options, implementation):
     fn = _residual_fn(layout, implementation)
-    sol = optx.least_squares(fn, solver, y0, args=(template, data), options=options, max_steps=max_steps, throw=throw)
+    # The solver sees the residuals in degrees: Levenberg-Marquardt's initial damping (λ = 1)
+    # is then small against JᵀJ and the first steps are nearly Gauss-Newton steps.
+    scaled = _residual_fn(layout, implementation, _SOLVER_SCALE)
+    sol = optx.least_squares(scaled, solver, y0, args=(template, data), options=options, max_steps=max_steps, throw=throw)
     y = sol.value
     dyn = layout.unpack(y, template)
     r = fn(y, (template, data)).reshape(data.theta.shape)

@@ -54,6 +54,20 @@ def test_posture_model_matches_core(truth):
     np.testing.assert_allclose(np.asarray(predict_postures(truth, data)), np.asarray(want), atol=1e-12)
 
 
+def test_float32_predictions_and_loss(truth):
+    # Users run float32: the posture model and the loss keep to float32 rounding.
+    tau, theta, _ = sample_postures(truth, 20, jax.random.key(12), noise_deg=1.0)
+    f32 = jax.tree.map(lambda x: x.astype(jnp.float32), truth)
+    data32 = PostureData(tau.astype(jnp.float32), theta.astype(jnp.float32))
+    pred = predict_postures(f32, data32)
+    assert pred.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(pred), np.asarray(natural_posture(truth, tau)), atol=2e-5)
+    loss32 = float(fitting_loss(f32, data32))
+    np.testing.assert_allclose(loss32, float(fitting_loss(truth, PostureData(tau, theta))), rtol=1e-3)
+    g = jax.grad(lambda k: fitting_loss(Dynamics(k, f32.coupling, f32.gains, f32.offset, f32.pair_names), data32))(f32.stiffness)
+    assert g.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(g)))
+
+
 def test_loss_gradients_match_finite_differences(truth):
     tau, theta, _ = sample_postures(truth, 12, jax.random.key(2), noise_deg=2.0)
     mask = np.ones((12, 25), bool)
