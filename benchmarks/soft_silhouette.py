@@ -155,6 +155,8 @@ def main() -> None:
     met_time = t128.get("run_s") is not None and t128["run_s"] < 0.5
     met_ratio = ratio128 is not None and ratio128 >= 5.0
     mem_ok = t128.get("temp_MB") is not None and t128["temp_MB"] < 2000 and (t128.get("maxrss_MB") or 0) < 2000
+    fmt = lambda x, f="{:.3f}": "n/a" if x is None else f.format(x)  # noqa: E731
+    load = os.getloadavg()
     notes = (
         f"Loss sum((soft - target)^2), value and gradient w.r.t. the vertices, float32, sigma = {SIGMA} px^2, "
         f"one view; mesh: {t128.get('mesh')}. run_s: best of warmed-up calls; compile_s: lower + compile; "
@@ -163,10 +165,14 @@ def main() -> None:
         "The dense peer evaluates every (pixel, face) pair at once with the same per-pair kernel and "
         "derivative; it is not run where its temp estimate exceeds 8 GB.\n\n"
         f"Targets at 128x128: value and gradient < 0.5 s on this machine: {'met' if met_time else 'NOT met'} "
-        f"({t128.get('run_s')}); >= 5x faster than dense: "
-        f"{'met' if met_ratio else 'NOT met' if ratio128 is not None else 'dense not measured'} ({ratio128}); "
-        f"within 2 GB: {'met' if mem_ok else 'NOT met'}.\n\n"
-        "The machine is shared with other jobs (2 cores); times are upper bounds of a quiet machine."
+        f"({fmt(t128.get('run_s'))} s); >= 5x faster than dense: "
+        f"{'met' if met_ratio else 'NOT met' if ratio128 is not None else 'dense not measured'} "
+        f"({fmt(ratio128, '{:.1f}')}x); within 2 GB: {'met' if mem_ok else 'NOT met'} "
+        f"(temp {fmt(t128.get('temp_MB'), '{:.0f}')} MB, peak RSS {fmt(t128.get('maxrss_MB'), '{:.0f}')} MB).\n\n"
+        "The tiled cost hardly depends on the image size here: it is set by the (face, tile) pairs, about "
+        "the number of faces times the tiles each dilated face touches.\n\n"
+        f"The machine is shared with other jobs (2 cores, load average {load[0]:.1f} at the end of the run); "
+        "the times are upper bounds for a quiet machine."
     )
     write_results("soft_silhouette", table, title="soft_silhouette: value and gradient, tiled vs dense", notes=notes,
                   extra={"runs": rows})

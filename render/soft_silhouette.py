@@ -32,15 +32,22 @@ Zero-length edges are guarded with a double ``where``; values and gradients are 
 (beyond which ``D < e^-20 = 2e-9``), lists the tiles it overlaps; the (face, tile) pairs of all
 faces are enumerated into a fixed-size list of ``max_pairs`` entries (an exclusive cumulative
 sum of per-face tile counts and a ``searchsorted``: no sort, no per-tile cap), every pair is
-evaluated on the ``tile_size**2`` pixels of its tile, and ``segment_sum`` adds the log terms into
-the tiles. Work and memory are ``O(max_pairs * tile_size**2)`` instead of
-``O(faces * pixels)``; the pair kernel has a hand-written JVP (reverse mode by transposition)
-whose residuals are a few arrays of the same size, so the gradient's memory is of the same order
-(about 120 MB for 8000 faces at 128 x 128 in float32). Several images (a batch of meshes, several
-views) are rendered one after the other (``lax.map``), so memory does not grow with their number.
-The result equals the dense formula up to the dropped ``< 2e-9`` tails. If a frame needs more pairs than ``max_pairs`` (a mesh very close
-to the camera, a huge ``sigma``), the call raises (``eqx.error_if``) instead of returning a
-silhouette with faces missing; :func:`silhouette_pairs_needed` tells how many a frame needs.
+evaluated on the ``tile_size**2`` pixels of its tile, and ``segment_sum`` adds the log terms
+into the tiles. Work and memory are ``O(max_pairs * tile_size**2)`` instead of
+``O(faces * pixels)``. The pair kernel has a hand-written JVP (reverse mode by transposition)
+whose residuals are a few arrays of that size, so the gradient's memory is of the same order:
+value and gradient of the default hand (8224 faces, float32) take about 115 MB of XLA
+temporaries at 64 to 256 px, where the dense formula needs 1.9 GB at 64 px and 7.5 GB at 128 px.
+Several images (a batch of meshes, several views) are rendered one after the other
+(``lax.map``), so memory does not grow with their number. The result equals the dense formula
+up to the dropped ``< 2e-9`` tails. If a frame needs more pairs than ``max_pairs`` (a mesh very
+close to the camera, a huge ``sigma``), the call raises (``eqx.error_if``) instead of returning
+a silhouette with faces missing; :func:`silhouette_pairs_needed` tells how many a frame needs.
+
+**Bias.** Thresholded at 1/2, the soft silhouette is slightly dilated: a pixel just outside the
+outline collects ``D`` from every nearby face. Against the rasterizer's mask at 128 px (WebXR
+hand, 3 views) the IoU is about 0.87 at ``sigma = 0.5``, 0.95 to 0.97 at 0.05 and >= 0.98 at
+0.01; fit a soft silhouette to a hard mask at a small final ``sigma`` (or compare soft to soft).
 
 :func:`dense_soft_silhouette` evaluates all (pixel, face) pairs at once: the reference, and the
 benchmark's peer; its memory is ``O(faces * pixels)``.
@@ -469,6 +476,22 @@ def soft_silhouette(
 
     **Returns:** (*batch, H, W) for a single camera, (*batch, *views, H, W) for several; values in
     [0, 1], row 0 at the top of the image. Faces with a vertex outside ``(near, far)`` are dropped.
+    The dtype is that of ``vertices`` and the camera's leaves, promoted together.
+
+    **Example** (a fit against rasterized masks from three views)::
+
+        cams = render.default_views(v0, n=3, width=128, height=128)
+        with render.Renderer(128, 128) as r:
+            target = r.render(v_true, faces, cams, outputs=("mask",)).mask  # (3, 128, 128)
+        pairs = 2 * render.silhouette_pairs_needed(v0, faces, cams, sigma=4.0)
+
+        @jax.jit
+        def loss(theta, sigma):
+            v = hand.posed_vertices(theta)
+            pred = render.soft_silhouette(v, faces, cams, sigma=sigma, max_pairs=pairs)
+            return render.silhouette_loss(pred, target).sum()  # (3,) -> ()
+
+        value, grad = jax.value_and_grad(loss)(theta, 4.0)  # then lower sigma toward 0.05
     """
     vertices, faces = _check_mesh(vertices, faces)
     sigma = _check_sigma(sigma)
