@@ -58,7 +58,11 @@ def test_matches_moderngl_as_sigma_shrinks():
     mesh = trimesh.load(GLB, force="mesh")
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     cams = default_views(v, n=3, width=128, height=128)
-    with Renderer(128, 128) as r:
+    try:
+        renderer = Renderer(128, 128)
+    except RuntimeError as err:  # no EGL on this machine
+        pytest.skip(f"moderngl/EGL unavailable: {err}")
+    with renderer as r:
         hard = r.render(v, f, cams, outputs=("mask",)).mask
     ious = []
     for sigma in (0.5, 0.05, 0.01):
