@@ -126,7 +126,9 @@ def speed_rows(repeat: int) -> tuple[list[dict], dict]:
         "losses_within_1pct": all(abs(r["loss"] / loss_ours - 1) < 0.01 for r in rows),
         "fairest_peer_speedup": rows[2]["speedup_vs_this"],
         "fastest_peer_speedup": min(r["speedup_vs_this"] for r in rows[2:]),
-        "target_5x_met": min(r["speedup_vs_this"] for r in rows[2:]) >= 5.0,
+        "target_5x_met_vs_fairest_peer": rows[2]["speedup_vs_this"] >= 5.0,
+        "target_5x_met_vs_every_peer": min(r["speedup_vs_this"] for r in rows[2:]) >= 5.0,
+        "load_average": os.getloadavg(),
         "problem": f"{N_POSTURES} postures x 25 angles, {NOISE_DEG} deg noise, known inputs; K and W fitted (48 parameters)",
     }
     return rows, extra
@@ -169,8 +171,9 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
         {
             "weighting": w,
             "gains": how,
-            "heldout_cycles_rms_deg": float(np.mean([v[0] for v in vals])),
-            "heldout_random_inputs_rms_deg": float(np.mean([v[1] for v in vals])),
+            "heldout_cycles_rms_deg_median": float(np.median([v[0] for v in vals])),
+            "heldout_random_inputs_rms_deg_median": float(np.median([v[1] for v in vals])),
+            "heldout_random_inputs_rms_deg_max": float(np.max([v[1] for v in vals])),
             "subjects": len(vals),
         }
         for (w, how), vals in results.items()
@@ -180,8 +183,8 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
     for how in ("scale 1, true K", "best scale on session, true K", "then fit_dynamics K, W on session"):
         p, i = by[("paper", how)], by[("inverse_variance", how)]
         cmp[how] = {
-            "cycles": "inverse_variance" if i["heldout_cycles_rms_deg"] < p["heldout_cycles_rms_deg"] else "paper",
-            "random_inputs": "inverse_variance" if i["heldout_random_inputs_rms_deg"] < p["heldout_random_inputs_rms_deg"] else "paper",
+            "cycles": "inverse_variance" if i["heldout_cycles_rms_deg_median"] < p["heldout_cycles_rms_deg_median"] else "paper",
+            "random_inputs": "inverse_variance" if i["heldout_random_inputs_rms_deg_median"] < p["heldout_random_inputs_rms_deg_median"] else "paper",
         }
     extra = {
         "better_weighting": cmp,
@@ -197,7 +200,7 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
 
 def main() -> None:
     quick = os.environ.get("BENCH_QUICK") == "1"
-    speed, speed_extra = speed_rows(repeat=2 if quick else 5)
+    speed, speed_extra = speed_rows(repeat=2 if quick else 10)
     weights, weight_extra = weighting_rows(2 if quick else 5)
     notes = (
         f"Problem: {speed_extra['problem']}. Run times are the best of several warm calls; compile_s is "
@@ -207,14 +210,20 @@ def main() -> None:
 first row); the second row is ours with looser tolerances, for reference.\n\n"
         f"Same loss within 1%: {speed_extra['losses_within_1pct']}. Speed-up against the fairest peer "
         f"{speed_extra['fairest_peer_speedup']:.1f}x, against the fastest peer {speed_extra['fastest_peer_speedup']:.1f}x; "
-        f"target >= 5x met: {speed_extra['target_5x_met']}.\n\n"
+        f"target >= 5x met against the fairest peer (scipy's default trf): {speed_extra['target_5x_met_vs_fairest_peer']}, "
+        f"against every peer (incl. MINPACK lm, which stops after 5 Jacobians): {speed_extra['target_5x_met_vs_every_peer']}. "
+        "Timings on a shared 2-core machine under load (load average in the JSON); ratios come from one run.\n\n"
         "## Weighting: eq. 8 as printed vs inverse variance\n\n"
         + __import__("benchmarks._common", fromlist=["markdown_table"]).markdown_table(weights)
         + f"\n{weight_extra['weighting_protocol']}. Which reproduces held-out postures better, per way of setting "
         f"the gains: {weight_extra['better_weighting']}; median best gain scale {weight_extra['best_gain_scale_median']}. "
         "The fitted lines of a one-finger-at-a-time session are not the rows of A (a passive joint's spring "
-        "pulls the data line towards its own axis), so even the best weights leave an error that the "
-        "end-to-end fit (K and W refitted on the same session) removes."
+        "pulls the data line towards its own axis), so even the best weights leave an error; the "
+        "end-to-end fit (K and W refitted on the same session) removes most of it on held-out cycles, but a "
+        "session that drives flexion one finger at a time leaves the springs of unexcited DOF (thumb and "
+        "finger abduction, index/middle CMC) unconstrained, so random inputs on those DOF can be far off "
+        "(see the max column), and the solver runs to max_steps along those sloppy directions (FitResult.converged "
+        "is False there); the fit's identifiability report flags most of the stiffnesses that end up far off."
     )
     write_results(
         "fit",
