@@ -182,10 +182,12 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
     cmp = {}
     for how in ("scale 1, true K", "best scale on session, true K", "then fit_dynamics K, W on session"):
         p, i = by[("paper", how)], by[("inverse_variance", how)]
-        cmp[how] = {
-            "cycles": "inverse_variance" if i["heldout_cycles_rms_deg_median"] < p["heldout_cycles_rms_deg_median"] else "paper",
-            "random_inputs": "inverse_variance" if i["heldout_random_inputs_rms_deg_median"] < p["heldout_random_inputs_rms_deg_median"] else "paper",
-        }
+        def better(key, p=p, i=i):
+            if abs(i[key] - p[key]) <= 1e-3 * max(abs(p[key]), 1e-12):
+                return "tie"
+            return "inverse_variance" if i[key] < p[key] else "paper"
+
+        cmp[how] = {"cycles": better("heldout_cycles_rms_deg_median"), "random_inputs": better("heldout_random_inputs_rms_deg_median")}
     extra = {
         "better_weighting": cmp,
         "best_gain_scale_median": {k: float(np.median(v)) for k, v in best_scale.items()},
