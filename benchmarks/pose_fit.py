@@ -1,0 +1,194 @@
+"""Inverse pose estimation and K/W from silhouettes: wall time, steps and accuracy (issue 6).
+
+Synthetic, ground truth known. Targets are rendered with the moderngl `Renderer` (hard
+silhouettes), never with `soft_silhouette`, so the fits are not circular. Ground-truth postures
+are natural postures (with joint limits) under random sparse inputs on every finger.
+
+Rows:
+- ``pose, 3 views``: `fit_pose` from 3 views at 128x128 (schedule 64 px / sigma 0.5 px², then
+  128 px / sigma 0.25 px²), started from the rest posture (completion at τ̂ = 0): first call
+  (compile + run) and second call (run), steps, mean joint-angle error [deg], mean vertex
+  error [mm]. Targets: <= 3 deg and <= 3 mm.
+- ``pose, 1 view``: the same from view 0 alone (figures reported, no target).
+- ``paper case``: thumb and middle angles known; the energy completion (`complete_posture`)
+  against the truth, and `fit_pose` ("inputs" on the index, ring and little DOF) with one view.
+- ``K/W``: `fit_dynamics_silhouettes` of K[I2x], K[I3x], K[M2x], W[I3x-I4x] from 3 views at
+  64x64 of driven motions (known τ̂), truth = default dynamics with those four scaled by
+  1.25, 0.8, 1.2, 0.75; start = the default. Target: every parameter within 15%.
+
+Run: ``python benchmarks/pose_fit.py [--quick]`` (writes benchmarks/results/pose_fit.json, .md).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from _common import write_results  # noqa: E402
+
+from fitting.pose import Observations, SilhouetteObs, fit_pose  # noqa: E402
+from fitting.silhouette_dynamics import SilhouetteMotions, fit_dynamics_silhouettes  # noqa: E402
+from jaxhand.equilibrium import complete_posture, direct_inputs  # noqa: E402
+from jaxhand.hand import default_hand  # noqa: E402
+from jaxhand.skeleton import DOF_NAMES  # noqa: E402
+from render.camera import default_views  # noqa: E402
+from render.rasterizer import Renderer  # noqa: E402
+
+QUICK = "--quick" in sys.argv
+
+
+def random_posture(hand, key):
+    """A natural posture under sparse inputs: one or two flexion inputs per finger."""
+    rng = np.random.default_rng(key)
+    tau = np.zeros(25)
+    for f in "TIMRL":
+        names = [n for n in DOF_NAMES if n.startswith(f) and n.endswith("x") and n[1] != "1"] if f != "T" else ["T1x", "T2x", "T3x"]
+        for n in rng.choice(names, size=rng.integers(1, 3), replace=False):
+            tau[DOF_NAMES.index(n)] = rng.uniform(0.1, 0.9)
+    return hand.natural(jnp.asarray(tau)), jnp.asarray(tau)
+
+
+def errors(hand, theta, truth):
+    deg = float(np.rad2deg(np.mean(np.abs(np.asarray(theta - truth)))))
+    mm = float(1e3 * np.mean(np.linalg.norm(np.asarray(hand.posed_vertices(theta) - hand.posed_vertices(truth)), axis=-1)))
+    return deg, mm
+
+
+def main():
+    hand = default_hand()
+    faces = np.asarray(hand.faces)
+    rest = hand.posed_vertices(jnp.zeros(25))
+    size = 128
+    cams = default_views(rest, n=3, width=size, height=size)
+    rows, extra = [], {}
+    renderer = Renderer(size, size)
+
+    def masks_of(theta, cameras):
+        return renderer.silhouette(np.asarray(hand.posed_vertices(theta)), faces, cameras)
+
+    schedule = [(64, 0.5), (128, 0.25)]
+    steps = 8 if QUICK else 15
+    n_postures = 1 if QUICK else 2
+
+    # --- pose from 3 views and from 1 view
+    for views, label in ((3, "pose, 3 views"), (1, "pose, 1 view")):
+        degs, mms, walls, firsts, nsteps, ious = [], [], [], [], [], []
+        for p in range(n_postures):
+            truth, _ = random_posture(hand, 100 + p)
+            obs = Observations(silhouettes=SilhouetteObs(masks_of(truth, cams[:views]), cams[:views]))
+            t0 = time.perf_counter()
+            fit = fit_pose(hand, obs, schedule=schedule, max_steps=steps)
+            first = time.perf_counter() - t0
+            if p == 0:  # the second call of the same shapes: run time without compilation
+                t0 = time.perf_counter()
+                fit = fit_pose(hand, obs, schedule=schedule, max_steps=steps)
+                walls.append(time.perf_counter() - t0)
+                firsts.append(first)
+            d, m = errors(hand, fit.theta, truth)
+            d0, m0 = errors(hand, complete_posture(hand.dynamics, jnp.zeros(25, bool), jnp.zeros(25), limits=hand.limits), truth)
+            degs.append(d)
+            mms.append(m)
+            nsteps.append(int(fit.n_steps))
+            ious.append(float(np.mean(np.asarray(fit.iou))))
+            print(f"{label} #{p}: {d:.2f} deg, {m:.2f} mm (start {d0:.2f} deg, {m0:.2f} mm), steps {fit.stage_steps}, "
+                  f"IoU {ious[-1]:.3f}, issues {fit.issues}", flush=True)
+        row = {
+            "case": label,
+            "size_px": size,
+            "postures": n_postures,
+            "mean_angle_error_deg": float(np.mean(degs)),
+            "mean_vertex_error_mm": float(np.mean(mms)),
+            "steps": float(np.mean(nsteps)),
+            "first_call_s": firsts[0],
+            "run_s": walls[0],
+            "compile_s": firsts[0] - walls[0],
+            "mean_iou": float(np.mean(ious)),
+        }
+        if views == 3:
+            row["target"] = "<= 3 deg and <= 3 mm"
+            row["met"] = bool(row["mean_angle_error_deg"] <= 3 and row["mean_vertex_error_mm"] <= 3)
+        rows.append(row)
+
+    # --- the paper's case: thumb and middle known
+    known = np.array([n[0] in "TM" for n in DOF_NAMES])
+    free_inputs = [n for n in DOF_NAMES if n[0] in "IRL"]
+    c_deg, c_mm, s_deg, s_mm = [], [], [], []
+    for p in range(1 if QUICK else 3):
+        truth, _ = random_posture(hand, 200 + p)
+        comp = complete_posture(hand.dynamics, jnp.asarray(known), truth, limits=hand.limits)
+        d, m = errors(hand, comp, truth)
+        c_deg.append(d)
+        c_mm.append(m)
+        obs = Observations(known_mask=jnp.asarray(known), known_values=truth, silhouettes=SilhouetteObs(masks_of(truth, cams[:1]), cams[:1]))
+        fit = fit_pose(hand, obs, parametrisation="inputs", input_dofs=free_inputs, schedule=schedule, max_steps=steps)
+        d2, m2 = errors(hand, fit.theta, truth)
+        s_deg.append(d2)
+        s_mm.append(m2)
+        print(f"paper case #{p}: completion {d:.2f} deg {m:.2f} mm; with one view {d2:.2f} deg {m2:.2f} mm", flush=True)
+    free = ~known
+    rows.append({"case": "paper case: energy completion (thumb, middle known)", "postures": len(c_deg),
+                 "mean_angle_error_deg": float(np.mean(c_deg)), "mean_vertex_error_mm": float(np.mean(c_mm)),
+                 "note": f"angle error averaged over all 25 DOF ({int(free.sum())} unknown)"})
+    rows.append({"case": "paper case + 1 silhouette view", "postures": len(s_deg), "size_px": size,
+                 "mean_angle_error_deg": float(np.mean(s_deg)), "mean_vertex_error_mm": float(np.mean(s_mm)),
+                 "reduction_angle": float(1 - np.mean(s_deg) / np.mean(c_deg)),
+                 "reduction_vertex": float(1 - np.mean(s_mm) / np.mean(c_mm))})
+
+    # --- K and W from silhouettes
+    small = 64
+    cams_s = default_views(rest, n=3, width=small, height=small)
+    k_names, w_names = ("I2x", "I3x", "M2x"), ("I3x-I4x",)
+    scale_k, scale_w = (1.25, 0.8, 1.2), (0.75,)
+    dyn0 = hand.dynamics
+    labels = [f"{a}-{b}" for a, b in dyn0.pair_names]
+    k = dyn0.stiffness
+    for n, s in zip(k_names, scale_k):
+        k = k.at[DOF_NAMES.index(n)].multiply(s)
+    w = dyn0.gains
+    for n, s in zip(w_names, scale_w):
+        w = w.at[labels.index(n)].multiply(s)
+    truth_dyn = type(dyn0)(k, dyn0.coupling, w, dyn0.offset, pair_names=dyn0.pair_names)
+    motions = [{"I2x": 0.7}, {"I3x": 0.8}, {"I4x": 0.6}, {"M2x": 0.7}, {"I2x": 0.4, "I3x": 0.4}]
+    tau = jnp.stack([direct_inputs(m) for m in motions])
+    from jaxhand.equilibrium import natural_posture
+
+    thetas = natural_posture(truth_dyn, tau)
+    with Renderer(small, small) as r:
+        masks = r.silhouette(np.asarray(hand.posed_vertices(thetas)), faces, cams_s)
+    data = SilhouetteMotions(masks, cams_s, tau_hat=tau)
+    t0 = time.perf_counter()
+    kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps + 5)
+    wall = time.perf_counter() - t0
+    rel_k = np.asarray(kw.stiffness) / np.asarray(truth_dyn.stiffness)[[DOF_NAMES.index(n) for n in k_names]] - 1
+    rel_w = np.asarray(kw.gains) / np.asarray(truth_dyn.gains)[[labels.index(n) for n in w_names]] - 1
+    rel = {f"K[{n}]": float(e) for n, e in zip(k_names, rel_k)} | {f"W[{n}]": float(e) for n, e in zip(w_names, rel_w)}
+    print("K/W relative errors", rel, "steps", int(kw.n_steps), "wall", wall, flush=True)
+    worst = float(np.max(np.abs(list(rel.values()))))
+    rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
+                 "steps": int(kw.n_steps), "first_call_s": wall, "max_rel_error": worst,
+                 "target": "<= 15%", "met": bool(worst <= 0.15),
+                 "note": "; ".join(f"{n} {100 * e:+.1f}%" for n, e in rel.items()) + " (start errors -20%, +25%, -17%, +33%)"})
+    renderer.close()
+    notes = (
+        "float64 on CPU; each fit_pose row: schedule (64 px, sigma 0.5) then (128 px, sigma 0.25), "
+        f"max {steps} Levenberg-Marquardt steps per stage, start at the rest posture; angle errors are means over the "
+        "25 DOF, vertex errors means over the skin vertices. Targets rendered by the moderngl rasterizer. "
+        "K/W: four parameters (K of I2x, I3x, M2x; W of the I3x-I4x coupling), the rest held at the truth: "
+        "a silhouette sees visible flexion, so only springs of driven, visible DOF and the DIP-PIP gain are fitted."
+    )
+    write_results("pose_fit", rows, title="fit_pose and K/W from silhouettes (issue 6)", notes=notes, extra={"quick": QUICK})
+
+
+if __name__ == "__main__":
+    main()

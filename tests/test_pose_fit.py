@@ -1,0 +1,239 @@
+"""fit_pose (inverse pose estimation) and fit_dynamics_silhouettes: small synthetic problems.
+
+Targets come from the moderngl rasterizer (not from soft_silhouette), so the fits are not
+circular. Images are small (48 to 64 px) and few DOF are free, to keep the file lean.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+from fitting.pose import (
+    Keypoints2DObs,
+    Keypoints3DObs,
+    Observations,
+    SilhouetteObs,
+    _Setup,
+    bounded_angles,
+    fit_pose,
+    pose_loss,
+    pose_residuals,
+    unbounded_angles,
+)
+from fitting.silhouette_dynamics import SilhouetteMotions, fit_dynamics_silhouettes
+from jaxhand.equilibrium import direct_inputs
+from jaxhand.hand import default_hand
+from jaxhand.skeleton import DOF_NAMES
+from render.camera import default_views, look_at, project
+
+S = 64
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return default_hand()
+
+
+@pytest.fixture(scope="module")
+def truth(hand):
+    tau = direct_inputs({"I2x": 0.8, "I3x": 0.6, "M2x": 0.5, "T2x": 0.5, "L2x": 0.6, "R3x": 0.5})
+    return hand.natural(tau)
+
+
+@pytest.fixture(scope="module")
+def cams(hand):
+    return default_views(hand.posed_vertices(jnp.zeros(25)), n=3, width=S, height=S)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    render = pytest.importorskip("render.rasterizer")
+    r = render.Renderer(S, S)
+    yield r
+    r.close()
+
+
+def _masks(renderer, hand, theta, cams):
+    return renderer.silhouette(np.asarray(hand.posed_vertices(theta)), np.asarray(hand.faces), cams)
+
+
+def _known_except(names):
+    mask = np.ones(25, bool)
+    for n in names:
+        mask[DOF_NAMES.index(n)] = False
+    return jnp.asarray(mask)
+
+
+def test_bounded_angles_roundtrip_and_limits(hand):
+    lo, hi = hand.limits.lower, hand.limits.upper
+    theta = 0.5 * (lo + hi) + 0.3 * (hi - lo) * jnp.sin(jnp.arange(25.0))
+    np.testing.assert_allclose(bounded_angles(unbounded_angles(theta, lo, hi), lo, hi), theta, atol=1e-10)
+    big = bounded_angles(jnp.full(25, 50.0), lo, hi)
+    assert bool(jnp.all(big <= hi)) and bool(jnp.all(bounded_angles(-jnp.full(25, 50.0), lo, hi) >= lo))
+    inf = jnp.full(25, jnp.inf)
+    np.testing.assert_allclose(bounded_angles(theta, -inf, inf), theta)  # unbounded: identity
+    one_sided = bounded_angles(unbounded_angles(theta, lo - 1.0, inf), lo - 1.0, inf)
+    np.testing.assert_allclose(one_sided, theta, atol=1e-9)
+
+
+def test_silhouettes_perturbed_start_converges(hand, truth, cams, renderer):
+    free = ["I2x", "M2x"]
+    known = _known_except(free)
+    obs = Observations(known_mask=known, known_values=truth, silhouettes=SilhouetteObs(_masks(renderer, hand, truth, cams), cams))
+    init = truth + jnp.where(known, 0.0, 0.25)
+    fit = fit_pose(hand, obs, init=init, schedule=[(S, 0.5)], max_steps=12)
+    err = np.rad2deg(np.abs(np.asarray(fit.theta - truth)))
+    assert err.max() < 2.0, err  # started 14 deg off on two DOF
+    np.testing.assert_array_equal(np.asarray(fit.theta)[np.asarray(known)], np.asarray(truth)[np.asarray(known)])
+    assert fit.consistent, fit.issues
+    assert np.all(np.asarray(fit.iou) > 0.95)
+    assert set(fit.losses) == {"silhouette", "prior"}
+
+
+def test_keypoints_3d_and_2d(hand, truth, cams):
+    kp = hand.kinematics(truth).keypoints
+    # 3-D keypoints: all 25 angles from the rest posture
+    fit3 = fit_pose(hand, Observations(keypoints_3d=Keypoints3DObs(kp)), prior=1e-8, max_steps=50)
+    assert float(fit3.keypoint_rms_mm) < 0.05
+    assert np.rad2deg(np.abs(np.asarray(fit3.theta - truth))).max() < 0.5
+    assert fit3.consistent and bool(fit3.converged)
+    # 2-D keypoints in two views, some hidden; "inputs" parametrisation with the energy prior.
+    uv = jnp.stack([project(c, kp)[0] for c in cams[:2]])
+    visible = np.ones((2, 25), bool)
+    visible[0, 5:10] = False
+    obs2 = Observations(keypoints_2d=Keypoints2DObs(uv, cams[:2], visible=jnp.asarray(visible)))
+    fit2 = fit_pose(hand, obs2, parametrisation="inputs", prior=1e-8, max_steps=50)
+    assert float(fit2.keypoint_rms_px) < 0.05
+    assert np.rad2deg(np.abs(np.asarray(fit2.theta - truth))).mean() < 1.0
+    assert fit2.tau_hat is not None and fit2.tau_hat.shape == (25,)
+
+
+def test_known_angles_are_held(hand, truth):
+    known = np.zeros(25, bool)
+    known[[0, 2, 4, 11, 13]] = True
+    kp = hand.kinematics(truth).keypoints
+    for mode in ("angles", "inputs"):
+        obs = Observations(known_mask=jnp.asarray(known), known_values=truth, keypoints_3d=Keypoints3DObs(kp))
+        fit = fit_pose(hand, obs, parametrisation=mode, max_steps=5)
+        np.testing.assert_array_equal(np.asarray(fit.theta)[known], np.asarray(truth)[known])
+    # nothing but known angles, "inputs": the paper's completion (τ̂ = 0 on the others)
+    obs = Observations(known_mask=jnp.asarray(known), known_values=truth)
+    fit = fit_pose(hand, obs, parametrisation="inputs", max_steps=5)
+    expect = hand.complete(jnp.asarray(known), truth)
+    np.testing.assert_allclose(fit.theta, expect, atol=1e-6)
+
+
+def test_forward_jacobian_first_step(hand, truth):
+    """Regression: Levenberg-Marquardt's first step with the default forward-mode Jacobian,
+    through complete_posture (with limits: active set + Cholesky) and the bounded angles."""
+    kp = hand.kinematics(truth).keypoints
+    obs = Observations(keypoints_3d=Keypoints3DObs(kp))
+    for mode in ("angles", "inputs"):
+        free = tuple(range(25))
+        setup = _Setup(mode, free, None, 1.0, None)
+        y0 = jnp.zeros(25) if mode == "inputs" else unbounded_angles(jnp.zeros(25) + 0.05, hand.limits.lower, hand.limits.upper)
+        solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
+        sol = optx.least_squares(pose_residuals, solver, y0, args=(hand, obs, setup, jnp.asarray(1e-3), None), max_steps=2, throw=False)
+        assert np.all(np.isfinite(np.asarray(sol.value)))
+        assert float(pose_loss(sol.value, (hand, obs, setup, jnp.asarray(1e-3), None))) < float(
+            pose_loss(y0, (hand, obs, setup, jnp.asarray(1e-3), None))
+        )
+
+
+def test_loss_gradient_matches_finite_differences(hand, truth, cams, renderer):
+    small = default_views(hand.posed_vertices(jnp.zeros(25)), n=1, width=32, height=32)
+    import render.rasterizer as rr
+
+    with rr.Renderer(32, 32) as r:
+        masks = r.silhouette(np.asarray(hand.posed_vertices(truth)), np.asarray(hand.faces), small)
+    kp = hand.kinematics(truth).keypoints
+    known = _known_except(["I2x", "M3x", "T2x"])
+    obs = Observations(
+        known_mask=known,
+        known_values=jnp.zeros(25),
+        silhouettes=SilhouetteObs(masks, small),
+        keypoints_3d=Keypoints3DObs(kp),
+        keypoints_2d=Keypoints2DObs(project(small[0], kp)[0][None], small),
+    )
+    free = tuple(int(i) for i in np.flatnonzero(~np.asarray(known)))
+    for mode, y in (("angles", jnp.array([0.3, -0.2, 0.1])), ("inputs", jnp.array([0.4, 0.3, 0.2]))):
+        setup = _Setup(mode, free, (32, 32), 2.0, None)
+        args = (hand, obs, setup, jnp.asarray(1e-2), None)
+        f = jax.jit(lambda y: pose_loss(y, args))
+        g = jax.grad(lambda y: pose_loss(y, args))(y)
+        eps = 1e-6
+        fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(3)])
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+
+
+def test_bad_input(hand, truth, cams, renderer):
+    masks = _masks(renderer, hand, truth, cams)
+    with pytest.raises(ValueError, match="wrong size"):
+        SilhouetteObs(masks[:, :32, :32], cams)
+    with pytest.raises(ValueError, match="one mask per camera"):
+        SilhouetteObs(masks[:2], cams)
+    with pytest.raises(ValueError, match="1 to 4 views"):
+        SilhouetteObs(np.concatenate([masks, masks]), cams + cams)
+    with pytest.raises(ValueError, match="given together"):
+        Observations(known_mask=jnp.zeros(25, bool))
+    with pytest.raises(ValueError, match="Keypoints3DObs.points"):
+        Keypoints3DObs(jnp.zeros((21, 3)))
+    obs = Observations(silhouettes=SilhouetteObs(masks, cams))
+    with pytest.raises(ValueError, match="parametrisation"):
+        fit_pose(hand, obs, parametrisation="euler")
+    with pytest.raises(ValueError, match="init: expected shape"):
+        fit_pose(hand, obs, init=jnp.zeros(24))
+    with pytest.raises(ValueError, match="unknown DOF names"):
+        fit_pose(hand, obs, parametrisation="inputs", input_dofs=["X9x"])
+    with pytest.raises(ValueError, match="schedule"):
+        fit_pose(hand, obs, schedule=[(50, 1.0)])
+
+
+def test_reported_not_raised(hand, truth, cams, renderer):
+    """Empty masks, a camera that does not see the hand, and silhouettes that contradict the
+    known angles are reported in the result (all angles known: no solve needed)."""
+    all_known = jnp.ones(25, bool)
+    masks = _masks(renderer, hand, truth, cams)
+    # silhouettes of `truth` against known angles of the rest posture: a contradiction
+    fit = fit_pose(hand, Observations(known_mask=all_known, known_values=jnp.zeros(25), silhouettes=SilhouetteObs(masks, cams)))
+    assert not fit.consistent and any("contradict" in m for m in fit.issues), fit.issues
+    # consistent known angles
+    fit = fit_pose(hand, Observations(known_mask=all_known, known_values=truth, silhouettes=SilhouetteObs(masks, cams)))
+    assert fit.consistent, fit.issues
+    # an empty mask
+    empty = masks.copy()
+    empty[1] = False
+    fit = fit_pose(hand, Observations(known_mask=all_known, known_values=truth, silhouettes=SilhouetteObs(empty, cams)))
+    assert any("view 1: the target mask is empty" in m for m in fit.issues), fit.issues
+    # a camera looking away from the hand
+    away = look_at((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), (0.0, 1.0, 0.0), width=S, height=S)
+    obs = Observations(known_mask=all_known, known_values=truth, silhouettes=SilhouetteObs(np.zeros((1, S, S), bool), [away]))
+    fit = fit_pose(hand, obs)
+    assert any("does not see the hand" in m for m in fit.issues), fit.issues
+    # 3-D keypoints that contradict the known angles
+    kp = hand.kinematics(truth).keypoints
+    fit = fit_pose(hand, Observations(known_mask=all_known, known_values=jnp.zeros(25), keypoints_3d=Keypoints3DObs(kp)))
+    assert any("keypoints_3d" in m for m in fit.issues)
+
+
+def test_stiffness_from_silhouettes(hand):
+    size = 48
+    cams = default_views(hand.posed_vertices(jnp.zeros(25)), n=2, width=size, height=size)
+    truth = hand.dynamics
+    i = DOF_NAMES.index("I2x")
+    truth = type(truth)(truth.stiffness.at[i].multiply(1.3), truth.coupling, truth.gains, truth.offset, pair_names=truth.pair_names)
+    tau = jnp.stack([direct_inputs({"I2x": 0.7}), direct_inputs({"I2x": 0.4, "M2x": 0.5})])
+    from jaxhand.equilibrium import natural_posture
+    import render.rasterizer as rr
+
+    with rr.Renderer(size, size) as r:
+        masks = r.silhouette(np.asarray(hand.posed_vertices(natural_posture(truth, tau))), np.asarray(hand.faces), cams)
+    data = SilhouetteMotions(masks, cams, tau_hat=tau)
+    fit = fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], max_steps=10)
+    assert abs(float(fit.stiffness[0]) / float(truth.stiffness[i]) - 1) < 0.1, fit.stiffness
+    with pytest.raises(ValueError, match="unknown couplings"):
+        fit_dynamics_silhouettes(hand.dynamics, hand, data, gains=["I2x-T1x"])
+    with pytest.raises(ValueError, match="wrong size"):
+        SilhouetteMotions(masks[..., :20], cams, tau_hat=tau)
