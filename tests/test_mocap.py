@@ -1,0 +1,348 @@
+"""Rendered marker motion capture (paper §2.4): detection, angles, and the chain to fit_dynamics."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhand.dynamics import default_dynamics
+from jaxhand.equilibrium import natural_posture
+from jaxhand.hand import default_hand
+from jaxhand.skeleton import DOF_NAMES
+
+from fitting.fit import PostureData, fit_dynamics
+from fitting.mocap import (
+    MARKER_COLORS,
+    MARKERS,
+    OBSERVED_DOF,
+    MarkerTracks,
+    angles_from_markers,
+    capture_and_estimate,
+    capture_session,
+    detect_markers,
+    expected_marker_area,
+    finger_camera,
+    session_angles,
+    track_markers,
+)
+from fitting.synthetic import flexion_cycles, sample_dynamics
+
+pytest.importorskip("moderngl")
+SIZE = 256
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return default_hand()
+
+
+@pytest.fixture(scope="module")
+def subject(hand):
+    # A subject well away from the reference model (the fit starts from the reference).
+    truth = sample_dynamics(default_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
+    return eqx.tree_at(lambda h: h.dynamics, hand, truth)
+
+
+@pytest.fixture(scope="module")
+def session(subject):
+    return capture_session(subject, jax.random.PRNGKey(5), n_cycles=2, frames_per_cycle=15, width=SIZE, height=SIZE)
+
+
+def _obs_index(finger):
+    return [DOF_NAMES.index(d) for d in OBSERVED_DOF[finger]]
+
+
+def _disc_image(centres, colors, radius=4.0, size=64, noise=2.0, seed=0):
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    img = np.full((size, size, 3), (46.0, 51.0, 61.0))
+    jj, ii = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+    for (u, v), c in zip(centres, colors):
+        img[(jj - u) ** 2 + (ii - v) ** 2 <= radius**2] = c
+    img = gaussian_filter(img, sigma=(0.7, 0.7, 0)) + rng.normal(0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------------------------ detection
+
+
+def test_detect_markers_centroids_in_order():
+    centres = np.array([(12.3, 40.6), (30.5, 20.2), (50.1, 50.7), (20.0, 10.5), (45.2, 12.8)])
+    img = _disc_image(centres, MARKER_COLORS)
+    uv, found = detect_markers(img, MARKER_COLORS)
+    assert found.all()
+    np.testing.assert_allclose(uv, centres, atol=0.3)  # the drawn discs are pixel-aliased
+    # order follows `colors`, whatever their order
+    uv2, _ = detect_markers(img, MARKER_COLORS[::-1])
+    np.testing.assert_allclose(uv2, uv[::-1])
+    # float images in [0, 1] give the same
+    uv3, _ = detect_markers(img.astype(np.float64) / 255.0, MARKER_COLORS)
+    np.testing.assert_allclose(uv3, uv, atol=1e-6)
+
+
+def test_detect_markers_missing_cropped_and_partial():
+    area = np.pi * 4.0**2
+    centres = np.array([(20.0, 20.0), (-30.0, 30.0), (65.0, 40.0)])  # 2nd out of frame, 3rd mostly cropped
+    img = _disc_image(centres, MARKER_COLORS[:3])
+    uv, found = detect_markers(img, MARKER_COLORS[:3], expected_area=area)
+    np.testing.assert_array_equal(found, [True, False, False])
+    assert np.all(np.isnan(uv[1:])) and np.allclose(uv[0], centres[0], atol=0.3)
+    # without the expected area the half marker is found (biased toward its visible part)
+    _, found = detect_markers(img, MARKER_COLORS[:3])
+    np.testing.assert_array_equal(found, [True, False, True])
+    # two equal blobs of one colour: ambiguous, reported missing
+    img = _disc_image([(15.0, 15.0), (45.0, 45.0)], MARKER_COLORS[[1, 1]])
+    uv, found = detect_markers(img, MARKER_COLORS[1:2])
+    assert not found[0] and np.all(np.isnan(uv))
+
+
+def test_detect_markers_bad_input():
+    img = _disc_image([(20.0, 20.0)], MARKER_COLORS[:1])
+    with pytest.raises(ValueError, match=r"image: expected an RGB image of shape \(H, W, 3\)"):
+        detect_markers(img[..., 0], MARKER_COLORS)
+    with pytest.raises(ValueError, match=r"image: expected an RGB image of shape \(H, W, 3\)"):
+        detect_markers(np.zeros((8, 8, 4), np.uint8), MARKER_COLORS)
+    with pytest.raises(ValueError, match="image: expected dtype uint8 or a float dtype"):
+        detect_markers(img.astype(np.int32), MARKER_COLORS)
+    with pytest.raises(ValueError, match=r"image: float images must be finite and in \[0, 1\]"):
+        detect_markers(img.astype(np.float32), MARKER_COLORS)
+    with pytest.raises(ValueError, match=r"colors: expected shape \(n_markers, 3\)"):
+        detect_markers(img, np.zeros((5, 4), np.uint8))
+    with pytest.raises(ValueError, match=r"colors: expected shape \(n_markers, 3\)"):
+        detect_markers(img, np.zeros((0, 3), np.uint8))
+    with pytest.raises(ValueError, match="colors: integer colours must lie in 0..255"):
+        detect_markers(img, np.array([[300, 0, 0]]))
+    with pytest.raises(ValueError, match="marker hues must differ by more than"):
+        detect_markers(img, np.array([[255, 0, 0], [255, 20, 0]], np.uint8))
+    with pytest.raises(ValueError, match="needs saturation above min_saturation"):
+        detect_markers(img, np.array([[200, 190, 180]], np.uint8))
+    with pytest.raises(ValueError, match="hue_tol: expected degrees"):
+        detect_markers(img, MARKER_COLORS, hue_tol=0.0)
+    with pytest.raises(ValueError, match="expected_area: expected a positive area"):
+        detect_markers(img, MARKER_COLORS, expected_area=-1.0)
+    with pytest.raises(ValueError, match="min_fraction: expected a value in"):
+        detect_markers(img, MARKER_COLORS, min_fraction=0.0)
+    with pytest.raises(ValueError, match="frames: expected shape"):
+        track_markers(img, "I")
+
+
+# ------------------------------------------------------------------------------------ session
+
+
+def test_session_contents(session):
+    n = session.n_frames
+    assert session.frames.shape == (n, SIZE, SIZE, 3) and session.frames.dtype == np.uint8
+    assert session.fingers == ("T", "I", "M", "R", "L") and len(session.cameras) == 5
+    for f in session.fingers:
+        idx = session.frames_of(f)
+        assert len(idx) == 30
+        uv = np.asarray(session.markers_uv)[idx, : len(MARKERS[f])]
+        assert np.all(np.isfinite(uv)) and np.all((uv > 0) & (uv < SIZE))
+    # markers sit on the skin toward the camera: within a few cm of their joint centres
+    assert np.isfinite(np.asarray(session.markers_world)[:, :4]).all()
+
+
+def test_occluded_markers_reported_missing(session, hand):
+    """Never invented: a marker hidden by another finger (or the palm) is reported missing."""
+    vis = np.asarray(session.visible)
+    for f in session.fingers:
+        idx = session.frames_of(f)
+        m = len(MARKERS[f])
+        cam = session.camera_of(f)
+        tracks = track_markers(session.frames[idx], f, expected_area=expected_marker_area(cam, hand.skeleton, f, session.marker_diameter))
+        found = np.asarray(tracks.found)
+        assert not np.any(found & ~vis[idx, :m]), f"finger {f}: a marker reported that was not drawn"
+        uv = np.asarray(tracks.uv)
+        assert np.all(np.isnan(uv[~found]))
+        err = np.linalg.norm(uv[found] - np.asarray(session.markers_uv)[idx, :m][found], axis=-1)
+        # a marker more than `min_fraction` visible is kept, its centroid a little biased
+        assert err.max() < 1.0, f"finger {f}: worst centroid error {err.max():.2f} px"
+        assert np.quantile(err, 0.9) < 0.25, f"finger {f}: 90th percentile {np.quantile(err, 0.9):.2f} px"
+    # The middle finger's CMC is behind the index's metacarpal in every frame: hidden, missing.
+    idx = session.frames_of("M")
+    assert not vis[idx, 0].any()
+    tracks = track_markers(session.frames[idx], "M")
+    assert not np.asarray(tracks.found)[:, 0].any()
+    # and some of the middle finger's markers are hidden behind the index while it flexes
+    assert (~vis[idx, 1:5]).any()
+
+
+# ------------------------------------------------------------------------------------ angles
+
+
+@pytest.fixture(scope="module")
+def measured(session, subject):
+    return session_angles(session, subject.skeleton)
+
+
+@pytest.mark.parametrize("finger", ["T", "I", "M", "R", "L"])
+def test_angles_within_2_degrees(session, measured, finger):
+    angles, mask = measured
+    idx = session.frames_of(finger)
+    obs = _obs_index(finger)
+    truth = np.asarray(session.theta_true)[idx][:, obs]
+    got, ok = angles[idx][:, obs], mask[idx][:, obs]
+    assert ok.any(axis=0).all(), f"{finger}: a DOF never measured"
+    err = np.rad2deg(got - truth)[ok]
+    rms = float(np.sqrt(np.mean(err**2)))
+    assert rms < 2.0, f"{finger}: RMS angle error {rms:.2f} deg"
+    if finger in "TIL":  # side views: every angle measured, 95 % within 2 degrees, RMS within 1
+        assert ok.all()
+        assert rms < 1.0, f"{finger}: RMS angle error {rms:.2f} deg"
+        assert np.quantile(np.abs(err), 0.95) < 2.0, f"{finger}: 95th percentile {np.quantile(np.abs(err), 0.95):.2f} deg"
+        # the worst: a DIP angle when the finger abducts out of its plane (unobserved)
+        assert np.abs(err).max() < 3.0, f"{finger}: worst angle error {np.abs(err).max():.2f} deg"
+    # nothing outside the observed DOF
+    other = np.setdiff1d(np.arange(25), obs)
+    assert np.all(np.isnan(angles[idx][:, other])) and not mask[idx][:, other].any()
+
+
+def test_image_method_matches_plane_along_the_axis(session, subject):
+    f = "L"
+    idx = session.frames_of(f)
+    cam = session.camera_of(f)
+    tracks = track_markers(session.frames[idx], f)
+    plane, _ = angles_from_markers(tracks, cam, subject.skeleton, method="plane")
+    image, _ = angles_from_markers(tracks, cam, subject.skeleton, method="image")
+    obs = _obs_index(f)
+    np.testing.assert_allclose(np.rad2deg(image[:, obs]), np.rad2deg(plane[:, obs]), atol=0.3)
+    truth = np.asarray(session.theta_true)[idx][:, obs]
+    assert np.sqrt(np.mean(np.rad2deg(image[:, obs] - truth) ** 2)) < 2.0
+
+
+def test_true_marker_positions_give_exact_angles(session, subject):
+    """Geometry alone (true marker positions, no detection): the plane method's own error
+    (abduction out of the plane, joint axes not quite parallel) is under 1 degree RMS."""
+    for f in "TIL":
+        idx = session.frames_of(f)
+        m = len(MARKERS[f])
+        tracks = MarkerTracks(session.markers_uv[idx, :m], jnp.ones((len(idx), m), bool), finger=f)
+        a, _ = angles_from_markers(tracks, session.camera_of(f), subject.skeleton, method="plane")
+        obs = _obs_index(f)
+        err = np.rad2deg(a[:, obs] - np.asarray(session.theta_true)[idx][:, obs])
+        err = err[np.isfinite(err)]
+        print(f, "geometry-only error: RMS", np.sqrt(np.mean(err**2)), "max", np.abs(err).max())
+        assert np.sqrt(np.mean(err**2)) < 1.0 and np.abs(err).max() < 3.0, f
+
+
+def test_missing_markers_give_missing_angles(session, subject):
+    f = "I"
+    idx = session.frames_of(f)[:6]
+    cam = session.camera_of(f)
+    tracks = track_markers(session.frames[idx], f)
+    found = np.asarray(tracks.found).copy()
+    found[:, 3] = False  # the DIP marker lost: the PIP and DIP angles cannot be measured
+    found_dip = found
+    uv = np.where(found[..., None], np.asarray(tracks.uv), np.nan)
+    hidden = MarkerTracks(jnp.asarray(uv), jnp.asarray(found), finger=f)
+    for method in ("plane", "image", "skeleton", "auto"):
+        a, mask = angles_from_markers(hidden, cam, subject.skeleton, method=method)
+        for name in ("I3x", "I4x"):
+            j = DOF_NAMES.index(name)
+            assert np.all(np.isnan(a[:, j])) and not mask[:, j].any(), (method, name)
+        assert np.array_equal(mask, np.isfinite(a))
+    # the model fit needs three markers in an unbroken chain from the MCP: MCP and PIP only
+    # leave two mirror solutions, so the MCP angle is missing too
+    a, mask = angles_from_markers(hidden, cam, subject.skeleton, method="skeleton")
+    assert not mask[:, DOF_NAMES.index("I2x")].any()
+    # the tip lost: only the DIP angle is missing
+    found = np.asarray(tracks.found).copy()
+    found[:, 4] = False
+    no_tip = MarkerTracks(jnp.where(jnp.asarray(found)[..., None], tracks.uv, jnp.nan), jnp.asarray(found), finger=f)
+    a, mask = angles_from_markers(no_tip, cam, subject.skeleton, method="auto")
+    assert mask[:, [DOF_NAMES.index("I2x"), DOF_NAMES.index("I3x")]].all()
+    assert not mask[:, DOF_NAMES.index("I4x")].any()
+    # found=False wins over a finite position
+    liar = MarkerTracks(tracks.uv, jnp.asarray(found_dip), finger=f)
+    a2, _ = angles_from_markers(liar, cam, subject.skeleton, method="plane")
+    assert np.all(np.isnan(a2[:, DOF_NAMES.index("I3x")]))
+
+
+def test_angles_bad_input(session, subject):
+    cam = session.camera_of("I")
+    tracks = MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="I")
+    with pytest.raises(ValueError, match="method: expected one of"):
+        angles_from_markers(tracks, cam, subject.skeleton, method="3d")
+    with pytest.raises(ValueError, match="tracks: expected MarkerTracks"):
+        angles_from_markers(np.zeros((2, 5, 2)), cam, subject.skeleton)
+    with pytest.raises(ValueError, match=r"camera: expected a single \(unbatched\) render.Camera"):
+        angles_from_markers(tracks, session.cameras, subject.skeleton)
+    with pytest.raises(ValueError, match="skeleton: expected a jaxhand Skeleton"):
+        angles_from_markers(tracks, cam, subject)
+    with pytest.raises(ValueError, match=r"MarkerTracks.uv: expected shape \(n_frames, 4, 2\) for finger T"):
+        MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="T")
+    with pytest.raises(ValueError, match="MarkerTracks.found: expected shape"):
+        MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((3, 5), bool), finger="I")
+    with pytest.raises(ValueError, match="MarkerTracks.finger: unknown finger 'X'"):
+        MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="X")
+    with pytest.raises(ValueError, match="finger: unknown finger 'Q'"):
+        finger_camera(subject.skeleton, "Q")
+    with pytest.raises(ValueError, match="finger: unknown finger 'Q'"):
+        session.frames_of("Q")
+
+
+def test_capture_bad_input(subject):
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="subject: expected a jaxhand Hand"):
+        capture_session(subject.dynamics, key)
+    with pytest.raises(ValueError, match="fingers: unknown finger 'X'"):
+        capture_session(subject, key, fingers="IX")
+    with pytest.raises(ValueError, match="fingers: each finger at most once"):
+        capture_session(subject, key, fingers="II")
+    with pytest.raises(ValueError, match="frames_per_cycle: expected a count"):
+        capture_session(subject, key, fingers="I", frames_per_cycle=5)
+    with pytest.raises(ValueError, match="marker_diameter: expected a positive size"):
+        capture_session(subject, key, fingers="I", marker_diameter=0.0)
+    with pytest.raises(ValueError, match="blur_px and noise must be non-negative"):
+        capture_session(subject, key, fingers="I", noise=-1.0)
+
+
+# ------------------------------------------------------------------------------------ chain
+
+
+def test_end_to_end_reproduces_natural_postures(subject, session, measured):
+    """Render, detect, angles, estimate_coupling, fit_dynamics: held-out natural postures of
+    the observed DOF (`OBSERVED_DOF` of the driven finger) within 3 degrees RMS."""
+    from fitting.coupling import estimate_coupling
+
+    truth = subject.dynamics
+    angles, mask = measured
+    observed = {d for f in "TIMRL" for d in OBSERVED_DOF[f]}
+    pairs = [p for p in truth.pair_names if p[0] in observed and p[1] in observed and p[0][0] == p[1][0]]
+    assert len(pairs) == 9
+    coupling = estimate_coupling(jnp.asarray(angles), pairs, "inverse_variance", jnp.asarray(mask))
+    initial = coupling.to_dynamics(default_dynamics().stiffness)
+    result = fit_dynamics(initial, PostureData(session.tau_hat, jnp.asarray(angles)))
+    assert bool(result.converged)
+
+    held = flexion_cycles(truth, 2, 20, jax.random.PRNGKey(11), noise_deg=0.0)
+    finger = np.asarray(held.finger)
+    want = np.asarray(natural_posture(truth, held.tau_hat))
+    got = np.asarray(natural_posture(result.dynamics, held.tau_hat))
+    ref = np.asarray(natural_posture(default_dynamics(), held.tau_hat))
+    err, err_ref = [], []
+    for k, f in enumerate("TIMRL"):
+        rows = finger == k
+        obs = _obs_index(f)
+        err.append((got - want)[rows][:, obs].ravel())
+        err_ref.append((ref - want)[rows][:, obs].ravel())
+    rms = float(np.rad2deg(np.sqrt(np.mean(np.concatenate(err) ** 2))))
+    rms_ref = float(np.rad2deg(np.sqrt(np.mean(np.concatenate(err_ref) ** 2))))
+    assert rms < 3.0, f"held-out RMS {rms:.2f} deg"
+    assert rms < 0.5 * rms_ref, f"fit {rms:.2f} deg is no better than the reference model's {rms_ref:.2f} deg"
+
+
+@pytest.mark.slow
+def test_capture_and_estimate_helper(subject):
+    pairs = [("I3x", "I4x"), ("L3x", "L4x")]
+    angles, coupling = capture_and_estimate(
+        subject, pairs, key=jax.random.PRNGKey(1), session_kwargs=dict(fingers="IL", n_cycles=2, frames_per_cycle=20)
+    )
+    assert angles.shape[1] == 25 and coupling.pair_names == tuple(pairs)
+    rows = np.asarray(subject.dynamics.coupling)
+    for k, (a, b) in enumerate(pairs):
+        r = rows[list(subject.dynamics.pair_names).index((a, b))]
+        slope = -r[DOF_NAMES.index(a)] / r[DOF_NAMES.index(b)]
+        assert abs(float(coupling.slopes[k]) - slope) < 0.1
