@@ -647,7 +647,8 @@ def fit_dynamics(
     - `fit_offset`: also fit c (the lines' intercepts).
     - `gauge`: ``"auto"``, ``"none"``, ``"geometric_mean"`` or a DOF name (module docstring).
     - `max_steps`, `rtol`, `atol`: solver limits and tolerances (`rtol`/`atol` for the default
-      solver only).
+      solver only; optimistix applies them to the parameters (log K, log W, φ, c) and to the
+      loss, which the solver sees with the residuals in degrees).
     - `throw`: raise if the solver fails (else the failure is in `FitResult.result`).
     - `progress`: print the solver's progress (the default solver's ``verbose``) and a summary.
     - `options`: passed to `optimistix.least_squares`, e.g. ``{"jac": "bwd"}``.
