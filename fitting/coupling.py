@@ -18,7 +18,6 @@ not differentiated. Refine the result end to end with `fitting.fit.fit_dynamics`
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from typing import Literal
 
@@ -28,6 +27,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.dynamics import Dynamics
+from jaxhand.files import atomic_path
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 Weighting = Literal["paper", "inverse_variance"]
@@ -245,15 +245,8 @@ def _atomic_savefig(fig, path) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     suffix = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix) as tmp:
         fig.savefig(tmp, format=suffix.lstrip("."), dpi=fig.dpi)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def plot_coupling(

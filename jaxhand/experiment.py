@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -24,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .dynamics import Dynamics, default_dynamics
+from .files import atomic_path
 from .equilibrium import complete_posture, natural_posture
 from .kinematics import forward_kinematics
 from .limits import JointLimits, default_limits
@@ -110,15 +110,8 @@ def paper_experiment(
 
 def _atomic(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def save_experiment(exp: Experiment, out_dir: str | os.PathLike, stem: str = "skeleton") -> dict[str, Path]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
+from .files import atomic_path
 from .kinematics import Kinematics, forward_kinematics, skinning_transforms
 from .limits import JointLimits
 from .skeleton import Skeleton
@@ -133,13 +133,6 @@ class Hand(eqx.Module):
 # ------------------------------------------------------------------------------------------
 
 
-def _umask_mode() -> int:
-    # mkstemp creates 0600 files; give outputs the permissions an ordinary open() would.
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def export_mesh(
     path: str | os.PathLike,
     vertices: Float[Array, "V 3"],
@@ -182,18 +175,10 @@ def export_mesh(
         kwargs["vertex_normals"] = n
     mesh = trimesh.Trimesh(vertices=v, faces=f.astype(np.int64), process=False, **kwargs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=ext + ".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            with_normals = normals is not None
-            options = {".obj": {"include_normals": with_normals}, ".ply": {"vertex_normal": with_normals}, ".glb": {"include_normals": with_normals}}
-            mesh.export(fh, file_type=ext[1:], **options[ext])
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with_normals = normals is not None
+    options = {".obj": {"include_normals": with_normals}, ".ply": {"vertex_normal": with_normals}, ".glb": {"include_normals": with_normals}}
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        mesh.export(fh, file_type=ext[1:], **options[ext])
     return path
 
 
@@ -259,16 +244,8 @@ def _load_cached(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict] 
 def _save_cached(file: Path, v, f, w, meta: dict) -> None:
     try:
         file.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=file.parent, prefix=f".{file.stem}.", suffix=".npz.tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, vertices=v, faces=f, weights=w, meta=np.array(json.dumps(meta, default=repr)))
-            os.chmod(tmp, _umask_mode())
-            os.replace(tmp, file)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_path(file) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, vertices=v, faces=f, weights=w, meta=np.array(json.dumps(meta, default=repr)))
     except OSError as err:  # read-only home and the like: run uncached
         warnings.warn(f"default_hand: could not write the cache file {file} ({err})", stacklevel=3)
 

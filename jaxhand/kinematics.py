@@ -9,7 +9,6 @@ then all MCPs, ...): five fused steps, not twenty dependent 3x3 products per han
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float

@@ -40,13 +40,14 @@ biased by the visible half of the sphere).
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Literal
 
 import equinox as eqx
 import numpy as np
 from jaxtyping import Bool, Float, Int
+
+from .files import atomic_path
 
 __all__ = [
     "RangeScan",
@@ -144,22 +145,15 @@ class RangeScan(eqx.Module):
         if path.suffix != ".npz":
             path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(
-                    f,
-                    points=self.points,
-                    mask=self.mask,
-                    intensity=self.intensity,
-                    scanner_from_object=self.scanner_from_object,
-                    side=np.array(self.side),
-                )
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez_compressed(
+                f,
+                points=self.points,
+                mask=self.mask,
+                intensity=self.intensity,
+                scanner_from_object=self.scanner_from_object,
+                side=np.array(self.side),
+            )
         return path
 
     @classmethod
@@ -193,15 +187,8 @@ class RangeScan(eqx.Module):
         cloud = trimesh.PointCloud(pts, colors=colors)
         data = cloud.export(file_type="ply")
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            f.write(data)
         return path
 
 

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
+
+from jaxhand.files import atomic_path
 
 __all__ = ["write_png", "write_gif", "write_mp4"]
 
@@ -57,22 +58,6 @@ def _check_destination(path) -> Path:
 
 
 @contextlib.contextmanager
-def _atomic(path: Path, suffix: str) -> Iterator[str]:
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{suffix}")
-    except OSError as err:
-        raise PermissionError(f"cannot write {str(path)!r}: {err}") from err
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-@contextlib.contextmanager
 def _closing(writer) -> Iterator[None]:
     # imageio's writers do not close (flush) when the body raises; close them ourselves so that
     # no encoder finishes a file after we removed it
@@ -107,7 +92,7 @@ def write_png(path: str | os.PathLike, image) -> Path:
 
     frame = _as_frame(image)
     path = _check_destination(path)
-    with _atomic(path, ".png") as tmp:
+    with atomic_path(path, ".png") as tmp:
         iio.imwrite(tmp, frame, extension=".png")
     return path
 
@@ -149,7 +134,7 @@ def write_gif(
         raise ValueError(f"fps must be positive, got {fps}")
     frames, total = _frames_list(frames)
     path = _check_destination(path)
-    with _atomic(path, ".gif") as tmp:
+    with atomic_path(path, ".gif") as tmp:
         n = 0
         shape = None
         writer = iio2.get_writer(tmp, format="GIF", mode="I", duration=1000.0 / fps, loop=loop)
@@ -196,7 +181,7 @@ def write_mp4(
         raise ValueError(f"quality must be in [0, 10], got {quality}")
     frames, total = _frames_list(frames)
     path = _check_destination(path)
-    with _atomic(path, ".mp4") as tmp, warnings.catch_warnings():
+    with atomic_path(path, ".mp4") as tmp, warnings.catch_warnings():
         # ffmpeg runs as a subprocess (fork + exec at once); JAX's fork warning does not apply
         warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
         n = 0

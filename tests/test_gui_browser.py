@@ -22,7 +22,7 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright (pip in
 import jax.numpy as jnp  # noqa: E402
 
 from jaxhand.equilibrium import complete_posture  # noqa: E402
-from jaxhand.skeleton import DOF_NAMES, N_DOF, dof_index  # noqa: E402
+from jaxhand.skeleton import N_DOF, dof_index  # noqa: E402
 from render.gui.model import EditorModel, load_default_hand  # noqa: E402
 from render.gui.server import ServerThread  # noqa: E402
 from render.gui.session import PRESETS  # noqa: E402

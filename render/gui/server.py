@@ -25,12 +25,10 @@ import argparse
 import asyncio
 import concurrent.futures
 import http
-import io
 import json
 import logging
 import math
 import mimetypes
-import os
 import secrets
 import struct
 import sys
