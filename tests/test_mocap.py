@@ -334,15 +334,38 @@ def test_end_to_end_reproduces_natural_postures(subject, session, measured):
     assert rms < 0.5 * rms_ref, f"fit {rms:.2f} deg is no better than the reference model's {rms_ref:.2f} deg"
 
 
-@pytest.mark.slow
 def test_capture_and_estimate_helper(subject):
-    pairs = [("I3x", "I4x"), ("L3x", "L4x")]
-    angles, coupling = capture_and_estimate(
-        subject, pairs, key=jax.random.PRNGKey(1), session_kwargs=dict(fingers="IL", n_cycles=2, frames_per_cycle=20)
+    pairs = [("L3x", "L4x"), ("L2x", "L3x")]
+    angles, coupling, session = capture_and_estimate(
+        subject, pairs, key=jax.random.PRNGKey(1), return_session=True,
+        session_kwargs=dict(fingers="L", n_cycles=1, frames_per_cycle=20, width=SIZE, height=SIZE),
     )
-    assert angles.shape[1] == 25 and coupling.pair_names == tuple(pairs)
-    rows = np.asarray(subject.dynamics.coupling)
-    for k, (a, b) in enumerate(pairs):
-        r = rows[list(subject.dynamics.pair_names).index((a, b))]
-        slope = -r[DOF_NAMES.index(a)] / r[DOF_NAMES.index(b)]
-        assert abs(float(coupling.slopes[k]) - slope) < 0.1
+    assert angles.shape == (20, 25) and coupling.pair_names == tuple(pairs)
+    assert np.asarray(coupling.n_samples).tolist() == [20, 20]
+    obs = _obs_index("L")
+    err = np.rad2deg(angles[:, obs] - np.asarray(session.theta_true)[:, obs])
+    assert np.sqrt(np.mean(err**2)) < 1.5
+    with pytest.raises(ValueError, match=r"pair \(I3x, I4x\): only 0 valid frames"):
+        # a pair of a finger that was not recorded: never observed
+        capture_and_estimate(subject, [("I3x", "I4x")], key=jax.random.PRNGKey(1), session_kwargs=dict(fingers="L", n_cycles=1, frames_per_cycle=20, width=SIZE, height=SIZE))
+
+
+def test_reprojection_jacobian_matches_finite_differences(session, subject):
+    """The skeleton fit's Jacobian (forward-mode through kinematics and projection), float64."""
+    from fitting import mocap
+
+    f = "M"
+    cam = session.camera_of(f)
+    fdof = jnp.asarray(mocap._finger_dof(f))
+    joints = jnp.asarray([mocap.JOINT_NAMES.index(n) for n in MARKERS[f][:-1]])
+    tip = jnp.asarray(mocap.TIP_NAMES.index(MARKERS[f][-1]))
+    uv = jnp.asarray(session.markers_uv[session.frames_of(f)[5], :5])
+    args = (uv, jnp.ones(5), cam, subject.skeleton, fdof, joints, tip, jnp.asarray(0.5))
+    q = jnp.asarray([0.05, 0.4, -0.1, 0.6, 0.3])
+    jac = np.asarray(mocap._reprojection_jac(q, *args))
+    eps = 1e-6
+    fd = np.stack(
+        [(np.asarray(mocap._reprojection(q + eps * e, *args)) - np.asarray(mocap._reprojection(q - eps * e, *args))) / (2 * eps) for e in np.eye(5)],
+        axis=1,
+    )
+    np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-5)

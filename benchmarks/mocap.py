@@ -1,0 +1,187 @@
+"""Rendered marker motion capture (paper §2.4): detection speed and the pipeline's angle errors.
+
+Rows, all measured in this run:
+
+- **Marker detection frames/s at 512x512** (`fitting.mocap.detect_markers`, five markers, on
+  rendered, blurred, noisy capture frames) against a plain scikit-image peer that does the
+  same job the obvious way (``skimage.color.rgb2hsv`` of the whole frame, one threshold and one
+  ``skimage.measure.label`` + ``regionprops`` per colour). Both find the same centroids (checked).
+  No compilation is involved (NumPy / scikit-image); the first call is reported apart.
+- **Capture cost per frame** (render, markers ray-cast onto the skin, blur, noise) at 512x512.
+- **Angle errors** of the marker pipeline against the true joint angles, per finger, for the
+  paper's segment angles in the flexion plane (``plane``), the 2-D image angles (``image``) and
+  the default ``auto`` (plane, else the skeleton fit), at 256x256 and 512x512.
+- **End to end**: render → detect → angles → `estimate_coupling` (both weightings) →
+  `fit_dynamics`; RMS error of the natural postures for held-out flexion cycles on the DOF the
+  capture observes (`OBSERVED_DOF` of the driven finger), against the reference model the fit
+  started from.
+
+Run: ``python benchmarks/mocap.py`` (``BENCH_QUICK=1`` for a short run).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks._common import best_time, write_results  # noqa: E402
+
+QUICK = bool(os.environ.get("BENCH_QUICK"))
+
+
+def peer_detect(image, colors, hue_tol=12.0, min_saturation=0.5, min_value=0.35, min_area=4, ambiguity=0.5):
+    """The obvious scikit-image implementation (whole-frame HSV, one labelling per colour)."""
+    from skimage.color import rgb2hsv
+    from skimage.measure import label, regionprops
+
+    hsv = rgb2hsv(image)
+    hue = hsv[..., 0] * 360.0
+    strong = (hsv[..., 1] > min_saturation) & (hsv[..., 2] > min_value)
+    col_h = rgb2hsv(np.asarray(colors, np.float32)[None] / 255.0)[0][:, 0] * 360.0
+    uv = np.full((len(colors), 2), np.nan)
+    for k, h in enumerate(col_h):
+        sel = strong & (np.abs((hue - h + 180.0) % 360.0 - 180.0) <= hue_tol)
+        rs = sorted(regionprops(label(sel, connectivity=2)), key=lambda r: r.area, reverse=True)
+        if rs and rs[0].area >= min_area and not (len(rs) > 1 and rs[1].area >= ambiguity * rs[0].area):
+            uv[k] = (rs[0].centroid[1] + 0.5, rs[0].centroid[0] + 0.5)
+    return uv
+
+
+def angle_rows(session, hand, size, methods=("plane", "image", "auto")):
+    from fitting.mocap import MARKERS, OBSERVED_DOF, angles_from_markers, expected_marker_area, track_markers
+    from jaxhand.skeleton import DOF_NAMES
+
+    rows = []
+    truth = np.asarray(session.theta_true)
+    for f in session.fingers:
+        idx = session.frames_of(f)
+        cam = session.camera_of(f)
+        area = expected_marker_area(cam, hand.skeleton, f, session.marker_diameter)
+        tracks = track_markers(session.frames[idx], f, expected_area=area)
+        uv_err = np.linalg.norm(np.asarray(tracks.uv) - np.asarray(session.markers_uv)[idx, : len(MARKERS[f])], axis=-1)
+        obs = [DOF_NAMES.index(d) for d in OBSERVED_DOF[f]]
+        for method in methods:
+            a, mask = angles_from_markers(tracks, cam, hand.skeleton, method=method)
+            err = np.rad2deg(a[:, obs] - truth[idx][:, obs])
+            ok = np.isfinite(err)
+            e = err[ok]
+            rows.append(
+                {
+                    "what": "angle error",
+                    "size": size,
+                    "finger": f,
+                    "method": method,
+                    "dof": " ".join(OBSERVED_DOF[f]),
+                    "measured_fraction": float(ok.mean()),
+                    "rms_deg": float(np.sqrt(np.mean(e**2))) if e.size else None,
+                    "p95_deg": float(np.quantile(np.abs(e), 0.95)) if e.size else None,
+                    "max_deg": float(np.abs(e).max()) if e.size else None,
+                    "marker_found_fraction": float(np.asarray(tracks.found).mean()),
+                    "centroid_err_px_median": float(np.nanmedian(uv_err)),
+                }
+            )
+    return rows
+
+
+def main():
+    from fitting.coupling import estimate_coupling
+    from fitting.fit import PostureData, fit_dynamics
+    from fitting.mocap import MARKER_COLORS, OBSERVED_DOF, capture_session, detect_markers, session_angles
+    from fitting.synthetic import flexion_cycles, sample_dynamics
+    from jaxhand.dynamics import default_dynamics
+    from jaxhand.equilibrium import natural_posture
+    from jaxhand.hand import default_hand
+    from jaxhand.skeleton import DOF_NAMES
+
+    hand = default_hand()
+    truth = sample_dynamics(default_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
+    subject = eqx.tree_at(lambda h: h.dynamics, hand, truth)
+    rows = []
+
+    # --- capture at 512x512 and detection speed --------------------------------------------
+    n_cycles = 2  # the middle finger keeps its PIP and DIP markers in about a quarter of the frames
+    capture_session(subject, jax.random.PRNGKey(0), fingers="I", n_cycles=1, frames_per_cycle=10, width=512, height=512)  # warm-up
+    t0 = time.perf_counter()
+    s512 = capture_session(subject, jax.random.PRNGKey(5), n_cycles=n_cycles, frames_per_cycle=15, width=512, height=512)
+    capture_s = time.perf_counter() - t0
+    rows.append({"what": "capture (render + skin markers + blur + noise)", "size": 512, "frames": s512.n_frames,
+                 "ms_per_frame": 1e3 * capture_s / s512.n_frames})
+    frames = s512.frames
+    colors = MARKER_COLORS
+    t0 = time.perf_counter()
+    detect_markers(frames[0], colors)
+    first = time.perf_counter() - t0
+    for fr in frames[:10]:  # same answers as the peer
+        a, _ = detect_markers(fr, colors)
+        b = peer_detect(fr, colors)
+        assert np.allclose(a, b, equal_nan=True, atol=1e-6), (a, b)
+    sub = frames[: (20 if QUICK else 60)]
+    ours = best_time(lambda: [detect_markers(fr, colors) for fr in sub], repeat=3 if QUICK else 5) / len(sub)
+    peer = best_time(lambda: [peer_detect(fr, colors) for fr in sub], repeat=3 if QUICK else 5) / len(sub)
+    rows.append({"what": "detect_markers (5 colours)", "size": 512, "frames_per_s": 1.0 / ours, "ms_per_frame": 1e3 * ours,
+                 "first_call_ms": 1e3 * first, "peer_frames_per_s": 1.0 / peer, "speedup_vs_peer": peer / ours})
+
+    # --- angle errors ------------------------------------------------------------------------
+    s256 = capture_session(subject, jax.random.PRNGKey(5), n_cycles=n_cycles, frames_per_cycle=15, width=256, height=256)
+    rows += angle_rows(s256, subject, 256)
+    rows += angle_rows(s512, subject, 512, methods=("auto",))
+
+    # --- end to end ---------------------------------------------------------------------------
+    observed = {d for f in "TIMRL" for d in OBSERVED_DOF[f]}
+    pairs = [p for p in truth.pair_names if p[0] in observed and p[1] in observed and p[0][0] == p[1][0]]
+    held = flexion_cycles(truth, 2, 20, jax.random.PRNGKey(11), noise_deg=0.0)
+    want = np.asarray(natural_posture(truth, held.tau_hat))
+    finger = np.asarray(held.finger)
+
+    def held_rms(dyn):
+        got = np.asarray(natural_posture(dyn, held.tau_hat))
+        err = [(got - want)[finger == k][:, [DOF_NAMES.index(d) for d in OBSERVED_DOF[f]]].ravel() for k, f in enumerate("TIMRL")]
+        return float(np.rad2deg(np.sqrt(np.mean(np.concatenate(err) ** 2))))
+
+    rows.append({"what": "held-out natural postures, reference model (the fit's start)", "rms_deg": held_rms(default_dynamics())})
+    for size, sess in ((256, s256), (512, s512)):
+        angles, mask = session_angles(sess, subject.skeleton)
+        for weighting in ("paper", "inverse_variance"):
+            coupling = estimate_coupling(jnp.asarray(angles), pairs, weighting, jnp.asarray(mask))
+            rows.append({"what": "held-out natural postures, coupling lines only (K of the reference)", "size": size,
+                         "weighting": weighting, "rms_deg": held_rms(coupling.to_dynamics(default_dynamics().stiffness))})
+            t0 = time.perf_counter()
+            res = fit_dynamics(coupling.to_dynamics(default_dynamics().stiffness), PostureData(sess.tau_hat, jnp.asarray(angles)))
+            fit_s = time.perf_counter() - t0
+            rows.append({"what": "held-out natural postures, after fit_dynamics (K, W)", "size": size, "weighting": weighting,
+                         "rms_deg": held_rms(res.dynamics), "converged": bool(res.converged), "fit_s_incl_compile": fit_s,
+                         "frames": sess.n_frames, "pairs": len(pairs)})
+
+    det = rows[1]
+    notes = (
+        f"Marker detection at 512x512: {det['frames_per_s']:.0f} frames/s ({det['speedup_vs_peer']:.1f}x the "
+        "whole-frame scikit-image peer, same centroids). Angle errors are against the true joint angles of the "
+        "rendered postures; the plane method's own geometric error (abduction out of the flexion plane, joint "
+        "axes not quite parallel) is part of them. Side views: thumb, index, little; the middle and ring "
+        "fingers are seen tilted 40 degrees toward the back of the hand (their neighbours hide them from the "
+        "side), so they lose markers while flexing (measured_fraction). Held-out: natural postures for 2 new "
+        "flexion cycles per finger, error on the driven finger's observed DOF (MCP, PIP, DIP of I-L; MCP, IP "
+        f"of the thumb); {len(pairs)} within-finger pairs (cross-finger pairs are never seen in one frame). "
+        "No hard-coded figures: every number is measured by this script."
+    )
+    write_results("mocap", rows, title="Rendered marker motion capture (paper 2.4)", notes=notes)
+    for r in rows:
+        print(r)
+
+
+if __name__ == "__main__":
+    main()
