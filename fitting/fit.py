@@ -44,14 +44,13 @@ from typing import Any, Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.dynamics import Dynamics
-from jaxhand.equilibrium import complete_posture, natural_posture
+from jaxhand.equilibrium import complete_posture, masked_solve, natural_posture, spd_solve
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 # --------------------------------------------------------------------------------------------
@@ -130,28 +129,6 @@ class PostureData(eqx.Module):
 # The posture model with a cheap forward-mode derivative
 
 
-def _spd_inverse(h: Float[Array, "25 25"]) -> Float[Array, "25 25"]:
-    # Exact to rounding for these small SPD systems; one factorisation, then GEMMs only.
-    return jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(h.shape[-1], dtype=h.dtype))
-
-
-@jax.custom_jvp
-def _spd_solve(h: Float[Array, "25 25"], b: Float[Array, "25 k"]) -> Float[Array, "25 k"]:
-    return _spd_inverse(h) @ b
-
-
-@_spd_solve.defjvp
-def _spd_solve_jvp(primals, tangents):
-    # dx = H⁻¹(db − dH x): matrix products with the saved inverse, so the optimiser's
-    # forward-mode Jacobian (p tangents at once) needs no batched triangular solves, which
-    # XLA's CPU backend runs very slowly.
-    h, b = primals
-    dh, db = tangents
-    h_inv = _spd_inverse(h)
-    x = h_inv @ b
-    return x, h_inv @ (db - dh @ x)
-
-
 def _posture_model(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:
     """The postures the model predicts for `data` (one subject): eq. (7) or its completion."""
     h = dyn.hessian()
@@ -160,15 +137,8 @@ def _posture_model(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:
     tau = jnp.zeros((n, N_DOF), h.dtype) if data.tau_hat is None else data.tau_hat
     b = tau + bias
     if data.known_mask is None:
-        return _spd_solve(h, b.T).T
-
-    def one(known, values, b_):
-        free = (~known).astype(h.dtype)
-        h_m = h * free[:, None] * free[None, :] + jnp.diag(known.astype(h.dtype))
-        rhs = free * (b_ - h @ values) + values
-        return _spd_solve(h_m, rhs[:, None])[:, 0]
-
-    return jax.vmap(one)(data.known_mask, data.known_values, b)
+        return spd_solve(h, b.T).T
+    return jax.vmap(lambda m, v, b_: masked_solve(h, b_, m, v))(data.known_mask, data.known_values, b)
 
 
 def _posture_model_core(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:

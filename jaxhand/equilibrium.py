@@ -35,6 +35,40 @@ from .skeleton import N_DOF, dof_index
 _MAX_ACTIVE_SET_STEPS = 3 * N_DOF
 
 
+@jax.custom_jvp
+def spd_solve(h: Float[Array, "n n"], b: Float[Array, "n *k"]) -> Float[Array, "n *k"]:
+    """``H⁻¹ b`` for a symmetric positive definite H, by Cholesky.
+
+    With many right-hand sides (more columns than rows) the inverse is formed once and applied
+    as one matrix product, which beats many triangular solves on CPU. The derivative is
+    ``dx = H⁻¹ (db − dH x)`` with the inverse formed once, so a forward-mode Jacobian (many
+    tangents at once, as optimistix's Levenberg-Marquardt takes) costs matrix products rather
+    than batched triangular solves, which XLA's CPU backend runs slowly.
+    """
+    chol = jnp.linalg.cholesky(h)
+    if b.ndim == 2 and b.shape[1] > h.shape[0]:
+        return jsl.cho_solve((chol, True), jnp.eye(h.shape[0], dtype=h.dtype)) @ b
+    return jsl.cho_solve((chol, True), b)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    h, b = primals
+    dh, db = tangents
+    h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(h.shape[0], dtype=h.dtype))
+    x = h_inv @ b
+    return x, h_inv @ (db - dh @ x)
+
+
+def masked_solve(h: Float[Array, "25 25"], b: Float[Array, "25"], clamp: Bool[Array, "25"], values: Float[Array, "25"]) -> Float[Array, "25"]:
+    """Minimise ``½θᵀHθ − bᵀθ`` with ``θ[clamp] = values[clamp]`` (one posture; vmap for more).
+
+    The clamped rows and columns are replaced by the identity, so the system keeps its size
+    (static shapes) whatever the mask: this is `complete_posture`'s kernel.
+    """
+    return _masked_solve(h, b, clamp, values)
+
+
 def _masked_solve(h, b, clamp, values):
     """Minimise ``½θᵀHθ − bᵀθ`` with ``θ[clamp] = values[clamp]``: a 25x25 SPD solve.
 
@@ -45,8 +79,7 @@ def _masked_solve(h, b, clamp, values):
     fixed = jnp.where(clamp, values, 0.0)
     h_masked = h * free[:, None] * free[None, :] + jnp.diag(clamp.astype(h.dtype))
     rhs = free * (b - h @ fixed) + fixed
-    chol = jnp.linalg.cholesky(h_masked)
-    return jsl.cho_solve((chol, True), rhs)
+    return spd_solve(h_masked, rhs)
 
 
 def _box_minimum(h, b, known, known_values, lower, upper):
