@@ -38,7 +38,7 @@ import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks._common import best_time, write_results  # noqa: E402
+from benchmarks._common import best_time, markdown_table, write_results  # noqa: E402
 
 QUICK = bool(os.environ.get("BENCH_QUICK"))
 
@@ -110,7 +110,7 @@ def main():
     hand = default_hand()
     truth = sample_dynamics(default_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
     subject = eqx.tree_at(lambda h: h.dynamics, hand, truth)
-    rows = []
+    rows, angle_table, chain_table = [], [], []
 
     # --- capture at 512x512 and detection speed --------------------------------------------
     n_cycles = 2  # the middle finger keeps its PIP and DIP markers in about a quarter of the frames
@@ -137,8 +137,8 @@ def main():
 
     # --- angle errors ------------------------------------------------------------------------
     s256 = capture_session(subject, jax.random.PRNGKey(5), n_cycles=n_cycles, frames_per_cycle=15, width=256, height=256)
-    rows += angle_rows(s256, subject, 256)
-    rows += angle_rows(s512, subject, 512, methods=("auto",))
+    angle_table += angle_rows(s256, subject, 256)
+    angle_table += angle_rows(s512, subject, 512, methods=("auto",))
 
     # --- end to end ---------------------------------------------------------------------------
     observed = {d for f in "TIMRL" for d in OBSERVED_DOF[f]}
@@ -152,22 +152,33 @@ def main():
         err = [(got - want)[finger == k][:, [DOF_NAMES.index(d) for d in OBSERVED_DOF[f]]].ravel() for k, f in enumerate("TIMRL")]
         return float(np.rad2deg(np.sqrt(np.mean(np.concatenate(err) ** 2))))
 
-    rows.append({"what": "held-out natural postures, reference model (the fit's start)", "rms_deg": held_rms(default_dynamics())})
+    chain_table.append({"what": "reference model (the fit's start)", "rms_deg": held_rms(default_dynamics())})
     for size, sess in ((256, s256), (512, s512)):
         angles, mask = session_angles(sess, subject.skeleton)
         for weighting in ("paper", "inverse_variance"):
             coupling = estimate_coupling(jnp.asarray(angles), pairs, weighting, jnp.asarray(mask))
-            rows.append({"what": "held-out natural postures, coupling lines only (K of the reference)", "size": size,
+            chain_table.append({"what": "coupling lines only (eq. 8 gains, K of the reference)", "size": size,
                          "weighting": weighting, "rms_deg": held_rms(coupling.to_dynamics(default_dynamics().stiffness))})
             t0 = time.perf_counter()
             res = fit_dynamics(coupling.to_dynamics(default_dynamics().stiffness), PostureData(sess.tau_hat, jnp.asarray(angles)))
             fit_s = time.perf_counter() - t0
-            rows.append({"what": "held-out natural postures, after fit_dynamics (K, W)", "size": size, "weighting": weighting,
+            chain_table.append({"what": "after fit_dynamics (K, W; A, c from the lines)", "size": size, "weighting": weighting,
                          "rms_deg": held_rms(res.dynamics), "converged": bool(res.converged), "fit_s_incl_compile": fit_s,
                          "frames": sess.n_frames, "pairs": len(pairs)})
 
     det = rows[1]
+    fitted = [r for r in chain_table if r["what"].startswith("after")]
     notes = (
+        "## Angle errors of the marker pipeline (degrees, against the true joint angles)\n\n"
+        + markdown_table(angle_table)
+        + "\n## End to end: held-out natural postures (RMS degrees on the observed DOF)\n\n"
+        + markdown_table(chain_table)
+        + f"\nTarget (issue 5): within 3 degrees RMS: {'met' if all(r['rms_deg'] < 3.0 for r in fitted) else 'NOT met'} "
+        f"(worst {max(r['rms_deg'] for r in fitted):.2f} deg). The coupling lines alone carry eq. 8's gains, "
+        "normalised to a maximum of 1 and with no scale relative to K, so without fit_dynamics they are worse "
+        "than the reference model; fit_dynamics refits W from either weighting to the same optimum.\n\n"
+    )
+    notes += (
         f"Marker detection at 512x512: {det['frames_per_s']:.0f} frames/s ({det['speedup_vs_peer']:.1f}x the "
         "whole-frame scikit-image peer, same centroids). Angle errors are against the true joint angles of the "
         "rendered postures; the plane method's own geometric error (abduction out of the flexion plane, joint "
@@ -178,8 +189,9 @@ def main():
         f"of the thumb); {len(pairs)} within-finger pairs (cross-finger pairs are never seen in one frame). "
         "No hard-coded figures: every number is measured by this script."
     )
-    write_results("mocap", rows, title="Rendered marker motion capture (paper 2.4)", notes=notes)
-    for r in rows:
+    write_results("mocap", rows, title="Rendered marker motion capture (paper 2.4)", notes=notes,
+                  extra={"angle_errors": angle_table, "end_to_end": chain_table})
+    for r in rows + angle_table + chain_table:
         print(r)
 
 
