@@ -20,9 +20,12 @@ same way from a subject `Hand` (its `Dynamics` is the ground truth):
    flexion plane faces the camera and the angles are measurable in the image plane: the index
    from the radial side, the little finger from the ulnar side, the thumb from its own lateral
    side. The middle and ring fingers cannot be seen from the side (the index or little finger is
-   in front of their MCPs), so their cameras are tilted about the finger's long axis toward the
-   back of the hand (`tilt`, default 40 degrees) and look over the neighbour's knuckles; their
-   angles then need the back-projection below.
+   in front of their MCPs), so their cameras (the middle's from the radial side, the ring's from
+   the ulnar side) are tilted about the finger's long axis toward the back of the hand (`tilt`,
+   default 40 degrees) and look over the neighbour's knuckles; their angles then need the
+   back-projection below, and they still lose markers behind the neighbour while flexing. The
+   cameras are far (1.5 m, a telephoto focal length framing 0.2 m): perspective turns a
+   finger's abduction, which these views cannot see, into an apparent flexion.
 4. **Image formation.** `Renderer` (shaded skin, markers unlit), a Gaussian blur
    (``scipy.ndimage.gaussian_filter``, `blur_px`) and Gaussian sensor noise (`noise`), uint8.
 
@@ -38,6 +41,19 @@ never a guess. `angles_from_markers` turns the image positions into joint angles
   the view direction; abduction (out of the plane) is not observed and makes the error.
 - ``method="image"``: the paper's 2-D angles between the segments in the image plane (less
   their rest values); right only for a camera whose axis is along the flexion axis.
+- ``method="skeleton"`` (beyond the paper): per frame, the finger's joint angles whose
+  skeleton markers reproject best onto the found ones (a small Gauss-Newton fit); it needs no
+  CMC marker, so it measures the MCP where the CMC marker is hidden (index: the thenar;
+  middle and ring: the neighbour's metacarpal), but from a pure side view its abduction is
+  ill-conditioned, so the plane method is preferred where it applies.
+- ``method="auto"`` (`session_angles`, `capture_and_estimate`): ``"plane"`` where it measures
+  an angle, ``"skeleton"`` elsewhere.
+
+Measured (`benchmarks/mocap.py`, 256x256, 0.7 px blur, noise 3/255): centroids within 0.05 to
+0.1 px (median); angle errors 0.35 to 0.8 degrees RMS per finger (the plane method's own
+geometric error, from abduction out of the plane and joint axes not quite parallel, is up to
+about 2 degrees in the worst frames); held-out natural postures after `fit_dynamics` within
+about 2 degrees RMS.
 
 The capture observes, per finger, the flexion of the joints with a marker on each side: MCP,
 PIP and DIP of the index, middle, ring and little fingers (``f2x f3x f4x``) and the thumb's MCP
