@@ -74,26 +74,27 @@ from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from jaxhand.dynamics import Dynamics
 from jaxhand.hand import Hand
-from jaxhand.skeleton import DOF_NAMES, FINGERS, JOINT_NAMES, N_DOF, TIP_NAMES, Skeleton
 from jaxhand.kinematics import forward_kinematics
+from jaxhand.skeleton import DOF_NAMES, FINGERS, JOINT_NAMES, N_DOF, TIP_NAMES, Skeleton
 
-from .coupling import CouplingEstimate, estimate_coupling
+from .coupling import estimate_coupling
 from .synthetic import flexion_cycles
 
 __all__ = [
+    "ANGLE_METHODS",
     "MARKERS",
     "MARKER_COLORS",
     "OBSERVED_DOF",
     "CaptureSession",
     "MarkerTracks",
-    "finger_camera",
+    "angles_from_markers",
+    "capture_and_estimate",
     "capture_session",
     "detect_markers",
-    "track_markers",
-    "angles_from_markers",
-    "session_angles",
     "expected_marker_area",
-    "capture_and_estimate",
+    "finger_camera",
+    "session_angles",
+    "track_markers",
 ]
 
 MARKERS: dict[str, tuple[str, ...]] = {
@@ -650,8 +651,12 @@ def _skeleton_angles(tracks, camera, skeleton, uv, found) -> np.ndarray:
         w = jnp.asarray(use, dtype)
         x = jnp.asarray(np.where(use[:, None], uv[i], 0.0), dtype)
         args = (x, w, camera, skeleton, fdof, joints, tip, prior)
-        fun = lambda q: np.asarray(_reprojection(jnp.asarray(q, dtype), *args))  # noqa: E731
-        jac = lambda q: np.asarray(_reprojection_jac(jnp.asarray(q, dtype), *args))  # noqa: E731
+        def fun(q, args=args):
+            return np.asarray(_reprojection(jnp.asarray(q, dtype), *args))
+
+        def jac(q, args=args):
+            return np.asarray(_reprojection_jac(jnp.asarray(q, dtype), *args))
+
         sol = least_squares(fun, q0, jac=jac, method="lm", xtol=1e-10, ftol=1e-12)
         out[i] = (sol.x + np.pi) % (2 * np.pi) - np.pi
     return out

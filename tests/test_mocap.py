@@ -6,11 +6,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhand.dynamics import default_dynamics
-from jaxhand.equilibrium import natural_posture
-from jaxhand.hand import default_hand
-from jaxhand.skeleton import DOF_NAMES
-
 from fitting.fit import PostureData, fit_dynamics
 from fitting.mocap import (
     MARKER_COLORS,
@@ -27,6 +22,10 @@ from fitting.mocap import (
     track_markers,
 )
 from fitting.synthetic import flexion_cycles, sample_dynamics
+from jaxhand.dynamics import default_dynamics
+from jaxhand.equilibrium import natural_posture
+from jaxhand.hand import default_hand
+from jaxhand.skeleton import DOF_NAMES
 
 pytest.importorskip("moderngl")
 SIZE = 256
