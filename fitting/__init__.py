@@ -40,3 +40,4 @@ from .silhouette_dynamics import SilhouetteDynamicsFit as SilhouetteDynamicsFit
 from .silhouette_dynamics import SilhouetteMotions as SilhouetteMotions
 from .silhouette_dynamics import fit_dynamics_silhouettes as fit_dynamics_silhouettes
 from .silhouette_dynamics import motion_postures as motion_postures
+from .mocap import ANGLE_METHODS as ANGLE_METHODS
