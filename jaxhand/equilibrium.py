@@ -132,6 +132,19 @@ def _batched(fn, args, batch):
     return jax.vmap(fn, in_axes=tuple(in_axes))(*flat).reshape(batch + (N_DOF,))
 
 
+def _rows_times(x: Float[Array, "*batch 25"], m: Float[Array, "25 25"], bias: Float[Array, "25"]) -> Float[Array, "*batch 25"]:
+    """``x @ m + bias`` written as 25 broadcast multiply-adds in four independent chains.
+
+    XLA fuses this into one pass over the batch (read x once, write the result once), about
+    twice as fast on CPU as its GEMM for a 25-wide inner dimension, which keeps
+    `natural_posture` near the memory floor of copying its input.
+    """
+    chains = [bias + x[..., 0:1] * m[0]] + [x[..., j : j + 1] * m[j] for j in (1, 2, 3)]
+    for j in range(4, m.shape[0]):
+        chains[j % 4] = chains[j % 4] + x[..., j : j + 1] * m[j]
+    return (chains[0] + chains[1]) + (chains[2] + chains[3])
+
+
 def _prepare_limits(limits: JointLimits | None, dtype):
     if limits is None:
         return None, None
@@ -167,13 +180,14 @@ def natural_posture(
     h = dyn.hessian().astype(dtype)
     lower, upper = _prepare_limits(limits, dtype)
     if lower is None:
-        # One Cholesky factorisation, then one (batch x 25) @ (25 x 25) product plus a constant:
-        # the inverse of a 25x25 SPD matrix is cheap and exact to rounding, and one GEMM over the
-        # batch beats 10^5 triangular solves. NaN/inf in τ̂ always reach θ (H⁻¹ has a nonzero
-        # diagonal), so the finiteness check reads the output, saving a pass over the batch.
+        # One Cholesky factorisation per call, then θ = τ̂ H⁻¹ + H⁻¹AᵀWc over the whole batch:
+        # the inverse of a 25x25 SPD matrix is cheap and exact to rounding.
         h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(N_DOF, dtype=dtype))
-        theta = tau_hat @ h_inv + h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype))
-        return eqx.error_if(theta, ~jnp.isfinite(jnp.sum(theta)), "tau_hat contains NaN or inf")
+        # Symmetrise: exact in exact arithmetic, and it hands the batch loop a row-major array
+        # (the triangular solve's column-major output made that loop about 5x slower on CPU).
+        h_inv = 0.5 * (h_inv + h_inv.T)
+        theta = _rows_times(tau_hat, h_inv, h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype)))
+        return eqx.error_if(theta, ~jnp.isfinite(jnp.sum(tau_hat)), "tau_hat contains NaN or inf")
     tau_hat = check_finite("tau_hat", tau_hat)
     b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)

@@ -118,10 +118,15 @@ _TIP_IN_LEVEL_ORDER = np.array([int(np.flatnonzero(_LEVEL_ORDER == p)[0]) for p 
 def _fk_kernel(skeleton: Skeleton, theta: Float[Array, "25 B"], root: Float[Array, "4 4 B"] | None):
     """Forward kinematics of B hands with the batch as the minor axis (see `_mm`)."""
     n_batch = theta.shape[-1]
-    padded = jnp.concatenate([theta, jnp.zeros((1, n_batch), theta.dtype)], axis=0)
-    flex, abd = padded[_FLEX_SRC], skeleton.abduction_sign * padded[_ABD_SRC]  # (20, B)
-    cx, sx, cz, sz = jnp.cos(flex), jnp.sin(flex), jnp.cos(abd), jnp.sin(abd)
-    zero = jnp.zeros_like(flex)
+    # cos and sin of the 25 angles only (then gathered per joint, 1 and 0 for joints without
+    # that DOF): transcendentals are the costly part of this kernel on CPU.
+    one, zero_row = jnp.ones((1, n_batch), theta.dtype), jnp.zeros((1, n_batch), theta.dtype)
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    cx = jnp.concatenate([cos, one], axis=0)[_FLEX_SRC]
+    sx = jnp.concatenate([sin, zero_row], axis=0)[_FLEX_SRC]
+    cz = jnp.concatenate([cos, one], axis=0)[_ABD_SRC]
+    sz = skeleton.abduction_sign * jnp.concatenate([sin, zero_row], axis=0)[_ABD_SRC]
+    zero = jnp.zeros_like(cx)
     # Rz(abduction) @ Rx(flexion), written out.
     dof_r = jnp.stack(
         [jnp.stack(row, axis=1) for row in ([cz, -sz * cx, sz * sx], [sz, cz * cx, -cz * sx], [zero, sx, cx])], axis=1
