@@ -129,8 +129,8 @@ def main() -> None:
         "forward_kinematics_1e4_5x_numpy": fk_big["speedup_vs_numpy_fk"] >= 5.0,
     }
     notes = (
-        "float32. natural_posture factors K + AᵀWA once per call (Cholesky) and applies its inverse as one "
-        "(batch x 25) @ (25 x 25) product. 'numpy_batched_solve' = np.linalg.solve(H, tau.T) (one factorisation, "
+        "float32. natural_posture factors K + AᵀWA once per call (Cholesky) and applies its inverse to the batch in one fused pass of multiply-adds "
+        "(jaxhand.equilibrium._rows_times). 'numpy_batched_solve' = np.linalg.solve(H, tau.T) (one factorisation, "
         "many right-hand sides); 'numpy_stacked_solve' = np.linalg.solve on a (batch, 25, 25) stack; the loop is "
         "timed on up to 2000 postures and scaled. Targets: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items())
     )
