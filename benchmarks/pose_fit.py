@@ -5,11 +5,12 @@ silhouettes), never with `soft_silhouette`, so the fits are not circular. Ground
 are natural postures (with joint limits) under random sparse inputs on every finger.
 
 Rows:
-- ``pose, 3 views``: `fit_pose` from 3 views at 128x128 (schedule 64 px / sigma 0.5 px², then
-  128 px / sigma 0.25 px²), started from the rest posture (completion at τ̂ = 0): first call
-  (compile + run) and second call (run), steps, mean joint-angle error [deg], mean vertex
-  error [mm]. Targets: <= 3 deg and <= 3 mm.
-- ``pose, 1 view``: the same from view 0 alone (figures reported, no target).
+- ``pose, 3 views (inputs)``: `fit_pose` ("inputs": τ̂ on all 25 DOF, L2 prior) from 3 views at 128x128 (the default schedule: 32 px / sigma 2 px²,
+  64 px / sigma 1 px², 128 px / sigma 0.25 px², 15 steps each), started from the rest posture (completion at τ̂ = 0): first call
+  (compile + run) and the call for a second posture (same shapes: run only), steps, mean joint-angle error [deg], mean vertex
+  error [mm]. Targets: <= 3 deg and <= 3 mm. ``(angles)``: the bounded-angle parametrisation
+  with the energy prior, for comparison.
+- ``pose, 1 view (inputs)``: the same from view 0 alone (figures reported, no target).
 - ``paper case``: thumb and middle angles known; the energy completion (`complete_posture`)
   against the truth, and `fit_pose` ("inputs" on the index, ring and little DOF) with one view.
 - ``K/W``: `fit_dynamics_silhouettes` of K[I2x], K[I3x], K[M2x], W[I3x-I4x] from 3 views at
@@ -77,44 +78,52 @@ def main():
     def masks_of(theta, cameras):
         return renderer.silhouette(np.asarray(hand.posed_vertices(theta)), faces, cameras)
 
-    schedule = [(64, 0.5), (128, 0.25)]
-    steps = 8 if QUICK else 15
+    schedule = "auto"  # (32 px, sigma 2), (64 px, sigma 1), (128 px, sigma 0.25)
+    steps = 6 if QUICK else 15
     n_postures = 1 if QUICK else 2
 
     # --- pose from 3 views and from 1 view
-    for views, label in ((3, "pose, 3 views"), (1, "pose, 1 view")):
-        degs, mms, walls, firsts, nsteps, ious = [], [], [], [], [], []
-        for p in range(n_postures):
+    cases = (
+        (3, "inputs", True, "pose, 3 views (inputs)"),
+        (3, "angles", False, "pose, 3 views (angles, 1 posture)"),
+        (1, "inputs", False, "pose, 1 view (inputs)"),
+    )
+    for views, mode, timed_twice, label in cases:
+        degs, mms, nsteps, ious, first, wall = [], [], [], [], None, None
+        for p in range(1 if "1 posture" in label else n_postures):
             truth, _ = random_posture(hand, 100 + p)
             obs = Observations(silhouettes=SilhouetteObs(masks_of(truth, cams[:views]), cams[:views]))
             t0 = time.perf_counter()
-            fit = fit_pose(hand, obs, schedule=schedule, max_steps=steps)
-            first = time.perf_counter() - t0
-            if p == 0:  # the second call of the same shapes: run time without compilation
-                t0 = time.perf_counter()
-                fit = fit_pose(hand, obs, schedule=schedule, max_steps=steps)
-                walls.append(time.perf_counter() - t0)
-                firsts.append(first)
+            fit = fit_pose(hand, obs, parametrisation=mode, schedule=schedule, max_steps=steps)
+            if p == 0:
+                first = time.perf_counter() - t0
+            elif wall is None:  # the same shapes again (another posture): run time without compilation
+                wall = time.perf_counter() - t0
+                wall_steps = int(fit.n_steps)
             d, m = errors(hand, fit.theta, truth)
             d0, m0 = errors(hand, complete_posture(hand.dynamics, jnp.zeros(25, bool), jnp.zeros(25), limits=hand.limits), truth)
             degs.append(d)
             mms.append(m)
             nsteps.append(int(fit.n_steps))
             ious.append(float(np.mean(np.asarray(fit.iou))))
+            per = np.rad2deg(np.abs(np.asarray(fit.theta - truth)))
+            worst = ", ".join(f"{DOF_NAMES[i]} {per[i]:.1f}" for i in np.argsort(per)[::-1][:4])
             print(f"{label} #{p}: {d:.2f} deg, {m:.2f} mm (start {d0:.2f} deg, {m0:.2f} mm), steps {fit.stage_steps}, "
-                  f"IoU {ious[-1]:.3f}, issues {fit.issues}", flush=True)
+                  f"IoU {ious[-1]:.3f}, worst DOF [deg] {worst}", flush=True)
         row = {
             "case": label,
             "size_px": size,
-            "postures": n_postures,
+            "postures": len(degs),
             "mean_angle_error_deg": float(np.mean(degs)),
             "mean_vertex_error_mm": float(np.mean(mms)),
             "steps": float(np.mean(nsteps)),
-            "first_call_s": firsts[0],
-            "run_s": walls[0],
-            "compile_s": firsts[0] - walls[0],
+            "first_call_s": first,
             "mean_iou": float(np.mean(ious)),
         }
+        if timed_twice and wall is not None:
+            row["run_s"] = wall  # second posture, same shapes: no compilation
+            row["run_steps"] = wall_steps
+            row["compile_s"] = first - wall  # first call minus a run of the same step count
         if views == 3:
             row["target"] = "<= 3 deg and <= 3 mm"
             row["met"] = bool(row["mean_angle_error_deg"] <= 3 and row["mean_vertex_error_mm"] <= 3)
@@ -168,7 +177,7 @@ def main():
         masks = r.silhouette(np.asarray(hand.posed_vertices(thetas)), faces, cams_s)
     data = SilhouetteMotions(masks, cams_s, tau_hat=tau)
     t0 = time.perf_counter()
-    kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps + 5)
+    kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps)
     wall = time.perf_counter() - t0
     rel_k = np.asarray(kw.stiffness) / np.asarray(truth_dyn.stiffness)[[DOF_NAMES.index(n) for n in k_names]] - 1
     rel_w = np.asarray(kw.gains) / np.asarray(truth_dyn.gains)[[labels.index(n) for n in w_names]] - 1
@@ -181,7 +190,8 @@ def main():
                  "note": "; ".join(f"{n} {100 * e:+.1f}%" for n, e in rel.items()) + " (start errors -20%, +25%, -17%, +33%)"})
     renderer.close()
     notes = (
-        "float64 on CPU; each fit_pose row: schedule (64 px, sigma 0.5) then (128 px, sigma 0.25), "
+        "float64 on CPU (2 cores shared with other work); each fit_pose row: the default schedule (32 px, sigma 2), "
+        "(64 px, sigma 1), (128 px, sigma 0.25), "
         f"max {steps} Levenberg-Marquardt steps per stage, start at the rest posture; angle errors are means over the "
         "25 DOF, vertex errors means over the skin vertices. Targets rendered by the moderngl rasterizer. "
         "K/W: four parameters (K of I2x, I3x, M2x; W of the I3x-I4x coupling), the rest held at the truth: "

@@ -22,7 +22,7 @@ is taken as known (calibrated): only the articulation is estimated.
   (`input_dofs`; default every DOF that is not known) and the posture is
   ``complete_posture(hand.dynamics, known_mask, known_values, τ̂, limits=hand.limits)``: the
   model's energy is the prior that keeps unobserved fingers natural, and the paper's own
-  completion (known angles, τ̂ = 0) is the starting point. An L2 penalty ``prior · |τ̂|²`` keeps
+  completion (known angles, τ̂ = 0) is the starting point. An L2 penalty ``½ prior · |τ̂|²`` keeps
   inputs that no observation sees at zero.
 
 **Loss.** ``½ Σ r²`` over residuals of each kind (`PoseFit.losses` holds each term):
@@ -42,9 +42,11 @@ posture solve of ``"inputs"`` goes through `complete_posture`'s Cholesky factori
 ``LevenbergMarquardt`` with a residual calling ``lineax.linear_solve`` does not arise; a test
 keeps both parametrisations' first step under forward mode).
 
-**Coarse to fine.** With silhouettes, `schedule` lists ``(height_px, sigma_px²)`` stages
-(default ``((64, 2.0), (H, 0.5))``: a blurred 64-px stage, whose gradients reach farther, then the
-cameras' own resolution with a sharp silhouette); each stage starts where the last ended.
+**Coarse to fine.** With silhouettes, `schedule` lists ``(height_px, sigma_px²)`` stages; each
+starts where the last ended. The default (``"auto"``) is ``(32, 2.0), (64, 1.0), (H, 0.25)`` for
+H = 128 masks (the stages below H that divide it, then H with sigma 0.25, or 0.5 below 128 px):
+blurred low-resolution stages widen the basin (from the rest posture a single sharp stage leaves
+fingers in local minima), the last one is sharp.
 
 **Consistency.** After the fit every observation is compared with the fitted posture: the IoU of
 the hard (>= 0.5) fitted silhouette with each target, keypoint RMS errors. Views whose camera
@@ -445,8 +447,10 @@ class PoseFit(eqx.Module):
       both are empty), or None.
     - `keypoint_rms_px`: () RMS 2-D keypoint error [px] or None; `keypoint_rms_mm`: () RMS 3-D
       keypoint error [mm] or None.
-    - `consistent`: bool, no issue found; `issues`: static tuple of messages (views that do not
-      see the hand, empty masks, observations the known angles contradict, solver failures).
+    - `consistent`: bool, no observation issue found; `issues`: static tuple of messages (views
+      that do not see the hand, empty masks, observations the known angles contradict, then any
+      stage whose solver stopped without converging, which alone leaves `consistent` True and
+      `converged` False).
     """
 
     theta: Float[Array, "25"]
@@ -530,7 +534,9 @@ def _calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_p
     contour at 64 px (IoU 0.86 with the rasterizer even at sigma = 0.1). Comparing it with the
     hard mask would shrink the fitted hand. The profile, measured on the model's own rendering
     at the current estimate (never on the truth), makes the residual zero-mean at the right
-    posture.
+    posture; adding the model's own departure from the profile (``soft − profile(sd_model)``)
+    removes the fixed pattern of the mesh too, so the residual at the estimate is the profile
+    of the target's contour minus that of the model's: exactly zero when they coincide.
     """
     soft, hard = _render_pair(vertices, faces, cams, size, sigma, max_pairs)
     soft, hard = np.asarray(soft), np.asarray(hard)
@@ -542,8 +548,11 @@ def _calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_p
     out = np.empty(target.shape)
     for k in range(target.shape[0]):
         centres, means = _edge_profile(soft[k], hard[k], sigma)
-        sd = _signed_distance(target[k])
-        out[k] = np.interp(np.clip(sd, centres[0], centres[-1]), centres, means)
+        sd_target = np.clip(_signed_distance(target[k]), centres[0], centres[-1])
+        sd_model = np.clip(_signed_distance(hard[k]), centres[0], centres[-1])
+        # the profile of the target's contour, plus the model's own departure from its profile
+        # (a fixed pattern of the mesh that cancels to first order near the estimate)
+        out[k] = np.interp(sd_target, centres, means) + soft[k] - np.interp(sd_model, centres, means)
     return jnp.asarray(out.reshape(lead + tuple(size)), soft.dtype)
 
 
@@ -562,7 +571,9 @@ def _resolve_schedule(schedule, obs: Observations):
         return [(None, 1.0)]
     big_h, big_w = obs.silhouettes.cameras.height, obs.silhouettes.cameras.width
     if schedule is None or schedule == "auto":
-        schedule = [(64, 2.0), (big_h, 0.5)] if big_h > 64 and big_h % 64 == 0 and (big_w * 64) % big_h == 0 else [(big_h, 0.5)]
+        coarse = [(h, sg) for h, sg in ((32, 2.0), (64, 1.0)) if h < big_h and big_h % h == 0 and (big_w * h) % big_h == 0]
+        coarse = [(h, sg) for h, sg in coarse if big_w % (big_w * h // big_h) == 0]
+        schedule = coarse + [(big_h, 0.25 if big_h >= 128 else 0.5)]
     out = []
     for stage in schedule:
         try:
@@ -628,9 +639,10 @@ def fit_pose(
     - `input_dofs`: ``"inputs"`` only: names of the DOF that carry free inputs (default every
       DOF that is not known).
     - `prior`: weight of the prior (``"angles"``: ``prior · E(θ)``, default 1e-3; ``"inputs"``:
-      ``prior · |τ̂|²``, default 1e-3).
+      ``½ prior · |τ̂|²``, default 1e-3).
     - `solver`: an optimistix least-squares solver (default Levenberg–Marquardt, see above).
-    - `schedule`: ``"auto"`` or a list of ``(height_px, sigma_px²)`` silhouette stages.
+    - `schedule`: ``"auto"`` or a list of ``(height_px, sigma_px²)`` silhouette stages (see the
+      module docstring).
     - `max_steps`: solver steps per stage; `rtol`, `atol`: tolerances of the default solver.
     - `options`: passed to `optimistix.least_squares` (e.g. ``{"jac": "bwd"}``).
     - `max_pairs`: passed to `soft_silhouette` (default: its own).
@@ -707,7 +719,7 @@ def fit_pose(
             if area[k] == 0:
                 issues.append(f"silhouette view {k}: the target mask is empty")
 
-    total_steps, stage_steps, converged = 0, [], True
+    total_steps, stage_steps, converged, solver_issues = 0, [], True, []
     result, losses = optx.RESULTS.successful, {}
     if free:
         for size, sigma in stages:
@@ -724,8 +736,8 @@ def fit_pose(
             ok = bool(result == optx.RESULTS.successful)
             converged &= ok
             if not ok:
-                issues.append(
-                    f"solver stage {size} px, sigma {sigma}: {optx.RESULTS[result] if hasattr(optx.RESULTS, '__getitem__') else result} "
+                solver_issues.append(
+                    f"solver stage {size} px, sigma {sigma}: {optx.RESULTS[result]} "
                     f"after {int(steps)} steps"
                 )
     setup = _Setup(parametrisation, free, stages[-1][0], stages[-1][1], max_pairs)
@@ -775,7 +787,7 @@ def fit_pose(
         keypoint_rms_mm=rms_mm,
         stage_steps=tuple(stage_steps),
         consistent=not issues,
-        issues=tuple(issues),
+        issues=tuple(issues + solver_issues),
     )
 
 

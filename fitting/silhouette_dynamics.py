@@ -12,7 +12,7 @@ only ratios are identifiable and the held parameters fix the scale). Limits are 
 (as in `fit_dynamics`): record motions inside the joint ranges.
 
 Residuals are those of `fit_pose`'s silhouette term, with soft targets calibrated at the
-initial parameters (see `fitting.pose._calibrated_targets`); the solve is optimistix
+current parameters (`rounds` solves, re-calibrated before each) (see `fitting.pose._calibrated_targets`); the solve is optimistix
 Levenberg–Marquardt with forward-mode Jacobians (the posture solves are Cholesky
 factorisations, not ``lineax.linear_solve``).
 """
@@ -187,6 +187,7 @@ def fit_dynamics_silhouettes(
     atol: float = 1e-5,
     max_pairs: int | None = None,
     calibrate: bool = True,
+    rounds: int = 2,
     throw: bool = False,
 ) -> SilhouetteDynamicsFit:
     """Fit chosen springs K and gains W to multi-view silhouettes of driven motions.
@@ -200,7 +201,9 @@ def fit_dynamics_silhouettes(
     - `gains`: couplings whose W is fitted, named ``"I3x-I4x"`` after `initial.pair_names`.
     - `size`: rendering size (height, width) or int [px], dividing the masks' size (default the
       cameras' own); `sigma`: the soft silhouette's sharpness [px²].
-    - `solver`, `max_steps`, `rtol`, `atol`, `max_pairs`, `calibrate`, `throw`: as `fit_pose`.
+    - `solver`, `max_steps` (per round), `rtol`, `atol`, `max_pairs`, `calibrate`, `throw`: as
+      `fit_pose`.
+    - `rounds`: solves, each after re-calibrating the soft targets at the current estimate.
 
     **Returns:** a `SilhouetteDynamicsFit`.
     """
@@ -240,15 +243,21 @@ def fit_dynamics_silhouettes(
         [jnp.log(initial.stiffness[jnp.asarray(k_idx, int)]) if k_idx else jnp.zeros(0, dtype),
          jnp.log(initial.gains[jnp.asarray(w_idx, int)]) if w_idx else jnp.zeros(0, dtype)]
     ).astype(dtype)
-    if calibrate:
-        verts0 = hand.posed_vertices(motion_postures(initial, data), data.root)
-        targets = _calibrated_targets(verts0, hand.faces, cams, data.masks, size, float(sigma), max_pairs)
-    else:
-        n, c = data.masks.shape[:2]
-        targets = _pool(data.masks.reshape((n * c,) + big), size).reshape((n, c) + size)
+    if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
+        raise ValueError(f"rounds: expected a positive integer, got {rounds!r}")
     if solver is None:
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
-    y, result, steps, loss = _solve(y0, initial, hand, data, layout, targets, solver, int(max_steps), throw)
+    y, total = y0, 0
+    for _ in range(rounds if calibrate else 1):
+        if calibrate:
+            verts0 = hand.posed_vertices(motion_postures(layout.unpack(y, initial), data), data.root)
+            targets = _calibrated_targets(verts0, hand.faces, cams, data.masks, size, float(sigma), max_pairs)
+        else:
+            n, c = data.masks.shape[:2]
+            targets = _pool(data.masks.reshape((n * c,) + big), size).reshape((n, c) + size)
+        y, result, steps, loss = _solve(y, initial, hand, data, layout, targets, solver, int(max_steps), throw)
+        total += int(steps)
+    steps = jnp.asarray(total)
     dyn = layout.unpack(y, initial)
     return SilhouetteDynamicsFit(
         dynamics=dyn,
