@@ -12,7 +12,8 @@ Rows:
   with the energy prior, for comparison.
 - ``pose, 1 view (inputs)``: the same from view 0 alone (figures reported, no target).
 - ``paper case``: thumb and middle angles known; the energy completion (`complete_posture`)
-  against the truth, and `fit_pose` ("inputs" on the index, ring and little DOF) with one view.
+  against the truth, and `fit_pose` ("inputs" on the index, ring and little DOF) with one view,
+  each of the three views in turn (the orbit azimuths 0, 120, 240 deg about the finger axis).
 - ``K/W``: `fit_dynamics_silhouettes` of K[I2x], K[I3x], K[M2x], W[I3x-I4x] from 3 views at
   64x64 of driven motions (known τ̂), truth = default dynamics with those four scaled by
   1.25, 0.8, 1.2, 0.75; start = the default. Target: every parameter within 15%.
@@ -129,30 +130,40 @@ def main():
             row["met"] = bool(row["mean_angle_error_deg"] <= 3 and row["mean_vertex_error_mm"] <= 3)
         rows.append(row)
 
-    # --- the paper's case: thumb and middle known
+    # --- the paper's case: thumb and middle known; then one silhouette view (each view in turn)
     known = np.array([n[0] in "TM" for n in DOF_NAMES])
-    free_inputs = [n for n in DOF_NAMES if n[0] in "IRL"]
-    c_deg, c_mm, s_deg, s_mm = [], [], [], []
-    for p in range(1 if QUICK else 3):
-        truth, _ = random_posture(hand, 200 + p)
-        comp = complete_posture(hand.dynamics, jnp.asarray(known), truth, limits=hand.limits)
-        d, m = errors(hand, comp, truth)
-        c_deg.append(d)
-        c_mm.append(m)
-        obs = Observations(known_mask=jnp.asarray(known), known_values=truth, silhouettes=SilhouetteObs(masks_of(truth, cams[:1]), cams[:1]))
-        fit = fit_pose(hand, obs, parametrisation="inputs", input_dofs=free_inputs, schedule=schedule, max_steps=steps)
-        d2, m2 = errors(hand, fit.theta, truth)
-        s_deg.append(d2)
-        s_mm.append(m2)
-        print(f"paper case #{p}: completion {d:.2f} deg {m:.2f} mm; with one view {d2:.2f} deg {m2:.2f} mm", flush=True)
     free = ~known
-    rows.append({"case": "paper case: energy completion (thumb, middle known)", "postures": len(c_deg),
-                 "mean_angle_error_deg": float(np.mean(c_deg)), "mean_vertex_error_mm": float(np.mean(c_mm)),
-                 "note": f"angle error averaged over all 25 DOF ({int(free.sum())} unknown)"})
-    rows.append({"case": "paper case + 1 silhouette view", "postures": len(s_deg), "size_px": size,
-                 "mean_angle_error_deg": float(np.mean(s_deg)), "mean_vertex_error_mm": float(np.mean(s_mm)),
-                 "reduction_angle": float(1 - np.mean(s_deg) / np.mean(c_deg)),
-                 "reduction_vertex": float(1 - np.mean(s_mm) / np.mean(c_mm))})
+    free_inputs = [n for n in DOF_NAMES if n[0] in "IRL"]
+    n_paper = 1 if QUICK else 3
+    truths = [random_posture(hand, 200 + p)[0] for p in range(n_paper)]
+    comps = [complete_posture(hand.dynamics, jnp.asarray(known), t, limits=hand.limits) for t in truths]
+
+    def unknown_deg(theta, truth):
+        return float(np.rad2deg(np.mean(np.abs(np.asarray(theta - truth))[free])))
+
+    c_err = [errors(hand, c, t) for c, t in zip(comps, truths)]
+    c_unk = [unknown_deg(c, t) for c, t in zip(comps, truths)]
+    rows.append({"case": "paper case: energy completion (thumb, middle known)", "postures": n_paper,
+                 "mean_angle_error_deg": float(np.mean([e[0] for e in c_err])),
+                 "mean_angle_error_unknown_deg": float(np.mean(c_unk)),
+                 "mean_vertex_error_mm": float(np.mean([e[1] for e in c_err])),
+                 "note": f"angle error over all 25 DOF, and over the {int(free.sum())} unknown ones"})
+    print("paper case completion", c_err, c_unk, flush=True)
+    for view in range(3):
+        s_err, s_unk = [], []
+        for p, truth in enumerate(truths):
+            obs = Observations(known_mask=jnp.asarray(known), known_values=truth,
+                               silhouettes=SilhouetteObs(masks_of(truth, cams[view:view + 1]), cams[view:view + 1]))
+            fit = fit_pose(hand, obs, parametrisation="inputs", input_dofs=free_inputs, schedule=schedule, max_steps=steps)
+            s_err.append(errors(hand, fit.theta, truth))
+            s_unk.append(unknown_deg(fit.theta, truth))
+            print(f"paper case #{p} + view {view}: {s_err[-1]} (completion {c_err[p]})", flush=True)
+        d, m = float(np.mean([e[0] for e in s_err])), float(np.mean([e[1] for e in s_err]))
+        rows.append({"case": f"paper case + 1 silhouette view (view {view})", "postures": n_paper, "size_px": size,
+                     "mean_angle_error_deg": d, "mean_angle_error_unknown_deg": float(np.mean(s_unk)),
+                     "mean_vertex_error_mm": m,
+                     "reduction_angle": float(1 - d / np.mean([e[0] for e in c_err])),
+                     "reduction_vertex": float(1 - m / np.mean([e[1] for e in c_err]))})
 
     # --- K and W from silhouettes
     small = 64
