@@ -203,7 +203,31 @@ def test_reported_not_raised(hand, truth, cams, renderer):
     assert any("keypoints_3d" in m for m in fit.issues)
 
 
+def test_silhouette_motions_bad_input(hand):
+    size = 32
+    cams = default_views(hand.posed_vertices(jnp.zeros(25)), n=2, width=size, height=size)
+    tau = jnp.stack([direct_inputs({"I2x": 1.0}), direct_inputs({"I2x": 0.5})])
+    masks = np.zeros((2, 2, size, size), bool)
+    data = SilhouetteMotions(masks, cams, tau_hat=tau)
+    with pytest.raises(ValueError, match="unknown couplings"):
+        fit_dynamics_silhouettes(hand.dynamics, hand, data, gains=["I2x-T1x"])
+    with pytest.raises(ValueError, match="unknown DOF names"):
+        fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["Q1x"])
+    with pytest.raises(ValueError, match="at least one"):
+        fit_dynamics_silhouettes(hand.dynamics, hand, data)
+    with pytest.raises(ValueError, match="size: must divide"):
+        fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=(20, 20))
+    with pytest.raises(ValueError, match="wrong size"):
+        SilhouetteMotions(masks[..., :20], cams, tau_hat=tau)
+    with pytest.raises(ValueError, match="needs tau_hat"):
+        SilhouetteMotions(masks, cams)
+    with pytest.raises(ValueError, match=r"expected shape \(n, C=2"):
+        SilhouetteMotions(masks[:, :1], cams, tau_hat=tau)
+
+
+@pytest.mark.slow
 def test_stiffness_from_silhouettes(hand):
+    """(slow: ~35 s) K of the index MCP from two views of two driven motions."""
     size = 48
     cams = default_views(hand.posed_vertices(jnp.zeros(25)), n=2, width=size, height=size)
     truth = hand.dynamics
@@ -219,7 +243,3 @@ def test_stiffness_from_silhouettes(hand):
     fit = fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], max_steps=8)
     # started 23% off; 48 px and two views are coarse (the benchmark does 64 px, three views)
     assert abs(float(fit.stiffness[0]) / float(truth.stiffness[i]) - 1) < 0.15, fit.stiffness
-    with pytest.raises(ValueError, match="unknown couplings"):
-        fit_dynamics_silhouettes(hand.dynamics, hand, data, gains=["I2x-T1x"])
-    with pytest.raises(ValueError, match="wrong size"):
-        SilhouetteMotions(masks[..., :20], cams, tau_hat=tau)
