@@ -603,8 +603,16 @@ def fit_dynamics(
     implementation: Literal["fast", "core"] = "fast",
     noise_std: float | None = None,
     threshold: float = 0.1,
+    hand=None,
+    silhouette_options: dict[str, Any] | None = None,
 ) -> FitResult:
     """Fit K and W (and optionally A and c) of one hand to observed postures.
+
+    Observed silhouettes work too: pass a `fitting.SilhouetteMotions` as `data` together with
+    the `hand` whose surface is rendered; the call is then
+    `fitting.fit_dynamics_silhouettes(initial, hand, data, solver=..., max_steps=...,
+    throw=..., **silhouette_options)` (which K and W to fit, image size, sigma: see there)
+    and returns its `SilhouetteDynamicsFit`.
 
     **Arguments:**
 
@@ -632,6 +640,12 @@ def fit_dynamics(
     Raises `ValueError` for a non-positive or non-finite initial stiffness or gain, data of the
     wrong shape, no observed angles, or an unknown option.
     """
+    from .silhouette_dynamics import SilhouetteMotions, fit_dynamics_silhouettes
+
+    if isinstance(data, SilhouetteMotions):
+        if hand is None:
+            raise ValueError("hand: fitting to silhouettes (SilhouetteMotions data) needs the Hand whose surface is rendered")
+        return fit_dynamics_silhouettes(initial, hand, data, solver=solver, max_steps=max_steps, throw=throw, **(silhouette_options or {}))
     layout, solver, options = _prepare(initial, data, False, solver, rtol, atol, progress, fit_coupling, fit_offset, gauge, options, implementation)
     template = initial
     y0 = layout.pack(initial)

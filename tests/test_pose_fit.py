@@ -215,6 +215,13 @@ def test_silhouette_motions_bad_input(hand):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["Q1x"])
     with pytest.raises(ValueError, match="at least one"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data)
+    # fit_dynamics takes silhouette data too: it needs the hand, then hands over to the same fit
+    from fitting import fit_dynamics
+
+    with pytest.raises(ValueError, match="hand: fitting to silhouettes"):
+        fit_dynamics(hand.dynamics, data)
+    with pytest.raises(ValueError, match="at least one"):
+        fit_dynamics(hand.dynamics, data, hand=hand)
     with pytest.raises(ValueError, match="size: must divide"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=(20, 20))
     with pytest.raises(ValueError, match="wrong size"):
