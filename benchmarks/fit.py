@@ -29,6 +29,8 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+import lineax as lx  # noqa: E402
+import optimistix as optx  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 from benchmarks._common import best_time, block, timed, write_results  # noqa: E402
@@ -131,6 +133,26 @@ def speed_rows(repeat: int) -> tuple[list[dict], dict]:
         "load_average": os.getloadavg(),
         "problem": f"{N_POSTURES} postures x 25 angles, {NOISE_DEG} deg noise, known inputs; K and W fitted (48 parameters)",
     }
+    # The same fit with optimistix's Gauss-Newton (no damping): fewer steps on this nearly
+    # linear problem. Appended after the peers so the ratios above stay against the default.
+    gn_solver = optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=lx.Normal(lx.Cholesky()))
+    gn = fit_dynamics(ref, data, solver=gn_solver)
+    block(gn)
+    run_gn = best_time(lambda: block(fit_dynamics(ref, data, solver=gn_solver)), repeat=repeat)
+    rows.append(
+        {
+            "method": "fit_dynamics, solver=optx.GaussNewton",
+            "residual": "JAX (jit)",
+            "run_s": run_gn,
+            "compile_s": None,
+            "loss": float(gn.loss),
+            "steps": int(gn.n_steps),
+            "residual_evals": None,
+            "speedup_vs_this": run_gn / run,
+        }
+    )
+    extra["gauss_newton_speedup_vs_fairest_peer"] = rows[2]["run_s"] / run_gn
+    extra["losses_within_1pct"] = all(abs(r["loss"] / loss_ours - 1) < 0.01 for r in rows)
     return rows, extra
 
 
@@ -214,7 +236,10 @@ first row); the second row is ours with looser tolerances, for reference.\n\n"
         f"{speed_extra['fairest_peer_speedup']:.1f}x, against the fastest peer {speed_extra['fastest_peer_speedup']:.1f}x; "
         f"target >= 5x met against the fairest peer (scipy's default trf): {speed_extra['target_5x_met_vs_fairest_peer']}, "
         f"against every peer (incl. MINPACK lm, which stops after 5 Jacobians): {speed_extra['target_5x_met_vs_every_peer']}. "
-        "Timings on a shared 2-core machine under load (load average in the JSON); ratios come from one run.\n\n"
+        f"With solver=optx.GaussNewton the same fit is {speed_extra['gauss_newton_speedup_vs_fairest_peer']:.1f}x the fairest peer (last row). "
+        "LM's step count is sensitive to rounding-level changes of the data on this problem (10 or 19 steps "
+        "to the same loss were both seen). "
+        "Timings on a shared 2-core machine (load average in the JSON); ratios come from one run.\n\n"
         "## Weighting: eq. 8 as printed vs inverse variance\n\n"
         + __import__("benchmarks._common", fromlist=["markdown_table"]).markdown_table(weights)
         + f"\n{weight_extra['weighting_protocol']}. Which reproduces held-out postures better, per way of setting "
