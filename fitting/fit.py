@@ -31,6 +31,14 @@ triangular solves, which cost ~30x more on CPU, so the optimiser's Jacobian uses
 Levenberg–Marquardt steps is ``lineax.Normal(lineax.Cholesky())`` (the p×p normal equations)
 rather than QR of the (n·25)×p Jacobian, which XLA's CPU QR makes ~20x slower.
 
+**Compressed residuals.** With known inputs, nothing driven, every angle observed and more than
+51 postures (``implementation="fast"``), the solver sees an equivalent residual of 51×25 entries
+instead of n×25 (`_compress`: a thin QR of the n×51 data matrix ``(τ̂, 1, θ)``). It has the same
+loss, ``JᵀJ`` and ``Jᵀr`` at every parameter value, so Levenberg–Marquardt takes the same steps
+to rounding; the known-input solve's JVP also uses the rank-1 structure of K and W in H
+(`_natural_solve`). The reported loss, residual RMS and report are those of the data's own
+residuals (the report's Jacobian is the compressed one: same ``JᵀJ``).
+
 Limits are not modelled in the fit: drop (mask out) postures that touch a joint limit.
 """
 
@@ -129,6 +137,58 @@ class PostureData(eqx.Module):
 # The posture model with a cheap forward-mode derivative
 
 
+def _natural_parts(k, w, a, c, tau, q):
+    h = jnp.diag(k) + a.T @ (w[:, None] * a)
+    h_inv = spd_solve(h, jnp.eye(k.shape[0], dtype=h.dtype))
+    theta = (tau + q[:, None] * (a.T @ (w * c))[None, :]) @ h_inv  # h_inv is symmetric
+    return h_inv, theta
+
+
+@jax.custom_jvp
+def _natural_solve(k, w, a, c, tau, q):
+    """Rows ``H⁻¹(τ̂_n + q_n AᵀWc)`` (n, 25): postures for q = 1, with a cheap derivative.
+
+    K and W enter H through rank-1 pieces, so ``∂θ_n/∂K_i = −θ_{n,i} H⁻¹[:, i]`` and
+    ``∂θ_n/∂W_k = (q_n c_k − a_k·θ_n) H⁻¹a_k``: both Jacobian blocks are formed from the primal
+    alone, and each tangent costs one (n·25)×(25+m) matrix-vector product. Tangents of A, c,
+    τ̂ and q use the generic ``H⁻¹(db − dH θ)``.
+    """
+    return _natural_parts(k, w, a, c, tau, q)[1]
+
+
+def _is_zero(t):
+    return type(t) is jax.custom_derivatives.SymbolicZero
+
+
+def _natural_solve_jvp(primals, tangents):
+    k, w, a, c, tau, q = primals
+    dk, dw, da, dc, dtau, dq = tangents
+    h_inv, theta = _natural_parts(k, w, a, c, tau, q)
+    out = jnp.zeros_like(theta)
+    if not _is_zero(dk):
+        jk = -h_inv[None, :, :] * theta[:, None, :]  # (n, 25 out, 25 in)
+        out = out + jnp.einsum("nji,i->nj", jk, dk)
+    if not _is_zero(dw):
+        resid = q[:, None] * c[None, :] - theta @ a.T  # (n, m): q_n c_k − a_k·θ_n
+        jw = (h_inv @ a.T)[None, :, :] * resid[:, None, :]  # (n, 25, m)
+        out = out + jnp.einsum("njk,k->nj", jw, dw)
+    if not (_is_zero(da) and _is_zero(dc) and _is_zero(dtau) and _is_zero(dq)):
+        da = jnp.zeros_like(a) if _is_zero(da) else da
+        dc = jnp.zeros_like(c) if _is_zero(dc) else dc
+        dtau = jnp.zeros_like(tau) if _is_zero(dtau) else dtau
+        dq = jnp.zeros_like(q) if _is_zero(dq) else dq
+        # db − dH θ for dH = dAᵀWA + AᵀW dA, db = dτ̂ + q (dAᵀWc + AᵀW dc) + dq AᵀWc
+        wa = w[:, None] * a
+        dbias = (w * c) @ da + (w * dc) @ a
+        rhs = dtau + q[:, None] * dbias[None, :] + dq[:, None] * (a.T @ (w * c))[None, :]
+        rhs = rhs - theta @ (da.T @ wa + wa.T @ da)
+        out = out + rhs @ h_inv
+    return theta, out
+
+
+_natural_solve.defjvp(_natural_solve_jvp, symbolic_zeros=True)
+
+
 def _posture_model(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:
     """The postures the model predicts for `data` (one subject): eq. (7) or its completion."""
     h = dyn.hessian()
@@ -137,7 +197,7 @@ def _posture_model(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:
     tau = jnp.zeros((n, N_DOF), h.dtype) if data.tau_hat is None else data.tau_hat
     b = tau + bias
     if data.known_mask is None:
-        return spd_solve(h, b.T).T
+        return _natural_solve(dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, tau, jnp.ones(n, h.dtype))
     return jax.vmap(lambda m, v, b_: masked_solve(h, b_, m, v))(data.known_mask, data.known_values, b)
 
 
@@ -430,10 +490,50 @@ def _residual_fn(layout: _Layout, implementation: str, scale: float = 1.0):
     return fn
 
 
-def _report(layout: _Layout, y, template, data) -> Identifiability:
-    fn = _residual_fn(layout, "fast")
-    r = fn(y, (template, data))
-    jac = jax.jacfwd(fn)(y, (template, data))
+def _compress(data: PostureData):
+    """An equivalent, smaller residual for fully observed postures under known inputs.
+
+    The residuals are ``r_n = L d_n`` with ``L = [H⁻¹, H⁻¹AᵀWc, −I]`` (25×51), linear in each
+    posture's data row ``d_n = (τ̂_n, 1, θ_n)``. With ``D = QR`` (thin QR of the n×51 data
+    matrix), ``Σ_n |r_n|² = ‖R Lᵀ‖²_F`` for every parameter value, so the 51×25 residuals
+    ``L R_j`` have the same loss, the same ``JᵀJ`` and the same ``Jᵀr`` as the n×25 ones, and
+    Gauss–Newton / Levenberg–Marquardt take the same steps (to rounding) at ~n/51 of the cost.
+    Returns the rows' (inputs, bias weight, observed angles).
+    """
+    n = data.theta.shape[0]
+    d = jnp.concatenate([data.tau_hat, jnp.ones((n, 1), data.theta.dtype), data.theta], axis=1)
+    r = jnp.linalg.qr(d, mode="r")
+    return r[:, :N_DOF], r[:, N_DOF], r[:, N_DOF + 1 :]
+
+
+def _compressed_residual_fn(layout: _Layout, scale: float = 1.0):
+    def fn(y, args):
+        template, (tau, q, theta) = args
+        dyn = layout.unpack(y, template)
+        r = (_natural_solve(dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, tau, q) - theta).reshape(-1)
+        return r if scale == 1.0 else scale * r
+
+    return fn
+
+
+def _can_compress(data: PostureData, implementation: str) -> bool:
+    """Concrete data only (outside jit): fully observed, known inputs, nothing driven, n > 51."""
+    return (
+        implementation == "fast"
+        and data.known_mask is None
+        and data.tau_hat is not None
+        and data.theta.shape[-2] > 2 * N_DOF + 1
+        and bool(np.all(np.asarray(data.observed_mask)))
+    )
+
+
+def _report(layout: _Layout, y, template, data, compressed=None) -> Identifiability:
+    if compressed is None:
+        fn, args = _residual_fn(layout, "fast"), (template, data)
+    else:
+        fn, args = _compressed_residual_fn(layout), (template, compressed)
+    r = fn(y, args)
+    jac = jax.jacfwd(fn)(y, args)
     n_used = jnp.sum(data.observed_mask)
     dof = jnp.maximum(n_used - layout.n_params, 1)
     sigma = jnp.sqrt(jnp.sum(r**2) / dof)
@@ -469,18 +569,23 @@ def _finish_report(result: "FitResult", noise_std, threshold) -> "FitResult":
     return eqx.tree_at(lambda r: r.report, result, rep)
 
 
-def _fit_one(y0, template, data, *, layout, solver, max_steps, throw, options, implementation):
+def _fit_one(y0, template, data, *, layout, solver, max_steps, throw, options, implementation, compress=False):
     fn = _residual_fn(layout, implementation)
     # The solver sees the residuals in degrees: Levenberg-Marquardt's initial damping (λ = 1)
     # is then small against JᵀJ and the first steps are nearly Gauss-Newton steps.
-    scaled = _residual_fn(layout, implementation, _SOLVER_SCALE)
-    sol = optx.least_squares(scaled, solver, y0, args=(template, data), options=options, max_steps=max_steps, throw=throw)
+    if compress:
+        compressed = _compress(data)
+        scaled, solver_args = _compressed_residual_fn(layout, _SOLVER_SCALE), (template, compressed)
+    else:
+        compressed = None
+        scaled, solver_args = _residual_fn(layout, implementation, _SOLVER_SCALE), (template, data)
+    sol = optx.least_squares(scaled, solver, y0, args=solver_args, options=options, max_steps=max_steps, throw=throw)
     y = sol.value
     dyn = layout.unpack(y, template)
     r = fn(y, (template, data)).reshape(data.theta.shape)
     count = jnp.sum(data.observed_mask, axis=0)
     rms = jnp.where(count > 0, jnp.sqrt(jnp.sum(r**2, axis=0) / jnp.maximum(count, 1)), jnp.nan)
-    report = _report(layout, y, template, data)
+    report = _report(layout, y, template, data, compressed)
     return FitResult(
         dynamics=dyn,
         loss=0.5 * jnp.sum(r**2),
@@ -560,9 +665,10 @@ class _Static(eqx.Module):
     kwargs: dict = eqx.field(static=True)
 
 
-def _static(layout, solver, max_steps, throw, options, implementation):
+def _static(layout, solver, max_steps, throw, options, implementation, compress=False):
     return _Static(
         kwargs=_HashableDict(
+            compress=compress,
             layout=layout,
             solver=solver,
             max_steps=max_steps,
@@ -649,7 +755,7 @@ def fit_dynamics(
     layout, solver, options = _prepare(initial, data, False, solver, rtol, atol, progress, fit_coupling, fit_offset, gauge, options, implementation)
     template = initial
     y0 = layout.pack(initial)
-    static = _static(layout, solver, max_steps, throw, options, implementation)
+    static = _static(layout, solver, max_steps, throw, options, implementation, _can_compress(data, implementation))
     out = _finish_report(_fit_jit(y0, template, data, static), noise_std, threshold)
     if progress:
         print(
@@ -717,7 +823,7 @@ def fit_dynamics_batch(
     layout, solver, options = _prepare(first, datas, True, solver, rtol, atol, False, fit_coupling, fit_offset, gauge, options, implementation)
     _check_initial(initials, True)
     y0 = jax.vmap(layout.pack)(initials)
-    static = _static(layout, solver, max_steps, throw, options, implementation)
+    static = _static(layout, solver, max_steps, throw, options, implementation, _can_compress(datas, implementation))
     if not shard:
         return _finish_report(_batch_jit(y0, initials, datas, static), noise_std, threshold)
     devices = list(jax.devices() if devices is None else devices)

@@ -90,6 +90,58 @@ def test_loss_gradients_match_finite_differences(truth):
     assert np.all(np.asarray(r)[~mask] == 0)
 
 
+def test_structured_posture_jvp_matches_finite_differences(truth):
+    # The structured custom JVP of the known-input solve, in every argument (incl. τ̂ and the
+    # bias weights q used by the compressed residual).
+    from fitting.fit import _natural_solve
+
+    tau, _, _ = sample_postures(truth, 6, jax.random.key(21))
+    q = jnp.linspace(0.5, 1.5, 6)
+    args = (truth.stiffness, truth.gains, truth.coupling, truth.offset + 0.05, tau, q)
+    check_grads(lambda *a: jnp.sum(jnp.sin(_natural_solve(*a))), args, order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.parametrize("fit_offset", [False, True])
+def test_compressed_residual_has_same_loss_normal_matrix_and_gradient(ref, truth, fit_offset):
+    # Fully observed known-input data: the solver sees 51x25 residuals instead of n x 25, with
+    # the same loss, JᵀJ and Jᵀr at every parameter value.
+    from fitting.fit import _can_compress, _compress, _compressed_residual_fn, _make_layout, _residual_fn
+
+    tau, theta, _ = sample_postures(truth, 80, jax.random.key(22), noise_deg=2.0)
+    data = PostureData(tau, theta)
+    assert _can_compress(data, "fast") and not _can_compress(data, "core")
+    assert not _can_compress(PostureData(tau[:40], theta[:40]), "fast")
+    theta_missing = np.asarray(theta).copy()
+    theta_missing[0, 3] = np.nan
+    assert not _can_compress(PostureData(tau, theta_missing), "fast")
+    init = Dynamics(ref.stiffness, ref.coupling, ref.gains, ref.offset + 0.03, ref.pair_names)
+    layout = _make_layout(init, False, fit_offset, "none")
+    y = layout.pack(init) + 0.1 * jax.random.normal(jax.random.key(23), (layout.n_params,))
+    full, small = _residual_fn(layout, "fast"), _compressed_residual_fn(layout)
+    comp = _compress(data)
+    r_full, r_small = full(y, (init, data)), small(y, (init, comp))
+    assert r_small.shape == (51 * 25,)
+    np.testing.assert_allclose(float(jnp.sum(r_small**2)), float(jnp.sum(r_full**2)), rtol=1e-10)
+    j_full, j_small = jax.jacfwd(full)(y, (init, data)), jax.jacfwd(small)(y, (init, comp))
+    np.testing.assert_allclose(j_small.T @ j_small, j_full.T @ j_full, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(j_full.T @ j_full))))
+    np.testing.assert_allclose(j_small.T @ r_small, j_full.T @ r_full, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(j_full.T @ r_full))))
+
+
+def test_compressed_fit_matches_the_full_residual_fit(ref, truth):
+    from fitting.fit import _fit_jit, _prepare, _static
+
+    tau, theta, _ = sample_postures(truth, 60, jax.random.key(24), noise_deg=2.0)
+    data = PostureData(tau, theta)
+    layout, solver, options = _prepare(ref, data, False, None, 1e-10, 1e-10, False, False, False, "auto", None, "fast")
+    y0 = layout.pack(ref)
+    outs = [_fit_jit(y0, ref, data, _static(layout, solver, 256, False, options, "fast", c)) for c in (False, True)]
+    assert all(bool(o.converged) for o in outs)
+    np.testing.assert_allclose(float(outs[1].loss), float(outs[0].loss), rtol=1e-9)
+    np.testing.assert_allclose(outs[1].dynamics.stiffness, outs[0].dynamics.stiffness, rtol=1e-6)
+    np.testing.assert_allclose(outs[1].dynamics.gains, outs[0].dynamics.gains, rtol=1e-6)
+    np.testing.assert_allclose(outs[1].report.std_error_per_noise, outs[0].report.std_error_per_noise, rtol=1e-6)
+
+
 def test_noise_free_recovers_truth(ref, truth):
     tau, theta, _ = sample_postures(truth, N, jax.random.key(4))
     out = fit_dynamics(ref, PostureData(tau, theta))
