@@ -659,6 +659,14 @@ def _fit_jit(y0, template, data, static):
     return _fit_one(y0, template, data, **static.kwargs)
 
 
+@eqx.filter_jit
+def _fit_packed_jit(template, data, static, noise_std, threshold):
+    # fit_dynamics' path: packing and the report's noise/threshold inside the one compiled call
+    # (they are arrays here, so new values do not recompile; eager ops cost ~ms per call).
+    y0 = static.kwargs["layout"].pack(template)
+    return _finish_report(_fit_one(y0, template, data, **static.kwargs), noise_std, threshold)
+
+
 class _Static(eqx.Module):
     """Hashable bundle of the static settings (one compilation per distinct bundle)."""
 
@@ -754,9 +762,10 @@ def fit_dynamics(
         return fit_dynamics_silhouettes(initial, hand, data, solver=solver, max_steps=max_steps, throw=throw, **(silhouette_options or {}))
     layout, solver, options = _prepare(initial, data, False, solver, rtol, atol, progress, fit_coupling, fit_offset, gauge, options, implementation)
     template = initial
-    y0 = layout.pack(initial)
     static = _static(layout, solver, max_steps, throw, options, implementation, _can_compress(data, implementation))
-    out = _finish_report(_fit_jit(y0, template, data, static), noise_std, threshold)
+    dtype = np.result_type(np.asarray(initial.stiffness).dtype, np.float32)
+    noise = None if noise_std is None else np.asarray(noise_std, dtype)
+    out = _fit_packed_jit(template, data, static, noise, np.asarray(threshold, dtype))
     if progress:
         print(
             f"fit_dynamics: {int(out.n_steps)} steps, loss {float(out.loss):.6g} rad², "
