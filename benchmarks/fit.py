@@ -231,7 +231,10 @@ def main() -> None:
         "the first call minus a warm call. The fairest peer is scipy's default (trf, 2-point finite "
         "differences) on the jitted JAX residual converted to NumPy; 'steps' of scipy rows are its "
         "Jacobian evaluations. speedup_vs_this = peer time / fit_dynamics time (default tolerances rtol=atol=1e-10, \
-first row); the second row is ours with looser tolerances, for reference.\n\n"
+first row); the second row is ours with looser tolerances, for reference. With every angle observed and known "
+        "inputs, fit_dynamics hands the solver an equivalent compressed residual (a thin QR of the (n, 51) data: the same "
+        "loss, JᵀJ and Jᵀr at every parameter value, so the same steps); scipy is given the full (n x 25) residual, as a "
+        "user would write it.\n\n"
         f"Same loss within 1%: {speed_extra['losses_within_1pct']}. Speed-up against the fairest peer "
         f"{speed_extra['fairest_peer_speedup']:.1f}x, against the fastest peer {speed_extra['fastest_peer_speedup']:.1f}x; "
         f"target >= 5x met against the fairest peer (scipy's default trf): {speed_extra['target_5x_met_vs_fairest_peer']}, "
