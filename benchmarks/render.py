@@ -5,11 +5,16 @@ resolution and camera for every contender, measured in the same run:
 
 - ``render.Renderer.render(outputs=("rgb", "depth"))``: uploads the vertices, recomputes
   area-weighted normals, draws and reads rgb (uint8) and depth (float32) each frame, i.e. what
-  an animation of a posed hand costs per frame;
+  an animation of a posed hand costs per frame (it alternates between two poses, so nothing
+  can be reused from the previous frame); the hand is closed, so it culls back faces
+  (``culling="auto"``);
 - pyrender ``OffscreenRenderer`` (EGL) on a static scene (its best case: the mesh is uploaded
   once) and, as a second row, with a new mesh per frame (what posing requires with pyrender);
+  its materials are single-sided by default, so it culls back faces too;
 - a bare moderngl loop (static buffers, a constant-colour shader, one clear, one draw, the same
-  two reads into preallocated arrays): the ceiling for this GL driver.
+  two reads into preallocated arrays): the ceiling for this GL driver, timed twice: drawing
+  both sides, and culling back faces as ours does (the like-for-like ceiling, which the 70%
+  target is judged against).
 
 Silhouette-only frames/s (bool mask) are reported too, against pyrender's depth-only pass.
 
@@ -72,6 +77,16 @@ def setup_ours(v, f, cam):
     r.render(v, f, cam, outputs=("rgb", "depth"))
     setup = time.perf_counter() - start
     views = [cam] * 8
+    # Two poses, alternated frame by frame: the second bends the hand a little about the wrist
+    # (a rotation of 0.1 rad about x through the centroid), so the normals change as well.
+    c = v.mean(axis=0)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.1), -np.sin(0.1)], [0.0, np.sin(0.1), np.cos(0.1)]])
+    poses = (v, (v - c) @ rot.T + c)
+    frame = iter(range(1 << 62))
+
+    def pose():
+        return poses[next(frame) & 1]
+
     # the animation-loop form: each frame overwrites the previous result (out=), no allocation
     prev = {
         "rgbd": r.render(v, f, cam, outputs=("rgb", "depth")),
@@ -80,12 +95,12 @@ def setup_ours(v, f, cam):
         "sil": r.silhouette(v, f, cam),
     }
     fns = {
-        "ours_rgbd": lambda: r.render(v, f, cam, outputs=("rgb", "depth"), out=prev["rgbd"]),
-        "ours_rgbd_alloc": lambda: r.render(v, f, cam, outputs=("rgb", "depth")),
-        "ours_full": lambda: r.render(v, f, cam, out=prev["full"]),
-        "ours_views": lambda: r.render(v, f, views, outputs=("rgb", "depth"), out=prev["views"]),
-        "ours_sil": lambda: r.silhouette(v, f, cam, out=prev["sil"]),
-        "ours_sil_alloc": lambda: r.silhouette(v, f, cam),
+        "ours_rgbd": lambda: r.render(pose(), f, cam, outputs=("rgb", "depth"), out=prev["rgbd"]),
+        "ours_rgbd_alloc": lambda: r.render(pose(), f, cam, outputs=("rgb", "depth")),
+        "ours_full": lambda: r.render(pose(), f, cam, out=prev["full"]),
+        "ours_views": lambda: r.render(pose(), f, views, outputs=("rgb", "depth"), out=prev["views"]),
+        "ours_sil": lambda: r.silhouette(pose(), f, cam, out=prev["sil"]),
+        "ours_sil_alloc": lambda: r.silhouette(pose(), f, cam),
     }
     return r, fns, setup
 
@@ -126,26 +141,51 @@ def setup_ceiling(v, f, cam):
         depth = np.empty((SIZE, SIZE), np.float32)
         mask = np.empty((SIZE, SIZE), np.uint8)
 
-    def frame():
-        with ctx:
-            ctx.enable(ctx.DEPTH_TEST)
-            fbo.use()
-            fbo.clear(1.0, 1.0, 1.0, 1.0, depth=1.0)
-            vao.render()
-            fbo.read_into(rgba, components=4)
-            fbo.read_into(depth, components=1, attachment=1, dtype="f4")
+    def culling(on: bool):
+        # Our camera puts image row 0 at the top, so GL sees the image flipped and outward faces
+        # wind clockwise in window coordinates.
+        if on:
+            ctx.front_face = "cw"
+            ctx.enable(ctx.CULL_FACE)
+        else:
+            ctx.disable(ctx.CULL_FACE)
 
-    def sil():
-        with ctx:
-            ctx.disable(ctx.DEPTH_TEST)
-            mask_fbo.use()
-            mask_fbo.clear()
-            vao.render()
-            mask_fbo.read_into(mask, components=1)
+    def frame(cull: bool):
+        def run():
+            with ctx:
+                culling(cull)
+                ctx.enable(ctx.DEPTH_TEST)
+                fbo.use()
+                fbo.clear(1.0, 1.0, 1.0, 1.0, depth=1.0)
+                vao.render()
+                fbo.read_into(rgba, components=4)
+                fbo.read_into(depth, components=1, attachment=1, dtype="f4")
 
-    frame()
-    sil()
-    return {"ceiling_rgbd": frame, "ceiling_sil": sil}
+        return run
+
+    def sil(cull: bool):
+        def run():
+            with ctx:
+                culling(cull)
+                ctx.disable(ctx.DEPTH_TEST)
+                mask_fbo.use()
+                mask_fbo.clear()
+                vao.render()
+                mask_fbo.read_into(mask, components=1)
+
+        return run
+
+    fns = {
+        "ceiling_rgbd": frame(False),
+        "ceiling_rgbd_culled": frame(True),
+        "ceiling_sil": sil(False),
+        "ceiling_sil_culled": sil(True),
+    }
+    for fn in fns.values():
+        fn()
+    with ctx:
+        culling(False)
+    return fns
 
 
 def setup_pyrender(v, f, cam):
@@ -234,8 +274,10 @@ def main() -> None:
         "ours_views": ("jaxhand Renderer (out=), 8 views per call", "rgb + depth"),
         "ours_sil": ("jaxhand Renderer.silhouette (out=)", "silhouette (bool)"),
         "ours_sil_alloc": ("jaxhand Renderer.silhouette (new array)", "silhouette (bool)"),
-        "ceiling_rgbd": ("bare moderngl loop (ceiling)", "rgb + depth"),
-        "ceiling_sil": ("bare moderngl loop (ceiling)", "silhouette (uint8)"),
+        "ceiling_rgbd_culled": ("bare moderngl loop, back faces culled (ceiling)", "rgb + depth"),
+        "ceiling_rgbd": ("bare moderngl loop, both sides drawn", "rgb + depth"),
+        "ceiling_sil_culled": ("bare moderngl loop, back faces culled (ceiling)", "silhouette (uint8)"),
+        "ceiling_sil": ("bare moderngl loop, both sides drawn", "silhouette (uint8)"),
         "pyrender_rgbd": ("pyrender, static scene", "rgb + depth"),
         "pyrender_new_mesh": ("pyrender, new mesh per frame", "rgb + depth"),
         "pyrender_depth": ("pyrender, static, DEPTH_ONLY", "depth (silhouette = depth > 0)"),
@@ -254,10 +296,11 @@ def main() -> None:
         "cpu_s": cpu,
     }
     pairs = {
-        "ours_vs_ceiling_rgbd": ("ceiling_rgbd", "ours_rgbd"),
-        "ours_new_arrays_vs_ceiling_rgbd": ("ceiling_rgbd", "ours_rgbd_alloc"),
+        "ours_vs_ceiling_rgbd": ("ceiling_rgbd_culled", "ours_rgbd"),
+        "ours_new_arrays_vs_ceiling_rgbd": ("ceiling_rgbd_culled", "ours_rgbd_alloc"),
+        "ours_vs_two_sided_loop_rgbd": ("ceiling_rgbd", "ours_rgbd"),
         "ours_new_arrays_vs_pyrender_static": ("pyrender_rgbd", "ours_rgbd_alloc"),
-        "ours_vs_ceiling_silhouette": ("ceiling_sil", "ours_sil"),
+        "ours_vs_ceiling_silhouette": ("ceiling_sil_culled", "ours_sil"),
         "ours_vs_pyrender_static": ("pyrender_rgbd", "ours_rgbd"),
         "ours_vs_pyrender_new_mesh": ("pyrender_new_mesh", "ours_rgbd"),
         "ours_silhouette_vs_pyrender_depth_only": ("pyrender_depth", "ours_sil"),
@@ -292,7 +335,8 @@ def main() -> None:
         targets.append("vs pyrender re-posing (a new mesh per frame, as posing needs): " + verdict("ours_vs_pyrender_new_mesh", 8))
         targets.append("the same with new output arrays each frame (no out=): "
                        + verdict("ours_new_arrays_vs_pyrender_static", 8))
-    targets.append("**>= 70% of the bare moderngl ceiling** (rgb + depth): " + verdict("ours_vs_ceiling_rgbd", 0.7, pct=True))
+    targets.append("**>= 70% of the bare moderngl ceiling** (rgb + depth, the loop culling back faces as ours does): "
+                   + verdict("ours_vs_ceiling_rgbd", 0.7, pct=True))
     targets.append("the same with new output arrays each frame (no out=): "
                    + verdict("ours_new_arrays_vs_ceiling_rgbd", 0.7, pct=True))
 
@@ -300,7 +344,9 @@ def main() -> None:
         fmt = (lambda x: f"{100 * x:.0f}%") if pct else (lambda x: f"{x:.2f}x")
         return f"{fmt(ratio[key])} by wall time, {fmt(ratio_cpu[key])} by CPU time"
 
-    targets.append("(no target) silhouette vs the bare silhouette loop: " + info("ours_vs_ceiling_silhouette", pct=True))
+    targets.append("(no target) vs the bare loop drawing both sides (the ceiling before ours culled): "
+                   + info("ours_vs_two_sided_loop_rgbd", pct=True))
+    targets.append("(no target) silhouette vs the bare silhouette loop (culled): " + info("ours_vs_ceiling_silhouette", pct=True))
     if "ours_silhouette_vs_pyrender_depth_only" in ratio:
         targets.append("(no target) silhouette vs pyrender DEPTH_ONLY: " + info("ours_silhouette_vs_pyrender_depth_only"))
     import moderngl

@@ -36,6 +36,7 @@ import ctypes
 import ctypes.util
 import glob
 import math
+import sys
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -51,6 +52,7 @@ __all__ = ["Renderer", "RenderResult", "EmptyViewWarning", "vertex_normals", "bo
 SKIN = (0.89, 0.68, 0.56)
 
 _CONTEXT = None  # the process-wide moderngl context, created lazily
+_POOL_MAX_BYTES = 64 << 20  # output arrays up to this size are recycled once unreferenced
 
 
 class EmptyViewWarning(UserWarning):
@@ -152,6 +154,39 @@ def _incidence(faces: np.ndarray, n_vertices: int):
     cols = np.repeat(np.arange(f.shape[0]), 3)
     data = np.ones(rows.shape[0], dtype=np.float32)
     return sp.csr_matrix((data, (rows, cols)), shape=(n_vertices, f.shape[0]))
+
+
+def _csr_matvecs(n_row, n_col, n_vecs, indptr, indices, data, x, y) -> None:
+    """``y += A @ x`` for a CSR matrix A and row-major (n_col, n_vecs) ``x`` into (n_row, n_vecs)
+    ``y``, without allocating: SciPy's sparsetools kernel when it is importable (it sits
+    behind ``A @ x``, whose dispatch costs more than the product at this size), else ``@``."""
+    global _CSR_MATVECS
+    if _CSR_MATVECS is None:
+        try:
+            from scipy.sparse._sparsetools import csr_matvecs
+
+            _CSR_MATVECS = csr_matvecs
+        except ImportError:  # a SciPy without the private module: the public product
+            import scipy.sparse as sp
+
+            def _CSR_MATVECS(m, n, k, ip, ind, d, xx, yy):
+                a = sp.csr_matrix((d, ind, ip), shape=(m, n))
+                yy += (a @ xx.reshape(n, k)).reshape(-1)
+
+    _CSR_MATVECS(n_row, n_col, n_vecs, indptr, indices, data, x, y)
+
+
+_CSR_MATVECS = None
+
+
+def _is_closed(faces: np.ndarray, n_vertices: int) -> bool:
+    """Whether a triangle mesh is closed and consistently oriented: each directed edge occurs
+    once and its reverse occurs too (every edge shared by two faces that traverse it in
+    opposite directions)."""
+    f = np.asarray(faces, dtype=np.int64)
+    i, j = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)
+    forward, reverse = np.sort(i * n_vertices + j), np.sort(j * n_vertices + i)
+    return bool(np.all(forward[1:] != forward[:-1]) and np.array_equal(forward, reverse))
 
 
 def bones_from_parents(parents: Sequence[int]) -> np.ndarray:
@@ -428,6 +463,15 @@ class Renderer:
       and interpolated, Gouraud; the fragment stage stays trivial, which is what a software
       rasterizer such as llvmpipe is fast at) or ``"pixel"`` (the same model per pixel, Phong
       shading; about 1.5x slower on llvmpipe, visually the same on the hand mesh).
+    - ``culling``: back-face culling of the surface. ``"auto"`` (default) culls the faces that
+      face away from the camera when the mesh is closed and consistently oriented (every edge
+      shared by exactly two faces, in opposite directions: checked once per faces array), with
+      the outside taken from the sign of the mesh's volume (so an inside-out or mirrored mesh
+      still shows its outside); other meshes are drawn two-sided. On a closed mesh seen from
+      outside the images are the same, and the rasterizer does half the work. ``"back"``
+      always culls the faces whose winding is clockwise seen from the camera (outward faces
+      counter-clockwise, the usual convention, closed or not); ``"none"`` never culls (needed
+      to look into an open mesh, or from a camera inside the mesh or cut by the near plane).
 
     Every method takes NumPy or JAX inputs and returns NumPy arrays; the GPU buffers are sized
     once and overwritten each frame (grown only for a bigger mesh); pass ``out=`` to also reuse
@@ -447,6 +491,7 @@ class Renderer:
         background=(1.0, 1.0, 1.0),
         color=SKIN,
         lighting: str = "vertex",
+        culling: str = "auto",
     ):
         for name, x in (("width", width), ("height", height)):
             if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
@@ -457,10 +502,14 @@ class Renderer:
             raise ValueError(f"samples must be a non-negative integer, got {samples!r}")
         if lighting not in ("vertex", "pixel"):
             raise ValueError(f"lighting must be 'vertex' or 'pixel', got {lighting!r}")
+        if culling not in ("auto", "back", "none"):
+            raise ValueError(f"culling must be 'auto', 'back' or 'none', got {culling!r}")
         self.lighting = lighting
+        self.culling = culling
         self.width, self.height = int(width), int(height)
         self.background = tuple(float(x) for x in _colors(background, 1, "background")[0])
         self.color = tuple(float(x) for x in _colors(color, 1, "color")[0])
+        self._clear_rgba = (ctypes.c_float * 4)(*self.background, 1.0)
         ctx = _context()
         self.samples = int(samples)
         self.ctx = ctx
@@ -517,6 +566,11 @@ class Renderer:
         self._n_vertices = 0
         self._n_faces = 0
         self._faces: np.ndarray | None = None
+        self._last_views = None  # (cameras, uniforms, has_axis) of the previous call
+        self._pool: dict[tuple, list[np.ndarray]] = {}  # output arrays to recycle (see _fresh)
+        self._shading = None  # the surface program's shading uniforms: set for True / False
+        self._watertight = False
+        self._outward = 1.0  # sign of the uploaded mesh's volume (+1: faces wind outward)
         self._vbo_pos = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
         self._vbo_nrm = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
         self._ibo = keep(ctx.buffer(reserve=12 * 1024, dynamic=True))
@@ -570,6 +624,23 @@ class Renderer:
     def _check_open(self):
         if self._closed:
             raise RuntimeError("this Renderer has been closed")
+
+    def _views(self, cameras) -> tuple[list[tuple], bool]:
+        """The per-view uniforms of ``cameras`` and whether they form a view axis, cached for
+        the cameras of the previous call (Cameras are immutable: their fields are JAX arrays)."""
+        single = isinstance(cameras, Camera)
+        key = cameras if single else (tuple(cameras) if isinstance(cameras, Sequence) else None)
+        last = self._last_views
+        if last is not None and key is not None:
+            same = last[0] is key if single else (
+                isinstance(last[0], tuple) and len(last[0]) == len(key) and all(a is b for a, b in zip(last[0], key))
+            )
+            if same:
+                return last[1], last[2]
+        cams, has_axis = self._cameras(cameras)
+        uniforms = self._camera_uniforms(cams)
+        self._last_views = (key, uniforms, has_axis)
+        return uniforms, has_axis
 
     def _cameras(self, cameras) -> tuple[list[Camera], bool]:
         if isinstance(cameras, Camera):
@@ -633,7 +704,9 @@ class Renderer:
         for buf in (self._vbo_pos, self._vbo_nrm):
             self._grow(buf, 12 * n_vertices)
         self._pos32 = np.empty((n_vertices, 3), np.float32)
+        self._nrm32 = np.empty((n_vertices, 3), np.float32)
         self._incidence = _incidence(f32, n_vertices)
+        self._watertight = _is_closed(f32, n_vertices)
         self._corners = tuple(np.ascontiguousarray(f32[:, k], dtype=np.intp) for k in range(3))
         n_f = f32.shape[0]
         self._scratch = tuple(np.empty((n_f, 3), np.float32) for _ in range(4)) + (np.empty(n_f, np.float32),)
@@ -641,16 +714,39 @@ class Renderer:
         self._n_faces = f.shape[0]
         self._n_vertices = n_vertices
 
+    def _fresh(self, shape: tuple[int, ...], dtype) -> np.ndarray:
+        """A new output array, or one this Renderer returned earlier that nothing references any
+        more (no RenderResult, view or copy-free wrapper of it is alive): reusing it spares the
+        page faults of fresh memory, about 0.2 ms per MiB on Linux."""
+        pool = self._pool.setdefault((shape, np.dtype(dtype)), [])
+        for k in range(len(pool)):
+            # references: the pool's list and getrefcount's argument; any other is a user's
+            if sys.getrefcount(pool[k]) == 2:
+                return pool[k]
+        arr = np.empty(shape, dtype)
+        if arr.nbytes <= _POOL_MAX_BYTES:
+            pool.append(arr)
+            if len(pool) > 2:  # keep the newest two per shape
+                del pool[0]
+            if len(self._pool) > 8:  # and a few shapes (dicts keep insertion order)
+                del self._pool[next(iter(self._pool))]
+        return arr
+
     @staticmethod
     def _grow(buf, nbytes: int) -> None:
         if nbytes > buf.size:
             buf.orphan(max(nbytes, 2 * buf.size))
 
-    def _upload(self, vertices: np.ndarray, normals: bool) -> None:
+    def _upload(self, vertices: np.ndarray, normals: bool, orientation: bool = False) -> None:
         np.copyto(self._pos32, vertices, casting="same_kind")
         self._vbo_pos.write(self._pos32)
         if normals:
-            self._vbo_nrm.write(np.ascontiguousarray(self._incidence @ self._face_normals(), dtype=np.float32))
+            fn, n, inc = self._face_normals(), self._nrm32, self._incidence
+            n.fill(0.0)  # csr_matvecs accumulates: n += incidence @ fn (the vertex sums of fn)
+            _csr_matvecs(n.shape[0], fn.shape[0], 3, inc.indptr, inc.indices, inc.data, fn.reshape(-1), n.reshape(-1))
+            self._vbo_nrm.write(n)
+        elif orientation and self.culling == "auto" and self._watertight:
+            self._face_normals()  # for the volume's sign only
 
     def _face_normals(self) -> np.ndarray:
         """(F, 3) float32 face normals (twice the area) of the uploaded vertices, without
@@ -667,9 +763,26 @@ class Renderer:
             np.multiply(b[:, p], c[:, q], out=fn[:, k])
             np.multiply(b[:, q], c[:, p], out=tmp)
             np.subtract(fn[:, k], tmp, out=fn[:, k])
+        # six times the signed volume: sum of v0 . (v1 - v0) x (v2 - v0) = v0 . v1 x v2
+        vol6 = float(np.vdot(a, fn))
+        self._outward = 1.0 if vol6 > 0 else (-1.0 if vol6 < 0 else 0.0)
         return fn
 
-    def _camera_uniforms(self, cams: list[Camera]) -> list[tuple[bytes, bytes, float, tuple[float, float]]]:
+    def _cull_winding(self, need_outside: bool) -> str | None:
+        """The window-space winding of the faces to keep (``"cw"`` or ``"ccw"``, for a camera
+        with a proper rotation), or None to draw both sides. ``need_outside`` is False for the
+        silhouette, where a closed mesh covers the same pixels whichever side is kept."""
+        if self.culling == "none" or (self.culling == "auto" and not self._watertight):
+            return None
+        if self.culling == "back" or not need_outside:
+            return "cw"
+        if self._outward == 0.0:
+            return None
+        # Row 0 is the image top (see the module docstring): GL sees the image flipped, so faces
+        # counter-clockwise from outside wind clockwise in window coordinates.
+        return "cw" if self._outward > 0 else "ccw"
+
+    def _camera_uniforms(self, cams: list[Camera]) -> list[tuple[bytes, bytes, float, tuple[float, float], bool]]:
         out = []
         for c in cams:
             w2c = np.asarray(c.world_to_camera, dtype=np.float64)
@@ -677,23 +790,33 @@ class Renderer:
             fy = float(np.asarray(c.intrinsics)[1])
             n, f = c.near, c.far
             ab = ((f + n) / (f - n), -2.0 * f * n / (f - n))
-            out.append((w2c.T.astype("f4").tobytes(), proj.T.astype("f4").tobytes(), fy, ab))
+            r = w2c[:3, :3]
+            flip = float(np.dot(r[0], np.cross(r[1], r[2]))) < 0  # a reflection mirrors the winding
+            out.append((w2c.T.astype("f4").tobytes(), proj.T.astype("f4").tobytes(), fy, ab, flip))
         return out
 
     # ---------------------------------------------------------------------------- drawing
 
-    def _draw_mesh(self, vao, prog, u, count: bool) -> bool:
-        """Draw the mesh; with ``count``, return whether any fragment was produced."""
+    def _draw_mesh(self, vao, prog, u, count: bool, keep: str | None = None) -> bool:
+        """Draw the mesh, culling the faces that do not wind as ``keep`` (``"cw"``/``"ccw"``
+        in window coordinates; None: no culling); with ``count``, return whether any fragment
+        was produced."""
         prog["u_w2c"].write(u[0])
         prog["u_proj"].write(u[1])
-        if not count:
+        ctx = self.ctx
+        if keep is not None:
+            ctx.front_face = keep if not u[4] else ("ccw" if keep == "cw" else "cw")
+            ctx.enable(ctx.CULL_FACE)  # cull_face is "back" (the default, never changed)
+        if count:
+            with self._query:
+                vao.render(vertices=3 * self._n_faces)
+        else:
             vao.render(vertices=3 * self._n_faces)
-            return True
-        with self._query:
-            vao.render(vertices=3 * self._n_faces)
-        return bool(self._query.samples)
+        if keep is not None:
+            ctx.disable(ctx.CULL_FACE)
+        return bool(self._query.samples) if count else True
 
-    def _clear_main(self, values) -> None:
+    def _clear_main(self) -> None:
         """Bind the rgb + z framebuffer and clear rgb to the background, z to +inf and the depth
         buffer to 1, in one framebuffer binding (``glClearBufferfv``, found through EGL), or with
         two ordinary clears where that entry point is unavailable."""
@@ -701,15 +824,14 @@ class Renderer:
         fbo.use()
         clear = _clear_buffer()
         if clear is None:
-            (r, g, b, a), (z, *_) = values
-            fbo.clear(r, g, b, a, depth=1.0)
-            self._fbo_z.clear(z, z, z, z)
+            r, g, b = self.background
+            fbo.clear(r, g, b, 1.0, depth=1.0)
+            self._fbo_z.clear(math.inf, math.inf, math.inf, math.inf)
             fbo.use()
             return
-        fn, rgba, zzzz, one = clear
-        rgba[:] = values[0]
+        fn, _, zzzz, one = clear
         clear_color, clear_depth = 0x1800, 0x1801  # GL_COLOR, GL_DEPTH
-        fn(clear_color, 0, rgba)
+        fn(clear_color, 0, self._clear_rgba)
         fn(clear_color, 1, zzzz)
         fn(clear_depth, 0, one)
 
@@ -787,10 +909,10 @@ class Renderer:
         if not (bone_width > 0 and math.isfinite(bone_width)):
             raise ValueError(f"bone_width must be positive [px], got {bone_width}")
         v, batched = self._vertices(vertices)
-        cams, has_views = self._cameras(cameras)
+        uniforms, has_views = self._views(cameras)
         self._set_faces(faces, v.shape[1])
         want_rgb, want_depth, want_mask = ("rgb" in outputs), ("depth" in outputs), ("mask" in outputs)
-        B, C, H, W = v.shape[0], len(cams), self.height, self.width
+        B, C, H, W = v.shape[0], len(uniforms), self.height, self.width
         lead = ((B,) if batched else ()) + ((C,) if has_views else ())
         if out is not None and not isinstance(out, RenderResult):
             raise ValueError(f"out must be a RenderResult of an earlier render() call, got {type(out).__name__}")
@@ -799,7 +921,7 @@ class Renderer:
             if not wanted:
                 return None
             if out is None:
-                return np.empty((B, C) + tail, dtype)
+                return self._fresh((B, C) + tail, dtype)
             arr = getattr(out, name)
             if arr is None:
                 raise ValueError(
@@ -814,7 +936,7 @@ class Renderer:
             return arr.reshape((B, C) + tail)
 
         if not want_rgb and not want_depth:
-            mask = self._silhouette(v, cams, buffer("mask", (H, W), np.bool_, True))
+            mask = self._silhouette(v, uniforms, buffer("mask", (H, W), np.bool_, True))
             empty = ~mask.any(axis=(-2, -1))
             return self._finish(None, None, mask, empty, batched, has_views)
 
@@ -832,19 +954,20 @@ class Renderer:
             depth = None
         mask_out = buffer("mask", (H, W), np.bool_, want_mask)
         empty = np.zeros((B, C), bool)
-        uniforms = self._camera_uniforms(cams)
         ctx = self.ctx
         bg = self.background
         inf = float("inf")
         ps = self._prog_surface
-        ps["u_color"].value = self.color if shading else bg
-        ps["u_shaded"].value = 1.0 if shading else 0.0
+        if self._shading != shading:  # uniforms keep their values between calls
+            ps["u_color"].value = self.color if shading else bg
+            ps["u_shaded"].value = 1.0 if shading else 0.0
+            self._shading = shading
         one_pass = want_rgb and not self.samples  # rgb and depth from the same draw
         count = depth is None  # without a depth read-back, count fragments to detect empty views
         overlays = wireframe or jts is not None
-        clear_rgbz = (bg[0], bg[1], bg[2], 1.0), (inf, inf, inf, inf)
         for b in range(B):
-            self._upload(v[b], normals=want_rgb)
+            self._upload(v[b], normals=want_rgb, orientation=True)
+            keep = self._cull_winding(need_outside=True)
             if jts is not None:
                 self._vbo_joints.write(jts[b])
             for c, u in enumerate(uniforms):
@@ -856,10 +979,10 @@ class Renderer:
                         target.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
                     else:
                         target = self._fbo_main
-                        self._clear_main(clear_rgbz)
+                        self._clear_main()
                     if wireframe:  # push the fill back so that the edges win the depth test
                         ctx.polygon_offset = (1.0, 1.0)
-                    seen = self._draw_mesh(self._vao_surface, ps, u, count)
+                    seen = self._draw_mesh(self._vao_surface, ps, u, count, keep)
                     if wireframe:
                         ctx.polygon_offset = (0.0, 0.0)
                     if overlays:
@@ -881,7 +1004,7 @@ class Renderer:
                     ctx.enable(ctx.DEPTH_TEST)
                     self._fbo_z.use()
                     self._fbo_z.clear(inf, inf, inf, inf, depth=1.0)
-                    self._draw_mesh(self._vao_depth, self._prog_depth, u, False)
+                    self._draw_mesh(self._vao_depth, self._prog_depth, u, False, keep)
                 if depth is not None:
                     src, att = (self._fbo_main, 1) if one_pass else (self._fbo_z, 0)
                     src.read_into(depth[b, c], components=1, attachment=att, dtype="f4", alignment=1)
@@ -982,18 +1105,18 @@ class Renderer:
 
     # ---------------------------------------------------------------------------- fast paths
 
-    def _silhouette(self, v: np.ndarray, cams: list[Camera], out: np.ndarray) -> np.ndarray:
+    def _silhouette(self, v: np.ndarray, uniforms: list[tuple], out: np.ndarray) -> np.ndarray:
         B = v.shape[0]
-        uniforms = self._camera_uniforms(cams)
         ctx = self.ctx
         ctx.disable(ctx.DEPTH_TEST)  # any fragment marks the pixel: no depth test needed
         fbo = self._fbo_mask
         for b in range(B):
             self._upload(v[b], normals=False)
+            keep = self._cull_winding(need_outside=False)
             for c, u in enumerate(uniforms):
                 fbo.use()
                 fbo.clear(0.0, 0.0, 0.0, 0.0)
-                self._draw_mesh(self._vao_mask, self._prog_mask, u, False)
+                self._draw_mesh(self._vao_mask, self._prog_mask, u, False, keep)
                 fbo.read_into(out[b, c], components=1, alignment=1)  # bytes 0/1 = bool
         ctx.enable(ctx.DEPTH_TEST)
         return out

@@ -339,3 +339,113 @@ def test_out_buffers_are_reused(renderer, mesh, cams):
         renderer.render(v, mesh.faces, cams[0], outputs=("depth",), out=first)
     with pytest.raises(ValueError, match="out has no rgb array"):
         renderer.render(v, mesh.faces, cams, out=renderer.render(v, mesh.faces, cams, outputs=("depth",)))
+
+
+# ------------------------------------------------------------------------ back-face culling
+
+
+def test_closed_mesh_check():
+    s = trimesh.creation.icosphere(subdivisions=1)
+    assert rasterizer._is_closed(s.faces, len(s.vertices))
+    assert not rasterizer._is_closed(s.faces[1:], len(s.vertices))  # a hole
+    flipped = np.r_[s.faces[:1, ::-1], s.faces[1:]]
+    assert not rasterizer._is_closed(flipped, len(s.vertices))  # inconsistent winding
+    doubled = np.r_[s.faces, s.faces]
+    assert not rasterizer._is_closed(doubled, len(s.vertices))  # each edge used four times
+
+
+@pytest.fixture(scope="module")
+def torus():
+    """A closed, concave mesh (it hides part of itself from an oblique camera)."""
+    return trimesh.creation.torus(major_radius=0.05, minor_radius=0.02)
+
+
+def _oblique(mesh):
+    return look_at((0.03, -0.12, 0.08), mesh.centroid, width=W, height=H, fov_y=math.radians(50.0))
+
+
+@pytest.mark.parametrize("inside_out", [False, True])
+def test_culling_keeps_the_image_of_a_closed_mesh(torus, inside_out):
+    faces = torus.faces[:, ::-1] if inside_out else torus.faces  # auto culling follows the volume's sign
+    cam = _oblique(torus)
+    with Renderer(W, H, culling="none") as plain, Renderer(W, H) as culled:
+        a = plain.render(torus.vertices, torus.faces, cam)
+        b = culled.render(torus.vertices, faces, cam)
+        assert culled._watertight and culled._cull_winding(True) == ("ccw" if inside_out else "cw")
+        sil = culled.silhouette(torus.vertices, faces, cam)
+    mask, _ = _raycast(torus, cam)
+    assert (mask & b.mask).sum() / (mask | b.mask).sum() >= 0.99
+    np.testing.assert_array_equal(b.mask, a.mask)
+    np.testing.assert_array_equal(sil, a.mask)
+    np.testing.assert_allclose(b.depth[b.mask], a.depth[a.mask], rtol=1e-5)
+    assert np.abs(b.rgb.astype(int) - a.rgb).max() <= 1
+
+
+def test_culling_of_a_reflecting_camera(torus):
+    cam = _oblique(torus)
+    flip = np.diag([-1.0, 1.0, 1.0, 1.0])  # a left-handed camera frame: the image mirrors
+    mirrored = Camera(cam.intrinsics, flip @ np.asarray(cam.world_to_camera), W, H, cam.near, cam.far)
+    with Renderer(W, H) as culled, Renderer(W, H, culling="none") as plain:
+        np.testing.assert_array_equal(culled.depth(torus.vertices, torus.faces, mirrored),
+                                      plain.depth(torus.vertices, torus.faces, mirrored))
+
+
+def test_open_meshes_are_two_sided_unless_asked(mesh, cams):
+    tri = np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.0, 0.05, 0.0]])
+    front, back = np.array([[0, 1, 2]]), np.array([[0, 2, 1]])
+    cam = look_at((0.0, 0.0, 0.3), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=W, height=H)
+    with Renderer(W, H) as auto, Renderer(W, H, culling="back") as cull:
+        for f in (front, back):
+            assert auto.silhouette(tri, f, cam).any()  # open: drawn two-sided
+        # `front` winds counter-clockwise seen from the camera (its normal +z points at it)
+        assert cull.silhouette(tri, front, cam).any()
+        assert np.isfinite(cull.depth(tri, front, cam)).any()
+        with pytest.warns(rasterizer.EmptyViewWarning):
+            assert not cull.silhouette(tri, back, cam).any()
+        # the file's mesh is open at the wrist: auto draws it two-sided, as culling="none" does
+        a = auto.render(mesh.vertices, mesh.faces, cams[0])
+        assert not auto._watertight
+    with Renderer(W, H, culling="none") as plain:
+        b = plain.render(mesh.vertices, mesh.faces, cams[0])
+    assert a.rgb.tobytes() == b.rgb.tobytes()
+    with pytest.raises(ValueError, match="culling must be 'auto', 'back' or 'none'"):
+        Renderer(W, H, culling="front")
+
+
+def test_normals_without_the_private_sparse_kernel(renderer, mesh, cams, monkeypatch):
+    a = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    import sys
+    import types
+
+    monkeypatch.setattr(rasterizer, "_CSR_MATVECS", None)
+    # a SciPy without the private kernel (scipy.sparse itself keeps its own reference)
+    monkeypatch.setitem(sys.modules, "scipy.sparse._sparsetools", types.ModuleType("scipy.sparse._sparsetools"))
+    b = renderer.render(mesh.vertices + 0.0, mesh.faces, cams[0])
+    assert rasterizer._CSR_MATVECS.__module__ == "render.rasterizer"  # the fallback ran
+    assert a.rgb.tobytes() == b.rgb.tobytes()
+
+
+def test_unreferenced_outputs_are_recycled(renderer, mesh, cams):
+    v, f = np.asarray(mesh.vertices), mesh.faces
+    moved = v + [0.004, 0.0, 0.0]
+    ptr = lambda a: a.__array_interface__["data"][0]  # noqa: E731
+    first = renderer.render(v, f, cams[0])
+    expect_rgb, expect_depth = first.rgb.copy(), first.depth.copy()
+    second = renderer.render(moved, f, cams[0])  # `first` is alive: fresh memory
+    assert not np.shares_memory(first.depth, second.depth) and not np.shares_memory(first.rgb, second.rgb)
+    np.testing.assert_array_equal(first.depth, expect_depth)
+    # held through a view, a JAX array or a plain reference: never overwritten
+    keep_rgb = first.rgb[10:20]
+    keep_jax = jnp.asarray(second.depth)
+    keep_mask = second.mask
+    del first, second
+    for _ in range(3):
+        renderer.render(moved, f, cams[1])
+    np.testing.assert_array_equal(keep_rgb, expect_rgb[10:20])
+    fresh = renderer.render(moved, f, cams[0])
+    np.testing.assert_array_equal(np.asarray(keep_jax), fresh.depth)
+    np.testing.assert_array_equal(keep_mask, fresh.mask)
+    # dropped entirely: its memory is used again
+    recycled = [ptr(renderer.render(v, f, cams[0]).depth) for _ in range(3)]
+    assert len(set(recycled)) == 1  # each call takes back the array the previous one dropped
+    np.testing.assert_array_equal(renderer.render(v, f, cams[0]).depth, expect_depth)
