@@ -579,13 +579,9 @@ class Renderer:
         self._scratch_depth = None
         self._incidence = None
         self._pos32 = np.empty((0, 3), np.float32)
-        v, i = self._vbo_pos, self._ibo
-        self._vao_surface = keep(
-            ctx.vertex_array(self._prog_surface, [(v, "3f", "in_pos"), (self._vbo_nrm, "3f", "in_normal")], i)
-        )
-        self._vao_depth = keep(ctx.vertex_array(self._prog_depth, [(v, "3f", "in_pos")], i))
-        self._vao_mask = keep(ctx.vertex_array(self._prog_mask, [(v, "3f", "in_pos")], i))
-        self._vao_edges = keep(ctx.vertex_array(self._prog_lines, [(v, "3f", "in_pos")], self._ibo_edges))
+        self._mesh_vaos: tuple = ()
+        self._index_size = 0
+        self._make_mesh_vaos(4)
         # Overlay buffers (joints, bones).
         self._vbo_joints = keep(ctx.buffer(reserve=12 * 64, dynamic=True))
         self._vbo_jcolor = keep(ctx.buffer(reserve=12 * 64, dynamic=True))
@@ -596,6 +592,26 @@ class Renderer:
             )
         )
         self._vao_bones = keep(ctx.vertex_array(self._prog_wide, [(self._vbo_joints, "3f", "in_pos")], self._ibo_bones))
+
+    def _make_mesh_vaos(self, index_size: int) -> None:
+        """(Re)create the vertex arrays of the mesh for 2- or 4-byte indices (2 when the mesh
+        has at most 65536 vertices: the driver's vertex fetch reads half as many index bytes)."""
+        if index_size == self._index_size:
+            return
+        for vao in self._mesh_vaos:
+            vao.release()
+            self._objects.remove(vao)
+        ctx, v, i = self.ctx, self._vbo_pos, self._ibo
+        n = index_size
+        self._vao_surface = ctx.vertex_array(
+            self._prog_surface, [(v, "3f", "in_pos"), (self._vbo_nrm, "3f", "in_normal")], i, index_element_size=n
+        )
+        self._vao_depth = ctx.vertex_array(self._prog_depth, [(v, "3f", "in_pos")], i, index_element_size=n)
+        self._vao_mask = ctx.vertex_array(self._prog_mask, [(v, "3f", "in_pos")], i, index_element_size=n)
+        self._vao_edges = ctx.vertex_array(self._prog_lines, [(v, "3f", "in_pos")], self._ibo_edges, index_element_size=n)
+        self._mesh_vaos = (self._vao_surface, self._vao_depth, self._vao_mask, self._vao_edges)
+        self._objects.extend(self._mesh_vaos)
+        self._index_size = index_size
 
     # ---------------------------------------------------------------------------- lifecycle
 
@@ -669,9 +685,11 @@ class Renderer:
             raise ValueError(f"vertices must have shape (V, 3) or (B, V, 3), got {v.shape}")
         if v.shape[-2] == 0 or (v.ndim == 3 and v.shape[0] == 0):
             raise ValueError(f"vertices must be non-empty, got shape {v.shape}")
-        if not np.issubdtype(v.dtype, np.floating):
+        if v.dtype.kind != "f":
             v = v.astype(np.float32)
-        if not np.all(np.isfinite(v)):
+        # a finite sum means finite entries (NaN and inf propagate); only an overflowing sum
+        # of finite values needs the elementwise check
+        if not math.isfinite(v.sum()) and not np.isfinite(v).all():
             raise ValueError("vertices contain NaN or inf")
         batched = v.ndim == 3
         return (v if batched else v[None]), batched
@@ -680,7 +698,7 @@ class Renderer:
         f = np.asarray(faces)
         if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
             raise ValueError(f"faces must have shape (F, 3) with F >= 1, got {f.shape}")
-        if not np.issubdtype(f.dtype, np.integer):
+        if f.dtype.kind not in "iu":
             raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
         same = (
             self._faces is not None
@@ -694,10 +712,13 @@ class Renderer:
         if lo < 0 or hi >= n_vertices:
             raise ValueError(f"faces index out of range: indices span [{lo}, {hi}] but there are {n_vertices} vertices")
         f32 = np.ascontiguousarray(f, dtype=np.uint32)
+        index_size = 2 if n_vertices <= 1 << 16 else 4
+        index_dtype = np.uint16 if index_size == 2 else np.uint32
+        self._make_mesh_vaos(index_size)
         self._grow(self._ibo, f32.nbytes)
-        self._ibo.write(f32)
+        self._ibo.write(f32.astype(index_dtype))
         edges = np.sort(f32[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-        edges = np.unique(edges, axis=0).astype(np.uint32)
+        edges = np.unique(edges, axis=0).astype(index_dtype)
         self._grow(self._ibo_edges, edges.nbytes)
         self._ibo_edges.write(edges)
         self._n_edges = edges.shape[0]

@@ -449,3 +449,17 @@ def test_unreferenced_outputs_are_recycled(renderer, mesh, cams):
     recycled = [ptr(renderer.render(v, f, cams[0]).depth) for _ in range(3)]
     assert len(set(recycled)) == 1  # each call takes back the array the previous one dropped
     np.testing.assert_array_equal(renderer.render(v, f, cams[0]).depth, expect_depth)
+
+
+def test_large_meshes_use_32_bit_indices(renderer, mesh, cams):
+    small = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    assert renderer._index_size == 2  # fewer than 65537 vertices: 16-bit indices
+    pad = 70_000  # unused vertices first, so that the faces index beyond 65535
+    v = np.concatenate([np.zeros((pad, 3)), mesh.vertices])
+    big = renderer.render(v, mesh.faces + pad, cams[0], wireframe=True)
+    assert renderer._index_size == 4
+    wire = renderer.render(mesh.vertices, mesh.faces, cams[0], wireframe=True)
+    assert renderer._index_size == 2
+    assert big.rgb.tobytes() == wire.rgb.tobytes()
+    assert big.depth.tobytes() == wire.depth.tobytes()
+    np.testing.assert_array_equal(renderer.silhouette(v, mesh.faces + pad, cams[0]), small.mask)
