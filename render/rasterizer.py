@@ -177,6 +177,21 @@ def _csr_matvecs(n_row, n_col, n_vecs, indptr, indices, data, x, y) -> None:
 
 
 _CSR_MATVECS = None
+_NORMALS_KERNEL: Any = False  # False: not imported yet; None: numba unavailable
+
+
+def _normals_kernel():
+    """The compiled normals kernel of :mod:`render._normals_kernel`, or None without numba
+    (the NumPy path then computes the same normals, about 3x slower)."""
+    global _NORMALS_KERNEL
+    if _NORMALS_KERNEL is False:
+        try:
+            from ._normals_kernel import area_weighted_normals
+
+            _NORMALS_KERNEL = area_weighted_normals
+        except ImportError:
+            _NORMALS_KERNEL = None
+    return _NORMALS_KERNEL
 
 
 def _is_closed(faces: np.ndarray, n_vertices: int) -> bool:
@@ -729,6 +744,7 @@ class Renderer:
         self._incidence = _incidence(f32, n_vertices)
         self._watertight = _is_closed(f32, n_vertices)
         self._corners = tuple(np.ascontiguousarray(f32[:, k], dtype=np.intp) for k in range(3))
+        self._faces_intp = np.ascontiguousarray(f32, dtype=np.intp)
         n_f = f32.shape[0]
         self._scratch = tuple(np.empty((n_f, 3), np.float32) for _ in range(4)) + (np.empty(n_f, np.float32),)
         self._faces = f.copy()
@@ -761,12 +777,19 @@ class Renderer:
     def _upload(self, vertices: np.ndarray, normals: bool, orientation: bool = False) -> None:
         np.copyto(self._pos32, vertices, casting="same_kind")
         self._vbo_pos.write(self._pos32)
-        if normals:
+        need_sign = orientation and self.culling == "auto" and self._watertight
+        kernel = _normals_kernel() if (normals or need_sign) else None
+        if kernel is not None:
+            vol6 = kernel(self._pos32, self._faces_intp, self._nrm32)
+            self._outward = 1.0 if vol6 > 0 else (-1.0 if vol6 < 0 else 0.0)
+            if normals:
+                self._vbo_nrm.write(self._nrm32)
+        elif normals:
             fn, n, inc = self._face_normals(), self._nrm32, self._incidence
             n.fill(0.0)  # csr_matvecs accumulates: n += incidence @ fn (the vertex sums of fn)
             _csr_matvecs(n.shape[0], fn.shape[0], 3, inc.indptr, inc.indices, inc.data, fn.reshape(-1), n.reshape(-1))
             self._vbo_nrm.write(n)
-        elif orientation and self.culling == "auto" and self._watertight:
+        elif need_sign:
             self._face_normals()  # for the volume's sign only
 
     def _face_normals(self) -> np.ndarray:

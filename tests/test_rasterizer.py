@@ -364,8 +364,11 @@ def _oblique(mesh):
     return look_at((0.03, -0.12, 0.08), mesh.centroid, width=W, height=H, fov_y=math.radians(50.0))
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "numpy"])
 @pytest.mark.parametrize("inside_out", [False, True])
-def test_culling_keeps_the_image_of_a_closed_mesh(torus, inside_out):
+def test_culling_keeps_the_image_of_a_closed_mesh(torus, inside_out, compiled, monkeypatch):
+    if not compiled:
+        monkeypatch.setattr(rasterizer, "_NORMALS_KERNEL", None)
     faces = torus.faces[:, ::-1] if inside_out else torus.faces  # auto culling follows the volume's sign
     cam = _oblique(torus)
     with Renderer(W, H, culling="none") as plain, Renderer(W, H) as culled:
@@ -373,7 +376,9 @@ def test_culling_keeps_the_image_of_a_closed_mesh(torus, inside_out):
         b = culled.render(torus.vertices, faces, cam)
         assert culled._watertight and culled._cull_winding(True) == ("ccw" if inside_out else "cw")
         sil = culled.silhouette(torus.vertices, faces, cam)
+        depth_only = culled.depth(torus.vertices, faces, cam)  # the sign without the normals
     mask, _ = _raycast(torus, cam)
+    np.testing.assert_array_equal(depth_only, b.depth)
     assert (mask & b.mask).sum() / (mask | b.mask).sum() >= 0.99
     np.testing.assert_array_equal(b.mask, a.mask)
     np.testing.assert_array_equal(sil, a.mask)
@@ -412,17 +417,24 @@ def test_open_meshes_are_two_sided_unless_asked(mesh, cams):
         Renderer(W, H, culling="front")
 
 
-def test_normals_without_the_private_sparse_kernel(renderer, mesh, cams, monkeypatch):
-    a = renderer.render(mesh.vertices, mesh.faces, cams[0])
+def test_normals_paths_agree(renderer, mesh, cams, monkeypatch):
+    """The compiled kernel (numba), the NumPy path and its fallback without SciPy's private
+    sparse kernel give the same normals, hence the same image."""
     import sys
     import types
 
+    a = renderer.render(mesh.vertices, mesh.faces, cams[0])
+    assert rasterizer._normals_kernel() is not None  # numba is a dependency
+    np.testing.assert_array_equal(renderer._nrm32, vertex_normals(np.float32(mesh.vertices), mesh.faces))
+    monkeypatch.setattr(rasterizer, "_NORMALS_KERNEL", None)  # as without numba
+    b = renderer.render(mesh.vertices + 0.0, mesh.faces, cams[0])
+    assert a.rgb.tobytes() == b.rgb.tobytes()
     monkeypatch.setattr(rasterizer, "_CSR_MATVECS", None)
     # a SciPy without the private kernel (scipy.sparse itself keeps its own reference)
     monkeypatch.setitem(sys.modules, "scipy.sparse._sparsetools", types.ModuleType("scipy.sparse._sparsetools"))
-    b = renderer.render(mesh.vertices + 0.0, mesh.faces, cams[0])
+    c = renderer.render(mesh.vertices + 0.0, mesh.faces, cams[0])
     assert rasterizer._CSR_MATVECS.__module__ == "render.rasterizer"  # the fallback ran
-    assert a.rgb.tobytes() == b.rgb.tobytes()
+    assert a.rgb.tobytes() == c.rgb.tobytes()
 
 
 def test_unreferenced_outputs_are_recycled(renderer, mesh, cams):
