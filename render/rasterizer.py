@@ -25,6 +25,14 @@ Outputs (all NumPy):
 The leading axes ``...`` are the pose batch axis (if ``vertices`` is (B, V, 3)) followed by the
 view axis (if ``cameras`` is a list or a batched :class:`~render.camera.Camera`).
 
+Per frame, a Renderer copies the vertices into its buffers, recomputes the normals (a compiled
+kernel, :mod:`render._normals_kernel`; NumPy without numba), draws and reads back. On a
+software rasterizer such as llvmpipe most of the frame is the driver's own work, so the
+renderer does as little as it can around it: closed meshes (the default hand) are drawn with
+back faces culled (``culling=``), meshes of up to 65536 vertices use 16-bit indices, camera
+uniforms are kept while the cameras stay the same objects, and output arrays that nothing
+references any more are reused rather than allocated (``out=`` reuses them explicitly).
+
 Each call makes the shared context current on the calling thread and restores the previous
 one afterwards (so other GL libraries in the process, e.g. pyrender, are undisturbed), and a
 Renderer may be used from any thread, one call at a time; calls must not run concurrently.
