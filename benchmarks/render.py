@@ -360,13 +360,17 @@ def main() -> None:
         [
             f"Mesh: {source}, {len(v)} vertices, {len(f)} faces; {SIZE}x{SIZE}; camera `default_views(v, 1, {SIZE}, {SIZE})[0]`.",
             f"GL: {gl} (moderngl {moderngl.__version__}, EGL). Load average at the end: {load:.1f} on {os.cpu_count()} CPUs.",
-            "Ours re-uploads the vertices and recomputes normals every frame (a posed hand); `out=` passes the "
-            "previous frame's RenderResult to be overwritten (the animation-loop form), `new arrays` allocates "
-            "fresh outputs every frame (the default call). "
+            "Ours re-uploads the vertices and recomputes normals every frame, alternating between two poses "
+            "(a posed hand); the hand is closed, so ours culls back faces, as pyrender does with its default "
+            "single-sided material; the ceiling is timed both culling (like for like) and drawing both sides. "
+            "`out=` passes the previous frame's RenderResult to be overwritten (the animation-loop form), "
+            "`new arrays` lets the Renderer supply the outputs (the default call; it reuses arrays that "
+            "nothing references any more). "
             f"fps = 1 / best wall time per frame over {REPEAT} interleaved rounds (each contender timed in every "
             "round, so all see the same load on a shared machine); cpu_ms_per_frame = best process CPU time "
             "per frame (all threads, the software rasterizer's workers included), the steadier measure under load. "
-            "Setup (context, shaders, first frame) is excluded: "
+            "Setup (context, shaders, first frame; ours includes loading numba and its cached normals "
+            "kernel) is excluded: "
             + ", ".join(f"{k}: {x:.3f} s" for k, x in extra["setup_s"].items())
             + ".",
             notes_peer,
