@@ -93,7 +93,8 @@ _CLEAR_BUFFER: Any = False  # False: not looked up yet; None: unavailable
 
 
 def _clear_buffer():
-    """``glClearBufferfv`` of the current EGL context plus its argument buffers, or None.
+    """``glClearBufferfv`` of the current EGL context plus its +inf and 1.0 argument buffers,
+    or None.
 
     moderngl clears every colour attachment with one value; clearing the rgb and z attachments
     separately through it costs a second framebuffer pass on software rasterizers."""
@@ -107,12 +108,7 @@ def _clear_buffer():
             addr = egl.eglGetProcAddress(b"glClearBufferfv")
             if addr:
                 proto = ctypes.CFUNCTYPE(None, ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_float))
-                _CLEAR_BUFFER = (
-                    proto(addr),
-                    (ctypes.c_float * 4)(),
-                    (ctypes.c_float * 4)(*([math.inf] * 4)),
-                    (ctypes.c_float * 1)(1.0),
-                )
+                _CLEAR_BUFFER = (proto(addr), (ctypes.c_float * 4)(*([math.inf] * 4)), (ctypes.c_float * 1)(1.0))
         except (OSError, AttributeError):
             _CLEAR_BUFFER = None
     return _CLEAR_BUFFER
@@ -881,7 +877,7 @@ class Renderer:
             self._fbo_z.clear(math.inf, math.inf, math.inf, math.inf)
             fbo.use()
             return
-        fn, _, zzzz, one = clear
+        fn, zzzz, one = clear
         clear_color, clear_depth = 0x1800, 0x1801  # GL_COLOR, GL_DEPTH
         fn(clear_color, 0, self._clear_rgba)
         fn(clear_color, 1, zzzz)
