@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import io
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -31,19 +30,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from benchmarks._common import timed, write_results  # noqa: E402
+from render.gui.browser import chromium_path, launch_chromium  # noqa: E402
 
 N_MOVES = 100
 TARGET_MS = 50.0
-CHROMIUM = os.environ.get("JAXHAND_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+CHROMIUM = chromium_path()
 
 _MOVES_JS = """
 async ([name, values, burst]) => {
@@ -122,7 +113,7 @@ def browser_rows(server) -> tuple[list[dict], dict]:
         return [], {"browser": "skipped: chromium is not installed"}
     values = [round(5 + 80 * (0.5 + 0.5 * np.sin(k / 7.0)), 1) for k in range(N_MOVES)]
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+        browser = launch_chromium(p)
         page = browser.new_page(viewport={"width": 1100, "height": 760}, bypass_csp=True)
         page.set_default_timeout(120_000)
         page.goto(server.url)

@@ -150,36 +150,29 @@ def setup_ceiling(v, f, cam):
         else:
             ctx.disable(ctx.CULL_FACE)
 
-    def frame(cull: bool):
+    def loop(cull: bool, target, depth_test: bool, background: float, reads):
+        """One frame: clear to ``background``, draw, read ``reads`` ((array, read_into kwargs)
+        pairs) back."""
+
         def run():
             with ctx:
                 culling(cull)
-                ctx.enable(ctx.DEPTH_TEST)
-                fbo.use()
-                fbo.clear(1.0, 1.0, 1.0, 1.0, depth=1.0)
+                (ctx.enable if depth_test else ctx.disable)(ctx.DEPTH_TEST)
+                target.use()
+                target.clear(background, background, background, 1.0, depth=1.0)
                 vao.render()
-                fbo.read_into(rgba, components=4)
-                fbo.read_into(depth, components=1, attachment=1, dtype="f4")
+                for arr, kwargs in reads:
+                    target.read_into(arr, **kwargs)
 
         return run
 
-    def sil(cull: bool):
-        def run():
-            with ctx:
-                culling(cull)
-                ctx.disable(ctx.DEPTH_TEST)
-                mask_fbo.use()
-                mask_fbo.clear()
-                vao.render()
-                mask_fbo.read_into(mask, components=1)
-
-        return run
-
+    rgbd = [(rgba, {"components": 4}), (depth, {"components": 1, "attachment": 1, "dtype": "f4"})]
+    sil = [(mask, {"components": 1})]
     fns = {
-        "ceiling_rgbd": frame(False),
-        "ceiling_rgbd_culled": frame(True),
-        "ceiling_sil": sil(False),
-        "ceiling_sil_culled": sil(True),
+        "ceiling_rgbd": loop(False, fbo, True, 1.0, rgbd),
+        "ceiling_rgbd_culled": loop(True, fbo, True, 1.0, rgbd),
+        "ceiling_sil": loop(False, mask_fbo, False, 0.0, sil),
+        "ceiling_sil_culled": loop(True, mask_fbo, False, 0.0, sil),
     }
     for fn in fns.values():
         fn()

@@ -1,4 +1,5 @@
-"""Tests run in float64 with strict dtype promotion (STYLE.md, habit 8)."""
+"""Tests run in float64 with strict dtype promotion (STYLE.md, habit 8); fixtures shared by
+several test modules."""
 
 import os
 
@@ -6,5 +7,33 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="module")
+def replica():
+    """The WebXR hand mesh as the plaster replica the range scans see."""
+    import trimesh
+
+    from jaxhand.skeleton import default_data_path
+
+    return trimesh.load(default_data_path("right.glb"), force="mesh", process=False)
+
+
+@pytest.fixture(scope="module")
+def model():
+    """The pose editor's model of the default hand (the gui tests importorskip websockets)."""
+    from render.gui.model import EditorModel, load_default_hand
+
+    return EditorModel(load_default_hand())
+
+
+@pytest.fixture(scope="module")
+def server(model):
+    """A pose editor server on a free port, for one test module."""
+    from render.gui.server import ServerThread
+
+    with ServerThread(model, port=0) as srv:
+        yield srv

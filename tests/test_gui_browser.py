@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 from urllib.parse import urlparse
 
 import numpy as np
@@ -23,36 +22,15 @@ import jax.numpy as jnp  # noqa: E402
 
 from jaxhand.equilibrium import complete_posture  # noqa: E402
 from jaxhand.skeleton import N_DOF, dof_index  # noqa: E402
-from render.gui.model import EditorModel, load_default_hand  # noqa: E402
-from render.gui.server import ServerThread  # noqa: E402
 from render.gui.session import PRESETS  # noqa: E402
+from render.gui.browser import chromium_path, launch_chromium  # noqa: E402
 
-CHROMIUM = os.environ.get("JAXHAND_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+CHROMIUM = chromium_path()
 
 if not os.path.exists(CHROMIUM):
     pytest.skip("Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True)
 
 TIMEOUT_MS = 60_000
-
-
-@pytest.fixture(scope="module")
-def model():
-    return EditorModel(load_default_hand())
-
-
-@pytest.fixture(scope="module")
-def server(model):
-    with ServerThread(model, port=0) as srv:
-        yield srv
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +42,7 @@ def requests_seen():
 def page(server, requests_seen, tmp_path_factory):
     with sync_api.sync_playwright() as p:
         try:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+            browser = launch_chromium(p)
         except Exception as err:  # noqa: BLE001 - an unusable browser skips, it does not fail
             pytest.skip(f"could not start {CHROMIUM}: {err}")
         # bypass_csp only lets Playwright evaluate test code; the page's own CSP is tested in the

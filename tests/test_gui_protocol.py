@@ -26,20 +26,8 @@ from websockets.sync.client import connect  # noqa: E402
 
 from jaxhand.equilibrium import complete_posture, natural_posture  # noqa: E402
 from jaxhand.skeleton import DOF_NAMES, N_DOF, dof_index  # noqa: E402
-from render.gui.model import EditorModel, load_default_hand  # noqa: E402
-from render.gui.server import ServerThread, main, pack, unpack  # noqa: E402
+from render.gui.server import main, pack, unpack  # noqa: E402
 from render.gui.session import PRESETS, SESSION_FORMAT, SESSION_VERSION, ProtocolError, Session  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def model():
-    return EditorModel(load_default_hand())
-
-
-@pytest.fixture(scope="module")
-def server(model):
-    with ServerThread(model, port=0) as srv:
-        yield srv
 
 
 class Client:

@@ -15,12 +15,6 @@ from jaxhand.scan import (
     scan_replica,
     simulate_scan,
 )
-from jaxhand.skeleton import default_data_path
-
-
-@pytest.fixture(scope="module")
-def replica():
-    return trimesh.load(default_data_path("right.glb"), force="mesh", process=False)
 
 
 @pytest.fixture(scope="module")

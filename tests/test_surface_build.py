@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-import trimesh
 
 from jaxhand.scan import merge_scans, scan_replica
-from jaxhand.skeleton import JOINT_NAMES, default_data_path, default_skeleton
+from jaxhand.skeleton import JOINT_NAMES, default_skeleton
 from jaxhand.surface import Surface
 from jaxhand.surface_build import (
     build_surface,
@@ -15,11 +14,6 @@ from jaxhand.surface_build import (
     surface_error,
     surface_from_scans,
 )
-
-
-@pytest.fixture(scope="module")
-def replica():
-    return trimesh.load(default_data_path("right.glb"), force="mesh", process=False)
 
 
 @pytest.fixture(scope="module")
