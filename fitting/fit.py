@@ -59,7 +59,7 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.dynamics import Dynamics, coupling_pairs
-from jaxhand.equilibrium import complete_posture, masked_solve, natural_posture, spd_solve
+from jaxhand.equilibrium import complete_posture, natural_posture, spd_solve
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 # --------------------------------------------------------------------------------------------
@@ -193,13 +193,11 @@ _natural_solve.defjvp(_natural_solve_jvp, symbolic_zeros=True)
 def _posture_model(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:
     """The postures the model predicts for `data` (one subject): eq. (7) or its completion."""
     h = dyn.hessian()
-    bias = dyn.coupling.T @ (dyn.gains * dyn.offset)  # AᵀWc
     n = data.theta.shape[0]
     tau = jnp.zeros((n, N_DOF), h.dtype) if data.tau_hat is None else data.tau_hat
-    b = tau + bias
     if data.known_mask is None:
         return _natural_solve(dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, tau, jnp.ones(n, h.dtype))
-    return jax.vmap(lambda m, v, b_: masked_solve(h, b_, m, v))(data.known_mask, data.known_values, b)
+    return complete_posture(dyn, data.known_mask, data.known_values, data.tau_hat)
 
 
 def _posture_model_core(dyn: Dynamics, data: PostureData) -> Float[Array, "n 25"]:

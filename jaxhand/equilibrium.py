@@ -1,9 +1,10 @@
 """Natural posture: the equilibrium of springs, inner forces and direct inputs (paper eq. 7).
 
-``natural_posture`` solves ``(K + AᵀWA) θ = τ̂ + AᵀWc`` for a (sparse) direct input τ̂.
-``complete_posture`` predicts the whole hand from part of it: the minimum of the same total
-energy ``E(θ) = ½θᵀKθ + ½(Aθ − c)ᵀW(Aθ − c) − τ̂ᵀθ`` with the known angles held exactly, which
-is the Schur-complement solution ``θ_f = H_ff⁻¹ (b_f − H_fk θ_k)``. (The paper says only that
+``natural_posture`` solves ``(K + AᵀWA) θ = τ̂ + AᵀWc + Kθ₀`` for a (sparse) direct input τ̂
+(θ₀ = `Dynamics.rest`, c = `Dynamics.offset`; both 0 in the paper). ``complete_posture``
+predicts the whole hand from part of it: the minimum of the same total energy
+``E(θ) = ½(θ − θ₀)ᵀK(θ − θ₀) + ½(Aθ − c)ᵀW(Aθ − c) − τ̂ᵀθ`` with the known angles held
+exactly, which is the Schur-complement solution ``θ_f = H_ff⁻¹ (b_f − H_fk θ_k)``. (The paper says only that
 "the unknown posture parameters ... can be determined by the known parameters and the dynamic
 model"; minimum energy with the known angles as constraints is our reading. The other reading,
 treating the known angles as driven by unknown direct inputs on those DOF only, gives the same
@@ -14,6 +15,14 @@ primal-dual active-set method (exact in finitely many steps for these small stri
 problems); the solution is then re-solved with that active set held fixed, so values and
 gradients are those of an ordinary masked linear solve (exact, differentiable; the active set is
 locally constant). Without limits the result is exactly the linear solve.
+
+**The one solver of eq. (7) and its derivative.** Without limits, `natural_posture` (and
+`weighted_natural_posture`, its form with a per-row weight on the constant part, which the
+fits in `jaxhand.fitting` use) factorises H once and applies ``H⁻¹`` to the batch in one fused
+pass; its custom JVP ``dθ = H⁻¹(db − dH θ)`` uses the rank-1 structure of K and W in H, so
+a forward-mode Jacobian with many tangents costs matrix products only (no triangular solves,
+which XLA's CPU backend runs slowly). `complete_posture` solves one masked system per
+posture (`spd_solve`: the inverse formed once, the same derivative rule).
 
 Masks are data, not static arguments: one compilation serves every mask, under jit and vmap.
 """
@@ -35,6 +44,13 @@ from .skeleton import N_DOF, dof_index
 _MAX_ACTIVE_SET_STEPS = 3 * N_DOF
 
 
+def _spd_solve_impl(h, b):
+    chol = jnp.linalg.cholesky(h)
+    if b.ndim == 2 and b.shape[1] > h.shape[0]:
+        return jsl.cho_solve((chol, True), jnp.eye(h.shape[0], dtype=h.dtype)) @ b
+    return jsl.cho_solve((chol, True), b)
+
+
 @jax.custom_jvp
 def spd_solve(h: Float[Array, "n n"], b: Float[Array, " n *k"]) -> Float[Array, " n *k"]:
     """``H⁻¹ b`` for a symmetric positive definite H, by Cholesky.
@@ -45,10 +61,7 @@ def spd_solve(h: Float[Array, "n n"], b: Float[Array, " n *k"]) -> Float[Array, 
     tangents at once, as optimistix's Levenberg-Marquardt takes) costs matrix products rather
     than batched triangular solves, which XLA's CPU backend runs slowly.
     """
-    chol = jnp.linalg.cholesky(h)
-    if b.ndim == 2 and b.shape[1] > h.shape[0]:
-        return jsl.cho_solve((chol, True), jnp.eye(h.shape[0], dtype=h.dtype)) @ b
-    return jsl.cho_solve((chol, True), b)
+    return _spd_solve_impl(h, b)
 
 
 @spd_solve.defjvp
@@ -56,17 +69,11 @@ def _spd_solve_jvp(primals, tangents):
     h, b = primals
     dh, db = tangents
     h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(h.shape[0], dtype=h.dtype))
-    x = h_inv @ b
+    # The primal by the primal's own operations, not as ``h_inv @ b``: under vmap inside jit,
+    # jax 0.10 gives the tangent the batch axis of the rule's primal output, and a product
+    # with h_inv on the left moves that axis (tangents came out transposed).
+    x = _spd_solve_impl(h, b)
     return x, h_inv @ (db - dh @ x)
-
-
-def masked_solve(h: Float[Array, "25 25"], b: Float[Array, "25"], clamp: Bool[Array, "25"], values: Float[Array, "25"]) -> Float[Array, "25"]:
-    """Minimise ``½θᵀHθ − bᵀθ`` with ``θ[clamp] = values[clamp]`` (one posture; vmap for more).
-
-    The clamped rows and columns are replaced by the identity, so the system keeps its size
-    (static shapes) whatever the mask: this is `complete_posture`'s kernel.
-    """
-    return _masked_solve(h, b, clamp, values)
 
 
 def _masked_solve(h, b, clamp, values):
@@ -132,7 +139,7 @@ def _batched(fn, args, batch):
     return jax.vmap(fn, in_axes=tuple(in_axes))(*flat).reshape(batch + (N_DOF,))
 
 
-def _rows_times(x: Float[Array, "*batch 25"], m: Float[Array, "25 25"], bias: Float[Array, "25"]) -> Float[Array, "*batch 25"]:
+def _rows_times(x: Float[Array, "*batch 25"], m: Float[Array, "25 25"], bias: Float[Array, "*#batch 25"]) -> Float[Array, "*batch 25"]:
     """``x @ m + bias`` written as 25 broadcast multiply-adds in four independent chains.
 
     XLA fuses this into one pass over the batch (read x once, write the result once), about
@@ -143,6 +150,77 @@ def _rows_times(x: Float[Array, "*batch 25"], m: Float[Array, "25 25"], bias: Fl
     for j in range(4, m.shape[0]):
         chains[j % 4] = chains[j % 4] + x[..., j : j + 1] * m[j]
     return (chains[0] + chains[1]) + (chains[2] + chains[3])
+
+
+def _inverse_and_rows(k, w, a, c, rest, tau, q):
+    """``H⁻¹`` (symmetric) and the rows ``θ = H⁻¹(τ̂ + q (AᵀWc + Kθ₀))``."""
+    dtype = tau.dtype
+    h = jnp.diag(k) + a.T @ (w[:, None] * a)
+    # One Cholesky factorisation per call; the inverse of a 25x25 SPD matrix is cheap and exact
+    # to rounding, and applying it is one fused pass over the batch.
+    h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(k.shape[0], dtype=dtype))
+    # Symmetrise: exact in exact arithmetic, and it hands the batch loop a row-major array
+    # (the triangular solve's column-major output made that loop about 5x slower on CPU).
+    h_inv = 0.5 * (h_inv + h_inv.T)
+    bias = a.T @ (w * c) + k * rest
+    return h_inv, bias, _rows_times(tau, h_inv, q[..., None] * (h_inv @ bias))
+
+
+@jax.custom_jvp
+def _equilibrium_rows(k, w, a, c, rest, tau, q):
+    """``θ = H⁻¹(τ̂ + q (AᵀWc + Kθ₀))`` with ``H = K + AᵀWA`` (rows of the batch), and its
+    structured derivative (`_equilibrium_rows_jvp`)."""
+    return _inverse_and_rows(k, w, a, c, rest, tau, q)[2]
+
+
+def _is_zero(t) -> bool:
+    return type(t) is jax.custom_derivatives.SymbolicZero
+
+
+def _equilibrium_rows_jvp(primals, tangents):
+    """``dθ = H⁻¹(db − dH θ)`` with neither dH nor a solve formed per tangent.
+
+    K and W enter H through rank-1 pieces (``dH θ = dK ⊙ θ + Aᵀ(dW ⊙ Aθ)``), so their
+    tangents need only the primal θ; those of A, c, θ₀, τ̂ and q add their terms of
+    ``db − dHθ``, a (..., 25) array like θ. The sum is applied to ``H⁻¹`` once: one
+    (..., 25) x (25, 25) product per tangent, so forward-mode Jacobians (optimistix's
+    Levenberg-Marquardt) cost matrix products and no triangular solves, and reverse mode
+    never holds a (..., 25, 25) array.
+    """
+    k, w, a, c, rest, tau, q = primals
+    dk, dw, da, dc, drest, dtau, dq = tangents
+    h_inv, bias, theta = _inverse_and_rows(k, w, a, c, rest, tau, q)
+    qc = q[..., None]
+    terms = []
+    if not _is_zero(dk):  # db = q dK ⊙ θ₀, dH θ = dK ⊙ θ
+        terms.append(dk * (qc * rest - theta))
+    if not (_is_zero(dw) and _is_zero(da)):
+        a_theta = theta @ a.T  # (..., m)
+    if not _is_zero(dw):  # db = q Aᵀ(dW ⊙ c), dH θ = Aᵀ(dW ⊙ Aθ)
+        terms.append((dw * (qc * c - a_theta)) @ a)
+    if not _is_zero(da):  # db = q dAᵀWc, dH θ = dAᵀW(Aθ) + AᵀW(dA θ)
+        terms.append(qc * ((w * c) @ da) - (w * a_theta) @ da - (w * (theta @ da.T)) @ a)
+    if not _is_zero(dc):
+        terms.append(qc * ((w * dc) @ a))
+    if not _is_zero(drest):
+        terms.append(qc * (k * drest))
+    if not _is_zero(dtau):
+        terms.append(dtau)
+    if not _is_zero(dq):
+        terms.append(dq[..., None] * bias)
+    if not terms:
+        return theta, jnp.zeros_like(theta)
+    rhs = terms[0]
+    for t in terms[1:]:
+        rhs = rhs + t
+    return theta, jnp.broadcast_to(rhs @ h_inv, theta.shape)
+
+
+_equilibrium_rows.defjvp(_equilibrium_rows_jvp, symbolic_zeros=True)
+
+
+def _unconstrained(dyn: Dynamics, tau_hat, bias_weight):
+    return _equilibrium_rows(dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, dyn.rest, tau_hat, bias_weight)
 
 
 def _prepare_limits(limits: JointLimits | None, dtype):
@@ -169,30 +247,61 @@ def natural_posture(
     - `tau_hat`: (*batch, 25) direct inputs [N·m]; typically sparse.
     - `limits`: optional `JointLimits`; then the box-constrained minimum of the same energy.
 
-    **Returns:** (*batch, 25) joint angles [rad] solving ``(K + AᵀWA)θ = τ̂ + AᵀWc``.
-    The system is factorised once per call, whatever the batch size.
+    **Returns:** (*batch, 25) joint angles [rad] solving ``(K + AᵀWA)θ = τ̂ + AᵀWc + Kθ₀``.
+    The system is factorised once per call, whatever the batch size. Without limits the
+    derivative in every leaf of `dyn` and in `tau_hat` is the structured
+    ``dθ = H⁻¹(db − dH θ)`` (no solve per tangent).
     """
-    tau_hat = jnp.asarray(tau_hat)
-    check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
-    dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
-    tau_hat = tau_hat.astype(dtype)
-    dyn = dyn.checked()
-    h = dyn.hessian().astype(dtype)
+    tau_hat, dyn, dtype = _prepare_inputs(dyn, tau_hat)
     lower, upper = _prepare_limits(limits, dtype)
     if lower is None:
-        # One Cholesky factorisation per call, then θ = τ̂ H⁻¹ + H⁻¹AᵀWc over the whole batch:
-        # the inverse of a 25x25 SPD matrix is cheap and exact to rounding.
-        h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(N_DOF, dtype=dtype))
-        # Symmetrise: exact in exact arithmetic, and it hands the batch loop a row-major array
-        # (the triangular solve's column-major output made that loop about 5x slower on CPU).
-        h_inv = 0.5 * (h_inv + h_inv.T)
-        theta = _rows_times(tau_hat, h_inv, h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype)))
+        theta = _unconstrained(dyn, tau_hat, jnp.ones((), dtype))
         return eqx.error_if(theta, ~jnp.isfinite(jnp.sum(tau_hat)), "tau_hat contains NaN or inf")
     tau_hat = check_finite("tau_hat", tau_hat)
+    h = dyn.hessian().astype(dtype)
     b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)
     zeros = jnp.zeros(N_DOF, dtype)
     return _batched(lambda b_: _box_minimum(h, b_, none, zeros, lower, upper), [b], b.shape[:-1])
+
+
+@eqx.filter_jit
+def weighted_natural_posture(
+    dyn: Dynamics,
+    tau_hat: Float[Array, "*batch 25"],
+    bias_weight: Float[Array, "*batch"],
+) -> Float[Array, "*batch 25"]:
+    """``H⁻¹(τ̂ + q (AᵀWc + Kθ₀))`` row by row: eq. (7) with its constant part weighted by q.
+
+    ``q = 1`` is `natural_posture`; ``q = 0`` is the response to τ̂ alone. Being linear in
+    ``(τ̂, q)``, it maps any linear combination of data rows, which is how
+    `jaxhand.fitting` evaluates a compressed least-squares residual (rows of a QR factor of
+    the data matrix ``(τ̂, 1, θ)``).
+
+    **Arguments:**
+
+    - `dyn`: the hand's `Dynamics` (checked as in `natural_posture`).
+    - `tau_hat`: (*batch, 25) direct inputs [N·m].
+    - `bias_weight`: (*batch,) the weight q of ``AᵀWc + Kθ₀`` in each row (broadcast).
+
+    **Returns:** (*batch, 25) [rad], with the structured derivative of `natural_posture` in
+    `dyn`, `tau_hat` and `bias_weight`.
+    """
+    tau_hat, dyn, dtype = _prepare_inputs(dyn, tau_hat)
+    q = jnp.asarray(bias_weight, dtype)
+    batch = jnp.broadcast_shapes(tau_hat.shape[:-1], q.shape)
+    tau_hat = jnp.broadcast_to(check_finite("tau_hat", tau_hat), batch + (N_DOF,))
+    return _unconstrained(dyn, tau_hat, jnp.broadcast_to(check_finite("bias_weight", q), batch))
+
+
+def _prepare_inputs(dyn, tau_hat):
+    tau_hat = jnp.asarray(tau_hat)
+    check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
+    if not isinstance(dyn, Dynamics):
+        raise ValueError(f"dyn: expected a jaxhand Dynamics, got {type(dyn).__name__}")
+    dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
+    dyn = jax.tree.map(lambda x: x.astype(dtype), dyn.checked())
+    return tau_hat.astype(dtype), dyn, dtype
 
 
 @eqx.filter_jit

@@ -17,8 +17,8 @@ def dyn():
 
 
 def _hessian_rhs(dyn, tau):
-    k, a, w, c = (np.asarray(x) for x in (dyn.stiffness, dyn.coupling, dyn.gains, dyn.offset))
-    return np.diag(k) + a.T @ np.diag(w) @ a, tau + a.T @ (w * c)
+    k, a, w, c, r = (np.asarray(x) for x in (dyn.stiffness, dyn.coupling, dyn.gains, dyn.offset, dyn.rest))
+    return np.diag(k) + a.T @ np.diag(w) @ a, tau + a.T @ (w * c) + k * r
 
 
 def test_natural_posture_solves_equation_7(dyn):
@@ -131,52 +131,141 @@ def test_complete_posture_with_limits_holds_known_even_outside_limits():
     assert _kkt_violation(np.asarray(dyn.hessian()), b, theta, lo, hi, known=m) < 1e-10
 
 
-def _fd(f, x, eps=1e-6):
-    """Central differences of scalar f at x, all directions in one vmapped, jitted call."""
-    x = np.asarray(x, float)
-    steps = eps * np.eye(x.size).reshape((x.size,) + x.shape)
-    fv = jax.jit(jax.vmap(f))
-    return np.asarray((fv(jnp.asarray(x + steps)) - fv(jnp.asarray(x - steps))) / (2 * eps)).reshape(x.shape)
+def _leaves(dyn):
+    return (dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, dyn.rest)
 
 
-@pytest.mark.parametrize("use_limits", [False, True])
-@pytest.mark.parametrize("at_zero", [True, False])
-def test_gradients_match_finite_differences(dyn, use_limits, at_zero):
+def _with_leaves(dyn, leaves):
+    return eqx.tree_at(lambda d: (d.stiffness, d.gains, d.coupling, d.offset, d.rest), dyn, tuple(leaves))
+
+
+_COMPILED: dict = {}
+
+
+def check_jvp(f, args, seed, n_dirs=2, eps=1e-6, rtol=1e-6, atol=1e-8):
+    """Forward mode against central differences along random directions, and reverse mode
+    against forward mode (``<u, J v> == <Jᵀu, v>``), in float64. `f` should be a module-level
+    function: its two compiled helpers are reused by every call with the same shapes."""
+    if f not in _COMPILED:
+        fd = jax.jit(lambda x, v: (jax.vmap(lambda s: f(jax.tree.map(lambda a, d: a + s * d, x, v)))(jnp.asarray([eps, -eps]))))
+
+        def derivs(x, v, u):
+            y, dy = jax.jvp(f, (x,), (v,))
+            return dy, jax.vjp(f, x)[1](u)[0]
+
+        _COMPILED[f] = fd, jax.jit(derivs)
+    fd, derivs = _COMPILED[f]
+    rng = np.random.default_rng(seed)
+    flat, tree = jax.tree.flatten(args)
+    out_shape = jax.eval_shape(f, args).shape
+    for _ in range(n_dirs):
+        v = jax.tree.unflatten(tree, [jnp.asarray(rng.normal(size=np.shape(x))) for x in flat])
+        u = jnp.asarray(rng.normal(size=out_shape))
+        dy, back = derivs(args, v, u)
+        plus, minus = fd(args, v)
+        want = (plus - minus) / (2 * eps)
+        assert np.all(np.isfinite(np.asarray(dy)))
+        np.testing.assert_allclose(np.asarray(dy), np.asarray(want), rtol=rtol, atol=atol * max(1.0, float(jnp.max(jnp.abs(want)))))
+        lhs = float(jnp.sum(u * dy))
+        rhs = sum(float(jnp.sum(b_ * v_)) for b_, v_ in zip(jax.tree.leaves(back), jax.tree.leaves(v)))
+        np.testing.assert_allclose(lhs, rhs, rtol=1e-9, atol=1e-12)
+
+
+_TEMPLATE = jh.default_dynamics()
+_MASK, _VALUES = jh.known_angles({"M2x": 0.6, "T3x": 0.3})
+_LIMITS = jh.default_limits()
+
+
+def _natural(args):
+    leaves, tau = args
+    return jh.natural_posture(_with_leaves(_TEMPLATE, leaves), tau)
+
+
+def _natural_limited(args):
+    leaves, tau = args
+    return jh.natural_posture(_with_leaves(_TEMPLATE, leaves), tau, limits=_LIMITS)
+
+
+def _completed(args):
+    leaves, values, tau = args
+    return jh.complete_posture(_with_leaves(_TEMPLATE, leaves), _MASK, values, tau)
+
+
+def _completed_limited(args):
+    leaves, values, tau = args
+    return jh.complete_posture(_with_leaves(_TEMPLATE, leaves), _MASK, values, tau, limits=_LIMITS)
+
+
+def _weighted(args):
+    leaves, tau, q = args
+    return jh.equilibrium.weighted_natural_posture(_with_leaves(_TEMPLATE, leaves), tau, q)
+
+
+@pytest.mark.parametrize("point", ["zero", "generic", "on_limits", "generic_limits"])
+def test_gradients_match_finite_differences(dyn, point):
+    """Every leaf of Dynamics (θ₀ included), τ̂ and the known angles: at θ = 0 (no inputs, no
+    intercepts, springs at rest at 0), at a generic point, pressed onto the limits at 0 (PIP and
+    DIP flexion held at their lower bound 0 by negative inputs), and with limits active at a
+    generic point."""
     rng = np.random.default_rng(6)
-    limits = jh.default_limits() if use_limits else None
-    tau0 = np.zeros(25) if at_zero else rng.normal(size=25) * 0.8
-    probe = rng.normal(size=25)
-    mask, values = jh.known_angles({"M2x": 0.6, "T3x": 0.3})
+    d = eqx.tree_at(lambda d: d.rest, dyn, jnp.asarray(rng.uniform(0.0, 0.3, 25)))
+    tau = jnp.asarray(rng.normal(size=(3, 25)) * 1.5)
+    if point == "zero":
+        d, tau = jh.default_dynamics(), jnp.zeros((3, 25))
+        np.testing.assert_array_equal(np.asarray(jh.natural_posture(d, tau)), 0.0)
+    if point == "on_limits":
+        d = jh.default_dynamics()
+        at_zero = np.asarray(_LIMITS.lower) == 0
+        tau = jnp.asarray(np.where(at_zero, -0.5, 0.0) * np.ones((3, 1)))
+        theta = np.asarray(jh.natural_posture(d, tau, limits=_LIMITS))
+        assert np.all(theta[:, at_zero] == 0.0)  # on the bound
+    limited = point in ("on_limits", "generic_limits")
+    if point == "generic_limits":
+        theta = np.asarray(jh.natural_posture(d, tau, limits=_LIMITS))
+        assert np.any(theta == np.asarray(_LIMITS.lower)) or np.any(theta == np.asarray(_LIMITS.upper))
+    check_jvp(_natural_limited if limited else _natural, (_leaves(d), tau), seed=1)
+    check_jvp(_completed_limited if limited else _completed, (_leaves(d), _VALUES, tau), seed=2)
 
-    def nat(tau=jnp.asarray(tau0), d=dyn):
-        return jnp.sum(jh.natural_posture(d, tau, limits=limits) * probe)
 
-    def comp(values=values, d=dyn, tau=jnp.asarray(tau0)):
-        return jnp.sum(jh.complete_posture(d, mask, values, tau, limits=limits) * probe)
+def test_weighted_natural_posture_and_its_structured_jvp(dyn):
+    """q = 1 is natural_posture; the form is linear in (τ̂, q); its JVP in every argument
+    (θ₀ and q included) matches finite differences, at θ = 0 too."""
+    rng = np.random.default_rng(8)
+    d = eqx.tree_at(lambda d: d.rest, dyn, jnp.asarray(rng.uniform(-0.2, 0.4, 25)))
+    tau = jnp.asarray(rng.normal(size=(6, 25)))
+    q = jnp.asarray(rng.uniform(0.5, 1.5, 6))
+    weighted = jh.equilibrium.weighted_natural_posture
+    np.testing.assert_allclose(np.asarray(weighted(d, tau, 1.0)), np.asarray(jh.natural_posture(d, tau)), atol=1e-13)
+    h, _ = _hessian_rhs(d, np.asarray(tau))
+    bias = np.asarray(d.coupling).T @ (np.asarray(d.gains) * np.asarray(d.offset)) + np.asarray(d.stiffness * d.rest)
+    want = np.linalg.solve(h, (np.asarray(tau) + np.asarray(q)[:, None] * bias).T).T
+    np.testing.assert_allclose(np.asarray(weighted(d, tau, q)), want, atol=1e-12)
+    check_jvp(_weighted, (_leaves(d), tau, q), seed=3)
+    check_jvp(_weighted, (_leaves(jh.default_dynamics()), jnp.zeros((6, 25)), jnp.zeros(6)), seed=4)
 
-    checks = [
-        (jax.grad(lambda t: nat(tau=t))(jnp.asarray(tau0)), _fd(lambda t: nat(tau=t), tau0)),
-        (jax.grad(lambda v: comp(values=v))(values), _fd(lambda v: comp(values=v), values)),
-        (jax.grad(lambda t: comp(tau=t))(jnp.asarray(tau0)), _fd(lambda t: comp(tau=t), tau0)),
-    ]
-    for field in ("stiffness", "gains", "coupling", "offset"):
-        leaf = np.asarray(getattr(dyn, field))
-        if field == "coupling":
-            leaf = leaf[:3]  # a few rows keep the finite differences quick
 
-            def with_field(x, field=field):
-                return eqx.tree_at(lambda d: d.coupling, dyn, dyn.coupling.at[:3].set(x))
-        else:
+def test_jvp_under_vmap_and_jit_keeps_the_batch_axis(dyn):
+    """Regression: a derivative rule whose primal output moved the vmapped axis gave
+    transposed tangents under jit (complete_posture with one mask for a batch of inputs)."""
+    tau = jnp.asarray(np.random.default_rng(9).normal(size=(3, 25)))
 
-            def with_field(x, field=field):
-                return eqx.tree_at(lambda d: getattr(d, field), dyn, x)
+    def f(values):
+        return jh.complete_posture(dyn, _MASK, values, tau)
 
-        for fn in (nat, comp):
-            g = jax.jit(jax.grad(lambda x, fn=fn, wf=with_field: fn(d=wf(x))))(jnp.asarray(leaf))
-            checks.append((g, _fd(lambda x, fn=fn, wf=with_field: fn(d=wf(x)), leaf)))
-    for got, want in checks:
-        assert np.all(np.isfinite(np.asarray(got)))
-        np.testing.assert_allclose(np.asarray(got), want, atol=1e-7, rtol=1e-6)
+    eager = jax.jvp(f.__call__, (_VALUES,), (_VALUES,))[1]
+    jitted = jax.jvp(jax.jit(f), (_VALUES,), (_VALUES,))[1]
+    assert jitted.shape == eager.shape == (3, 25)
+    np.testing.assert_allclose(np.asarray(jitted), np.asarray(eager), atol=1e-13)
+    # vmapped over subjects (each its own Dynamics), as fit_dynamics_batch does
+    scales = jnp.asarray([1.0, 1.3])
+
+    def one(scale, k_dot):
+        return jax.jvp(lambda k: jh.natural_posture(eqx.tree_at(lambda d: d.stiffness, dyn, k), tau), (scale * dyn.stiffness,), (k_dot,))[1]
+
+    k_dots = jnp.asarray(np.random.default_rng(10).normal(size=(2, 25)))
+    out = jax.jit(jax.vmap(one))(scales, k_dots)
+    ref = jnp.stack([one(scales[i], k_dots[i]) for i in range(2)])
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-13)
 
 
 def test_float32_agrees_with_float64():
