@@ -64,7 +64,6 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
@@ -79,6 +78,7 @@ from .bounded_angles import joint_bounds, unbounded_angles
 from .observations import Observations
 from .pose_residuals import PoseSetup, pose_residuals, residual_terms, theta_from_free
 from .silhouette_targets import HARD_SIGMA, calibrated_targets
+from .solvers import default_solver
 
 __all__ = ["PoseFit", "fit_pose"]
 
@@ -132,7 +132,7 @@ class PoseFit(eqx.Module):
 
 
 def _default_solver(rtol: float, atol: float) -> optx.AbstractLeastSquaresSolver:
-    return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    return default_solver(rtol, atol)
 
 
 @eqx.filter_jit

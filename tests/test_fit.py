@@ -1,5 +1,12 @@
-"""End-to-end fitting of K, W (and A, c) with optimistix (issue 5)."""
+"""End-to-end fitting of K, W (and A, c, θ₀) with optimistix: the data, the compressed residual,
+the report on what the data determine, and the batch over subjects and devices."""
 
+import os
+import subprocess
+import sys
+import textwrap
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -8,12 +15,15 @@ import optimistix as optx
 import pytest
 from jax.test_util import check_grads
 
-from jaxhand.dynamics import Dynamics, default_dynamics
+from jaxhand.dynamics import default_dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
-from jaxhand.fitting.fit import (
+from jaxhand.fitting.fit import fit_dynamics, fit_dynamics_batch
+from jaxhand.fitting.parametrisation import DynamicsParametrisation
+from jaxhand.fitting.posture_data import (
     PostureData,
-    fit_dynamics,
-    fit_dynamics_batch,
+    can_compress,
+    compress_postures,
+    compressed_residuals,
     fitting_loss,
     posture_residuals,
     predict_postures,
@@ -45,13 +55,19 @@ def _driven(dyn, n, seed, tau=False):
     return PostureData(tau_hat, theta, known_mask=jnp.asarray(known), known_values=jnp.asarray(values))
 
 
-def test_posture_model_matches_core(truth):
+def _with(dyn, **leaves):
+    return eqx.tree_at(lambda d: tuple(getattr(d, k) for k in leaves), dyn, tuple(leaves.values()))
+
+
+def test_posture_model_is_the_core_solve(truth):
     tau, _, _ = sample_postures(truth, 20, jax.random.key(0))
     data = PostureData(tau, jnp.zeros((20, 25)))
-    np.testing.assert_allclose(np.asarray(predict_postures(truth, data)), np.asarray(natural_posture(truth, tau)), atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(predict_postures(truth, data)), np.asarray(natural_posture(truth, tau)))
     data = _driven(truth, 20, 0, tau=True)
     want = complete_posture(truth, data.known_mask, data.known_values, data.tau_hat)
-    np.testing.assert_allclose(np.asarray(predict_postures(truth, data)), np.asarray(want), atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(predict_postures(truth, data)), np.asarray(want))
+    # one posture at a time (fit_dynamics_batch's sharded path on CPU): the same numbers
+    np.testing.assert_allclose(np.asarray(predict_postures(truth, data, sequential=True)), np.asarray(want), atol=1e-13)
 
 
 def test_float32_predictions_and_loss(truth):
@@ -64,93 +80,83 @@ def test_float32_predictions_and_loss(truth):
     np.testing.assert_allclose(np.asarray(pred), np.asarray(natural_posture(truth, tau)), atol=2e-5)
     loss32 = float(fitting_loss(f32, data32))
     np.testing.assert_allclose(loss32, float(fitting_loss(truth, PostureData(tau, theta))), rtol=1e-3)
-    g = jax.grad(lambda k: fitting_loss(Dynamics(k, f32.coupling, f32.gains, f32.offset, f32.pair_names), data32))(f32.stiffness)
+    g = jax.grad(lambda k: fitting_loss(_with(f32, stiffness=k), data32))(f32.stiffness)
     assert g.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(g)))
 
 
-def test_loss_gradients_match_finite_differences(truth):
-    tau, theta, _ = sample_postures(truth, 12, jax.random.key(2), noise_deg=2.0)
-    mask = np.ones((12, 25), bool)
-    mask[::3, 5] = False
-    theta = np.asarray(theta).copy()
-    theta[~mask] = np.nan  # missing angles never enter the loss
-    natural = PostureData(tau, theta, jnp.asarray(mask))
-    driven = _driven(truth, 12, 3, tau=True)
-    driven = PostureData(driven.tau_hat, driven.theta + 0.01, driven.observed_mask, driven.known_mask, driven.known_values)
-    dyn = Dynamics(truth.stiffness, truth.coupling, truth.gains, truth.offset + 0.05, truth.pair_names)
-    for data in (natural, driven):
-        assert np.isfinite(float(fitting_loss(dyn, data)))
+@pytest.mark.parametrize("kind", ["natural", "driven", "zero"])
+def test_residual_derivatives_match_finite_differences(truth, kind):
+    """Random-direction JVP and VJP checks (float64) of the residuals in every leaf of the
+    Dynamics, θ₀ included: known inputs with missing angles, driven angles, and at θ = 0."""
+    rng = np.random.default_rng(3)
+    dyn = _with(truth, offset=truth.offset + 0.05, rest=jnp.asarray(rng.uniform(0.0, 0.3, 25)))
+    if kind == "natural":
+        tau, theta, _ = sample_postures(truth, 12, jax.random.key(2), noise_deg=2.0)
+        mask = np.ones((12, 25), bool)
+        mask[::3, 5] = False
+        theta = np.asarray(theta).copy()
+        theta[~mask] = np.nan  # missing angles never enter the residuals
+        data = PostureData(tau, theta, jnp.asarray(mask))
+        assert np.all(np.asarray(posture_residuals(dyn, data))[~mask] == 0)
+    elif kind == "driven":
+        d = _driven(truth, 12, 3, tau=True)
+        data = PostureData(d.tau_hat, d.theta + 0.01, d.observed_mask, d.known_mask, d.known_values)
+    else:  # no inputs, no intercepts, springs at rest at 0: every posture is θ = 0
+        dyn = truth
+        data = PostureData(jnp.zeros((4, 25)), jnp.zeros((4, 25)))
+        np.testing.assert_array_equal(np.asarray(predict_postures(dyn, data)), 0.0)
 
-        @jax.jit
-        def loss(k, w, a, c, data=data):
-            return fitting_loss(Dynamics(k, a, w, c, truth.pair_names), data)
+    @jax.jit
+    def residuals(k, w, a, c, r):
+        return posture_residuals(_with(dyn, stiffness=k, gains=w, coupling=a, offset=c, rest=r), data)
 
-        check_grads(loss, (dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
-    r = posture_residuals(dyn, natural)
-    assert np.all(np.asarray(r)[~mask] == 0)
-
-
-def test_structured_posture_jvp_matches_finite_differences(truth):
-    # The structured custom JVP of the known-input solve, in every argument (incl. τ̂ and the
-    # bias weights q used by the compressed residual).
-    from jaxhand.fitting.fit import _natural_solve
-
-    tau, _, _ = sample_postures(truth, 6, jax.random.key(21))
-    q = jnp.linspace(0.5, 1.5, 6)
-    args = (truth.stiffness, truth.gains, truth.coupling, truth.offset + 0.05, tau, q)
-    check_grads(lambda *a: jnp.sum(jnp.sin(_natural_solve(*a))), args, order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+    args = (dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, dyn.rest)
+    check_grads(residuals, args, order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
-@pytest.mark.parametrize("fit_offset", [False, True])
-def test_compressed_residual_has_same_loss_normal_matrix_and_gradient(ref, truth, fit_offset):
+def test_compressed_residual_has_same_loss_normal_matrix_and_gradient(ref, truth):
     # Fully observed known-input data: the solver sees 51x25 residuals instead of n x 25, with
-    # the same loss, JᵀJ and Jᵀr at every parameter value.
-    from jaxhand.fitting.fit import _can_compress, _compress, _compressed_residual_fn, _make_layout, _residual_fn
-
-    tau, theta, _ = sample_postures(truth, 80, jax.random.key(22), noise_deg=2.0)
+    # the same loss, JᵀJ and Jᵀr at every parameter value (here with c and θ₀ fitted too).
+    tau, theta, _ = sample_postures(truth, 60, jax.random.key(22), noise_deg=2.0)
     data = PostureData(tau, theta)
-    assert _can_compress(data, "fast") and not _can_compress(data, "core")
-    assert not _can_compress(PostureData(tau[:40], theta[:40]), "fast")
-    theta_missing = np.asarray(theta).copy()
-    theta_missing[0, 3] = np.nan
-    assert not _can_compress(PostureData(tau, theta_missing), "fast")
-    init = Dynamics(ref.stiffness, ref.coupling, ref.gains, ref.offset + 0.03, ref.pair_names)
-    layout = _make_layout(init, False, fit_offset, "none")
-    y = layout.pack(init) + 0.1 * jax.random.normal(jax.random.key(23), (layout.n_params,))
-    full, small = _residual_fn(layout, "fast"), _compressed_residual_fn(layout)
-    comp = _compress(data)
-    r_full, r_small = full(y, (init, data)), small(y, (init, comp))
+    assert can_compress(data)
+    assert not can_compress(PostureData(tau[:40], theta[:40]))
+    assert not can_compress(PostureData(tau, theta.at[0, 3].set(jnp.nan)))  # one angle missing
+    init = _with(ref, offset=ref.offset + 0.03, rest=jnp.full(25, 0.1))
+    param = DynamicsParametrisation.create(init, fit_offset=True, fit_rest=True)
+    y = param.pack(init) + 0.1 * jax.random.normal(jax.random.key(23), (param.n_params,))
+    rows = compress_postures(data)
+
+    @jax.jit
+    def both(y):
+        def full(y):
+            return posture_residuals(param.unpack(y, init), data).reshape(-1)
+
+        def small(y):
+            return compressed_residuals(param.unpack(y, init), rows).reshape(-1)
+
+        return full(y), small(y), jax.jacfwd(full)(y), jax.jacfwd(small)(y)
+
+    r_full, r_small, j_full, j_small = both(y)
     assert r_small.shape == (51 * 25,)
     np.testing.assert_allclose(float(jnp.sum(r_small**2)), float(jnp.sum(r_full**2)), rtol=1e-10)
-    j_full, j_small = jax.jacfwd(full)(y, (init, data)), jax.jacfwd(small)(y, (init, comp))
-    np.testing.assert_allclose(j_small.T @ j_small, j_full.T @ j_full, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(j_full.T @ j_full))))
-    np.testing.assert_allclose(j_small.T @ r_small, j_full.T @ r_full, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(j_full.T @ r_full))))
-
-
-def test_compressed_fit_matches_the_full_residual_fit(ref, truth):
-    from jaxhand.fitting.fit import _fit_jit, _prepare, _static
-
-    tau, theta, _ = sample_postures(truth, 60, jax.random.key(24), noise_deg=2.0)
-    data = PostureData(tau, theta)
-    layout, solver, options = _prepare(ref, data, False, None, 1e-10, 1e-10, False, False, False, "auto", None, "fast")
-    y0 = layout.pack(ref)
-    outs = [_fit_jit(y0, ref, data, _static(layout, solver, 256, False, options, "fast", c)) for c in (False, True)]
-    assert all(bool(o.converged) for o in outs)
-    np.testing.assert_allclose(float(outs[1].loss), float(outs[0].loss), rtol=1e-9)
-    np.testing.assert_allclose(outs[1].dynamics.stiffness, outs[0].dynamics.stiffness, rtol=1e-6)
-    np.testing.assert_allclose(outs[1].dynamics.gains, outs[0].dynamics.gains, rtol=1e-6)
-    np.testing.assert_allclose(outs[1].report.std_error_per_noise, outs[0].report.std_error_per_noise, rtol=1e-6)
+    jtj = j_full.T @ j_full
+    np.testing.assert_allclose(j_small.T @ j_small, jtj, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(jtj))))
+    jtr = j_full.T @ r_full
+    np.testing.assert_allclose(j_small.T @ r_small, jtr, rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(jtr))))
 
 
 def test_noise_free_recovers_truth(ref, truth):
     tau, theta, _ = sample_postures(truth, N, jax.random.key(4))
     out = fit_dynamics(ref, PostureData(tau, theta))
-    assert bool(out.converged) and out.result == optx.RESULTS.successful
+    assert bool(out.converged) and out.result == optx.RESULTS.successful and out.status == "converged"
+    assert bool(out.identifiable) and int(out.report.rank) == 43 == int(out.report.n_params)
     np.testing.assert_allclose(np.asarray(out.dynamics.stiffness), np.asarray(truth.stiffness), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(out.dynamics.gains), np.asarray(truth.gains), rtol=1e-6)
     assert float(out.loss) < 1e-16 and int(out.n_steps) > 1
     assert np.all(np.asarray(out.residual_rms) < 1e-8)
     assert out.report.flagged() == []
+    assert out.report.summary().splitlines()[-1] == "  none"
 
 
 def test_noisy_fit_accuracy_worst_dof_and_report(ref, truth):
@@ -185,18 +191,81 @@ def test_noisy_fit_accuracy_worst_dof_and_report(ref, truth):
     assert "flagged" in out.report.summary()
 
 
+def test_rest_posture_held_fixed_and_fitted(ref):
+    """A nonzero θ₀ enters every posture (rhs Kθ₀): held at its true value the fit recovers K
+    and W exactly; held at 0 it cannot; with fit_rest=True it is recovered as well."""
+    rest = jnp.asarray(np.random.default_rng(13).uniform(0.0, 0.4, 25))
+    subject = _with(sample_dynamics(ref, jax.random.key(14), slope_spread=0.0), rest=rest)
+    tau, theta, _ = sample_postures(subject, N, jax.random.key(15))
+    data = PostureData(tau, theta)
+    held = fit_dynamics(_with(ref, rest=rest), data)
+    assert held.status == "converged" and float(held.loss) < 1e-16
+    np.testing.assert_allclose(np.asarray(held.dynamics.stiffness), np.asarray(subject.stiffness), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(held.dynamics.gains), np.asarray(subject.gains), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(held.dynamics.rest), np.asarray(rest))
+    assert float(fit_dynamics(ref, data).loss) > 1e-3  # θ₀ = 0 cannot explain these postures
+    fitted = fit_dynamics(ref, data, fit_rest=True)
+    assert fitted.status == "converged" and float(fitted.loss) < 1e-16
+    assert len(fitted.report.names) == 25 + 18 + 25 and fitted.report.names[-1] == "rest[L4x]"
+    np.testing.assert_allclose(np.asarray(fitted.dynamics.rest), np.asarray(rest), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(fitted.dynamics.stiffness), np.asarray(subject.stiffness), rtol=1e-6)
+
+
 def test_fit_coupling_slopes_are_not_identifiable_and_report_says_so(ref):
     # Postures depend on H = K + AᵀWA only: 25 + m distinct entries for 25 + 2m parameters. A
     # fit of the coupling lines reproduces the postures exactly, but the slopes trade against
-    # the stiffnesses; the report must flag them rather than pretend.
+    # the stiffnesses: the Jacobian has rank 25 + m, and the fit must say so rather than pretend.
     truth = sample_dynamics(ref, jax.random.key(7), slope_spread=0.05)
     tau, theta, _ = sample_postures(truth, 60, jax.random.key(8))
     out = fit_dynamics(ref, PostureData(tau, theta), fit_coupling=True, noise_std=np.deg2rad(2.0))
     np.testing.assert_allclose(np.linalg.norm(np.asarray(out.dynamics.coupling), axis=1), 1.0, atol=1e-12)
     tau_new, _, theta_new = sample_postures(truth, 50, jax.random.key(9))
     np.testing.assert_allclose(np.asarray(natural_posture(out.dynamics, tau_new)), np.asarray(theta_new), atol=1e-6)
+    assert out.result == optx.RESULTS.successful  # the solver did its job...
+    assert not bool(out.converged) and out.status == "not identifiable"  # ...on data that cannot decide
+    assert int(out.report.rank) == 25 + ref.n_couplings < int(out.report.n_params)
     flagged = out.report.flagged()
     assert all(f"slope[{a}-{b}]" in flagged for a, b in ref.pair_names)
+
+
+def _cannot_decide(truth, case):
+    tau, theta, _ = sample_postures(truth, 50, jax.random.key(2))
+    if case == "one posture":  # 25 residuals for 43 parameters
+        return PostureData(tau[:1], theta[:1]), {}
+    if case == "50 copies of one posture":
+        return PostureData(jnp.repeat(tau[:1], 50, 0), jnp.repeat(theta[:1], 50, 0)), {}
+    if case == "inputs on M2x only":  # every posture a multiple of one column of H⁻¹
+        tau = jnp.zeros((50, 25)).at[:, DOF_NAMES.index("M2x")].set(jnp.linspace(-1.0, 1.0, 50))
+        return PostureData(tau, natural_posture(truth, tau)), {}
+    tau = jnp.zeros((50, 25))  # no inputs at all: every posture is 0, the Jacobian is 0
+    return PostureData(tau, natural_posture(truth, tau)), {"gauge": "none"}
+
+
+@pytest.mark.parametrize("case", ["one posture", "50 copies of one posture", "inputs on M2x only", "zero inputs"])
+def test_data_that_cannot_determine_the_parameters_is_never_converged(ref, truth, case):
+    """Issue 13, item 14: the solver succeeds (the fit reproduces the data exactly), but the
+    data cannot determine K and W: rank and residual count say so, the standard errors are
+    never ~0 or NaN over an unflagged parameter, and the summary never says "none"."""
+    data, kw = _cannot_decide(truth, case)
+    out = fit_dynamics(ref, data, **kw)
+    rep = out.report
+    assert not bool(out.converged) and not bool(out.identifiable) and out.status == "not identifiable"
+    assert int(rep.rank) < int(rep.n_params) == 43
+    flagged, se = np.asarray(rep.poorly_determined), np.asarray(rep.std_error)
+    assert np.all(flagged[np.asarray(rep.undetermined)])
+    # Only the stiffnesses of the DOF without couplings are determined by one posture
+    # (K_i θ_i = τ̂_i): exactly so here, noise-free; every other parameter is flagged.
+    determined = {n for n, f in zip(rep.names, flagged) if not f}
+    assert determined <= {f"K[{n}]" for n in _ISOLATED}, determined
+    if case != "50 copies of one posture":
+        assert np.all(flagged)
+    summary = rep.summary()
+    assert summary.startswith("NOT IDENTIFIABLE") and "  none" not in summary
+    if case == "one posture":
+        assert int(rep.n_residuals) == 25 and not np.isfinite(float(rep.noise_std))
+        assert "25 residuals for 43 free parameters" in summary and "cannot be estimated" in summary
+    if case == "zero inputs":
+        assert int(rep.rank) == 0 and np.all(np.isinf(se)) and float(rep.condition) == np.inf
 
 
 # The components of the default coupling graph: each has its own scale without inputs.
@@ -208,15 +277,15 @@ _COMPONENTS = (
 _ISOLATED = ("T1z", "T2z", "I1x", "M1x")
 
 
-def test_driven_angles_gauge_and_lm_forward_jacobian_through_core(ref, truth):
+def test_driven_angles_gauge_and_lm_forward_jacobian(ref, truth):
     # Without inputs only ratios are identifiable, within each set of DOF joined by couplings:
     # the geometric mean of K is held per component (the gauge), isolated DOF keep their K.
     # Regression for the LevenbergMarquardt + linear-solve trap (optimistix 0.1.0, lineax
     # 0.1.1: a lineax.linear_solve in the residual fails on the first step with the default
-    # forward-mode Jacobian): the forward Jacobian through the core's cholesky/cho_solve
-    # (implementation="core") must take finite steps and converge.
+    # forward-mode Jacobian): the forward Jacobian through complete_posture's Cholesky solves
+    # (with their own derivative rule) must take finite steps and converge.
     data = _driven(truth, 40, 10)
-    out = fit_dynamics(ref, data, implementation="core", max_steps=100)
+    out = fit_dynamics(ref, data, max_steps=100)
     assert bool(out.converged) and int(out.n_steps) > 1
     k_fit, k_true, k0 = (np.asarray(d.stiffness) for d in (out.dynamics, truth, ref))
     assert len({*_ISOLATED, *sum(_COMPONENTS, ())}) == 25
@@ -230,7 +299,7 @@ def test_driven_angles_gauge_and_lm_forward_jacobian_through_core(ref, truth):
     iso = [DOF_NAMES.index(n) for n in _ISOLATED]
     np.testing.assert_allclose(k_fit[iso], k0[iso], rtol=1e-12)
     # A DOF-name gauge holds that stiffness; another optimistix solver with the reverse-mode
-    # Jacobian, on the fast path, gives the same ratios.
+    # Jacobian gives the same ratios.
     gn = fit_dynamics(
         ref, data, gauge="I3x", solver=optx.GaussNewton(1e-10, 1e-10, linear_solver=lx.Normal(lx.Cholesky())), options={"jac": "bwd"}, max_steps=100
     )
@@ -241,18 +310,58 @@ def test_driven_angles_gauge_and_lm_forward_jacobian_through_core(ref, truth):
     np.testing.assert_allclose(ratio[[DOF_NAMES.index(n) for n in _COMPONENTS[2]]], ratio[i3], rtol=1e-6)
 
 
-def test_sharded_and_unsharded_fits_agree(ref):
-    assert len(jax.devices()) == 4  # tests/conftest.py: four virtual CPU devices
-    subjects = [sample_dynamics(ref, jax.random.key(20 + i), slope_spread=0.0) for i in range(2)]
-    datas = [PostureData(*sample_postures(s, N, jax.random.key(30 + i), noise_deg=1.0)[:2]) for i, s in enumerate(subjects)]
-    batch = fit_dynamics_batch([ref, ref], datas)  # padded from 2 to 4 subjects, one per device
-    assert batch.dynamics.stiffness.shape == (2, 25) and batch.loss.shape == (2,)
-    for i, data in enumerate(datas):
-        one = fit_dynamics(ref, data)
-        np.testing.assert_allclose(np.asarray(batch.dynamics.stiffness[i]), np.asarray(one.dynamics.stiffness), rtol=1e-9)
-        np.testing.assert_allclose(np.asarray(batch.dynamics.gains[i]), np.asarray(one.dynamics.gains), rtol=1e-9)
-        np.testing.assert_allclose(float(batch.loss[i]), float(one.loss), rtol=1e-9)
-        assert bool(batch.converged[i])
+_BATCH_SCRIPT = textwrap.dedent(
+    """
+    import os
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp, numpy as np
+    from jaxhand.dynamics import default_dynamics
+    from jaxhand.equilibrium import complete_posture
+    from jaxhand.fitting import PostureData, fit_dynamics, fit_dynamics_batch, sample_dynamics, sample_postures
+    assert len(jax.devices()) == 4
+    ref = default_dynamics()
+    subjects = [sample_dynamics(ref, jax.random.key(20 + i), slope_spread=0.0) for i in range(8)]
+    known = [PostureData(*sample_postures(s, 30, jax.random.key(30 + i), noise_deg=1.0)[:2]) for i, s in enumerate(subjects)]
+    rng = np.random.default_rng(0)
+    driven = []
+    for s in subjects:
+        mask, values = rng.random((30, 25)) < 0.3, rng.uniform(-0.2, 1.0, (30, 25))
+        theta = complete_posture(s, jnp.asarray(mask), jnp.asarray(values))
+        driven.append(PostureData(None, theta, known_mask=jnp.asarray(mask), known_values=jnp.asarray(values)))
+    k = {}
+    for nd, datas in ((4, known), (2, known), (4, driven)):
+        for s in (nd, 2 * nd, nd + 1):  # 1, 2 and an uneven count of subjects per device
+            out = fit_dynamics_batch([ref] * s, datas[:s], devices=jax.devices()[:nd], max_steps=60)
+            assert out.loss.shape == (s,) and bool(np.all(np.asarray(out.converged))), out.status
+            k[datas is driven, nd, s] = np.asarray(out.dynamics.stiffness)
+            print("driven" if datas is driven else "inputs", nd, "devices", s, "subjects:", out.status, flush=True)
+    # a subject's fit depends neither on the others in its round, nor on the padding, nor on the mesh
+    for d, nd in ((False, 4), (False, 2), (True, 4)):
+        np.testing.assert_allclose(k[d, nd, 2 * nd][:nd], k[d, nd, nd], rtol=1e-7)
+        np.testing.assert_allclose(k[d, nd, nd + 1][nd], k[d, nd, 2 * nd][nd], rtol=1e-7)
+    np.testing.assert_allclose(k[False, 2, 4], k[False, 4, 4], rtol=1e-7)
+    # and equals the subject's own fit_dynamics
+    one = fit_dynamics(ref, known[5], max_steps=60)
+    assert one.status == "converged"
+    np.testing.assert_allclose(k[False, 4, 8][5], np.asarray(one.dynamics.stiffness), rtol=1e-7)
+    print("ok")
+    """
+)
+
+
+def test_batch_over_more_subjects_than_devices_finishes():
+    """Issue 13, item 16: 8 subjects on 4 devices (or 4 on 2) hung: jaxlib's CPU LAPACK kernels
+    wait on the host thread pool that the other devices' solver loops held. 1, 2 and an uneven
+    count of subjects per device on meshes of 4 and 2 virtual devices (known inputs; driven
+    angles, which hung even at one subject per device), in a fresh process with its own device
+    count and a timeout, so that a hang fails the test. Each subject's result equals its own
+    `fit_dynamics`."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run([sys.executable, "-c", _BATCH_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
+    assert proc.stdout.strip().endswith("ok")
 
 
 @pytest.mark.slow
@@ -267,15 +376,16 @@ def test_vmapped_batch_without_sharding(ref):
 def test_bad_inputs(ref, truth):
     tau, theta, _ = sample_postures(truth, 10, jax.random.key(11))
     data = PostureData(tau, theta)
-    bad = Dynamics(ref.stiffness.at[3].set(0.0), ref.coupling, ref.gains, ref.offset, ref.pair_names)
+    bad = _with(ref, stiffness=ref.stiffness.at[3].set(0.0))
     with pytest.raises(ValueError, match=r"initial.stiffness must be positive and finite.*T2z"):
         fit_dynamics(bad, data)
-    bad = Dynamics(ref.stiffness.at[0].set(-1.0), ref.coupling, ref.gains, ref.offset, ref.pair_names)
+    bad = _with(ref, stiffness=ref.stiffness.at[0].set(-1.0))
     with pytest.raises(ValueError, match="initial.stiffness must be positive"):
         fit_dynamics_batch([ref, bad], [data, data])
-    bad = Dynamics(ref.stiffness, ref.coupling, ref.gains.at[0].set(0.0), ref.offset, ref.pair_names)
     with pytest.raises(ValueError, match="initial.gains must be positive"):
-        fit_dynamics(bad, data)
+        fit_dynamics(_with(ref, gains=ref.gains.at[0].set(0.0)), data)
+    with pytest.raises(ValueError, match="initial.rest must be finite"):
+        fit_dynamics(_with(ref, rest=ref.rest.at[0].set(jnp.nan)), data)
     with pytest.raises(ValueError, match="data arrays of different lengths"):
         PostureData(tau[:9], theta)
     with pytest.raises(ValueError, match="data arrays of different lengths"):
@@ -292,9 +402,58 @@ def test_bad_inputs(ref, truth):
         fit_dynamics(ref, PostureData(tau, jnp.full((10, 25), jnp.nan)))
     with pytest.raises(ValueError, match="gauge: expected"):
         fit_dynamics(ref, data, gauge="median")
-    with pytest.raises(ValueError, match="implementation: expected"):
-        fit_dynamics(ref, data, implementation="slow")
     with pytest.raises(ValueError, match="solver: expected an optimistix least-squares solver"):
         fit_dynamics(ref, data, solver="lm")
     with pytest.raises(ValueError, match=r"datas: expected a PostureData with arrays \(s=2, n, 25\)"):
         fit_dynamics_batch([ref, ref], data)
+    with pytest.raises(ValueError, match="data: expected a PostureData, got str .*fit_dynamics_silhouettes"):
+        fit_dynamics(ref, "silhouettes")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"rtol": -1.0}, "rtol: expected a finite number >= 0"),
+        ({"atol": -1.0}, "atol: expected a finite number >= 0"),
+        ({"rtol": float("nan")}, "rtol: expected a finite number >= 0"),
+        ({"max_steps": 0}, "max_steps: expected a positive integer"),
+        ({"max_steps": -1}, "max_steps: expected a positive integer"),
+        ({"max_steps": 2.5}, "max_steps: expected a positive integer"),
+        ({"noise_std": -1.0}, "noise_std: expected a finite angle > 0"),
+        ({"noise_std": 0.0}, "noise_std: expected a finite angle > 0"),
+        ({"threshold": float("nan")}, "threshold: expected a finite number > 0"),
+        ({"threshold": -0.1}, "threshold: expected a finite number > 0"),
+    ],
+)
+def test_invalid_settings_are_refused(ref, kwargs, message):
+    """Issue 13, item 15: settings that would stop at the start, run every step or report
+    nonsense are refused before any work (fit_dynamics and fit_dynamics_batch)."""
+    tau, theta, _ = sample_postures(ref, 10, jax.random.key(11))
+    data = PostureData(tau, theta)
+    with pytest.raises(ValueError, match=message):
+        fit_dynamics(ref, data, **kwargs)
+    with pytest.raises(ValueError, match=message):
+        fit_dynamics_batch([ref, ref], [data, data], **kwargs)
+
+
+def test_nan_inputs_or_driven_angles_raise_instead_of_a_nan_loss(ref):
+    """Issue 13, item 15: NaN in tau_hat or in a driven angle is an error naming the field and
+    the first bad entry (eagerly), or an eqx.error_if under jit; NaN where an angle is not
+    driven (or not observed) is ignored, as documented."""
+    tau, theta, _ = sample_postures(ref, 10, jax.random.key(11))
+    with pytest.raises(ValueError, match=r"PostureData.tau_hat contains NaN or inf \(1 entries; the first at posture 3, T3x\)"):
+        PostureData(tau.at[3, 4].set(jnp.nan), theta)
+    known = jnp.zeros((10, 25), bool).at[:, 0].set(True)
+    with pytest.raises(ValueError, match="PostureData.known_values contains NaN or inf where known_mask is True"):
+        PostureData(None, theta, known_mask=known, known_values=theta.at[2, 0].set(jnp.inf))
+    ok = PostureData(None, theta, known_mask=known, known_values=theta.at[2, 5].set(jnp.nan))
+    assert float(ok.known_values[2, 5]) == 0.0
+    with pytest.raises(ValueError, match="PostureData.theta contains NaN or inf where observed_mask is True"):
+        PostureData(tau, theta.at[0, 0].set(jnp.nan), jnp.ones((10, 25), bool))
+
+    @eqx.filter_jit
+    def build(t):
+        return PostureData(t, theta).tau_hat
+
+    with pytest.raises(Exception, match="PostureData.tau_hat contains NaN or inf"):
+        build(tau.at[0, 0].set(jnp.nan))
