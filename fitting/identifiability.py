@@ -98,7 +98,7 @@ class Identifiability(eqx.Module):
         lines = [head, f"{noise}; flagged (undetermined, or std error > {float(self.threshold):g}):"]
         for i in np.flatnonzero(np.asarray(self.poorly_determined)):
             what = "undetermined" if undet[i] else f"std error {se[i]:.3g}"
-            with_ = f", correlation {corr[i]:+.2f} with {self.names[partner[i]]}" if corr[i] > 0 and partner[i] != i else ""
+            with_ = f", correlation {corr[i]:+.2f} with {self.names[partner[i]]}" if corr[i] >= 0.005 and partner[i] != i else ""
             lines.append(f"  {self.names[i]}: {what}{with_}")
         if len(lines) == 2:
             lines.append("  none")

@@ -4,6 +4,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 from jaxhand.dynamics import default_dynamics
@@ -314,7 +315,9 @@ def test_end_to_end_reproduces_natural_postures(subject, session, measured):
     coupling = estimate_coupling(jnp.asarray(angles), pairs, "inverse_variance", jnp.asarray(mask))
     initial = coupling.to_dynamics(default_dynamics().stiffness)
     result = fit_dynamics(initial, PostureData(session.tau_hat, jnp.asarray(angles)))
-    assert bool(result.converged)
+    # The session drives flexion one finger at a time: the springs of DOF it never moves (thumb and
+    # finger abduction, index/middle CMC) are undetermined, which the fit reports; the solver converges.
+    assert result.result == optx.RESULTS.successful and result.status == "not identifiable"
 
     held = flexion_cycles(truth, 2, 20, jax.random.PRNGKey(11), noise_deg=0.0)
     finger = np.asarray(held.finger)
