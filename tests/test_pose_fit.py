@@ -208,13 +208,11 @@ def test_silhouette_motions_bad_input(hand):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["Q1x"])
     with pytest.raises(ValueError, match="at least one"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data)
-    # fit_dynamics takes silhouette data too: it needs the hand, then hands over to the same fit
+    # fit_dynamics fits angles only (one function, one return type) and points to this entry
     from jaxhand.fitting import fit_dynamics
 
-    with pytest.raises(ValueError, match="hand: fitting to silhouettes"):
+    with pytest.raises(ValueError, match="got SilhouetteMotions .*use jaxhand.fitting.fit_dynamics_silhouettes"):
         fit_dynamics(hand.dynamics, data)
-    with pytest.raises(ValueError, match="at least one"):
-        fit_dynamics(hand.dynamics, data, hand=hand)
     with pytest.raises(ValueError, match="size: must divide"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=(20, 20))
     with pytest.raises(ValueError, match="wrong size"):
