@@ -37,7 +37,9 @@ from benchmarks._common import best_time, block, timed, write_results  # noqa: E
 from jaxhand.dynamics import Dynamics, default_dynamics  # noqa: E402
 from jaxhand.equilibrium import natural_posture  # noqa: E402
 from jaxhand.fitting.coupling import estimate_coupling  # noqa: E402
-from jaxhand.fitting.fit import PostureData, _make_layout, _residual_fn, fit_dynamics  # noqa: E402
+from jaxhand.fitting.fit import PostureData, fit_dynamics  # noqa: E402
+from jaxhand.fitting.parametrisation import DynamicsParametrisation  # noqa: E402
+from jaxhand.fitting.posture_data import posture_residuals  # noqa: E402
 from jaxhand.fitting.synthetic import flexion_cycles, sample_dynamics, sample_postures  # noqa: E402
 
 N_POSTURES = 200
@@ -57,10 +59,9 @@ def speed_rows(repeat: int) -> tuple[list[dict], dict]:
     loss_ours = float(ours.loss)
 
     # the same residual vector, as scipy sees it
-    layout = _make_layout(ref, False, False, "none")
-    fn = _residual_fn(layout, "fast")
-    res_jit = jax.jit(lambda y: fn(y, (ref, data)))
-    y0 = np.asarray(layout.pack(ref))
+    param = DynamicsParametrisation.create(ref)
+    res_jit = jax.jit(lambda y: posture_residuals(param.unpack(y, ref), data).reshape(-1))
+    y0 = np.asarray(param.pack(ref))
     res_jit(jnp.asarray(y0)).block_until_ready()
 
     def res_np_from_jax(y):
@@ -131,7 +132,7 @@ def speed_rows(repeat: int) -> tuple[list[dict], dict]:
         "target_5x_met_vs_fairest_peer": rows[2]["speedup_vs_this"] >= 5.0,
         "target_5x_met_vs_every_peer": min(r["speedup_vs_this"] for r in rows[2:]) >= 5.0,
         "load_average": os.getloadavg(),
-        "problem": f"{N_POSTURES} postures x 25 angles, {NOISE_DEG} deg noise, known inputs; K and W fitted (48 parameters)",
+        "problem": f"{N_POSTURES} postures x 25 angles, {NOISE_DEG} deg noise, known inputs; K and W fitted ({param.n_params} parameters)",
     }
     # The same fit with optimistix's Gauss-Newton (no damping): fewer steps on this nearly
     # linear problem. Appended after the peers so the ratios above stay against the default.
@@ -165,6 +166,7 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
     scales = np.geomspace(1e-2, 1e4, 61)
     results: dict[tuple[str, str], list[tuple[float, float]]] = {}
     best_scale: dict[str, list[float]] = {"paper": [], "inverse_variance": []}
+    statuses: dict[str, list[str]] = {}
     for s in range(n_subjects):
         truth = sample_dynamics(ref, jax.random.key(100 + s), slope_spread=0.05)
         session = flexion_cycles(truth, 3, (10, 30), jax.random.key(200 + s), noise_deg=0.5)
@@ -188,6 +190,7 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
             # end to end: K (from the reference) and W refitted on the session, A from the estimate
             init = Dynamics(ref.stiffness, est.coupling, est.gains * g, est.offset, est.pair_names)
             fitted = fit_dynamics(init, PostureData(session.tau_hat, session.theta))
+            statuses.setdefault(weighting, []).append(fitted.status)
             results.setdefault((weighting, "then fit_dynamics K, W on session"), []).append(score(fitted.dynamics))
     rows = [
         {
@@ -213,6 +216,7 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
     extra = {
         "better_weighting": cmp,
         "best_gain_scale_median": {k: float(np.median(v)) for k, v in best_scale.items()},
+        "refit_status": statuses,
         "weighting_protocol": (
             f"{n_subjects} synthetic subjects; per subject a session of 3 flex/extension cycles per finger "
             "(10-30 frames, 0.5 deg noise) to estimate the couplings; held out: 2 new cycles per finger and 200 "
@@ -251,9 +255,10 @@ first row); the second row is ours with looser tolerances, for reference. With e
         "pulls the data line towards its own axis), so even the best weights leave an error; the "
         "end-to-end fit (K and W refitted on the same session) removes most of it on held-out cycles, but a "
         "session that drives flexion one finger at a time leaves the springs of unexcited DOF (thumb and "
-        "finger abduction, index/middle CMC) unconstrained, so random inputs on those DOF can be far off "
-        "(see the max column), and the solver runs to max_steps along those sloppy directions (FitResult.converged "
-        "is False there); the fit's identifiability report flags most of the stiffnesses that end up far off."
+        "finger abduction, index/middle CMC) undetermined, so random inputs on those DOF can be far off "
+        "(see the max column); the refits say so (FitResult.status per weighting: "
+        + str({k: {v: st.count(v) for v in sorted(set(st))} for k, st in weight_extra["refit_status"].items()})
+        + "; the identifiability report finds the Jacobian rank-deficient and lists the undetermined stiffnesses)."
     )
     write_results(
         "fit",
