@@ -76,8 +76,9 @@ class FitResult(eqx.Module):
         """``"converged"``, ``"not identifiable"`` (the data cannot determine the parameters,
         whatever the solver did), ``"max steps reached"`` or ``"solver failed"`` (a tuple of
         them for a batch of subjects)."""
-        ok = np.asarray(self.result._value) == np.asarray(optx.RESULTS.successful._value)
-        steps = np.asarray(self.result._value) == np.asarray(optx.RESULTS.max_steps_reached._value)
+        code = np.asarray(self.result._value)
+        ok = code == np.asarray(optx.RESULTS.successful._value)
+        steps = np.isin(code, [optx.RESULTS.max_steps_reached._value, optx.RESULTS.nonlinear_max_steps_reached._value])
         ident = np.asarray(self.report.identifiable)
         words = np.where(~ident, "not identifiable", np.where(ok, "converged", np.where(steps, "max steps reached", "solver failed")))
         return str(words) if words.ndim == 0 else tuple(str(w) for w in words)
