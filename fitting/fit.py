@@ -290,7 +290,7 @@ def _stack(items, name):
     if isinstance(items, (list, tuple)):
         if not items:
             raise ValueError(f"{name}: expected at least one subject")
-        return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+        return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)  # on the host: no compile per shape
     return items
 
 
@@ -357,13 +357,11 @@ def fit_dynamics_batch(
         return _batch_jit(initials, datas, noise, thr, solver, settings)
     rounds = -(-s // nd)
     pad = rounds * nd - s
-    args = (initials, datas)
-    if pad:
-        args = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), args)
+    # padding, slicing and gathering on the host: eager device ops would each compile
+    args = jax.tree.map(lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], pad, axis=0)]), (initials, datas))
     sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("subject",)), jax.sharding.PartitionSpec("subject"))
     outs = []
     for r in range(rounds):
         part = jax.device_put(jax.tree.map(lambda x: x[r * nd : (r + 1) * nd], args), sharding)
         outs.append(_batch_jit(*part, noise, thr, solver, settings))
-    out = outs[0] if rounds == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
-    return jax.tree.map(lambda x: x[:s], out)
+    return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate([np.asarray(x) for x in xs])[:s]), *outs)
