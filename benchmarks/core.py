@@ -3,6 +3,8 @@
 Peers, in the same run and float32:
 - natural_posture vs a per-posture ``np.linalg.solve`` loop, NumPy's batched solve, and the
   memory floor (NumPy copying the input array once);
+- natural_posture's derivative (one JVP in the stiffness) vs JAX's own rules through a
+  Cholesky solve of the same system (``jax.scipy.linalg.cho_solve``);
 - forward_kinematics vs a vectorised NumPy implementation (batched over postures, joint by joint).
 
 Run: ``python benchmarks/core.py`` (writes benchmarks/results/core.json and core.md).
@@ -10,10 +12,12 @@ Run: ``python benchmarks/core.py`` (writes benchmarks/results/core.json and core
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,6 +58,30 @@ def numpy_fk(offsets, rest, tips_local, theta, abd_sign=1.0):
     return out, tips
 
 
+def interleaved_best(fns: dict, *, rounds: int, min_time: float) -> dict:
+    """Best time per call of each of `fns` (each blocks on its result), calling them in turn in
+    every round; each gets as many calls per timing as make it last `min_time`."""
+    numbers = {}
+    for name, fn in fns.items():
+        n = 1
+        while True:
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            if time.perf_counter() - t0 >= min_time or n >= 1 << 16:
+                break
+            n *= 2
+        numbers[name] = n
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(numbers[name]):
+                fn()
+            best[name] = min(best[name], (time.perf_counter() - t0) / numbers[name])
+    return best
+
+
 def main() -> None:
     dtype = jnp.float32
     dyn = jh.default_dynamics(dtype)
@@ -92,6 +120,42 @@ def main() -> None:
             }
         )
         print(rows[-1], flush=True)
+
+    # the derivative: one JVP (a stiffness tangent) of 1e5 postures
+    batch = 100_000
+    tau = jnp.asarray(rng.normal(size=(batch, 25)).astype(np.float32))
+    dk = jnp.asarray(rng.normal(size=25).astype(np.float32))
+
+    def ours(k):
+        return jh.natural_posture(eqx.tree_at(lambda d: d.stiffness, dyn, k), tau)
+
+    def generic(k):
+        hk = jnp.diag(k) + dyn.coupling.T @ (dyn.gains[:, None] * dyn.coupling)
+        rhs = tau + dyn.coupling.T @ (dyn.gains * dyn.offset) + k * dyn.rest
+        return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(hk), True), rhs.T).T
+
+    jvps = {name: jax.jit(lambda k, t, f=f: jax.jvp(f, (k,), (t,))[1]) for name, f in (("ours", ours), ("generic", generic))}
+    compile_s = {}
+    for name, f in jvps.items():
+        t0 = time.perf_counter()
+        block(f(dyn.stiffness, dk))
+        compile_s[name] = time.perf_counter() - t0
+    err = float(jnp.max(jnp.abs(jvps["ours"](dyn.stiffness, dk) - jvps["generic"](dyn.stiffness, dk))))
+    # the two timed in turn, one call of each per round, so that a shared machine's load hits both alike
+    best = interleaved_best({name: (lambda f=f: block(f(dyn.stiffness, dk))) for name, f in jvps.items()}, rounds=9, min_time=0.05)
+    rows.append(
+        {
+            "function": "natural_posture JVP (stiffness)",
+            "batch": batch,
+            "compile_s": compile_s["ours"],
+            "jax_s": best["ours"],
+            "postures_per_s": batch / best["ours"],
+            "jax_autodiff_cho_solve_s": best["generic"],
+            "speedup_vs_autodiff_cho_solve": best["generic"] / best["ours"],
+            "max_abs_diff_rad": err,
+        }
+    )
+    print(rows[-1], flush=True)
 
     skel = jax.tree_util.tree_map(lambda a: a.astype(dtype), jh.default_skeleton())
     off, rest, tipl = (np.asarray(a) for a in (skel.offsets, skel.rest_rotations, skel.tip_offsets))
@@ -134,7 +198,19 @@ def main() -> None:
         "many right-hand sides); 'numpy_stacked_solve' = np.linalg.solve on a (batch, 25, 25) stack; the loop is "
         "timed on up to 2000 postures and scaled. Targets: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items())
     )
-    write_results("core", rows, title="Core model throughput (natural_posture, forward_kinematics) vs NumPy", notes=notes, extra={"targets": targets})
+    jvp = next(r for r in rows if r["function"].startswith("natural_posture JVP"))
+    notes += (
+        f". The JVP row: one forward-mode derivative in K of 1e5 postures through natural_posture's structured rule, "
+        f"{jvp['speedup_vs_autodiff_cho_solve']:.1f}x JAX's own rules through cho_solve of the same system. "
+        f"Load average during the run: {os.getloadavg()} (a shared 2-core machine)"
+    )
+    write_results(
+        "core",
+        rows,
+        title="Core model throughput (natural_posture, forward_kinematics) vs NumPy",
+        notes=notes,
+        extra={"targets": targets, "load_average": os.getloadavg()},
+    )
 
 
 if __name__ == "__main__":

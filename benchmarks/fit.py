@@ -228,7 +228,7 @@ def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
 
 def main() -> None:
     quick = os.environ.get("BENCH_QUICK") == "1"
-    speed, speed_extra = speed_rows(repeat=2 if quick else 10)
+    speed, speed_extra = speed_rows(repeat=2 if quick else 30)
     weights, weight_extra = weighting_rows(2 if quick else 5)
     notes = (
         f"Problem: {speed_extra['problem']}. Run times are the best of several warm calls; compile_s is "
