@@ -4,22 +4,35 @@
 when that succeeds is it renamed onto the target (an atomic replace on POSIX), with the
 permissions an ordinary ``open()`` would have given. On any failure the temporary file is
 removed and the target is left as it was.
+
+The temporary file is created with ``os.open(..., O_CREAT | O_EXCL, 0o666)``, so the kernel
+applies the process umask itself: nothing here reads or changes the umask, and threads may
+write files concurrently (the pose editor writes exports from worker threads).
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
+_ATTEMPTS = 100  # name collisions are astronomically unlikely; this only bounds the loop
 
-def _default_mode() -> int:
-    # mkstemp creates 0600 files; give outputs the permissions an ordinary open() would.
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
+
+def _create_temporary(folder: Path, prefix: str, suffix: str) -> str:
+    """Create a new empty file in `folder` (mode 0o666 less the umask) and return its name."""
+    flags = os.O_CREAT | os.O_EXCL | os.O_WRONLY | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0)
+    for _ in range(_ATTEMPTS):
+        name = os.path.join(folder, f"{prefix}{secrets.token_hex(6)}{suffix}")
+        try:
+            fd = os.open(name, flags, 0o666)
+        except FileExistsError:
+            continue
+        os.close(fd)
+        return name
+    raise FileExistsError(f"could not create a temporary file in {str(folder)!r} after {_ATTEMPTS} attempts")
 
 
 @contextlib.contextmanager
@@ -32,19 +45,20 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     - `suffix`: the temporary name's extension (default: `path`'s own), for writers that pick
       their format from the file name.
 
+    **Returns** (as the context value): the temporary file's name; the file exists and is empty,
+    with the permissions ``open(path, "w")`` would give (0o666 less the umask).
+
     **Raises:** `PermissionError` naming `path` when the folder cannot be written; whatever the
     block raises (the temporary file is removed first).
     """
     path = Path(path)
     suffix = path.suffix if suffix is None else suffix
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{suffix}")
+        tmp = _create_temporary(path.parent, f".{path.name}.", f".tmp{suffix}")
     except OSError as err:
         raise PermissionError(f"cannot write {str(path)!r}: {err}") from err
-    os.close(fd)
     try:
         yield tmp
-        os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
