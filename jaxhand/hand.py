@@ -214,7 +214,7 @@ def _data_digest() -> str:
 
     h = hashlib.sha256(default_data_path("right.glb").read_bytes())
     here = Path(__file__).resolve().parent
-    for name in ("scan.py", "surface_build.py", "gltf.py", "skeleton.py"):
+    for name in ("scan/__init__.py", "scan/range_scan.py", "scan/simulator.py", "scan/registration.py", "surface_build.py", "gltf.py", "skeleton.py"):
         try:
             h.update((here / name).read_bytes())
         except OSError:

@@ -115,8 +115,23 @@ def test_markers_are_on_the_outline(replica):
 def test_simulator_bad_options(replica):
     with pytest.raises(ValueError, match="`side` must be 'palm' or 'back'"):
         simulate_scan(replica, "top", resolution=16)
-    with pytest.raises(ValueError, match="`noise` must be >= 0"):
-        simulate_scan(replica, "palm", resolution=16, noise=-1.0)
+    for noise in (-1.0, float("nan"), float("inf"), "0.1"):
+        with pytest.raises(ValueError, match="`noise` must be a finite number >= 0"):
+            simulate_scan(replica, "palm", resolution=16, noise=noise)
+    for resolution in (1, 16.5, True):
+        with pytest.raises(ValueError, match="`resolution` must be an integer >= 2"):
+            simulate_scan(replica, "palm", resolution=resolution)
+
+
+def test_subpackage_layout():
+    """One idea per module: the container, the simulator, the processing; the public names
+    stay reachable as jaxhand.scan.X."""
+    import jaxhand.scan as scan
+    from jaxhand.scan import range_scan, registration, simulator
+
+    assert scan.RangeScan is range_scan.RangeScan
+    assert scan.simulate_scan is simulator.simulate_scan and scan.scan_replica is simulator.scan_replica
+    assert scan.merge_scans is registration.merge_scans and scan.RigidTransform is registration.RigidTransform
 
 
 # ------------------------------------------------------------------ alignment
