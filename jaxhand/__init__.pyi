@@ -18,6 +18,7 @@ from . import skeleton as skeleton
 from . import skinning as skinning
 from . import surface as surface
 from . import surface_build as surface_build
+from . import surface_cache as surface_cache
 from .camera import Camera as Camera
 from .camera import default_views as default_views
 from .camera import look_at as look_at
@@ -32,7 +33,7 @@ from .equilibrium import direct_inputs as direct_inputs
 from .equilibrium import known_angles as known_angles
 from .equilibrium import natural_posture as natural_posture
 from .experiment import paper_experiment as paper_experiment
-from .gltf import load_gltf_hand as load_gltf_hand
+from .hand import load_gltf_hand as load_gltf_hand
 from .hand import Hand as Hand
 from .hand import default_hand as default_hand
 from .hand import export_mesh as export_mesh

@@ -2,15 +2,16 @@
 
 `Hand.pose(theta)` is the model end to end: forward kinematics, linear-blend skinning and
 vertex normals, one pure function of the 25 joint angles (batched, jit, grad).
+`load_gltf_hand` builds one from a rigged WebXR glTF file (read by `jaxhand.gltf`);
 `default_hand()` builds the embedded default (the WebXR generic right hand, scanned from both
-sides by the simulator and rebuilt into a surface, cached on disk). `export_mesh` writes any
-posed surface through trimesh.
+sides by the simulator and rebuilt into a surface, cached on disk by `jaxhand.surface_cache`).
+`export_mesh` writes any posed surface through trimesh, after checking it.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
+import importlib.metadata
 import os
 import warnings
 from pathlib import Path
@@ -24,13 +25,34 @@ from jaxtyping import Array, Bool, Float, Int
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
 from .files import atomic_path
+from .gltf import WEBXR_JOINT_NAMES, GltfError, GltfSkin, gltf_rest_vertices, read_gltf_skin
 from .kinematics import Kinematics, forward_kinematics, skinning_transforms
 from .limits import JointLimits
-from .skeleton import Skeleton
+from .skeleton import (
+    JOINT_NAMES,
+    KEYPOINT_NAMES,
+    TIP_NAMES,
+    TIP_PARENTS,
+    WEBXR_FROM_OURS,
+    Skeleton,
+    default_data_path,
+    default_skeleton,
+    skeleton_from_webxr_frames,
+)
 from .skinning import skin
-from .surface import Surface, vertex_normals
+from .surface import NUM_FRAMES, Surface, vertex_normals
+from .surface_cache import cache_dir, cache_file, load_surface, save_surface
 
-__all__ = ["Hand", "default_hand", "export_mesh", "cache_dir", "MESH_FORMATS"]
+__all__ = [
+    "Hand",
+    "load_gltf_hand",
+    "default_hand",
+    "export_mesh",
+    "cache_dir",
+    "skin_frame_weights",
+    "webxr_joint_to_frame",
+    "MESH_FORMATS",
+]
 
 MESH_FORMATS = (".obj", ".ply", ".glb")
 """File extensions `export_mesh` writes."""
@@ -112,8 +134,8 @@ class Hand(eqx.Module):
 
     def scaled(self, factor: float) -> Hand:
         """The same hand scaled by `factor` about its wrist (skeleton and surface together)."""
-        if not factor > 0:
-            raise ValueError(f"scaled: factor must be positive, got {factor}")
+        if not (np.isfinite(factor) and factor > 0):
+            raise ValueError(f"scaled: factor must be positive and finite, got {factor}")
         wrist = self.skeleton.offsets[0]
         v = wrist + factor * (self.surface.vertices - wrist)
         return eqx.tree_at(
@@ -133,6 +155,38 @@ class Hand(eqx.Module):
 # ------------------------------------------------------------------------------------------
 
 
+def _check_mesh_for_export(vertices, faces, normals):
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"export_mesh: vertices must have shape (V, 3), got {v.shape}")
+    if not np.issubdtype(v.dtype, np.number) or np.issubdtype(v.dtype, np.complexfloating):
+        raise ValueError(f"export_mesh: vertices must be real numbers, got dtype {v.dtype}")
+    v = v.astype(np.float64)
+    if not np.all(np.isfinite(v)):
+        bad = np.flatnonzero(~np.all(np.isfinite(v), axis=1))
+        raise ValueError(f"export_mesh: vertices contain NaN or inf ({len(bad)} vertices, first {bad[:5].tolist()})")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"export_mesh: faces must have shape (F, 3), got {f.shape}")
+    if f.size:
+        if np.issubdtype(f.dtype, np.floating):
+            if not np.all(np.isfinite(f)) or not np.all(f == np.round(f)):
+                raise ValueError("export_mesh: faces must hold integer vertex indices, got fractional or NaN values")
+        elif not np.issubdtype(f.dtype, np.integer):
+            raise ValueError(f"export_mesh: faces must hold integer vertex indices, got dtype {f.dtype}")
+        lo, hi = f.min(), f.max()
+        if lo < 0 or hi >= len(v):
+            raise ValueError(f"export_mesh: faces index vertices out of range [0, {len(v)}): min {int(lo)}, max {int(hi)}")
+    n = None
+    if normals is not None:
+        n = np.asarray(normals, dtype=np.float64)
+        if n.shape != v.shape:
+            raise ValueError(f"export_mesh: normals must have shape {v.shape}, got {n.shape}")
+        if not np.all(np.isfinite(n)):
+            raise ValueError("export_mesh: normals contain NaN or inf")
+    return v, f.astype(np.int64), n
+
+
 def export_mesh(
     path: str | os.PathLike,
     vertices: Float[Array, "V 3"],
@@ -141,19 +195,21 @@ def export_mesh(
 ) -> Path:
     """Write one (posed) surface as OBJ, PLY or GLB through trimesh, atomically.
 
-    The file appears complete or not at all (written to a temporary name, then renamed).
+    Everything is checked before anything is written, and the file appears complete or not at
+    all (written to a temporary name, then renamed), so a bad mesh never replaces a good file.
     Vertex order is kept (no merging or reordering).
 
     **Arguments:**
 
     - `path`: target file; its extension picks the format (``.obj``, ``.ply``, ``.glb``).
-    - `vertices`: (V, 3) positions [m] (one mesh; index a batch first).
-    - `faces`: (F, 3) int triangles.
-    - `normals`: optional (V, 3) vertex normals to store.
+    - `vertices`: (V, 3) finite positions [m] (one mesh; index a batch first).
+    - `faces`: (F, 3) integer triangles, each index in ``[0, V)``.
+    - `normals`: optional (V, 3) finite vertex normals to store.
 
     **Returns:** the path written.
 
-    **Raises:** `ValueError` for another extension or wrong shapes.
+    **Raises:** `ValueError` for another extension, wrong shapes, NaN or infinite vertices or
+    normals, and fractional, negative or out-of-range face indices.
     """
     import trimesh
 
@@ -161,21 +217,11 @@ def export_mesh(
     ext = path.suffix.lower()
     if ext not in MESH_FORMATS:
         raise ValueError(f"export_mesh: unsupported file extension {path.suffix!r}; expected one of {MESH_FORMATS}")
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"export_mesh: vertices must have shape (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"export_mesh: faces must have shape (F, 3), got {f.shape}")
-    kwargs: dict[str, Any] = {}
-    if normals is not None:
-        n = np.asarray(normals, dtype=np.float64)
-        if n.shape != v.shape:
-            raise ValueError(f"export_mesh: normals must have shape {v.shape}, got {n.shape}")
-        kwargs["vertex_normals"] = n
-    mesh = trimesh.Trimesh(vertices=v, faces=f.astype(np.int64), process=False, **kwargs)
+    v, f, n = _check_mesh_for_export(vertices, faces, normals)
+    kwargs: dict[str, Any] = {} if n is None else {"vertex_normals": n}
+    mesh = trimesh.Trimesh(vertices=v, faces=f, process=False, **kwargs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with_normals = normals is not None
+    with_normals = n is not None
     options = {".obj": {"include_normals": with_normals}, ".ply": {"vertex_normal": with_normals}, ".glb": {"include_normals": with_normals}}
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         mesh.export(fh, file_type=ext[1:], **options[ext])
@@ -183,38 +229,162 @@ def export_mesh(
 
 
 # ------------------------------------------------------------------------------------------
+# A hand from a rigged WebXR glTF file
+# ------------------------------------------------------------------------------------------
+
+
+def _webxr_frame_map() -> dict[str, int]:
+    """WebXR joint name -> index of our joint frame that carries it (tips -> their parent)."""
+    out = {}
+    for webxr, ours in zip(WEBXR_JOINT_NAMES, KEYPOINT_NAMES):
+        if ours in TIP_NAMES:
+            out[webxr] = TIP_PARENTS[TIP_NAMES.index(ours)]
+        else:
+            out[webxr] = JOINT_NAMES.index(ours)
+    return out
+
+
+def webxr_joint_to_frame(name: str) -> int:
+    """Index (0..19) of the joint frame of ours that a WebXR joint's skin weight goes to.
+
+    A ``*-tip`` joint has no frame of its own in our skeleton (it is carried rigidly by the
+    last joint of its finger), so it maps to its finger's last joint (T3, I4, M4, R4, L4).
+    Raises `ValueError` for other names.
+    """
+    table = _webxr_frame_map()
+    if name not in table:
+        raise ValueError(f"{name!r} is not a WebXR hand joint name; expected one of {', '.join(WEBXR_JOINT_NAMES)}")
+    return table[name]
+
+
+def skin_frame_weights(skin_data: GltfSkin) -> np.ndarray:
+    """(V, 20) weights of a glTF skin over our joint frames: each file joint's weight goes to
+    the frame of the same name (`webxr_joint_to_frame`: tips fold into their finger's last
+    joint; in the vendored WebXR hands the tips carry no weight at all); rows renormalized to
+    sum to 1.
+
+    **Raises:** `ValueError` for a non-zero weight on a joint outside the WebXR names, or a
+    vertex with no weight.
+    """
+    table = _webxr_frame_map()
+    total = np.zeros(len(skin_data.joint_names))
+    np.add.at(total, skin_data.joints.ravel(), skin_data.joint_weights.ravel())
+    stray = [n for n, t in zip(skin_data.joint_names, total) if n not in table and t > 0]
+    if stray:
+        raise ValueError(f"skin weights on joints that are not WebXR hand joints: {stray}")
+    column = np.array([table.get(n, 0) for n in skin_data.joint_names])
+    w = np.zeros((len(skin_data.positions), NUM_FRAMES))
+    rows = np.repeat(np.arange(len(skin_data.positions)), skin_data.joints.shape[1])
+    np.add.at(w, (rows, column[skin_data.joints.ravel()]), skin_data.joint_weights.ravel())
+    sums = w.sum(axis=1, keepdims=True)
+    empty = np.flatnonzero(~(sums[:, 0] > 0))
+    if len(empty):
+        raise ValueError(f"{len(empty)} vertices have no skin weight (first: {empty[:5].tolist()})")
+    return w / sums
+
+
+def _detect_side(frames: dict[str, np.ndarray]) -> str:
+    # In our wrist frame (x = y × z, y toward the fingers, z palmar) a right hand's thumb lies on
+    # one side of the y-z plane and a mirrored (left) file's on the other (see Skeleton.mirrored).
+    wrist = frames["wrist"]
+    r = wrist[:3, :3] @ WEBXR_FROM_OURS
+    thumb = r.T @ (frames["thumb-phalanx-proximal"][:3, 3] - wrist[:3, 3])
+    pinky = r.T @ (frames["pinky-finger-phalanx-proximal"][:3, 3] - wrist[:3, 3])
+    # Our right hand (the default skeleton) has the thumb at larger x than the little finger.
+    return "right" if thumb[0] > pinky[0] else "left"
+
+
+def load_gltf_hand(
+    path: str | os.PathLike,
+    *,
+    side: str | None = None,
+    dynamics: Dynamics | None = None,
+    limits: JointLimits | str | None = "default",
+    dtype=None,
+) -> Hand:
+    """A `Hand` from a rigged glTF hand with WebXR joint names (e.g. ``jaxhand/data/right.glb``).
+
+    The skeleton is built from the file's joint nodes (`skeleton_from_webxr_frames`), the surface
+    from its skinned mesh in file vertex order, with weights mapped onto our 20 joint frames
+    (`skin_frame_weights`), so ``theta = 0`` gives the file's own glTF skinning at rest back
+    (`jaxhand.gltf.gltf_rest_vertices`: ``sum_k w_k (jointWorld_k @ IBM_k) v``; for files whose
+    bind pose is the node pose, as in the WebXR hands, that is the ``POSITION`` data itself).
+
+    **Arguments:**
+
+    - `path`: a ``.glb`` or ``.gltf`` file (trusted in nothing; see `jaxhand.gltf`).
+    - `side`: ``"right"``, ``"left"`` or None to detect it from the joint layout.
+    - `dynamics`: a `Dynamics` (default `default_dynamics()`).
+    - `limits`: a `JointLimits`, None for none, or ``"default"`` (`default_limits()`).
+    - `dtype`: floating dtype of the arrays (default: JAX's default float).
+
+    **Returns:** a `Hand`.
+
+    **Raises:** `ValueError` for a bad `side` or `limits`; `jaxhand.gltf.GltfError` (a
+    `ValueError`) naming the file for anything wrong in it: missing WebXR joints, a malformed
+    skin, a node hierarchy that is not a tree, NaN or infinite data, refused buffer URIs.
+    """
+    from .dynamics import default_dynamics
+    from .limits import default_limits
+
+    if side not in (None, "right", "left"):
+        raise ValueError(f"side must be 'right', 'left' or None, got {side!r}")
+    if isinstance(limits, str) and limits != "default":
+        raise ValueError(f"limits must be a JointLimits, None or 'default', got {limits!r}")
+    skin_data = read_gltf_skin(path)
+    if side is None:
+        side = _detect_side(skin_data.frames)
+    dtype = dtype or jnp.result_type(float)
+    try:
+        skeleton = skeleton_from_webxr_frames(skin_data.frames, side=side)
+        skeleton = Skeleton(
+            jnp.asarray(skeleton.offsets, dtype),
+            jnp.asarray(skeleton.rest_rotations, dtype),
+            jnp.asarray(skeleton.tip_offsets, dtype),
+            side=side,
+        )
+        surface = Surface(jnp.asarray(gltf_rest_vertices(skin_data), dtype), skin_data.faces, jnp.asarray(skin_frame_weights(skin_data), dtype))
+    except GltfError:
+        raise
+    except ValueError as err:  # the file's data made an invalid model: say which file
+        raise GltfError(f"glTF file {str(Path(path))!r}: {err}") from err
+    if dynamics is None:
+        dynamics = default_dynamics(dtype)
+    if isinstance(limits, str):
+        limits = default_limits(dtype)
+    return Hand(skeleton=skeleton, dynamics=dynamics, limits=limits, surface=surface)
+
+
+# ------------------------------------------------------------------------------------------
 # The embedded default hand
 # ------------------------------------------------------------------------------------------
 
-CACHE_ENV = "JAXHAND_CACHE_DIR"
-
-
-def cache_dir() -> Path:
-    """Where `default_hand` caches built surfaces: ``$JAXHAND_CACHE_DIR`` if set, else the
-    platform's user cache directory for jaxhand (platformdirs)."""
-    env = os.environ.get(CACHE_ENV)
-    if env:
-        return Path(env)
-    import platformdirs
-
-    return Path(platformdirs.user_cache_dir("jaxhand", appauthor=False))
-
 
 def _package_version() -> str:
-    from . import __version__
+    try:
+        return importlib.metadata.version("jaxhand")
+    except importlib.metadata.PackageNotFoundError:  # a source tree on sys.path
+        return "unknown"
 
-    return __version__
+
+_BUILDER_SOURCES = (
+    "scan/__init__.py",
+    "scan/range_scan.py",
+    "scan/simulator.py",
+    "scan/registration.py",
+    "surface_build.py",
+    "gltf.py",
+    "skeleton.py",
+)
 
 
 def _data_digest() -> str:
     """Digest of what the built surface depends on besides the settings: the vendored replica
     and the source of the scan and surface-building code (so a changed builder never serves a
     stale cache, even between releases)."""
-    from .skeleton import default_data_path
-
     h = hashlib.sha256(default_data_path("right.glb").read_bytes())
     here = Path(__file__).resolve().parent
-    for name in ("scan/__init__.py", "scan/range_scan.py", "scan/simulator.py", "scan/registration.py", "surface_build.py", "gltf.py", "skeleton.py"):
+    for name in _BUILDER_SOURCES:
         try:
             h.update((here / name).read_bytes())
         except OSError:
@@ -222,32 +392,22 @@ def _data_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def _cache_key(settings: dict[str, Any]) -> str:
-    payload = json.dumps(
-        {"version": _package_version(), "data": _data_digest(), **settings}, sort_keys=True, default=repr
-    )
-    return hashlib.sha256(payload.encode()).hexdigest()[:24]
+def _ray_backend() -> dict[str, str]:
+    """The ray caster the simulated scans use (their hits differ in the last bits)."""
+    import trimesh
+    import trimesh.ray
+
+    return {"trimesh": trimesh.__version__, "ray": "embree" if trimesh.ray.has_embree else "triangle"}
 
 
-def _load_cached(file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict] | None:
-    try:
-        with np.load(file, allow_pickle=False) as z:
-            v, f, w = z["vertices"], z["faces"], z["weights"]
-            meta = json.loads(str(z["meta"])) if "meta" in z else {}
-        Surface(v, f, w)  # validates shapes and values
-        return v, f, w, meta
-    except Exception as err:  # corrupted, truncated, stale layout: rebuild
-        warnings.warn(f"default_hand: ignoring unreadable cache file {file} ({err}); rebuilding", stacklevel=3)
-        return None
+def _cache_key(settings: dict[str, Any]) -> dict[str, Any]:
+    """Everything a cached default surface depends on (see `jaxhand.surface_cache`)."""
+    from .surface_cache import CACHE_FORMAT
 
-
-def _save_cached(file: Path, v, f, w, meta: dict) -> None:
-    try:
-        file.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(file) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, vertices=v, faces=f, weights=w, meta=np.array(json.dumps(meta, default=repr)))
-    except OSError as err:  # read-only home and the like: run uncached
-        warnings.warn(f"default_hand: could not write the cache file {file} ({err})", stacklevel=3)
+    key = {"format": CACHE_FORMAT, "version": _package_version(), "data": _data_digest(), **settings}
+    if settings.get("source") == "scan":
+        key["backend"] = _ray_backend()
+    return key
 
 
 def _builder():
@@ -264,7 +424,6 @@ def _build_surface(method: str | None, settings: dict[str, Any]) -> tuple[np.nda
     import trimesh
 
     from .scan import scan_replica
-    from .skeleton import default_data_path, default_skeleton
 
     surface_from_scans = _builder()
     replica = trimesh.load(default_data_path("right.glb"), force="mesh", process=False)
@@ -279,11 +438,8 @@ def _build_surface(method: str | None, settings: dict[str, Any]) -> tuple[np.nda
 
 
 def _glb_surface() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    from .gltf import gltf_rest_vertices, read_gltf_skin
-    from .skeleton import default_data_path
-
     s = read_gltf_skin(default_data_path("right.glb"))
-    return gltf_rest_vertices(s), s.faces, s.frame_weights(), {"source": "gltf"}
+    return gltf_rest_vertices(s), s.faces, skin_frame_weights(s), {"source": "gltf"}
 
 
 def default_hand(
@@ -299,9 +455,10 @@ def default_hand(
     `default_skeleton()`, `default_dynamics()` and `default_limits()`.
 
     The built surface is cached on disk (`cache_dir()`, overridable with ``$JAXHAND_CACHE_DIR``),
-    keyed by the settings, the package version, the vendored file and the source of the builder,
-    so a second call (in any process) only reads a small ``.npz``. A corrupted cache file is
-    rebuilt (with a warning).
+    keyed by the settings, the package version, the vendored file, the source of the builder and
+    the ray backend, with a content hash of its arrays, so a second call (in any process) only
+    reads a small ``.npz``. A cache file that is corrupted, stale or altered is rebuilt (with a
+    warning); see `jaxhand.surface_cache`.
 
     **Arguments:**
 
@@ -318,7 +475,6 @@ def default_hand(
     """
     from .dynamics import default_dynamics
     from .limits import default_limits
-    from .skeleton import default_skeleton
 
     if source not in ("scan", "gltf"):
         raise ValueError(f"default_hand: source must be 'scan' or 'gltf', got {source!r}")
@@ -330,13 +486,13 @@ def default_hand(
         source = "gltf"
     if source == "gltf" and (method is not None or settings):
         raise ValueError("default_hand: method and scan settings apply only to source='scan'")
-    key_settings = {"source": source, "method": method, **settings}
-    file = cache_dir() / f"default_hand-{_cache_key(key_settings)}.npz"
-    loaded = _load_cached(file) if cache and file.exists() else None
+    key = _cache_key({"source": source, "method": method, **settings})
+    file = cache_file("default_hand", key)
+    loaded = load_surface(file, key) if cache else None
     if loaded is None:
         loaded = _build_surface(method, settings) if source == "scan" else _glb_surface()
         if cache:
-            _save_cached(file, *loaded)
+            save_surface(file, *loaded[:3], key, loaded[3])
     v, f, w, _ = loaded
     dtype = dtype or jnp.result_type(float)
     surface = Surface(jnp.asarray(v, dtype), f, jnp.asarray(w, dtype))

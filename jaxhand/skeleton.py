@@ -38,9 +38,12 @@ from importlib import resources
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+
+from .gltf import WEBXR_JOINT_NAMES, webxr_joint_frames
 
 FINGERS: tuple[str, ...] = ("T", "I", "M", "R", "L")
 FINGER_NAMES: dict[str, str] = {"T": "thumb", "I": "index", "M": "middle", "R": "ring", "L": "little"}
@@ -84,19 +87,6 @@ N_JOINTS = len(JOINT_NAMES)
 N_DOF = len(DOF_NAMES)
 N_TIPS = len(TIP_NAMES)
 N_KEYPOINTS = N_JOINTS + N_TIPS
-
-WEBXR_JOINT_NAMES: tuple[str, ...] = ("wrist",) + tuple(
-    f"{prefix}-{part}"
-    for prefix, parts in [
-        ("thumb", ("metacarpal", "phalanx-proximal", "phalanx-distal", "tip")),
-        *[
-            (f"{name}-finger", ("metacarpal", "phalanx-proximal", "phalanx-intermediate", "phalanx-distal", "tip"))
-            for name in ("index", "middle", "ring", "pinky")
-        ],
-    ]
-    for part in parts
-)
-"""The 25 WebXR hand joints, in the order of `Kinematics.keypoints`."""
 
 KEYPOINT_NAMES: tuple[str, ...] = ("W",) + tuple(
     name for f in FINGERS for name in [f"{f}{j}" for j in range(1, _N_FINGER_JOINTS[f] + 1)] + [f"{f}_tip"]
@@ -183,6 +173,11 @@ class Skeleton(eqx.Module):
                 raise ValueError(f"Skeleton.{name}: expected shape {shape}, got {tuple(jnp.shape(getattr(self, name)))}")
         if self.side not in ("right", "left"):
             raise ValueError(f"Skeleton.side: expected 'right' or 'left', got {self.side!r}")
+        for name in ("offsets", "rest_rotations", "tip_offsets"):
+            value = getattr(self, name)
+            # Concrete arrays are checked here; traced ones by `forward_kinematics` (eqx.error_if).
+            if not isinstance(value, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(value))):
+                raise ValueError(f"Skeleton.{name} contains NaN or inf")
 
     @property
     def abduction_sign(self) -> float:
@@ -191,10 +186,17 @@ class Skeleton(eqx.Module):
 
     def length(self) -> Array:
         """Hand length at rest [m]: wrist to middle fingertip."""
-        from .kinematics import forward_kinematics
-
-        fk = forward_kinematics(self, jnp.zeros(N_DOF, self.offsets.dtype))
-        return jnp.linalg.norm(fk.tips[FINGERS.index("M")] - fk.positions[0])
+        # The rest chain W, M1..M4, M_tip composed here (theta = 0 turns no joint), so that the
+        # skeleton does not depend on the kinematics module (which depends on it).
+        tip = FINGERS.index("M")
+        chain = [TIP_PARENTS[tip]]
+        while PARENTS[chain[-1]] > 0:
+            chain.append(PARENTS[chain[-1]])
+        rot, pos = self.rest_rotations[0], self.offsets[0]
+        for j in reversed(chain):
+            pos = pos + rot @ self.offsets[j]
+            rot = rot @ self.rest_rotations[j]
+        return jnp.linalg.norm(rot @ self.tip_offsets[tip] + pos - self.offsets[0])
 
     def scaled(self, factor: float | None = None, *, length: float | None = None) -> Skeleton:
         """The same hand scaled about its wrist, by `factor` or to a hand `length` [m]
@@ -202,11 +204,11 @@ class Skeleton(eqx.Module):
         if (factor is None) == (length is None):
             raise ValueError("scaled: give exactly one of factor= or length=")
         if length is not None:
-            if not length > 0:
-                raise ValueError(f"scaled: length must be positive, got {length}")
+            if not (np.isfinite(length) and length > 0):
+                raise ValueError(f"scaled: length must be positive and finite [m], got {length}")
             factor = length / self.length()
-        elif not factor > 0:
-            raise ValueError(f"scaled: factor must be positive, got {factor}")
+        elif not (np.isfinite(factor) and factor > 0):
+            raise ValueError(f"scaled: factor must be positive and finite, got {factor}")
         offsets = self.offsets.at[1:].multiply(factor)
         return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, self.tip_offsets * factor))
 
@@ -220,58 +222,6 @@ class Skeleton(eqx.Module):
         offsets = jnp.concatenate([(s @ self.offsets[0])[None], self.offsets[1:] @ s], axis=0)
         rest = jnp.concatenate([(s @ self.rest_rotations[0] @ s)[None], s @ self.rest_rotations[1:] @ s], axis=0)
         return Skeleton(offsets, rest, self.tip_offsets @ s, side="left" if self.side == "right" else "right")
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def webxr_joint_frames(path) -> dict[str, np.ndarray]:
-    """World-frame 4x4 transforms of the WebXR-named joints of a glTF file's default scene.
-
-    Node transforms are composed through the node hierarchy (translation, rotation, scale or
-    ``matrix``). Raises `ValueError` naming the WebXR joints the file lacks.
-    """
-    import pygltflib
-
-    gltf = pygltflib.GLTF2().load(str(path))
-    parent = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
-
-    def local(n) -> np.ndarray:
-        if n.matrix is not None and len(n.matrix) == 16:
-            return np.asarray(n.matrix, float).reshape(4, 4).T  # glTF stores column-major
-        m = np.eye(4)
-        m[:3, :3] = _quat_to_matrix(n.rotation) if n.rotation is not None else np.eye(3)
-        m[:3, :3] = m[:3, :3] * np.asarray(n.scale if n.scale is not None else [1, 1, 1], float)
-        m[:3, 3] = n.translation if n.translation is not None else 0.0
-        return m
-
-    def world(i: int) -> np.ndarray:
-        m = local(gltf.nodes[i])
-        while i in parent:
-            i = parent[i]
-            m = local(gltf.nodes[i]) @ m
-        return m
-
-    by_name = {n.name: i for i, n in enumerate(gltf.nodes)}
-    missing = [n for n in WEBXR_JOINT_NAMES if n not in by_name]
-    if missing:
-        raise ValueError(f"glTF file {path}: missing WebXR hand joints {missing}")
-    frames = {}
-    for name in WEBXR_JOINT_NAMES:
-        m = world(by_name[name])
-        # Drop any scale (the file stores 0.99999994 and the like): joint frames are rigid.
-        u, _, vt = np.linalg.svd(m[:3, :3])
-        m[:3, :3] = u @ vt
-        frames[name] = m
-    return frames
 
 
 def skeleton_from_webxr_frames(frames: dict[str, np.ndarray], side: Literal["right", "left"] = "right") -> Skeleton:

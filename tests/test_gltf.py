@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhand.gltf import load_gltf_hand, read_gltf_skin, webxr_joint_to_frame
+from jaxhand.gltf import read_gltf_skin
+from jaxhand.hand import load_gltf_hand, skin_frame_weights, webxr_joint_to_frame
 from jaxhand.skeleton import JOINT_NAMES, default_data_path
 
 RIGHT = default_data_path("right.glb")
@@ -75,7 +76,7 @@ def test_reader_keeps_file_data():
     s = read_gltf_skin(RIGHT)
     assert s.positions.shape == (1360, 3) and s.faces.shape == (2314, 3) and s.faces.dtype == np.int32
     assert s.joint_names[0] == "wrist" and len(s.joint_names) == 25
-    w = s.frame_weights()
+    w = skin_frame_weights(s)
     assert w.shape == (1360, 20)
     np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
     # file weights land on the frames of the same names
@@ -91,7 +92,7 @@ def test_tip_weights_go_to_the_last_joint():
     s = read_gltf_skin(RIGHT)
     joints = s.joints.copy()
     joints[0] = s.joint_names.index("pinky-finger-tip")
-    w = dataclasses.replace(s, joints=joints).frame_weights()
+    w = skin_frame_weights(dataclasses.replace(s, joints=joints))
     assert w[0, JOINT_NAMES.index("L4")] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="not a WebXR hand joint name"):
         webxr_joint_to_frame("elbow")
@@ -101,7 +102,7 @@ def test_weights_on_foreign_joints_raise():
     s = read_gltf_skin(RIGHT)
     names = ("forearm",) + s.joint_names[1:]
     with pytest.raises(ValueError, match=r"skin weights on joints that are not WebXR hand joints: \['forearm'\]"):
-        dataclasses.replace(s, joint_names=names).frame_weights()
+        skin_frame_weights(dataclasses.replace(s, joint_names=names))
 
 
 def test_posed_single_joint_vertices_move_rigidly():
@@ -181,4 +182,282 @@ def test_reads_gltf_json_with_embedded_buffers(tmp_path):
     a, b = read_gltf_skin(tmp_path / "right.gltf"), read_gltf_skin(RIGHT)
     np.testing.assert_array_equal(a.positions, b.positions)
     np.testing.assert_array_equal(a.faces, b.faces)
-    np.testing.assert_array_equal(a.frame_weights(), b.frame_weights())
+    np.testing.assert_array_equal(skin_frame_weights(a), skin_frame_weights(b))
+
+
+# ------------------------------------------------------------------------------------------
+# Hostile and broken files (issue 13, items 8-11): a hand or one clear GltfError, never a hang
+# ------------------------------------------------------------------------------------------
+
+import contextlib  # noqa: E402
+import json  # noqa: E402
+import signal  # noqa: E402
+import struct  # noqa: E402
+
+from jaxhand.gltf import GltfError, read_gltf, webxr_joint_frames  # noqa: E402
+
+
+@contextlib.contextmanager
+def time_limit(seconds: float):
+    """Fail (instead of hanging the suite) if the block runs longer than `seconds`."""
+
+    def on_alarm(signum, frame):
+        raise TimeoutError(f"took longer than {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def glb_parts(path=RIGHT) -> tuple[dict, bytes]:
+    data = open(path, "rb").read()
+    n = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20 : 20 + n])
+    m = struct.unpack_from("<I", data, 20 + n)[0]
+    return doc, data[28 + n : 28 + n + m]
+
+
+def glb_bytes(doc: dict, blob: bytes) -> bytes:
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    blob = blob + b"\0" * (-len(blob) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(blob), 0x004E4942) + blob
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
+
+
+def write_glb(path, doc, blob):
+    path.write_bytes(glb_bytes(doc, blob))
+    return path
+
+
+def _node(doc, name):
+    return next(i for i, n in enumerate(doc["nodes"]) if n.get("name") == name)
+
+
+def _assert_clear(path, match, loader=None):
+    loader = loader or load_gltf_hand
+    with time_limit(20.0), pytest.raises(GltfError, match=match) as info:
+        loader(path)
+    assert str(path) in str(info.value)  # names the file
+    assert isinstance(info.value, ValueError)
+    return info.value
+
+
+def test_round_trip_of_the_test_writer(tmp_path):
+    doc, blob = glb_parts()
+    hand = load_gltf_hand(write_glb(tmp_path / "same.glb", doc, blob))
+    np.testing.assert_array_equal(np.asarray(hand.surface.vertices), np.asarray(load_gltf_hand(RIGHT).surface.vertices))
+
+
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("cycle", r"cycle through nodes"),
+        ("two_parents", r"node \d+ has two parents"),
+        ("self_child", r"lists itself as its child"),
+        ("listed_twice", r"node \d+ has two parents"),
+        ("child_out_of_range", r"children: index 999 is out of range"),
+    ],
+)
+def test_node_hierarchy_must_be_a_tree(tmp_path, case, match):
+    """Item 8: a cycle once made load_gltf_hand spin forever in the node parser."""
+    doc, blob = glb_parts()
+    nodes = doc["nodes"]
+    arm = next(i for i, n in enumerate(nodes) if n.get("name") == "Armature")
+    a, b = _node(doc, "index-finger-metacarpal"), _node(doc, "index-finger-phalanx-proximal")
+    if case == "cycle":  # a loop no root reaches: each node has one parent, in the loop
+        nodes[arm]["children"] = [c for c in nodes[arm]["children"] if c not in (a, b)]
+        nodes[a]["children"], nodes[b]["children"] = [b], [a]
+    elif case == "two_parents":
+        nodes[_node(doc, "thumb-tip")]["children"] = [_node(doc, "wrist")]
+    elif case == "self_child":
+        nodes[a]["children"] = [a]
+    elif case == "listed_twice":
+        nodes[arm]["children"] = nodes[arm]["children"] + [a]
+    elif case == "child_out_of_range":
+        nodes[a]["children"] = [999]
+    path = write_glb(tmp_path / f"{case}.glb", doc, blob)
+    _assert_clear(path, match)
+    _assert_clear(path, match, loader=webxr_joint_frames)
+
+
+def _gltf_with_buffer_uri(folder, uri, blob):
+    doc, _ = glb_parts()
+    doc["buffers"] = [{"byteLength": len(blob), "uri": uri}]
+    path = folder / "hand.gltf"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize(
+    "uri",
+    [
+        "/etc/passwd",
+        "../../../../etc/hostname",
+        "..%2F..%2F..%2Fetc%2Fhostname",
+        "sub/../../outside.bin",
+        "sub/../hand.bin",  # stays inside, but any '..' is refused (simpler to audit)
+        "file:///etc/passwd",
+        "http://127.0.0.1:1/hand.bin",
+        "//host/share/hand.bin",
+        "C:/Windows/hand.bin",
+        "hand.bin?x=1",
+        "link.bin",
+    ],
+)
+def test_buffer_uris_stay_inside_the_folder(tmp_path, uri):
+    """Item 9: absolute paths, `..` escapes, links out of the folder and other schemes."""
+    _, blob = glb_parts()
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(blob)
+    folder = tmp_path / "model"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "link.bin").symlink_to(outside)
+    path = _gltf_with_buffer_uri(folder, uri, blob)
+    _assert_clear(path, r"refused|links outside the glTF file's folder")
+
+
+@pytest.mark.parametrize("uri", ["hand.bin", "sub/hand.bin", "./sub/hand.bin", "hand%20data.bin", "inner.bin"])
+def test_relative_buffer_uris_inside_the_folder_load(tmp_path, uri):
+    _, blob = glb_parts()
+    (tmp_path / "sub").mkdir()
+    for name in ("hand.bin", "sub/hand.bin", "hand data.bin"):
+        (tmp_path / name).write_bytes(blob)
+    (tmp_path / "inner.bin").symlink_to(tmp_path / "sub" / "hand.bin")  # a link that stays inside
+    hand = load_gltf_hand(_gltf_with_buffer_uri(tmp_path, uri, blob))
+    assert hand.surface.num_vertices == 1360
+
+
+def test_missing_buffer_file(tmp_path):
+    _, blob = glb_parts()
+    _assert_clear(_gltf_with_buffer_uri(tmp_path, "nothing.bin", blob), r"does not exist beside the glTF file")
+
+
+def _truncations():
+    data = RIGHT.read_bytes()
+    return [0, 3, 11, 12, 19, 20, 100, 1000, 2000, len(data) // 2, len(data) - 1]
+
+
+@pytest.mark.parametrize("n", _truncations())
+def test_truncated_files(tmp_path, n):
+    """Item 10: one GltfError, never struct.error, JSONDecodeError or a NumPy buffer error."""
+    path = tmp_path / "cut.glb"
+    path.write_bytes(RIGHT.read_bytes()[:n])
+    _assert_clear(path, r"empty|truncated|malformed|not a glTF 2.0 file|JSON")
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"", "the file is empty"),
+        (bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8)), "malformed|not valid UTF-8"),
+        (b"glTF" + bytes(np.random.default_rng(1).integers(0, 256, 5000, dtype=np.uint8)), "GLB|truncated|chunk"),
+        (b"[1, 2, 3]", "the JSON must be an object, got list"),
+        (b'{"asset": {"version": "1.0"}}', r"not a glTF 2.0 file"),
+        (b"\xff\xfe{}", "not valid UTF-8"),
+        (b"[" * 100000 + b"]" * 100000, "nested too deeply|must be an object"),
+        (b'{"asset": {"version": "2.0"}, "nodes": 5}', "'nodes' must be an array"),
+        (b'{"asset": {"version": "2.0"}, "nodes": []}', "missing WebXR hand joints"),
+    ],
+)
+def test_random_and_malformed_files(tmp_path, content, match):
+    path = tmp_path / "bad.gltf"
+    path.write_bytes(content)
+    _assert_clear(path, match)
+
+
+def test_glb_with_a_non_utf8_json_chunk(tmp_path):
+    data = bytearray(RIGHT.read_bytes())
+    data[25] = 0xFF  # inside the JSON chunk
+    path = tmp_path / "bad.glb"
+    path.write_bytes(bytes(data))
+    _assert_clear(path, "not valid UTF-8")
+
+
+def _set_float(blob: bytes, doc: dict, accessor: int, element: int, value: float) -> bytes:
+    acc = doc["accessors"][accessor]
+    view = doc["bufferViews"][acc["bufferView"]]
+    offset = view.get("byteOffset", 0) + acc.get("byteOffset", 0) + 4 * element
+    out = bytearray(blob)
+    struct.pack_into("<f", out, offset, value)
+    return bytes(out)
+
+
+@pytest.mark.parametrize("what", ["position", "inverse_bind", "normal", "weight"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_nan_in_binary_data_is_refused(tmp_path, what, value):
+    """Item 11: a NaN position or inverse bind matrix once loaded silently."""
+    doc, blob = glb_parts()
+    prim = doc["meshes"][0]["primitives"][0]["attributes"]
+    accessor = {
+        "position": prim["POSITION"],
+        "normal": prim["NORMAL"],
+        "weight": prim["WEIGHTS_0"],
+        "inverse_bind": doc["skins"][0]["inverseBindMatrices"],
+    }[what]
+    path = write_glb(tmp_path / "nan.glb", doc, _set_float(blob, doc, accessor, 7, value))
+    _assert_clear(path, rf"accessor {accessor} .* contains NaN or infinite values")
+
+
+@pytest.mark.parametrize("field, value", [("translation", [float("nan"), 0.0, 0.0]), ("rotation", [0.0, float("inf"), 0.0, 1.0]),
+                                          ("scale", [1.0, float("nan"), 1.0]), ("rotation", [0.0, 0.0, 0.0, 0.0]),
+                                          ("scale", [0.0, 0.0, 0.0]), ("scale", [-1.0, 1.0, 1.0]), ("translation", [1, 2]),
+                                          ("translation", "up"), ("matrix", [1.0] * 16)])
+def test_bad_joint_transforms_are_refused(tmp_path, field, value):
+    """Item 11: a NaN joint translation once loaded (and flipped the detected side)."""
+    doc, blob = glb_parts()
+    node = doc["nodes"][_node(doc, "middle-finger-phalanx-proximal")]
+    node.pop("matrix", None)
+    node[field] = value
+    path = write_glb(tmp_path / "bad_node.glb", doc, blob)
+    _assert_clear(path, r"NaN or infinite|zero quaternion|degenerate|mirroring|array of \d numbers|not an affine transform")
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d["accessors"][0].update(count=10**9), r"elements need \d+ bytes"),
+        (lambda d: d["bufferViews"][0].update(byteOffset=10**8), r"run past buffer 0"),
+        (lambda d: d["accessors"][0].update(componentType=5121), r"componentType 5121"),
+        (lambda d: d["accessors"][0].update(type="VEC2"), r"type 'VEC2'"),
+        (lambda d: d["accessors"][0].update(bufferView=99), r"bufferViews index 99 is out of range"),
+        (lambda d: d["accessors"][0].update(sparse={"count": 1}), r"sparse accessors are not supported"),
+        (lambda d: d["accessors"][5].update(count=7), r"has 7 indices, not a positive multiple of 3"),
+        (lambda d: d["skins"][0].update(joints=[0, 0]), r"lists a node twice"),
+        (lambda d: d["skins"][0].update(joints=[]), r"joints must be a non-empty array"),
+        (lambda d: d["nodes"][_node(d, "thumb-tip")].update(name="wrist"), r"two nodes are named 'wrist'"),
+        (lambda d: d["meshes"][0]["primitives"][0].update(mode=1), r"only triangles"),
+        (lambda d: d["meshes"][0]["primitives"][0]["attributes"].pop("WEIGHTS_0"), r"no WEIGHTS_0 attribute"),
+        (lambda d: d["buffers"][0].update(byteLength=10**7), r"truncated, byteLength is 10000000"),
+        (lambda d: d["skins"][0].update(inverseBindMatrices=0), r"type 'VEC3', expected one of \('MAT4',\)"),
+    ],
+)
+def test_malformed_skins_and_accessors(tmp_path, edit, match):
+    doc, blob = glb_parts()
+    edit(doc)
+    _assert_clear(write_glb(tmp_path / "bad.glb", doc, blob), match)
+
+
+def test_out_of_range_indices_in_the_binary(tmp_path):
+    doc, blob = glb_parts()
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["indices"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    out = bytearray(blob)
+    struct.pack_into("<H", out, view.get("byteOffset", 0) + 10, 60000)
+    _assert_clear(write_glb(tmp_path / "idx.glb", doc, bytes(out)), r"index 60000 is past its 1360 vertices")
+    doc, blob = glb_parts()
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["JOINTS_0"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    out = bytearray(blob)
+    out[view.get("byteOffset", 0) + 2] = 200
+    _assert_clear(write_glb(tmp_path / "joint.glb", doc, bytes(out)), r"JOINTS_0 indexes joint 200")
+
+
+def test_read_gltf_reports_what_it_read():
+    doc = read_gltf(RIGHT)
+    assert len(doc.buffers) == 1 and len(doc.buffers[0]) == doc.json["buffers"][0]["byteLength"]
+    assert len(doc.items("nodes")) == 27

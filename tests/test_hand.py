@@ -11,8 +11,7 @@ from jax.test_util import check_grads
 
 import jaxhand.hand as hand_mod
 from jaxhand.equilibrium import complete_posture, natural_posture
-from jaxhand.gltf import load_gltf_hand
-from jaxhand.hand import Hand, default_hand, export_mesh
+from jaxhand.hand import Hand, default_hand, export_mesh, load_gltf_hand
 from jaxhand.skeleton import default_data_path, dof_index
 from jaxhand.surface import Surface
 
