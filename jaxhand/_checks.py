@@ -8,7 +8,13 @@ same kind of message; a solver that fails reports it in its result and raises on
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
+
+RIGID_TOL = 1e-4
+"""Largest entry of ``|RᵀR − I|`` (and of the last row's difference from (0, 0, 0, 1)) accepted
+for a rigid 4x4 transform; loose enough for rotations built in float64 and stored in float32."""
 
 
 def check_trailing_shape(name: str, x, trailing: tuple[int, ...]) -> None:
@@ -34,3 +40,33 @@ def check_positive(name: str, x):
 def check_nonnegative(name: str, x):
     x = check_finite(name, x)
     return eqx.error_if(x, jnp.any(x < 0), f"{name} must be non-negative")
+
+
+def is_concrete(x) -> bool:
+    """True unless `x` is being traced (inside jit, vmap or grad)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_rigid(name: str, x, tol: float = RIGID_TOL) -> None:
+    """Raise `ValueError` unless the concrete (*batch, 4, 4) array `x` holds finite rigid
+    transforms: ``RᵀR = I`` and ``det R = +1`` within `tol`, last row (0, 0, 0, 1)."""
+    m = np.asarray(x, dtype=np.float64)
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{name} contains NaN or inf")
+    r = m[..., :3, :3]
+    ortho = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max(initial=0.0)
+    bottom = np.abs(m[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+    if ortho > tol or bottom > tol or (r.size and np.linalg.det(r).min() < 0):
+        raise ValueError(
+            f"{name}: expected rigid 4x4 transforms (orthonormal rotation with det +1, last row 0 0 0 1, "
+            f"within {tol:g}); worst |RᵀR − I| = {ortho:.3g}, last row off by {bottom:.3g}"
+        )
+
+
+def check_dynamics(dyn, name: str = "dyn"):
+    """`dyn.checked()` (values checked under jit too), or `ValueError` if `dyn` is not a
+    `jaxhand.Dynamics` (duck-typed: this module sits below `jaxhand.dynamics`)."""
+    checked = getattr(dyn, "checked", None)
+    if checked is None or not hasattr(dyn, "stiffness"):
+        raise ValueError(f"{name}: expected a jaxhand Dynamics, got {type(dyn).__name__}")
+    return checked()

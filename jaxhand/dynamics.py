@@ -196,6 +196,9 @@ def make_dynamics(stiffness, couplings, dtype=None, *, rest=None) -> Dynamics:
     couplings (lines through the origin, c = 0); `rest`: the springs' rest posture θ₀ as a
     ``{dof_name: angle_rad}`` dict (others 0) or a (25,) array [rad], default 0."""
     if isinstance(stiffness, dict):
+        missing, unknown = [n for n in DOF_NAMES if n not in stiffness], sorted(set(stiffness) - set(DOF_NAMES), key=str)
+        if missing or unknown:
+            raise ValueError(f"make_dynamics: the stiffness dict needs exactly the 25 DOF names; missing {missing}, unknown {unknown}")
         stiffness = np.array([stiffness[n] for n in DOF_NAMES], float)
     if isinstance(rest, dict):
         rest_arr = np.zeros(N_DOF)

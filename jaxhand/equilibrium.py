@@ -27,7 +27,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_finite, check_trailing_shape
+from ._checks import check_dynamics, check_finite, check_trailing_shape
 from .dynamics import Dynamics
 from .limits import JointLimits
 from .skeleton import N_DOF, dof_index
@@ -174,9 +174,9 @@ def natural_posture(
     """
     tau_hat = jnp.asarray(tau_hat)
     check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
+    dyn = check_dynamics(dyn)
     dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
     tau_hat = tau_hat.astype(dtype)
-    dyn = dyn.checked()
     h = dyn.hessian().astype(dtype)
     lower, upper = _prepare_limits(limits, dtype)
     if lower is None:
@@ -187,7 +187,7 @@ def natural_posture(
         # (the triangular solve's column-major output made that loop about 5x slower on CPU).
         h_inv = 0.5 * (h_inv + h_inv.T)
         theta = _rows_times(tau_hat, h_inv, h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype)))
-        return eqx.error_if(theta, ~jnp.isfinite(jnp.sum(tau_hat)), "tau_hat contains NaN or inf")
+        return eqx.error_if(theta, ~jnp.all(jnp.isfinite(tau_hat)), "tau_hat contains NaN or inf")
     tau_hat = check_finite("tau_hat", tau_hat)
     b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)
@@ -227,6 +227,7 @@ def complete_posture(
     check_trailing_shape("known_mask", known_mask, (N_DOF,))
     if known_mask.dtype != jnp.bool_:
         raise ValueError(f"known_mask: expected a boolean array, got dtype {known_mask.dtype}")
+    dyn = check_dynamics(dyn)
     dtype = jnp.result_type(known_values.dtype, dyn.stiffness.dtype, float)
     known_values = check_finite("known_values", jnp.where(known_mask, known_values, 0.0)).astype(dtype)
     batch = known_mask.shape[:-1]
@@ -237,7 +238,6 @@ def complete_posture(
         check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
         tau_hat = check_finite("tau_hat", tau_hat).astype(dtype)
         batch = jnp.broadcast_shapes(batch, tau_hat.shape[:-1])
-    dyn = dyn.checked()
     h = dyn.hessian().astype(dtype)
     b = dyn.rhs(tau_hat)
     lower, upper = _prepare_limits(limits, dtype)

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import check_finite, check_trailing_shape
+from ._checks import check_finite, check_rigid, check_trailing_shape, is_concrete
 from .skeleton import (
     DOF_AXIS,
     DOF_JOINT,
@@ -151,7 +151,6 @@ def _fk_kernel(skeleton: Skeleton, theta: Float[Array, "25 B"], root: Float[Arra
     return jnp.moveaxis(transforms, -1, 0), jnp.moveaxis(tips, -1, 0)
 
 
-@eqx.filter_jit
 def forward_kinematics(
     skeleton: Skeleton,
     theta: Float[Array, "*batch 25"],
@@ -167,16 +166,36 @@ def forward_kinematics(
       world origin), for instance the hand's pose in a camera rig.
 
     **Returns:** a `Kinematics` with `transforms` (*batch, 20, 4, 4) and `tips` (*batch, 5, 3).
+
+    **Raises:** `ValueError` for wrong shapes (while tracing); for NaN or inf in `theta`,
+    `root` or the skeleton's leaves (under jit too, `eqx.error_if`); and, when `root` is
+    concrete (not traced), for a root that is not rigid within `jaxhand._checks.RIGID_TOL` (1e-4) (orthonormal rotation,
+    det +1, last row 0 0 0 1). A traced root is only checked to be finite: inside your own jit,
+    keep it rigid yourself (e.g. build it from a rotation parametrisation).
     """
+    if root is not None and is_concrete(root):
+        check_trailing_shape("root", root, (4, 4))
+        check_rigid("root", root)
+    return _forward_kinematics(skeleton, theta, root)
+
+
+@eqx.filter_jit
+def _forward_kinematics(skeleton: Skeleton, theta, root) -> Kinematics:
     theta = jnp.asarray(theta)
     check_trailing_shape("theta", theta, (N_DOF,))
     theta = check_finite("theta", theta)
+    skeleton = eqx.tree_at(
+        lambda s: (s.offsets, s.rest_rotations, s.tip_offsets),
+        skeleton,
+        tuple(check_finite(f"skeleton.{n}", getattr(skeleton, n)) for n in ("offsets", "rest_rotations", "tip_offsets")),
+    )
     theta = theta.astype(jnp.result_type(theta.dtype, skeleton.offsets.dtype, float))
     batch = theta.shape[:-1]
     flat = theta.reshape(-1, N_DOF).T
     if root is not None:
         root = jnp.asarray(root, theta.dtype)
         check_trailing_shape("root", root, (4, 4))
+        root = check_finite("root", root)
         root = jnp.moveaxis(jnp.broadcast_to(root, batch + (4, 4)).reshape(-1, 4, 4), 0, -1)
     transforms, tips = _fk_kernel(skeleton, flat, root)
     return Kinematics(transforms.reshape(batch + (N_JOINTS, 4, 4)), tips.reshape(batch + (5, 3)))

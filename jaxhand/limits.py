@@ -34,12 +34,24 @@ _DEFAULT_DEG: dict[str, tuple[float, float]] = {
 }
 
 
+def _bad_bounds(lower, upper, xp):
+    """Where a (lower, upper) pair does not describe a non-empty interval of real angles:
+    NaN, lower > upper, or a bound that is infinite on the wrong side (lower = +inf or
+    upper = -inf, e.g. lower = upper = inf, which would clip every angle to infinity)."""
+    return ~(lower <= upper) | (lower == xp.inf) | (upper == -xp.inf)
+
+
 class JointLimits(eqx.Module):
     """Box limits on the 25 joint angles.
 
     **Fields:**
 
     - `lower`, `upper`: (25,) bounds [rad]; ``-inf`` / ``inf`` leave a side open.
+
+    Each DOF's bounds must satisfy ``lower <= upper``, with ``lower < +inf`` and
+    ``upper > -inf`` (an infinite bound can only leave its own side open) and no NaN;
+    ``lower == upper`` (finite) fixes the DOF. Checked at construction when the arrays are
+    concrete and, inside jit, by `checked` (which `natural_posture` and `complete_posture` call).
     """
 
     lower: Float[Array, "25"]
@@ -53,15 +65,21 @@ class JointLimits(eqx.Module):
             lo, hi = np.asarray(self.lower), np.asarray(self.upper)
         except Exception:  # traced: checked by `checked()` inside jit instead
             return
-        bad = np.flatnonzero(~(lo <= hi))
+        bad = np.flatnonzero(_bad_bounds(lo, hi, np))
         if bad.size:
-            names = ", ".join(DOF_NAMES[i] for i in bad)
-            raise ValueError(f"JointLimits: lower > upper (or NaN) at {names}")
+            names = ", ".join(f"{DOF_NAMES[i]} ({lo[i]:g}, {hi[i]:g})" for i in bad)
+            raise ValueError(
+                f"JointLimits: lower > upper (or NaN, or a bound infinite on the wrong side) at {names}; "
+                "each DOF needs lower <= upper, lower < +inf and upper > -inf"
+            )
 
     def checked(self) -> JointLimits:
-        """Self, raising under jit if any lower bound exceeds its upper bound."""
-        bad = ~(self.lower <= self.upper)
-        return JointLimits(eqx.error_if(self.lower, jnp.any(bad), "limits: lower > upper"), self.upper)
+        """Self, raising under jit too if a bound pair is invalid (see the class docstring)."""
+        bad = _bad_bounds(self.lower, self.upper, jnp)
+        return JointLimits(
+            eqx.error_if(self.lower, jnp.any(bad), "limits: lower > upper (or NaN, or a bound infinite on the wrong side)"),
+            self.upper,
+        )
 
     def clip(self, theta: Float[Array, "*batch 25"]) -> Float[Array, "*batch 25"]:
         return jnp.clip(theta, self.lower, self.upper)
@@ -71,10 +89,23 @@ class JointLimits(eqx.Module):
 
     @classmethod
     def from_degrees(cls, ranges: dict[str, tuple[float, float]], dtype=None) -> JointLimits:
-        """Limits from ``{dof_name: (lower_deg, upper_deg)}``; DOF not named are unbounded."""
+        """Limits from ``{dof_name: (lower_deg, upper_deg)}``; DOF not named are unbounded.
+
+        **Raises:** `ValueError` for an unknown DOF name, a value that is not a pair of numbers,
+        or bounds that are invalid (see the class docstring).
+        """
+        if not isinstance(ranges, dict):
+            raise ValueError(f"JointLimits.from_degrees: expected a dict {{dof_name: (lower_deg, upper_deg)}}, got {type(ranges).__name__}")
         unknown = set(ranges) - set(DOF_NAMES)
         if unknown:
-            raise ValueError(f"JointLimits.from_degrees: unknown DOF names {sorted(unknown)}")
+            raise ValueError(f"JointLimits.from_degrees: unknown DOF names {sorted(unknown, key=str)}")
+        for name, pair in ranges.items():
+            try:
+                ok = len(pair) == 2 and all(np.isscalar(b) and np.isreal(b) and not isinstance(b, (bool, str)) for b in pair)
+            except TypeError:
+                ok = False
+            if not ok:
+                raise ValueError(f"JointLimits.from_degrees: {name} must be a pair (lower_deg, upper_deg) of numbers, got {pair!r}")
         lo = np.array([np.deg2rad(ranges[n][0]) if n in ranges else -np.inf for n in DOF_NAMES])
         hi = np.array([np.deg2rad(ranges[n][1]) if n in ranges else np.inf for n in DOF_NAMES])
         dtype = dtype or jnp.result_type(float)

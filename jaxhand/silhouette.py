@@ -65,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from ._checks import check_finite
 from .camera import Camera, stack_views
 
 __all__ = [
@@ -125,6 +126,7 @@ def _check_mesh(vertices, faces):
         raise ValueError(f"vertices must have shape (*batch, V, 3) with V >= 1, got {vertices.shape}")
     if not jnp.issubdtype(vertices.dtype, jnp.floating):
         vertices = vertices.astype(float)
+    vertices = check_finite("vertices", vertices)  # a NaN vertex would silently drop its faces
     if isinstance(faces, jax.core.Tracer):
         if faces.ndim != 2 or faces.shape[-1] != 3 or not jnp.issubdtype(faces.dtype, jnp.integer):
             raise ValueError(f"faces must be an (F, 3) integer array, got {faces.shape} {faces.dtype}")

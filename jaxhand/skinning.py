@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._checks import check_finite
 from .surface import NUM_FRAMES, Surface
 
 __all__ = ["skin", "blend_features"]
@@ -53,6 +54,9 @@ def skin(surface: Surface, transforms: Float[Array, "*batch 20 4 4"]) -> Float[A
       the bottom row is assumed to be (0, 0, 0, 1).
 
     **Returns:** `(*batch, V, 3)` posed vertex positions [m] in the world frame.
+
+    **Raises:** `ValueError` for a wrong shape (while tracing) or NaN/inf transforms (under jit
+    too, `eqx.error_if`); the surface's own values are checked when it is built.
     """
     transforms = jnp.asarray(transforms)
     if transforms.ndim < 3 or transforms.shape[-3:] != (NUM_FRAMES, 4, 4):
@@ -60,6 +64,7 @@ def skin(surface: Surface, transforms: Float[Array, "*batch 20 4 4"]) -> Float[A
             f"transforms must have shape (*batch, {NUM_FRAMES}, 4, 4), got {transforms.shape}"
         )
     batch = transforms.shape[:-3]
+    transforms = check_finite("transforms", transforms)
     dtype = jnp.result_type(surface.vertices.dtype, surface.weights.dtype, transforms.dtype)
     x = blend_features(surface).astype(dtype)  # (V, 80)
     # (*batch, 20, 3, 4) -> (*batch, 20, 4, 3) -> (*batch, 80, 3): row 4j+b, column a = T_j[a, b]

@@ -39,8 +39,8 @@ class Surface(eqx.Module):
       and sum to 1.
 
     Constructing one checks shapes (always, also under `jit`) and, when the arrays are concrete,
-    values: faces index existing vertices, weights are non-negative and rows sum to 1 (within
-    1e-4). A violation raises `ValueError` naming the argument.
+    values: vertices are finite, faces index existing vertices, weights are non-negative and
+    rows sum to 1 (within 1e-4). A violation raises `ValueError` naming the argument.
     """
 
     vertices: Float[Array, "V 3"]
@@ -54,8 +54,8 @@ class Surface(eqx.Module):
         - `faces`: `(F, 3)` integer vertex indices (stored as int32).
         - `weights`: `(V, 20)` skinning weights, rows >= 0 summing to 1.
 
-        **Raises:** `ValueError` on a wrong shape, a face index outside `[0, V)`, a negative
-        weight or a weight row that does not sum to 1.
+        **Raises:** `ValueError` on a wrong shape, a NaN or infinite vertex, a face index outside
+        `[0, V)`, a negative weight or a weight row that does not sum to 1.
         """
         vertices = jnp.asarray(vertices)
         weights = jnp.asarray(weights)
@@ -85,6 +85,9 @@ class Surface(eqx.Module):
             lo, hi = int(faces.min()), int(faces.max())
             if lo < 0 or hi >= n:
                 raise ValueError(f"faces index vertices out of range [0, {n}): min {lo}, max {hi}")
+        if _is_concrete(vertices) and n and not np.all(np.isfinite(np.asarray(vertices))):
+            bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(vertices)), axis=1))
+            raise ValueError(f"vertices must be finite: {len(bad)} hold NaN or inf (first {bad[:5].tolist()})")
         if _is_concrete(weights) and n:
             w = np.asarray(weights, dtype=np.float64)
             if not np.all(np.isfinite(w)):
@@ -112,11 +115,13 @@ class Surface(eqx.Module):
 
 
 def _safe_unit(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    # Double-where: a zero vector maps to zero with a zero (not NaN) gradient.
+    # Double-where: a zero vector maps to zero with a zero (not NaN) gradient. NaN (from NaN or
+    # infinite vertices) is not "zero": it propagates, so bad input never reads as a valid
+    # zero normal.
     sq = jnp.sum(v * v, axis=-1, keepdims=True)
     tiny = jnp.finfo(v.dtype).tiny
-    ok = sq > tiny
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    zero = sq <= tiny
+    return jnp.where(zero, 0.0, v / jnp.sqrt(jnp.where(zero, 1.0, sq)))
 
 
 def _vertex_normals_single(vertices: Float[Array, "V 3"], faces: Int[Array, "F 3"]) -> Float[Array, "V 3"]:
@@ -140,7 +145,9 @@ def vertex_normals(
 
     Each vertex normal is the normalized sum of the (unnormalized) normals of its incident
     triangles, so larger triangles count more. Degenerate triangles contribute nothing; a vertex
-    with no (non-degenerate) incident triangle gets the zero vector, with finite gradients.
+    with no (non-degenerate) incident triangle gets the zero vector, with finite gradients. A NaN
+    or infinite vertex gives NaN normals at its own and its neighbours' vertices (never a silent
+    zero).
 
     **Arguments:**
 

@@ -150,6 +150,39 @@ def test_export_errors(glb_hand, tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.parametrize("ext", [".obj", ".ply", ".glb"])
+def test_export_refuses_bad_meshes_and_keeps_the_good_file(glb_hand, tmp_path, ext):
+    """Item 13: NaN vertices, indices past V, negative and fractional indices were written,
+    replacing a good file."""
+    v = np.asarray(glb_hand.surface.vertices)
+    f = np.asarray(glb_hand.faces)
+    good = export_mesh(tmp_path / f"hand{ext}", v, f)
+    before = good.read_bytes()
+    nan_v = v.copy()
+    nan_v[5, 0] = np.nan
+    inf_n = np.ones_like(v)
+    inf_n[3] = np.inf
+    past, negative, fractional = f.copy(), f.copy(), f.astype(float)
+    past[0, 0] = len(v)
+    negative[0, 1] = -1
+    fractional[0, 2] += 0.5
+    cases = [
+        ((nan_v, f, None), r"vertices contain NaN or inf \(1 vertices, first \[5\]\)"),
+        ((v, past, None), rf"faces index vertices out of range \[0, {len(v)}\): min 0, max {len(v)}"),
+        ((v, negative, None), r"faces index vertices out of range .* min -1"),
+        ((v, fractional, None), r"faces must hold integer vertex indices"),
+        ((v, f.astype(str), None), r"faces must hold integer vertex indices, got dtype"),
+        ((v, f, inf_n), r"normals contain NaN or inf"),
+    ]
+    for args, match in cases:
+        with pytest.raises(ValueError, match=match):
+            export_mesh(good, *args)
+    assert good.read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == [f"hand{ext}"]
+    # integral float indices are fine (the same as ints)
+    export_mesh(tmp_path / f"float{ext}", v, f.astype(float))
+
+
 _GLB_SURFACE = hand_mod._glb_surface
 
 
@@ -159,6 +192,68 @@ def test_cache_key_depends_on_settings_and_sources(monkeypatch):
     assert k != hand_mod._cache_key({"source": "scan", "method": "paper"})
     monkeypatch.setattr(hand_mod, "_package_version", lambda: "9.9.9")
     assert k != hand_mod._cache_key({"source": "scan", "method": None})
+    # the ray backend that cast the scans is part of the key (embree and trimesh's own differ)
+    assert k["backend"]["ray"] in ("embree", "triangle")
+    monkeypatch.setattr(hand_mod, "_ray_backend", lambda: {"trimesh": "0", "ray": "other"})
+    assert hand_mod._cache_key({"source": "scan", "method": None})["backend"] == {"trimesh": "0", "ray": "other"}
+    assert "backend" not in hand_mod._cache_key({"source": "gltf", "method": None})
+
+
+def _rewrite_entry(file, edit, rehash=False):
+    """Rewrite a cache entry as a valid npz with edited arrays (and, optionally, a matching hash)."""
+    import json
+
+    from jaxhand.surface_cache import content_digest
+
+    with np.load(file) as z:
+        arrays = {k: z[k].copy() for k in ("vertices", "faces", "weights")}
+        meta = json.loads(str(z["meta"]))
+    edit(arrays, meta)
+    if rehash:
+        meta["content"] = content_digest(arrays["vertices"], arrays["faces"], arrays["weights"])
+    with open(file, "wb") as fh:
+        np.savez(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+
+def _scale(a, m):
+    a["vertices"] *= 1.1
+
+
+def _shuffle(a, m):
+    a["faces"] = a["faces"][np.random.default_rng(0).permutation(len(a["faces"]))]
+
+
+def _nan(a, m):
+    a["vertices"][17, 1] = np.nan
+
+
+def _other_key(a, m):
+    m["key"]["method"] = "something else"
+
+
+def _no_meta_hash(a, m):
+    m.pop("content")
+
+
+@pytest.mark.parametrize(
+    "edit, rehash",
+    [(_scale, False), (_shuffle, False), (_nan, False), (_nan, True), (_other_key, False), (_no_meta_hash, False)],
+    ids=["scaled", "shuffled", "nan", "nan-rehashed", "other-key", "no-hash"],
+)
+def test_altered_cache_entries_are_never_served(tmp_path, monkeypatch, edit, rehash):
+    """Item 12: a valid npz with scaled vertices, shuffled faces or a NaN vertex was served."""
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(hand_mod, "_data_digest", lambda: "fixed")
+    first = default_hand(source="gltf")
+    (file,) = [tmp_path / f for f in os.listdir(tmp_path) if f.endswith(".npz")]
+    _rewrite_entry(file, edit, rehash)
+    with pytest.warns(UserWarning, match="ignoring unreadable cache file"):
+        again = default_hand(source="gltf")
+    np.testing.assert_array_equal(np.asarray(again.surface.vertices), np.asarray(first.surface.vertices))
+    np.testing.assert_array_equal(np.asarray(again.faces), np.asarray(first.faces))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        default_hand(source="gltf")  # rebuilt and rewritten: reads cleanly
 
 
 def test_default_hand_cache(tmp_path, monkeypatch):

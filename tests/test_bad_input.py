@@ -1,0 +1,269 @@
+"""The core's bad-input handling (issue 13, items 11, 22 and the soft-silhouette part of 21):
+NaN never passes construction, kinematics or skinning silently; bounds, scales and options that
+cannot mean anything are refused with a message naming them."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhand import (
+    Hand,
+    JointLimits,
+    Skeleton,
+    Surface,
+    complete_posture,
+    default_dynamics,
+    default_hand,
+    default_limits,
+    default_skeleton,
+    forward_kinematics,
+    make_dynamics,
+    natural_posture,
+    skin,
+    soft_silhouette,
+    vertex_normals,
+)
+from jaxhand.camera import look_at
+from jaxhand.kinematics import skinning_transforms
+
+
+@pytest.fixture(scope="module")
+def skeleton():
+    return default_skeleton()
+
+
+@pytest.fixture(scope="module")
+def tiny_hand(skeleton):
+    """Three triangles skinned to the wrist and the index finger: pose() compiles fast."""
+    v = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.01, 0.01, 0.01], [0.02, 0.0, 0.01]])
+    f = np.array([[0, 1, 2], [1, 3, 2], [1, 4, 3]])
+    w = np.zeros((5, 20))
+    w[:3, 0] = 1.0
+    w[3:, 6] = 1.0
+    return Hand(skeleton, default_dynamics(), default_limits(), Surface(v, f, w))
+
+
+def _rotation(rotvec):
+    from scipy.spatial.transform import Rotation
+
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    m[:3, 3] = [0.1, -0.2, 0.3]
+    return m
+
+
+# ------------------------------------------------------------------ item 11: construction
+
+
+def test_surface_refuses_nan_and_inf_vertices():
+    v = np.zeros((3, 3))
+    w = np.zeros((3, 20))
+    w[:, 0] = 1
+    for bad in (np.nan, np.inf, -np.inf):
+        v2 = v.copy()
+        v2[1, 2] = bad
+        with pytest.raises(ValueError, match=r"vertices must be finite: 1 hold NaN or inf \(first \[1\]\)"):
+            Surface(v2, [[0, 1, 2]], w)
+    # traced vertices are not checked at construction (they are data of a jitted function)
+    jax.jit(lambda x: Surface(x, jnp.array([[0, 1, 2]]), w).vertices)(jnp.asarray(v))
+
+
+@pytest.mark.parametrize("field", ["offsets", "rest_rotations", "tip_offsets"])
+def test_skeleton_refuses_nan_leaves(skeleton, field):
+    bad = getattr(skeleton, field).at[3].set(jnp.nan)
+    with pytest.raises(ValueError, match=rf"Skeleton.{field} contains NaN or inf"):
+        eqx.tree_at(lambda s: getattr(s, field), skeleton, bad).__check_init__()
+    with pytest.raises(ValueError, match=rf"Skeleton.{field} contains NaN or inf"):
+        Skeleton(**{n: (bad if n == field else getattr(skeleton, n)) for n in ("offsets", "rest_rotations", "tip_offsets")})
+
+
+@pytest.mark.parametrize("field", ["offsets", "rest_rotations", "tip_offsets"])
+def test_kinematics_checks_traced_skeleton_leaves(skeleton, field):
+    """Skeleton leaves that are traced (optimised inside jit) are checked by forward_kinematics."""
+
+    @jax.jit
+    def tips(leaf):
+        s = eqx.tree_at(lambda s: getattr(s, field), skeleton, leaf)
+        return forward_kinematics(s, jnp.zeros(25)).tips
+
+    tips(getattr(skeleton, field))  # finite: fine
+    with pytest.raises(Exception, match=rf"skeleton.{field} contains NaN or inf"):
+        jax.block_until_ready(tips(getattr(skeleton, field).at[2].set(jnp.inf)))
+
+
+# ------------------------------------------------------------------ item 11: root
+
+
+def test_rigid_roots_are_accepted(skeleton):
+    root = _rotation([0.3, -1.0, 0.5])
+    fk = forward_kinematics(skeleton, jnp.zeros((2, 25)), jnp.asarray(np.stack([root, np.eye(4)])))
+    assert np.all(np.isfinite(np.asarray(fk.transforms)))
+    forward_kinematics(skeleton, jnp.zeros(25), jnp.asarray(root, jnp.float32))  # float32 rounding is rigid enough
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda m: m.__setitem__((0, 3), np.nan), r"root contains NaN or inf"),
+        (lambda m: m.__setitem__((1, 1), np.inf), r"root contains NaN or inf"),
+        (lambda m: m.__setitem__(slice(None, 3), m[:3] * 2.0), r"root: expected rigid 4x4 transforms"),  # scaled
+        (lambda m: m.__setitem__((0, 0), -m[0, 0]), r"root: expected rigid 4x4 transforms"),  # not orthonormal
+        (lambda m: m.__setitem__(slice(0, 3), np.diag([-1.0, 1.0, 1.0, 1.0])[:3]), r"det \+1"),  # a mirror
+        (lambda m: m.__setitem__((3, 0), 0.5), r"last row 0 0 0 1"),  # projective
+    ],
+)
+def test_concrete_roots_must_be_finite_and_rigid(skeleton, tiny_hand, edit, match):
+    root = _rotation([0.3, -1.0, 0.5])
+    edit(root)
+    for call in (
+        lambda: forward_kinematics(skeleton, jnp.zeros(25), root),
+        lambda: tiny_hand.pose(jnp.zeros(25), root),
+        lambda: tiny_hand.posed_vertices(jnp.zeros((3, 25)), np.broadcast_to(root, (3, 4, 4))),
+        lambda: skinning_transforms(skeleton, jnp.zeros(25), root),
+    ):
+        with pytest.raises(ValueError, match=match):
+            call()
+
+
+def test_traced_roots_are_checked_for_nan_under_jit(tiny_hand):
+    pose = jax.jit(lambda h, t, r: h.pose(t, r))
+    pose(tiny_hand, jnp.zeros(25), jnp.eye(4))
+    with pytest.raises(Exception, match="root contains NaN or inf"):
+        jax.block_until_ready(pose(tiny_hand, jnp.zeros(25), jnp.eye(4).at[0, 3].set(jnp.nan)))
+
+
+def test_skin_refuses_nan_transforms(tiny_hand):
+    t = jnp.tile(jnp.eye(4), (20, 1, 1))
+    np.testing.assert_array_equal(np.asarray(skin(tiny_hand.surface, t)), np.asarray(tiny_hand.surface.vertices))
+    with pytest.raises(Exception, match="transforms contains NaN or inf"):
+        skin(tiny_hand.surface, t.at[6, 0, 3].set(jnp.nan))
+    with pytest.raises(Exception, match="transforms contains NaN or inf"):
+        jax.block_until_ready(jax.jit(skin)(tiny_hand.surface, t.at[0, 1, 1].set(jnp.inf)))
+
+
+# ------------------------------------------------------------------ item 22
+
+
+@pytest.mark.parametrize(
+    "lower, upper",
+    [(np.inf, np.inf), (-np.inf, -np.inf), (0.5, -0.5), (np.nan, 1.0), (np.inf, 1.0), (-1.0, -np.inf)],
+)
+def test_limits_that_are_no_interval_are_refused(lower, upper):
+    """lower = upper = +inf once gave 25 NaN angles."""
+    lo = np.full(25, -np.inf)
+    hi = np.full(25, np.inf)
+    lo[3], hi[3] = lower, upper
+    with pytest.raises(ValueError, match=r"lower > upper \(or NaN, or a bound infinite on the wrong side\) at T2z .*; each DOF needs lower <= upper"):
+        JointLimits(jnp.asarray(lo), jnp.asarray(hi))
+    # traced limits: natural_posture checks them inside jit
+    solve = jax.jit(lambda lo, hi: natural_posture(default_dynamics(), jnp.zeros(25), limits=JointLimits(lo, hi)))
+    with pytest.raises(Exception, match=r"limits: lower > upper \(or NaN, or a bound infinite on the wrong side\)"):
+        jax.block_until_ready(solve(jnp.asarray(lo), jnp.asarray(hi)))
+
+
+def test_fixed_and_open_limits_are_fine():
+    lim = JointLimits.from_degrees({"T1x": (10.0, 10.0), "T1z": (-np.inf, np.inf), "I2x": (-np.inf, 5.0)})
+    theta = natural_posture(default_dynamics(), jnp.ones(25), limits=lim)
+    assert np.all(np.isfinite(np.asarray(theta)))
+    assert float(theta[0]) == pytest.approx(np.deg2rad(10.0))
+
+
+@pytest.mark.parametrize("ranges, match", [({"T1z": 5.0}, "T1z must be a pair"), ({"T1z": (1.0,)}, "T1z must be a pair"),
+                                           ({"T1z": ("a", 1)}, "T1z must be a pair"), (5, "expected a dict"),
+                                           ({"T9x": (0, 1)}, r"unknown DOF names \['T9x'\]")])
+def test_limits_from_degrees_messages(ranges, match):
+    """A scalar once gave "'float' object is not subscriptable"."""
+    with pytest.raises(ValueError, match=match):
+        JointLimits.from_degrees(ranges)
+
+
+@pytest.mark.parametrize("factor", [np.inf, -np.inf, np.nan, 0.0, -1.0])
+def test_scaling_by_nothing_sensible_is_refused(tiny_hand, skeleton, factor):
+    with pytest.raises(ValueError, match="factor must be positive and finite"):
+        tiny_hand.scaled(factor)
+    with pytest.raises(ValueError, match="factor must be positive and finite"):
+        skeleton.scaled(factor)
+    with pytest.raises(ValueError, match="length must be positive and finite"):
+        skeleton.scaled(length=factor)
+
+
+def test_skeleton_length_is_the_kinematic_one(skeleton):
+    fk = forward_kinematics(skeleton, jnp.zeros(25))
+    want = np.linalg.norm(np.asarray(fk.tips[2] - fk.positions[0]))
+    assert float(skeleton.length()) == pytest.approx(want, rel=1e-12)
+    assert float(skeleton.scaled(length=0.2).length()) == pytest.approx(0.2, rel=1e-12)
+
+
+def test_vertex_normals_of_nan_vertices_are_nan_not_zero():
+    v = jnp.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [5.0, 5.0, 5.0], [6.0, 5.0, 5.0], [5.0, 6.0, 5.0], [9.0, 9.0, 9.0]])
+    f = jnp.array([[0, 1, 2], [3, 4, 5]])
+    normals = jax.jit(vertex_normals)  # one compilation for every case below
+    n = np.asarray(normals(v, f))
+    np.testing.assert_allclose(n[:6, 2], 1.0)
+    np.testing.assert_array_equal(n[6], 0.0)  # no incident face: zero, as documented
+    bad = np.asarray(normals(v.at[4, 0].set(jnp.nan), f))
+    assert np.all(np.isnan(bad[3:6])), "a NaN vertex must poison its face's normals"
+    np.testing.assert_allclose(bad[:3, 2], 1.0)  # the other triangle is untouched
+    np.testing.assert_array_equal(bad[6], 0.0)
+    inf = np.asarray(normals(v.at[0, 1].set(jnp.inf), f))
+    assert np.all(np.isnan(inf[:3]))
+    # a degenerate face keeps zero normals with finite gradients
+    g = jax.jit(jax.grad(lambda x: vertex_normals(x, jnp.array([[0, 0, 1]])).sum()))(v)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_finite_but_large_inputs_are_not_called_nan():
+    """The check once summed tau_hat: 3e38 + 3e38 overflows float32 and read as 'NaN or inf'."""
+    dyn = default_dynamics(jnp.float32)
+    tau = jnp.zeros(25, jnp.float32).at[3].set(3e38).at[4].set(3e38)
+    theta = natural_posture(dyn, tau)
+    assert np.all(np.isfinite(np.asarray(theta)))
+    with pytest.raises(Exception, match="tau_hat contains NaN or inf"):
+        natural_posture(dyn, tau.at[7].set(jnp.inf))
+
+
+def test_make_dynamics_names_missing_and_unknown_dofs():
+    """A stiffness dict without T1z once gave a bare KeyError: 'T1z'."""
+    from jaxhand.dynamics import _DEFAULT_COUPLINGS, _DEFAULT_STIFFNESS
+
+    k = dict(_DEFAULT_STIFFNESS)
+    del k["T1z"]
+    with pytest.raises(ValueError, match=r"missing \['T1z'\], unknown \[\]"):
+        make_dynamics(k, _DEFAULT_COUPLINGS)
+    with pytest.raises(ValueError, match=r"missing \[\], unknown \['wrist'\]"):
+        make_dynamics({**_DEFAULT_STIFFNESS, "wrist": 1.0}, _DEFAULT_COUPLINGS)
+
+
+@pytest.mark.parametrize("bad", [None, "default", 3.0])
+def test_dynamics_must_be_a_dynamics(bad):
+    """natural_posture(None, ...) once raised AttributeError."""
+    with pytest.raises(ValueError, match=r"dyn: expected a jaxhand Dynamics, got"):
+        natural_posture(bad, jnp.zeros(25))
+    with pytest.raises(ValueError, match=r"dyn: expected a jaxhand Dynamics, got"):
+        complete_posture(bad, jnp.zeros(25, bool), jnp.zeros(25))
+
+
+@pytest.mark.parametrize("noise", [np.nan, np.inf, -1e-4])
+def test_default_hand_refuses_nonsense_noise(tmp_path, monkeypatch, noise):
+    """noise=nan once silently meant no noise."""
+    pytest.importorskip("jaxhand.surface_build")
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    with pytest.raises(ValueError, match="`noise` must be a finite number >= 0"):
+        default_hand(noise=noise)
+
+
+# ------------------------------------------------------------------ item 21 (soft silhouette)
+
+
+def test_soft_silhouette_refuses_nan_vertices():
+    v = jnp.array([[-0.02, -0.02, 0.0], [0.02, -0.02, 0.0], [0.0, 0.02, 0.0]])
+    f = jnp.array([[0, 1, 2]])
+    cam = look_at(jnp.array([0.0, 0.0, 0.3]), jnp.zeros(3), up=jnp.array([0.0, 1.0, 0.0]), width=16, height=16, focal=40.0)
+    img = soft_silhouette(v, f, cam)
+    assert float(img.max()) > 0.5
+    with pytest.raises(Exception, match="vertices contains NaN or inf"):
+        soft_silhouette(v.at[1, 0].set(jnp.nan), f, cam)
+    with pytest.raises(Exception, match="vertices contains NaN or inf"):
+        jax.block_until_ready(jax.jit(lambda x: soft_silhouette(x, f, cam))(v.at[0, 2].set(jnp.inf)))
