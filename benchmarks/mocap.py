@@ -8,6 +8,11 @@ Rows, all measured in this run:
   ``skimage.measure.label`` + ``regionprops`` per colour). Both find the same centroids (checked).
   No compilation is involved (NumPy / scikit-image); the first call is reported apart.
 - **Capture cost per frame** (render, markers ray-cast onto the skin, blur, noise) at 512x512.
+- **The skeleton fit** (`jaxhand.fitting.mocap.fit_finger_angles`: one vmapped optimistix
+  Levenberg-Marquardt solve over a finger's frames) against the per-frame loop it replaced
+  (scipy ``least_squares``, MINPACK LM, on the same residual with its value and Jacobian
+  compiled by JAX), over all fingers at 256x256: run time per frame, first calls (compilation)
+  apart, and in how many frames our fit's cost is at most scipy's.
 - **Angle errors** of the marker pipeline against the true joint angles, per finger, for the
   paper's segment angles in the flexion plane (``plane``), the 2-D image angles (``image``) and
   the default ``auto`` (plane, else the skeleton fit), at 256x256 and 512x512.
@@ -61,6 +66,99 @@ def peer_detect(image, colors, hue_tol=12.0, min_saturation=0.5, min_value=0.35,
     return uv
 
 
+def peer_skeleton_fit(uv, found, camera, skeleton, finger):
+    """The per-frame loop the vmapped solve replaced: scipy `least_squares` (MINPACK
+    Levenberg-Marquardt) on the same residual, with its value and Jacobian compiled by JAX."""
+    from scipy.optimize import least_squares
+
+    from jaxhand.fitting.mocap import finger_dofs, reprojection
+
+    fun = _peer_fun()
+    jac = _peer_jac()
+    markers = jnp.asarray(reprojection.marker_index(finger))
+    fdof = jnp.asarray(finger_dofs(finger))
+    out = np.full((len(uv), len(fdof)), np.nan)
+    costs = np.full(len(uv), np.nan)
+    for i in range(len(uv)):
+        use = found[i].copy()
+        use[1:] &= np.cumprod(use[1:]).astype(bool)
+        if use[1:].sum() < 2:
+            continue
+        args = (jnp.asarray(np.where(use[:, None], uv[i], 0.0)), jnp.asarray(use, float), camera, skeleton, fdof, markers, jnp.asarray(0.5))
+        sol = least_squares(lambda q: np.asarray(fun(jnp.asarray(q), args)), np.zeros(len(fdof)),
+                            jac=lambda q: np.asarray(jac(jnp.asarray(q), args)), method="lm", xtol=1e-10, ftol=1e-12)
+        out[i] = (sol.x + np.pi) % (2 * np.pi) - np.pi
+        costs[i] = 2 * sol.cost
+    return out, costs
+
+
+_PEER = {}
+
+
+def _peer_fun():
+    from jaxhand.fitting.mocap import reprojection
+
+    return _PEER.setdefault("fun", jax.jit(reprojection.reprojection_residuals))
+
+
+def _peer_jac():
+    from jaxhand.fitting.mocap import reprojection
+
+    return _PEER.setdefault("jac", jax.jit(jax.jacfwd(reprojection.reprojection_residuals)))
+
+
+def skeleton_fit_rows(session, hand):
+    """The skeleton method on every finger's frames: ours (one vmapped optimistix solve per
+    finger, one compilation for all fingers) against the per-frame scipy loop, compile and run
+    apart, and the fit quality frame by frame (residual cost against scipy's)."""
+    from jaxhand.fitting.mocap import finger_dofs, fit_finger_angles, reprojection, track_markers
+
+    tracks = {}
+    for f in session.fingers:
+        idx = session.frames_of(f)
+        t = track_markers(session.frames[idx], f)
+        tracks[f] = (np.asarray(t.uv), np.asarray(t.found), session.camera_of(f))
+    first = "I"
+    uv, found, cam = tracks[first]
+    t0 = time.perf_counter()
+    fit_finger_angles(uv, found, cam, hand.skeleton, first)
+    ours_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    peer_skeleton_fit(uv[:1], found[:1], cam, hand.skeleton, first)
+    peer_first = time.perf_counter() - t0
+    ours = best_time(lambda: [fit_finger_angles(*tracks[f][:2], tracks[f][2], hand.skeleton, f) for f in session.fingers], repeat=3)
+    peer = best_time(lambda: [peer_skeleton_fit(*tracks[f][:2], tracks[f][2], hand.skeleton, f) for f in session.fingers], repeat=1 if QUICK else 3)
+    fun = _peer_fun()
+    better = worse = fitted = 0
+    for f in session.fingers:
+        uv, found, cam = tracks[f]
+        q = fit_finger_angles(uv, found, cam, hand.skeleton, f)
+        _, costs = peer_skeleton_fit(uv, found, cam, hand.skeleton, f)
+        for i in np.flatnonzero(np.isfinite(costs) & np.isfinite(q).all(axis=1)):
+            use = found[i].copy()
+            use[1:] &= np.cumprod(use[1:]).astype(bool)
+            args = (jnp.asarray(np.where(use[:, None], uv[i], 0.0)), jnp.asarray(use, float), cam, hand.skeleton,
+                    jnp.asarray(finger_dofs(f)), jnp.asarray(reprojection.marker_index(f)), jnp.asarray(0.5))
+            c = float(np.sum(np.asarray(fun(jnp.asarray(q[i]), args)) ** 2))
+            fitted += 1
+            better += c <= costs[i] * (1 + 1e-6) + 1e-9
+            worse += c > costs[i] * (1 + 1e-3) + 1e-6
+    n = session.n_frames
+    return [{
+        "what": "skeleton fit, all fingers (method='skeleton')",
+        "size": session.frames.shape[1],
+        "frames": n,
+        "ms_per_frame": 1e3 * ours / n,
+        "first_call_s": ours_first,
+        "peer_ms_per_frame": 1e3 * peer / n,
+        "peer_first_call_s": peer_first,
+        "speedup_vs_peer": peer / ours,
+        "frames_fitted": fitted,
+        "cost_at_most_peer": int(better),
+        "cost_worse_than_peer_by_0.1pct": int(worse),
+    }]
+
+
 def angle_rows(session, hand, size, methods=("plane", "image", "auto")):
     from jaxhand.fitting.mocap import MARKERS, OBSERVED_DOF, angles_from_markers, expected_marker_area, track_markers
     from jaxhand.skeleton import DOF_NAMES
@@ -102,9 +200,10 @@ def main():
     from jaxhand.equilibrium import natural_posture
     from jaxhand.fitting.coupling import estimate_coupling
     from jaxhand.fitting.fit import PostureData, fit_dynamics
-    from jaxhand.fitting.mocap import MARKER_COLORS, OBSERVED_DOF, capture_session, detect_markers, session_angles
+    from jaxhand.fitting.mocap import MARKER_COLORS, OBSERVED_DOF, detect_markers, session_angles
     from jaxhand.fitting.synthetic import flexion_cycles, sample_dynamics
     from jaxhand.hand import default_hand
+    from jaxhand.render.capture import capture_session
     from jaxhand.skeleton import DOF_NAMES
 
     hand = default_hand()
@@ -137,6 +236,7 @@ def main():
 
     # --- angle errors ------------------------------------------------------------------------
     s256 = capture_session(subject, jax.random.PRNGKey(5), n_cycles=n_cycles, frames_per_cycle=15, width=256, height=256)
+    rows += skeleton_fit_rows(s256, subject)
     angle_table += angle_rows(s256, subject, 256)
     angle_table += angle_rows(s512, subject, 512, methods=("auto",))
 
@@ -177,6 +277,14 @@ def main():
         f"(worst {max(r['rms_deg'] for r in fitted):.2f} deg). The coupling lines alone carry eq. 8's gains, "
         "normalised to a maximum of 1 and with no scale relative to K, so without fit_dynamics they are worse "
         "than the reference model; fit_dynamics refits W from either weighting to the same optimum.\n\n"
+    )
+    fit = rows[2]
+    notes += (
+        f"Skeleton fit: {fit['ms_per_frame']:.2f} ms per frame over all fingers ({fit['speedup_vs_peer']:.1f}x the per-frame "
+        f"scipy least_squares loop, {fit['peer_ms_per_frame']:.2f} ms); its one compilation serves every finger "
+        f"({fit['first_call_s']:.1f} s first call, the peer's {fit['peer_first_call_s']:.1f} s). Cost at most scipy's in "
+        f"{fit['cost_at_most_peer']} of {fit['frames_fitted']} frames, worse by more than 0.1 % in "
+        f"{fit['cost_worse_than_peer_by_0.1pct']} (mirror solutions of the abduction a side view cannot see).\n\n"
     )
     notes += (
         f"Marker detection at 512x512: {det['frames_per_s']:.0f} frames/s ({det['speedup_vs_peer']:.1f}x the "

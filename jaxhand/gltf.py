@@ -135,7 +135,10 @@ def _get_int(doc: GltfDocument, obj: dict, key: str, where: str, default=None, m
 def _numbers(doc: GltfDocument, value, n: int, where: str) -> np.ndarray:
     if not isinstance(value, list) or len(value) != n or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         raise doc.error(f"{where} must be an array of {n} numbers, got {value!r}"[:300])
-    out = np.asarray(value, dtype=np.float64)
+    try:
+        out = np.asarray(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float64
+        raise doc.error(f"{where} contains NaN or infinite values") from None
     if not np.all(np.isfinite(out)):
         raise doc.error(f"{where} contains NaN or infinite values")
     return out
@@ -167,6 +170,8 @@ def _parse_json(path: Path, raw: bytes) -> dict:
         raise error(f"the JSON is malformed ({err.msg} at line {err.lineno}, column {err.colno})") from None
     except RecursionError:
         raise error("the JSON is nested too deeply") from None
+    except ValueError as err:  # e.g. an integer literal longer than Python converts
+        raise error(f"the JSON is malformed ({err})") from None
     if not isinstance(value, dict):
         raise error(f"the JSON must be an object, got {type(value).__name__}")
     asset = value.get("asset")
@@ -217,8 +222,11 @@ def _resolve_uri(doc: GltfDocument, uri: str, where: str) -> bytes:
             return base64.b64decode(payload, validate=True)
         except (binascii.Error, ValueError):
             raise doc.error(f"{where}: the base64 data URI is malformed") from None
-    parts = urllib.parse.urlsplit(uri)
     refuse = f"{where}: the URI {uri[:80]!r} is refused; only data: URIs and relative file names inside the file's folder are allowed"
+    try:
+        parts = urllib.parse.urlsplit(uri)
+    except ValueError:
+        raise doc.error(refuse) from None
     if parts.scheme or parts.netloc or parts.query or parts.fragment:
         raise doc.error(refuse)
     name = urllib.parse.unquote(parts.path)
@@ -444,15 +452,16 @@ def node_world_transforms(doc: GltfDocument) -> np.ndarray:
     nodes = doc.items("nodes")
     local = [_local_transform(doc, n, i) for i, n in enumerate(nodes)]
     world: list[np.ndarray | None] = [None] * len(nodes)
-    for start in range(len(nodes)):
-        chain, i = [], start
-        while i >= 0 and world[i] is None:
-            chain.append(i)
-            i = parent[i]
-        above = np.eye(4) if i < 0 else world[i]
-        for j in reversed(chain):
-            above = above @ local[j]
-            world[j] = above
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is checked below
+        for start in range(len(nodes)):
+            chain, i = [], start
+            while i >= 0 and world[i] is None:
+                chain.append(i)
+                i = parent[i]
+            above = np.eye(4) if i < 0 else world[i]
+            for j in reversed(chain):
+                above = above @ local[j]
+                world[j] = above
     out = np.stack(world) if world else np.zeros((0, 4, 4))
     if not np.all(np.isfinite(out)):
         raise doc.error("node transforms overflow to infinity when composed")
@@ -493,8 +502,11 @@ def webxr_joint_frames(source: str | os.PathLike | GltfDocument) -> dict[str, np
     frames = {}
     for name in WEBXR_JOINT_NAMES:
         m = world[by_name[name]].copy()
-        u, s, vt = np.linalg.svd(m[:3, :3])
-        if not s[-1] > _MIN_SINGULAR * s[0]:
+        try:
+            u, s, vt = np.linalg.svd(m[:3, :3])
+        except np.linalg.LinAlgError:
+            raise doc.error(f"joint {name!r} has a degenerate world transform") from None
+        if not (np.all(np.isfinite(s)) and s[-1] > _MIN_SINGULAR * s[0]):
             raise doc.error(f"joint {name!r} has a degenerate (zero-scale) world transform")
         rot = u @ vt
         if np.linalg.det(rot) < 0:

@@ -291,6 +291,8 @@ def _detect_side(frames: dict[str, np.ndarray]) -> str:
     thumb = r.T @ (frames["thumb-phalanx-proximal"][:3, 3] - wrist[:3, 3])
     pinky = r.T @ (frames["pinky-finger-phalanx-proximal"][:3, 3] - wrist[:3, 3])
     # Our right hand (the default skeleton) has the thumb at larger x than the little finger.
+    if not (np.isfinite(thumb[0]) and np.isfinite(pinky[0]) and thumb[0] != pinky[0]):
+        raise ValueError("cannot tell a right hand from a left one: the thumb and little finger coincide (or overflow)")
     return "right" if thumb[0] > pinky[0] else "left"
 
 
@@ -332,10 +334,10 @@ def load_gltf_hand(
     if isinstance(limits, str) and limits != "default":
         raise ValueError(f"limits must be a JointLimits, None or 'default', got {limits!r}")
     skin_data = read_gltf_skin(path)
-    if side is None:
-        side = _detect_side(skin_data.frames)
     dtype = dtype or jnp.result_type(float)
     try:
+        if side is None:
+            side = _detect_side(skin_data.frames)
         skeleton = skeleton_from_webxr_frames(skin_data.frames, side=side)
         skeleton = Skeleton(
             jnp.asarray(skeleton.offsets, dtype),

@@ -15,8 +15,6 @@ from jaxhand.fitting.mocap import (
     OBSERVED_DOF,
     MarkerTracks,
     angles_from_markers,
-    capture_and_estimate,
-    capture_session,
     detect_markers,
     expected_marker_area,
     finger_camera,
@@ -28,6 +26,8 @@ from jaxhand.hand import default_hand
 from jaxhand.skeleton import DOF_NAMES
 
 pytest.importorskip("moderngl")
+from jaxhand.render.capture import capture_and_estimate, capture_session  # noqa: E402
+
 SIZE = 256
 
 
@@ -351,21 +351,73 @@ def test_capture_and_estimate_helper(subject):
 
 
 def test_reprojection_jacobian_matches_finite_differences(session, subject):
-    """The skeleton fit's Jacobian (forward-mode through kinematics and projection), float64."""
-    from jaxhand.fitting import mocap
+    """The skeleton fit's Jacobian (forward mode through kinematics and projection, as the
+    Levenberg-Marquardt solve takes it) against central differences, float64, in random
+    directions."""
+    from jaxhand.fitting.mocap import finger_dofs, reprojection
 
     f = "M"
     cam = session.camera_of(f)
-    fdof = jnp.asarray(mocap._finger_dof(f))
-    joints = jnp.asarray([mocap.JOINT_NAMES.index(n) for n in MARKERS[f][:-1]])
-    tip = jnp.asarray(mocap.TIP_NAMES.index(MARKERS[f][-1]))
     uv = jnp.asarray(session.markers_uv[session.frames_of(f)[5], :5])
-    args = (uv, jnp.ones(5), cam, subject.skeleton, fdof, joints, tip, jnp.asarray(0.5))
+    args = (uv, jnp.ones(5), cam, subject.skeleton, jnp.asarray(finger_dofs(f)), jnp.asarray(reprojection.marker_index(f)), jnp.asarray(0.5))
+    fun = jax.jit(lambda q: reprojection.reprojection_residuals(q, args))
     q = jnp.asarray([0.05, 0.4, -0.1, 0.6, 0.3])
-    jac = np.asarray(mocap._reprojection_jac(q, *args))
     eps = 1e-6
-    fd = np.stack(
-        [(np.asarray(mocap._reprojection(q + eps * e, *args)) - np.asarray(mocap._reprojection(q - eps * e, *args))) / (2 * eps) for e in np.eye(5)],
-        axis=1,
-    )
-    np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-5)
+    for d in np.random.default_rng(0).normal(size=(3, 5)):
+        d = jnp.asarray(d / np.linalg.norm(d))
+        _, jvp = jax.jvp(fun, (q,), (d,))
+        fd = (fun(q + eps * d) - fun(q - eps * d)) / (2 * eps)
+        np.testing.assert_allclose(np.asarray(jvp), np.asarray(fd), rtol=1e-6, atol=1e-5)
+
+
+def test_skeleton_fit_is_one_solve_and_matches_scipy(session, subject):
+    """The vmapped optimistix Levenberg-Marquardt fit against the per-frame scipy
+    `least_squares` loop it replaced (same residual, same start q = 0): a fit at least as good
+    in every frame, the same observed flexions; frames it cannot fit are NaN."""
+    from scipy.optimize import least_squares
+
+    from jaxhand.fitting.mocap import finger_dofs, fit_finger_angles, reprojection
+
+    f = "I"
+    idx = session.frames_of(f)[::4]
+    cam = session.camera_of(f)
+    tracks = track_markers(session.frames[idx], f)
+    uv, found = np.asarray(tracks.uv), np.asarray(tracks.found)
+    got = fit_finger_angles(uv, found, cam, subject.skeleton, f)
+    truth = np.asarray(session.theta_true)[idx][:, finger_dofs(f)]
+    err_new, err_scipy = [], []
+    markers = jnp.asarray(reprojection.marker_index(f))
+    fdof = jnp.asarray(finger_dofs(f))
+    fun = jax.jit(reprojection.reprojection_residuals)
+    jac = jax.jit(jax.jacfwd(reprojection.reprojection_residuals))
+    flexion = [list(finger_dofs(f)).index(DOF_NAMES.index(d)) for d in OBSERVED_DOF[f]]
+    checked = 0
+    for i in range(len(idx)):
+        use = found[i].copy()
+        use[1:] &= np.cumprod(use[1:]).astype(bool)
+        if use[1:].sum() < 2:
+            assert np.all(np.isnan(got[i]))
+            continue
+        args = (jnp.asarray(np.where(use[:, None], uv[i], 0.0)), jnp.asarray(use, float), cam, subject.skeleton, fdof, markers, jnp.asarray(0.5))
+        sol = least_squares(lambda q: np.asarray(fun(jnp.asarray(q), args)), np.zeros(5), jac=lambda q: np.asarray(jac(jnp.asarray(q), args)),
+                            method="lm", xtol=1e-10, ftol=1e-12)
+        cost = float(np.sum(np.asarray(fun(jnp.asarray(got[i]), args)) ** 2))
+        assert cost <= 2 * sol.cost * (1 + 1e-6) + 1e-9, (i, cost, 2 * sol.cost)
+        if use[1:].sum() >= 3:  # the flexions are determined (the abduction of a side view is not)
+            err_new.append(got[i][flexion] - truth[i][flexion])
+            err_scipy.append(((sol.x + np.pi) % (2 * np.pi) - np.pi)[flexion] - truth[i][flexion])
+        checked += 1
+    assert checked >= 4
+    rms_new, rms_scipy = (float(np.rad2deg(np.sqrt(np.mean(np.square(e))))) for e in (err_new, err_scipy))
+    assert rms_new < rms_scipy + 0.2, (rms_new, rms_scipy)
+    # too few markers in the chain: NaN, never a guess
+    none = found.copy()
+    none[:, 2] = False
+    assert np.all(np.isnan(fit_finger_angles(uv, none, cam, subject.skeleton, f)))
+    with pytest.raises(ValueError, match=r"uv, found: expected shapes \(n, 5, 2\) and \(n, 5\) for finger I"):
+        fit_finger_angles(uv[:, :4], found[:, :4], cam, subject.skeleton, f)
+
+
+def test_session_angles_needs_a_recording(subject):
+    with pytest.raises(ValueError, match=r"session: expected a recording .* it lacks \['n_frames'"):
+        session_angles(object(), subject.skeleton)
