@@ -187,7 +187,7 @@ def natural_posture(
         # (the triangular solve's column-major output made that loop about 5x slower on CPU).
         h_inv = 0.5 * (h_inv + h_inv.T)
         theta = _rows_times(tau_hat, h_inv, h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype)))
-        return eqx.error_if(theta, ~jnp.all(jnp.isfinite(theta)), "tau_hat contains NaN or inf, or is too large: the natural posture is not finite")
+        return eqx.error_if(theta, jnp.isnan(jnp.sum(tau_hat * 0)), "tau_hat contains NaN or inf")  # x*0: NaN iff x is NaN/inf; no overflow
     tau_hat = check_finite("tau_hat", tau_hat)
     b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)

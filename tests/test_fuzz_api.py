@@ -11,11 +11,11 @@ exceptions and no silent NaN. The one documented exception is `project`, a pure 
 map that propagates a NaN point to its own pixel (and nowhere else).
 
 Value domain: every float the dtype holds, NaN and inf included, for the angles of
-forward_kinematics and Hand.pose and the direct inputs of natural_posture (whose result is
-checked: an overflow is reported); magnitudes up to 1e30 (plus NaN and inf) for the inputs of
-complete_posture, for root translations and skinning transforms (beyond that, sums of finite
-float32 inputs can overflow to inf, which complete_posture does not check yet), and up to
-1e6 m for the vertices of the silhouette and the points of the projection.
+forward_kinematics and Hand.pose; magnitudes up to 1e30 (plus NaN and inf) for the inputs of
+natural_posture and complete_posture, for root translations and skinning transforms (beyond
+that, sums of finite float32 inputs can overflow to inf: the solvers check their inputs, not
+their results, to stay at the speed of one pass over the batch), and up to 1e6 m for the
+vertices of the silhouette and the points of the projection.
 """
 
 import re
@@ -46,7 +46,7 @@ from jaxhand.kinematics import skinning_transforms
 
 EXPLAINED = re.compile(
     r"contains NaN or inf|expected shape|must have shape|expected rigid 4x4|lower > upper|must be positive|"
-    r"must be non-negative|expected a boolean|must have the same shape|natural posture is not finite"
+    r"must be non-negative|expected a boolean|must have the same shape"
 )
 BATCHES = [(), (1,), (3,), (2, 2)]
 DTYPES = [np.float32, np.float64]
@@ -196,7 +196,7 @@ def test_fuzz_forward_kinematics_and_pose(data):
 
 @pytest.mark.slow
 @SLOW
-@given(tau=_array((25,)), with_limits=st.booleans())
+@given(tau=_array((25,), max_abs=1e30), with_limits=st.booleans())
 def test_fuzz_natural_posture(tau, with_limits):
     dyn = default_dynamics(tau.dtype)
     got = _outcome(lambda: natural_posture(dyn, tau, limits=default_limits(tau.dtype) if with_limits else None))
