@@ -11,6 +11,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array
 
 RIGID_TOL = 1e-4
 """Largest entry of ``|RᵀR − I|`` (and of the last row's difference from (0, 0, 0, 1)) accepted
@@ -29,7 +30,18 @@ def check_finite(name: str, x):
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.inexact):
         return x
-    return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{name} contains NaN or inf")
+    return eqx.error_if(x, has_nan_or_inf(x), f"{name} contains NaN or inf")
+
+
+def has_nan_or_inf(x) -> Array:
+    """True if the floating array `x` holds a NaN or an infinity: ``isnan(sum(x * 0))``.
+
+    ``x * 0`` is NaN exactly where x is NaN or inf, and a sum of zeros cannot overflow (a sum
+    of x can: 3e38 + 3e38 is inf in float32). On CPU it compiles to one fused reduction;
+    ``all(isfinite(x))`` materialises a boolean array first (about 30 % slower for a batch of
+    natural postures). (A max of ``|x|`` is not safe: XLA's CPU reduction can drop a NaN.)
+    """
+    return jnp.isnan(jnp.sum(x * 0))
 
 
 def check_positive(name: str, x):

@@ -27,7 +27,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._checks import check_dynamics, check_finite, check_trailing_shape
+from ._checks import check_dynamics, check_finite, check_trailing_shape, has_nan_or_inf
 from .dynamics import Dynamics
 from .limits import JointLimits
 from .skeleton import N_DOF, dof_index
@@ -187,7 +187,7 @@ def natural_posture(
         # (the triangular solve's column-major output made that loop about 5x slower on CPU).
         h_inv = 0.5 * (h_inv + h_inv.T)
         theta = _rows_times(tau_hat, h_inv, h_inv @ dyn.rhs(jnp.zeros(N_DOF, dtype)))
-        return eqx.error_if(theta, jnp.isnan(jnp.sum(tau_hat * 0)), "tau_hat contains NaN or inf")  # x*0: NaN iff x is NaN/inf; no overflow
+        return eqx.error_if(theta, has_nan_or_inf(tau_hat), "tau_hat contains NaN or inf")
     tau_hat = check_finite("tau_hat", tau_hat)
     b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)

@@ -267,3 +267,18 @@ def test_soft_silhouette_refuses_nan_vertices():
         soft_silhouette(v.at[1, 0].set(jnp.nan), f, cam)
     with pytest.raises(Exception, match="vertices contains NaN or inf"):
         jax.block_until_ready(jax.jit(lambda x: soft_silhouette(x, f, cam))(v.at[0, 2].set(jnp.inf)))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_nan_check_sees_every_position_and_never_overflows(dtype):
+    from jaxhand._checks import has_nan_or_inf
+
+    check = jax.jit(has_nan_or_inf)
+    n = 100_000 * 25
+    for pos in (0, n // 2, n - 1):
+        for bad in (np.nan, np.inf, -np.inf):
+            x = np.zeros(n, dtype)
+            x[pos] = bad
+            assert bool(check(jnp.asarray(x).reshape(-1, 25))), (pos, bad)
+    big = np.full((1000, 25), np.finfo(dtype).max, dtype)
+    assert not bool(check(jnp.asarray(big)))
