@@ -91,7 +91,7 @@ def fit_finger_angles(
     finger: str,
     *,
     prior: float = PRIOR_PX_PER_RAD,
-    max_steps: int = 256,
+    max_steps: int = 1024,
 ) -> Float[np.ndarray, "n k"]:
     """Per frame, the DOF of `finger` (`finger_dofs` order) whose skeleton markers reproject
     best onto the found ones: one vmapped Levenberg-Marquardt solve over all frames, each from
@@ -109,7 +109,8 @@ def fit_finger_angles(
     - `camera`: the calibrated (unbatched) `jaxhand.Camera`.
     - `skeleton`: the subject's `Skeleton`; its dtype is the solve's.
     - `finger`: the finger letter.
-    - `prior`: see `PRIOR_PX_PER_RAD`. `max_steps`: of each frame's solve.
+    - `prior`: see `PRIOR_PX_PER_RAD`. `max_steps`: of each frame's solve (most frames take 10
+      to 50; the solve of a batch lasts as long as its slowest frame).
 
     **Returns:** (n, k) angles [rad] wrapped to (-pi, pi], NaN where not fitted.
     """
@@ -128,7 +129,9 @@ def fit_finger_angles(
     if not valid.any():
         return out
     dtype = skeleton.offsets.dtype
-    tol = 1e-8 if dtype == jnp.float64 else 1e-5
+    # Steps below 1e-6 rad change the angles by less than 1e-3 degrees; a tighter tolerance
+    # only lengthens the crawl along the valley of the nearly unobserved CMC and abduction.
+    tol = 1e-6 if dtype == jnp.float64 else 1e-5
     size = _bucket(n)
     weight = np.zeros((size, _MAX_MARKERS))
     weight[:n, :m] = use
