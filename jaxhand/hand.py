@@ -41,7 +41,7 @@ from .skeleton import (
 )
 from .skinning import skin
 from .surface import NUM_FRAMES, Surface, vertex_normals
-from .surface_cache import cache_dir, cache_file, load_surface, save_surface
+from .surface_cache import CACHE_FORMAT, cache_dir, cache_file, load_surface, save_surface
 
 __all__ = [
     "Hand",
@@ -404,8 +404,6 @@ def _ray_backend() -> dict[str, str]:
 
 def _cache_key(settings: dict[str, Any]) -> dict[str, Any]:
     """Everything a cached default surface depends on (see `jaxhand.surface_cache`)."""
-    from .surface_cache import CACHE_FORMAT
-
     key = {"format": CACHE_FORMAT, "version": _package_version(), "data": _data_digest(), **settings}
     if settings.get("source") == "scan":
         key["backend"] = _ray_backend()
