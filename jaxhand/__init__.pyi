@@ -33,10 +33,10 @@ from .equilibrium import direct_inputs as direct_inputs
 from .equilibrium import known_angles as known_angles
 from .equilibrium import natural_posture as natural_posture
 from .experiment import paper_experiment as paper_experiment
-from .hand import load_gltf_hand as load_gltf_hand
 from .hand import Hand as Hand
 from .hand import default_hand as default_hand
 from .hand import export_mesh as export_mesh
+from .hand import load_gltf_hand as load_gltf_hand
 from .kinematics import Kinematics as Kinematics
 from .kinematics import forward_kinematics as forward_kinematics
 from .limits import JointLimits as JointLimits

@@ -8,18 +8,21 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"jaxhand": ROOT / "jaxhand", "jaxhand.fitting": ROOT / "fitting", "jaxhand.render": ROOT / "render"}
 
 
-def _modules() -> dict[str, tuple[Path, bool]]:
-    """Module name -> (file, is a package __init__), for every .py file of the three packages."""
-    out = {}
+def _modules() -> dict[str, tuple[list[Path], bool]]:
+    """Module name -> (its files, is a package), for every .py file of the three packages. A
+    package's ``__init__.pyi`` counts as part of it: ``lazy_loader.attach_stub`` imports the
+    names the stub lists when they are first used."""
+    out: dict[str, tuple[list[Path], bool]] = {}
     for package, folder in PACKAGES.items():
-        for path in sorted(folder.rglob("*.py")):
+        for path in sorted([*folder.rglob("*.py"), *folder.rglob("__init__.pyi")]):
             parts = list(path.relative_to(folder).with_suffix("").parts)
             if "frontend" in parts or "node_modules" in parts:
                 continue
             is_init = parts[-1] == "__init__"
             if is_init:
                 parts = parts[:-1]
-            out[".".join([package, *parts])] = (path, is_init)
+            name = ".".join([package, *parts])
+            out.setdefault(name, ([], is_init))[0].append(path)
     return out
 
 
@@ -38,8 +41,8 @@ def import_graph() -> dict[str, set[str]]:
     (Python runs a package's ``__init__`` before its modules; that order cannot loop)."""
     modules = _modules()
     graph: dict[str, set[str]] = {m: set() for m in modules}
-    for name, (path, is_init) in modules.items():
-        tree = ast.parse(path.read_text())
+    for name, (paths, is_init) in modules.items():
+        tree = ast.Module(body=[stmt for p in paths for stmt in ast.parse(p.read_text()).body], type_ignores=[])
         skip = set()  # inside `if TYPE_CHECKING:` (never executed)
         for node in ast.walk(tree):
             if isinstance(node, ast.If) and ast.unparse(node.test).endswith("TYPE_CHECKING"):
