@@ -19,6 +19,9 @@ from .fit import PostureData as PostureData
 from .fit import fit_dynamics as fit_dynamics
 from .fit import fit_dynamics_batch as fit_dynamics_batch
 from .fit import predict_postures as predict_postures
+from .landmark_detection import LandmarkDetector as LandmarkDetector
+from .landmark_detection import Landmarks as Landmarks
+from .landmark_detection import detect_landmarks as detect_landmarks
 from .observations import Keypoints2DObs as Keypoints2DObs
 from .observations import Keypoints3DObs as Keypoints3DObs
 from .observations import Observations as Observations
