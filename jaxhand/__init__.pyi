@@ -48,3 +48,5 @@ from .skeleton import dof_index as dof_index
 from .skinning import skin as skin
 from .surface import Surface as Surface
 from .surface import vertex_normals as vertex_normals
+from .webxr import from_webxr_joints as from_webxr_joints
+from .webxr import to_webxr_joints as to_webxr_joints

@@ -1,0 +1,175 @@
+"""WebXR joint poses in and out: round trips on our own postures (right, left, other bone
+lengths, batched), the frame convention, gradients, and bad input."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import jaxhand as jh
+from jaxhand.skeleton import KEYPOINT_NAMES, WEBXR_JOINT_NAMES
+
+N = 8  # every refined fit below has 8 frames: the solver compiles once
+
+
+def _postures(seed: int, n: int = N) -> np.ndarray:
+    limits = jh.default_limits()
+    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    return lo + (hi - lo) * np.random.default_rng(seed).uniform(size=(n, 25))
+
+
+def _roots(seed: int, n: int = N) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    root = np.tile(np.eye(4), (n, 1, 1))
+    root[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    root[:, :3, 3] = rng.normal(scale=0.3, size=(n, 3))
+    return root
+
+
+def _angle_deg(a, b) -> np.ndarray:
+    """Rotation angle between the rotation parts of two stacks of 4x4 transforms [deg]."""
+    r = np.swapaxes(np.asarray(a)[..., :3, :3], -1, -2) @ np.asarray(b)[..., :3, :3]
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+
+
+def _with_bones(skeleton, factors):
+    """A skeleton whose 24 bones (keypoint order, wrist excluded) are scaled by `factors`."""
+    from jaxhand.skeleton import JOINT_NAMES, TIP_NAMES
+
+    per_kp = np.concatenate([[1.0], factors])
+    jf = per_kp[[KEYPOINT_NAMES.index(n) for n in JOINT_NAMES]]
+    tf = per_kp[[KEYPOINT_NAMES.index(n) for n in TIP_NAMES]]
+    offsets = skeleton.offsets.at[1:].multiply(jnp.asarray(jf[1:, None]))
+    return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), skeleton, (offsets, skeleton.tip_offsets * jnp.asarray(tf[:, None])))
+
+
+def test_round_trip_batched_within_a_tenth_of_a_mm_and_degree():
+    skel = jh.default_skeleton()
+    theta, root = _postures(0).reshape(2, 4, 25), _roots(1).reshape(2, 4, 4, 4)
+    poses = jh.to_webxr_joints(skel, theta, root)
+    assert poses.shape == (2, 4, 25, 4, 4)
+    fit = jh.from_webxr_joints(poses, side="right")
+    assert fit.theta.shape == (2, 4, 25) and fit.root.shape == (2, 4, 4, 4) and fit.residual_mm.shape == (2, 4, 25)
+    assert bool(jnp.all(fit.converged))
+    assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).max() < 0.1
+    assert np.abs(np.asarray(fit.root)[..., :3, 3] - root[..., :3, 3]).max() < 1e-4
+    assert _angle_deg(fit.root, root).max() < 0.1
+    np.testing.assert_allclose(fit.bone_factors, 1.0, atol=1e-9)
+    assert float(fit.rms_mm.max()) < 0.1
+    again = np.asarray(jh.to_webxr_joints(fit.skeleton, fit.theta, fit.root))
+    assert np.abs(again[..., :3, 3] - np.asarray(poses)[..., :3, 3]).max() < 1e-4
+    assert _angle_deg(again, poses).max() < 0.1
+
+
+def test_other_bone_lengths_need_the_per_bone_skeleton():
+    truth = np.random.default_rng(2).uniform(0.85, 1.15, 24)
+    skel = _with_bones(jh.default_skeleton(), truth)
+    theta, root = _postures(3), _roots(4)
+    poses = jh.to_webxr_joints(skel, theta, root)
+    bones = jh.from_webxr_joints(poses, shape="bones")
+    np.testing.assert_allclose(bones.bone_factors, truth, rtol=1e-9)
+    assert np.degrees(np.abs(np.asarray(bones.theta) - theta)).max() < 0.1
+    assert float(bones.rms_mm.max()) < 0.1
+    scale = jh.from_webxr_joints(poses, shape="scale")
+    assert np.ptp(np.asarray(scale.bone_factors)) == 0 and float(scale.rms_mm.mean()) > 1.0
+    # One overall size: "scale" finds it exactly, "known" cannot.
+    poses = jh.to_webxr_joints(jh.default_skeleton().scaled(1.1), theta, root)
+    scale = jh.from_webxr_joints(poses, shape="scale")
+    np.testing.assert_allclose(scale.bone_factors, 1.1, rtol=1e-9)
+    assert float(scale.rms_mm.max()) < 0.1
+    assert float(jh.from_webxr_joints(poses, shape="known").rms_mm.mean()) > 1.0
+
+
+def test_refinement_trusts_positions_over_noisy_orientations():
+    """A tracker's joint orientations are noisier than its positions: with every frame turned
+    by a random 10-degree rotation, the closed form is off and the position fit recovers."""
+    skel = jh.default_skeleton()
+    theta, root = _postures(12), _roots(13)
+    poses = np.array(jh.to_webxr_joints(skel, theta, root))
+    turn = Rotation.from_rotvec(np.radians(10) * Rotation.random(N * 25, random_state=14).as_rotvec()
+                                / np.linalg.norm(Rotation.random(N * 25, random_state=14).as_rotvec(), axis=-1, keepdims=True))
+    poses[..., :3, :3] = poses[..., :3, :3] @ turn.as_matrix().reshape(N, 25, 3, 3)
+    closed = jh.from_webxr_joints(poses, shape="known", refine=False)
+    fit = jh.from_webxr_joints(poses, shape="known")
+    assert float(closed.rms_mm.mean()) > 2.0
+    assert float(fit.rms_mm.max()) < 0.1 and bool(jnp.all(fit.converged))
+    assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).max() < 0.5
+
+
+def test_left_hand_round_trip_float32_and_the_mirror_convention():
+    theta = _postures(5, 3)
+    right = np.asarray(jh.to_webxr_joints(jh.default_skeleton("right"), theta))
+    left = np.asarray(jh.to_webxr_joints(jh.default_skeleton("left"), theta))
+    # WebXR's left hand: the right hand's frames reflected through x = 0, with x negated.
+    s = np.diag([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(left[..., :3, 3], right[..., :3, 3] @ s, atol=1e-12)
+    np.testing.assert_allclose(left[..., :3, :3], s @ right[..., :3, :3] @ s, atol=1e-12)
+    # The round trip of a left hand, in float32 (the closed form: no solver to compile).
+    skel = jax.tree.map(lambda x: x.astype(jnp.float32) if eqx.is_array(x) else x, jh.default_skeleton("left"))
+    poses = jh.to_webxr_joints(skel, theta.astype(np.float32), _roots(6, 3).astype(np.float32))
+    assert poses.dtype == jnp.float32
+    fit = jh.from_webxr_joints(poses, side="left", skeleton=skel, refine=False)
+    assert fit.skeleton.side == "left" and fit.theta.dtype == jnp.float32
+    assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).max() < 0.1
+    assert float(fit.rms_mm.max()) < 0.1
+    with pytest.raises(ValueError, match="look like a left hand.*side='left'"):
+        jh.from_webxr_joints(poses, side="right", refine=False)
+
+
+def test_to_webxr_joints_frames_and_gradient():
+    skel = jh.default_skeleton()
+    poses = np.asarray(jh.to_webxr_joints(skel, jnp.zeros(25)))
+    # At rest our skeleton is the WebXR hand of jaxhand/data: the file's joint positions exactly.
+    from jaxhand.skeleton import default_data_path, webxr_joint_frames
+
+    frames = webxr_joint_frames(default_data_path("right.glb"))
+    for k, name in enumerate(WEBXR_JOINT_NAMES):
+        np.testing.assert_allclose(poses[k, :3, 3], frames[name][:3, 3], atol=1e-9)
+        if not name.endswith("tip"):
+            np.testing.assert_allclose(poses[k, :3, :3], frames[name][:3, :3], atol=1e-9)
+    # -z of the index's proximal phalanx points along its bone, toward the next joint.
+    k = WEBXR_JOINT_NAMES.index("index-finger-phalanx-proximal")
+    bone = poses[k + 1, :3, 3] - poses[k, :3, 3]
+    assert -poses[k, :3, 2] @ bone / np.linalg.norm(bone) > 0.99
+    # JVP against central differences, at rest and at a random posture.
+    f = jax.jit(lambda t: jh.to_webxr_joints(skel, t, _roots(9, 1)[0]))
+    jvp = jax.jit(lambda t, d: jax.jvp(f, (t,), (d,))[1])
+    rng = np.random.default_rng(10)
+    for t0 in (jnp.zeros(25), jnp.asarray(_postures(11, 1)[0])):
+        d = jnp.asarray(rng.normal(size=25))
+        h = 1e-6
+        np.testing.assert_allclose(jvp(t0, d), (f(t0 + h * d) - f(t0 - h * d)) / (2 * h), atol=1e-7)
+
+
+def test_bad_input_is_named():
+    poses = np.asarray(jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros((2, 25))))
+    with pytest.raises(ValueError, match=r"matrices: expected shape \(\.\.\., 25, 4, 4\)"):
+        jh.from_webxr_joints(poses[:, :20])
+    with pytest.raises(ValueError, match="OpenXR.*palm first"):
+        jh.from_webxr_joints(np.concatenate([poses[:, :1], poses], axis=1))
+    bad = poses.copy()
+    bad[1, 7, 0, 3] = np.nan
+    with pytest.raises(ValueError, match=r"1 of 2 frames contain NaN.*frame 1.*joint 7"):
+        jh.from_webxr_joints(bad)
+    scaled = poses.copy()
+    scaled[0, 3, :3, :3] *= 1.1
+    with pytest.raises(ValueError, match="rigid transforms.*frame 0 joint 3 'thumb-phalanx-distal' is not orthonormal"):
+        jh.from_webxr_joints(scaled)
+    mirrored = poses.copy()
+    mirrored[0, 2, :3, 0] *= -1
+    with pytest.raises(ValueError, match="reflection"):
+        jh.from_webxr_joints(mirrored)
+    with pytest.raises(ValueError, match="look transposed"):
+        jh.from_webxr_joints(np.swapaxes(poses, -1, -2))
+    with pytest.raises(ValueError, match="no frames"):
+        jh.from_webxr_joints(poses[:0])
+    with pytest.raises(ValueError, match="side: expected"):
+        jh.from_webxr_joints(poses, side="both")
+    with pytest.raises(ValueError, match="shape: expected"):
+        jh.from_webxr_joints(poses, shape="mano")
+    with pytest.raises(ValueError, match="skeleton: a left hand"):
+        jh.from_webxr_joints(poses, skeleton=jh.default_skeleton("left"))
+    with pytest.raises(ValueError, match="theta: expected shape"):
+        jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros(24))
