@@ -72,6 +72,8 @@ _PARENT_KP = np.full(N_KEYPOINTS, -1)
 _PARENT_KP[_KP_OF_JOINT[1:]] = _KP_OF_JOINT[np.asarray(PARENTS[1:])]
 _PARENT_KP[_KP_OF_TIP] = _KP_OF_JOINT[np.asarray(TIP_PARENTS)]
 _X_DOF = np.array([i for i, a in enumerate(DOF_AXIS) if a == "x"])
+_MIRROR = np.diag([-1.0, 1.0, 1.0])  # the reflection between a right hand and a left one
+_CHUNK = 8  # frames per call of the compiled solver
 _Z_DOF = np.array([i for i, a in enumerate(DOF_AXIS) if a == "z"])
 
 
@@ -287,9 +289,9 @@ def from_webxr_joints(
     shape: Literal["bones", "scale", "known"] = "bones",
     skeleton: Skeleton | None = None,
     refine: bool = True,
-    max_steps: int = 100,
-    rtol: float = 1e-8,
-    atol: float = 1e-8,
+    max_steps: int = 256,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
 ) -> WebXRFit:
     """Our angles, root and a per-subject skeleton from tracked WebXR joint poses.
 
@@ -337,6 +339,12 @@ def from_webxr_joints(
     pos_np = flat[..., :3, 3]
     _check_side(rot_np, pos_np, side)
 
+    # A left hand is solved as its mirror image (a right hand; the same angles), so that both
+    # sides share one compiled solver: reflect through x = 0 and negate the frames' x axes.
+    if side == "left":
+        rot_np, pos_np = _MIRROR @ rot_np @ _MIRROR, pos_np @ _MIRROR
+        skeleton = skeleton.mirrored()
+
     dtype = skeleton.offsets.dtype
     base_lengths = _bone_lengths(np.asarray(forward_kinematics(skeleton, jnp.zeros(N_DOF, dtype)).keypoints, np.float64))
     measured = _bone_lengths(pos_np).mean(axis=0)
@@ -351,10 +359,22 @@ def from_webxr_joints(
     rot, pos = jnp.asarray(rot_np, dtype), jnp.asarray(pos_np, dtype)
     theta0, root_r0, root_t0 = _closed_form(fitted, rot, pos)
     if refine:
-        theta, root, err, ok = _refine(fitted, pos, theta0, root_r0, root_t0, int(max_steps), float(rtol), float(atol))
+        # Fixed-size chunks (the last padded with copies of its last frame): one compilation
+        # of the solver serves every batch size.
+        n = pos.shape[0]
+        pad = -n % _CHUNK
+        take = np.concatenate([np.arange(n), np.full(pad, n - 1)])
+        parts = [
+            _refine(fitted, pos[c], theta0[c], root_r0[c], root_t0[c], int(max_steps), float(rtol), float(atol))
+            for c in np.split(take, len(take) // _CHUNK)
+        ]
+        theta, root, err, ok = (jnp.concatenate(x)[:n] for x in zip(*parts))
     else:
         theta, root, err = _closed_form_residual(fitted, pos, theta0, root_r0, root_t0)
         ok = jnp.ones(err.shape[0], bool)
+    if side == "left":
+        mirror = jnp.asarray(np.diag([-1.0, 1.0, 1.0, 1.0]), dtype)
+        root, fitted = mirror @ root @ mirror, fitted.mirrored()
     return WebXRFit(
         theta=theta.reshape(batch + (N_DOF,)),
         root=root.reshape(batch + (4, 4)),

@@ -173,3 +173,28 @@ def test_bad_input_is_named():
         jh.from_webxr_joints(poses, skeleton=jh.default_skeleton("left"))
     with pytest.raises(ValueError, match="theta: expected shape"):
         jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros(24))
+
+
+def test_tracked_poses_of_another_hand_fit_better_with_per_bone_lengths():
+    """Three left-hand poses of Meta's WebXR emulator (tests/data/README.md): a hand of other
+    proportions than ours. Per-bone lengths halve the residual that one overall scale leaves."""
+    import json
+    from pathlib import Path
+
+    data = json.loads((Path(__file__).parent / "data" / "iwer_hand_poses.json").read_text())
+    assert data["joints"] == list(WEBXR_JOINT_NAMES)
+    names = ("relaxed", "pinch", "point")
+    poses = np.stack([np.asarray(data["poses"][p]["matrices"]).reshape(25, 4, 4).transpose(0, 2, 1) for p in names])
+    with pytest.raises(ValueError, match="look like a left hand"):
+        jh.from_webxr_joints(poses, side="right")
+    scale = jh.from_webxr_joints(poses, side="left", shape="scale")
+    bones = jh.from_webxr_joints(poses, side="left", shape="bones")
+    assert bool(jnp.all(scale.converged)) and bool(jnp.all(bones.converged))
+    assert np.all(np.asarray(bones.rms_mm) < 3.0) and np.all(np.asarray(scale.rms_mm) > 4.0)
+    assert np.all(np.asarray(bones.rms_mm) < 0.6 * np.asarray(scale.rms_mm))
+    # The fit reads the postures: the pinch curls the index finger, the point keeps it straight.
+    i2x = np.degrees(np.asarray(bones.theta)[:, jh.dof_index("I2x")])
+    assert i2x[1] > 45 and abs(i2x[2]) < 15 and abs(i2x[0]) < 15
+    # The fitted hand, placed by its root, lies where the tracked one is.
+    kp = np.asarray(jh.forward_kinematics(bones.skeleton, bones.theta, bones.root).keypoints)
+    np.testing.assert_allclose(np.linalg.norm(kp - poses[..., :3, 3], axis=-1) * 1e3, bones.residual_mm, atol=1e-6)
