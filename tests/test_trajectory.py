@@ -1,0 +1,94 @@
+"""The temporal term of tracking: smoothing with gaps filled, for angles and rigid roots; and K, W
+from tracked angles of driven flexion cycles."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import jaxhand as jh
+from jaxhand.fitting.trajectory import smooth_roots, smooth_trajectory
+
+
+def test_smoothing_is_the_penalised_least_squares_optimum():
+    rng = np.random.default_rng(0)
+    y = np.cumsum(rng.normal(size=(30, 3)), axis=0)
+    w = rng.uniform(0.2, 2.0, size=(30, 3))
+    w[5:9] = 0.0
+    x = smooth_trajectory(np.where(w > 0, y, np.nan), w, smoothness=2.0)
+    # The normal equations of Σ w (x - y)² + λ Σ (Δx)², checked densely.
+    d = np.diff(np.eye(30), axis=0)
+    for j in range(3):
+        a = np.diag(w[:, j]) + 4.0 * d.T @ d
+        np.testing.assert_allclose(x[:, j], np.linalg.solve(a, w[:, j] * np.where(w[:, j] > 0, y[:, j], 0)), atol=1e-10)
+
+
+def test_gaps_are_interpolated_and_ends_held():
+    y = np.array([np.nan, 1.0, 2.0, np.nan, np.nan, 5.0, np.nan])[:, None]
+    w = np.isfinite(y[:, 0]).astype(float)
+    x = smooth_trajectory(y, w, smoothness=0.0)[:, 0]
+    np.testing.assert_allclose(x, [1, 1, 2, 3, 4, 5, 5], atol=1e-6)
+    with pytest.raises(ValueError, match="no frame of positive weight"):
+        smooth_trajectory(np.zeros((3, 2)), np.array([[1, 0], [1, 0], [0, 0]]))
+    with pytest.raises(ValueError, match="NaN or inf in a frame of positive weight"):
+        smooth_trajectory(np.full((3, 1), np.nan), np.ones(3))
+    with pytest.raises(ValueError, match="non-negative"):
+        smooth_trajectory(np.zeros((3, 1)), -np.ones(3))
+    with pytest.raises(ValueError, match="smoothness"):
+        smooth_trajectory(np.zeros((3, 1)), np.ones(3), smoothness=-1)
+
+
+def test_roots_are_smoothed_as_rigid_transforms():
+    t = np.linspace(0, 1, 20)
+    rot = Rotation.from_rotvec(np.outer(t, [0.3, -1.0, 0.5]))
+    roots = np.tile(np.eye(4), (20, 1, 1))
+    roots[:, :3, :3] = rot.as_matrix()
+    roots[:, :3, 3] = np.stack([t, t**2, np.ones_like(t)], 1)
+    w = np.ones(20)
+    w[[4, 11, 12]] = 0
+    noisy = roots.copy()
+    noisy[w == 0] = np.nan
+    out = smooth_roots(noisy, w, smoothness=0.0)
+    r = out[:, :3, :3]
+    np.testing.assert_allclose(np.swapaxes(r, 1, 2) @ r, np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    angle = (Rotation.from_matrix(r).inv() * rot).magnitude()
+    assert np.degrees(angle).max() < 0.5 and np.abs(out[:, :3, 3] - roots[:, :3, 3]).max() < 0.01
+    # A quaternion sign flip between frames does not break the smoothing.
+    q = rot.as_quat()
+    q[::2] *= -1
+    flipped = roots.copy()
+    flipped[:, :3, :3] = Rotation.from_quat(q).as_matrix()
+    np.testing.assert_allclose(smooth_roots(flipped, np.ones(20), 1.0), smooth_roots(roots, np.ones(20), 1.0), atol=1e-12)
+
+
+def test_dynamics_from_driven_flexion_cycles():
+    """Base-joint driven cycles of every finger, exact angles: the parameters the motion
+    determines are recovered up to each coupled group's scale."""
+    from jaxhand.fitting.track_dynamics import BASE_DOF, fit_track_dynamics
+    from jaxhand.skeleton import DOF_NAMES, FINGERS
+
+    dyn0 = jh.default_dynamics()
+    subject = jh.fitting.sample_dynamics(dyn0, jax.random.key(0), spread=0.2, slope_spread=0.0)
+    k = np.asarray(subject.stiffness)
+    taus = []
+    for f in FINGERS:
+        phase = np.linspace(0, 1, 12)
+        tau = np.zeros((12, 25))
+        x, z = (DOF_NAMES.index(n) for n in BASE_DOF[f])
+        tau[:, x] = np.sin(np.pi * phase) * k[x]
+        tau[:, z] = 0.3 * k[z] * np.sin(2 * np.pi * phase)
+        taus.append(tau)
+    theta = np.asarray(jh.natural_posture(subject, jnp.asarray(np.concatenate(taus))))
+    res = fit_track_dynamics(theta, dyn0, max_steps=64)
+    assert res.determined.sum() >= 20
+    assert not res.determined[res.names.index("K[T1x]")]  # the thumb's CMC is always driven: never seen
+    err = res.identifiable_difference(subject)
+    assert np.abs(err[res.determined]).max() < np.log(1.1)
+    assert res.driven[res.used].tolist() == sorted(res.driven[res.used].tolist())  # one finger after the other
+    doc = res.to_json()
+    assert len(doc["parameters"]) == 25 + dyn0.n_couplings
+    with pytest.raises(ValueError, match="no usable frames"):
+        fit_track_dynamics(np.zeros((5, 25)), dyn0)
+    with pytest.raises(ValueError, match=r"theta: expected shape \(T, 25\)"):
+        fit_track_dynamics(np.zeros((5, 24)), dyn0)
