@@ -251,6 +251,59 @@ def render_images(data: dict, indices) -> np.ndarray:
     return out
 
 
+def flexion_video(subject=None, frames_per_finger: int = 24, *, size: int = SIZE, distance: float = 0.4, seed: int = 0):
+    """A rendered video of a slow flexion cycle of every finger in turn (thumb first), the palm
+    toward the camera, turned by a fixed 20-degree tilt.
+
+    Each cycle drives the finger's base joint (`jaxhand.fitting.track_dynamics.BASE_DOF`: the
+    MCP of a finger, the CMC of the thumb) by a direct input ramping as ``sin(π·phase)`` to a
+    peak of 1.8 times the joint's stiffness (1 for the thumb), with a small abduction input;
+    the other angles are the subject's natural posture (no joint limits, so that the
+    driven-angle completion of the dynamics fit is exact).
+
+    **Returns:** ``(frames (N, size, size, 3) uint8, theta (N, 25) [rad], root (4, 4), camera,
+    subject)``; `subject` is the `Dynamics` (default: `jaxhand.default_dynamics()` with its
+    springs and gains perturbed log-normally by 20%).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    import jaxhand as jh
+    from jaxhand.fitting import sample_dynamics
+    from jaxhand.fitting.track_dynamics import BASE_DOF
+    from jaxhand.render import Renderer
+    from jaxhand.skeleton import DOF_NAMES, FINGERS
+
+    hand = jh.default_hand()
+    if subject is None:
+        subject = sample_dynamics(hand.dynamics, jax.random.key(seed), spread=0.2, slope_spread=0.0)
+    k = np.asarray(subject.stiffness)
+    taus = []
+    for f in FINGERS:
+        phase = np.linspace(0.0, 1.0, frames_per_finger)
+        tau = np.zeros((frames_per_finger, 25))
+        x, z = (DOF_NAMES.index(n) for n in BASE_DOF[f])
+        tau[:, x] = np.sin(np.pi * phase) * k[x] * (1.0 if f == "T" else 1.8)
+        tau[:, z] = 0.2 * k[z] * np.sin(2 * np.pi * phase)
+        taus.append(tau)
+    theta = np.asarray(jh.natural_posture(subject, jnp.asarray(np.concatenate(taus))), np.float64)
+    f = 0.5 * size / math.tan(math.radians(FOV_Y_DEG) / 2)
+    cam = jh.Camera(np.array([f, f, size / 2, size / 2]), np.eye(4), size, size, near=0.05, far=2.0)
+    from scipy.spatial.transform import Rotation
+
+    rest = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints)
+    rot = Rotation.from_rotvec(np.radians(20.0) * np.array([1.0, 0.5, 0.0]) / math.sqrt(1.25)).as_matrix() @ _view_rotation("palm")
+    root = np.eye(4)
+    root[:3, :3] = rot
+    root[:3, 3] = np.array([0.0, 0.0, distance]) - rot @ rest.mean(0)
+    verts = np.asarray(hand.posed_vertices(jnp.asarray(theta), jnp.asarray(root)))
+    out = np.empty((len(theta), size, size, 3), np.uint8)
+    with Renderer(size, size, samples=4) as renderer:
+        for i, v in enumerate(verts):
+            out[i] = renderer.render(v, np.asarray(hand.faces), cam, outputs=("rgb",)).rgb
+    return out, theta, root, cam, subject
+
+
 def _cache_file(split: str, n_postures: int, views: tuple[str, ...]) -> Path:
     from jaxhand.hand import cache_dir
 
