@@ -35,3 +35,9 @@ from .synthetic import FlexionSession as FlexionSession
 from .synthetic import flexion_cycles as flexion_cycles
 from .synthetic import sample_dynamics as sample_dynamics
 from .synthetic import sample_postures as sample_postures
+from .track import Track as Track
+from .track import track as track
+from .track import track_landmarks as track_landmarks
+from .track import video_camera as video_camera
+from .track_dynamics import TrackDynamics as TrackDynamics
+from .track_dynamics import fit_track_dynamics as fit_track_dynamics

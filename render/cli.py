@@ -1,4 +1,4 @@
-"""The ``jaxhand`` command line: ``demo``, ``pose`` and ``gui``.
+"""The ``jaxhand`` command line: ``demo``, ``pose``, ``gui`` and ``track``.
 
 It lives in `render` because it renders; `jaxhand` itself never needs a GL context.
 
@@ -124,6 +124,18 @@ def _parser() -> argparse.ArgumentParser:
     gui.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1)")
     gui.add_argument("--port", type=int, default=None, help="TCP port (default 8765; 0 = any free port)")
     gui.add_argument("--open", action="store_true", help="open the page in a browser")
+
+    track = sub.add_parser("track", help="joint angles of a hand in a video: MediaPipe landmarks, then one fit (needs the 'detect' extra)")
+    track.add_argument("video", help="a video file ffmpeg can read (MP4, MOV, AVI, ...)")
+    track.add_argument("--out", default="jaxhand-track", help="output folder (default ./jaxhand-track; created if missing)")
+    track.add_argument("--fov", type=float, default=45.0, help="the camera's vertical field of view [deg] (default 45)")
+    track.add_argument("--focal", type=float, default=None, help="the camera's focal length [px] (instead of --fov)")
+    track.add_argument("--side", choices=("auto", "right", "left"), default="auto", help="the hand (default: MediaPipe's vote)")
+    track.add_argument("--mirrored", action="store_true", help="the video is mirrored (a selfie camera)")
+    track.add_argument("--smoothness", type=float, default=1.0, help="time scale of the temporal smoothing [frames] (default 1)")
+    track.add_argument("--max-frames", type=int, default=None, help="read at most this many frames")
+    track.add_argument("--fit-dynamics", action="store_true", help="also fit the springs K and gains W to the tracked angles")
+    track.add_argument("--no-video", action="store_true", help="skip the overlay MP4")
     return parser
 
 
@@ -150,6 +162,10 @@ def _run(args) -> int:
         _check_gui(args.host, DEFAULT_GUI_PORT if args.port is None else args.port)
         gui_argv = ["--host", args.host] + ([] if args.port is None else ["--port", str(args.port)])
         return _serve_gui(gui_argv + (["--open"] if args.open else []))
+    elif args.command == "track":
+        from .track_command import run_track
+
+        return run_track(args)
     return 0
 
 
@@ -163,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"jaxhand {__version__}")
         return 0
     if args.command is None:
-        parser.error("choose a command: demo, pose or gui")
+        parser.error("choose a command: demo, pose, gui or track")
     from .context import EGLUnavailableError
 
     def report(err: BaseException) -> None:
