@@ -1,0 +1,229 @@
+"""`jaxhand track VIDEO --out DIR`: a hand's joint angles from an ordinary video.
+
+MediaPipe's landmarks in every frame (`jaxhand.fitting.detect_landmarks`; the ``detect`` extra),
+then `jaxhand.fitting.track_landmarks`: one batched fit of the default hand over all frames
+(root and hand size estimated, the size shared), a temporal smoothness term, the frames without
+a hand filled from their neighbours and flagged. Writes to DIR:
+
+- ``angles.csv``: per frame its time, whether a hand was found, whether the angles were filled
+  in, and the 25 angles [deg];
+- ``angles.npz``: the same in radians, with the roots (4, 4), the landmarks [px], the camera;
+- ``overlay.mp4``: the video with MediaPipe's landmarks (green) and the fitted skeleton (the 25
+  joints and tips projected, blue; orange in filled frames) drawn over every frame;
+- ``angles.png``: the flexion angles of each finger over time;
+- with ``--fit-dynamics``: ``dynamics.json``, the springs K and inner-force gains W fitted to
+  the tracked angles (`jaxhand.fitting.fit_track_dynamics`: each frame's most flexed finger is
+  taken as the one driven, its angles held, the rest predicted by `complete_posture`).
+
+The camera is a pinhole at the video's centre with ``--fov`` (vertical, degrees) or ``--focal``
+(pixels); its pose is the world frame (the roots are camera-frame hand placements).
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+_KP_PARENT = [-1] + [0 if k % 5 == 1 else k - 1 for k in range(1, 25)]  # WebXR keypoint tree
+_MP_BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5, 9), (9, 10), (10, 11), (11, 12),
+             (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20)]
+
+
+def _open_video(path: str):
+    import imageio.v2 as iio2
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"cannot read video {path!r}: no such file")
+    try:
+        with warnings.catch_warnings():
+            # ffmpeg runs as a subprocess (fork + exec at once); JAX's fork warning does not apply
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+            reader = iio2.get_reader(str(p), format="FFMPEG")
+            meta = reader.get_meta_data()
+    except Exception as err:  # imageio raises several kinds for a file ffmpeg cannot decode
+        raise ValueError(f"cannot read video {path!r}: {type(err).__name__}: {err}") from None
+    fps = float(meta.get("fps") or 0.0)
+    if not (fps > 0 and math.isfinite(fps)):
+        fps = 30.0
+    return reader, fps
+
+
+def _frames(path: str, max_frames: int | None):
+    reader, _ = _open_video(path)
+    try:
+        for k, frame in enumerate(reader):
+            if max_frames is not None and k >= max_frames:
+                break
+            yield np.asarray(frame)[..., :3]
+    except Exception as err:
+        raise ValueError(f"cannot read video {path!r} past frame {k}: {type(err).__name__}: {err}") from None
+    finally:
+        reader.close()
+
+
+def _disk(image, uv, radius, color) -> None:
+    from skimage.draw import disk
+
+    if not np.all(np.isfinite(uv)):
+        return
+    rr, cc = disk((uv[1] - 0.5, uv[0] - 0.5), radius, shape=image.shape[:2])
+    image[rr, cc] = color
+
+
+def _line(image, a, b, color) -> None:
+    from skimage.draw import line_aa
+
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return
+    h, w = image.shape[:2]
+    big = 4 * max(h, w)
+    if np.any(np.abs(np.concatenate([a, b])) > big):
+        return
+    rr, cc, val = line_aa(int(round(a[1] - 0.5)), int(round(a[0] - 0.5)), int(round(b[1] - 0.5)), int(round(b[0] - 0.5)))
+    ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+    rr, cc, val = rr[ok], cc[ok], val[ok, None]
+    image[rr, cc] = (1 - val) * image[rr, cc] + val * np.asarray(color, float)
+
+
+def draw_overlay(frame: np.ndarray, landmarks: np.ndarray | None, keypoints: np.ndarray, filled: bool) -> np.ndarray:
+    """One frame with MediaPipe's landmarks (21, 2) [px] and the fitted skeleton's projected
+    keypoints (25, 2) [px] drawn over it (uint8 (H, W, 3))."""
+    out = np.array(frame[..., :3], dtype=np.float64)
+    r = max(2.0, out.shape[0] / 160)
+    skel = (255, 140, 0) if filled else (30, 90, 255)
+    for k, p in enumerate(_KP_PARENT):
+        if p >= 0:
+            _line(out, keypoints[p], keypoints[k], skel)
+    for uv in keypoints:
+        _disk(out, uv, r, skel)
+    if landmarks is not None:
+        for a, b in _MP_BONES:
+            _line(out, landmarks[a], landmarks[b], (0, 200, 0))
+        for uv in landmarks:
+            _disk(out, uv, 0.8 * r, (0, 200, 0))
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def _write_csv(path: Path, track, fps: float) -> None:
+    from jaxhand import DOF_NAMES
+
+    deg = np.rad2deg(track.theta)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "time_s", "found", "filled"] + [f"{n}_deg" for n in DOF_NAMES])
+        for t in range(len(deg)):
+            w.writerow([t, f"{t / fps:.4f}", int(track.found[t]), int(track.filled[t])] + [f"{v:.3f}" for v in deg[t]])
+
+
+def _plot(path: Path, track, fps: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxhand import DOF_NAMES
+    from jaxhand.skeleton import FINGER_NAMES, FINGERS
+
+    t = np.arange(len(track.theta)) / fps
+    deg = np.rad2deg(track.theta)
+    fig, axes = plt.subplots(len(FINGERS), 1, figsize=(9, 9), sharex=True)
+    for ax, f in zip(axes, FINGERS):
+        for i, n in enumerate(DOF_NAMES):
+            if n[0] == f and n.endswith("x"):
+                ax.plot(t, deg[:, i], label=n)
+        for k in np.flatnonzero(track.filled):
+            ax.axvspan(k / fps - 0.5 / fps, k / fps + 0.5 / fps, color="orange", alpha=0.25, lw=0)
+        ax.set_ylabel(f"{FINGER_NAMES[f]} [deg]")
+        ax.legend(loc="upper right", fontsize=7, ncol=3)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time [s] (orange: no hand found, filled in)")
+    fig.suptitle("Tracked flexion angles")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_track(args) -> int:
+    """Run ``jaxhand track`` with the parsed arguments; returns the exit code. Arguments and the
+    video are checked before anything slow is loaded."""
+    if importlib.util.find_spec("mediapipe") is None:
+        raise ValueError('the track command needs MediaPipe, the \'detect\' extra: pip install "jaxhand[detect]"')
+    if not (math.isfinite(args.smoothness) and args.smoothness >= 0):
+        raise ValueError(f"--smoothness: expected a non-negative number of frames, got {args.smoothness}")
+    if args.focal is not None and not (args.focal > 0 and math.isfinite(args.focal)):
+        raise ValueError(f"--focal: expected a positive focal length in pixels, got {args.focal}")
+    if not (0 < args.fov < 180):
+        raise ValueError(f"--fov: expected a field of view in (0, 180) degrees, got {args.fov}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames: expected a positive count, got {args.max_frames}")
+    reader, fps = _open_video(args.video)
+    reader.close()
+    import jax.numpy as jnp
+
+    import jaxhand as jh
+    from jaxhand import fitting
+    from jaxhand.files import atomic_path
+
+    from .animation import write_mp4
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    print(f"jaxhand track: {args.video} ({fps:g} frames/s)")
+    try:
+        landmarks = fitting.detect_landmarks(_frames(args.video, args.max_frames), mirrored=args.mirrored, progress=True)
+    except ValueError as err:
+        if "at least one image" in str(err):
+            raise ValueError(f"cannot read video {args.video!r}: it has no frames") from None
+        raise
+    width, height = (int(x) for x in landmarks.image_size[0])
+    n = len(landmarks)
+    print(f"  MediaPipe found a hand in {int(landmarks.found.sum())} of {n} frames")
+    if not landmarks.found.any():
+        raise ValueError(f"no hand found in any of the {n} frames of {args.video!r}; nothing to track")
+    camera = fitting.video_camera(width, height, fov_deg=args.fov, focal=args.focal)
+    side = None if args.side == "auto" else args.side
+    track = fitting.track_landmarks(landmarks, jh.default_hand(), camera, side=side, smoothness=args.smoothness, progress=True)
+    print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in; "
+          f"median reprojection error {np.nanmedian(track.residual_px):.2f} px")
+
+    paths = {}
+    with atomic_path(out / "angles.csv", ".csv") as tmp:
+        _write_csv(tmp, track, fps)
+    paths["csv"] = out / "angles.csv"
+    with atomic_path(out / "angles.npz", ".npz") as tmp:
+        np.savez_compressed(
+            tmp, theta=track.theta, root=track.root, found=track.found, filled=track.filled, frame_theta=track.frame_theta,
+            landmarks=landmarks.pixels, score=landmarks.score, scale=track.scale, fps=fps,
+            intrinsics=np.asarray(camera.intrinsics), size=np.array([width, height]), side=track.side,
+        )
+    paths["npz"] = out / "angles.npz"
+    with atomic_path(out / "angles.png", ".png") as tmp:
+        _plot(tmp, track, fps)
+    paths["plot"] = out / "angles.png"
+    if not args.no_video:
+        uv = np.asarray(jh.project(camera, jnp.asarray(track.keypoints))[0])
+
+        def overlay():
+            for t, frame in enumerate(_frames(args.video, n)):
+                lm = landmarks.pixels[t] if landmarks.found[t] else None
+                yield draw_overlay(frame, lm, uv[t], bool(track.filled[t]))
+
+        paths["mp4"] = write_mp4(out / "overlay.mp4", overlay(), fps=fps, progress=True)
+    if args.fit_dynamics:
+        fit = fitting.fit_track_dynamics(track, jh.default_hand().dynamics)
+        with atomic_path(out / "dynamics.json", ".json") as tmp:
+            Path(tmp).write_text(json.dumps(fit.to_json(), indent=2) + "\n")
+        paths["dynamics"] = out / "dynamics.json"
+        print(f"  dynamics: {fit.summary()}")
+    print(f"wrote to {out.resolve()}:")
+    for name, p in paths.items():
+        print(f"  {name:<9s} {p}")
+    return 0
