@@ -44,3 +44,19 @@ def test_a_video_without_a_hand(tmp_path, capsys):
     video = write_mp4(tmp_path / "white.mp4", np.full((3, 64, 64, 3), 255, np.uint8), fps=10)
     assert main(["track", str(video), "--out", str(tmp_path / "o")]) == 2
     assert "no hand found in any of the 3 frames" in capsys.readouterr().err
+
+
+def test_overlay_draws_landmarks_and_skeleton_inside_the_frame():
+    from jaxhand.render.track_command import draw_overlay
+
+    frame = np.full((40, 60, 3), 255, np.uint8)
+    kp = np.stack([np.linspace(5, 55, 25), np.full(25, 20.0)], axis=1)
+    kp[3] = [1e9, 1e9]  # off-screen points (a hand behind the camera) are skipped, not drawn as lines across
+    lm = np.full((21, 2), np.nan)
+    lm[0] = [30, 30]
+    out = draw_overlay(frame, lm, kp, filled=False)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    assert tuple(out[19, 30]) != (255, 255, 255)  # the skeleton (blue)
+    assert out[29, 29, 1] > out[29, 29, 0]  # MediaPipe's wrist landmark (green)
+    filled = draw_overlay(frame, None, kp, filled=True)
+    assert filled[19, 30, 0] > filled[19, 30, 2]  # filled frames in orange
