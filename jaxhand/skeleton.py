@@ -38,6 +38,7 @@ from importlib import resources
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -84,6 +85,9 @@ N_JOINTS = len(JOINT_NAMES)
 N_DOF = len(DOF_NAMES)
 N_TIPS = len(TIP_NAMES)
 N_KEYPOINTS = N_JOINTS + N_TIPS
+BONE_NAMES: tuple[str, ...] = tuple(JOINT_NAMES[1:]) + TIP_NAMES
+"""The 24 bones of `Skeleton.with_bone_scales`, each named by the joint (or tip) it ends at."""
+N_BONES = len(BONE_NAMES)
 
 WEBXR_JOINT_NAMES: tuple[str, ...] = ("wrist",) + tuple(
     f"{prefix}-{part}"
@@ -188,6 +192,31 @@ class Skeleton(eqx.Module):
             raise ValueError(f"scaled: factor must be positive, got {factor}")
         offsets = self.offsets.at[1:].multiply(factor)
         return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, self.tip_offsets * factor))
+
+    def with_bone_scales(self, scales: Float[Array, "24"]) -> Skeleton:
+        """The same hand with each bone's length multiplied by its factor (angles keep their
+        meaning, joint frames keep their orientations).
+
+        **Arguments:**
+
+        - `scales`: (24,) positive factors in `BONE_NAMES` order: the bone ending at each joint
+          but the wrist (its offset from the parent joint, `offsets[1:]`), then each fingertip's
+          bone (`tip_offsets`). Ones give this skeleton back; all equal to ``s`` is
+          ``scaled(s)``.
+
+        **Returns:** a `Skeleton`. Differentiable in `scales`; raises `ValueError` for a wrong
+        shape, and (under jit too) for factors that are not positive and finite.
+        """
+        from ._checks import check_positive
+
+        scales = jnp.asarray(scales, self.offsets.dtype)
+        if scales.shape != (N_BONES,):
+            raise ValueError(f"with_bone_scales: scales must have shape ({N_BONES},) (BONE_NAMES order), got {scales.shape}")
+        if not isinstance(scales, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(scales) & (scales > 0))):
+            raise ValueError("with_bone_scales: scales must be positive and finite")
+        scales = check_positive("with_bone_scales: scales", scales)
+        offsets = self.offsets.at[1:].multiply(scales[: N_JOINTS - 1, None])
+        return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, self.tip_offsets * scales[N_JOINTS - 1 :, None]))
 
     def mirrored(self) -> Skeleton:
         """The mirror-image hand (right ↔ left) reflected through the world plane x = 0.
