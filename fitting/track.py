@@ -10,9 +10,13 @@
    fixes the hand, and a second batched fit (started from the first) estimates the angles and
    roots with it.
 2. **A temporal smoothness term**: the per-frame estimates are combined with a random-walk
-   prior on the motion, ``Σ_t w_t |θ_t − θ̂_t|² + λ Σ_t |θ_{t+1} − θ_t|²`` (`smooth_trajectory`;
-   the roots likewise, `smooth_roots`), each frame weighted by the inverse of its fit's
-   estimated landmark noise (and MediaPipe's score).
+   prior on the motion, ``Σ_t w_t |θ_t − θ̂_t|² + Σ_t |θ_{t+1} − θ_t|² / σ_m²`` (the MAP of a
+   random walk with steps of `motion_deg` per frame observed through the per-frame fits;
+   `smooth_trajectory`). A frame's weight is ``w_t = s_t / σ_t²`` with ``σ_t = 2 n_t / p_t``
+   [rad], ``n_t`` its fit's estimated landmark noise [px], ``p_t`` the hand's size in the image
+   (wrist to middle MCP [px]; a landmark error of n px on a bone of about p/2 px turns it by
+   about 2n/p rad) and ``s_t`` MediaPipe's score. The roots are smoothed with the same
+   relative weights and strength (`smooth_roots`).
 3. **Frames without a hand** (none found, or a fit whose landmarks it cannot explain) get weight
    0: the smoother fills them from their neighbours (linearly inside a gap, held at the ends)
    and `Track.filled` flags them.
@@ -41,6 +45,7 @@ __all__ = ["Track", "track", "track_landmarks", "video_camera"]
 # A frame whose fitted landmarks miss MediaPipe's by more than this RMS (relative to the hand's
 # size in the image: the wrist to middle-MCP distance) is not trusted and gets filled.
 MAX_RELATIVE_RMS = 0.25
+_BATCH = 32
 
 
 def video_camera(width: int, height: int, *, fov_deg: float = 45.0, focal: float | None = None) -> Camera:
@@ -106,7 +111,7 @@ def track_landmarks(
     camera: Camera,
     *,
     side: str | None = None,
-    smoothness: float = 1.0,
+    motion_deg: float | None = 5.0,
     convention: str = "mediapipe21",
     progress: bool = False,
     **fit_options,
@@ -120,7 +125,9 @@ def track_landmarks(
     - `hand`: the right-hand model to fit (its mirror image is used for a left hand).
     - `camera`: the unbatched `Camera` of the frames (its image size must match).
     - `side`: ``"right"``, ``"left"`` or None (MediaPipe's majority vote over the frames).
-    - `smoothness`: time scale of the temporal smoothing [frames] (0: none, gaps still filled).
+    - `motion_deg`: the temporal term's scale, the typical change of an angle between
+      consecutive frames [deg] (smaller smooths more); None: no temporal term (the frames
+      without a hand are still filled from their neighbours).
     - `convention`: the landmarks' keypoint convention (default ``"mediapipe21"``).
     - `progress`: print what each stage does.
     - `fit_options`: passed to the batched pose fit.
@@ -136,8 +143,8 @@ def track_landmarks(
         raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
     if not isinstance(camera, Camera) or camera.batch_shape:
         raise ValueError("camera: expected one unbatched jaxhand.Camera (the video's)")
-    if not (math.isfinite(smoothness) and smoothness >= 0):
-        raise ValueError(f"smoothness: expected a non-negative number of frames, got {smoothness!r}")
+    if motion_deg is not None and not (math.isfinite(motion_deg) and motion_deg > 0):
+        raise ValueError(f"motion_deg: expected a positive angle per frame [deg] or None, got {motion_deg!r}")
     n = len(landmarks)
     found = np.asarray(landmarks.found, bool)
     if not found.any():
@@ -179,11 +186,18 @@ def track_landmarks(
     frame_theta[idx] = fits["theta"]
     frame_root[idx] = fits["root"]
     residual[idx] = fits["rms_px"]
-    # Inverse variance of each frame's estimate, relative to the median frame.
-    noise = np.maximum(fits["noise_px"], 1e-3)
-    weight[idx] = np.where(ok, np.asarray(landmarks.score)[idx] * (np.median(noise[ok]) / noise) ** 2, 0.0)
-    theta = smooth_trajectory(np.where(weight[:, None] > 0, frame_theta, 0.0), weight, smoothness)
-    root = smooth_roots(np.where(weight[:, None, None] > 0, frame_root, np.eye(4)), weight, smoothness)
+    # Inverse variance of each frame's angles [rad^-2] (module docstring).
+    sigma = np.maximum(2.0 * fits["noise_px"] / np.maximum(palm_px, 1.0), np.deg2rad(0.05))
+    weight[idx] = np.where(ok, np.asarray(landmarks.score)[idx] / sigma**2, 0.0)
+    has = weight > 0
+    if motion_deg is None:
+        theta = smooth_trajectory(np.where(has[:, None], frame_theta, 0.0), has.astype(float), 0.0)
+        root = smooth_roots(np.where(has[:, None, None], frame_root, np.eye(4)), has.astype(float), 0.0)
+    else:
+        lam = 1.0 / np.deg2rad(motion_deg)  # smooth_trajectory's "smoothness" at these weights
+        theta = smooth_trajectory(np.where(has[:, None], frame_theta, 0.0), weight, lam)
+        w_med = float(np.median(weight[has]))
+        root = smooth_roots(np.where(has[:, None, None], frame_root, np.eye(4)), weight / w_med, lam / np.sqrt(w_med))
     keypoints = np.asarray(tracked.kinematics(jnp.asarray(theta), jnp.asarray(root)).keypoints)
     return Track(
         theta=theta,
@@ -220,7 +234,7 @@ def track(
     - `mirrored`: the frames are mirrored (selfie camera).
     - `video`: let MediaPipe track the hand from frame to frame (its ``static_image_mode=False``).
     - `progress`: progress bar and stage messages.
-    - `kwargs`: passed to `track_landmarks` (side, smoothness, convention, fit options).
+    - `kwargs`: passed to `track_landmarks` (side, motion_deg, convention, fit options).
 
     **Returns:** a `Track`.
     """
@@ -229,4 +243,47 @@ def track(
 
 
 def _fit_frames(hand, camera, pixels, conf, convention, options, init=None) -> dict:
-    raise NotImplementedError("the batched keypoint fit (root='estimate') lands with the pose-world branch")
+    """One batched keypoint fit of F frames (root estimated; the size too on the first pass)."""
+    import equinox as eqx
+
+    from .keypoint_conventions import keypoint_convention
+    from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, solve_keypoints
+
+    dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
+    # Pad the batch to a multiple of _BATCH (copies of the last frame): one compilation serves
+    # every video length up to it.
+    n = pixels.shape[0]
+    take = np.concatenate([np.arange(n), np.full(-n % _BATCH, n - 1)])
+    pixels, conf = pixels[take], conf[take]
+    init = None if init is None else {"theta": np.asarray(init["theta"])[take]}
+    f = pixels.shape[0]
+    seen = np.all(np.isfinite(pixels), axis=-1) & (conf > 0)
+    px = jnp.asarray(np.where(seen[..., None], pixels, 0.0), dtype)[:, None]
+    c2 = jnp.asarray(np.where(seen, conf, 0.0), dtype)[:, None]
+    data = KeypointData(
+        pixels=px, conf2=c2, noise2=jnp.ones_like(c2), weight2=jnp.asarray(1.0, dtype), cameras=Camera.stack([camera]),
+        conv2=keypoint_convention(convention, dtype), points=None, conf3=None, noise3=None, weight3=None, conv3=None,
+        known_mask=jnp.zeros((f, 25), bool), known_values=jnp.zeros((f, 25), dtype), root=jnp.tile(jnp.eye(4, dtype=dtype), (f, 1, 1)),
+        init=jnp.zeros((f, 25), dtype) if init is None else jnp.asarray(init["theta"], dtype),
+    )
+    opts = {"loss": "cauchy", "max_steps": 100, "rounds": 3, "temperature": 1.0, "robust_scale": 2.0, "size_sigma": 0.1} | dict(options)
+    # The second pass (`init` given: the hand already has the shared size) holds the size by a
+    # tight prior: the same compiled program as the first.
+    size_sigma = opts["size_sigma"] if init is None else 1e-4
+    cfg = KeypointFitConfig(root="estimate", shape="scale", loss=opts["loss"], estimate_noise2=True,
+                            estimate_noise3=False, max_steps=int(opts["max_steps"]), rounds=int(opts["rounds"]))
+    prm = KeypointFitParams(*(jnp.asarray(x, dtype) for x in (opts["temperature"], opts["robust_scale"], size_sigma, 0.1, 1e-8, 1e-8, 1e-6)))
+    sol = eqx.filter_jit(solve_keypoints)(hand, data, cfg, prm)
+    uv = np.asarray(sol.uv)[:, 0]
+    err = np.where(seen, np.linalg.norm(uv - np.where(seen[..., None], pixels, 0.0), axis=-1), 0.0)
+    rms = np.sqrt(np.sum(err**2, axis=1) / np.maximum(seen.sum(axis=1), 1))
+    theta = np.asarray(sol.theta, np.float64)
+    out = {
+        "theta": theta,
+        "root": np.asarray(sol.root, np.float64),
+        "scale": np.exp(np.asarray(sol.log_scale, np.float64)),
+        "rms_px": rms,
+        "noise_px": np.asarray(sol.noise2, np.float64),
+        "ok": np.asarray(sol.converged) & np.all(np.isfinite(theta), axis=1),
+    }
+    return {k: v[:n] for k, v in out.items()}

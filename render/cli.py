@@ -132,7 +132,8 @@ def _parser() -> argparse.ArgumentParser:
     track.add_argument("--focal", type=float, default=None, help="the camera's focal length [px] (instead of --fov)")
     track.add_argument("--side", choices=("auto", "right", "left"), default="auto", help="the hand (default: MediaPipe's vote)")
     track.add_argument("--mirrored", action="store_true", help="the video is mirrored (a selfie camera)")
-    track.add_argument("--smoothness", type=float, default=1.0, help="time scale of the temporal smoothing [frames] (default 1)")
+    track.add_argument("--motion", type=float, default=5.0, metavar="DEG",
+                       help="the temporal term: typical change of an angle between frames [deg] (default 5; smaller smooths more; 0: off)")
     track.add_argument("--max-frames", type=int, default=None, help="read at most this many frames")
     track.add_argument("--fit-dynamics", action="store_true", help="also fit the springs K and gains W to the tracked angles")
     track.add_argument("--no-video", action="store_true", help="skip the overlay MP4")

@@ -155,8 +155,8 @@ def run_track(args) -> int:
     video are checked before anything slow is loaded."""
     if importlib.util.find_spec("mediapipe") is None:
         raise ValueError('the track command needs MediaPipe, the \'detect\' extra: pip install "jaxhand[detect]"')
-    if not (math.isfinite(args.smoothness) and args.smoothness >= 0):
-        raise ValueError(f"--smoothness: expected a non-negative number of frames, got {args.smoothness}")
+    if not (math.isfinite(args.motion) and args.motion >= 0):
+        raise ValueError(f"--motion: expected a non-negative angle per frame [deg], got {args.motion}")
     if args.focal is not None and not (args.focal > 0 and math.isfinite(args.focal)):
         raise ValueError(f"--focal: expected a positive focal length in pixels, got {args.focal}")
     if not (0 < args.fov < 180):
@@ -190,7 +190,8 @@ def run_track(args) -> int:
         raise ValueError(f"no hand found in any of the {n} frames of {args.video!r}; nothing to track")
     camera = fitting.video_camera(width, height, fov_deg=args.fov, focal=args.focal)
     side = None if args.side == "auto" else args.side
-    track = fitting.track_landmarks(landmarks, jh.default_hand(), camera, side=side, smoothness=args.smoothness, progress=True)
+    track = fitting.track_landmarks(landmarks, jh.default_hand(), camera, side=side, motion_deg=args.motion or None,
+                                    progress=True)
     print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in; "
           f"median reprojection error {np.nanmedian(track.residual_px):.2f} px")
 

@@ -1,0 +1,98 @@
+"""fitting.track_landmarks on a synthetic sequence (exact projected joints, frames dropped): one
+batched fit, a shared size, the temporal term, the dropped frames filled and flagged."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import jaxhand as jh
+from jaxhand import fitting
+from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, Landmarks
+
+SIZE = 256
+DROPPED = [4, 5, 13]
+
+
+def _sequence():
+    """Two flexion cycles (index, then middle), 10 frames each, the palm toward the camera."""
+    hand = jh.default_hand()
+    k = np.asarray(hand.dynamics.stiffness)
+    tau = np.zeros((20, 25))
+    ramp = np.sin(np.pi * np.linspace(0, 1, 10))
+    tau[:10, jh.dof_index("I2x")] = 1.5 * k[jh.dof_index("I2x")] * ramp
+    tau[10:, jh.dof_index("M2x")] = 1.5 * k[jh.dof_index("M2x")] * ramp
+    theta = np.asarray(hand.natural(jnp.asarray(tau)))
+    rest = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints)
+    rot = Rotation.from_euler("xyz", [15, 10, 0], degrees=True).as_matrix() @ np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]])
+    root = np.eye(4)
+    root[:3, :3] = rot
+    root[:3, 3] = np.array([0.0, 0.0, 0.4]) - rot @ rest.mean(0)
+    cam = fitting.video_camera(SIZE, SIZE, fov_deg=50)
+    kp = np.asarray(hand.kinematics(jnp.asarray(theta), jnp.asarray(root)).keypoints)
+    uv = np.asarray(jh.project(cam, jnp.asarray(kp))[0])[:, MP_TO_WEBXR]
+    found = np.ones(20, bool)
+    found[DROPPED] = False
+    lm = Landmarks(
+        pixels=np.where(found[:, None, None], uv, np.nan), confidence=np.where(found, 0.9, 0.0)[:, None] * np.ones((20, 21)),
+        score=np.where(found, 0.9, 0.0), side=np.where(found, "right", ""), world=np.full((20, 21, 3), np.nan), found=found,
+        image_size=np.tile([SIZE, SIZE], (20, 1)),
+    )
+    return hand, cam, theta, root, lm
+
+
+@pytest.fixture(scope="module")
+def tracked():
+    hand, cam, theta, root, lm = _sequence()
+    return fitting.track_landmarks(lm, hand, cam, convention="joints21"), theta, root, lm
+
+
+def test_track_recovers_the_angles_and_fills_the_dropped_frames(tracked):
+    tr, theta, root, lm = tracked
+    assert tr.theta.shape == (20, 25) and tr.root.shape == (20, 4, 4) and tr.keypoints.shape == (20, 25, 3)
+    assert tr.side == "right" and abs(tr.scale - 1.0) < 0.02
+    np.testing.assert_array_equal(tr.filled, ~lm.found)
+    assert np.all(np.isnan(tr.frame_theta[DROPPED]))
+    per_frame = np.degrees(np.abs(tr.frame_theta - theta))[lm.found]
+    assert per_frame.mean() < 1.0
+    assert np.degrees(np.abs(tr.theta - theta))[lm.found].mean() < 1.5
+    # a filled frame lies between its neighbours (the gap 4-5 is bridged from frames 3 and 6)
+    i2x = jh.dof_index("I2x")
+    lo, hi = sorted((tr.theta[3, i2x], tr.theta[6, i2x]))
+    assert lo - 1e-9 <= tr.theta[4, i2x] <= hi + 1e-9
+    assert np.degrees(np.abs(tr.theta[DROPPED] - theta[DROPPED])).mean() < 5.0
+    np.testing.assert_allclose(np.swapaxes(tr.root[:, :3, :3], 1, 2) @ tr.root[:, :3, :3], np.broadcast_to(np.eye(3), (20, 3, 3)), atol=1e-9)
+    assert np.linalg.norm(tr.root[:, :3, 3] - root[:3, 3], axis=-1).max() < 0.02
+    assert np.nanmax(tr.residual_px) < 1.0
+
+
+def test_no_temporal_term_keeps_the_per_frame_fits(tracked):
+    tr, theta, root, lm = tracked
+    hand, cam = tr.hand, fitting.video_camera(SIZE, SIZE, fov_deg=50)
+    raw = fitting.track_landmarks(lm, jh.default_hand(), cam, convention="joints21", motion_deg=None)
+    np.testing.assert_allclose(raw.theta[lm.found], raw.frame_theta[lm.found], atol=1e-6)
+    assert hand.skeleton.side == "right"
+
+
+def test_bad_input_is_named(tracked):
+    tr, theta, root, lm = tracked
+    hand = jh.default_hand()
+    cam = fitting.video_camera(SIZE, SIZE, fov_deg=50)
+    empty = Landmarks(lm.pixels * np.nan, lm.confidence * 0, lm.score * 0, np.full(20, ""), lm.world, np.zeros(20, bool), lm.image_size)
+    with pytest.raises(ValueError, match="no hand was found in any of the 20 frames"):
+        fitting.track_landmarks(empty, hand, cam)
+    with pytest.raises(ValueError, match=r"camera: its image is 128 x 128 px but the frames are \[\(256, 256\)\]"):
+        fitting.track_landmarks(lm, hand, fitting.video_camera(128, 128))
+    with pytest.raises(ValueError, match="one unbatched"):
+        fitting.track_landmarks(lm, hand, jh.Camera.stack([cam, cam]))
+    with pytest.raises(ValueError, match="motion_deg"):
+        fitting.track_landmarks(lm, hand, cam, motion_deg=-1.0)
+    with pytest.raises(ValueError, match="side"):
+        fitting.track_landmarks(lm, hand, cam, side="both")
+    with pytest.raises(ValueError, match="landmarks: expected"):
+        fitting.track_landmarks(lm.pixels, hand, cam)
+    with pytest.raises(ValueError, match="fov_deg"):
+        fitting.video_camera(64, 64, fov_deg=180)
+    with pytest.raises(ValueError, match="at least one image"):
+        pytest.importorskip("mediapipe")
+        fitting.track([], hand, cam)
