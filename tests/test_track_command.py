@@ -60,3 +60,45 @@ def test_overlay_draws_landmarks_and_skeleton_inside_the_frame():
     assert out[29, 29, 1] > out[29, 29, 0]  # MediaPipe's wrist landmark (green)
     filled = draw_overlay(frame, None, kp, filled=True)
     assert filled[19, 30, 0] > filled[19, 30, 2]  # filled frames in orange
+
+
+def test_track_a_rendered_video(tmp_path, capsys):
+    """A few frames of a flexing index finger, rendered and encoded: every output is written."""
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("moderngl")
+    import csv
+
+    import imageio.v2 as iio2
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    import jaxhand as jh
+    from jaxhand import fitting
+    from jaxhand.render import Renderer
+    from jaxhand.render.animation import write_mp4
+
+    hand = jh.default_hand()
+    theta = np.zeros((6, 25))
+    theta[:, jh.dof_index("I2x")] = np.radians(np.linspace(0, 60, 6))
+    rest = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints)
+    rot = Rotation.from_euler("x", 10, degrees=True).as_matrix() @ np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]])
+    root = np.eye(4)
+    root[:3, :3], root[:3, 3] = rot, np.array([0.0, 0.0, 0.35]) - rot @ rest.mean(0)
+    cam = fitting.video_camera(256, 256, fov_deg=50)
+    verts = np.asarray(hand.posed_vertices(jnp.asarray(theta), jnp.asarray(root)))
+    with Renderer(256, 256, samples=4) as r:
+        frames = [np.array(r.render(v, hand.faces, cam, outputs=("rgb",)).rgb) for v in verts]
+    video = write_mp4(tmp_path / "flex.mp4", frames, fps=6)
+    out = tmp_path / "out"
+    assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0
+    printed = capsys.readouterr().out
+    assert "MediaPipe found a hand in" in printed and "right hand" in printed
+    rows = list(csv.reader(open(out / "angles.csv")))
+    assert rows[0][:4] == ["frame", "time_s", "found", "filled"] and len(rows) == 7 and len(rows[1]) == 29
+    npz = np.load(out / "angles.npz")
+    assert npz["theta"].shape == (6, 25) and npz["root"].shape == (6, 4, 4) and npz["landmarks"].shape == (6, 21, 2)
+    assert npz["found"].sum() >= 4 and np.all(np.isfinite(npz["theta"]))
+    reader = iio2.get_reader(str(out / "overlay.mp4"))
+    assert sum(1 for _ in reader) == 6
+    reader.close()
+    assert iio2.imread(out / "angles.png").ndim == 3
