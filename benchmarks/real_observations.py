@@ -1,0 +1,250 @@
+"""Fits from what the world observes: MediaPipe's landmarks on renders of the default hand
+(issue 11's detector acceptance), video tracking, and K/W from a tracked video.
+
+Data: `benchmarks/observation_pairs.py`'s evaluation split (48 postures: flexions 20-90 deg of
+one finger or all, fists, pinches, pointing, spreads, thumb, mixtures; palm and back views
+turned up to 60 deg, 0.3-0.6 m, 384 px, one camera), its postures disjoint from the split the
+``"mediapipe21"`` offsets were calibrated on. Every figure is from this run.
+
+Rows:
+
+- **detection**: MediaPipe Hands' detection rate (and the rate of the right side reported).
+- **single-frame fits**, ``root="estimate"``, ``shape="scale"``, one view, all in one batched
+  call per source: from MediaPipe's landmarks (``"mediapipe21"`` convention: calibrated
+  landmark offsets, noise model, robust loss), from the exact projected joints (``"joints21"``,
+  the same 21 points at our joint centres), and from those plus Gaussian noise of 4% of the
+  palm length (wrist to middle MCP, in pixels of each image). Mean absolute angle error over the
+  25 DOF [deg], mean joint position error [mm], root rotation error [deg] and wrist position
+  error [mm], on the frames where MediaPipe found the hand. **Baseline**: doing nothing, the
+  rest pose (θ = 0). Targets: the MediaPipe fit's angle error <= 60% of the rest pose's; root
+  rotation error <= 5 deg.
+- **speed**: 256 frames (the found frames, cycled): MediaPipe's own detection of them (its
+  static-image mode, one warm detector) against the batched fit of their landmarks (one call,
+  warm), and the fit's first-call compile time. Target: fit >= 10x faster; compile <= 10 s.
+- **tracking**: a rendered video (`observation_pairs.flexion_video`: a slow flexion cycle of
+  every finger, 24 frames each, 384 px, H.264) through ``jaxhand track`` (MediaPipe, one
+  batched fit, the temporal smoothness term): mean angle error of the tracked angles against
+  the truth, beside the same video's per-frame fits before smoothing and the single-frame
+  figure above. Target: tracking within the single-frame figures.
+- **K/W from the video** (``--fit-dynamics``, `fit_track_dynamics`: driven-angle completion):
+  the parameters the motion determines and their errors against the subject's truth, up to
+  each coupled group's scale; beside the same fit from the true angles (the motion's own limit).
+  Target: within 10% where the motion excites them.
+
+Run: ``python benchmarks/real_observations.py [--quick]`` (writes
+benchmarks/results/real_observations.json, .md).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import observation_pairs as pairs  # noqa: E402
+from _common import write_results  # noqa: E402
+
+import jaxhand as jh  # noqa: E402
+from jaxhand import fitting  # noqa: E402
+from jaxhand.fitting.keypoint_conventions import keypoint_convention  # noqa: E402
+from jaxhand.fitting.keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, solve_keypoints  # noqa: E402
+from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # noqa: E402
+
+QUICK = "--quick" in sys.argv
+N_POSTURES = 16 if QUICK else 48
+N_SPEED = 64 if QUICK else 256
+FRAMES_PER_FINGER = 12 if QUICK else 24
+
+
+def rotation_error_deg(a, b) -> np.ndarray:
+    r = np.swapaxes(np.asarray(a)[..., :3, :3], -1, -2) @ np.asarray(b)[..., :3, :3]
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+
+
+class BatchFit:
+    """theta (B, 25), root (B, 4, 4), scale (B,), keypoints (B, 25, 3) of a batched fit."""
+
+    def __init__(self, hand, sol):
+        self.theta = np.asarray(sol.theta)
+        self.root = np.asarray(sol.root)
+        self.scale = np.exp(np.asarray(sol.log_scale))
+        kp = np.asarray(hand.kinematics(jnp.asarray(self.theta), jnp.asarray(self.root)).keypoints)
+        wrist = kp[:, :1]
+        self.keypoints = wrist + self.scale[:, None, None] * (kp - wrist)  # the fit scales the hand about its wrist
+        self.converged = np.asarray(sol.converged)
+
+
+_SOLVE = eqx.filter_jit(solve_keypoints)
+
+
+def fit_batch(hand, camera, pixels, confidence, convention):
+    """One batched call of the keypoint fit (root and size estimated) on (B, 21, 2) pixels."""
+    dtype = jnp.float64
+    b = pixels.shape[0]
+    seen = np.all(np.isfinite(pixels), axis=-1) & (confidence > 0)
+    px = jnp.asarray(np.where(seen[..., None], pixels, 0.0), dtype)[:, None]
+    c2 = jnp.asarray(np.where(seen, confidence, 0.0), dtype)[:, None]
+    data = KeypointData(
+        pixels=px, conf2=c2, noise2=jnp.ones_like(c2), weight2=jnp.asarray(1.0, dtype), cameras=jh.Camera.stack([camera]),
+        conv2=keypoint_convention(convention, dtype), points=None, conf3=None, noise3=None, weight3=None, conv3=None,
+        known_mask=jnp.zeros((b, 25), bool), known_values=jnp.zeros((b, 25), dtype), root=jnp.tile(jnp.eye(4, dtype=dtype), (b, 1, 1)),
+        init=jnp.zeros((b, 25), dtype),
+    )
+    cfg = KeypointFitConfig(root="estimate", shape="scale", loss="cauchy", estimate_noise2=True, estimate_noise3=False, max_steps=100, rounds=3)
+    prm = KeypointFitParams(*(jnp.asarray(x, dtype) for x in (1.0, 2.0, 0.1, 0.1, 1e-8, 1e-8, 1e-6)))
+    return _SOLVE(hand, data, cfg, prm)
+
+
+def errors(hand, fit, theta_true, root_true) -> dict:
+    """Angle, joint, root rotation and wrist errors of a batched fit against the truth."""
+    theta, kp = np.asarray(fit.theta), np.asarray(fit.keypoints)
+    true_kp = np.asarray(hand.kinematics(jnp.asarray(theta_true), jnp.asarray(root_true)).keypoints)
+    return {
+        "angle_deg": float(np.degrees(np.mean(np.abs(theta - theta_true)))),
+        "joint_mm": float(1e3 * np.mean(np.linalg.norm(kp - true_kp, axis=-1))),
+        "root_rot_deg": float(np.mean(rotation_error_deg(fit.root, root_true))),
+        "wrist_mm": float(1e3 * np.mean(np.linalg.norm(kp[:, 0] - true_kp[:, 0], axis=-1))),
+    }
+
+
+def main() -> None:
+    hand = jh.default_hand()
+    cam = pairs.camera()
+    data = pairs.paired_data("evaluation", N_POSTURES)
+    found = data["found"]
+    n = len(found)
+    rows: list[dict] = []
+    rows.append({
+        "row": "detection", "frames": n, "postures": N_POSTURES,
+        "detection_rate": float(found.mean()),
+        "palm_view_rate": float(found[data["view"] == "palm"].mean()),
+        "back_view_rate": float(found[data["view"] == "back"].mean()),
+        "right_side_rate": float(np.mean(data["side"][found] == "right")),
+    })
+    idx = np.flatnonzero(found)
+    theta_true, root_true = data["theta"][idx], data["root"][idx]
+    rest_deg = float(np.degrees(np.mean(np.abs(theta_true))))
+    rest_kp = np.asarray(hand.kinematics(jnp.zeros((len(idx), 25)), jnp.asarray(root_true)).keypoints)
+    true_kp = data["keypoints_3d"][idx]
+    rows.append({"row": "rest pose (baseline)", "frames": len(idx), "angle_deg": rest_deg,
+                 "joint_mm": float(1e3 * np.mean(np.linalg.norm(rest_kp - true_kp, axis=-1)))})
+
+    exact = data["keypoints_2d"][idx][:, MP_TO_WEBXR]
+    palm_px = np.linalg.norm(exact[:, 9] - exact[:, 0], axis=-1)
+    noisy = exact + np.random.default_rng(0).normal(size=exact.shape) * (0.04 * palm_px)[:, None, None]
+    ones = np.ones(exact.shape[:2])
+    sources = [
+        ("MediaPipe landmarks", data["landmarks"][idx], data["score"][idx, None] * ones, "mediapipe21"),
+        ("exact projected joints", exact, ones, "joints21"),
+        ("exact joints + 4% palm noise", noisy, ones, "joints21"),
+    ]
+    single = {}
+    for name, px, conf, conv in sources:
+        start = time.perf_counter()
+        fit = BatchFit(hand, jax.block_until_ready(fit_batch(hand, cam, px, conf, conv)))
+        first = time.perf_counter() - start
+        e = errors(hand, fit, theta_true, root_true)
+        single[name] = e
+        rows.append({"row": f"fit from {name}", "frames": len(idx), **e, "vs_rest": e["angle_deg"] / rest_deg,
+                     "first_call_s": first})
+
+    # Speed: 256 frames, MediaPipe's detection against the batched fit of its landmarks.
+    take = np.resize(idx, N_SPEED)
+    images = pairs.render_images(data, take)
+    with LandmarkDetector() as det:
+        det.detect_one(images[0])  # warm-up (model load, first inference)
+        start = time.perf_counter()
+        lms = det.detect(images)
+        mp_s = time.perf_counter() - start
+    ok = lms.found
+    px, conf = lms.pixels[ok], lms.confidence[ok]
+    px = np.resize(px, (N_SPEED, 21, 2)) if ok.sum() < N_SPEED else px
+    conf = np.resize(conf, (N_SPEED, 21)) if ok.sum() < N_SPEED else conf
+    start = time.perf_counter()
+    jax.block_until_ready(fit_batch(hand, cam, px + 1e-3, conf, "mediapipe21").theta)  # a new batch size: compiles
+    first_s = time.perf_counter() - start
+    runs = []
+    for k in range(3):
+        start = time.perf_counter()
+        jax.block_until_ready(fit_batch(hand, cam, px + 1e-4 * (k + 2), conf, "mediapipe21").theta)
+        runs.append(time.perf_counter() - start)
+    fit_s = min(runs)
+    rows.append({"row": f"speed, {N_SPEED} frames", "mediapipe_s": mp_s, "mediapipe_ms_per_frame": 1e3 * mp_s / N_SPEED,
+                 "fit_s": fit_s, "fit_ms_per_frame": 1e3 * fit_s / N_SPEED, "speedup": mp_s / fit_s,
+                 "first_call_s": first_s, "compile_s_est": first_s - fit_s})
+
+    rows += tracking(hand, single["MediaPipe landmarks"]["angle_deg"])
+    notes = notes_text(rows, rest_deg)
+    write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
+                  notes=notes)
+    print(notes)
+
+
+def tracking(hand, single_frame_deg: float) -> list[dict]:
+    """The rendered flexion video through `jaxhand track`, then K and W from its angles."""
+    from jaxhand.render.animation import write_mp4
+    from jaxhand.render.cli import main as cli
+
+    frames, theta, root, cam, subject = pairs.flexion_video(frames_per_finger=FRAMES_PER_FINGER)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        video = write_mp4(Path(tmp) / "flexion.mp4", frames, fps=24)
+        fov = float(np.degrees(2 * np.arctan(0.5 * frames.shape[1] / float(cam.intrinsics[1]))))
+        start = time.perf_counter()
+        code = cli(["track", str(video), "--out", str(Path(tmp) / "out"), "--fov", f"{fov:.6f}", "--side", "right"])
+        track_s = time.perf_counter() - start
+        if code != 0:
+            raise RuntimeError(f"jaxhand track failed with exit code {code}")
+        out = np.load(Path(tmp) / "out" / "angles.npz")
+        tracked, per_frame, filled = out["theta"], out["frame_theta"], out["filled"]
+    err = np.degrees(np.abs(tracked - theta))
+    err_frame = np.degrees(np.nanmean(np.abs(per_frame - theta), axis=1))
+    rows.append({"row": "tracking (jaxhand track)", "frames": len(theta), "filled": int(filled.sum()),
+                 "angle_deg": float(err.mean()), "per_frame_fit_deg": float(np.nanmean(err_frame)),
+                 "single_frame_benchmark_deg": single_frame_deg, "rest_deg": float(np.degrees(np.mean(np.abs(theta)))),
+                 "wall_s": track_s})
+    dyn0 = hand.dynamics
+    for name, angles in (("K/W from the tracked angles", tracked), ("K/W from the true angles", theta)):
+        res = fitting.fit_track_dynamics(angles, dyn0, valid=~filled if angles is tracked else None)
+        diff = res.identifiable_difference(subject)
+        det = res.determined
+        within = np.abs(np.expm1(diff[det])) <= 0.10
+        rows.append({"row": name, "frames": int(res.used.sum()), "determined": int(det.sum()), "of": len(res.names),
+                     "within_10pct": int(within.sum()), "max_err_pct": float(100 * np.max(np.abs(np.expm1(diff[det])))) if det.any() else None,
+                     "median_err_pct": float(100 * np.median(np.abs(np.expm1(diff[det])))) if det.any() else None,
+                     "residual_deg": res.noise_deg})
+    return rows
+
+
+def notes_text(rows, rest_deg) -> str:
+    by = {r["row"]: r for r in rows}
+    mp = by["fit from MediaPipe landmarks"]
+    sp = next(r for r in rows if r["row"].startswith("speed"))
+    tr = by["tracking (jaxhand track)"]
+    return (
+        f"MediaPipe found the hand in {by['detection']['detection_rate']:.0%} of the frames. Its landmarks fit to "
+        f"{mp['angle_deg']:.2f} deg mean angle error, {mp['vs_rest']:.0%} of the rest pose's {rest_deg:.2f} deg (target <= 60%); "
+        f"root rotation error {mp['root_rot_deg']:.2f} deg (target <= 5). {sp['row']}: MediaPipe {sp['mediapipe_s']:.2f} s, "
+        f"the batched fit {sp['fit_s']:.3f} s ({sp['speedup']:.1f}x; target >= 10x), first call {sp['first_call_s']:.1f} s. "
+        f"Tracking the flexion video: {tr['angle_deg']:.2f} deg (per-frame fits {tr['per_frame_fit_deg']:.2f} deg, single-frame "
+        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). Machine: {os.cpu_count()} CPUs; git "
+        f"{subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True, cwd=ROOT).stdout.strip()}."
+    )
+
+
+if __name__ == "__main__":
+    main()
