@@ -62,13 +62,8 @@ def test_overlay_draws_landmarks_and_skeleton_inside_the_frame():
     assert filled[19, 30, 0] > filled[19, 30, 2]  # filled frames in orange
 
 
-def test_track_a_rendered_video(tmp_path, capsys):
-    """A few frames of a flexing index finger, rendered and encoded: every output is written."""
-    pytest.importorskip("mediapipe")
-    pytest.importorskip("moderngl")
-    import csv
-
-    import imageio.v2 as iio2
+def _flexing_index_video(tmp_path):
+    """Six rendered, encoded frames of a flexing index finger (256 px, palm view at 0.35 m)."""
     import jax.numpy as jnp
     from scipy.spatial.transform import Rotation
 
@@ -88,17 +83,68 @@ def test_track_a_rendered_video(tmp_path, capsys):
     verts = np.asarray(hand.posed_vertices(jnp.asarray(theta), jnp.asarray(root)))
     with Renderer(256, 256, samples=4) as r:
         frames = [np.array(r.render(v, hand.faces, cam, outputs=("rgb",)).rgb) for v in verts]
-    video = write_mp4(tmp_path / "flex.mp4", frames, fps=6)
+    return write_mp4(tmp_path / "flex.mp4", frames, fps=6)
+
+
+def _check_outputs(out, n):
+    import csv
+
+    import imageio.v2 as iio2
+
+    rows = list(csv.reader(open(out / "angles.csv")))
+    assert rows[0][:4] == ["frame", "time_s", "found", "filled"] and len(rows) == n + 1 and len(rows[1]) == 29
+    npz = np.load(out / "angles.npz")
+    assert npz["theta"].shape == (n, 25) and npz["root"].shape == (n, 4, 4) and npz["landmarks"].shape == (n, 21, 2)
+    assert np.all(np.isfinite(npz["theta"]))
+    reader = iio2.get_reader(str(out / "overlay.mp4"))
+    assert sum(1 for _ in reader) == n
+    reader.close()
+    assert iio2.imread(out / "angles.png").ndim == 3
+    return npz
+
+
+def test_track_writes_every_output(tmp_path, capsys, monkeypatch):
+    """The command's plumbing (video in, MediaPipe, CSV, NPZ, overlay MP4, plot, dynamics) with
+    the batched fit replaced by the rest pose: no solver to compile here (the fit itself:
+    tests/test_track.py; the whole command: the slow case below)."""
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("moderngl")
+    import jax.numpy as jnp
+
+    from jaxhand import fitting
+    from jaxhand.fitting.track import Track
+
+    def rest_pose_track(landmarks, hand, camera, **kwargs):
+        n = len(landmarks)
+        root = np.tile(np.eye(4), (n, 1, 1))
+        root[:, 2, 3] = 0.35
+        kp = np.asarray(hand.kinematics(jnp.zeros((n, 25)), jnp.asarray(root)).keypoints)
+        return Track(theta=np.zeros((n, 25)), root=root, keypoints=kp, found=landmarks.found, filled=~landmarks.found,
+                     frame_theta=np.full((n, 25), np.nan), residual_px=np.full(n, np.nan), scale=1.0, side="right",
+                     hand=hand, landmarks=landmarks)
+
+    monkeypatch.setattr(fitting, "track_landmarks", rest_pose_track)
+    video = _flexing_index_video(tmp_path)
     out = tmp_path / "out"
     assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0
     printed = capsys.readouterr().out
     assert "MediaPipe found a hand in" in printed and "right hand" in printed
-    rows = list(csv.reader(open(out / "angles.csv")))
-    assert rows[0][:4] == ["frame", "time_s", "found", "filled"] and len(rows) == 7 and len(rows[1]) == 29
-    npz = np.load(out / "angles.npz")
-    assert npz["theta"].shape == (6, 25) and npz["root"].shape == (6, 4, 4) and npz["landmarks"].shape == (6, 21, 2)
-    assert npz["found"].sum() >= 4 and np.all(np.isfinite(npz["theta"]))
-    reader = iio2.get_reader(str(out / "overlay.mp4"))
-    assert sum(1 for _ in reader) == 6
-    reader.close()
-    assert iio2.imread(out / "angles.png").ndim == 3
+    npz = _check_outputs(out, 6)
+    assert npz["found"].sum() >= 4
+    # --fit-dynamics on angles that cannot support it (no finger flexed): a clear message, exit status 2
+    assert main(["track", str(video), "--out", str(out), "--fit-dynamics", "--no-video"]) == 2
+    assert "no usable frames" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_track_a_rendered_video(tmp_path, capsys):
+    """The whole command on a rendered, encoded video: every output is written."""
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("moderngl")
+    video = _flexing_index_video(tmp_path)
+    out = tmp_path / "out"
+    assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0
+    printed = capsys.readouterr().out
+    assert "MediaPipe found a hand in" in printed and "right hand" in printed
+    npz = _check_outputs(out, 6)
+    assert npz["found"].sum() >= 4

@@ -62,6 +62,21 @@ def test_roots_are_smoothed_as_rigid_transforms():
     np.testing.assert_allclose(smooth_roots(flipped, np.ones(20), 1.0), smooth_roots(roots, np.ones(20), 1.0), atol=1e-12)
 
 
+def test_dynamics_needs_flexed_frames():
+    from jaxhand.fitting.track_dynamics import fit_track_dynamics
+
+    dyn0 = jh.default_dynamics()
+    with pytest.raises(ValueError, match="no usable frames"):
+        fit_track_dynamics(np.zeros((5, 25)), dyn0)
+    with pytest.raises(ValueError, match=r"theta: expected shape \(T, 25\)"):
+        fit_track_dynamics(np.zeros((5, 24)), dyn0)
+    with pytest.raises(ValueError, match="driven"):
+        fit_track_dynamics(np.zeros((5, 25)), dyn0, driven="all")
+    with pytest.raises(ValueError, match="valid"):
+        fit_track_dynamics(np.zeros((5, 25)), dyn0, valid=np.ones(4, bool))
+
+
+@pytest.mark.slow
 def test_dynamics_from_driven_flexion_cycles():
     """Base-joint driven cycles of every finger, exact angles: the parameters the motion
     determines are recovered up to each coupled group's scale."""
@@ -88,7 +103,3 @@ def test_dynamics_from_driven_flexion_cycles():
     assert res.driven[res.used].tolist() == sorted(res.driven[res.used].tolist())  # one finger after the other
     doc = res.to_json()
     assert len(doc["parameters"]) == 25 + dyn0.n_couplings
-    with pytest.raises(ValueError, match="no usable frames"):
-        fit_track_dynamics(np.zeros((5, 25)), dyn0)
-    with pytest.raises(ValueError, match=r"theta: expected shape \(T, 25\)"):
-        fit_track_dynamics(np.zeros((5, 24)), dyn0)
