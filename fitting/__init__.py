@@ -2,7 +2,10 @@
 
 - `estimate_coupling`: the paper's joint-pair lines (eq. 8) from captured angles;
 - `fit_dynamics`, `fit_dynamics_batch`: K and W (and optionally A, c) end to end from postures;
-- `fit_pose`: a posture from partial angles, 2-D or 3-D keypoints, or 1-4 silhouettes;
+- `fit_pose`: a posture (and the hand's root and size) from partial angles, 2-D or 3-D keypoints
+  of a named convention (MediaPipe, OpenPose, MANO, WebXR), or 1-4 silhouettes; many frames in
+  one call;
+- `keypoint_convention`, `calibrate_convention`: where a detector's landmarks sit on the model;
 - `fit_dynamics_silhouettes`: K and W from silhouettes of driven motions;
 - `flexion_cycles`, `sample_dynamics`, `sample_postures`: synthetic data with known truth.
 
@@ -19,6 +22,13 @@ from .fit import PostureData as PostureData
 from .fit import fit_dynamics as fit_dynamics
 from .fit import fit_dynamics_batch as fit_dynamics_batch
 from .fit import predict_postures as predict_postures
+from .keypoint_conventions import KeypointConvention as KeypointConvention
+from .keypoint_conventions import convention_names as convention_names
+from .keypoint_conventions import keypoint_convention as keypoint_convention
+from .keypoint_conventions import load_convention as load_convention
+from .keypoint_conventions import save_convention as save_convention
+from .landmark_calibration import ConventionCalibration as ConventionCalibration
+from .landmark_calibration import calibrate_convention as calibrate_convention
 from .observations import Keypoints2DObs as Keypoints2DObs
 from .observations import Keypoints3DObs as Keypoints3DObs
 from .observations import Observations as Observations

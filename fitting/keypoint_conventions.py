@@ -44,6 +44,7 @@ from functools import cache
 from importlib import resources
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -128,23 +129,26 @@ class KeypointConvention(eqx.Module):
 
     def local_offsets(self, skeleton: Skeleton, scale=1.0) -> tuple[Float[Array, "L 3"], Float[Array, "L 3"]]:
         """``(o₁, o₂)``: each landmark's rest point in its anchor's and in its partner's frame [m],
-        for `skeleton`'s side (mirrored for a left hand) and times `scale`."""
-        dtype = skeleton.offsets.dtype
-        o1 = jnp.asarray(self.offsets, dtype) * jnp.asarray([skeleton.abduction_sign, 1.0, 1.0], dtype)
+        for `skeleton`'s side (mirrored for a left hand) and times `scale`. (NumPy arrays when
+        the skeleton and the offsets are concrete, so a fit can compute them outside its
+        compiled program.)"""
+        xp = _xp(skeleton.offsets, skeleton.rest_rotations, skeleton.tip_offsets, self.offsets)
+        o1 = xp.asarray(self.offsets) * xp.asarray([skeleton.abduction_sign, 1.0, 1.0])
         rest_r, rest_p = rest_keypoint_frames(skeleton)
         a = np.asarray(self.anchors)
         c = np.asarray(self.partner_or_anchor)
-        world = rest_p[a] + jnp.einsum("lij,lj->li", rest_r[a], o1)
-        o2 = jnp.einsum("lji,lj->li", rest_r[c], world - rest_p[c])
+        world = rest_p[a] + xp.einsum("lij,lj->li", rest_r[a], o1)
+        o2 = xp.einsum("lji,lj->li", rest_r[c], world - rest_p[c])
         return o1 * scale, o2 * scale
 
     def rest_landmarks(self, skeleton: Skeleton) -> Float[Array, "L 3"]:
-        """The landmarks [m] of `skeleton` at the rest posture (θ = 0), no root."""
-        dtype = skeleton.offsets.dtype
-        o1 = jnp.asarray(self.offsets, dtype) * jnp.asarray([skeleton.abduction_sign, 1.0, 1.0], dtype)
+        """The landmarks [m] of `skeleton` at the rest posture (θ = 0), no root (NumPy when
+        concrete, as `local_offsets`)."""
+        xp = _xp(skeleton.offsets, skeleton.rest_rotations, skeleton.tip_offsets, self.offsets)
+        o1 = xp.asarray(self.offsets) * xp.asarray([skeleton.abduction_sign, 1.0, 1.0])
         rest_r, rest_p = rest_keypoint_frames(skeleton)
         a = np.asarray(self.anchors)
-        return rest_p[a] + jnp.einsum("lij,lj->li", rest_r[a], o1)
+        return rest_p[a] + xp.einsum("lij,lj->li", rest_r[a], o1)
 
     def landmarks(self, kinematics: Kinematics, skeleton: Skeleton, scale=1.0) -> Float[Array, "*batch L 3"]:
         """World positions [m] of the landmarks of posed `kinematics` (*batch) of `skeleton`
@@ -210,19 +214,25 @@ class KeypointConvention(eqx.Module):
 def rest_keypoint_frames(skeleton: Skeleton) -> tuple[Float[Array, "25 3 3"], Float[Array, "25 3"]]:
     """World rotations (25, 3, 3) and positions (25, 3) [m] of the 25 keypoints' frames at the rest
     posture (θ = 0, no root): a joint's own frame; a tip at the tip with its carrier's rotation.
-    (Composed joint by joint without `forward_kinematics`' value checks, so that a fit can
-    call it inside its compiled program.)"""
-    rest = skeleton.rest_rotations
-    off = skeleton.offsets
+    NumPy arrays when the skeleton is concrete (no compilation), JAX arrays when traced."""
+    xp = _xp(skeleton.offsets, skeleton.rest_rotations, skeleton.tip_offsets)
+    rest = xp.asarray(skeleton.rest_rotations)
+    off = xp.asarray(skeleton.offsets)
+    tip_off = xp.asarray(skeleton.tip_offsets)
     r, p = [rest[0]], [off[0]]
     for j in range(1, N_JOINTS):
         par = PARENTS[j]
         r.append(r[par] @ rest[j])
         p.append(p[par] + r[par] @ off[j])
-    tips = [p[c] + r[c] @ skeleton.tip_offsets[i] for i, c in enumerate(TIP_PARENTS)]
-    rot = jnp.stack([r[j] for j in KEYPOINT_JOINT])
-    pos = jnp.stack([tips["TIMRL".index(n[0])] if n.endswith("_tip") else p[JOINT_NAMES.index(n)] for n in KEYPOINT_NAMES])
+    tips = [p[c] + r[c] @ tip_off[i] for i, c in enumerate(TIP_PARENTS)]
+    rot = xp.stack([r[j] for j in KEYPOINT_JOINT])
+    pos = xp.stack([tips["TIMRL".index(n[0])] if n.endswith("_tip") else p[JOINT_NAMES.index(n)] for n in KEYPOINT_NAMES])
     return rot, pos
+
+
+def _xp(*arrays):
+    """NumPy where every array is concrete, else jax.numpy."""
+    return jnp if any(isinstance(a, jax.core.Tracer) for a in arrays) else np
 
 
 def keypoint_frames(kinematics: Kinematics) -> tuple[Float[Array, "*batch 25 3 3"], Float[Array, "*batch 25 3"]]:

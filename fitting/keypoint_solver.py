@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.camera import Camera
 from jaxhand.dynamics import total_energy
@@ -55,9 +55,9 @@ from .bounded_angles import joint_bounds
 from .keypoint_conventions import KEYPOINT_JOINT, KeypointConvention
 from .pnp import solve_pnp
 from .rigid import kabsch, rigid_matrix, so3_exp
-from .robust import robust_rho, robust_weight
+from .robust import loss_index, rho_and_weight
 
-__all__ = ["KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSolution", "solve_keypoints", "TRANSLATION_UNIT"]
+__all__ = ["KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSolution", "solve_keypoints", "model_arrays", "TRANSLATION_UNIT"]
 
 TRANSLATION_UNIT = 0.1
 """[m] The root translation increment's unit (a hand's size, so all parameters are O(1))."""
@@ -172,6 +172,23 @@ class KeypointData(eqx.Module):
     known_values: Float[Array, "B 25"]
     root: Float[Array, "B 4 4"]
     init: Float[Array, "B 25"]
+    model2: tuple | None = None  # (o1, o2, rest landmarks, palm plane (centre, basis)): `model_arrays`
+    model3: tuple | None = None
+
+
+def model_arrays(hand: Hand, conv: KeypointConvention, dtype) -> tuple:
+    """What the fit needs of a convention on this hand, computed once outside the compiled
+    program (NumPy for a concrete hand): the offsets ``(o₁, o₂)`` (L, 3) in the anchors' and
+    partners' frames, the landmarks at rest (L, 3), and the plane (centre (3,), basis (3, 3),
+    normal last) of the rest palm landmarks, the start's planar PnP model."""
+    o1, o2 = conv.local_offsets(hand.skeleton)
+    rest = conv.rest_landmarks(hand.skeleton)
+    palm = np.asarray(rest)[conv.palm] if conv.palm.sum() >= 3 else np.asarray(rest)
+    centre = palm.mean(0)
+    _, _, vt = np.linalg.svd(palm - centre)
+    basis = np.stack([vt[0], vt[1], np.cross(vt[0], vt[1])], -1)
+    cast = lambda x: jnp.asarray(x, dtype)
+    return cast(o1), cast(o2), cast(rest), (cast(centre), cast(basis))
 
 
 class KeypointFitConfig(eqx.Module):
@@ -179,11 +196,11 @@ class KeypointFitConfig(eqx.Module):
 
     root: str = eqx.field(static=True)  # "known" | "estimate"
     shape: str = eqx.field(static=True)  # "known" | "scale" | "bones"
-    loss: str = eqx.field(static=True)
     estimate_noise2: bool = eqx.field(static=True)
     estimate_noise3: bool = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
     rounds: int = eqx.field(static=True)
+    loss: str | None = eqx.field(static=True, default=None)  # fixes the loss at compile time (else `KeypointFitParams.loss`)
 
 
 class KeypointFitParams(eqx.Module):
@@ -196,6 +213,7 @@ class KeypointFitParams(eqx.Module):
     rtol: Float[Array, ""]
     xtol: Float[Array, ""]
     atol: Float[Array, ""]  # [nats] a predicted decrease this small is negligible against the posterior
+    loss: Int[Array, ""] = 1  # index into robust.LOSSES (traced: one program for every loss); default Cauchy
 
 
 class KeypointSolution(eqx.Module):
@@ -452,7 +470,7 @@ def _prepare(hand: Hand, data: KeypointData) -> _Prepared:
     out = dict(pixels=None, conf2=None, noise2=None, points=None, conf3=None, noise3=None, off2=None, off3=None, lay2=None, lay3=None)
     if data.pixels is not None:
         lay = _Layout(data.conv2)
-        o1, o2 = data.conv2.local_offsets(hand.skeleton)
+        o1, o2 = data.model2[:2] if data.model2 is not None else data.conv2.local_offsets(hand.skeleton)
         out.update(
             pixels=jnp.transpose(data.pixels[:, :, lay.order], (1, 2, 3, 0)),
             conf2=jnp.transpose(data.conf2[:, :, lay.order], (1, 2, 0)),
@@ -462,7 +480,7 @@ def _prepare(hand: Hand, data: KeypointData) -> _Prepared:
         )
     if data.points is not None:
         lay = _Layout(data.conv3)
-        o1, o2 = data.conv3.local_offsets(hand.skeleton)
+        o1, o2 = data.model3[:2] if data.model3 is not None else data.conv3.local_offsets(hand.skeleton)
         out.update(
             points=jnp.transpose(data.points[:, lay.order], (1, 2, 0)),
             conf3=data.conf3[:, lay.order].T,
@@ -535,6 +553,10 @@ class _Normal:
         return self.h, self.g
 
 
+def _loss(cfg, prm):
+    return prm.loss if cfg.loss is None else loss_index(cfg.loss)
+
+
 def _scaled(jac: _Jac, sc, lay: _Layout, axis: int) -> _Jac:
     """Each landmark's rows of `jac` times its factor `sc` (landmarks along `axis`)."""
     cut = lambda lo, hi: sc[(slice(None),) * axis + (slice(lo, hi),)]
@@ -566,8 +588,8 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
         lev = sigma2 * pd.noise2  # (C, L, B)
         e2 = jnp.sum(err**2, 2)
         sq = pd.conf2 * e2 / lev**2
-        rw = robust_weight(cfg.loss, sq, prm.robust_scale)
-        data_cost = data_cost + 0.5 * data.weight2 * jnp.sum(robust_rho(cfg.loss, sq, prm.robust_scale), axis=(0, 1))
+        rho, rw = rho_and_weight(_loss(cfg, prm), sq, prm.robust_scale)
+        data_cost = data_cost + 0.5 * data.weight2 * jnp.sum(rho, axis=(0, 1))
         ss2 = jnp.sum(rw * pd.conf2 * e2 / pd.noise2**2, axis=(0, 1))
         n2 = 2.0 * jnp.sum(rw * (pd.conf2 > 0), axis=(0, 1))
         if want_jac:
@@ -590,8 +612,8 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
         lev = sigma3 * pd.noise3
         e2 = jnp.sum(err**2, 1)
         sq = pd.conf3 * e2 / lev**2
-        rw = robust_weight(cfg.loss, sq, prm.robust_scale)
-        data_cost = data_cost + 0.5 * data.weight3 * jnp.sum(robust_rho(cfg.loss, sq, prm.robust_scale), axis=0)
+        rho, rw = rho_and_weight(_loss(cfg, prm), sq, prm.robust_scale)
+        data_cost = data_cost + 0.5 * data.weight3 * jnp.sum(rho, axis=0)
         ss3 = jnp.sum(rw * pd.conf3 * e2 / pd.noise3**2, axis=0)
         n3 = 3.0 * jnp.sum(rw * (pd.conf3 > 0), axis=0)
         if want_jac:
@@ -682,7 +704,8 @@ def _initial_root(hand, data: KeypointData, pd: _Prepared, cfg, theta0):
     nan2 = jnp.full((b, 2), jnp.nan, dtype)
     rest_w = hand.skeleton.offsets[0].astype(dtype)
     if data.points is not None:
-        model = jnp.broadcast_to(data.conv3.rest_landmarks(hand.skeleton).astype(dtype), data.points.shape)
+        rest = data.model3[2] if data.model3 is not None else data.conv3.rest_landmarks(hand.skeleton)
+        model = jnp.broadcast_to(jnp.asarray(rest, dtype), data.points.shape)
         vis = (data.conf3 > 0).astype(dtype)
         palm = jnp.asarray(data.conv3.palm, dtype)[None] * vis
         w = jnp.where(jnp.sum(palm, -1, keepdims=True) >= 3, palm, vis)
@@ -691,8 +714,11 @@ def _initial_root(hand, data: KeypointData, pd: _Prepared, cfg, theta0):
         wrist = jnp.einsum("bij,j->bi", rot, rest_w)
         # the model scales about its wrist: q = R (w + s (p − w)) + t'
         t = t - (1.0 - s)[:, None] * wrist
-        return rot, t, jnp.log(s), nan2, jnp.sum(w, -1)
-    model = jnp.broadcast_to(data.conv2.rest_landmarks(hand.skeleton).astype(dtype), data.pixels.shape[:1] + data.pixels.shape[2:3] + (3,))
+        n = jnp.sum(w, -1)
+        return _or_fallback(n >= 3, rot, t, jnp.log(s), data) + (nan2, n)
+    rest = data.model2[2] if data.model2 is not None else data.conv2.rest_landmarks(hand.skeleton)
+    model = jnp.broadcast_to(jnp.asarray(rest, dtype), data.pixels.shape[:1] + data.pixels.shape[2:3] + (3,))
+    plane = None if data.model2 is None else data.model2[3]
     vis = (data.conf2 > 0).astype(dtype)  # (B, C, L)
     palm = jnp.asarray(data.conv2.palm, dtype)[None, None] * vis
     view = jnp.argmax(jnp.sum(palm, -1) + 1e-3 * jnp.sum(vis, -1), axis=-1)  # (B,)
@@ -703,11 +729,21 @@ def _initial_root(hand, data: KeypointData, pd: _Prepared, cfg, theta0):
     pix = jnp.where(w[..., None] > 0, pix, 0.0)
     intr = data.cameras.intrinsics.astype(dtype)[view]
     # no refinement here: the fit that follows refines the root with everything else
-    r_hc, t_hc, rms = solve_pnp(model, pix, intr, w, refine_steps=0)
+    r_hc, t_hc, rms = solve_pnp(model, pix, intr, w, refine_steps=0, plane=plane)
     c2w = rigid_inverse(data.cameras.world_to_camera.astype(dtype))[view]
     rot = c2w[:, :3, :3] @ r_hc
     t = jnp.einsum("bij,bj->bi", c2w[:, :3, :3], t_hc) + c2w[:, :3, 3]
-    return rot, t, jnp.zeros(b, dtype), rms, jnp.sum(w, -1)
+    n = jnp.sum(w, -1)
+    return _or_fallback(n >= 4, rot, t, jnp.zeros(b, dtype), data) + (rms, n)
+
+
+def _or_fallback(ok, rot, t, log_s, data: KeypointData):
+    """The closed-form start where it is determined (`ok`, (B,)), else `data.root` (the caller
+    reports such frames; their fit must not turn into NaN)."""
+    good = ok & jnp.all(jnp.isfinite(rot), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), -1) & jnp.isfinite(log_s)
+    rot = jnp.where(good[:, None, None], rot, data.root[:, :3, :3].astype(rot.dtype))
+    t = jnp.where(good[:, None], t, data.root[:, :3, 3].astype(t.dtype))
+    return rot, t, jnp.where(good, log_s, 0.0)
 
 
 # ------------------------------------------------------------------------------------------

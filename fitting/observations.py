@@ -1,24 +1,74 @@
-"""What `fit_pose` is told about one posture: known angles, silhouettes, 2-D and 3-D keypoints.
+"""What `fit_pose` is told about a posture: known angles, silhouettes, 2-D and 3-D keypoints.
 
 Every part is optional and carries its own weight; `Observations` groups them. Pixels follow the
 `jaxhand.camera` convention (pixel (row i, col j) centred at ``(j + 0.5, i + 0.5)``, row 0 at the
-top); 3-D points are in the world frame [m]. Keypoints are the 25 joints and tips in
-`Kinematics.keypoints`' WebXR order.
+top); 3-D points are in the world frame [m].
+
+**Keypoints** come in a named convention (`jaxhand.fitting.keypoint_conventions`: ``"webxr25"``,
+the default, our 25 joints and tips in WebXR order; ``"mediapipe21"``, ``"joints21"``,
+``"mano16"``, ``"mano21"``, or a `KeypointConvention` of your own) and arrays of that
+convention's length. Each landmark may carry a **confidence** in [0, 1] (a detector's score; 0
+drops it) and a **noise level** (its standard deviation: pixels in 2-D, metres in 3-D) so that
+residuals are measured in units of the noise and weighed against the posture prior as a
+posterior (see `fit_pose`). Without a noise level, `fit_pose` estimates one per frame from the
+residuals.
+
+**Batches.** Keypoint arrays may have leading frame axes (``(*batch, C, L, 2)``, ``(*batch, L, 3)``)
+with the cameras shared; `fit_pose` then fits every frame in one compiled program.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxhand.camera import Camera, stack_views
-from jaxhand.skeleton import N_DOF, N_KEYPOINTS
+from jaxhand.skeleton import N_DOF
+
+from .keypoint_conventions import KeypointConvention, keypoint_convention
 
 __all__ = ["SilhouetteObs", "Keypoints2DObs", "Keypoints3DObs", "Observations"]
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_weight(name: str, weight, dtype) -> Array:
+    """A term's weight: a finite, non-negative scalar."""
+    w = jnp.asarray(weight, dtype)
+    if w.ndim != 0:
+        raise ValueError(f"{name}: expected a scalar weight, got shape {w.shape}")
+    if _is_concrete(w) and not (math.isfinite(float(w)) and float(w) >= 0):
+        raise ValueError(f"{name}: expected a finite, non-negative weight, got {float(w)!r}")
+    return eqx.error_if(w, ~(jnp.isfinite(w) & (w >= 0)), f"{name}: expected a finite, non-negative weight")
+
+
+def _float(x) -> Array:
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def _per_landmark(name: str, value, shape: tuple[int, ...], dtype, kind: str) -> Array:
+    """A per-landmark array broadcast to `shape`: ``kind="confidence"`` in [0, 1], ``"noise"``
+    positive; both finite (checked where concrete, and under jit)."""
+    v = jnp.asarray(value, dtype)
+    try:
+        v = jnp.broadcast_to(v, shape)
+    except ValueError:
+        raise ValueError(f"{name}: expected a scalar or an array broadcastable to {shape}, got shape {jnp.shape(value)}") from None
+    ok = (v > 0) if kind == "noise" else ((v >= 0) & (v <= 1))
+    ok = ok & jnp.isfinite(v)
+    want = "positive, finite levels" if kind == "noise" else "values in [0, 1]"
+    if _is_concrete(v) and not bool(jnp.all(ok)):
+        raise ValueError(f"{name}: expected {want}")
+    return eqx.error_if(v, ~jnp.all(ok), f"{name}: expected {want}")
 
 
 class SilhouetteObs(eqx.Module):
@@ -28,7 +78,7 @@ class SilhouetteObs(eqx.Module):
 
     - `masks`: (C, H, W) float in [0, 1] (bool accepted), row 0 at the top, C = 1 to 4 views.
     - `cameras`: a Camera batched over the C views (H x W images; a list is stacked).
-    - `weight`: () weight of the term.
+    - `weight`: () weight of the term (finite, >= 0).
     """
 
     masks: Float[Array, "C H W"]
@@ -54,95 +104,185 @@ class SilhouetteObs(eqx.Module):
             masks = masks.astype(jnp.result_type(float))
         self.masks = masks
         self.cameras = cams
-        self.weight = jnp.asarray(weight, masks.dtype)
+        self.weight = _check_weight("SilhouetteObs.weight", weight, masks.dtype)
 
 
 class Keypoints2DObs(eqx.Module):
-    """2-D keypoints (the 25 joints and tips, WebXR order) seen by calibrated cameras.
+    """2-D keypoints (landmarks of a convention) seen by calibrated cameras.
 
     **Fields:**
 
-    - `pixels`: (C, 25, 2) observed ``(u, v)`` [px of each camera's image] (NaN where unseen).
-    - `visible`: (C, 25) bool (default: finite pixels).
-    - `cameras`: a Camera batched over the C views.
-    - `weight`: () weight of the term.
+    - `pixels`: (*batch, C, L, 2) observed ``(u, v)`` [px of each camera's image] (0 where unseen).
+    - `visible`: (*batch, C, L) bool (default: finite pixels).
+    - `confidence`: (*batch, C, L) in [0, 1] (default 1; 0 where unseen).
+    - `noise`: (*batch, C, L) noise level [px], or None (estimated by `fit_pose`).
+    - `cameras`: a Camera batched over the C views (shared by every frame).
+    - `weight`: () weight of the term (finite, >= 0; 1 is the posterior).
+    - `convention`: the `KeypointConvention` (L landmarks).
     """
 
-    pixels: Float[Array, "C 25 2"]
-    visible: Bool[Array, "C 25"]
+    pixels: Float[Array, "*batch C L 2"]
+    visible: Bool[Array, "*batch C L"]
+    confidence: Float[Array, "*batch C L"]
+    noise: Float[Array, "*batch C L"] | None
     cameras: Camera
     weight: Float[Array, ""]
+    convention: KeypointConvention
 
-    def __init__(self, pixels: ArrayLike, cameras, visible: ArrayLike | None = None, weight: float = 1.0):
+    def __init__(
+        self,
+        pixels: ArrayLike,
+        cameras,
+        visible: ArrayLike | None = None,
+        weight: float = 1.0,
+        *,
+        convention: str | KeypointConvention = "webxr25",
+        confidence: ArrayLike | None = None,
+        noise: ArrayLike | float | None = None,
+    ):
+        """**Arguments:** `pixels` (*batch, C, L, 2) [px] (or (*batch, L, 2) with one camera);
+        `cameras` a Camera or a list of C; `visible` (*batch, C, L) bool; `weight`; `convention`
+        (a name or a `KeypointConvention`); `confidence` (*batch, C, L) in [0, 1]; `noise` the
+        landmarks' noise level [px] (a scalar or broadcastable to (*batch, C, L); None: estimate)."""
         cams, _ = stack_views(cameras, "Keypoints2DObs.cameras")
-        pixels = jnp.asarray(pixels)
-        if pixels.ndim == 2:
-            pixels = pixels[None]
-        n = cams.batch_shape[0]
-        if pixels.shape != (n, N_KEYPOINTS, 2):
-            raise ValueError(f"Keypoints2DObs.pixels: expected shape (C={n}, {N_KEYPOINTS}, 2), got {pixels.shape}")
-        if not jnp.issubdtype(pixels.dtype, jnp.floating):
-            pixels = pixels.astype(jnp.result_type(float))
-        vis = jnp.all(jnp.isfinite(pixels), axis=-1) if visible is None else jnp.asarray(visible)
-        if vis.ndim == 1:
-            vis = vis[None]
-        if vis.shape != (n, N_KEYPOINTS) or vis.dtype != jnp.bool_:
-            raise ValueError(f"Keypoints2DObs.visible: expected a bool array of shape ({n}, {N_KEYPOINTS}), got {vis.shape} {vis.dtype}")
-        vis = vis & jnp.all(jnp.isfinite(pixels), axis=-1)
+        conv = keypoint_convention(convention)
+        pixels = _float(pixels)
+        n, lm = cams.batch_shape[0], len(conv)
+        if pixels.shape[-3:] != (n, lm, 2):
+            if n == 1 and pixels.ndim >= 2 and pixels.shape[-2:] == (lm, 2):
+                pixels = pixels[..., None, :, :]
+            else:
+                raise ValueError(
+                    f"Keypoints2DObs.pixels: expected shape (*batch, C={n}, L={lm}, 2) for convention {conv.name!r} "
+                    f"(or (*batch, {lm}, 2) with one camera), got {pixels.shape}"
+                )
+        shape = pixels.shape[:-1]
+        finite = jnp.all(jnp.isfinite(pixels), axis=-1)
+        if visible is None:
+            vis = finite
+        else:
+            vis = jnp.asarray(visible)
+            if vis.dtype != jnp.bool_:
+                raise ValueError(f"Keypoints2DObs.visible: expected a bool array, got {vis.dtype}")
+            if vis.shape != shape and n == 1 and vis.shape == shape[:-2] + (lm,):
+                vis = vis[..., None, :]
+            if vis.shape != shape:
+                raise ValueError(f"Keypoints2DObs.visible: expected shape {shape}, got {vis.shape}")
+            vis = vis & finite
+        conf = jnp.ones(shape, pixels.dtype) if confidence is None else jnp.asarray(confidence, pixels.dtype)
+        if confidence is not None and n == 1 and conf.shape == shape[:-2] + (lm,):
+            conf = conf[..., None, :]
+        conf = _per_landmark("Keypoints2DObs.confidence", jnp.where(vis, conf, 0.0), shape, pixels.dtype, "confidence")
         self.pixels = jnp.where(vis[..., None], pixels, 0.0)
         self.visible = vis
+        self.confidence = jnp.where(vis, conf, 0.0)
+        self.noise = None if noise is None else _per_landmark("Keypoints2DObs.noise", noise, shape, pixels.dtype, "noise")
         self.cameras = cams
-        self.weight = jnp.asarray(weight, pixels.dtype)
+        self.weight = _check_weight("Keypoints2DObs.weight", weight, pixels.dtype)
+        self.convention = conv
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(self.pixels.shape[:-3])
 
 
 class Keypoints3DObs(eqx.Module):
-    """3-D keypoints (world frame) in `Kinematics.keypoints`' WebXR order.
+    """3-D keypoints (landmarks of a convention) in the world frame.
 
     **Fields:**
 
-    - `points`: (25, 3) [m] (NaN where missing).
-    - `visible`: (25,) bool (default: finite points).
-    - `weight`: () weight of the term.
+    - `points`: (*batch, L, 3) [m] (0 where missing).
+    - `visible`: (*batch, L) bool (default: finite points).
+    - `confidence`: (*batch, L) in [0, 1] (default 1; 0 where missing).
+    - `noise`: (*batch, L) noise level [m], or None (estimated by `fit_pose`).
+    - `weight`: () weight of the term (finite, >= 0).
+    - `convention`: the `KeypointConvention` (L landmarks).
     """
 
-    points: Float[Array, "25 3"]
-    visible: Bool[Array, "25"]
+    points: Float[Array, "*batch L 3"]
+    visible: Bool[Array, "*batch L"]
+    confidence: Float[Array, "*batch L"]
+    noise: Float[Array, "*batch L"] | None
     weight: Float[Array, ""]
+    convention: KeypointConvention
 
-    def __init__(self, points: ArrayLike, visible: ArrayLike | None = None, weight: float = 1.0):
-        points = jnp.asarray(points)
-        if points.shape != (N_KEYPOINTS, 3):
-            raise ValueError(f"Keypoints3DObs.points: expected shape ({N_KEYPOINTS}, 3), got {points.shape}")
-        if not jnp.issubdtype(points.dtype, jnp.floating):
-            points = points.astype(jnp.result_type(float))
-        vis = jnp.all(jnp.isfinite(points), axis=-1) if visible is None else jnp.asarray(visible)
-        if vis.shape != (N_KEYPOINTS,) or vis.dtype != jnp.bool_:
-            raise ValueError(f"Keypoints3DObs.visible: expected a bool array of shape ({N_KEYPOINTS},), got {vis.shape} {vis.dtype}")
-        vis = vis & jnp.all(jnp.isfinite(points), axis=-1)
-        self.points = jnp.where(vis[:, None], points, 0.0)
+    def __init__(
+        self,
+        points: ArrayLike,
+        visible: ArrayLike | None = None,
+        weight: float = 1.0,
+        *,
+        convention: str | KeypointConvention = "webxr25",
+        confidence: ArrayLike | None = None,
+        noise: ArrayLike | float | None = None,
+    ):
+        """**Arguments:** `points` (*batch, L, 3) [m]; `visible` (*batch, L) bool; `weight`;
+        `convention`; `confidence` (*batch, L) in [0, 1]; `noise` [m] (None: estimate)."""
+        conv = keypoint_convention(convention)
+        points = _float(points)
+        lm = len(conv)
+        if points.ndim < 2 or points.shape[-2:] != (lm, 3):
+            raise ValueError(f"Keypoints3DObs.points: expected shape (*batch, L={lm}, 3) for convention {conv.name!r}, got {points.shape}")
+        shape = points.shape[:-1]
+        finite = jnp.all(jnp.isfinite(points), axis=-1)
+        if visible is None:
+            vis = finite
+        else:
+            vis = jnp.asarray(visible)
+            if vis.shape != shape or vis.dtype != jnp.bool_:
+                raise ValueError(f"Keypoints3DObs.visible: expected a bool array of shape {shape}, got {vis.shape} {vis.dtype}")
+            vis = vis & finite
+        conf = jnp.ones(shape, points.dtype) if confidence is None else confidence
+        conf = _per_landmark("Keypoints3DObs.confidence", jnp.where(vis, jnp.asarray(conf, points.dtype), 0.0), shape, points.dtype, "confidence")
+        self.points = jnp.where(vis[..., None], points, 0.0)
         self.visible = vis
-        self.weight = jnp.asarray(weight, points.dtype)
+        self.confidence = conf
+        self.noise = None if noise is None else _per_landmark("Keypoints3DObs.noise", noise, shape, points.dtype, "noise")
+        self.weight = _check_weight("Keypoints3DObs.weight", weight, points.dtype)
+        self.convention = conv
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(self.points.shape[:-2])
+
+
+def _check_root(root) -> Array:
+    root = _float(root)
+    if root.ndim < 2 or root.shape[-2:] != (4, 4):
+        raise ValueError(f"Observations.root: expected shape (*batch, 4, 4), got {root.shape}")
+    if _is_concrete(root):
+        r = np.asarray(root, float)
+        if not np.all(np.isfinite(r)):
+            raise ValueError("Observations.root: contains NaN or inf")
+        rot = r[..., :3, :3]
+        ortho = np.abs(np.swapaxes(rot, -1, -2) @ rot - np.eye(3)).max() if rot.size else 0.0
+        if ortho > 1e-4 or np.any(np.linalg.det(rot) <= 0) or np.abs(r[..., 3, :] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+            raise ValueError("Observations.root: expected rigid transforms (an orthonormal rotation with det +1, bottom row 0 0 0 1)")
+    return eqx.error_if(root, ~jnp.all(jnp.isfinite(root)), "Observations.root: contains NaN or inf")
 
 
 class Observations(eqx.Module):
-    """Everything known about one posture, for `fit_pose`. Every part is optional.
+    """Everything known about one posture (or a batch of frames), for `fit_pose`. Every part
+    is optional.
 
     **Fields:**
 
-    - `known_mask`: (25,) bool, True where the angle is known (held exactly); default none.
-    - `known_values`: (25,) the known angles [rad] (ignored where the mask is False).
+    - `known_mask`: (25,) or (*batch, 25) bool, True where the angle is known (held exactly).
+    - `known_values`: (25,) or (*batch, 25) the known angles [rad] (ignored where unknown).
     - `silhouettes`: a `SilhouetteObs` or None.
     - `keypoints_2d`: a `Keypoints2DObs` or None.
     - `keypoints_3d`: a `Keypoints3DObs` or None.
-    - `root`: optional (4, 4) rigid world transform of the hand (known; default identity).
+    - `root`: optional (4, 4) or (*batch, 4, 4) rigid world transform of the hand: known with
+      ``fit_pose(root="known")`` (default identity), the start's fallback otherwise. NaN and
+      non-rigid matrices are refused.
     """
 
-    known_mask: Bool[Array, "25"]
-    known_values: Float[Array, "25"]
+    known_mask: Bool[Array, "*batch 25"]
+    known_values: Float[Array, "*batch 25"]
     silhouettes: SilhouetteObs | None
     keypoints_2d: Keypoints2DObs | None
     keypoints_3d: Keypoints3DObs | None
-    root: Float[Array, "4 4"] | None
+    root: Float[Array, "*batch 4 4"] | None
 
     def __init__(
         self,
@@ -160,13 +300,13 @@ class Observations(eqx.Module):
             known_mask = np.zeros(N_DOF, bool)
             known_values = np.zeros(N_DOF)
         known_mask = jnp.asarray(known_mask)
-        known_values = jnp.asarray(known_values)
-        if known_mask.shape != (N_DOF,) or known_mask.dtype != jnp.bool_:
-            raise ValueError(f"Observations.known_mask: expected a bool array of shape ({N_DOF},), got {known_mask.shape} {known_mask.dtype}")
-        if known_values.shape != (N_DOF,):
-            raise ValueError(f"Observations.known_values: expected shape ({N_DOF},), got {known_values.shape}")
-        if not jnp.issubdtype(known_values.dtype, jnp.floating):
-            known_values = known_values.astype(jnp.result_type(float))
+        known_values = _float(known_values)
+        if known_mask.ndim < 1 or known_mask.shape[-1] != N_DOF or known_mask.dtype != jnp.bool_:
+            raise ValueError(f"Observations.known_mask: expected a bool array of shape (*batch, {N_DOF}), got {known_mask.shape} {known_mask.dtype}")
+        if known_values.ndim < 1 or known_values.shape[-1] != N_DOF:
+            raise ValueError(f"Observations.known_values: expected shape (*batch, {N_DOF}), got {known_values.shape}")
+        if _is_concrete(known_values) and not bool(jnp.all(jnp.isfinite(jnp.where(known_mask, known_values, 0.0)))):
+            raise ValueError("Observations.known_values: NaN or inf where known_mask is True")
         for name, obs, cls in (
             ("silhouettes", silhouettes, SilhouetteObs),
             ("keypoints_2d", keypoints_2d, Keypoints2DObs),
@@ -174,18 +314,38 @@ class Observations(eqx.Module):
         ):
             if obs is not None and not isinstance(obs, cls):
                 raise ValueError(f"Observations.{name}: expected a {cls.__name__} or None, got {type(obs).__name__}")
+        shapes = {tuple(o.batch_shape) for o in (keypoints_2d, keypoints_3d) if o is not None}
+        if len(shapes) > 1:
+            raise ValueError(f"Observations: keypoints_2d and keypoints_3d must share their batch shape, got {sorted(shapes)}")
         if root is not None:
-            root = jnp.asarray(root)
-            if root.shape != (4, 4):
-                raise ValueError(f"Observations.root: expected shape (4, 4), got {root.shape}")
+            root = _check_root(root)
         self.known_mask = known_mask
         self.known_values = jnp.where(known_mask, known_values, 0.0)
         self.silhouettes = silhouettes
         self.keypoints_2d = keypoints_2d
         self.keypoints_3d = keypoints_3d
         self.root = root
+        batch = self.batch_shape
+        for name, arr, trailing in (("known_mask", known_mask, 1), ("known_values", known_values, 1), ("root", root, 2)):
+            if arr is None:
+                continue
+            lead = tuple(arr.shape[: arr.ndim - trailing])
+            if lead and lead != batch:
+                raise ValueError(f"Observations.{name}: batch shape {lead} does not match the keypoints' {batch}")
+        if batch and silhouettes is not None:
+            raise ValueError("Observations: batched (multi-frame) observations take keypoints only, not silhouettes")
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The frames' leading axes (from the keypoints; () for one posture)."""
+        for o in (self.keypoints_2d, self.keypoints_3d):
+            if o is not None:
+                return o.batch_shape
+        for arr, trailing in ((self.known_mask, 1), (self.root, 2)):
+            if arr is not None and arr.ndim > trailing:
+                return tuple(arr.shape[: arr.ndim - trailing])
+        return ()
 
     @property
     def n_known(self) -> int:
         return int(np.sum(np.asarray(self.known_mask)))
-

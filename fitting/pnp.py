@@ -76,22 +76,23 @@ def _first_order_map(xy, m, w):
 
 
 def _ippe_rotations(h):
-    """The two plane-to-camera rotations (*batch, 2, 3, 3) of IPPE at the plane origin."""
-    h = h / h[..., 2:3, 2:3]
-    v = h[..., :2, 2]
-    jac = h[..., :2, :2] - v[..., :, None] * h[..., 2:3, :2]
+    """The two plane-to-camera rotations (*batch, 2, 3, 3) of IPPE at the plane origin, from
+    the first-order map ``h = [[J, v], [0, 0, 1]]`` (normalised image coordinates)."""
+    v = h[..., :2, 2] / h[..., 2:3, 2]
+    jac = (h[..., :2, :2] - v[..., :, None] * h[..., 2:3, :2]) / h[..., 2:3, 2:3]
     dtype = h.dtype
-    # Rv: the rotation that takes e_z onto the ray d through v, I + [a]x + [a]x^2 / (1 + c)
-    # with a = e_z x d and c = d_z > 0 (finite for every v, identity at v = 0)
+    # Rv: the rotation that takes e_z onto the unit ray d through v (finite for every v:
+    # d_z > 0), written out from I + [a]x + [a]x^2 / (1 + d_z), a = e_z x d
     d = jnp.concatenate([v, jnp.ones_like(v[..., :1])], -1)
-    d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    a = jnp.stack([-d[..., 1], d[..., 0], jnp.zeros_like(d[..., 0])], -1)
-    k = hat(a)
-    rv = jnp.eye(3, dtype=dtype) + k + (k @ k) / (1.0 + d[..., 2])[..., None, None]
-    proj = jnp.concatenate([jnp.broadcast_to(jnp.eye(2, dtype=dtype), v.shape[:-1] + (2, 2)), -v[..., :, None]], -1)
-    b = (proj @ rv)[..., :, :2]
+    d = d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    k = 1.0 / (1.0 + dz)
+    rv = jnp.stack(
+        [jnp.stack([1 - k * dx * dx, -k * dx * dy, dx], -1), jnp.stack([-k * dx * dy, 1 - k * dy * dy, dy], -1), jnp.stack([-dx, -dy, dz], -1)], -2
+    )
+    b = rv[..., :2, :2] - v[..., :, None] * rv[..., 2:3, :2]  # ([I | -v] Rv)[:, :2]
     amat = _inv2(b) @ jac
-    # largest singular value of the 2x2 A (the plane's scale 1/depth)
+    # the largest singular value of the 2x2 A (1 / depth), then its top-left 2x2 of a rotation
     ata = amat @ jnp.swapaxes(amat, -1, -2)
     tr, det = ata[..., 0, 0] + ata[..., 1, 1], ata[..., 0, 0] * ata[..., 1, 1] - ata[..., 0, 1] ** 2
     gamma = jnp.sqrt(jnp.maximum(0.5 * (tr + jnp.sqrt(jnp.maximum(tr * tr - 4.0 * det, 0.0))), jnp.finfo(dtype).tiny))
@@ -100,13 +101,11 @@ def _ippe_rotations(h):
     b1 = jnp.sqrt(jnp.maximum(1.0 - r2[..., 0, 1] ** 2 - r2[..., 1, 1] ** 2, 0.0))
     dot = r2[..., 0, 0] * r2[..., 0, 1] + r2[..., 1, 0] * r2[..., 1, 1]
     b1 = jnp.where(dot > 0, -b1, b1)
-    out = []
-    for sign in (1.0, -1.0):
-        c0 = jnp.stack([r2[..., 0, 0], r2[..., 1, 0], sign * b0], -1)
-        c1 = jnp.stack([r2[..., 0, 1], r2[..., 1, 1], sign * b1], -1)
-        c2 = jnp.cross(c0, c1)
-        out.append(rv @ jnp.stack([c0, c1, c2], -1))
-    return jnp.stack(out, axis=-3)
+    sign = jnp.asarray([1.0, -1.0], dtype)  # the two candidates
+    c0 = jnp.stack(jnp.broadcast_arrays(r2[..., None, 0, 0], r2[..., None, 1, 0], sign * b0[..., None]), -1)
+    c1 = jnp.stack(jnp.broadcast_arrays(r2[..., None, 0, 1], r2[..., None, 1, 1], sign * b1[..., None]), -1)
+    rot = jnp.stack([c0, c1, jnp.cross(c0, c1)], -1)  # (*batch, 2, 3, 3), columns
+    return rv[..., None, :, :] @ rot
 
 
 def _translation(rot, p, m, w):
@@ -177,6 +176,7 @@ def solve_pnp(
     weights: Float[Array, "*batch n"] | None = None,
     *,
     refine_steps: int = 8,
+    plane: tuple | None = None,
 ) -> tuple[Float[Array, "*batch 3 3"], Float[Array, "*batch 3"], Float[Array, "*batch 2"]]:
     """The rigid transform ``p_cam = R p + t`` that projects `points` onto `pixels`.
 
@@ -187,7 +187,10 @@ def solve_pnp(
     - `pixels`: (*batch, n, 2) their observed pixel coordinates (`jaxhand.camera` convention).
     - `intrinsics`: (*batch, 4) ``(fx, fy, cx, cy)`` [px] of the camera.
     - `weights`: (*batch, n) non-negative weights (0 drops a point; default all 1).
-    - `refine_steps`: Gauss-Newton steps per candidate (static).
+    - `refine_steps`: Gauss-Newton steps per candidate (static; 0 keeps the closed form).
+    - `plane`: optionally the points' plane ``(centre (*batch, 3), basis (*batch, 3, 3))``
+      (columns: two in-plane axes, then the normal), when the caller knows it (the same model
+      points every call); default: the weighted PCA of the points.
 
     **Returns:** ``(R, t, rms)``: the object-to-camera rotation (*batch, 3, 3), translation
     (*batch, 3) [m], and the RMS reprojection error [px] of the chosen and of the other IPPE
@@ -198,13 +201,17 @@ def solve_pnp(
     intrinsics = jnp.asarray(intrinsics, dtype)
     w = jnp.ones(points.shape[:-1], dtype) if weights is None else jnp.asarray(weights, dtype)
     m = _normalised(pixels, intrinsics)
-    # the points' plane: weighted PCA
-    ws = w / jnp.maximum(jnp.sum(w, -1, keepdims=True), jnp.finfo(dtype).tiny)
-    centre = jnp.sum(ws[..., None] * points, -2)
+    if plane is None:
+        # the points' plane: weighted PCA
+        ws = w / jnp.maximum(jnp.sum(w, -1, keepdims=True), jnp.finfo(dtype).tiny)
+        centre = jnp.sum(ws[..., None] * points, -2)
+        cov = jnp.einsum("...n,...ni,...nj->...ij", ws, points - centre[..., None, :], points - centre[..., None, :])
+        _, axes = jnp.linalg.eigh(cov)  # ascending: the normal first
+        basis = jnp.stack([axes[..., :, 2], axes[..., :, 1], jnp.cross(axes[..., :, 2], axes[..., :, 1])], -1)
+    else:
+        centre = jnp.broadcast_to(jnp.asarray(plane[0], dtype), points.shape[:-2] + (3,))
+        basis = jnp.broadcast_to(jnp.asarray(plane[1], dtype), points.shape[:-2] + (3, 3))
     q = points - centre[..., None, :]
-    cov = jnp.einsum("...n,...ni,...nj->...ij", ws, q, q)
-    _, axes = jnp.linalg.eigh(cov)  # ascending: the normal first
-    basis = jnp.stack([axes[..., :, 2], axes[..., :, 1], jnp.cross(axes[..., :, 2], axes[..., :, 1])], -1)
     xy = jnp.einsum("...ni,...ij->...nj", q, basis)[..., :2]
     rots = _ippe_rotations(_first_order_map(xy, m, w)) @ jnp.swapaxes(basis, -1, -2)[..., None, :, :]  # object -> camera
     # both candidates through translation and refinement (the candidate axis is -3 of rots)

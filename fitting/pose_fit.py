@@ -1,58 +1,76 @@
 """Inverse pose estimation: the posture of a hand from partial information (`fit_pose`).
 
-`fit_pose` estimates the 25 joint angles from any mix of
+`fit_pose` estimates the 25 joint angles, and on request the hand's rigid placement (its root)
+and size, from any mix of
 
 - known angles (a mask and values; held exactly, as in `jaxhand.complete_posture`),
 - silhouettes from 1 to 4 calibrated views (`SilhouetteObs`: masks and `jaxhand.Camera` s),
-- 2-D keypoints in pixels per camera with a visibility mask (`Keypoints2DObs`),
-- 3-D keypoints (`Keypoints3DObs`, the 25 joints and tips in `Kinematics.keypoints`' WebXR order),
+- 2-D keypoints in pixels per camera (`Keypoints2DObs`),
+- 3-D keypoints (`Keypoints3DObs`),
 
-grouped, each with its weight, in an `Observations`. The hand's root (its rigid world transform)
-is taken as known (calibrated): only the articulation is estimated.
+grouped, each with its weight, in an `Observations`. Keypoints come in a named convention
+(`jaxhand.fitting.keypoint_conventions`: our WebXR order, MediaPipe's and OpenPose's 21
+landmarks, MANO's joints), each landmark mapped to a point of the model with a calibrated
+offset, and may carry per-landmark confidences and noise levels. Keypoint arrays may hold a
+batch of frames: every frame is fitted in one compiled program (see `fit_pose`'s Returns).
 
-**Two parametrisations.**
+**The keypoint objective is a posterior.** Each landmark's error is divided by its noise level
+σ (pixels in 2-D, metres in 3-D; given, or estimated per frame from the residuals), so
 
-- ``"angles"``: the free variables are the unknown angles, each through a smooth bounded map
-  onto its joint range, ``θ_i = lower_i + (upper_i − lower_i) · (1 − cos u_i) / 2`` (unbounded
-  DOF: ``θ_i = u_i``; see `bounded_angles` for why not a sigmoid), so every iterate respects
-  `hand.limits`. An optional prior ``prior · E(θ)``
-  (``E`` = `jaxhand.total_energy` at τ̂ = 0, in residual form ``√K θ`` and ``√W (Aθ − c)``) pulls
-  the unobserved DOF toward the rest of the natural posture.
-- ``"inputs"``: the free variables are direct inputs τ̂ [N·m] on a chosen set of DOF
-  (`input_dofs`; default every DOF that is not known) and the posture is
-  ``complete_posture(hand.dynamics, known_mask, known_values, τ̂, limits=hand.limits)``: the
-  model's energy is the prior that keeps unobserved fingers natural, and the paper's own
-  completion (known angles, τ̂ = 0) is the starting point. An L2 penalty ``½ prior · |τ̂|²`` keeps
-  inputs that no observation sees at zero.
+    ½ Σ_l ρ(c_l |e_l|² / σ_l²)  +  E(θ) / T  [+ ½ (log s / σ_s)²  + ½ Σ_b (log b_b / σ_b)²]
 
-**Loss.** ``½ Σ r²`` over residuals of each kind (`PoseFit.losses` holds each term):
+is the negative log posterior of the posture under the Gaussian prior ``exp(−E(θ)/T)`` (``E`` =
+`jaxhand.total_energy` at τ̂ = 0, T the prior's temperature) and landmark noise that is Gaussian
+for ``ρ(s) = s`` and heavier-tailed for the robust losses (`jaxhand.fitting.robust`; default
+Cauchy, so that a few wrong landmarks cannot bend the hand), ``c_l`` the landmark's
+confidence. The minimiser is the maximum a posteriori posture. Its solver is
+`jaxhand.fitting.keypoint_solver` (a box-constrained Levenberg-Marquardt over the angles
+within the joint limits, the root and the shape, with analytic Jacobians).
 
-- silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel, with ``S`` the `soft_silhouette`
-  of the posed surface and ``T`` the target mask (area-averaged to the stage's resolution): the
-  term is the mismatched area in pixels of a 64 x 64 image whatever the resolution;
-- 2-D keypoints: ``√(weight / n_visible) · (uv − uv_obs)`` [px of the camera's image];
-- 3-D keypoints: ``√(weight / n_visible) · (p − p_obs) / 1 mm``;
-- prior: as above.
+**Root and shape.**
 
-**Solver.** optimistix least squares; the default is ``LevenbergMarquardt`` with the p x p
-normal equations (``lineax.Normal(lineax.Cholesky())``), Jacobians in forward mode (p, the
-number of free variables, is at most 25 and the residual has up to 4 x 128² entries). The
-posture solve of ``"inputs"`` goes through `complete_posture`'s Cholesky factorisation (not
-``lineax.linear_solve``), so the forward-mode Jacobian works (the known trap of
-``LevenbergMarquardt`` with a residual calling ``lineax.linear_solve`` does not arise; a test
-keeps both parametrisations' first step under forward mode).
+- ``root="known"``: ``observations.root`` (default identity) is the hand's rigid transform.
+- ``root="estimate"``: the rigid transform is fitted too, started in closed form from the palm
+  landmarks (3-D: weighted Kabsch; 2-D: a perspective-n-point solve in the view that sees most
+  of them, `jaxhand.fitting.pnp`). Needs keypoints.
+- ``shape="known"``: the hand's skeleton as given. ``"scale"``: one size factor ``s`` about the
+  wrist (a weak log-normal prior, σ_s = 8%: adult hands vary by about that much). ``"bones"``:
+  the size factor and a factor per bone (`jaxhand.skeleton.BONE_NAMES`) with a log-normal prior
+  toward 1 (σ_b = 10%), so bones that no landmark sees stay at the default proportions.
 
-**Coarse to fine.** With silhouettes, `schedule` lists ``(height_px, sigma_px²)`` stages; each
-starts where the last ended. The default (``"auto"``) is ``(32, 2.0), (64, 1.0), (H, 0.25)`` for
-H = 128 masks (the stages below H that divide it, then H with sigma 0.25, or 0.5 below 128 px):
-blurred low-resolution stages widen the basin (from the rest posture a single sharp stage leaves
-fingers in local minima), the last one is sharp.
+**What one view determines.** 3-D keypoints determine the root, the size and every bone with
+two observed ends. Several calibrated views determine them too (by triangulation). One view
+with the root known determines the size (the distance is known). One view with the root
+estimated and the shape known determines the distance from the hand's apparent size. One view
+with both the root and the size unknown does not: a hand twice as large twice as far projects
+the same (to first order; perspective separates them only weakly), so only size / distance is
+determined, and the size prior (σ_s) settles the rest: the fitted depth is then off by the
+same factor as the size. Fingers that flex toward or away from a single camera are told apart
+by the prior and the joint limits only.
 
-**Consistency.** After the fit every observation is compared with the fitted posture: the IoU of
-the hard (>= 0.5) fitted silhouette with each target, keypoint RMS errors. Views whose camera
-does not see the hand, empty masks, and observations that the known angles contradict (a low
-IoU, a large keypoint error at the optimum) are listed in `PoseFit.issues` and flagged by
-`PoseFit.consistent`; they never raise.
+**Silhouettes and direct inputs** (optimistix stages, as before keypoints had their own
+solver).
+
+- ``parametrisation="angles"``: the free variables are the unknown angles, each through a smooth
+  bounded map onto its joint range (`bounded_angles`), with the prior ``prior · E(θ)``.
+- ``"inputs"``: direct inputs τ̂ [N·m] on `input_dofs` through `complete_posture`, with
+  ``½ prior · |τ̂|²``.
+- silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel (`soft_silhouette` against the
+  target mask at the stage's resolution): the mismatched area in pixels of a 64 x 64 image;
+  coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 2.0), (64, 1.0), (H, 0.25)``
+  for H = 128 masks (the stages below H that divide it, then H with sigma 0.25, or 0.5 below 128).
+- With keypoints too, the keypoint fit runs first (it places the root and size and estimates the
+  noise levels and the robust weights), then the stages refine the angles with everything held.
+  Solver: ``LevenbergMarquardt`` with the p x p normal equations, Jacobians in forward mode; the
+  ``"inputs"`` posture solve goes through `complete_posture`'s Cholesky factorisation, so the
+  forward-mode Jacobian works (a test keeps it so).
+
+**Consistency.** After the fit every observation is compared with the fitted posture (the IoU of
+the hard fitted silhouette with each target, keypoint errors, the depth of the fitted landmarks
+in each camera). Views whose camera does not see the hand, empty masks, frames without a visible
+keypoint, a root that too few keypoints determine, observations that contradict the model or the
+known angles, many rejected landmarks: each is listed in `PoseFit.issues` and flags the frame;
+they never raise. A frame with no data that can support its answer is never ``converged``.
 """
 
 from __future__ import annotations
@@ -72,86 +90,205 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from jaxhand.camera import Camera, project
 from jaxhand.equilibrium import complete_posture
 from jaxhand.hand import Hand
+from jaxhand.kinematics import rest_transforms, rigid_inverse
 from jaxhand.silhouette import soft_silhouette
-from jaxhand.skeleton import DOF_NAMES, N_DOF
+from jaxhand.skeleton import DOF_NAMES, N_BONES, N_DOF, Skeleton
+from jaxhand.skinning import skin
+from jaxhand.surface import Surface
 
 from .bounded_angles import joint_bounds, unbounded_angles
+from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, KeypointSolution, model_arrays, solve_keypoints
 from .observations import Observations
-from .pose_residuals import PoseSetup, pose_residuals, residual_terms, theta_from_free
+from .pose_residuals import PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
+from .robust import DEFAULT_SCALE, check_loss, loss_index
 from .silhouette_targets import HARD_SIGMA, calibrated_targets
 
-__all__ = ["PoseFit", "fit_pose"]
+__all__ = ["PoseFit", "fit_pose", "RELAXED_INPUT"]
 
 _MM = 1e-3
 
 # Thresholds of the consistency report.
 IOU_THRESHOLD = 0.85
-KEYPOINT_2D_THRESHOLD = 5.0  # [px]
+KEYPOINT_2D_SPREAD_FRACTION = 0.15  # inlier RMS above this fraction of the landmarks' spread
 KEYPOINT_3D_THRESHOLD = 10.0  # [mm]
+OUTLIER_WEIGHT = 0.2  # a landmark whose robust weight falls below this is counted as rejected
+INLIER_WEIGHT = 0.5
+MIN_START_POINTS = {"2d": 4, "3d": 3}
+
+RELAXED_INPUT = 0.2
+"""[N·m] The keypoint fits' default start: the completion of the known angles under this input
+on every flexion DOF, a relaxed, slightly curled hand. From the flat hand the projection of a
+finger cannot tell flexion from hyperextension, and the first steps may take either branch."""
+
+KEYPOINT_MAX_STEPS = 30
+"""Levenberg-Marquardt steps per noise-estimation round of the keypoint fit (default)."""
 
 
 class PoseFit(eqx.Module):
-    """The outcome of `fit_pose`.
+    """The outcome of `fit_pose`. Array fields have the observations' batch shape (*batch)
+    in front, () for one posture.
 
     **Fields:**
 
-    - `theta`: (25,) fitted joint angles [rad].
+    - `theta`: (*batch, 25) fitted joint angles [rad].
+    - `root`: (*batch, 4, 4) the hand's rigid world transform (fitted with ``root="estimate"``,
+      else the known one).
+    - `scale`: (*batch,) the size factor about the wrist (1 with ``shape="known"``).
+    - `bone_scales`: (*batch, 24) per-bone factors in `BONE_NAMES` order, the size included
+      (``shape="bones"``), else None.
+    - `skeleton`: the fitted `Skeleton` (its leaves batched like the frames), for
+      `forward_kinematics` with `root`; see also `fitted_hand`.
     - `tau_hat`: (25,) fitted direct inputs [N·m] (``"inputs"``), else None.
-    - `losses`: dict term name -> () final ``½ Σ r²`` of that term (``"silhouette"``,
-      ``"keypoints_2d"``, ``"keypoints_3d"``, ``"prior"``) at the last stage.
-    - `loss`: () their sum.
-    - `n_steps`: () solver steps over all stages; `stage_steps`: static tuple per stage.
-    - `result`: the optimistix `RESULTS` of the last stage; `converged`: () bool (every stage).
-    - `iou`: (C,) IoU of the fitted hard silhouette (soft at sigma 1e-3 px², >= 0.5) with each target (NaN when
-      both are empty), or None.
-    - `keypoint_rms_px`: () RMS 2-D keypoint error [px] or None; `keypoint_rms_mm`: () RMS 3-D
-      keypoint error [mm] or None.
-    - `consistent`: bool, no observation issue found; `issues`: static tuple of messages (views
-      that do not see the hand, empty masks, observations the known angles contradict, then any
-      stage whose solver stopped without converging, which alone leaves `consistent` True and
-      `converged` False).
+    - `losses`: dict term name -> (*batch,) ``½ Σ r²`` of that term (keypoint fits: the robust
+      data term ``"keypoints"`` and ``"prior"``; stages: ``"silhouette"``, ``"keypoints_2d"``,
+      ``"keypoints_3d"``, ``"prior"``); `loss`: (*batch,) their sum.
+    - `noise_px`, `noise_mm`: (*batch,) the 2-D [px] and 3-D [mm] noise levels the fit used
+      (estimated, or the mean of the given ones), or None.
+    - `keypoint_weights_2d`: (*batch, C, L) the robust loss's final weight of each landmark (1 a
+      full inlier, near 0 rejected), or None; `keypoint_weights_3d`: (*batch, L) or None.
+    - `n_steps`: (*batch,) solver steps; `stage_steps`: static tuple per optimistix stage.
+    - `result`: the optimistix `RESULTS` of the last stage (keypoint fits: successful or
+      max_steps_reached); `converged`: (*batch,) bool.
+    - `iou`: (C,) IoU of the fitted hard silhouette with each target (NaN when both are
+      empty), or None.
+    - `keypoint_rms_px`: (*batch,) RMS 2-D error [px] over visible landmarks, or None;
+      `keypoint_rms_mm`: (*batch,) RMS 3-D error [mm], or None.
+    - `frame_consistent`: (*batch,) bool, no observation issue in that frame.
+    - `consistent`: bool, every frame consistent; `issues`: static tuple of messages (observation
+      issues, then solver stages that stopped without converging, which alone leave
+      `consistent` True and `converged` False).
     """
 
-    theta: Float[Array, "25"]
+    theta: Float[Array, "*batch 25"]
+    root: Float[Array, "*batch 4 4"]
+    scale: Float[Array, " *batch"]
+    bone_scales: Float[Array, "*batch 24"] | None
+    skeleton: Skeleton
     tau_hat: Float[Array, "25"] | None
     losses: dict
-    loss: Float[Array, ""]
-    n_steps: Int[Array, ""]
+    loss: Float[Array, " *batch"]
+    noise_px: Float[Array, " *batch"] | None
+    noise_mm: Float[Array, " *batch"] | None
+    keypoint_weights_2d: Float[Array, "*batch C L"] | None
+    keypoint_weights_3d: Float[Array, "*batch L"] | None
+    n_steps: Int[Array, " *batch"]
     result: optx.RESULTS
-    converged: Bool[Array, ""]
+    converged: Bool[Array, " *batch"]
     iou: Float[Array, " C"] | None
-    keypoint_rms_px: Float[Array, ""] | None
-    keypoint_rms_mm: Float[Array, ""] | None
+    keypoint_rms_px: Float[Array, " *batch"] | None
+    keypoint_rms_mm: Float[Array, " *batch"] | None
+    frame_consistent: Bool[Array, " *batch"]
     stage_steps: tuple[int, ...] = eqx.field(static=True)
     consistent: bool = eqx.field(static=True)
     issues: tuple[str, ...] = eqx.field(static=True)
 
+    def fitted_hand(self, hand: Hand) -> Hand:
+        """`hand` with the fitted skeleton, its rest surface carried along by its joint frames
+        (each vertex follows its skinning weights' frames from the old rest pose to the new):
+        ``fit.fitted_hand(hand).pose(fit.theta, fit.root)`` is the fitted hand. One frame only."""
+        if self.theta.ndim != 1:
+            raise ValueError("fitted_hand: one frame only (index a batched PoseFit's fields, or fit frames one by one)")
+        return _reshaped_hand(hand, self.skeleton)
+
+
+def _reshaped_hand(hand: Hand, skeleton: Skeleton) -> Hand:
+    moves = rest_transforms(skeleton) @ rigid_inverse(rest_transforms(hand.skeleton))
+    vertices = skin(hand.surface, moves)
+    surface = Surface(vertices, hand.surface.faces, hand.surface.weights)
+    return Hand(skeleton, hand.dynamics, hand.limits, surface)
+
 
 # ------------------------------------------------------------------------------------------
-# The solve
+# Step 1: prepare (check the options, resolve defaults)
 
 
-def _default_solver(rtol: float, atol: float) -> optx.AbstractLeastSquaresSolver:
-    return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+class _Plan(eqx.Module):
+    parametrisation: str = eqx.field(static=True)
+    root: str = eqx.field(static=True)
+    shape: str = eqx.field(static=True)
+    free: tuple[int, ...] = eqx.field(static=True)
+    stages: tuple = eqx.field(static=True)
+    keypoints: bool = eqx.field(static=True)
+    needs_stages: bool = eqx.field(static=True)
+    batch: tuple[int, ...] = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    max_steps: int | None = eqx.field(static=True)
+    prior: float = eqx.field(static=True)
+    kp_prior: float = eqx.field(static=True)
+    robust_scale: float = eqx.field(static=True)
+    size_sigma: float = eqx.field(static=True)
+    bone_sigma: float = eqx.field(static=True)
+    noise_rounds: int = eqx.field(static=True)
 
 
-@eqx.filter_jit
-def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
-    args = (hand, obs, setup, prior, targets)
-    sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)
-    terms = residual_terms(sol.value, hand, obs, setup, prior, targets)
-    losses = {k: 0.5 * jnp.sum(v**2) for k, v in terms.items()}
-    return sol.value, sol.result, sol.stats["num_steps"], losses
+def _positive(name: str, value, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+    if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+        raise ValueError(f"{name}: expected a {'non-negative' if allow_zero else 'positive'} finite number, got {value!r}")
+    return v
 
 
-def _soft_targets(hand, theta, obs, size, sigma, max_pairs):
-    sil = obs.silhouettes
-    return calibrated_targets(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size, sigma, max_pairs)
-
-
-@eqx.filter_jit
-def _final_theta(y, hand, obs, setup):
-    return theta_from_free(y, hand, obs, setup)
+def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temperature, loss, robust_scale, size_sigma, bone_sigma,
+             noise_rounds, solver, schedule, max_steps) -> _Plan:
+    if not isinstance(hand, Hand):
+        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
+    if not isinstance(obs, Observations):
+        raise ValueError(f"observations: expected an Observations, got {type(obs).__name__}")
+    if parametrisation not in ("angles", "inputs"):
+        raise ValueError(f"parametrisation: expected 'angles' or 'inputs', got {parametrisation!r}")
+    if root not in ("known", "estimate"):
+        raise ValueError(f"root: expected 'known' or 'estimate', got {root!r}")
+    if shape not in ("known", "scale", "bones"):
+        raise ValueError(f"shape: expected 'known', 'scale' or 'bones', got {shape!r}")
+    check_loss(loss)
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
+        raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+    if isinstance(noise_rounds, bool) or not isinstance(noise_rounds, (int, np.integer)) or noise_rounds < 1:
+        raise ValueError(f"noise_rounds: expected a positive integer, got {noise_rounds!r}")
+    if solver is not None and not isinstance(solver, optx.AbstractLeastSquaresSolver):
+        raise ValueError(f"solver: expected an optimistix least-squares solver, got {type(solver).__name__}")
+    if prior is not None and temperature is not None:
+        raise ValueError("prior and temperature: give one (prior = 1 / temperature for keypoint fits)")
+    prior_v = None if prior is None else _positive("prior", prior, allow_zero=True)
+    temp = prior_temperature() if temperature is None else _positive("temperature", temperature)
+    keypoints = obs.keypoints_2d is not None or obs.keypoints_3d is not None
+    if (root == "estimate" or shape != "known") and not keypoints:
+        raise ValueError(f"root={root!r}, shape={shape!r}: estimating the root or the shape needs keypoints (2-D or 3-D)")
+    needs_stages = obs.silhouettes is not None or parametrisation == "inputs" or solver is not None or not keypoints
+    batch = obs.batch_shape
+    if batch and needs_stages:
+        raise ValueError(
+            "observations: a batch of frames is fitted by the keypoint solver only: no silhouettes, "
+            "parametrisation='angles' and solver=None"
+        )
+    known = np.asarray(obs.known_mask)
+    if known.ndim > 1 and not (known == known.reshape(-1, N_DOF)[0]).all():
+        if needs_stages:
+            raise ValueError("Observations.known_mask: a mask per frame needs the keypoint solver")
+    known0 = known.reshape(-1, N_DOF)[0]
+    if parametrisation == "angles":
+        if input_dofs is not None:
+            raise ValueError("input_dofs: applies to parametrisation='inputs' only")
+        free = tuple(int(i) for i in np.flatnonzero(~known0))
+    elif input_dofs is None:
+        free = tuple(int(i) for i in np.flatnonzero(~known0))
+    else:
+        unknown = [n for n in input_dofs if n not in DOF_NAMES]
+        if unknown:
+            raise ValueError(f"input_dofs: unknown DOF names {unknown}; expected names from DOF_NAMES")
+        free = tuple(sorted({DOF_NAMES.index(n) for n in input_dofs}))
+    stages = tuple(_resolve_schedule(schedule, obs)) if needs_stages else ()
+    stage_prior = prior_v if prior_v is not None else ((1.0 / temp) if keypoints and parametrisation == "angles" else 1e-3)
+    return _Plan(
+        parametrisation=parametrisation, root=root, shape=shape, free=free, stages=stages, keypoints=keypoints,
+        needs_stages=needs_stages, batch=batch, loss=loss, max_steps=None if max_steps is None else int(max_steps),
+        prior=stage_prior, kp_prior=prior_v if prior_v is not None else 1.0 / temp,
+        robust_scale=_positive("robust_scale", robust_scale), size_sigma=_positive("size_sigma", size_sigma),
+        bone_sigma=_positive("bone_sigma", bone_sigma), noise_rounds=int(noise_rounds),
+    )
 
 
 def _resolve_schedule(schedule, obs: Observations):
@@ -184,6 +321,115 @@ def _resolve_schedule(schedule, obs: Observations):
     return out
 
 
+# ------------------------------------------------------------------------------------------
+# Step 2: initialise (the starting posture)
+
+
+def _initialise(hand: Hand, obs: Observations, plan: _Plan, init, dtype):
+    """The starting posture (*batch, 25) [rad] (angles) or inputs (25,) [N·m] (inputs)."""
+    what = "angles [rad]" if plan.parametrisation == "angles" else "tau_hat [N·m]"
+    if init is not None:
+        init = jnp.asarray(init, dtype)
+        if init.shape[-1:] != (N_DOF,) or (init.ndim > 1 and tuple(init.shape[:-1]) != plan.batch):
+            raise ValueError(f"init: expected shape ({N_DOF},) or (*batch, {N_DOF}) ({what}), got {init.shape}")
+        if not bool(jnp.all(jnp.isfinite(init))):
+            raise ValueError("init: contains NaN or inf")
+        return init
+    if plan.parametrisation == "inputs":
+        return jnp.zeros(N_DOF, dtype)
+    tau = None
+    if plan.keypoints:
+        tau = jnp.asarray([RELAXED_INPUT if n.endswith("x") else 0.0 for n in DOF_NAMES], dtype)
+    return complete_posture(hand.dynamics, obs.known_mask, obs.known_values.astype(dtype), tau, limits=hand.limits)
+
+
+# ------------------------------------------------------------------------------------------
+# Step 3a: the keypoint fit (root, shape, angles, noise levels, robust weights), all frames
+
+
+@eqx.filter_jit
+def _solve_keypoints_jit(hand, data, cfg, prm):
+    return solve_keypoints(hand, data, cfg, prm)
+
+
+def _flat(x, batch, trailing: int):
+    """(*batch, *trailing) -> (B, *trailing), broadcasting unbatched arrays."""
+    x = jnp.asarray(x)
+    tail = x.shape[x.ndim - trailing :] if trailing else ()
+    return jnp.broadcast_to(x, tuple(batch) + tail).reshape((-1,) + tail)
+
+
+def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) -> tuple[KeypointData, bool, bool]:
+    batch = plan.batch
+    k2, k3 = obs.keypoints_2d, obs.keypoints_3d
+    f = lambda x, t: None if x is None else _flat(x, batch, t).astype(dtype)
+    pixels = conf2 = noise2 = w2 = None
+    est2 = est3 = False
+    if k2 is not None:
+        pixels, conf2 = f(k2.pixels, 3), f(k2.confidence, 2)
+        est2 = k2.noise is None
+        noise2 = jnp.ones_like(conf2) if est2 else f(k2.noise, 2)
+        w2 = k2.weight.astype(dtype)
+    points = conf3 = noise3 = w3 = None
+    if k3 is not None:
+        points, conf3 = f(k3.points, 2), f(k3.confidence, 1)
+        est3 = k3.noise is None
+        noise3 = jnp.ones_like(conf3) if est3 else f(k3.noise, 1)
+        w3 = k3.weight.astype(dtype)
+    root = jnp.eye(4, dtype=dtype) if obs.root is None else obs.root
+    data = KeypointData(
+        pixels=pixels, conf2=conf2, noise2=noise2, weight2=w2, cameras=None if k2 is None else k2.cameras,
+        conv2=None if k2 is None else k2.convention, points=points, conf3=conf3, noise3=noise3, weight3=w3,
+        conv3=None if k3 is None else k3.convention, known_mask=_flat(obs.known_mask, batch, 1),
+        known_values=f(obs.known_values, 1), root=f(root, 2), init=f(theta0, 1),
+        model2=None if k2 is None else model_arrays(hand, k2.convention, dtype),
+        model3=None if k3 is None else model_arrays(hand, k3.convention, dtype),
+    )
+    return data, est2, est3
+
+
+def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) -> tuple[KeypointSolution, KeypointData]:
+    data, est2, est3 = _keypoint_data(hand, obs, plan, theta0, dtype)
+    cfg = KeypointFitConfig(
+        root=plan.root, shape=plan.shape, estimate_noise2=est2, estimate_noise3=est3,
+        max_steps=plan.max_steps or KEYPOINT_MAX_STEPS, rounds=plan.noise_rounds,
+    )
+    a = lambda v: jnp.asarray(v, dtype)
+    prm = KeypointFitParams(
+        temperature=a(1.0 / plan.kp_prior if plan.kp_prior > 0 else np.inf), loss=jnp.asarray(loss_index(plan.loss)),
+        robust_scale=a(plan.robust_scale),
+        size_sigma=a(plan.size_sigma), bone_sigma=a(plan.bone_sigma), rtol=a(1e-6), xtol=a(1e-6), atol=a(1e-3),
+    )
+    return _solve_keypoints_jit(hand, data, cfg, prm), data
+
+
+# ------------------------------------------------------------------------------------------
+# Step 3b: the optimistix stages (silhouettes, direct inputs, a solver of the caller's)
+
+
+def _default_solver(rtol: float, atol: float) -> optx.AbstractLeastSquaresSolver:
+    return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+
+
+@eqx.filter_jit
+def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
+    args = (hand, obs, setup, prior, targets)
+    sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)
+    terms = residual_terms(sol.value, hand, obs, setup, prior, targets)
+    losses = {k: 0.5 * jnp.sum(v**2) for k, v in terms.items()}
+    return sol.value, sol.result, sol.stats["num_steps"], losses
+
+
+def _soft_targets(hand, theta, obs, size, sigma, max_pairs):
+    sil = obs.silhouettes
+    return calibrated_targets(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size, sigma, max_pairs)
+
+
+@eqx.filter_jit
+def _final_theta(y, hand, obs, setup):
+    return theta_from_free(y, hand, obs, setup)
+
+
 def _visible_fraction(hand: Hand, theta, root, cams: Camera):
     """Per view: the fraction of posed vertices that project inside the image, in front."""
     v = hand.posed_vertices(theta, root)
@@ -196,188 +442,137 @@ def _visible_fraction(hand: Hand, theta, root, cams: Camera):
     return np.asarray(jax.vmap(one)(cams))
 
 
-def fit_pose(
-    hand: Hand,
-    observations: Observations,
-    *,
-    parametrisation: Literal["angles", "inputs"] = "angles",
-    init: ArrayLike | None = None,
-    input_dofs: Sequence[str] | None = None,
-    prior: float | None = None,
-    solver: optx.AbstractLeastSquaresSolver | None = None,
-    schedule: Sequence[tuple[int, float]] | str | None = "auto",
-    max_steps: int = 64,
-    rtol: float = 1e-5,
-    atol: float = 1e-5,
-    options: dict | None = None,
-    max_pairs: int | None = None,
-    calibrate: bool = True,
-    throw: bool = False,
-) -> PoseFit:
-    """Estimate a hand's posture from partial observations (see the module docstring).
-
-    **Arguments:**
-
-    - `hand`: the `Hand` (skeleton, dynamics, limits, surface).
-    - `observations`: an `Observations` (known angles, silhouettes, 2-D / 3-D keypoints, root).
-    - `parametrisation`: ``"angles"`` (bounded angles of the unknown DOF) or ``"inputs"``
-      (direct inputs τ̂ on `input_dofs` through `complete_posture`).
-    - `init`: ``"angles"``: an initial posture (25,) [rad] (default: the energy completion of the
-      known angles, `complete_posture` at τ̂ = 0); ``"inputs"``: initial τ̂ (25,) [N·m] (default 0).
-    - `input_dofs`: ``"inputs"`` only: names of the DOF that carry free inputs (default every
-      DOF that is not known).
-    - `prior`: weight of the prior (``"angles"``: ``prior · E(θ)``, default 1e-3; ``"inputs"``:
-      ``½ prior · |τ̂|²``, default 1e-3).
-    - `solver`: an optimistix least-squares solver (default Levenberg–Marquardt, see above).
-    - `schedule`: ``"auto"`` or a list of ``(height_px, sigma_px²)`` silhouette stages (see the
-      module docstring).
-    - `max_steps`: solver steps per stage; `rtol`, `atol`: tolerances of the default solver.
-    - `options`: passed to `optimistix.least_squares` (e.g. ``{"jac": "bwd"}``).
-    - `max_pairs`: passed to `soft_silhouette` (default: its own).
-    - `calibrate`: compare the soft silhouette with soft targets built from the target masks
-      through the edge profile of the model's own soft silhouette at the start of each stage
-      (see `_soft_targets`; removes the soft silhouette's dilation bias). False compares with
-      the (area-averaged) masks themselves.
-    - `throw`: raise if the solver fails (else it is reported in the result).
-
-    **Returns:** a `PoseFit`.
-
-    **Raises:** `ValueError` for a wrong option, an `init` of the wrong shape, unknown DOF names
-    or a bad schedule (masks of the wrong size raise when the `SilhouetteObs` is built).
-    """
-    if not isinstance(hand, Hand):
-        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
-    if not isinstance(observations, Observations):
-        raise ValueError(f"observations: expected an Observations, got {type(observations).__name__}")
-    if parametrisation not in ("angles", "inputs"):
-        raise ValueError(f"parametrisation: expected 'angles' or 'inputs', got {parametrisation!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
-    if solver is None:
-        solver = _default_solver(rtol, atol)
-    elif not isinstance(solver, optx.AbstractLeastSquaresSolver):
-        raise ValueError(f"solver: expected an optimistix least-squares solver, got {type(solver).__name__}")
-    obs = observations
-    dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
-    known = np.asarray(obs.known_mask)
-    if parametrisation == "angles":
-        if input_dofs is not None:
-            raise ValueError("input_dofs: applies to parametrisation='inputs' only")
-        free = tuple(int(i) for i in np.flatnonzero(~known))
-    else:
-        if input_dofs is None:
-            free = tuple(int(i) for i in np.flatnonzero(~known))
-        else:
-            unknown = [n for n in input_dofs if n not in DOF_NAMES]
-            if unknown:
-                raise ValueError(f"input_dofs: unknown DOF names {unknown}; expected names from DOF_NAMES")
-            free = tuple(sorted({DOF_NAMES.index(n) for n in input_dofs}))
-    prior = 1e-3 if prior is None else float(prior)
-    if not (prior >= 0 and math.isfinite(prior)):
-        raise ValueError(f"prior: expected a non-negative finite weight, got {prior!r}")
-    idx = np.asarray(free, int)
-    if init is not None:
-        init = jnp.asarray(init, dtype)
-        if init.shape != (N_DOF,):
-            what = "angles [rad]" if parametrisation == "angles" else "tau_hat [N·m]"
-            raise ValueError(f"init: expected shape ({N_DOF},) ({what}), got {init.shape}")
-        if not bool(jnp.all(jnp.isfinite(init))):
-            raise ValueError("init: contains NaN or inf")
-    if parametrisation == "angles":
-        if init is None:
-            init = complete_posture(hand.dynamics, obs.known_mask, obs.known_values.astype(dtype), limits=hand.limits)
-        lower, upper = joint_bounds(hand, dtype)
-        y = unbounded_angles(init, lower, upper)[idx] if free else jnp.zeros(0, dtype)
-    else:
-        y = (jnp.zeros(N_DOF, dtype) if init is None else init)[idx]
-    options = {} if options is None else dict(options)
-    stages = _resolve_schedule(schedule, obs)
-
-    issues: list[str] = []
-    if obs.silhouettes is not None:
-        sil = obs.silhouettes
-        setup0 = PoseSetup(parametrisation, free, None, 1.0, None)
-        theta0 = _final_theta(y, hand, obs, setup0)
-        frac = _visible_fraction(hand, theta0, obs.root, sil.cameras)
-        area = np.asarray(jnp.sum(sil.masks, axis=(-2, -1)))
-        for k in range(len(frac)):
-            if frac[k] == 0:
-                issues.append(f"silhouette view {k}: the camera does not see the hand (no vertex projects into its image)")
-            elif frac[k] < 0.5:
-                issues.append(f"silhouette view {k}: the camera sees only {100 * frac[k]:.0f}% of the hand's vertices")
-            if area[k] == 0:
-                issues.append(f"silhouette view {k}: the target mask is empty")
-
-    total_steps, stage_steps, converged, solver_issues = 0, [], True, []
-    result, losses = optx.RESULTS.successful, {}
-    if free:
-        for size, sigma in stages:
-            setup = PoseSetup(parametrisation, free, size, sigma, max_pairs)
-            targets = None
-            if obs.silhouettes is not None and calibrate:
-                theta_now = _final_theta(y, hand, obs, setup)
-                targets = _soft_targets(hand, theta_now, obs, size, sigma, max_pairs)
-            y, result, steps, losses = _solve_stage(
-                y, hand, obs, setup, jnp.asarray(prior, dtype), targets, solver, int(max_steps), options, throw
-            )
-            stage_steps.append(int(steps))
-            total_steps += int(steps)
-            ok = bool(result == optx.RESULTS.successful)
-            converged &= ok
-            if not ok:
-                solver_issues.append(
-                    f"solver stage {size} px, sigma {sigma}: {optx.RESULTS[result]} "
-                    f"after {int(steps)} steps"
-                )
-    setup = PoseSetup(parametrisation, free, stages[-1][0], stages[-1][1], max_pairs)
-    if not free:
-        losses = {k: 0.5 * jnp.sum(v**2) for k, v in residual_terms(y, hand, obs, setup, jnp.asarray(prior, dtype)).items()}
-    theta = _final_theta(y, hand, obs, setup)
-    tau = None
-    if parametrisation == "inputs":
-        tau = jnp.zeros(N_DOF, dtype).at[jnp.asarray(idx, jnp.int32)].set(y) if free else jnp.zeros(N_DOF, dtype)
-
-    iou = rms_px = rms_mm = None
-    if obs.silhouettes is not None:
-        sil = obs.silhouettes
-        iou = _iou(hand, theta, obs)
-        for k, value in enumerate(np.asarray(iou)):
-            if np.isfinite(value) and value < IOU_THRESHOLD and not any(m.startswith(f"silhouette view {k}:") for m in issues):
-                issues.append(
-                    f"silhouette view {k}: IoU {value:.3f} of the fitted posture with the target (< {IOU_THRESHOLD}); "
-                    "the observations contradict each other or the known angles"
-                )
-    if obs.keypoints_2d is not None or obs.keypoints_3d is not None:
-        kp = hand.kinematics(theta, obs.root).keypoints
-        if obs.keypoints_2d is not None:
-            k2 = obs.keypoints_2d
-            uv = jax.vmap(lambda c: project(c, kp)[0])(k2.cameras)
-            err2 = jnp.sum(jnp.where(k2.visible[..., None], uv - k2.pixels, 0.0) ** 2, axis=-1)
-            rms_px = jnp.sqrt(jnp.sum(err2) / jnp.maximum(jnp.sum(k2.visible), 1))
-            if float(rms_px) > KEYPOINT_2D_THRESHOLD:
-                issues.append(f"keypoints_2d: RMS error {float(rms_px):.2f} px at the optimum (> {KEYPOINT_2D_THRESHOLD} px)")
-        if obs.keypoints_3d is not None:
-            k3 = obs.keypoints_3d
-            err3 = jnp.sum(jnp.where(k3.visible[:, None], kp - k3.points, 0.0) ** 2, axis=-1)
-            rms_mm = jnp.sqrt(jnp.sum(err3) / jnp.maximum(jnp.sum(k3.visible), 1)) / _MM
-            if float(rms_mm) > KEYPOINT_3D_THRESHOLD:
-                issues.append(f"keypoints_3d: RMS error {float(rms_mm):.2f} mm at the optimum (> {KEYPOINT_3D_THRESHOLD} mm)")
-    loss = sum(losses.values()) if losses else jnp.zeros((), dtype)
-    return PoseFit(
-        theta=theta,
-        tau_hat=tau,
-        losses=losses,
-        loss=jnp.asarray(loss),
-        n_steps=jnp.asarray(total_steps),
-        result=result,
-        converged=jnp.asarray(converged),
-        iou=iou,
-        keypoint_rms_px=rms_px,
-        keypoint_rms_mm=rms_mm,
-        stage_steps=tuple(stage_steps),
-        consistent=not issues,
-        issues=tuple(issues + solver_issues),
+def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData, scale) -> Observations:
+    """The observations with the keypoint fit's root held, its noise levels filled in and its
+    robust weights folded into the confidences (the stages then weigh landmarks as it did)."""
+    k2, k3 = obs.keypoints_2d, obs.keypoints_3d
+    if k2 is not None:
+        noise = data.noise2[0] * kp.noise2[0]
+        conf = k2.confidence * kp.robust2[0]
+        conv = k2.convention.replace(offsets=k2.convention.offsets * scale)
+        k2 = eqx.tree_at(lambda o: (o.noise, o.confidence, o.convention), k2, (noise, conf, conv), is_leaf=lambda x: x is None)
+    if k3 is not None:
+        noise = data.noise3[0] * kp.noise3[0]
+        conf = k3.confidence * kp.robust3[0]
+        conv = k3.convention.replace(offsets=k3.convention.offsets * scale)
+        k3 = eqx.tree_at(lambda o: (o.noise, o.confidence, o.convention), k3, (noise, conf, conv), is_leaf=lambda x: x is None)
+    return Observations(
+        known_mask=obs.known_mask, known_values=obs.known_values, silhouettes=obs.silhouettes,
+        keypoints_2d=k2, keypoints_3d=k3, root=kp.root[0],
     )
+
+
+def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max_pairs, calibrate, throw, dtype):
+    """The optimistix stages from free variables `y`. Returns (y, result, steps, stage_steps,
+    converged, solver issues, losses)."""
+    solver = _default_solver(rtol, atol) if solver is None else solver
+    options = {} if options is None else dict(options)
+    max_steps = plan.max_steps or 64
+    total, stage_steps, converged, issues = 0, [], True, []
+    result, losses = optx.RESULTS.successful, {}
+    prior = jnp.asarray(plan.prior, dtype)
+    for size, sigma in plan.stages:
+        setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
+        targets = None
+        if obs.silhouettes is not None and calibrate:
+            targets = _soft_targets(hand, _final_theta(y, hand, obs, setup), obs, size, sigma, max_pairs)
+        y, result, steps, losses = _solve_stage(y, hand, obs, setup, prior, targets, solver, int(max_steps), options, throw)
+        stage_steps.append(int(steps))
+        total += int(steps)
+        ok = bool(result == optx.RESULTS.successful)
+        converged &= ok
+        if not ok:
+            issues.append(f"solver stage {size} px, sigma {sigma}: {optx.RESULTS[result]} after {int(steps)} steps")
+    return y, result, total, tuple(stage_steps), converged, issues, losses
+
+
+# ------------------------------------------------------------------------------------------
+# Step 4: report
+
+
+def _group(messages: dict[str, list[int]], batched: bool) -> list[str]:
+    out = []
+    for msg, frames in messages.items():
+        if not batched:
+            out.append(msg)
+        else:
+            shown = ", ".join(str(i) for i in frames[:8]) + (", ..." if len(frames) > 8 else "")
+            out.append(f"{msg} (frame{'s' if len(frames) > 1 else ''} {shown}; {len(frames)} in all)")
+    return out
+
+
+def _keypoint_report(obs: Observations, plan: _Plan, kp: KeypointSolution, data: KeypointData):
+    """Per-frame issues of the keypoint fit: (frame_ok (B,), supported (B,), messages, rms_px, rms_mm)."""
+    b = kp.theta.shape[0]
+    ok = np.ones(b, bool)
+    supported = np.ones(b, bool)
+    msgs: dict[str, list[int]] = {}
+
+    def flag(mask, msg, unsupported=False):
+        for i in np.flatnonzero(mask):
+            msgs.setdefault(msg, []).append(int(i))
+        ok[mask] = False
+        if unsupported:
+            supported[mask] = False
+
+    rms_px = rms_mm = None
+    n_data = np.zeros(b)
+    if data.pixels is not None:
+        conf = np.asarray(data.conf2)
+        vis = conf > 0
+        n2 = vis.sum(axis=(1, 2))
+        n_data += n2
+        flag(n2 == 0, "keypoints_2d: no visible keypoint", unsupported=True)
+        err = np.linalg.norm(np.asarray(kp.uv) - np.asarray(data.pixels), axis=-1)
+        rms_px = np.sqrt(np.sum(np.where(vis, err**2, 0.0), axis=(1, 2)) / np.maximum(n2, 1))
+        rms_px = np.where(n2 > 0, rms_px, np.nan)
+        w = np.asarray(kp.robust2)
+        inl = vis & (w >= INLIER_WEIGHT)
+        rms_in = np.sqrt(np.sum(np.where(inl, err**2, 0.0), axis=(1, 2)) / np.maximum(inl.sum(axis=(1, 2)), 1))
+        pix = np.asarray(data.pixels)
+        centre = np.sum(np.where(vis[..., None], pix, 0.0), axis=2) / np.maximum(vis.sum(axis=2), 1)[..., None]
+        spread = np.sqrt(np.sum(np.where(vis, np.sum((pix - centre[:, :, None]) ** 2, -1), 0.0), axis=(1, 2)) / np.maximum(n2, 1))
+        limit = KEYPOINT_2D_SPREAD_FRACTION * spread
+        for i in np.flatnonzero((n2 > 0) & (rms_in > limit)):
+            flag(np.arange(b) == i, f"keypoints_2d: RMS error {rms_in[i]:.2f} px over the inliers at the optimum (> {limit[i]:.2f} px, "
+                 f"{KEYPOINT_2D_SPREAD_FRACTION:.0%} of the landmarks' spread); the observations contradict the model or the known angles")
+        rejected = (vis & (w < OUTLIER_WEIGHT)).sum(axis=(1, 2))
+        flag((n2 > 0) & (rejected * 3 > n2), "keypoints_2d: more than a third of the landmarks rejected as outliers")
+        depth = np.asarray(kp.depth)
+        near = data.cameras.near
+        for c in range(depth.shape[1]):
+            behind = np.any(vis[:, c] & (depth[:, c] <= near), axis=-1)
+            flag(behind, f"keypoints_2d view {c}: the fitted hand lies behind the camera (the camera faces away from it)")
+        if plan.root == "estimate" and data.points is None:
+            few = np.asarray(kp.n_start_points) < MIN_START_POINTS["2d"]
+            flag(few & (n2 > 0), f"root: fewer than {MIN_START_POINTS['2d']} keypoints in any one view; the root is not determined", unsupported=True)
+    if data.points is not None:
+        conf = np.asarray(data.conf3)
+        vis = conf > 0
+        n3 = vis.sum(axis=1)
+        n_data += n3
+        flag(n3 == 0, "keypoints_3d: no visible keypoint", unsupported=True)
+        err = np.linalg.norm(np.asarray(kp.landmarks3) - np.asarray(data.points), axis=-1) / _MM
+        rms_mm = np.sqrt(np.sum(np.where(vis, err**2, 0.0), axis=1) / np.maximum(n3, 1))
+        rms_mm = np.where(n3 > 0, rms_mm, np.nan)
+        w = np.asarray(kp.robust3)
+        inl = vis & (w >= INLIER_WEIGHT)
+        rms_in = np.sqrt(np.sum(np.where(inl, err**2, 0.0), axis=1) / np.maximum(inl.sum(axis=1), 1))
+        for i in np.flatnonzero((n3 > 0) & (rms_in > KEYPOINT_3D_THRESHOLD)):
+            flag(np.arange(b) == i, f"keypoints_3d: RMS error {rms_in[i]:.2f} mm over the inliers at the optimum (> {KEYPOINT_3D_THRESHOLD} mm); "
+                 "the observations contradict the model or the known angles")
+        rejected = (vis & (w < OUTLIER_WEIGHT)).sum(axis=1)
+        flag((n3 > 0) & (rejected * 3 > n3), "keypoints_3d: more than a third of the landmarks rejected as outliers")
+        if plan.root == "estimate":
+            few = np.asarray(kp.n_start_points) < MIN_START_POINTS["3d"]
+            flag(few & (n3 > 0), f"root: fewer than {MIN_START_POINTS['3d']} 3-D keypoints; the root is not determined", unsupported=True)
+    return ok, supported, msgs, rms_px, rms_mm
+
+
+def _iou(hand, theta, obs):
+    sil = obs.silhouettes
+    size = (sil.cameras.height, sil.cameras.width)
+    return _iou_jit(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size)
 
 
 @eqx.filter_jit
@@ -391,7 +586,290 @@ def _iou_jit(vertices, faces, cams, masks, size):
     return jnp.where(union > 0, inter / jnp.maximum(union, 1), jnp.nan)
 
 
-def _iou(hand, theta, obs):
+def _silhouette_report(hand, theta, obs, issues_pre):
+    iou = _iou(hand, theta, obs)
+    out = []
+    for k, value in enumerate(np.asarray(iou)):
+        if np.isfinite(value) and value < IOU_THRESHOLD and not any(m.startswith(f"silhouette view {k}:") for m in issues_pre):
+            out.append(
+                f"silhouette view {k}: IoU {value:.3f} of the fitted posture with the target (< {IOU_THRESHOLD}); "
+                "the observations contradict each other or the known angles"
+            )
+    return iou, out
+
+
+def _silhouette_precheck(hand, obs, theta0):
     sil = obs.silhouettes
-    size = (sil.cameras.height, sil.cameras.width)
-    return _iou_jit(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size)
+    frac = _visible_fraction(hand, theta0, obs.root, sil.cameras)
+    area = np.asarray(jnp.sum(sil.masks, axis=(-2, -1)))
+    issues = []
+    for k in range(len(frac)):
+        if frac[k] == 0:
+            issues.append(f"silhouette view {k}: the camera does not see the hand (no vertex projects into its image)")
+        elif frac[k] < 0.5:
+            issues.append(f"silhouette view {k}: the camera sees only {100 * frac[k]:.0f}% of the hand's vertices")
+        if area[k] == 0:
+            issues.append(f"silhouette view {k}: the target mask is empty")
+    return issues
+
+
+def _shape_outputs(hand: Hand, plan: _Plan, kp: KeypointSolution | None, batch):
+    """(scale (*batch,), bone_scales (*batch, 24) or None, skeleton)."""
+    dtype = hand.skeleton.offsets.dtype
+    if kp is None or plan.shape == "known":
+        scale = jnp.ones(batch, dtype)
+        return scale, None, hand.skeleton
+    s = jnp.exp(kp.log_scale)
+    factors = s[:, None] * (jnp.exp(kp.log_bones) if plan.shape == "bones" else jnp.ones((s.shape[0], N_BONES), dtype))
+    skel = jax.vmap(hand.skeleton.with_bone_scales)(factors)
+    if not batch:
+        skel = jax.tree_util.tree_map(lambda x: x[0], skel)
+    else:
+        skel = jax.tree_util.tree_map(lambda x: x.reshape(tuple(batch) + x.shape[1:]), skel)
+    bones = factors.reshape(tuple(batch) + (N_BONES,)) if plan.shape == "bones" else None
+    return s.reshape(batch), bones, skel
+
+
+# ------------------------------------------------------------------------------------------
+# fit_pose
+
+
+def fit_pose(
+    hand: Hand,
+    observations: Observations,
+    *,
+    root: Literal["known", "estimate"] = "known",
+    shape: Literal["known", "scale", "bones"] = "known",
+    parametrisation: Literal["angles", "inputs"] = "angles",
+    init: ArrayLike | None = None,
+    input_dofs: Sequence[str] | None = None,
+    prior: float | None = None,
+    temperature: float | None = None,
+    loss: str = "cauchy",
+    robust_scale: float = DEFAULT_SCALE,
+    size_sigma: float = 0.08,
+    bone_sigma: float = 0.1,
+    noise_rounds: int = 2,
+    solver: optx.AbstractLeastSquaresSolver | None = None,
+    schedule: Sequence[tuple[int, float]] | str | None = "auto",
+    max_steps: int | None = None,
+    rtol: float = 1e-5,
+    atol: float = 1e-5,
+    options: dict | None = None,
+    max_pairs: int | None = None,
+    calibrate: bool = True,
+    throw: bool = False,
+) -> PoseFit:
+    """Estimate a hand's posture (and root and size) from partial observations (see the module
+    docstring).
+
+    **Arguments:**
+
+    - `hand`: the `Hand` (skeleton, dynamics, limits, surface).
+    - `observations`: an `Observations` (known angles, silhouettes, 2-D / 3-D keypoints, root);
+      keypoint arrays may carry leading frame axes (keypoints only then).
+    - `root`: ``"known"`` (``observations.root``, default identity) or ``"estimate"``.
+    - `shape`: ``"known"``, ``"scale"`` (one size factor) or ``"bones"`` (per-bone factors).
+    - `parametrisation`: ``"angles"`` or ``"inputs"`` (direct inputs τ̂ on `input_dofs` through
+      `complete_posture`; optimistix stages).
+    - `init`: ``"angles"``: the starting posture (25,) or (*batch, 25) [rad] (default: the
+      completion of the known angles, under `RELAXED_INPUT` on each flexion when keypoints
+      are observed); ``"inputs"``: initial τ̂ (25,) [N·m] (default 0).
+    - `input_dofs`: ``"inputs"`` only: the DOF that carry free inputs (default every unknown DOF).
+    - `prior`, `temperature`: the prior's weight; give at most one. With keypoints the weight of
+      E(θ) is ``1 / temperature`` (default: the core's calibrated temperature, else
+      `DEFAULT_TEMPERATURE`), which makes the objective the posterior; `prior` sets that weight
+      directly. Silhouette-only fits: ``prior · E(θ)``, default 1e-3. ``"inputs"``:
+      ``½ prior · |τ̂|²``, default 1e-3.
+    - `loss`: the keypoints' robust loss, ``"cauchy"`` (default), ``"geman-mcclure"`` or ``"l2"``;
+      `robust_scale`: its scale in noise levels (default `DEFAULT_SCALE`).
+    - `size_sigma`, `bone_sigma`: the log-normal priors' widths of the size and bone factors.
+    - `noise_rounds`: solves with the noise levels re-estimated in between (keypoints without
+      given noise levels).
+    - `solver`: an optimistix least-squares solver for the stages (default Levenberg-Marquardt).
+    - `schedule`: ``"auto"`` or ``(height_px, sigma_px²)`` silhouette stages.
+    - `max_steps`: solver steps per stage (default 64) or per keypoint round (default
+      `KEYPOINT_MAX_STEPS`); `rtol`, `atol`: the stages' default solver's tolerances.
+    - `options`: passed to `optimistix.least_squares` (e.g. ``{"jac": "bwd"}``).
+    - `max_pairs`: passed to `soft_silhouette`.
+    - `calibrate`: silhouette stages compare with soft targets made through the model's own edge
+      profile (`calibrated_targets`); False compares with the area-averaged masks.
+    - `throw`: raise if an optimistix stage fails.
+
+    **Returns:** a `PoseFit` (fields batched like the observations).
+
+    **Raises:** `ValueError` for a wrong option, an `init` of the wrong shape, unknown DOF names,
+    a bad schedule, estimating the root or shape without keypoints, or a batch with silhouettes.
+    """
+    obs = observations
+    plan = _prepare(
+        hand, obs, parametrisation=parametrisation, root=root, shape=shape, input_dofs=input_dofs, prior=prior,
+        temperature=temperature, loss=loss, robust_scale=robust_scale, size_sigma=size_sigma, bone_sigma=bone_sigma,
+        noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps,
+    )
+    dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
+    start = _initialise(hand, obs, plan, init, dtype)
+    out = _Outcome(plan.batch)
+    kp = data = None
+    if plan.keypoints:
+        theta0 = start if plan.parametrisation == "angles" else complete_posture(
+            hand.dynamics, obs.known_mask, obs.known_values.astype(dtype), start, limits=hand.limits
+        )
+        kp, data = _fit_keypoints(hand, obs, plan, theta0, dtype)
+        out.keypoints(plan, kp, data, *_keypoint_report(obs, plan, kp, data))
+    scale, bone_scales, skeleton = _shape_outputs(hand, plan, kp, plan.batch)
+    if plan.needs_stages:
+        _run_stages(out, hand, obs, plan, start, kp, data, skeleton, scale, dtype, init is not None, solver=solver, rtol=rtol, atol=atol,
+                    options=options, max_pairs=max_pairs, calibrate=calibrate, throw=throw)
+    batch = plan.batch
+    shaped = lambda x: None if x is None else jnp.asarray(x).reshape(batch)
+    flat = lambda x: None if x is None else x.reshape(tuple(batch) + x.shape[1:])
+    noise_px = noise_mm = None
+    if kp is not None and kp.robust2 is not None:
+        noise_px = shaped(kp.noise2 * jnp.mean(data.noise2, axis=(1, 2)))
+    if kp is not None and kp.robust3 is not None:
+        noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
+    root_out = out.root if out.root is not None else (jnp.eye(4, dtype=dtype) if obs.root is None else obs.root.astype(dtype))
+    return PoseFit(
+        theta=out.theta,
+        root=root_out,
+        scale=scale,
+        bone_scales=bone_scales,
+        skeleton=skeleton,
+        tau_hat=out.tau,
+        losses=out.losses,
+        loss=jnp.asarray(sum(out.losses.values())) if out.losses else jnp.zeros(batch, dtype),
+        noise_px=noise_px,
+        noise_mm=noise_mm,
+        keypoint_weights_2d=None if kp is None else flat(kp.robust2),
+        keypoint_weights_3d=None if kp is None else flat(kp.robust3),
+        n_steps=jnp.asarray(out.n_steps).reshape(batch),
+        result=out.result,
+        converged=jnp.asarray(out.converged).reshape(batch),
+        iou=out.iou,
+        keypoint_rms_px=shaped(out.rms_px),
+        keypoint_rms_mm=shaped(out.rms_mm),
+        frame_consistent=jnp.asarray(out.frame_ok).reshape(batch),
+        stage_steps=out.stage_steps,
+        consistent=not out.issues,
+        issues=tuple(out.issues + out.solver_issues),
+    )
+
+
+class _Outcome:
+    """What the steps find, gathered for the `PoseFit` (host side)."""
+
+    def __init__(self, batch):
+        n = int(np.prod(batch)) if batch else 1
+        self.batch = batch
+        self.frame_ok = np.ones(n, bool)
+        self.supported = np.ones(n, bool)
+        self.issues: list[str] = []
+        self.solver_issues: list[str] = []
+        self.theta = self.root = self.tau = self.iou = self.rms_px = self.rms_mm = None
+        self.losses: dict = {}
+        self.n_steps = np.zeros(n, int)
+        self.converged = np.ones(n, bool)
+        self.stage_steps: tuple[int, ...] = ()
+        self.result = optx.RESULTS.successful
+
+    def keypoints(self, plan, kp: KeypointSolution, data, frame_ok, supported, msgs, rms_px, rms_mm):
+        batch = self.batch
+        self.frame_ok &= frame_ok
+        self.supported &= supported
+        self.issues += _group(msgs, bool(batch))
+        self.rms_px, self.rms_mm = rms_px, rms_mm
+        self.theta = kp.theta.reshape(tuple(batch) + (N_DOF,))
+        self.root = kp.root.reshape(tuple(batch) + (4, 4))
+        solved = np.asarray(kp.converged)
+        self.converged = solved & self.supported
+        self.n_steps = np.asarray(kp.steps).astype(int)
+        self.losses = {"keypoints": kp.data_cost.reshape(batch), "prior": kp.prior_cost.reshape(batch)}
+        stuck = ~solved & self.supported  # (frames without data are reported as such)
+        if stuck.any():
+            steps = plan.max_steps or KEYPOINT_MAX_STEPS
+            msg = f"keypoint solver: max_steps ({steps} per round) reached before converging"
+            self.solver_issues += _group({msg: [int(i) for i in np.flatnonzero(stuck)]}, bool(batch))
+            self.result = optx.RESULTS.max_steps_reached
+
+
+def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton, scale, dtype, init_given, **solve):
+    """The optimistix stages (one posture), after the keypoint fit when there are keypoints."""
+    stage_hand, stage_obs = hand, obs
+    angles0 = start
+    if kp is not None:
+        stage_hand = _reshaped_hand(hand, skeleton) if plan.shape != "known" else hand
+        stage_obs = _held_keypoints(obs, kp, data, scale)
+        if plan.parametrisation == "angles":
+            angles0 = kp.theta[0]
+    if kp is not None and plan.parametrisation == "inputs" and init_given is False:
+        # the inputs whose natural posture (without limits) is the keypoint fit's posture
+        dyn = hand.dynamics
+        angles0 = jnp.where(obs.known_mask, 0.0, dyn.hessian() @ kp.theta[0] - dyn.rhs(jnp.zeros(N_DOF, dtype)))
+    y = _stage_start(stage_hand, plan, angles0, dtype)
+    setup = _setup(plan)
+    if obs.silhouettes is not None:
+        out.issues += _silhouette_precheck(stage_hand, stage_obs, _final_theta(y, stage_hand, stage_obs, setup))
+    if plan.free:
+        y, result, steps, out.stage_steps, ok, s_issues, out.losses = _solve_stages(stage_hand, stage_obs, plan, y, dtype=dtype, **solve)
+        out.solver_issues += s_issues
+        out.result = result
+    else:
+        steps, ok = 0, True
+        terms = residual_terms(y, stage_hand, stage_obs, setup, jnp.asarray(plan.prior, dtype))
+        out.losses = {k: 0.5 * jnp.sum(v**2) for k, v in terms.items()}
+    out.theta = _final_theta(y, stage_hand, stage_obs, setup)
+    if plan.parametrisation == "inputs":
+        idx = jnp.asarray(plan.free, jnp.int32)
+        out.tau = jnp.zeros(N_DOF, dtype).at[idx].set(y) if plan.free else jnp.zeros(N_DOF, dtype)
+    out.n_steps = out.n_steps + steps
+    out.converged = out.converged & ok & out.supported
+    out.root = stage_obs.root
+    if obs.silhouettes is not None:
+        out.iou, sil_issues = _silhouette_report(stage_hand, out.theta, stage_obs, out.issues)
+        out.issues += sil_issues
+    if plan.keypoints:
+        rms_px, rms_mm, msgs = _stage_keypoint_check(stage_hand, out.theta, stage_obs)
+        out.rms_px = rms_px if rms_px is not None else out.rms_px
+        out.rms_mm = rms_mm if rms_mm is not None else out.rms_mm
+        out.issues += [m for m in msgs if m not in out.issues]
+    if out.issues:
+        out.frame_ok[:] = False
+
+
+def _setup(plan: _Plan) -> PoseSetup:
+    size, sigma = plan.stages[-1] if plan.stages else (None, 1.0)
+    return PoseSetup(plan.parametrisation, plan.free, size, sigma, None)
+
+
+def _stage_start(hand, plan: _Plan, start, dtype):
+    """The stages' free variables at `start` (angles (25,) [rad] or inputs (25,) [N·m])."""
+    idx = np.asarray(plan.free, int)
+    if not plan.free:
+        return jnp.zeros(0, dtype)
+    if plan.parametrisation == "angles":
+        lower, upper = joint_bounds(hand, dtype)
+        return unbounded_angles(jnp.asarray(start, dtype), lower, upper)[idx]
+    return jnp.asarray(start, dtype)[idx]
+
+
+def _stage_keypoint_check(hand, theta, obs):
+    """RMS keypoint errors [px], [mm] of the stages' posture over visible landmarks, and the
+    3-D contradiction message (the keypoint fit's own checks ran before)."""
+    kin = hand.kinematics(theta, obs.root)
+    rms_px = rms_mm = None
+    msgs = []
+    if obs.keypoints_2d is not None:
+        k2 = obs.keypoints_2d
+        lm = k2.convention.landmarks(kin, hand.skeleton)
+        uv = jax.vmap(lambda c: project(c, lm)[0])(k2.cameras)
+        err2 = jnp.sum(jnp.where(k2.visible[..., None], uv - k2.pixels, 0.0) ** 2, axis=-1)
+        rms_px = np.asarray(jnp.sqrt(jnp.sum(err2) / jnp.maximum(jnp.sum(k2.visible), 1)))[None]
+    if obs.keypoints_3d is not None:
+        k3 = obs.keypoints_3d
+        lm = k3.convention.landmarks(kin, hand.skeleton)
+        err3 = jnp.sum(jnp.where(k3.visible[:, None], lm - k3.points, 0.0) ** 2, axis=-1)
+        rms_mm = np.asarray(jnp.sqrt(jnp.sum(err3) / jnp.maximum(jnp.sum(k3.visible), 1)) / _MM)[None]
+        if float(rms_mm[0]) > KEYPOINT_3D_THRESHOLD:
+            msgs.append(f"keypoints_3d: RMS error {float(rms_mm[0]):.2f} mm at the optimum (> {KEYPOINT_3D_THRESHOLD} mm)")
+    return rms_px, rms_mm, msgs

@@ -1,8 +1,13 @@
-"""The residuals of `fit_pose`: silhouettes, 2-D and 3-D keypoints and the prior, as one vector.
+"""The residuals of `fit_pose`'s optimistix stages: silhouettes, 2-D and 3-D keypoints and the
+prior, as one vector.
 
 The free variables ``y`` are either the bounded angles of the unknown DOF (``"angles"``) or the
 direct inputs on chosen DOF (``"inputs"``, through `complete_posture`); `theta_from_free` maps
-them to a posture. Each term's scale is documented in `jaxhand.fitting.pose_fit`.
+them to a posture. Each term's scale is documented in `jaxhand.fitting.pose_fit`. Keypoint
+residuals are in units of each landmark's noise level (``√(weight · confidence) / σ`` times the
+error), the landmarks those of the observation's `KeypointConvention`; the root is
+``obs.root`` (held). The keypoint-only fit with an unknown root and size has its own solver
+(`jaxhand.fitting.keypoint_solver`).
 """
 
 from __future__ import annotations
@@ -24,9 +29,23 @@ from .bounded_angles import bounded_angles, joint_bounds
 from .observations import Observations
 from .silhouette_targets import REFERENCE_SIZE, pool_masks
 
-__all__ = ["PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss"]
+__all__ = ["PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss", "DEFAULT_TEMPERATURE", "prior_temperature"]
 
-_MM = 1e-3
+DEFAULT_TEMPERATURE = 0.2
+"""The posture prior's temperature T used until the calibrated prior (`jaxhand.prior`) provides
+one: ``exp(−E(θ)/T)`` with the default energy then has marginal standard deviations of about
+20 degrees on the finger flexions and 12 on the abductions (``sqrt(T · diag(H⁻¹))``), the
+spread of postures in everyday use (Bain et al. 2015, "The functional range of motion of the
+finger joints", J Hand Surg Eur 40(4): 19-71, 23-87 and 10-64 degrees over 90% of tasks at the
+MCP, PIP and DIP)."""
+
+
+def prior_temperature() -> float:
+    """The default temperature of the posture prior: `jaxhand.dynamics.PRIOR_TEMPERATURE` where
+    the core defines it, else `DEFAULT_TEMPERATURE`."""
+    import jaxhand.dynamics as dynamics
+
+    return float(getattr(dynamics, "PRIOR_TEMPERATURE", DEFAULT_TEMPERATURE))
 
 
 class PoseSetup(eqx.Module):
@@ -37,6 +56,14 @@ class PoseSetup(eqx.Module):
     size: tuple[int, int] | None = eqx.field(static=True)  # silhouette resolution (h, w)
     sigma: float = eqx.field(static=True)
     max_pairs: int | None = eqx.field(static=True)
+
+
+_MM = 1e-3
+
+
+def _unit_noise(noise, dtype, default: float = 1.0):
+    """The noise levels, or `default` (1 px, 1 mm) where the observation has none."""
+    return jnp.asarray(default, dtype) if noise is None else noise.astype(dtype)
 
 
 def theta_from_free(y: Float[Array, " p"], hand: Hand, obs: Observations, setup: PoseSetup) -> Float[Array, "25"]:
@@ -60,7 +87,8 @@ def _prior_residual(y, theta, hand, setup, prior):
         return jnp.sqrt(prior) * y
     dyn = hand.dynamics
     big = theta @ dyn.coupling.T - dyn.offset
-    return jnp.sqrt(prior) * jnp.concatenate([jnp.sqrt(dyn.stiffness) * theta, jnp.sqrt(dyn.gains) * big])
+    # E(θ) = ½|√K (θ − θ₀)|² + ½|√W (Aθ − c)|² (`jaxhand.total_energy` at τ̂ = 0)
+    return jnp.sqrt(prior) * jnp.concatenate([jnp.sqrt(dyn.stiffness) * (theta - dyn.rest), jnp.sqrt(dyn.gains) * big])
 
 
 def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, targets=None) -> dict[str, Array]:
@@ -75,16 +103,18 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
         target = (pool_masks(s.masks, (h, w)) if targets is None else targets).astype(pred.dtype)
         out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (pred - target).reshape(-1)
     if obs.keypoints_2d is not None or obs.keypoints_3d is not None:
-        kp = hand.kinematics(theta, root).keypoints
+        kin = hand.kinematics(theta, root)
         if obs.keypoints_2d is not None:
             k2 = obs.keypoints_2d
-            uv = jax.vmap(lambda c: project(c, kp)[0])(k2.cameras)  # (C, 25, 2)
-            n = jnp.maximum(jnp.sum(k2.visible), 1).astype(uv.dtype)
-            out["keypoints_2d"] = (jnp.sqrt(k2.weight / n) * jnp.where(k2.visible[..., None], uv - k2.pixels, 0.0)).reshape(-1)
+            lm = k2.convention.landmarks(kin, hand.skeleton)
+            uv = jax.vmap(lambda c: project(c, lm)[0])(k2.cameras)  # (C, L, 2)
+            scale = jnp.sqrt(k2.weight * k2.confidence) / (_unit_noise(k2.noise, uv.dtype))
+            out["keypoints_2d"] = (scale[..., None] * jnp.where(k2.visible[..., None], uv - k2.pixels, 0.0)).reshape(-1)
         if obs.keypoints_3d is not None:
             k3 = obs.keypoints_3d
-            n = jnp.maximum(jnp.sum(k3.visible), 1).astype(kp.dtype)
-            out["keypoints_3d"] = (jnp.sqrt(k3.weight / n) / _MM * jnp.where(k3.visible[:, None], kp - k3.points, 0.0)).reshape(-1)
+            lm = k3.convention.landmarks(kin, hand.skeleton)
+            scale = jnp.sqrt(k3.weight * k3.confidence) / (_unit_noise(k3.noise, lm.dtype, _MM))
+            out["keypoints_3d"] = (scale[..., None] * jnp.where(k3.visible[:, None], lm - k3.points, 0.0)).reshape(-1)
     if setup.free:
         out["prior"] = _prior_residual(y, theta, hand, setup, prior)
     return out

@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-__all__ = ["LOSSES", "DEFAULT_SCALE", "robust_rho", "robust_weight", "check_loss"]
+__all__ = ["LOSSES", "DEFAULT_SCALE", "robust_rho", "robust_weight", "check_loss", "loss_index", "rho_and_weight"]
 
 LOSSES: tuple[str, ...] = ("l2", "cauchy", "geman-mcclure")
 DEFAULT_SCALE = 3.0
@@ -53,3 +53,18 @@ def robust_weight(loss: str, s: Float[Array, "*n"], c) -> Float[Array, "*n"]:
     if loss == "cauchy":
         return 1.0 / (1.0 + s / c2)
     return (c2 / (s + c2)) ** 2
+
+
+def loss_index(loss: str) -> int:
+    """The position of `loss` in `LOSSES` (for `rho_and_weight`, which takes it traced)."""
+    return LOSSES.index(check_loss(loss))
+
+
+def rho_and_weight(index, s: Float[Array, "*n"], c) -> tuple[Float[Array, "*n"], Float[Array, "*n"]]:
+    """``(ρ(s), ρ'(s))`` of the loss ``LOSSES[index]``, with `index` a traced integer: one compiled
+    program serves every loss (all three are a few elementwise operations)."""
+    index = jnp.asarray(index)
+    rho = jnp.stack([robust_rho(name, s, c) for name in LOSSES])
+    weight = jnp.stack([robust_weight(name, s, c) for name in LOSSES])
+    pick = lambda x: jnp.sum(jnp.where((jnp.arange(len(LOSSES)) == index).reshape((-1,) + (1,) * s.ndim), x, 0.0), axis=0)
+    return pick(rho), pick(weight)
