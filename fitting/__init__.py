@@ -29,6 +29,9 @@ from .keypoint_conventions import load_convention as load_convention
 from .keypoint_conventions import save_convention as save_convention
 from .landmark_calibration import ConventionCalibration as ConventionCalibration
 from .landmark_calibration import calibrate_convention as calibrate_convention
+from .landmark_detection import LandmarkDetector as LandmarkDetector
+from .landmark_detection import Landmarks as Landmarks
+from .landmark_detection import detect_landmarks as detect_landmarks
 from .observations import Keypoints2DObs as Keypoints2DObs
 from .observations import Keypoints3DObs as Keypoints3DObs
 from .observations import Observations as Observations
@@ -42,3 +45,9 @@ from .synthetic import FlexionSession as FlexionSession
 from .synthetic import flexion_cycles as flexion_cycles
 from .synthetic import sample_dynamics as sample_dynamics
 from .synthetic import sample_postures as sample_postures
+from .track import Track as Track
+from .track import track as track
+from .track import track_landmarks as track_landmarks
+from .track import video_camera as video_camera
+from .track_dynamics import TrackDynamics as TrackDynamics
+from .track_dynamics import fit_track_dynamics as fit_track_dynamics

@@ -25,8 +25,9 @@ import jax.numpy as jnp  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from jaxhand.equilibrium import complete_posture, natural_posture  # noqa: E402
+from jaxhand.render.gui.fields import ProtocolError  # noqa: E402
 from jaxhand.render.gui.server import main, pack, unpack  # noqa: E402
-from jaxhand.render.gui.session import PRESETS, SESSION_FORMAT, SESSION_VERSION, ProtocolError, Session  # noqa: E402
+from jaxhand.render.gui.session import PRESETS, SESSION_FORMAT, SESSION_VERSION, Session  # noqa: E402
 from jaxhand.skeleton import DOF_NAMES, N_DOF, dof_index  # noqa: E402
 
 
@@ -93,7 +94,7 @@ class Client:
         return self.frame(self.send(msg))
 
     def download(self, url: str) -> bytes:
-        return urllib.request.urlopen(self.srv.url.rstrip("/") + url, timeout=60).read()
+        return urllib.request.urlopen(self.srv.origin + url, timeout=60).read()
 
     def close(self):
         self._cm.__exit__(None, None, None)
@@ -110,13 +111,25 @@ def _rad(deg):
     return deg * math.pi / 180
 
 
+_POSE = {}
+
+
+def _posed(model, theta):
+    """`hand.pose` and the keypoints of `theta`, compiled once per model (eager dispatch of the
+    skinning is slow)."""
+    if id(model) not in _POSE:
+        import jax
+
+        hand = model.hand
+        _POSE[id(model)] = jax.jit(lambda th: (*hand.pose(th), hand.kinematics(th).keypoints))
+    return _POSE[id(model)](jnp.asarray(theta))
+
+
 def _check_mesh(model, frame, atol=1e-6):
     """The streamed mesh is `hand.pose` (and the keypoints the kinematics) of the streamed angles."""
-    theta = jnp.asarray(frame["theta"])
-    v, n = model.hand.pose(theta)
+    v, n, kp = _posed(model, frame["theta"])
     np.testing.assert_allclose(frame["vertices"], np.asarray(v), atol=atol, rtol=0)
     np.testing.assert_allclose(frame["normals"], np.asarray(n), atol=1e-5, rtol=0)
-    kp = model.hand.kinematics(theta).keypoints
     np.testing.assert_allclose(frame["keypoints"], np.asarray(kp), atol=atol, rtol=0)
 
 
@@ -130,13 +143,13 @@ def _completed(model, mask, values):
 def test_page_and_assets_are_served(server):
     html = urllib.request.urlopen(server.url, timeout=30).read().decode()
     assert '<script src="app.js">' in html and "http" not in html.replace("http-equiv", "")
-    js = urllib.request.urlopen(server.url + "app.js", timeout=30)
+    js = urllib.request.urlopen(server.origin + "/app.js", timeout=30)
     assert js.headers["Content-Type"].startswith("text/javascript")
-    assert "connect-src 'self' ws://127.0.0.1" in js.headers["Content-Security-Policy"]
+    assert f"connect-src 'self' ws://127.0.0.1:{server.server.port}" in js.headers["Content-Security-Policy"]
     with pytest.raises(urllib.error.HTTPError, match="404"):
-        urllib.request.urlopen(server.url + "../server.py", timeout=30)
+        urllib.request.urlopen(server.origin + "/../server.py", timeout=30)
     with pytest.raises(urllib.error.HTTPError, match="404"):
-        urllib.request.urlopen(server.url + "download/nope/x.obj", timeout=30)
+        urllib.request.urlopen(server.origin + "/download/nope/x.obj", timeout=30)
 
 
 def test_init_faces_and_first_frame(client, model):
@@ -181,6 +194,49 @@ def test_set_pins_and_the_free_angles_follow(client, model):
     assert sum(f["pinned"]) == 3
     assert f["theta"][dof_index("I2x")] == pytest.approx(0.3, abs=1e-12)
     _check_mesh(model, f)
+
+
+def _block_std(model, mask):
+    """The conditional std of the free angles, by the explicit inverse of the free block of H."""
+    h = np.asarray(model.dynamics.hessian(), np.float64)
+    free = ~np.asarray(mask, bool)
+    out = np.zeros(N_DOF)
+    out[free] = np.sqrt(model.temperature * np.diag(np.linalg.inv(h[np.ix_(free, free)])))
+    return out
+
+
+def test_frames_carry_the_conditional_std_of_the_free_angles(client, model):
+    rest = client.request({"type": "reset"})
+    np.testing.assert_allclose(rest["std"], _block_std(model, np.zeros(N_DOF, bool)), rtol=1e-10)
+    # the default temperature: the median DOF's 4 sigma spans its range of motion
+    assert np.median(4 * np.asarray(rest["std"]) / (model.upper - model.lower)) == pytest.approx(1.0)
+    f = client.request({"type": "set", "values": {"M2x": 1.0, "R2x": 0.5}})
+    mask = np.asarray(f["pinned"])
+    np.testing.assert_allclose(f["std"], _block_std(model, mask), rtol=1e-10, atol=1e-15)
+    assert f["std"][dof_index("M2x")] == 0.0 and f["std"][dof_index("R2x")] == 0.0
+    # pinning the coupled MCPs determines the free neighbours more firmly; the thumb is unaffected
+    for near in ("I2x", "L2x", "M3x", "R3x"):
+        assert f["std"][dof_index(near)] < (1 - 1e-3) * rest["std"][dof_index(near)]
+    assert f["std"][dof_index("L2x")] < 0.9 * rest["std"][dof_index("L2x")]
+    assert f["std"][dof_index("T1x")] == pytest.approx(rest["std"][dof_index("T1x")], rel=1e-6)
+    # drive mode: nothing is pinned
+    f = client.request({"type": "mode", "mode": "drive"})
+    np.testing.assert_allclose(f["std"], rest["std"], rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_conditional_std_matches_the_block_inverse(model, dtype):
+    import jax
+
+    from jaxhand.render.gui.model import conditional_std
+
+    dyn = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, model.dynamics)
+    fn = jax.jit(lambda m: conditional_std(dyn, m, model.temperature))
+    rng = np.random.default_rng(3)
+    for mask in [np.zeros(N_DOF, bool), np.ones(N_DOF, bool)] + [rng.random(N_DOF) < p for p in (0.2, 0.5, 0.8)]:
+        got = np.asarray(fn(jnp.asarray(mask)))
+        assert got.dtype == dtype and np.all(got[mask] == 0)
+        np.testing.assert_allclose(got, _block_std(model, mask), rtol=1e-10 if dtype == np.float64 else 2e-4, atol=1e-12)
 
 
 def test_out_of_limits_angles_are_clamped_and_reported(client, model):
@@ -394,7 +450,7 @@ def test_editing_from_a_scrubbed_frame_starts_there(client):
 def test_mesh_exports_parse_back(client, model):
     trimesh = pytest.importorskip("trimesh")
     f = client.request({"type": "preset", "name": "pinch"})
-    v_expected = np.asarray(model.hand.pose(jnp.asarray(f["theta"]))[0])
+    v_expected = np.asarray(_posed(model, f["theta"])[0])
     for fmt in ("obj", "glb"):
         seq = client.send({"type": "export", "format": fmt})
         msg = client.text("export", seq)

@@ -8,13 +8,20 @@ functions once, with the mask as data:
   then the posed mesh;
 - ``driven(tau)``: ``natural_posture`` under direct inputs, then the posed mesh.
 
+Both also return the uncertainty cue the page draws on the sliders: per free DOF, the standard
+deviation of its angle given the pinned ones under the model's Gaussian prior
+(`conditional_std`).
+
 Both run within the joint limits (the free angles are box-constrained; pinned angles are clamped
 by the session before they get here). Batched variants serve keyframes and animations.
+
+The compiled functions hold no state and take no lock: the live solver thread and the export
+thread call them side by side (a first call that compiles a new batch size on the export thread
+never holds up a live solve).
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass
 
@@ -54,6 +61,42 @@ def _bucket(n: int) -> int:
     return max(8, 1 << max(0, int(n) - 1).bit_length())
 
 
+def conditional_std(dyn, mask, temperature):
+    """Standard deviation of each free angle given the pinned ones, under the Gaussian prior
+    ``p(θ) ∝ exp(−E(θ)/T)`` of the posture energy (precision ``H/T``, ``H = dyn.hessian()``).
+
+    Given the pinned angles, the free ones are Gaussian with mean the completed posture and
+    covariance ``T (H_ff)⁻¹`` (the free block of H, inverted), whatever the pinned values. The
+    shape stays static: the pinned rows and columns of H are replaced by the identity (the masked
+    trick of `jaxhand.equilibrium`'s solves), so the inverse of the masked matrix holds
+    ``(H_ff)⁻¹`` in its free block. The joint limits are ignored: this is a cue of how firmly the
+    pins determine each free angle, not the box-constrained posterior. (A core ``jaxhand.prior``
+    is to hold this; the editor can switch over then.)
+
+    **Arguments:**
+
+    - `dyn`: a `jaxhand.dynamics.Dynamics`.
+    - `mask`: (25,) bool, True where pinned.
+    - `temperature`: T > 0 [J], the prior's scale (see `default_temperature`).
+
+    **Returns:** (25,) standard deviations [rad], 0 where pinned.
+    """
+    h = dyn.hessian()
+    pinned = jnp.asarray(mask, bool)
+    free = (~pinned).astype(h.dtype)
+    h_masked = h * free[:, None] * free[None, :] + jnp.diag(pinned.astype(h.dtype))
+    var = temperature * jnp.diagonal(jnp.linalg.inv(h_masked))
+    return jnp.sqrt(jnp.maximum(var, 0.0)) * free
+
+
+def default_temperature(dyn, limits) -> float:
+    """The editor's display temperature [J]: with nothing pinned, the median DOF's ±2σ spans its
+    range of motion (``4σ = upper − lower``)."""
+    var = np.diagonal(np.linalg.inv(np.asarray(dyn.hessian(), np.float64)))
+    span = np.asarray(limits.upper, np.float64) - np.asarray(limits.lower, np.float64)
+    return float(np.median((span / 4.0) ** 2 / var))
+
+
 @dataclass
 class Posed:
     """One solved frame: angles [rad] and the posed mesh (float32, world frame [m])."""
@@ -63,6 +106,7 @@ class Posed:
     normals: np.ndarray  # (V, 3) float32
     keypoints: np.ndarray  # (25, 3) float32
     solve_s: float  # wall time of the solve + pose [s]
+    std: np.ndarray | None = None  # (25,) float64 [rad]: `conditional_std` of each free DOF, 0 if pinned
 
 
 class EditorModel:
@@ -83,6 +127,8 @@ class EditorModel:
         self.upper = np.asarray(limits.upper, np.float64)
         self.faces = np.asarray(self.hand.faces, np.int32)
         self.dtype = jnp.result_type(float)
+        self.temperature = default_temperature(dyn, limits)
+        temperature = self.temperature
         hand_ = self.hand
 
         def mesh(theta):
@@ -91,21 +137,16 @@ class EditorModel:
             return theta, v.astype(jnp.float32), n.astype(jnp.float32), kp.astype(jnp.float32)
 
         def pinned(mask, values, tau):
-            return mesh(complete_posture(dyn, mask, values, tau, limits=limits))
+            return mesh(complete_posture(dyn, mask, values, tau, limits=limits)) + (conditional_std(dyn, mask, temperature),)
 
         def driven(tau):
-            return mesh(natural_posture(dyn, tau, limits=limits))
-
-        def pinned_batch(mask, values):
-            theta = complete_posture(dyn, mask, values, limits=limits)
-            v, _ = hand_.pose(theta)
-            return theta, v.astype(jnp.float32)
+            nothing = jnp.zeros(N_DOF, bool)
+            return mesh(natural_posture(dyn, tau, limits=limits)) + (conditional_std(dyn, nothing, temperature),)
 
         self._pinned = jax.jit(pinned)
         self._driven = jax.jit(driven)
         self._pinned_theta = jax.jit(lambda m, v, t: complete_posture(dyn, m, v, t, limits=limits))
         self._pose_batch = jax.jit(lambda th: hand_.pose(th)[0].astype(jnp.float32))
-        self._lock = threading.Lock()
         self.compile_s = self._warm_up()
 
     def _warm_up(self) -> float:
@@ -121,24 +162,23 @@ class EditorModel:
         return int(self.faces.max()) + 1 if self.faces.size else 0
 
     def _finish(self, out, start) -> Posed:
-        theta, v, n, kp = jax.block_until_ready(out)
-        return Posed(np.asarray(theta, np.float64), np.asarray(v), np.asarray(n), np.asarray(kp), time.perf_counter() - start)
+        theta, v, n, kp, std = jax.block_until_ready(out)
+        return Posed(
+            np.asarray(theta, np.float64), np.asarray(v), np.asarray(n), np.asarray(kp), time.perf_counter() - start,
+            np.asarray(std, np.float64),
+        )
 
     def solve_pinned(self, mask, values, tau=None) -> Posed:
         """`complete_posture` with `mask` (25,) bool pinned at `values` (25,) [rad]."""
         start = time.perf_counter()
         tau = np.zeros(N_DOF) if tau is None else tau
-        with self._lock:
-            out = self._pinned(
-                jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.asarray(tau, self.dtype)
-            )
-            return self._finish(out, start)
+        out = self._pinned(jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.asarray(tau, self.dtype))
+        return self._finish(out, start)
 
     def solve_driven(self, tau) -> Posed:
         """`natural_posture` under direct inputs `tau` (25,) [N·m]."""
         start = time.perf_counter()
-        with self._lock:
-            return self._finish(self._driven(jnp.asarray(tau, self.dtype)), start)
+        return self._finish(self._driven(jnp.asarray(tau, self.dtype)), start)
 
     def complete_theta(self, mask, values) -> np.ndarray:
         """Only the angles of `complete_posture`, for (N, 25) masks and values.
@@ -151,20 +191,18 @@ class EditorModel:
         m = _bucket(n)
         mask = np.concatenate([mask, np.zeros((m - n, N_DOF), bool)])
         values = np.concatenate([values, np.zeros((m - n, N_DOF))])
-        with self._lock:
-            out = self._pinned_theta(jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.zeros(N_DOF, self.dtype))
-            return np.asarray(out, np.float64)[:n]
+        out = self._pinned_theta(jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.zeros(N_DOF, self.dtype))
+        return np.asarray(out, np.float64)[:n]
 
     def pose_vertices(self, theta) -> np.ndarray:
         """(N, V, 3) float32 posed vertices of (N, 25) angles (padded like `complete_theta`)."""
         theta = np.atleast_2d(theta)
         n = len(theta)
         theta = np.concatenate([theta, np.zeros((_bucket(n) - n, N_DOF))])
-        with self._lock:
-            return np.asarray(self._pose_batch(jnp.asarray(theta, self.dtype)))[:n]
+        return np.asarray(self._pose_batch(jnp.asarray(theta, self.dtype)))[:n]
 
     def limits_dict(self) -> dict[str, tuple[float, float]]:
         return {n: (float(lo), float(hi)) for n, lo, hi in zip(DOF_NAMES, self.lower, self.upper)}
 
 
-__all__ = ["EditorModel", "Posed", "load_default_hand", "keypoint_bones"]
+__all__ = ["EditorModel", "Posed", "conditional_std", "default_temperature", "load_default_hand", "keypoint_bones"]

@@ -9,10 +9,16 @@ page and the log, and leaves the state as it was.
 
 **Undo.** Every change of the pose or of the keys pushes one snapshot; messages that carry the
 same ``gesture`` id as the previous change (all the moves of one slider drag) share one step.
+Snapshots share the (immutable) keyframes, so a step costs three (25,) arrays whatever the number
+of keys; the history is bounded in steps (`MAX_HISTORY`) and in keyframes that no other step
+holds (`MAX_HISTORY_KEYS`), so a client's memory stays bounded whatever it sends.
 
-**Keyframes** store the pinned angles at a time [s]. Between two keys the angles pinned in
-either key are interpolated linearly between the two keys' completed postures, and the rest is
-solved per frame (the paper's animation from key angles).
+**Bounded work.** Every field is checked for its type, range and size before anything is done
+(`jaxhand.render.gui.fields`).
+
+**Keyframes** store the pinned angles at a time [s] (`jaxhand.render.gui.keyframes`: between
+two keys the angles pinned in either are interpolated between the keys' completed postures, and
+the rest is solved per frame, the paper's animation from key angles).
 
 **Session files** are versioned JSON (`SESSION_FORMAT`, `SESSION_VERSION`): keys, pins, values,
 τ̂, mode and camera.
@@ -20,7 +26,6 @@ solved per frame (the paper's animation from key angles).
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -30,6 +35,9 @@ import numpy as np
 
 from jaxhand.skeleton import DOF_NAMES, FINGER_NAMES, FINGERS, N_DOF
 
+from .fields import ProtocolError, check_camera, check_dof, check_dof_list, check_gesture, finite_number, index_field, number_field, short
+from .keyframes import Key, complete_keys, interpolate_keys
+
 SESSION_FORMAT = "jaxhand-gui-session"
 SESSION_VERSION = 1
 MODES = ("pin", "drive")
@@ -37,6 +45,8 @@ TAU_LIMIT = 5.0
 """Bound on each direct input τ̂ the editor accepts [N·m] (the τ̂ sliders span ±2)."""
 TAU_SLIDER = 2.0
 MAX_HISTORY = 500
+MAX_HISTORY_KEYS = 5000
+"""Keyframes held by the undo history beyond those of the current state (about 1 kB each)."""
 MAX_KEYS = 200
 MAX_TIME = 3600.0
 
@@ -68,10 +78,6 @@ PRESETS: dict[str, dict[str, float]] = {
 }
 
 
-class ProtocolError(ValueError):
-    """A message the editor cannot act on; its text is shown on the page and logged."""
-
-
 def dof_groups() -> list[dict[str, Any]]:
     """The DOF grouped by finger, for the page: ``[{"finger": "T", "label": "thumb", "dofs": [...]}, ...]``."""
     return [{"finger": f, "label": FINGER_NAMES[f], "dofs": [n for n in DOF_NAMES if n[0] == f]} for f in FINGERS]
@@ -84,18 +90,6 @@ def dof_label(name: str) -> str:
 
 
 @dataclass
-class Key:
-    """A keyframe: the pinned angles [rad] at `time` [s]."""
-
-    time: float
-    mask: np.ndarray  # (25,) bool
-    values: np.ndarray  # (25,) float64, meaningful where mask
-
-    def to_json(self) -> dict[str, Any]:
-        return {"time": self.time, "angles": {DOF_NAMES[i]: float(self.values[i]) for i in np.flatnonzero(self.mask)}}
-
-
-@dataclass
 class State:
     mode: str = "pin"
     values: np.ndarray = field(default_factory=lambda: np.zeros(N_DOF))
@@ -104,53 +98,8 @@ class State:
     keys: list[Key] = field(default_factory=list)
 
     def copy(self) -> State:
-        return copy.deepcopy(self)
-
-
-def _number(msg: dict, name: str, *, default: Any = ..., lo: float = -math.inf, hi: float = math.inf) -> float:
-    if name not in msg:
-        if default is ...:
-            raise ProtocolError(f"message {msg.get('type')!r} needs a number {name!r}")
-        return default
-    x = msg[name]
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-        raise ProtocolError(f"{name!r} must be a finite number, got {x!r}")
-    if not lo <= x <= hi:
-        raise ProtocolError(f"{name!r} must be in [{lo}, {hi}], got {x!r}")
-    return float(x)
-
-
-def _index(msg: dict, name: str, n: int) -> int:
-    x = msg.get(name)
-    if isinstance(x, bool) or not isinstance(x, int):
-        raise ProtocolError(f"message {msg.get('type')!r} needs an integer {name!r}, got {x!r}")
-    if not 0 <= x < n:
-        raise ProtocolError(f"{name} {x} is out of range: there are {n} keyframes")
-    return x
-
-
-def check_dof(name: Any) -> int:
-    if not isinstance(name, str) or name not in DOF_NAMES:
-        raise ProtocolError(f"unknown DOF name {name!r}; expected one of {', '.join(DOF_NAMES)}")
-    return DOF_NAMES.index(name)
-
-
-def check_camera(cam: Any) -> dict[str, Any]:
-    """A camera dict ``{position, target, up: [3 numbers], fov: vertical degrees}``, validated."""
-    if not isinstance(cam, dict):
-        raise ProtocolError(f"camera must be an object with position, target, up and fov, got {type(cam).__name__}")
-    out: dict[str, Any] = {}
-    for k in ("position", "target", "up"):
-        v = cam.get(k)
-        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
-            raise ProtocolError(f"camera.{k} must be a list of 3 finite numbers, got {v!r}")
-        out[k] = [float(x) for x in v]
-    out["fov"] = _number(cam, "fov", default=40.0, lo=1.0, hi=170.0)
-    if np.linalg.norm(np.subtract(out["position"], out["target"])) < 1e-9:
-        raise ProtocolError("camera.position and camera.target must differ")
-    if np.linalg.norm(out["up"]) < 1e-9:
-        raise ProtocolError("camera.up must be a non-zero vector")
-    return out
+        """A snapshot: the arrays copied, the (immutable) keys shared."""
+        return State(self.mode, self.values.copy(), self.pinned.copy(), self.tau.copy(), list(self.keys))
 
 
 class Session:
@@ -170,6 +119,7 @@ class Session:
         self.state = State()
         self.undo_stack: list[State] = []
         self.redo_stack: list[State] = []
+        self._weights: list[int] = []  # per undo step: keys it holds that the step below does not
         self.camera: dict[str, Any] | None = None
         self.fps = 24.0
         self.view_time: float | None = None  # set by "scrub": the frame shown is the animation's
@@ -183,16 +133,30 @@ class Session:
         if gesture is not None and gesture == self._gesture:
             return
         self._gesture = gesture
-        self.undo_stack.append(self.state.copy())
-        del self.undo_stack[:-MAX_HISTORY]
+        self._push_undo(self.state.copy())
         self.redo_stack.clear()
+
+    def _push_undo(self, snap: State) -> None:
+        below = {id(k) for k in self.undo_stack[-1].keys} if self.undo_stack else set()
+        self.undo_stack.append(snap)
+        self._weights.append(sum(id(k) not in below for k in snap.keys))
+        while len(self.undo_stack) > MAX_HISTORY or (len(self.undo_stack) > 1 and sum(self._weights) > MAX_HISTORY_KEYS):
+            del self.undo_stack[0], self._weights[0]
+            self._weights[0] = len(self.undo_stack[0].keys)  # the new bottom step holds all its keys
+
+    def _pop_undo(self) -> State:
+        self._weights.pop()
+        return self.undo_stack.pop()
+
+    @property
+    def history_keys(self) -> int:
+        """Keyframes held by the undo history, each counted once per run of steps sharing it
+        (bounded by `MAX_HISTORY_KEYS`)."""
+        return sum(self._weights)
 
     def _edit(self, msg: dict) -> None:
         """Begin an edit: one undo step, starting from the scrubbed frame if one is shown."""
-        gesture = msg.get("gesture")
-        if gesture is not None and not isinstance(gesture, (str, int)):
-            raise ProtocolError(f"gesture must be a string or an integer, got {gesture!r}")
-        self._step(gesture)
+        self._step(check_gesture(msg.get("gesture")))
         if self.view_time is not None:
             mask, values = self.pins_at(self.view_time)
             self.state.pinned, self.state.values = mask, np.where(mask, values, self.state.values)
@@ -232,44 +196,25 @@ class Session:
 
     # ------------------------------------------------------------------ keyframes
 
-    def key_thetas(self) -> np.ndarray:
-        keys = self.state.keys
-        if not keys:
-            return np.zeros((0, N_DOF))
-        mask = np.stack([k.mask for k in keys])
-        values = np.stack([np.where(k.mask, k.values, 0.0) for k in keys])
-        return self.complete(mask, values)
+    def key_thetas(self, keys: list[Key] | None = None) -> np.ndarray:
+        """(K, 25) completed postures of the keys (default: the current ones), computed once per
+        key, in batches of `KEY_CHUNK`."""
+        keys = self.state.keys if keys is None else keys
+        return complete_keys(keys, self.complete)
 
     @property
     def duration(self) -> float:
         return self.state.keys[-1].time if self.state.keys else 0.0
 
-    def pins_at_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pinned masks and values (N, 25) of the animation at `times` [s]."""
-        keys = self.state.keys
+    def pins_at_many(self, times: np.ndarray, keys: list[Key] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Pinned masks and values (N, 25) of the animation of `keys` (default: the current
+        ones) at `times` [s]."""
+        keys = self.state.keys if keys is None else keys
         times = np.atleast_1d(np.asarray(times, np.float64))
         if not keys:
             s = self.state
             return np.broadcast_to(s.pinned, times.shape + (N_DOF,)).copy(), np.broadcast_to(s.values, times.shape + (N_DOF,)).copy()
-        full = self.key_thetas()
-        kt = np.array([k.time for k in keys])
-        masks = np.stack([k.mask for k in keys])
-        out_m = np.zeros((len(times), N_DOF), bool)
-        out_v = np.zeros((len(times), N_DOF))
-        for n, t in enumerate(times):
-            if t <= kt[0] or len(keys) == 1:
-                i = 0 if t <= kt[0] else len(keys) - 1
-                out_m[n], out_v[n] = masks[i], full[i]
-                continue
-            if t >= kt[-1]:
-                out_m[n], out_v[n] = masks[-1], full[-1]
-                continue
-            i = int(np.searchsorted(kt, t, side="right")) - 1
-            span = kt[i + 1] - kt[i]
-            s = 0.0 if span <= 0 else (t - kt[i]) / span
-            out_m[n] = masks[i] | masks[i + 1]
-            out_v[n] = (1.0 - s) * full[i] + s * full[i + 1]
-        return out_m, out_v
+        return interpolate_keys(keys, self.key_thetas(keys), times)
 
     def pins_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         m, v = self.pins_at_many(np.array([t]))
@@ -290,7 +235,7 @@ class Session:
 
     def _current_key(self, t: float) -> Key:
         s = self.state
-        return Key(t, s.pinned.copy(), np.where(s.pinned, s.values, 0.0))
+        return Key(t, s.pinned, s.values)
 
     # ------------------------------------------------------------------ session files
 
@@ -312,44 +257,41 @@ class Session:
         if not isinstance(data, dict):
             raise ProtocolError(f"a session file must hold a JSON object, got {type(data).__name__}")
         if data.get("format") != SESSION_FORMAT:
-            raise ProtocolError(f"not a jaxhand session file (format {data.get('format')!r}, expected {SESSION_FORMAT!r})")
+            raise ProtocolError(f"not a jaxhand session file (format {short(data.get('format'))}, expected {SESSION_FORMAT!r})")
         version = data.get("version")
         if version != SESSION_VERSION:
             raise ProtocolError(
-                f"session file version {version!r} is not supported: this editor reads version {SESSION_VERSION}"
+                f"session file version {short(version)} is not supported: this editor reads version {SESSION_VERSION}"
             )
         st = State()
         mode = data.get("mode", "pin")
         if mode not in MODES:
-            raise ProtocolError(f"session mode must be one of {MODES}, got {mode!r}")
+            raise ProtocolError(f"session mode must be one of {MODES}, got {short(mode)}")
         st.mode = mode
         for name, v in _dict(data, "angles").items():
             i = check_dof(name)
-            st.values[i] = self.clamp(i, _number({"v": v}, "v"), notices)
-        pinned = data.get("pinned", [])
-        if not isinstance(pinned, list):
-            raise ProtocolError("session 'pinned' must be a list of DOF names")
-        for name in pinned:
-            st.pinned[check_dof(name)] = True
+            st.values[i] = self.clamp(i, finite_number(v, f"angles.{name}"), notices)
+        for i in check_dof_list(data.get("pinned", []), "session 'pinned'"):
+            st.pinned[i] = True
         for name, v in _dict(data, "tau").items():
             i = check_dof(name)
-            st.tau[i] = self._clamp_tau(i, _number({"v": v}, "v"), notices)
+            st.tau[i] = self._clamp_tau(i, finite_number(v, f"tau.{name}"), notices)
         keys = data.get("keyframes", [])
         if not isinstance(keys, list) or len(keys) > MAX_KEYS:
-            raise ProtocolError(f"session 'keyframes' must be a list of at most {MAX_KEYS} keys")
-        for k in keys:
+            raise ProtocolError(f"session 'keyframes' must be a list of at most {MAX_KEYS} keys, got {short(keys)}")
+        for n, k in enumerate(keys):
             if not isinstance(k, dict):
                 raise ProtocolError("each keyframe must be an object with 'time' and 'angles'")
-            t = _number(k, "time", lo=0.0, hi=MAX_TIME)
+            t = finite_number(k.get("time"), f"keyframes[{n}].time", 0.0, MAX_TIME)
             mask, values = np.zeros(N_DOF, bool), np.zeros(N_DOF)
             for name, v in _dict(k, "angles").items():
                 i = check_dof(name)
-                mask[i], values[i] = True, self.clamp(i, _number({"v": v}, "v"), notices)
+                mask[i], values[i] = True, self.clamp(i, finite_number(v, f"keyframes[{n}].angles.{name}"), notices)
             st.keys.append(Key(t, mask, values))
         st.keys.sort(key=lambda k: k.time)
         cam = data.get("camera")
         cam = None if cam is None else check_camera(cam)
-        fps = _number(data, "fps", default=24.0, lo=1.0, hi=120.0)
+        fps = number_field(data, "fps", default=24.0, lo=1.0, hi=120.0)
         return st, cam, fps
 
     # ------------------------------------------------------------------ messages
@@ -364,13 +306,17 @@ class Session:
         kind = msg.get("type")
         handler = _HANDLERS.get(kind) if isinstance(kind, str) else None
         if handler is None:
-            raise ProtocolError(f"unknown message type {kind!r}; expected one of {', '.join(sorted(_HANDLERS))}")
-        saved = (self.state.copy(), list(self.undo_stack), list(self.redo_stack), self.view_time, self._gesture, self.camera, self.fps)
+            raise ProtocolError(f"unknown message type {short(kind)}; expected one of {', '.join(sorted(_HANDLERS))}")
+        saved = (
+            self.state.copy(), list(self.undo_stack), list(self._weights), list(self.redo_stack),
+            self.view_time, self._gesture, self.camera, self.fps,
+        )
         notices: list[str] = []
         try:
             handler(self, msg, notices)
         except ProtocolError:
-            self.state, self.undo_stack, self.redo_stack, self.view_time, self._gesture, self.camera, self.fps = saved
+            (self.state, self.undo_stack, self._weights, self.redo_stack,
+             self.view_time, self._gesture, self.camera, self.fps) = saved
             raise
         return notices
 
@@ -380,7 +326,9 @@ class Session:
             updates = {msg.get("name"): msg.get("value")}
         if not isinstance(updates, dict) or not updates:
             raise ProtocolError("'set' needs a DOF 'name' and a 'value', or 'values': {name: value}")
-        parsed = [(check_dof(n), _number({"value": v}, "value")) for n, v in updates.items()]
+        if len(updates) > N_DOF:
+            raise ProtocolError(f"'set' names {len(updates)} DOF; there are only {N_DOF}")
+        parsed = [(check_dof(n), number_field({"value": v}, "value")) for n, v in updates.items()]
         self._edit(msg)
         s = self.state
         for i, v in parsed:
@@ -394,10 +342,10 @@ class Session:
         names = msg.get("names", [msg.get("name")])
         if not isinstance(names, list):
             raise ProtocolError("'pin' needs a DOF 'name' or a list 'names'")
-        idx = [check_dof(n) for n in names]
+        idx = check_dof_list(names, "'pin'")
         pinned = msg.get("pinned", True)
         if not isinstance(pinned, bool):
-            raise ProtocolError(f"'pinned' must be true or false, got {pinned!r}")
+            raise ProtocolError(f"'pinned' must be true or false, got {short(pinned)}")
         self._edit(msg)
         s = self.state
         for i in idx:
@@ -408,15 +356,15 @@ class Session:
     def _on_mode(self, msg, notices):
         mode = msg.get("mode")
         if mode not in MODES:
-            raise ProtocolError(f"mode must be one of {MODES}, got {mode!r}")
+            raise ProtocolError(f"mode must be one of {MODES}, got {short(mode)}")
         if mode != self.state.mode or self.view_time is not None:
             self._edit(msg)
             self.state.mode = mode
 
     def _on_preset(self, msg, notices):
         name = msg.get("name")
-        if name not in PRESETS:
-            raise ProtocolError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+        if not isinstance(name, str) or name not in PRESETS:
+            raise ProtocolError(f"unknown preset {short(name)}; expected one of {', '.join(PRESETS)}")
         self._edit(msg)
         s = self.state
         s.mode = "pin"
@@ -439,7 +387,7 @@ class Session:
             notices.append("nothing to undo")
             return
         self.redo_stack.append(self.state)
-        self.state = self.undo_stack.pop()
+        self.state = self._pop_undo()
 
     def _on_redo(self, msg, notices):
         self.view_time = None
@@ -447,7 +395,7 @@ class Session:
         if not self.redo_stack:
             notices.append("nothing to redo")
             return
-        self.undo_stack.append(self.state)
+        self._push_undo(self.state)
         self.state = self.redo_stack.pop()
 
     def _on_key_add(self, msg, notices):
@@ -455,43 +403,41 @@ class Session:
         if len(keys) >= MAX_KEYS:
             raise ProtocolError(f"at most {MAX_KEYS} keyframes")
         default = keys[-1].time + 1.0 if keys else 0.0
-        t = _number(msg, "time", default=default, lo=0.0, hi=MAX_TIME)
+        t = number_field(msg, "time", default=default, lo=0.0, hi=MAX_TIME)
         if any(abs(k.time - t) < 1e-9 for k in keys):
             raise ProtocolError(f"there is already a keyframe at t = {t:g} s (use key_replace)")
         self._edit(msg)
         self._insert_key(self._current_key(t))
 
     def _on_key_replace(self, msg, notices):
-        i = _index(msg, "index", len(self.state.keys))
+        i = index_field(msg, "index", len(self.state.keys))
         self._edit(msg)
         keys = self.state.keys
         keys[i] = self._current_key(keys[i].time)
 
     def _on_key_delete(self, msg, notices):
-        i = _index(msg, "index", len(self.state.keys))
+        i = index_field(msg, "index", len(self.state.keys))
         self._edit(msg)
         del self.state.keys[i]
 
     def _on_key_move(self, msg, notices):
-        i = _index(msg, "index", len(self.state.keys))
-        t = _number(msg, "time", lo=0.0, hi=MAX_TIME)
+        i = index_field(msg, "index", len(self.state.keys))
+        t = number_field(msg, "time", lo=0.0, hi=MAX_TIME)
         if any(abs(k.time - t) < 1e-9 for j, k in enumerate(self.state.keys) if j != i):
             raise ProtocolError(f"there is already a keyframe at t = {t:g} s")
-        gesture = msg.get("gesture")
-        self._step(gesture)
+        self._step(check_gesture(msg.get("gesture")))
         self.view_time = None
         key = self.state.keys.pop(i)
-        key.time = t
-        self._insert_key(key)
+        self._insert_key(key.at(t))
 
     def _on_scrub(self, msg, notices):
-        self.view_time = _number(msg, "time", lo=0.0, hi=MAX_TIME)
+        self.view_time = number_field(msg, "time", lo=0.0, hi=MAX_TIME)
 
     def _on_camera(self, msg, notices):
         self.camera = check_camera(msg.get("camera"))
 
     def _on_fps(self, msg, notices):
-        self.fps = _number(msg, "fps", lo=1.0, hi=120.0)
+        self.fps = number_field(msg, "fps", lo=1.0, hi=120.0)
 
     def _on_load_session(self, msg, notices):
         state, cam, fps = self.state_from_json(msg.get("session"), notices)
@@ -503,6 +449,8 @@ def _dict(data: dict, name: str) -> dict:
     v = data.get(name, {})
     if not isinstance(v, dict):
         raise ProtocolError(f"session {name!r} must be an object {{dof_name: value}}")
+    if len(v) > N_DOF:
+        raise ProtocolError(f"session {name!r} names {len(v)} DOF; there are only {N_DOF}")
     return v
 
 

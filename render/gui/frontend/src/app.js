@@ -3,7 +3,8 @@
 // The server owns the model and the session; this page sends one JSON message per user action
 // and draws the float32 vertices it streams back (faces come once). Drawing is on demand: a
 // frame is rendered when a mesh arrives or the camera moves. Everything is served from the
-// same loopback origin; nothing is fetched from anywhere else.
+// same loopback origin; nothing is fetched from anywhere else. The page's URL carries the
+// launch token (?token=...) that the websocket must present.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
@@ -161,6 +162,8 @@ function canvasStats() {
 
 let ws = null;
 let seq = 0;
+let opened = false;
+const TOKEN = new URLSearchParams(location.search).get("token") || "";
 const pending = new Map(); // seq -> performance.now() of the input that sent it
 
 function send(msg, { timed = false } = {}) {
@@ -175,16 +178,24 @@ function send(msg, { timed = false } = {}) {
 }
 
 function connect() {
-  ws = new WebSocket(`ws://${location.host}/ws`);
+  if (!TOKEN) {
+    $("status").textContent = "no token";
+    $("status").className = "status bad";
+    say("error", "open the link that `jaxhand gui` printed: it ends with ?token=... (a new one at each launch)");
+    return;
+  }
+  ws = new WebSocket(`ws://${location.host}/ws?token=${encodeURIComponent(TOKEN)}`);
   ws.binaryType = "arraybuffer";
   ws.onopen = () => {
+    opened = true;
     $("status").textContent = "connected";
     $("status").className = "status ok";
   };
-  ws.onclose = () => {
+  ws.onclose = (ev) => {
     $("status").textContent = "disconnected (reload to reconnect)";
     $("status").className = "status bad";
-    say("error", "connection to the server closed");
+    if (!opened) say("error", "the server refused the connection: open the link that `jaxhand gui` printed (its token changes at each launch)");
+    else say("error", `connection to the server closed${ev.reason ? `: ${ev.reason}` : ""}`);
   };
   ws.onmessage = (ev) => {
     if (typeof ev.data === "string") onText(JSON.parse(ev.data));
@@ -296,7 +307,7 @@ function updateSkeleton(kp) {
 
 // ------------------------------------------------------------------ sliders
 
-const rows = {}; // name -> {row, pin, range, number, shown}
+const rows = {}; // name -> {row, pin, range, number, shown, band}
 let mode = "pin";
 let gesture = null; // id shared by all moves of one drag (one undo step)
 let gestureCount = 0;
@@ -336,9 +347,18 @@ function buildPanel() {
       number.dataset.num = name;
       const shown = document.createElement("span");
       shown.className = "shown";
-      row.append(pin, label, range, number, shown);
+      // The uncertainty cue: a faint band over the slider, ±2 standard deviations of a free
+      // angle given the pinned ones (the model's Gaussian prior; hidden when pinned).
+      const slider = document.createElement("span");
+      slider.className = "slider";
+      const band = document.createElement("span");
+      band.className = "band";
+      band.dataset.band = name;
+      band.hidden = true;
+      slider.append(range, band);
+      row.append(pin, label, slider, number, shown);
       fs.append(row);
-      rows[name] = { row, pin, range, number, shown };
+      rows[name] = { row, pin, range, number, shown, band };
       pin.addEventListener("change", () => send({ type: "pin", name, pinned: pin.checked }, { timed: true }));
       range.addEventListener("pointerdown", () => {
         gesture = `g${++gestureCount}`;
@@ -400,6 +420,22 @@ function setMode(m) {
       : "Sliders set angles [deg]. Moving a slider pins it; unpinned angles follow from the model.";
 }
 
+function drawBand(band, dof, sd, theta) {
+  if (!(sd > 0)) {
+    band.hidden = true;
+    return;
+  }
+  const span = dof.upper - dof.lower;
+  const a = Math.max(dof.lower, theta - 2 * sd);
+  const b = Math.min(dof.upper, theta + 2 * sd);
+  band.hidden = false;
+  // the thumb's centre travels over the slider's width less one thumb (about 16 px)
+  band.style.left = `calc(8px + (100% - 16px) * ${(a - dof.lower) / span})`;
+  band.style.width = `calc((100% - 16px) * ${Math.max(b - a, 0) / span})`;
+  band.dataset.std = sd;
+  band.title = `free: ±2σ = ±${fmt((2 * sd) / DEG, 1)}° given the pinned angles (the model's prior)`;
+}
+
 function fmt(x, digits) {
   return Number(x).toFixed(digits);
 }
@@ -418,6 +454,7 @@ function updatePanel(h) {
       if (document.activeElement !== r.number) r.number.value = fmt(v, h.mode === "drive" ? 2 : 1);
     }
     r.shown.textContent = `${fmt(h.theta[i] / DEG, 1)}°`;
+    drawBand(r.band, init.dofs[i], h.mode === "pin" && !pinned && h.std ? h.std[i] : 0, h.theta[i]);
   }
   $("undo").disabled = !h.can_undo;
   $("redo").disabled = !h.can_redo;
@@ -633,6 +670,12 @@ $("export-png").addEventListener("click", () => {
 $("load-session").addEventListener("change", (e) => {
   const file = e.target.files[0];
   if (!file) return;
+  const limit = init && init.limits ? init.limits.message_bytes - 4096 : Infinity;
+  if (file.size > limit) {
+    say("error", `${file.name} is ${file.size} bytes; session files are at most ${limit} bytes`);
+    e.target.value = "";
+    return;
+  }
   file.text().then((text) => {
     let data;
     try {

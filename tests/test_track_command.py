@@ -1,0 +1,104 @@
+"""`jaxhand track`: bad input gets a clear message and exit code 2; the subcommand costs the
+other commands nothing (no import of its modules until it runs)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxhand.render.cli import main
+
+
+def test_help_stays_lazy(tmp_path):
+    code = (
+        "import sys, json\n"
+        "from jaxhand.render import cli\n"
+        "try:\n    cli.main(['track', '--help'])\nexcept SystemExit:\n    pass\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith(('mediapipe', 'jaxhand.fitting', 'jaxhand.render.track')))))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path, env=env)
+    assert "--fit-dynamics" in out.stdout
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+
+
+def test_missing_and_unreadable_videos(tmp_path, capsys):
+    assert main(["track", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o")]) == 2
+    assert "cannot read video" in capsys.readouterr().err
+    bad = tmp_path / "bad.mp4"
+    bad.write_text("not a video")
+    assert main(["track", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot read video" in err and "bad.mp4" in err
+    assert main(["track", str(bad), "--fov", "0"]) == 2
+    assert "--fov" in capsys.readouterr().err
+
+
+def test_a_video_without_a_hand(tmp_path, capsys):
+    pytest.importorskip("mediapipe")
+    from jaxhand.render.animation import write_mp4
+
+    video = write_mp4(tmp_path / "white.mp4", np.full((3, 64, 64, 3), 255, np.uint8), fps=10)
+    assert main(["track", str(video), "--out", str(tmp_path / "o")]) == 2
+    assert "no hand found in any of the 3 frames" in capsys.readouterr().err
+
+
+def test_overlay_draws_landmarks_and_skeleton_inside_the_frame():
+    from jaxhand.render.track_command import draw_overlay
+
+    frame = np.full((40, 60, 3), 255, np.uint8)
+    kp = np.stack([np.linspace(5, 55, 25), np.full(25, 20.0)], axis=1)
+    kp[3] = [1e9, 1e9]  # off-screen points (a hand behind the camera) are skipped, not drawn as lines across
+    lm = np.full((21, 2), np.nan)
+    lm[0] = [30, 30]
+    out = draw_overlay(frame, lm, kp, filled=False)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    assert tuple(out[19, 30]) != (255, 255, 255)  # the skeleton (blue)
+    assert out[29, 29, 1] > out[29, 29, 0]  # MediaPipe's wrist landmark (green)
+    filled = draw_overlay(frame, None, kp, filled=True)
+    assert filled[19, 30, 0] > filled[19, 30, 2]  # filled frames in orange
+
+
+def test_track_a_rendered_video(tmp_path, capsys):
+    """A few frames of a flexing index finger, rendered and encoded: every output is written."""
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("moderngl")
+    import csv
+
+    import imageio.v2 as iio2
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    import jaxhand as jh
+    from jaxhand import fitting
+    from jaxhand.render import Renderer
+    from jaxhand.render.animation import write_mp4
+
+    hand = jh.default_hand()
+    theta = np.zeros((6, 25))
+    theta[:, jh.dof_index("I2x")] = np.radians(np.linspace(0, 60, 6))
+    rest = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints)
+    rot = Rotation.from_euler("x", 10, degrees=True).as_matrix() @ np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]])
+    root = np.eye(4)
+    root[:3, :3], root[:3, 3] = rot, np.array([0.0, 0.0, 0.35]) - rot @ rest.mean(0)
+    cam = fitting.video_camera(256, 256, fov_deg=50)
+    verts = np.asarray(hand.posed_vertices(jnp.asarray(theta), jnp.asarray(root)))
+    with Renderer(256, 256, samples=4) as r:
+        frames = [np.array(r.render(v, hand.faces, cam, outputs=("rgb",)).rgb) for v in verts]
+    video = write_mp4(tmp_path / "flex.mp4", frames, fps=6)
+    out = tmp_path / "out"
+    assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0
+    printed = capsys.readouterr().out
+    assert "MediaPipe found a hand in" in printed and "right hand" in printed
+    rows = list(csv.reader(open(out / "angles.csv")))
+    assert rows[0][:4] == ["frame", "time_s", "found", "filled"] and len(rows) == 7 and len(rows[1]) == 29
+    npz = np.load(out / "angles.npz")
+    assert npz["theta"].shape == (6, 25) and npz["root"].shape == (6, 4, 4) and npz["landmarks"].shape == (6, 21, 2)
+    assert npz["found"].sum() >= 4 and np.all(np.isfinite(npz["theta"]))
+    reader = iio2.get_reader(str(out / "overlay.mp4"))
+    assert sum(1 for _ in reader) == 6
+    reader.close()
+    assert iio2.imread(out / "angles.png").ndim == 3
