@@ -52,7 +52,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import observation_pairs as pairs  # noqa: E402
@@ -60,8 +59,6 @@ from _common import write_results  # noqa: E402
 
 import jaxhand as jh  # noqa: E402
 from jaxhand import fitting  # noqa: E402
-from jaxhand.fitting.keypoint_conventions import keypoint_convention  # noqa: E402
-from jaxhand.fitting.keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, solve_keypoints  # noqa: E402
 from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # noqa: E402
 
 QUICK = "--quick" in sys.argv
@@ -76,37 +73,22 @@ def rotation_error_deg(a, b) -> np.ndarray:
 
 
 class BatchFit:
-    """theta (B, 25), root (B, 4, 4), scale (B,), keypoints (B, 25, 3) of a batched fit."""
+    """theta (B, 25), root (B, 4, 4), scale (B,), keypoints (B, 25, 3) of a batched `fit_pose`."""
 
-    def __init__(self, hand, sol):
-        self.theta = np.asarray(sol.theta)
-        self.root = np.asarray(sol.root)
-        self.scale = np.exp(np.asarray(sol.log_scale))
-        kp = np.asarray(hand.kinematics(jnp.asarray(self.theta), jnp.asarray(self.root)).keypoints)
-        wrist = kp[:, :1]
-        self.keypoints = wrist + self.scale[:, None, None] * (kp - wrist)  # the fit scales the hand about its wrist
-        self.converged = np.asarray(sol.converged)
-
-
-_SOLVE = eqx.filter_jit(solve_keypoints)
+    def __init__(self, fit):
+        self.theta = np.asarray(fit.theta)
+        self.root = np.asarray(fit.root)
+        self.scale = np.asarray(fit.scale)
+        self.keypoints = np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints)
+        self.converged = np.asarray(fit.converged)
 
 
 def fit_batch(hand, camera, pixels, confidence, convention):
-    """One batched call of the keypoint fit (root and size estimated) on (B, 21, 2) pixels."""
-    dtype = jnp.float64
-    b = pixels.shape[0]
+    """One batched `fit_pose` (root and size estimated) of (B, 21, 2) pixels in one view."""
     seen = np.all(np.isfinite(pixels), axis=-1) & (confidence > 0)
-    px = jnp.asarray(np.where(seen[..., None], pixels, 0.0), dtype)[:, None]
-    c2 = jnp.asarray(np.where(seen, confidence, 0.0), dtype)[:, None]
-    data = KeypointData(
-        pixels=px, conf2=c2, noise2=jnp.ones_like(c2), weight2=jnp.asarray(1.0, dtype), cameras=jh.Camera.stack([camera]),
-        conv2=keypoint_convention(convention, dtype), points=None, conf3=None, noise3=None, weight3=None, conv3=None,
-        known_mask=jnp.zeros((b, 25), bool), known_values=jnp.zeros((b, 25), dtype), root=jnp.tile(jnp.eye(4, dtype=dtype), (b, 1, 1)),
-        init=jnp.zeros((b, 25), dtype),
-    )
-    cfg = KeypointFitConfig(root="estimate", shape="scale", loss="cauchy", estimate_noise2=True, estimate_noise3=False, max_steps=100, rounds=3)
-    prm = KeypointFitParams(*(jnp.asarray(x, dtype) for x in (1.0, 2.0, 0.1, 0.1, 1e-8, 1e-8, 1e-6)))
-    return _SOLVE(hand, data, cfg, prm)
+    kp = fitting.Keypoints2DObs(np.where(seen[..., None], pixels, 0.0)[:, None], camera, visible=seen[:, None],
+                                convention=convention, confidence=np.where(seen, confidence, 0.0)[:, None])
+    return fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp), root="estimate", shape="scale")
 
 
 def errors(hand, fit, theta_true, root_true) -> dict:
@@ -155,7 +137,7 @@ def main() -> None:
     single = {}
     for name, px, conf, conv in sources:
         start = time.perf_counter()
-        fit = BatchFit(hand, jax.block_until_ready(fit_batch(hand, cam, px, conf, conv)))
+        fit = BatchFit(jax.block_until_ready(fit_batch(hand, cam, px, conf, conv)))
         first = time.perf_counter() - start
         e = errors(hand, fit, theta_true, root_true)
         single[name] = e

@@ -3,12 +3,14 @@
 `track(frames, hand, camera)` detects the landmarks (`detect_landmarks`), then
 `track_landmarks` turns them into angles:
 
-1. **One batched fit** of every frame with a hand (`fit_pose_batch`-style: one compiled program,
-   the frames along a leading axis): angles, the hand's rigid placement (``root="estimate"``)
-   and its size, from the ``"mediapipe21"`` landmarks with their calibrated offsets, the noise
-   model and the robust loss. The size is then **shared**: the frames' median size factor
-   fixes the hand, and a second batched fit (started from the first) estimates the angles and
-   roots with it.
+1. **One batched fit** of every frame with a hand (`fit_pose` on a batch of frames: one
+   compiled program, the frames along a leading axis): angles, the hand's rigid placement
+   (``root="estimate"``) and its size (``shape="scale"``), from the ``"mediapipe21"`` landmarks
+   with their calibrated offsets, the noise model and the robust loss. The size is then
+   **shared**: the frames' median size factor fixes the hand, and each frame's root is moved to
+   show the hand at that size exactly as its fit showed it at its own (one camera cannot tell
+   size from distance: scaling the scene about the camera's centre leaves the image unchanged,
+   so this is what a second fit with the size held would find, without one).
 2. **A temporal smoothness term**: the per-frame estimates are combined with a random-walk
    prior on the motion, ``Σ_t w_t |θ_t − θ̂_t|² + Σ_t |θ_{t+1} − θ_t|² / σ_m²`` (the MAP of a
    random walk with steps of `motion_deg` per frame observed through the per-frame fits;
@@ -38,6 +40,8 @@ from jaxhand.camera import Camera
 from jaxhand.hand import Hand
 
 from .landmark_detection import Landmarks, detect_landmarks
+from .observations import Keypoints2DObs, Observations
+from .pose_fit import fit_pose
 from .trajectory import smooth_roots, smooth_trajectory
 
 __all__ = ["Track", "track", "track_landmarks", "video_camera"]
@@ -130,7 +134,7 @@ def track_landmarks(
       without a hand are still filled from their neighbours).
     - `convention`: the landmarks' keypoint convention (default ``"mediapipe21"``).
     - `progress`: print what each stage does.
-    - `fit_options`: passed to the batched pose fit.
+    - `fit_options`: passed to `fit_pose` (e.g. ``temperature``, ``loss``, ``max_steps``).
 
     **Returns:** a `Track`.
 
@@ -168,11 +172,12 @@ def track_landmarks(
     if progress:
         print(f"  fitting {len(idx)} frames in one batch ({side} hand, {convention} landmarks, root and size estimated)")
     fits = _fit_frames(hand, camera, pixels, conf, convention, fit_options)
-    scale = float(np.median(fits["scale"][fits["ok"]])) if fits["ok"].any() else float(np.median(fits["scale"]))
-    tracked = hand.scaled(scale) if abs(scale - 1.0) > 1e-9 else hand
+    good = fits["ok"] if fits["ok"].any() else np.ones(len(idx), bool)
+    scale = float(np.median(fits["scale"][good]))
+    fits["root"] = _share_size(hand, camera, fits["root"], fits["scale"], scale)
+    tracked = hand.scaled(scale) if abs(scale - 1.0) > 1e-12 else hand
     if progress:
-        print(f"  shared size factor {scale:.3f}; refitting with it")
-    fits = _fit_frames(tracked, camera, pixels, conf, convention, fit_options, init=fits)
+        print(f"  shared size factor {scale:.3f} (the frames' median)")
 
     palm_px = np.linalg.norm(pixels[:, 9] - pixels[:, 0], axis=-1)
     ok = fits["ok"] & (fits["rms_px"] <= MAX_RELATIVE_RMS * np.maximum(palm_px, 1.0))
@@ -242,48 +247,41 @@ def track(
     return track_landmarks(landmarks, hand, camera, progress=progress, **kwargs)
 
 
-def _fit_frames(hand, camera, pixels, conf, convention, options, init=None) -> dict:
-    """One batched keypoint fit of F frames (root estimated; the size too on the first pass)."""
-    import equinox as eqx
-
-    from .keypoint_conventions import keypoint_convention
-    from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, solve_keypoints
-
-    dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
+def _fit_frames(hand, camera, pixels, conf, convention, options) -> dict:
+    """One batched `fit_pose` of F frames: angles, root and size estimated."""
     # Pad the batch to a multiple of _BATCH (copies of the last frame): one compilation serves
     # every video length up to it.
     n = pixels.shape[0]
     take = np.concatenate([np.arange(n), np.full(-n % _BATCH, n - 1)])
     pixels, conf = pixels[take], conf[take]
-    init = None if init is None else {"theta": np.asarray(init["theta"])[take]}
-    f = pixels.shape[0]
     seen = np.all(np.isfinite(pixels), axis=-1) & (conf > 0)
-    px = jnp.asarray(np.where(seen[..., None], pixels, 0.0), dtype)[:, None]
-    c2 = jnp.asarray(np.where(seen, conf, 0.0), dtype)[:, None]
-    data = KeypointData(
-        pixels=px, conf2=c2, noise2=jnp.ones_like(c2), weight2=jnp.asarray(1.0, dtype), cameras=Camera.stack([camera]),
-        conv2=keypoint_convention(convention, dtype), points=None, conf3=None, noise3=None, weight3=None, conv3=None,
-        known_mask=jnp.zeros((f, 25), bool), known_values=jnp.zeros((f, 25), dtype), root=jnp.tile(jnp.eye(4, dtype=dtype), (f, 1, 1)),
-        init=jnp.zeros((f, 25), dtype) if init is None else jnp.asarray(init["theta"], dtype),
+    kp = Keypoints2DObs(
+        np.where(seen[..., None], pixels, 0.0)[:, None], camera, visible=seen[:, None], convention=convention,
+        confidence=np.where(seen, conf, 0.0)[:, None],
     )
-    opts = {"loss": "cauchy", "max_steps": 100, "rounds": 3, "temperature": 1.0, "robust_scale": 2.0, "size_sigma": 0.1} | dict(options)
-    # The second pass (`init` given: the hand already has the shared size) holds the size by a
-    # tight prior: the same compiled program as the first.
-    size_sigma = opts["size_sigma"] if init is None else 1e-4
-    cfg = KeypointFitConfig(root="estimate", shape="scale", loss=opts["loss"], estimate_noise2=True,
-                            estimate_noise3=False, max_steps=int(opts["max_steps"]), rounds=int(opts["rounds"]))
-    prm = KeypointFitParams(*(jnp.asarray(x, dtype) for x in (opts["temperature"], opts["robust_scale"], size_sigma, 0.1, 1e-8, 1e-8, 1e-6)))
-    sol = eqx.filter_jit(solve_keypoints)(hand, data, cfg, prm)
-    uv = np.asarray(sol.uv)[:, 0]
-    err = np.where(seen, np.linalg.norm(uv - np.where(seen[..., None], pixels, 0.0), axis=-1), 0.0)
-    rms = np.sqrt(np.sum(err**2, axis=1) / np.maximum(seen.sum(axis=1), 1))
-    theta = np.asarray(sol.theta, np.float64)
+    fit = fit_pose(hand, Observations(keypoints_2d=kp), root="estimate", shape="scale", **options)
+    theta = np.asarray(fit.theta, np.float64)
     out = {
         "theta": theta,
-        "root": np.asarray(sol.root, np.float64),
-        "scale": np.exp(np.asarray(sol.log_scale, np.float64)),
-        "rms_px": rms,
-        "noise_px": np.asarray(sol.noise2, np.float64),
-        "ok": np.asarray(sol.converged) & np.all(np.isfinite(theta), axis=1),
+        "root": np.asarray(fit.root, np.float64),
+        "scale": np.asarray(fit.scale, np.float64),
+        "rms_px": np.asarray(fit.keypoint_rms_px, np.float64),
+        "noise_px": np.asarray(fit.noise_px, np.float64),
+        "ok": np.asarray(fit.frame_consistent) & np.all(np.isfinite(theta), axis=1),
     }
     return {k: v[:n] for k, v in out.items()}
+
+
+def _share_size(hand: Hand, camera: Camera, root: np.ndarray, scale: np.ndarray, shared: float) -> np.ndarray:
+    """Roots that show the hand at the shared size exactly as the per-frame fits show it at
+    theirs: scaling a whole scene about the camera's centre leaves its image unchanged, so a hand
+    of size ``s_t`` at root ``(R, t)`` looks like one of size ``s̄`` with the same rotation, its
+    wrist moved along its ray by ``s̄ / s_t``."""
+    centre = np.asarray(camera.position, np.float64)
+    wrist0 = np.asarray(hand.skeleton.offsets[0], np.float64)  # the wrist in the hand's frame
+    k = shared / scale
+    rot, t = root[:, :3, :3], root[:, :3, 3]
+    wrist = np.einsum("tij,j->ti", rot, wrist0) + t
+    out = root.copy()
+    out[:, :3, 3] = centre + k[:, None] * (wrist - centre) - np.einsum("tij,j->ti", rot, wrist0)
+    return out
