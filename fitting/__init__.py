@@ -2,7 +2,10 @@
 
 - `estimate_coupling`: the paper's joint-pair lines (eq. 8) from captured angles;
 - `fit_dynamics`, `fit_dynamics_batch`: K and W (and optionally A, c) end to end from postures;
-- `fit_pose`: a posture from partial angles, 2-D or 3-D keypoints, or 1-4 silhouettes;
+- `fit_pose`: a posture (and the hand's root and size) from partial angles, 2-D or 3-D keypoints
+  of a named convention (MediaPipe, OpenPose, MANO, WebXR), or 1-4 silhouettes; many frames in
+  one call;
+- `keypoint_convention`, `calibrate_convention`: where a detector's landmarks sit on the model;
 - `fit_dynamics_silhouettes`: K and W from silhouettes of driven motions;
 - `flexion_cycles`, `sample_dynamics`, `sample_postures`: synthetic data with known truth.
 
@@ -17,6 +20,16 @@ from .fit import FitResult as FitResult
 from .fit import fit_dynamics as fit_dynamics
 from .fit import fit_dynamics_batch as fit_dynamics_batch
 from .identifiability import Identifiability as Identifiability
+from .keypoint_conventions import KeypointConvention as KeypointConvention
+from .keypoint_conventions import convention_names as convention_names
+from .keypoint_conventions import keypoint_convention as keypoint_convention
+from .keypoint_conventions import load_convention as load_convention
+from .keypoint_conventions import save_convention as save_convention
+from .landmark_calibration import ConventionCalibration as ConventionCalibration
+from .landmark_calibration import calibrate_convention as calibrate_convention
+from .landmark_detection import LandmarkDetector as LandmarkDetector
+from .landmark_detection import Landmarks as Landmarks
+from .landmark_detection import detect_landmarks as detect_landmarks
 from .observations import Keypoints2DObs as Keypoints2DObs
 from .observations import Keypoints3DObs as Keypoints3DObs
 from .observations import Observations as Observations
@@ -32,3 +45,9 @@ from .synthetic import FlexionSession as FlexionSession
 from .synthetic import flexion_cycles as flexion_cycles
 from .synthetic import sample_dynamics as sample_dynamics
 from .synthetic import sample_postures as sample_postures
+from .track import Track as Track
+from .track import track as track
+from .track import track_landmarks as track_landmarks
+from .track import video_camera as video_camera
+from .track_dynamics import TrackDynamics as TrackDynamics
+from .track_dynamics import fit_track_dynamics as fit_track_dynamics

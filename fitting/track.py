@@ -1,0 +1,287 @@
+"""Video tracking: a hand's posture in every frame of a video, from MediaPipe's landmarks.
+
+`track(frames, hand, camera)` detects the landmarks (`detect_landmarks`), then
+`track_landmarks` turns them into angles:
+
+1. **One batched fit** of every frame with a hand (`fit_pose` on a batch of frames: one
+   compiled program, the frames along a leading axis): angles, the hand's rigid placement
+   (``root="estimate"``) and its size (``shape="scale"``), from the ``"mediapipe21"`` landmarks
+   with their calibrated offsets, the noise model and the robust loss. The size is then
+   **shared**: the frames' median size factor fixes the hand, and each frame's root is moved to
+   show the hand at that size exactly as its fit showed it at its own (one camera cannot tell
+   size from distance: scaling the scene about the camera's centre leaves the image unchanged,
+   so this is what a second fit with the size held would find, without one).
+2. **A temporal smoothness term**: the per-frame estimates are combined with a random-walk
+   prior on the motion, ``Σ_t w_t |θ_t − θ̂_t|² + Σ_t |θ_{t+1} − θ_t|² / σ_m²`` (the MAP of a
+   random walk with steps of `motion_deg` per frame observed through the per-frame fits;
+   `smooth_trajectory`). A frame's weight is ``w_t = s_t / σ_t²`` with ``σ_t = 2 n_t / p_t``
+   [rad], ``n_t`` its fit's estimated landmark noise [px], ``p_t`` the hand's size in the image
+   (wrist to middle MCP [px]; a landmark error of n px on a bone of about p/2 px turns it by
+   about 2n/p rad) and ``s_t`` MediaPipe's score. The roots are smoothed with the same
+   relative weights and strength (`smooth_roots`).
+3. **Frames without a hand** (none found, or a fit whose landmarks it cannot explain) get weight
+   0: the smoother fills them from their neighbours (linearly inside a gap, held at the ends)
+   and `Track.filled` flags them.
+
+Pixels follow `jaxhand.camera`; the camera's frame is the world frame of the roots when its
+pose is the identity (`video_camera`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand.camera import Camera
+from jaxhand.hand import Hand
+
+from .landmark_detection import Landmarks, detect_landmarks
+from .observations import Keypoints2DObs, Observations
+from .pose_fit import fit_pose
+from .trajectory import smooth_roots, smooth_trajectory
+
+__all__ = ["Track", "track", "track_landmarks", "video_camera"]
+
+# A frame whose fitted landmarks miss MediaPipe's by more than this RMS (relative to the hand's
+# size in the image: the wrist to middle-MCP distance) is not trusted and gets filled.
+MAX_RELATIVE_RMS = 0.25
+_BATCH = 32
+
+
+def video_camera(width: int, height: int, *, fov_deg: float = 45.0, focal: float | None = None) -> Camera:
+    """A pinhole camera for a video of `width` x `height` px: principal point at the centre,
+    focal length `focal` [px] or from the vertical field of view `fov_deg`, at the world origin
+    looking along +z (world = camera frame)."""
+    if focal is None:
+        if not 0 < fov_deg < 180:
+            raise ValueError(f"fov_deg: expected a field of view in (0, 180) degrees, got {fov_deg}")
+        focal = 0.5 * height / math.tan(math.radians(fov_deg) / 2)
+    if not (focal > 0 and math.isfinite(focal)):
+        raise ValueError(f"focal: expected a positive focal length [px], got {focal}")
+    return Camera(np.array([focal, focal, width / 2, height / 2]), np.eye(4), int(width), int(height), near=0.01, far=20.0)
+
+
+@dataclass(frozen=True)
+class Track:
+    """The outcome of `track` / `track_landmarks` for T frames (NumPy arrays).
+
+    **Fields:**
+
+    - `theta`: (T, 25) smoothed joint angles [rad].
+    - `root`: (T, 4, 4) the hand's rigid placement in the camera's world frame (smoothed).
+    - `keypoints`: (T, 25, 3) the fitted joints and tips [m] (`Kinematics.keypoints` of the
+      tracked hand at `theta`, `root`).
+    - `found`: (T,) bool, MediaPipe found a hand.
+    - `filled`: (T,) bool, the angles come from the neighbouring frames (no hand found, or a
+      fit that does not explain the landmarks).
+    - `frame_theta`: (T, 25) the per-frame fits before smoothing (NaN where none).
+    - `residual_px`: (T,) RMS distance of the fitted landmarks from MediaPipe's [px] (NaN where
+      none).
+    - `scale`: the hand's size factor, shared by all frames (1 = the default hand).
+    - `side`: ``"right"`` or ``"left"``.
+    - `hand`: the tracked `Hand` (mirrored for a left hand, scaled by `scale`).
+    - `landmarks`: the `Landmarks` the fit used.
+    """
+
+    theta: np.ndarray
+    root: np.ndarray
+    keypoints: np.ndarray
+    found: np.ndarray
+    filled: np.ndarray
+    frame_theta: np.ndarray
+    residual_px: np.ndarray
+    scale: float
+    side: str
+    hand: Hand
+    landmarks: Landmarks
+
+    def __len__(self) -> int:
+        return int(self.theta.shape[0])
+
+
+def _vote_side(landmarks: Landmarks) -> str:
+    sides = landmarks.side[landmarks.found]
+    n_right, n_left = int(np.sum(sides == "right")), int(np.sum(sides == "left"))
+    return "left" if n_left > n_right else "right"
+
+
+def track_landmarks(
+    landmarks: Landmarks,
+    hand: Hand,
+    camera: Camera,
+    *,
+    side: str | None = None,
+    motion_deg: float | None = 5.0,
+    convention: str = "mediapipe21",
+    progress: bool = False,
+    **fit_options,
+) -> Track:
+    """Angles and roots of every frame from detected landmarks (see the module docstring).
+
+    **Arguments:**
+
+    - `landmarks`: a `Landmarks` (from `detect_landmarks`, or built from other 21-point
+      landmarks in MediaPipe's order).
+    - `hand`: the right-hand model to fit (its mirror image is used for a left hand).
+    - `camera`: the unbatched `Camera` of the frames (its image size must match).
+    - `side`: ``"right"``, ``"left"`` or None (MediaPipe's majority vote over the frames).
+    - `motion_deg`: the temporal term's scale, the typical change of an angle between
+      consecutive frames [deg] (smaller smooths more); None: no temporal term (the frames
+      without a hand are still filled from their neighbours).
+    - `convention`: the landmarks' keypoint convention (default ``"mediapipe21"``).
+    - `progress`: print what each stage does.
+    - `fit_options`: passed to `fit_pose` (e.g. ``temperature``, ``loss``, ``max_steps``).
+
+    **Returns:** a `Track`.
+
+    **Raises:** `ValueError` when no frame has a hand, for images of another size than the
+    camera's, a batched camera, or a bad option.
+    """
+    if not isinstance(landmarks, Landmarks):
+        raise ValueError(f"landmarks: expected a jaxhand.fitting.Landmarks, got {type(landmarks).__name__}")
+    if not isinstance(hand, Hand):
+        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise ValueError("camera: expected one unbatched jaxhand.Camera (the video's)")
+    if motion_deg is not None and not (math.isfinite(motion_deg) and motion_deg > 0):
+        raise ValueError(f"motion_deg: expected a positive angle per frame [deg] or None, got {motion_deg!r}")
+    n = len(landmarks)
+    found = np.asarray(landmarks.found, bool)
+    if not found.any():
+        raise ValueError(f"landmarks: no hand was found in any of the {n} frames; nothing to track")
+    sizes = np.asarray(landmarks.image_size)[found]
+    if np.any(sizes != [camera.width, camera.height]):
+        raise ValueError(
+            f"camera: its image is {camera.width} x {camera.height} px but the frames are "
+            f"{sorted({tuple(s) for s in sizes.tolist()})} (width, height)"
+        )
+    if side is None:
+        side = _vote_side(landmarks)
+    if side not in ("right", "left"):
+        raise ValueError(f"side: expected 'right', 'left' or None, got {side!r}")
+    if side != hand.skeleton.side:
+        hand = hand.mirrored()
+
+    idx = np.flatnonzero(found)
+    pixels = np.asarray(landmarks.pixels)[idx]
+    conf = np.asarray(landmarks.confidence)[idx]
+    if progress:
+        print(f"  fitting {len(idx)} frames in one batch ({side} hand, {convention} landmarks, root and size estimated)")
+    fits = _fit_frames(hand, camera, pixels, conf, convention, fit_options)
+    good = fits["ok"] if fits["ok"].any() else np.ones(len(idx), bool)
+    scale = float(np.median(fits["scale"][good]))
+    fits["root"] = _share_size(hand, camera, fits["root"], fits["scale"], scale)
+    tracked = hand.scaled(scale) if abs(scale - 1.0) > 1e-12 else hand
+    if progress:
+        print(f"  shared size factor {scale:.3f} (the frames' median)")
+
+    palm_px = np.linalg.norm(pixels[:, 9] - pixels[:, 0], axis=-1)
+    ok = fits["ok"] & (fits["rms_px"] <= MAX_RELATIVE_RMS * np.maximum(palm_px, 1.0))
+    if not ok.any():
+        raise ValueError(f"the fit explains the landmarks in none of the {len(idx)} frames with a hand (RMS errors "
+                         f"{np.round(fits['rms_px'], 1).tolist()[:8]} px ...)")
+    frame_theta = np.full((n, 25), np.nan)
+    frame_root = np.full((n, 4, 4), np.nan)
+    residual = np.full(n, np.nan)
+    weight = np.zeros(n)
+    frame_theta[idx] = fits["theta"]
+    frame_root[idx] = fits["root"]
+    residual[idx] = fits["rms_px"]
+    # Inverse variance of each frame's angles [rad^-2] (module docstring).
+    sigma = np.maximum(2.0 * fits["noise_px"] / np.maximum(palm_px, 1.0), np.deg2rad(0.05))
+    weight[idx] = np.where(ok, np.asarray(landmarks.score)[idx] / sigma**2, 0.0)
+    has = weight > 0
+    if motion_deg is None:
+        theta = smooth_trajectory(np.where(has[:, None], frame_theta, 0.0), has.astype(float), 0.0)
+        root = smooth_roots(np.where(has[:, None, None], frame_root, np.eye(4)), has.astype(float), 0.0)
+    else:
+        lam = 1.0 / np.deg2rad(motion_deg)  # smooth_trajectory's "smoothness" at these weights
+        theta = smooth_trajectory(np.where(has[:, None], frame_theta, 0.0), weight, lam)
+        w_med = float(np.median(weight[has]))
+        root = smooth_roots(np.where(has[:, None, None], frame_root, np.eye(4)), weight / w_med, lam / np.sqrt(w_med))
+    keypoints = np.asarray(tracked.kinematics(jnp.asarray(theta), jnp.asarray(root)).keypoints)
+    return Track(
+        theta=theta,
+        root=root,
+        keypoints=keypoints,
+        found=found,
+        filled=weight == 0,
+        frame_theta=frame_theta,
+        residual_px=residual,
+        scale=scale,
+        side=side,
+        hand=tracked,
+        landmarks=landmarks,
+    )
+
+
+def track(
+    frames: Iterable | np.ndarray,
+    hand: Hand,
+    camera: Camera,
+    *,
+    mirrored: bool = False,
+    video: bool = False,
+    progress: bool = False,
+    **kwargs,
+) -> Track:
+    """Track a hand through video frames: `detect_landmarks` then `track_landmarks`.
+
+    **Arguments:**
+
+    - `frames`: RGB frames, an array (T, H, W, 3) or an iterable of (H, W, 3) arrays (a
+      generator works: frames are not kept).
+    - `hand`, `camera`: as in `track_landmarks` (`video_camera` makes one from the frame size).
+    - `mirrored`: the frames are mirrored (selfie camera).
+    - `video`: let MediaPipe track the hand from frame to frame (its ``static_image_mode=False``).
+    - `progress`: progress bar and stage messages.
+    - `kwargs`: passed to `track_landmarks` (side, motion_deg, convention, fit options).
+
+    **Returns:** a `Track`.
+    """
+    landmarks = detect_landmarks(frames, mirrored=mirrored, video=video, progress=progress)
+    return track_landmarks(landmarks, hand, camera, progress=progress, **kwargs)
+
+
+def _fit_frames(hand, camera, pixels, conf, convention, options) -> dict:
+    """One batched `fit_pose` of F frames: angles, root and size estimated."""
+    # Pad the batch to a multiple of _BATCH (copies of the last frame): one compilation serves
+    # every video length up to it.
+    n = pixels.shape[0]
+    take = np.concatenate([np.arange(n), np.full(-n % _BATCH, n - 1)])
+    pixels, conf = pixels[take], conf[take]
+    seen = np.all(np.isfinite(pixels), axis=-1) & (conf > 0)
+    kp = Keypoints2DObs(
+        np.where(seen[..., None], pixels, 0.0)[:, None], camera, visible=seen[:, None], convention=convention,
+        confidence=np.where(seen, conf, 0.0)[:, None],
+    )
+    fit = fit_pose(hand, Observations(keypoints_2d=kp), root="estimate", shape="scale", **options)
+    theta = np.asarray(fit.theta, np.float64)
+    out = {
+        "theta": theta,
+        "root": np.asarray(fit.root, np.float64),
+        "scale": np.asarray(fit.scale, np.float64),
+        "rms_px": np.asarray(fit.keypoint_rms_px, np.float64),
+        "noise_px": np.asarray(fit.noise_px, np.float64),
+        "ok": np.asarray(fit.frame_consistent) & np.all(np.isfinite(theta), axis=1),
+    }
+    return {k: v[:n] for k, v in out.items()}
+
+
+def _share_size(hand: Hand, camera: Camera, root: np.ndarray, scale: np.ndarray, shared: float) -> np.ndarray:
+    """Roots that show the hand at the shared size exactly as the per-frame fits show it at
+    theirs: scaling a whole scene about the camera's centre leaves its image unchanged, so a hand
+    of size ``s_t`` at root ``(R, t)`` looks like one of size ``s̄`` with the same rotation, its
+    wrist moved along its ray by ``s̄ / s_t``."""
+    centre = np.asarray(camera.position, np.float64)
+    wrist0 = np.asarray(hand.skeleton.offsets[0], np.float64)  # the wrist in the hand's frame
+    k = shared / scale
+    rot, t = root[:, :3, :3], root[:, :3, 3]
+    wrist = np.einsum("tij,j->ti", rot, wrist0) + t
+    out = root.copy()
+    out[:, :3, 3] = centre + k[:, None] * (wrist - centre) - np.einsum("tij,j->ti", rot, wrist0)
+    return out
