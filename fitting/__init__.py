@@ -2,6 +2,8 @@
 
 - `estimate_coupling`: the paper's joint-pair lines (eq. 8) from captured angles;
 - `fit_dynamics`, `fit_dynamics_batch`: K and W (and optionally A, c) end to end from postures;
+- `fit_prior`, `calibrate_dynamics`: the energy as a posture prior, from postures alone or
+  from published figures;
 - `fit_pose`: a posture (and the hand's root and size) from partial angles, 2-D or 3-D keypoints
   of a named convention (MediaPipe, OpenPose, MANO, WebXR), or 1-4 silhouettes; many frames in
   one call;
@@ -38,6 +40,12 @@ from .pose_fit import PoseFit as PoseFit
 from .pose_fit import fit_pose as fit_pose
 from .posture_data import PostureData as PostureData
 from .posture_data import predict_postures as predict_postures
+from .prior_fit import Calibration as Calibration
+from .prior_fit import CouplingReport as CouplingReport
+from .prior_fit import PriorFit as PriorFit
+from .prior_fit import calibrate_dynamics as calibrate_dynamics
+from .prior_fit import candidate_pairs as candidate_pairs
+from .prior_fit import fit_prior as fit_prior
 from .silhouette_dynamics import SilhouetteDynamicsFit as SilhouetteDynamicsFit
 from .silhouette_dynamics import SilhouetteMotions as SilhouetteMotions
 from .silhouette_dynamics import fit_dynamics_silhouettes as fit_dynamics_silhouettes

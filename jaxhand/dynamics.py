@@ -12,9 +12,17 @@ N·m/rad per unit of Θ (rows of A are unit normals of the coupling lines, so Θ
 distance of a posture from each line, in radians). The default values are normalised so
 that a unit input (1 N·m) on one DOF bends it by a plausible amount; only ratios matter for
 postures (the scale gauge: multiplying K, W and τ̂ by one factor leaves every posture unchanged).
+
+**Two energies ship.** `default_dynamics()` is calibrated to published measurements of real
+hands (`PUBLISHED_FIGURES`: spreads, correlations and mean angles of postures in daily use),
+read as the Gaussian posture prior ``exp(−E/T)`` of `jaxhand.prior` at the temperature
+`PRIOR_TEMPERATURE`; `handset_dynamics()` is the earlier energy whose gains were set by hand.
+Figures of the calibrated model against the published ones: benchmarks/results/prior.md.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -149,9 +157,9 @@ def coupling_row(dof_a: str, dof_b: str, slope: float) -> np.ndarray:
     return row / np.hypot(slope, 1.0)
 
 
-# The default couplings: (dof_a, dof_b, slope of θ_b against θ_a, gain W [N·m/rad]), each with its
+# The hand-set couplings: (dof_a, dof_b, slope of θ_b against θ_a, gain W [N·m/rad]), each with its
 # source or reasoning. The gains are relative to the stiffnesses below.
-_DEFAULT_COUPLINGS: list[tuple[str, str, float, float, str]] = [
+_HANDSET_COUPLINGS: list[tuple[str, str, float, float, str]] = [
     # DIP flexion follows PIP flexion at about 2/3 in unloaded motion (Rijpkema and Girard 1991,
     # "Computer animation of knowledge-based human grasping"); the strongest coupling of the hand.
     *[(f"{f}3x", f"{f}4x", 2.0 / 3.0, 6.0, "DIP = 2/3 PIP (Rijpkema & Girard 1991)") for f in "IMRL"],
@@ -181,7 +189,7 @@ _DEFAULT_COUPLINGS: list[tuple[str, str, float, float, str]] = [
 # amount: MCP/PIP flexion about 0.8-1 rad (45-57 deg) per unit, DIP less (it is mostly driven by
 # PIP through the coupling), abduction about 0.25 rad, the index/middle CMCs nearly rigid
 # (their carpometacarpal joints barely move), ring/little CMCs a little freer.
-_DEFAULT_STIFFNESS = {
+_HANDSET_STIFFNESS = {
     "T1x": 1.2, "T1z": 1.5, "T2x": 1.2, "T2z": 5.0, "T3x": 1.0,
     **{f"{f}1x": k for f, k in zip("IMRL", (20.0, 20.0, 6.0, 4.0))},
     **{f"{f}2x": 1.1 for f in "IMRL"},
@@ -218,6 +226,231 @@ def make_dynamics(stiffness, couplings, dtype=None, *, rest=None) -> Dynamics:
     )
 
 
+def handset_dynamics(dtype=None) -> Dynamics:
+    """The hand-set energy: gains chosen as "plausible" from the literature's qualitative
+    findings (see the comments in `jaxhand.dynamics`), rest posture 0 as in the paper. Kept for
+    comparison with the calibrated `default_dynamics()`."""
+    return make_dynamics(_HANDSET_STIFFNESS, _HANDSET_COUPLINGS, dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# The calibrated default: published figures of real hands, and the energy fitted to them.
+
+PRIOR_TEMPERATURE = 0.1
+"""The temperature T [N·m] at which `default_dynamics()` is read as the posture prior
+``exp(−E/T)`` (`jaxhand.prior`). It fixes the calibration's scale gauge: with T = 0.1 the
+calibrated stiffnesses keep the hand-set energy's scale (a unit input bends an isolated finger
+joint by about one radian), so `natural_posture` under the same inputs moves comparably."""
+
+
+class PublishedFigure(NamedTuple):
+    """One published figure of real hands that the calibrated energy is fitted to or checked
+    against (`PUBLISHED_FIGURES`; the model's value: `jaxhand.prior.implied_figure`).
+
+    **Fields:**
+
+    - `kind`: ``"mean"`` (deg), ``"sd"`` (deg), ``"correlation"``, ``"residual_sd"`` (deg: the
+      standard deviation of `dofs[1]` left by a linear fit on `dofs[0]`), ``"ratio"`` (mean of
+      `dofs[1]` over mean of `dofs[0]`), ``"pc2_share"`` (share of the variance of the angles
+      `dofs`, in degrees, carried by the first two principal components; `value` a lower bound)
+      or ``"individuation"`` (Häger-Ross & Schieber's index for the finger `dofs[0]`, proxy in
+      `jaxhand.prior.implied_figure`).
+    - `dofs`: DOF names (or a finger letter for ``"individuation"``).
+    - `value`: the figure.
+    - `tolerance`: its uncertainty, the scale of its residual in the calibration.
+    - `fitted`: whether the calibration fits it (False: reported only).
+    - `source`: authors, year, title, table or figure.
+    - `derivation`: how `value` follows from the published numbers ("" when quoted as is).
+    """
+
+    kind: str
+    dofs: tuple[str, ...]
+    value: float
+    tolerance: float
+    fitted: bool
+    source: str
+    derivation: str = ""
+
+
+_BAIN = ("Bain GI, Polites N, Higgs BG, Heptinstall RJ, McGrath AM (2015), 'The functional range of "
+         "motion of the finger joints', J Hand Surg Eur 40(4):406-411, abstract")
+_HAYASHI = ("Hayashi H, Shimizu H (2013), 'Essential motion of metacarpophalangeal joints during "
+            "activities of daily living', J Hand Ther 26(1):69-73, abstract")
+_HUME = ("Hume MC, Gellman H, McKellop H, Brumfield RH (1990), 'Functional range of motion of the "
+         "joints of the hand', J Hand Surg Am 15(2):240-243, abstract")
+_GONZALEZ = ("Gonzalez V, Rowson J, Yoxall A (2016), 'Analysing finger interdependencies during the "
+             "Purdue Pegboard Test and comparative activities of daily living', J Hand Ther 30:80-88, abstract")
+_RODA = ("Roda-Sales A, Sancho-Bru JL, Vergara M (2022), 'Studying kinematic linkage of finger joints: "
+         "estimation of kinematics of distal interphalangeal joints during manipulation', PeerJ 10:e14051, abstract")
+_SANTELLO = ("Santello M, Flanders M, Soechting JF (1998), 'Postural hand synergies for tool use', "
+             "J Neurosci 18(23):10105-10115, abstract")
+_HAGER_ROSS = ("Hager-Ross C, Schieber MH (2000), 'Quantifying the independence of human finger "
+               "movements: comparisons of digits, hands, and movement frequencies', J Neurosci 20(22):8542-8550")
+_PASSIVE_MCP = ("'Stiffness in the metacarpo-phalangeal joints of young adults' (arthrograph study of 55 "
+                "subjects aged 18-25), abstract")
+
+# A 90% range [lo, hi] of a normal variable is mean ± 1.645 sd: sd = (hi − lo) / 3.29.
+_Z90 = 3.29
+# Bain 2015: the functional range (needed for 90% of 20 daily tasks), fingers pooled:
+# MCP 19-71 deg, PIP 23-87 deg, DIP 10-64 deg.
+_BAIN_RANGE = {"2x": (19.0, 71.0), "3x": (23.0, 87.0), "4x": (10.0, 64.0)}
+# Hayashi 2013: MCP range needed for all 19 daily tasks, per finger (-10 to 60/75/80/85 deg): the
+# widths (70, 85, 90, 95 deg) split Bain's pooled MCP spread by finger (ulnar digits move more,
+# as Bain 2015 also reports).
+_HAYASHI_MCP_WIDTH = {"I": 70.0, "M": 85.0, "R": 90.0, "L": 95.0}
+
+
+def _published_figures() -> list[PublishedFigure]:
+    figs = []
+    mean_width = sum(_HAYASHI_MCP_WIDTH.values()) / 4.0
+    for f in "IMRL":
+        for lvl, (lo, hi) in _BAIN_RANGE.items():
+            figs.append(PublishedFigure("mean", (f"{f}{lvl}",), (lo + hi) / 2.0, 5.0, False, _BAIN,
+                                        f"centre of the functional range {lo:g}-{hi:g} deg"))
+            sd = (hi - lo) / _Z90
+            how = f"(hi - lo)/3.29 of the 90% functional range {lo:g}-{hi:g} deg"
+            if lvl == "2x":
+                sd *= _HAYASHI_MCP_WIDTH[f] / mean_width
+                how += f", times {f}'s share of the MCP range widths of {_HAYASHI.split(',')[0]} et al. 2013 ({_HAYASHI_MCP_WIDTH[f]:g}/{mean_width:g})"  # noqa: E501
+            figs.append(PublishedFigure("sd", (f"{f}{lvl}",), sd, 0.1 * sd, True, _BAIN, how))
+    for a, b in (("I", "M"), ("M", "R"), ("R", "L")):
+        figs.append(PublishedFigure("correlation", (f"{a}2x", f"{b}2x"), 0.8, 0.1, True, _GONZALEZ,
+                                    "midpoint of the 0.7-0.9 cross-correlation of MCP flexion in the formation and manipulation phases of daily tasks"))  # noqa: E501
+    for a, b in (("I", "R"), ("I", "L"), ("M", "L")):
+        figs.append(PublishedFigure("correlation", (f"{a}2x", f"{b}2x"), 0.8, 0.1, False, _GONZALEZ,
+                                    "as above; pairs of non-neighbouring fingers, reported only"))
+    # Roda-Sales 2022: DIP from PIP by linear fits, mean absolute error 5.87-13.67 deg per task;
+    # for normal residuals sd = MAE·sqrt(pi/2), and we take the range's midpoint (9.77 deg).
+    for f in "IMRL":
+        figs.append(PublishedFigure("residual_sd", (f"{f}3x", f"{f}4x"), 9.77 * 1.2533, 4.9, True, _RODA,
+                                    "sqrt(pi/2) x 9.77 deg, the midpoint of the per-task mean absolute errors 5.87-13.67 deg of DIP predicted linearly from PIP; tolerance half the implied 7.4-17.1 deg"))  # noqa: E501
+    for f in "IMRL":
+        figs.append(PublishedFigure("ratio", (f"{f}3x", f"{f}4x"), 39.0 / 60.0, 0.05, False, _HUME,
+                                    "mean functional DIP/PIP flexion, 39/60 deg"))
+        figs.append(PublishedFigure("ratio", (f"{f}2x", f"{f}3x"), 60.0 / 61.0, 0.1, False, _HUME,
+                                    "mean functional PIP/MCP flexion, 60/61 deg"))
+    figs.append(PublishedFigure("mean", ("T2x",), 21.0, 5.0, False, _HUME, "mean functional thumb MCP flexion"))
+    figs.append(PublishedFigure("mean", ("T3x",), 18.0, 5.0, False, _HUME, "mean functional thumb IP flexion"))
+    for f in "IMRL":
+        figs.append(PublishedFigure("mean", (f"{f}2x",), 33.2, 8.0, False, _PASSIVE_MCP,
+                                    "passive equilibrium ('resting angle of flexion') of the MCP, mean of 16-44 deg; compared with the springs' rest posture θ₀, not fitted"))  # noqa: E501
+    santello = ("T1x", "T1z", "T2x", "T3x", "I2x", "I3x", "M2x", "M3x", "R2x", "R3x", "L2x", "L3x", "I2z", "R2z", "L2z")
+    figs.append(PublishedFigure("pc2_share", santello, 0.80, 0.05, False, _SANTELLO,
+                                "'the first two components could account for >80% of the variance' of 15 joint angles in grasps of 57 imagined objects; our 15 DOF stand in for theirs (thumb rotation, MCP and IP, finger MCP and PIP, three abductions); reported only: with the thumb's and the abductions' spreads unmeasured (hand-set), no finger coupling can reach it"))  # noqa: E501
+    # Häger-Ross & Schieber 2000, individuation index per finger (right hand): read from
+    # secondary tabulations of the paper's results, not from its own table.
+    for f, ii in (("I", 0.982), ("M", 0.937), ("R", 0.907), ("L", 0.943)):
+        figs.append(PublishedFigure("individuation", (f,), ii, 0.05, False, _HAGER_ROSS,
+                                    "individuation index of instructed flexion (as tabulated by secondary sources, not verified at the source); reported only: it measures movements made with the other fingers held still on purpose, which a posture prior of daily use need not reproduce"))  # noqa: E501
+    return figs
+
+
+PUBLISHED_FIGURES: tuple[PublishedFigure, ...] = tuple(_published_figures())
+"""The published figures behind `default_dynamics()` (fitted) and beside it (reported), each
+with its source and derivation. benchmarks/prior.py tables the model's value of each."""
+
+
+def calibration_mean() -> np.ndarray:
+    """(25,) the calibrated prior's mean posture [rad]: the centres of the functional ranges
+    of Bain 2015 for the finger MCP, PIP and DIP, the mean functional thumb MCP and IP flexions
+    of Hume 1990 (`PUBLISHED_FIGURES`); the ring and little CMCs on the hand-set cupping lines
+    0 (the skeleton's rest) where no figure exists."""
+    mean = np.zeros(N_DOF)
+    for fig in PUBLISHED_FIGURES:
+        if fig.kind == "mean" and fig.source in (_BAIN, _HUME):
+            mean[dof_index(fig.dofs[0])] = np.deg2rad(fig.value)
+    return mean
+
+
+_MEAN_DEG = {f"{f}{lvl}": (lo + hi) / 2.0 for f in "IMRL" for lvl, (lo, hi) in _BAIN_RANGE.items()}
+
+# The calibrated energy's couplings: (dof_a, dof_b, slope of θ_b against θ_a, source). Every line
+# passes through the mean posture (offsets c = A·mean, `with_mean`) and the springs rest there.
+_CALIBRATED_GRAPH: list[tuple[str, str, float, str]] = [
+    # DIP with PIP: slope 37/55 from the centres of Bain 2015's functional ranges (the 2/3 of
+    # the animation literature, Rijpkema & Girard 1991); gain fitted to Roda-Sales 2022.
+    *[(f"{f}3x", f"{f}4x", _MEAN_DEG[f"{f}4x"] / _MEAN_DEG[f"{f}3x"], "DIP with PIP") for f in "IMRL"],
+    # PIP with MCP of the same finger: slope 55/45 (Bain 2015 centres); no figure of their
+    # coupling was found: the hand-set gain.
+    *[(f"{f}2x", f"{f}3x", _MEAN_DEG[f"{f}3x"] / _MEAN_DEG[f"{f}2x"], "PIP with MCP (hand-set gain)") for f in "IMRL"],
+    # MCP flexion of neighbouring fingers: gain fitted to Gonzalez 2016's 0.7-0.9 correlation.
+    ("I2x", "M2x", 1.0, "index-middle MCP"),
+    ("M2x", "R2x", 1.0, "middle-ring MCP"),
+    ("R2x", "L2x", 1.0, "ring-little MCP"),
+    # PIP flexion of neighbouring fingers (the flexor digitorum muscles are shared): no figure
+    # was found; an assumption, not a measurement: tied to the MCP pair's fitted gain (joints of
+    # neighbouring fingers correlate the more the closer they are, Gracia-Ibanez et al. 2020,
+    # 'Sharing of hand kinematic synergies across subjects in daily living activities', Sci Rep
+    # 10:6116, Introduction).
+    ("I3x", "M3x", 1.0, "index-middle PIP"),
+    ("M3x", "R3x", 1.0, "middle-ring PIP"),
+    ("R3x", "L3x", 1.0, "ring-little PIP"),
+    # No figure found for these: the hand-set couplings, gains as hand-set (the thumb IP line
+    # through Hume 1990's mean thumb MCP and IP flexions, 21 and 18 deg).
+    ("T2x", "T3x", 18.0 / 21.0, "thumb IP with MCP (hand-set gain)"),
+    ("T1x", "T2x", 1.0, "thumb CMC with MCP (hand-set gain)"),
+    ("I2z", "M2z", 1.0, "index-middle abduction (hand-set gain)"),
+    ("M2z", "R2z", 1.0, "middle-ring abduction (hand-set gain)"),
+    ("R2z", "L2z", 1.0, "ring-little abduction (hand-set gain)"),
+    ("R2x", "R1x", 0.15, "ring CMC cups with MCP (hand-set gain)"),
+    ("L2x", "L1x", 0.25, "little CMC cups with MCP (hand-set gain)"),
+]
+_HANDSET_GAIN = {(a, b): g for a, b, _, g, *_ in _HANDSET_COUPLINGS}
+
+CALIBRATED_STIFFNESS_DOF: tuple[str, ...] = tuple(f"{f}{lvl}" for f in "IMRL" for lvl in ("2x", "3x", "4x"))
+"""The DOF whose stiffness the calibration fits (the others keep the hand-set values)."""
+CALIBRATED_GAIN_PAIRS: tuple[tuple[str, str], ...] = (
+    *[(f"{f}3x", f"{f}4x") for f in "IMRL"], ("I2x", "M2x"), ("M2x", "R2x"), ("R2x", "L2x")
+)
+"""The couplings whose gains the calibration fits (the others keep the hand-set gains)."""
+TIED_GAIN_PAIRS: dict[tuple[str, str], tuple[str, str]] = {
+    (f"{a}3x", f"{b}3x"): (f"{a}2x", f"{b}2x") for a, b in (("I", "M"), ("M", "R"), ("R", "L"))
+}
+"""Couplings whose gain the calibration ties to another's (PIP pairs to the MCP pairs)."""
+
+
+def calibration_template(dtype=None) -> Dynamics:
+    """The calibrated energy's graph with its starting values: hand-set stiffnesses, hand-set
+    gains where the hand-set energy has the pair (0.5 where it does not), the mean of
+    `calibration_mean()`. `jaxhand.fitting.calibrate_dynamics` fits it to `PUBLISHED_FIGURES`."""
+    couplings = [(a, b, s, _HANDSET_GAIN.get((a, b), 0.5)) for a, b, s, _ in _CALIBRATED_GRAPH]
+    return with_mean(make_dynamics(_HANDSET_STIFFNESS, couplings, dtype), calibration_mean())
+
+
+def with_mean(dyn: Dynamics, mean) -> Dynamics:
+    """`dyn` with every coupling line moved through `mean` (25,) [rad] (offsets ``c = A·mean``)
+    and the springs resting there (``θ₀ = mean``): then the natural posture under no input is
+    `mean`, whatever K and W, and K, W (the covariance of the posture prior) are unchanged."""
+    mean = jnp.asarray(mean, dyn.stiffness.dtype)
+    return eqx.tree_at(lambda d: (d.offset, d.rest), dyn, (dyn.coupling @ mean, mean))
+
+
+# The calibration's result (`jaxhand.fitting.calibrate_dynamics(calibration_template())`, run by
+# `python benchmarks/prior.py --calibrate`; tests/test_prior.py checks that it reproduces these).
+_CALIBRATED_K: dict[str, float] = {
+    "I2x": 1.228, "I3x": 0.06804, "I4x": 0.3784, "M2x": 0.009824,
+    "M3x": 0.01672, "M4x": 0.1675, "R2x": 0.01196, "R3x": 0.01663,
+    "R4x": 0.1666, "L2x": 0.1006, "L3x": 0.1245, "L4x": 0.3858,
+}
+_CALIBRATED_W: dict[tuple[str, str], float] = {
+    ("I3x", "I4x"): 2.663, ("M3x", "M4x"): 3.384,
+    ("R3x", "R4x"): 3.389, ("L3x", "L4x"): 2.63,
+    ("I2x", "M2x"): 6.157, ("M2x", "R2x"): 5.506,
+    ("R2x", "L2x"): 5.175,
+}
+
+
 def default_dynamics(dtype=None) -> Dynamics:
-    """Springs and couplings from the literature (see the comments in `jaxhand.dynamics`)."""
-    return make_dynamics(_DEFAULT_STIFFNESS, _DEFAULT_COUPLINGS, dtype)
+    """The hand's energy calibrated to published measurements of real hands.
+
+    Stiffnesses of the finger flexions and gains of the finger couplings fitted so that the
+    posture prior ``exp(−E/T)`` at ``T = PRIOR_TEMPERATURE`` has the spreads and correlations of
+    `PUBLISHED_FIGURES`; its mean posture (the natural posture under no input) is
+    `calibration_mean()`: the springs rest there (θ₀) and every coupling line passes through it
+    (offsets c, `with_mean`). Where no figure exists the
+    hand-set values stand (see `handset_dynamics`). **Returns:** a `Dynamics`.
+    """
+    stiffness = {**_HANDSET_STIFFNESS, **_CALIBRATED_K}
+    gains = {**_CALIBRATED_W, **{p: _CALIBRATED_W[q] for p, q in TIED_GAIN_PAIRS.items()}}
+    couplings = [(a, b, s, gains.get((a, b), _HANDSET_GAIN.get((a, b), 0.5))) for a, b, s, _ in _CALIBRATED_GRAPH]
+    return with_mean(make_dynamics(stiffness, couplings, dtype), calibration_mean())

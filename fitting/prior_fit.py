@@ -1,0 +1,449 @@
+"""The hand's energy fitted as a posture prior: from postures alone, or to published figures.
+
+**From postures** (`fit_prior`). Glove recordings, motion capture and tracked video give
+postures without the direct inputs or driven masks that `fit_dynamics` needs. Read as the
+Gaussian ``p(θ) ∝ exp(−E(θ)/T)`` (`jaxhand.prior`), the energy's Hessian ``H = K + AᵀWA`` is
+the precision ``T·Σ⁻¹`` and its minimum the mean, so the maximum-likelihood energy minimises
+
+    ``tr(S H/T) − log det(H/T)``  over  K > 0, W >= 0  (rows of A fixed),
+
+with S the postures' scatter about their mean: convex in H, and H is linear in (K, W). The mean
+μ is the sample mean; the returned energy's lines pass through it and its springs rest there
+(``c = Aμ``, ``θ₀ = μ``: `jaxhand.dynamics.with_mean`), so its natural posture is μ. The
+rows of A (the coupling lines' slopes) are held at the template's: with K diagonal free, a
+line's slope and the split of the diagonal between K and W cannot both be told from postures
+(a pair's 2x2 block of H has three numbers; K_a, K_b, w and the slope are four).
+
+*Parametrisation:* ``K = T·exp(κ)``, ``W = T·exp(ω)``, minimised with optimistix's BFGS; a
+gain the data do not support runs toward 0 (the constrained optimum W = 0 is approached, not
+reached, and is reported as a coupling not kept). *Scale gauge:* postures fix only ``H/T``; the
+fit returns the energy at the given `temperature` (default `PRIOR_TEMPERATURE`, the default
+energy's scale), so that `jaxhand.prior` functions at that temperature reproduce the fitted
+Gaussian.
+
+*A wider candidate graph* (`candidate_pairs`): every pair of neighbouring fingers at each joint
+level and every pair within each digit, each a line of slope 1 (so W >= 0 allows only positive
+partial correlations, the sign a shared tendon or muscle gives), with an L1 penalty
+``λ Σ_k |P_ab,k| / sqrt(D_a D_b)`` on each coupling's share of the precision P = H/T, scaled by
+the diagonal D of the data's own precision (so that λ is on the scale of partial correlations,
+whatever the joints' spreads; still convex); the report lists each candidate's fitted partial correlation and whether it was
+kept (partial correlation at least `keep`); the returned energy holds the kept couplings only.
+
+*Missing angles* (NaN): expectation-maximisation. The E-step fills each posture's missing angles
+with their conditional mean under the current Gaussian and adds their conditional covariance
+to the scatter; the M-step is the complete-data fit above. Each step raises the marginal
+likelihood of the observed angles (`jaxhand.prior.log_prior`).
+
+**To published figures** (`calibrate_dynamics`). Least squares (optimistix Levenberg-Marquardt)
+of the prior's implied figures (`jaxhand.prior.implied_figure`) against
+`jaxhand.dynamics.PUBLISHED_FIGURES`, each residual in units of the figure's tolerance, with a
+weak pull of the log parameters toward their starting values (for directions no figure fixes).
+This is how `default_dynamics()` was made.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from jaxhand.dynamics import (
+    CALIBRATED_GAIN_PAIRS,
+    CALIBRATED_STIFFNESS_DOF,
+    PRIOR_TEMPERATURE,
+    PUBLISHED_FIGURES,
+    TIED_GAIN_PAIRS,
+    Dynamics,
+    PublishedFigure,
+    calibration_template,
+    coupling_row,
+    with_mean,
+)
+from jaxhand.limits import default_limits
+from jaxhand.prior import figure_from_moments, implied_figures
+from jaxhand.skeleton import DOF_NAMES, FINGERS, N_DOF
+
+# --------------------------------------------------------------------------------------------
+# Candidate graphs
+
+
+def candidate_pairs() -> tuple[tuple[str, str], ...]:
+    """The wider candidate graph: each pair of neighbouring digits (T-I, I-M, M-R, R-L) at each
+    joint level they share, and every pair of DOF within each digit.
+
+    **Returns:** a tuple of ``(dof_a, dof_b)`` names (87 pairs).
+    """
+    pairs = []
+    for f in FINGERS:
+        dofs = [d for d in DOF_NAMES if d[0] == f]
+        pairs += [(a, b) for i, a in enumerate(dofs) for b in dofs[i + 1:]]
+    for a, b in zip(FINGERS[:-1], FINGERS[1:]):
+        for d in DOF_NAMES:
+            if d[0] == a and f"{b}{d[1:]}" in DOF_NAMES:
+                pairs.append((d, f"{b}{d[1:]}"))
+    return tuple(pairs)
+
+
+def _graph(template: Dynamics | None, pairs, scale=None) -> tuple[np.ndarray, tuple[tuple[str, str], ...], np.ndarray]:
+    """Rows of A, their names and offsets c: from `pairs` (lines of slope scale_b/scale_a, 1 by
+    default) or the template."""
+    if pairs is not None:
+        pairs = tuple(tuple(p) for p in pairs)
+        for p in pairs:
+            if len(p) != 2 or p[0] not in DOF_NAMES or p[1] not in DOF_NAMES or p[0] == p[1]:
+                raise ValueError(f"candidates: expected pairs of two different DOF names, got {p!r}")
+        s = np.ones(N_DOF) if scale is None else scale
+        rows = np.stack([coupling_row(a, b, s[DOF_NAMES.index(b)] / s[DOF_NAMES.index(a)]) for a, b in pairs]) if pairs else np.zeros((0, N_DOF))
+        return rows, pairs, np.zeros(len(pairs))
+    if not isinstance(template, Dynamics):
+        raise ValueError(f"template: expected a jaxhand Dynamics, got {type(template).__name__}")
+    return np.asarray(template.coupling), template.pair_names, np.asarray(template.offset)
+
+
+# --------------------------------------------------------------------------------------------
+# The complete-data fit (M-step)
+
+
+def _neg_loglik(params, args):
+    """``tr(S P) − log det P + λ Σ w`` per posture, P = diag(k) + Aᵀ diag(w) A (precision)."""
+    scatter, rows, penalty = args
+    log_k, log_w = params
+    k, w = jnp.exp(log_k), jnp.exp(log_w)
+    p = jnp.diag(k) + rows.T @ (w[:, None] * rows)
+    chol = jnp.linalg.cholesky(p)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
+    return jnp.sum(scatter * p) - logdet + jnp.sum(penalty * w)
+
+
+@eqx.filter_jit
+def _m_step(scatter, rows, penalty, log_k, log_w, rtol, atol, max_steps):
+    solver = optx.BFGS(rtol=rtol, atol=atol)
+    sol = optx.minimise(_neg_loglik, solver, (log_k, log_w), args=(scatter, rows, penalty), max_steps=max_steps, throw=False)
+    return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+
+@jax.jit
+def _e_step(x, mean, precision):
+    """Missing entries filled with their conditional means; the scatter about `mean` with the
+    conditional covariances added; the marginal log-likelihood of the observed entries."""
+
+    def one(v):
+        obs = ~jnp.isnan(v)
+        o = obs.astype(v.dtype)
+        miss = 1.0 - o
+        d = jnp.where(obs, v - mean, 0.0)
+        p_mm = precision * miss[:, None] * miss[None, :] + jnp.diag(o)
+        inv = jsl.cho_solve((jnp.linalg.cholesky(p_mm), True), jnp.eye(N_DOF, dtype=v.dtype))
+        c = inv * miss[:, None] * miss[None, :]
+        filled = d - miss * (inv @ (miss * (precision @ d)))
+        # marginal log-density of the observed block: Σ_oo from Σ = P⁻¹
+        cov = jsl.cho_solve((jnp.linalg.cholesky(precision), True), jnp.eye(N_DOF, dtype=v.dtype))
+        cov_o = cov * o[:, None] * o[None, :] + jnp.diag(miss)
+        chol = jnp.linalg.cholesky(cov_o)
+        z = jsl.solve_triangular(chol, d, lower=True)
+        ll = -0.5 * (z @ z + 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol))) + jnp.sum(o) * jnp.log(2.0 * jnp.pi))
+        return mean + filled, jnp.outer(filled, filled) + c, ll
+
+    filled, outer, ll = jax.vmap(one)(x)
+    return filled, jnp.mean(outer, axis=0), jnp.sum(ll)
+
+
+# --------------------------------------------------------------------------------------------
+# fit_prior
+
+
+@dataclass(frozen=True)
+class CouplingReport:
+    """One candidate coupling in a `PriorFit`.
+
+    **Fields:** `pair` (dof_a, dof_b); `gain` W [N·m/rad] at the fit's temperature;
+    `partial_correlation` of the pair under the fitted prior; `kept` (partial correlation at
+    least the fit's `keep`).
+    """
+
+    pair: tuple[str, str]
+    gain: float
+    partial_correlation: float
+    kept: bool
+
+
+@dataclass(frozen=True)
+class PriorFit:
+    """Result of `fit_prior`.
+
+    **Fields:**
+
+    - `dynamics`: the fitted `Dynamics` (kept couplings only), at `temperature`.
+    - `temperature`: T [N·m] of the fit's scale gauge.
+    - `mean`: (25,) the fitted mean posture [rad] (the natural posture under no input).
+    - `log_likelihood`: the marginal log-likelihood of the observed angles, summed.
+    - `couplings`: one `CouplingReport` per candidate coupling.
+    - `converged`: whether every M-step's optimiser succeeded and EM settled (change of the
+      log-likelihood below `em_tol`) within `em_steps`.
+    - `em_steps`: EM iterations run (1 without missing angles).
+    - `n_postures`, `n_missing`: postures used and missing angles filled.
+    """
+
+    dynamics: Dynamics
+    temperature: float
+    mean: np.ndarray
+    log_likelihood: float
+    couplings: tuple[CouplingReport, ...]
+    converged: bool
+    em_steps: int
+    n_postures: int
+    n_missing: int
+
+    def kept_pairs(self) -> tuple[tuple[str, str], ...]:
+        """The couplings kept."""
+        return tuple(c.pair for c in self.couplings if c.kept)
+
+
+def _check_postures(postures) -> np.ndarray:
+    x = np.asarray(postures, float)
+    if x.ndim != 2 or x.shape[1] != N_DOF:
+        raise ValueError(f"postures: expected shape (n, {N_DOF}), got {x.shape}")
+    if np.isinf(x).any():
+        raise ValueError("postures: contains inf (mark missing angles with NaN)")
+    empty = np.isnan(x).all(axis=0)
+    if empty.any():
+        raise ValueError(f"postures: no posture observes {', '.join(DOF_NAMES[i] for i in np.flatnonzero(empty))}")
+    flat = ~(np.nanstd(x, axis=0) > 0)
+    if flat.any():
+        raise ValueError(f"postures: angle {', '.join(DOF_NAMES[i] for i in np.flatnonzero(flat))} does not vary (its scatter, and so the covariance, is not positive definite)")  # noqa: E501
+    return x
+
+
+def fit_prior(
+    postures: Float[Array, "n 25"],
+    template: Dynamics | None = None,
+    *,
+    candidates: Sequence[tuple[str, str]] | str | None = None,
+    sparsity: float = 0.0,
+    keep: float = 0.05,
+    temperature: float | None = None,
+    em_steps: int = 50,
+    em_tol: float = 1e-6,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    max_steps: int = 2000,
+) -> PriorFit:
+    """The energy whose posture prior is the maximum-likelihood Gaussian of `postures`.
+
+    **Arguments:**
+
+    - `postures`: (n, 25) observed angles [rad]; NaN where an angle was not observed.
+    - `template`: the coupling graph (rows of A and offsets c) to fit; default
+      `jaxhand.default_dynamics()`'s. Ignored when `candidates` is given.
+    - `candidates`: ``"wide"`` for `candidate_pairs()`, or a sequence of ``(dof_a, dof_b)``
+      pairs (slope-1 lines), instead of the template's graph.
+    - `sparsity`: λ >= 0, the L1 penalty on the gains (per posture, on the scale of partial
+      correlations; see the module docstring).
+    - `keep`: partial correlation at or above which a coupling counts as kept.
+    - `temperature`: T [N·m] > 0 of the returned energy (default `PRIOR_TEMPERATURE`).
+    - `em_steps`, `em_tol`: the most EM iterations, and the change of the mean log-likelihood
+      per posture below which EM stops (only with missing angles).
+    - `rtol`, `atol`, `max_steps`: the BFGS tolerances and step limit of each M-step.
+
+    **Returns:** a `PriorFit`. **Raises:** `ValueError` for postures of the wrong shape, with
+    inf, with an angle observed in no posture, or fewer postures than parameters (25 + 25 + m),
+    a bad temperature, sparsity or candidate, and a mean posture (θ₀) outside the joint limits.
+    """
+    from jaxhand.dynamics import default_dynamics
+
+    x = _check_postures(postures)
+    t = PRIOR_TEMPERATURE if temperature is None else float(temperature)
+    if not t > 0:
+        raise ValueError(f"temperature: expected a positive value, got {temperature}")
+    if not sparsity >= 0:
+        raise ValueError(f"sparsity: expected a non-negative value, got {sparsity}")
+    if isinstance(candidates, str):
+        if candidates != "wide":
+            raise ValueError(f"candidates: expected 'wide' or a sequence of DOF pairs, got {candidates!r}")
+        candidates = candidate_pairs()
+    if candidates is None and template is None:
+        template = default_dynamics()
+    missing = np.isnan(x)
+    mean = np.nanmean(x, axis=0)
+    filled = np.where(missing, mean, x)
+    # the data's precision diagonal: it scales the candidates' lines and the L1 weights
+    d = np.diag(np.linalg.inv(np.cov(filled.T, bias=True)))
+    rows, names, offset = _graph(template, candidates)
+    n, m = x.shape[0], rows.shape[0]
+    n_params = 2 * N_DOF + m
+    if n < n_params:
+        raise ValueError(f"postures: {n} postures cannot determine {n_params} parameters (25 stiffnesses, 25 means, {m} gains); give at least {n_params}")  # noqa: E501
+    var = np.maximum(np.var(filled, axis=0), 1e-8)
+    log_k = jnp.asarray(np.log(1.0 / var))
+    log_w = jnp.full(m, float(np.log(0.1 / np.mean(var))))
+    rows_j = jnp.asarray(rows)
+    x_j = jnp.asarray(x)
+    # the L1 weights: a row's off-diagonal share of P is w·|a_a a_b|; over sqrt(D_a D_b) of the
+    # data's precision diagonal it is on the scale of a partial correlation
+    a_i = [int(np.flatnonzero(r)[0]) for r in rows]
+    b_i = [int(np.flatnonzero(r)[-1]) for r in rows]
+    penalty = jnp.asarray(float(sparsity) * np.abs(rows[np.arange(m), a_i] * rows[np.arange(m), b_i]) / np.sqrt(d[a_i] * d[b_i])) if m else jnp.zeros(0)  # noqa: E501
+    converged, ll_prev, steps = True, -np.inf, 0
+    for steps in range(1, (em_steps if missing.any() else 1) + 1):  # noqa: B007
+        if missing.any():
+            precision = jnp.diag(jnp.exp(log_k)) + rows_j.T @ (jnp.exp(log_w)[:, None] * rows_j)
+            filled_j, scatter, ll = _e_step(x_j, jnp.asarray(mean), precision)
+            new_mean = np.asarray(jnp.mean(filled_j, axis=0))
+            # the scatter was taken about the old mean: move it to the new one
+            shift = new_mean - mean
+            scatter = np.asarray(scatter) - np.outer(shift, shift)
+            mean = new_mean
+            ll = float(ll)
+            if abs(ll - ll_prev) < em_tol * n:
+                break
+            ll_prev = ll
+        else:
+            d = x - mean
+            scatter = jnp.asarray(d.T @ d / n)
+        (log_k, log_w), ok, _ = _m_step(jnp.asarray(scatter), rows_j, penalty, log_k, log_w, rtol, atol, max_steps)
+        converged = converged and bool(ok)
+    else:
+        if missing.any():
+            converged = False
+    k, w = np.exp(np.asarray(log_k)), np.exp(np.asarray(log_w))
+    precision = np.diag(k) + rows.T @ (w[:, None] * rows)
+    prec_ll = jnp.asarray(precision)
+    _, _, ll = _e_step(x_j, jnp.asarray(mean), prec_ll)
+    a_idx = [int(np.flatnonzero(r)[0]) for r in rows]
+    b_idx = [int(np.flatnonzero(r)[-1]) for r in rows]
+    partial = np.array([-precision[a, b] / np.sqrt(precision[a, a] * precision[b, b]) for a, b in zip(a_idx, b_idx)])
+    kept = partial >= keep
+    report = tuple(CouplingReport(tuple(nm), float(t * wi), float(pc), bool(kp)) for nm, wi, pc, kp in zip(names, w, partial, kept))
+    sel = np.flatnonzero(kept) if candidates is not None else np.arange(m)
+    dyn = Dynamics(
+        jnp.asarray(t * k),
+        jnp.asarray(rows[sel]),
+        jnp.asarray(t * w[sel]),
+        jnp.asarray(offset[sel]),
+        pair_names=tuple(names[i] for i in sel) if names else (),
+    )
+    dyn = with_mean(dyn, mean)
+    lim = default_limits()
+    rest = np.asarray(dyn.rest)
+    outside = (rest < np.asarray(lim.lower)) | (rest > np.asarray(lim.upper))
+    if outside.any():
+        names_out = ", ".join(DOF_NAMES[i] for i in np.flatnonzero(outside))
+        raise ValueError(
+            f"fit_prior: the postures' mean (the springs' rest posture θ₀) lies outside the joint limits at {names_out}"
+        )
+    return PriorFit(dyn, t, np.asarray(mean), float(ll), report, converged, steps, n, int(missing.sum()))
+
+
+# --------------------------------------------------------------------------------------------
+# calibrate_dynamics
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Result of `calibrate_dynamics`.
+
+    **Fields:** `dynamics` (the calibrated `Dynamics`); `figures` (the figures fitted);
+    `model_values` (the prior's value of each, same order); `stiffness` ``{dof: K}`` and
+    `gains` ``{(dof_a, dof_b): W}`` of the fitted parameters; `converged`; `steps`.
+    """
+
+    dynamics: Dynamics
+    figures: tuple[PublishedFigure, ...]
+    model_values: tuple[float, ...]
+    stiffness: dict
+    gains: dict
+    converged: bool
+    steps: int
+
+
+def calibrate_dynamics(
+    template: Dynamics | None = None,
+    figures: Sequence[PublishedFigure] | None = None,
+    *,
+    free_stiffness: Sequence[str] = CALIBRATED_STIFFNESS_DOF,
+    free_gains: Sequence[tuple[str, str]] = CALIBRATED_GAIN_PAIRS,
+    tied_gains: dict | None = None,
+    temperature: float | None = None,
+    regularisation: float = 0.05,
+    start: Dynamics | None = None,
+    rtol: float = 1e-9,
+    max_steps: int = 500,
+) -> Calibration:
+    """Fit stiffnesses and gains so that the posture prior has the given published figures.
+
+    **Arguments:**
+
+    - `template`: the graph, starting values and mean posture (θ₀ is re-derived so that the
+      mean stays fixed); default `jaxhand.dynamics.calibration_template()`.
+    - `figures`: the figures; only those with ``fitted=True`` enter (default
+      `PUBLISHED_FIGURES`).
+    - `free_stiffness`: DOF names whose K is fitted.
+    - `free_gains`: ``(dof_a, dof_b)`` couplings of the template whose W is fitted.
+    - `tied_gains`: ``{pair: free_pair}``, couplings whose W equals that of a free one
+      (default `jaxhand.dynamics.TIED_GAIN_PAIRS`).
+    - `temperature`: T [N·m] (default `PRIOR_TEMPERATURE`).
+    - `regularisation`: weight of the pull of each fitted log parameter toward its start.
+    - `start`: optional `Dynamics` on the template's graph to start from (default the template).
+    - `rtol`, `max_steps`: Levenberg-Marquardt tolerance and step limit.
+
+    **Returns:** a `Calibration`. **Raises:** `ValueError` for an unknown DOF or pair, or no
+    fitted figure.
+    """
+    template = calibration_template() if template is None else template
+    figures = tuple(f for f in (PUBLISHED_FIGURES if figures is None else figures) if f.fitted)
+    if not figures:
+        raise ValueError("figures: none has fitted=True")
+    t = PRIOR_TEMPERATURE if temperature is None else float(temperature)
+    if not t > 0:
+        raise ValueError(f"temperature: expected a positive value, got {temperature}")
+    k_idx = np.array([DOF_NAMES.index(d) for d in free_stiffness], int)
+    pair_pos = {tuple(p): i for i, p in enumerate(template.pair_names)}
+    tied_gains = TIED_GAIN_PAIRS if tied_gains is None else tied_gains
+    free_gains = [tuple(p) for p in free_gains]
+    unknown = [p for p in [*free_gains, *tied_gains] if tuple(p) not in pair_pos]
+    unknown += [p for p in tied_gains.values() if tuple(p) not in free_gains]
+    if unknown:
+        raise ValueError(f"free_gains, tied_gains: pairs not in the template or not free: {unknown}")
+    w_idx = np.array([pair_pos[tuple(p)] for p in free_gains], int)
+    tie_idx = np.array([pair_pos[tuple(p)] for p in tied_gains], int)
+    tie_src = np.array([free_gains.index(tuple(q)) for q in tied_gains.values()], int)
+    mean = jnp.linalg.solve(template.hessian(), template.stiffness * template.rest + template.coupling.T @ (template.gains * template.offset))
+    y0 = jnp.concatenate([jnp.log(template.stiffness[k_idx]), jnp.log(template.gains[w_idx])])
+    start = y0 if start is None else jnp.concatenate([jnp.log(start.stiffness[k_idx]), jnp.log(start.gains[w_idx])])
+    targets = jnp.asarray([f.value for f in figures])
+    scales = jnp.asarray([f.tolerance for f in figures])
+    hinge = jnp.asarray([f.kind == "pc2_share" for f in figures])
+
+    def build(y):
+        k = template.stiffness.at[k_idx].set(jnp.exp(y[: len(k_idx)]))
+        log_w = y[len(k_idx):]
+        w = template.gains.at[w_idx].set(jnp.exp(log_w))
+        if len(tie_idx):
+            w = w.at[tie_idx].set(jnp.exp(log_w[tie_src]))
+        return with_mean(eqx.tree_at(lambda d: (d.stiffness, d.gains), template, (k, w)), mean)
+
+
+    def residuals(y, _):
+        dyn = build(y)
+        h = dyn.hessian()
+        chol = jnp.linalg.cholesky(h)
+        cov = t * jsl.cho_solve((chol, True), jnp.eye(N_DOF, dtype=h.dtype))
+        cov = 0.5 * (cov + cov.T)
+        vals = jnp.stack([figure_from_moments(f, mean, cov) for f in figures])
+        r = (vals - targets) / scales
+        r = jnp.where(hinge, jnp.minimum(r, 0.0), r)  # a lower bound: no residual above it
+        return jnp.concatenate([r, regularisation * (y - y0)])
+
+    sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=rtol, atol=rtol), start, max_steps=max_steps, throw=False)
+    dyn = build(sol.value)
+    vals = tuple(float(v) for v in implied_figures(dyn, figures, t))
+    stiffness = {DOF_NAMES[i]: float(dyn.stiffness[i]) for i in k_idx}
+    gains = {tuple(template.pair_names[i]): float(dyn.gains[i]) for i in w_idx}
+    return Calibration(dyn, figures, vals, stiffness, gains, bool(sol.result == optx.RESULTS.successful), int(sol.stats["num_steps"]))

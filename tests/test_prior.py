@@ -1,0 +1,202 @@
+"""The energy as a Gaussian posture prior (jaxhand.prior), its fit from postures alone and its
+calibration to published figures (jaxhand.fitting.prior_fit)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.stats
+
+import jaxhand as jh
+from jaxhand import prior
+from jaxhand.dynamics import PRIOR_TEMPERATURE, PUBLISHED_FIGURES, handset_dynamics
+from jaxhand.fitting.prior_fit import calibrate_dynamics, candidate_pairs, fit_prior
+from jaxhand.skeleton import DOF_NAMES
+
+
+@pytest.fixture(scope="module")
+def dyn():
+    return jh.default_dynamics()
+
+
+@pytest.fixture(scope="module")
+def samples(dyn):
+    return np.asarray(jh.sample_prior(jax.random.key(1), dyn, 500))
+
+
+def test_covariance_is_temperature_times_inverse_hessian_and_samples_follow_it(dyn):
+    cov = np.asarray(jh.posture_covariance(dyn, 0.3))
+    np.testing.assert_allclose(cov, 0.3 * np.linalg.inv(np.asarray(dyn.hessian())), rtol=1e-10, atol=1e-14)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    np.testing.assert_allclose(np.asarray(jh.posture_covariance(dyn)), cov / 0.3 * PRIOR_TEMPERATURE, rtol=1e-12)
+    x = np.asarray(jh.sample_prior(jax.random.key(0), dyn, 20000, temperature=0.3))
+    np.testing.assert_allclose(x.mean(0), np.asarray(prior.prior_mean(dyn)), atol=4 * np.sqrt(cov.diagonal().max() / 20000))
+    emp = np.cov(x.T)
+    assert np.abs(emp - cov).max() < 0.05 * cov.diagonal().max()
+    # the mean is the natural posture under no input, which the calibrated energy's springs rest at
+    np.testing.assert_allclose(np.asarray(prior.prior_mean(dyn)), np.asarray(jh.natural_posture(dyn, jnp.zeros(25))), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(prior.prior_mean(dyn)), np.asarray(dyn.rest), atol=1e-10)
+
+
+def test_complete_posture_is_exactly_the_conditional_mean(dyn):
+    """The Gaussian identity Σ_fk Σ_kk⁻¹ = −H_ff⁻¹ H_fk: completion = conditional mean, any T."""
+    rng = np.random.default_rng(0)
+    tilted = eqx.tree_at(lambda d: d.rest, handset_dynamics(), jnp.asarray(rng.uniform(0.0, 0.15, 25)))
+    for d in (dyn, tilted):
+        mu = np.asarray(prior.prior_mean(d))
+        for temperature in (0.05, 2.0):
+            cov = np.asarray(jh.posture_covariance(d, temperature))
+            for _ in range(3):
+                k = rng.random(25) < 0.4
+                f = ~k
+                values = rng.uniform(-0.3, 1.0, 25)
+                want = mu[f] + cov[np.ix_(f, k)] @ np.linalg.solve(cov[np.ix_(k, k)], values[k] - mu[k])
+                got = np.asarray(jh.complete_posture(d, jnp.asarray(k), jnp.asarray(np.where(k, values, np.nan))))
+                np.testing.assert_allclose(got[f], want, atol=1e-10)
+                mean, ccov = prior.conditional_posture(d, jnp.asarray(k), jnp.asarray(values), temperature=temperature)
+                np.testing.assert_allclose(np.asarray(mean), got, atol=1e-10)
+                schur = cov[np.ix_(f, f)] - cov[np.ix_(f, k)] @ np.linalg.solve(cov[np.ix_(k, k)], cov[np.ix_(k, f)])
+                np.testing.assert_allclose(np.asarray(ccov)[np.ix_(f, f)], schur, atol=1e-10)
+                assert np.all(np.asarray(ccov)[k] == 0)
+
+
+def test_conditional_posture_one_compilation_batches_and_float32(dyn):
+    fn = jax.jit(lambda m, v: prior.conditional_posture(dyn, m, v))
+    rng = np.random.default_rng(1)
+    masks = rng.random((4, 25)) < 0.5
+    values = rng.normal(size=(4, 25)) * 0.3
+    mean, cov = fn(jnp.asarray(masks), jnp.asarray(values))
+    assert mean.shape == (4, 25) and cov.shape == (4, 25, 25)
+    fn(jnp.asarray(~masks), jnp.asarray(values))
+    assert fn._cache_size() == 1
+    m32, c32 = prior.conditional_posture(jh.default_dynamics(jnp.float32), jnp.asarray(masks), jnp.asarray(values, jnp.float32))
+    assert m32.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(m32), np.asarray(mean), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(c32), np.asarray(cov), atol=1e-4)
+
+
+def test_log_prior_is_the_gaussian_and_its_marginal_for_missing_angles(dyn, samples):
+    mu = np.asarray(prior.prior_mean(dyn))
+    cov = np.asarray(jh.posture_covariance(dyn))
+    x = samples[:5].copy()
+    np.testing.assert_allclose(np.asarray(jh.log_prior(dyn, jnp.asarray(x))), scipy.stats.multivariate_normal(mu, cov).logpdf(x), rtol=1e-10)
+    x[0, [3, 7, 20]] = np.nan
+    x[1, :] = np.nan
+    got = np.asarray(jh.log_prior(dyn, jnp.asarray(x)))
+    o = ~np.isnan(x[0])
+    np.testing.assert_allclose(got[0], scipy.stats.multivariate_normal(mu[o], cov[np.ix_(o, o)]).logpdf(x[0, o]), rtol=1e-10)
+    assert got[1] == 0.0
+    assert np.isfinite(got).all()
+
+
+def test_log_prior_gradients_match_finite_differences(dyn, samples):
+    rng = np.random.default_rng(2)
+    theta = jnp.asarray(samples[0])
+    for direction, fn, x0 in (
+        (rng.normal(size=25), lambda t: jh.log_prior(dyn, t), theta),
+        (rng.normal(size=25), lambda k: jh.log_prior(eqx.tree_at(lambda d: d.stiffness, dyn, k), theta), dyn.stiffness),
+        (rng.normal(size=25), lambda t: jh.log_prior(dyn, t), jnp.zeros(25)),
+    ):
+        d = jnp.asarray(direction) * 1e-3 * (1 + jnp.abs(x0))
+        _, jvp = jax.jvp(fn, (x0,), (d,))
+        fd = (fn(x0 + 1e-4 * d) - fn(x0 - 1e-4 * d)) / 2e-4
+        np.testing.assert_allclose(float(jvp), float(fd), rtol=1e-6, atol=1e-8)
+
+
+def test_bad_input(dyn):
+    with pytest.raises(ValueError, match="temperature: expected a positive value, got 0"):
+        jh.posture_covariance(dyn, 0.0)
+    with pytest.raises(Exception, match="temperature must be positive"):
+        jax.jit(lambda t: jh.posture_covariance(dyn, t))(-1.0)
+    with pytest.raises(ValueError, match="n: expected a positive number of postures"):
+        jh.sample_prior(jax.random.key(0), dyn, 0)
+    bad_rest = eqx.tree_at(lambda d: d.rest, dyn, dyn.rest.at[DOF_NAMES.index("I3x")].set(3.0))
+    with pytest.raises(ValueError, match="rest posture lies outside the joint limits .* at I3x"):
+        jh.posture_covariance(bad_rest)
+    with pytest.raises(Exception, match="rest posture lies outside the joint limits"):
+        jax.jit(lambda r: jh.posture_covariance(eqx.tree_at(lambda d: d.rest, dyn, r)))(bad_rest.rest)
+    bad_k = eqx.tree_at(lambda d: d.stiffness, dyn, dyn.stiffness.at[0].set(-1.0))
+    with pytest.raises(Exception, match="stiffness must be positive"):
+        jh.posture_covariance(bad_k)
+    with pytest.raises(ValueError, match=r"theta: expected shape \(\*batch, 25\)"):
+        jh.log_prior(dyn, jnp.zeros(24))
+    with pytest.raises(Exception, match="known_values contains NaN"):
+        prior.conditional_posture(dyn, jnp.ones(25, bool), jnp.full(25, jnp.nan))
+    with pytest.raises(ValueError, match="40 postures cannot determine 71 parameters"):
+        fit_prior(np.random.default_rng(0).normal(size=(40, 25)))
+    with pytest.raises(ValueError, match="postures: expected shape"):
+        fit_prior(np.zeros((600, 24)))
+    with pytest.raises(ValueError, match="no posture observes T1z"):
+        fit_prior(np.where(np.arange(25) == 1, np.nan, np.random.default_rng(0).normal(size=(600, 25))))
+    with pytest.raises(ValueError, match="postures: angle I1x does not vary"):
+        fit_prior(np.where(np.arange(25) == 5, 0.0, np.random.default_rng(0).normal(size=(600, 25))))
+    with pytest.raises(ValueError, match="candidates: expected 'wide'"):
+        fit_prior(np.random.default_rng(0).normal(size=(600, 25)), candidates="all")
+
+
+def _relative(fit, truth):
+    return (np.abs(np.asarray(fit.dynamics.stiffness) / np.asarray(truth.stiffness) - 1),
+            np.abs(np.asarray(fit.dynamics.gains) / np.asarray(truth.gains) - 1))
+
+
+def test_fit_prior_recovers_the_energy_from_500_postures(dyn, samples):
+    """Synthetic acceptance: K and W within 10% (median over all 46), completions of held-out
+    postures within 1 degree RMS of the true energy's."""
+    fit = fit_prior(samples, dyn)
+    assert fit.converged and fit.n_postures == 500
+    rk, rw = _relative(fit, dyn)
+    assert np.median(np.concatenate([rk, rw])) < 0.10, (np.median(rk), np.median(rw))
+    held = np.asarray(jh.sample_prior(jax.random.key(7), dyn, 200))
+    known = jnp.asarray([d[0] in "TM" for d in DOF_NAMES])
+    mask = jnp.broadcast_to(known, held.shape)
+    a = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held)))
+    b = np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    assert np.degrees(np.sqrt(np.mean((a - b) ** 2))) < 1.0
+    np.testing.assert_allclose(fit.mean, samples.mean(0), atol=1e-12)
+
+
+def test_fit_prior_wide_graph_finds_the_strong_couplings_only(dyn, samples):
+    fit = fit_prior(samples, candidates="wide", sparsity=0.02)
+    assert len(fit.couplings) == len(candidate_pairs())
+    p = np.asarray(prior.posture_precision(dyn))
+    strong = {(DOF_NAMES[a], DOF_NAMES[b]) for a in range(25) for b in range(a + 1, 25) if -p[a, b] / np.sqrt(p[a, a] * p[b, b]) > 0.15}
+    found = {c.pair for c in fit.couplings if c.partial_correlation > 0.15}
+    # every strong coupling is found; slope-1 candidates cannot represent the DIP lines (slope
+    # 37/55) of springs this soft exactly, which leaves at most a neighbouring DIP pair spurious
+    # (benchmarks/results/prior.md lists them)
+    assert strong and strong <= found
+    assert all(a[1:] == b[1:] == "4x" for a, b in found - strong) and len(found - strong) <= 1
+    assert set(fit.kept_pairs()) >= strong
+    assert fit.dynamics.n_couplings == len(fit.kept_pairs())
+
+
+def test_fit_prior_with_missing_angles_by_em(dyn, samples):
+    x = samples.copy()
+    x[np.random.default_rng(3).random(x.shape) < 0.1] = np.nan
+    fit = fit_prior(x, dyn)
+    assert fit.converged and fit.n_missing == int(np.isnan(x).sum()) and fit.em_steps > 1
+    full = fit_prior(samples, dyn)
+    # the marginal likelihood of what was observed, at the fit, beats that at the complete-data fit
+    assert fit.log_likelihood >= float(jnp.sum(jh.log_prior(full.dynamics, jnp.asarray(x), temperature=full.temperature))) - 1e-6
+    rk, rw = _relative(fit, dyn)
+    assert np.median(np.concatenate([rk, rw])) < 0.15
+
+
+def test_default_dynamics_has_the_published_figures(dyn):
+    """The calibrated default meets each fitted figure within its tolerance; the hand-set one
+    does not."""
+    fitted = [f for f in PUBLISHED_FIGURES if f.fitted]
+    got = np.asarray(prior.implied_figures(dyn, fitted))
+    z = np.abs(got - np.array([f.value for f in fitted])) / np.array([f.tolerance for f in fitted])
+    assert np.all(z < 1.0), [(f.kind, f.dofs, v) for f, v, zz in zip(fitted, got, z) if zz >= 1]
+    old = np.asarray(prior.implied_figures(handset_dynamics(), fitted))
+    assert np.mean(np.abs(old - np.array([f.value for f in fitted])) / np.array([f.tolerance for f in fitted]) < 1.0) < 0.5
+
+
+@pytest.mark.slow
+def test_calibration_reproduces_the_stored_default(dyn):
+    cal = calibrate_dynamics()
+    assert cal.converged
+    np.testing.assert_allclose(np.asarray(cal.dynamics.stiffness), np.asarray(dyn.stiffness), rtol=2e-3)
+    np.testing.assert_allclose(np.asarray(cal.dynamics.gains), np.asarray(dyn.gains), rtol=2e-3)
