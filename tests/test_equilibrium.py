@@ -1,3 +1,5 @@
+"""(The paper's equation (7) with θ₀ = 0: these tests use `handset_dynamics()`, whose springs rest at 0; the calibrated default rests at a curled posture, tests/test_prior.py.)"""
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -11,7 +13,7 @@ from jaxhand.skeleton import DOF_NAMES
 
 @pytest.fixture(scope="module")
 def dyn():
-    d = jh.default_dynamics()
+    d = jh.handset_dynamics()
     # a nonzero intercept on every line exercises c as well
     return eqx.tree_at(lambda d: d.offset, d, jnp.linspace(-0.05, 0.05, d.n_couplings))
 
@@ -32,7 +34,7 @@ def test_natural_posture_solves_equation_7(dyn):
 
 
 def test_inner_force_is_minus_energy_gradient_and_paper_form_at_zero_offset():
-    dyn = jh.default_dynamics()
+    dyn = jh.handset_dynamics()
     theta = jnp.asarray(np.random.default_rng(1).normal(size=25))
     np.testing.assert_allclose(np.asarray(jh.dynamics.inner_force(dyn, theta)), -np.asarray(jax.grad(jh.inner_energy, 1)(dyn, theta)), atol=1e-12)
     a, w = np.asarray(dyn.coupling), np.asarray(dyn.gains)
@@ -64,7 +66,7 @@ def test_complete_posture_one_compilation_for_any_mask(dyn):
 
 
 def test_single_input_moves_coupled_dofs_with_signs_of_A():
-    dyn = jh.default_dynamics()  # lines through the origin with positive slopes
+    dyn = jh.handset_dynamics()  # lines through the origin with positive slopes
     for name in ("M2x", "I3x", "T2x"):
         theta = np.asarray(jh.natural_posture(dyn, jh.direct_inputs({name: 1.0})))
         i = jh.dof_index(name)
@@ -88,7 +90,7 @@ def _kkt_violation(h, b, theta, lo, hi, known=None):
 
 
 def test_limits_respected_and_box_minimum_is_exact():
-    dyn = jh.default_dynamics()
+    dyn = jh.handset_dynamics()
     limits = jh.default_limits()
     lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
     rng = np.random.default_rng(4)
@@ -120,7 +122,7 @@ def test_inactive_limits_change_nothing(dyn):
 
 
 def test_complete_posture_with_limits_holds_known_even_outside_limits():
-    dyn, limits = jh.default_dynamics(), jh.default_limits()
+    dyn, limits = jh.handset_dynamics(), jh.default_limits()
     mask, values = jh.known_angles({"M2x": 1.55, "M3x": 1.7, "I2x": -0.7})  # I2x beyond its -30 deg
     theta = np.asarray(jh.complete_posture(dyn, mask, values, limits=limits))
     m = np.asarray(mask)
@@ -270,7 +272,7 @@ def test_jvp_under_vmap_and_jit_keeps_the_batch_axis(dyn):
 
 def test_float32_agrees_with_float64():
     tau = np.random.default_rng(7).normal(size=(16, 25))
-    d64, d32 = jh.default_dynamics(jnp.float64), jh.default_dynamics(jnp.float32)
+    d64, d32 = jh.handset_dynamics(jnp.float64), jh.handset_dynamics(jnp.float32)
     lim64, lim32 = jh.default_limits(jnp.float64), jh.default_limits(jnp.float32)
     a = jh.natural_posture(d32, jnp.asarray(tau, jnp.float32))
     assert a.dtype == jnp.float32
@@ -283,7 +285,7 @@ def test_float32_agrees_with_float64():
 
 
 def test_bad_input():
-    dyn = jh.default_dynamics()
+    dyn = jh.handset_dynamics()
     with pytest.raises(ValueError, match=r"tau_hat: expected shape \(\*batch, 25\), got \(3, 24\)"):
         jh.natural_posture(dyn, jnp.zeros((3, 24)))
     with pytest.raises(Exception, match="tau_hat contains NaN or inf"):
@@ -316,7 +318,7 @@ def test_bad_input():
 def test_rest_posture_of_the_springs():
     """θ₀ moves the springs' zero: zero reproduces the paper; the natural posture under no input
     is θ₀ itself when θ₀ satisfies every coupling line, and always the energy's minimum."""
-    dyn = jh.default_dynamics()
+    dyn = jh.handset_dynamics()
     np.testing.assert_array_equal(np.asarray(dyn.rest), np.zeros(25))
     rng = np.random.default_rng(3)
     tau = jnp.asarray(rng.normal(size=25))

@@ -1,0 +1,211 @@
+"""The energy as a posture prior: published figures against the calibrated model, completion of
+partial postures against the naive baselines, and the fit from postures alone.
+
+1. Every figure of `jaxhand.dynamics.PUBLISHED_FIGURES` beside the value implied by the
+   calibrated `default_dynamics()` and by the hand-set energy (`handset_dynamics()`).
+2. The paper's case, thumb and middle finger known: the index, ring and little finger
+   completed by `complete_posture` with the calibrated energy, with the hand-set one, and by two
+   baselines, the rest pose (unknown angles 0) and copying the middle finger's MCP/PIP/DIP
+   flexions onto the other three. Mean vertex error [mm] of `default_hand()` posed with the
+   completion against the truth, and RMS error of the completed angles [deg], on (a) 500
+   postures drawn from the calibrated prior and (b) real hand postures that nobody here made:
+   the relaxed, pinch and point hand poses of Meta's Immersive Web Emulation Runtime (IWER,
+   MIT licence; 25 WebXR joint poses of a left hand captured by hand tracking), read as our 25
+   angles by a least-squares fit of the default (mirrored) skeleton, scale and placement to
+   their 25 joint positions. The angles are stored below (IWER_POSTURES_DEG) with their fit
+   residual; ``--iwer DIR`` refits them from the files ``{relaxed,pinch,point}.ts`` of
+   ``packages/iwer/src/device/configs/hand/``.
+3. `fit_prior` on 500 postures drawn from the calibrated prior: median relative error of K and
+   W, couplings found by the wide candidate graph, held-out completions against the truth's;
+   the fit's wall time (compile apart).
+
+Run: ``python benchmarks/prior.py`` (CPU, float64); ``--calibrate`` reruns the calibration and
+prints the numbers stored in jaxhand/dynamics.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxhand as jh  # noqa: E402
+from benchmarks._common import write_results  # noqa: E402
+from jaxhand import prior  # noqa: E402
+from jaxhand.dynamics import PUBLISHED_FIGURES, handset_dynamics  # noqa: E402
+from jaxhand.fitting.prior_fit import calibrate_dynamics, fit_prior  # noqa: E402
+from jaxhand.skeleton import DOF_NAMES, KEYPOINT_NAMES, WEBXR_JOINT_NAMES  # noqa: E402
+
+# Our 25 angles [deg] fitted to IWER's captured hand poses (mirrored to a right hand), see the
+# module docstring; `fit_mm` is the mean joint-position residual of that fit (the captured
+# hand's proportions differ from ours).
+IWER_POSTURES_DEG = {
+    "relaxed": dict(fit_mm=4.55, theta=[
+        -13.0, 7.2, 15.0, 0.8, 11.7, -0.1, -2.6, -9.5, 14.0, 7.7, -0.8, -5.7, 1.8, 17.0, 9.1,
+        -1.4, -10.2, -1.3, 15.2, 5.0, -2.3, -13.0, 7.0, 21.0, 1.3]),
+    "pinch": dict(fit_mm=4.82, theta=[
+        28.5, -21.2, 11.9, 1.5, 5.9, -5.0, 61.9, -20.0, 41.8, 7.3, -2.8, 19.5, -6.2, 17.7, 8.8,
+        -0.8, -3.7, -7.9, 22.3, 2.9, 3.1, -22.0, 2.1, 26.6, 0.0]),
+    "point": dict(fit_mm=4.87, theta=[
+        -20.0, 17.9, 18.2, -4.3, -5.4, 1.7, 1.7, -4.2, 5.0, 1.1, -0.4, 62.9, 1.9, 92.5, 46.2,
+        -1.2, 73.7, -3.2, 95.1, 43.9, -1.7, 77.1, 10.5, 99.1, 38.4]),
+}
+
+KNOWN = np.array([d[0] in "TM" for d in DOF_NAMES])
+
+
+def iwer_angles(folder: Path) -> dict:
+    """Refit IWER_POSTURES_DEG from the IWER pose files in `folder` (scipy least squares)."""
+    import scipy.optimize as so
+    from scipy.spatial.transform import Rotation
+
+    skel = jh.default_skeleton()
+    lim = jh.default_limits()
+    lo, hi = np.asarray(lim.lower), np.asarray(lim.upper)
+    kp = jax.jit(lambda th: jh.forward_kinematics(skel, th).keypoints)
+    out = {}
+    for name in ("relaxed", "pinch", "point"):
+        txt = (folder / f"{name}.ts").read_text()
+        pts = []
+        for joint in WEBXR_JOINT_NAMES:
+            i = txt.index((f"'{joint}'" if "-" in joint else joint) + ": {")
+            j = txt.index("offsetMatrix: [", i)
+            vals = [float(v) for v in txt[j + 15 : txt.index("]", j)].replace("\n", " ").split(",") if v.strip()]
+            pts.append(np.array(vals).reshape(4, 4).T[:3, 3] * np.array([-1.0, 1.0, 1.0]))  # left → right
+        target = np.stack(pts)
+        fk0 = np.asarray(kp(jnp.zeros(25)))
+        palm = [KEYPOINT_NAMES.index(n) for n in ("W", "I1", "M1", "R1", "L1", "I2", "M2", "R2", "L2")]
+        a, b = fk0[palm] - fk0[palm].mean(0), target[palm] - target[palm].mean(0)
+        u, _, vt = np.linalg.svd(b.T @ a)
+        r0 = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
+        s0 = np.sqrt((b**2).sum() / (a**2).sum())
+        x0 = np.concatenate([np.clip(np.zeros(25), lo + 1e-6, hi - 1e-6), Rotation.from_matrix(r0).as_rotvec(),
+                             target[palm].mean(0) - s0 * r0 @ fk0[palm].mean(0), [np.log(s0)]])
+
+        def res(x, target=target):
+            rot = Rotation.from_rotvec(x[25:28]).as_matrix()
+            pred = np.exp(x[31]) * np.asarray(kp(jnp.asarray(x[:25]))) @ rot.T + x[28:31]
+            return np.concatenate([(pred - target).ravel(), 1e-3 * x[:25]])
+
+        sol = so.least_squares(res, x0, bounds=(np.r_[lo, [-np.inf] * 7], np.r_[hi, [np.inf] * 7]))
+        err = np.linalg.norm(res(sol.x)[:75].reshape(25, 3), axis=1)
+        out[name] = dict(fit_mm=round(float(err.mean() * 1e3), 2), theta=[round(float(v), 1) for v in np.degrees(sol.x[:25])])
+    return out
+
+
+def copy_middle(theta: np.ndarray) -> np.ndarray:
+    out = np.where(KNOWN, theta, 0.0)
+    for f in "IRL":
+        for lvl in ("2x", "3x", "4x"):
+            out[..., DOF_NAMES.index(f + lvl)] = theta[..., DOF_NAMES.index("M" + lvl)]
+    return out
+
+
+def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
+    theta = np.atleast_2d(theta)
+    mask = jnp.broadcast_to(jnp.asarray(KNOWN), theta.shape)
+    preds = {
+        "complete_posture, calibrated default": np.asarray(jh.complete_posture(jh.default_dynamics(), mask, jnp.asarray(theta))),
+        "complete_posture, hand-set energy": np.asarray(jh.complete_posture(handset_dynamics(), mask, jnp.asarray(theta))),
+        "baseline: rest (unknown angles 0)": np.where(KNOWN, theta, 0.0),
+        "baseline: copy the middle finger's flexions": copy_middle(theta),
+    }
+    truth = np.asarray(hand.posed_vertices(jnp.asarray(theta)))
+    rows = []
+    for what, p in preds.items():
+        err = np.linalg.norm(np.asarray(hand.posed_vertices(jnp.asarray(p))) - truth, axis=-1).mean()
+        rms = np.degrees(np.sqrt(np.mean((p - theta)[:, ~KNOWN] ** 2)))
+        rows.append({"case": case, "prediction": what, "vertex_mm": round(float(err * 1e3), 2), "angle_rms_deg": round(float(rms), 2)})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--calibrate", action="store_true", help="rerun calibrate_dynamics and print the stored numbers")
+    parser.add_argument("--iwer", type=Path, help="folder of IWER's relaxed/pinch/point.ts to refit the real postures")
+    args = parser.parse_args()
+    if args.calibrate:
+        t0 = time.perf_counter()
+        cal = calibrate_dynamics()
+        print(f"calibration: converged={cal.converged}, {cal.steps} steps, {time.perf_counter() - t0:.1f} s")
+        print("_CALIBRATED_K =", {k: float(f"{v:.4g}") for k, v in cal.stiffness.items()})
+        print("_CALIBRATED_W =", {k: float(f"{v:.4g}") for k, v in cal.gains.items()})
+    postures = iwer_angles(args.iwer) if args.iwer else IWER_POSTURES_DEG
+    if args.iwer:
+        print(postures)
+
+    dyn, old = jh.default_dynamics(), handset_dynamics()
+    figure_rows = []
+    for f in PUBLISHED_FIGURES:
+        figure_rows.append({
+            "figure": f.kind, "dofs": " ".join(f.dofs) if len(f.dofs) <= 3 else f"{len(f.dofs)} DOF",
+            "published": round(f.value, 3), "calibrated": round(float(prior.implied_figure(dyn, f)), 3),
+            "hand-set": round(float(prior.implied_figure(old, f)), 3), "fitted": f.fitted,
+            "source": f.source.split(",")[0] + " " + f.source.split("(")[1].split(")")[0],
+        })
+
+    hand = jh.default_hand()
+    samples = np.asarray(jh.sample_prior(jax.random.key(0), dyn, 500))
+    completion = completion_rows("500 postures from the calibrated prior", samples, hand)
+    for name, rec in postures.items():
+        completion += completion_rows(f"IWER {name} hand (fit {rec['fit_mm']} mm)", np.radians(np.array(rec["theta"])), hand)
+
+    fit_samples = np.asarray(jh.sample_prior(jax.random.key(1), dyn, 500))
+    fit_prior(fit_samples[:100].repeat(5, axis=0), dyn)  # compile
+    t0 = time.perf_counter()
+    fit = fit_prior(fit_samples, dyn)
+    fit_s = time.perf_counter() - t0
+    wide = fit_prior(fit_samples, candidates="wide", sparsity=0.02)
+    p = np.asarray(prior.posture_precision(dyn))
+    true_pc = {(DOF_NAMES[a], DOF_NAMES[b]): -p[a, b] / np.sqrt(p[a, a] * p[b, b]) for a in range(25) for b in range(a + 1, 25)}
+    strong = {k for k, v in true_pc.items() if v > 0.15}
+    found = {c.pair for c in wide.couplings if c.partial_correlation > 0.15}
+    rk = np.abs(np.asarray(fit.dynamics.stiffness) / np.asarray(dyn.stiffness) - 1)
+    rw = np.abs(np.asarray(fit.dynamics.gains) / np.asarray(dyn.gains) - 1)
+    held = np.asarray(jh.sample_prior(jax.random.key(7), dyn, 200))
+    mask = jnp.broadcast_to(jnp.asarray(KNOWN), held.shape)
+    diff = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held))) - np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    fit_rows = [{
+        "postures": 500, "median |K/K_true - 1|": round(float(np.median(rk)), 3), "median |W/W_true - 1|": round(float(np.median(rw)), 3),
+        "median over K and W": round(float(np.median(np.r_[rk, rw])), 3),
+        "held-out completion vs truth's (deg RMS)": round(float(np.degrees(np.sqrt(np.mean(diff**2)))), 3),
+        "fit wall time (s, compiled)": round(fit_s, 2), "converged": fit.converged,
+        "wide graph: strong couplings (partial > 0.15) found": f"{len(strong & found)}/{len(strong)}",
+        "false strong couplings": ", ".join("-".join(k) for k in sorted(found - strong)) or "none",
+    }]
+    weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])
+    notes = (
+        "## Completion (thumb and middle finger known)\n\n" + _md(completion)
+        + "\n## fit_prior on 500 postures drawn from the calibrated prior\n\n" + _md(fit_rows)
+        + "\nWeaker couplings of the wide fit (fitted partial correlation 0.05-0.15; true value beside): "
+        + ", ".join(f"{'-'.join(pr)} {pc:.2f} (true {tv:.2f})" for pr, pc, tv in weak) + ".\n"
+        + "\nThe first table: each published figure (source in jaxhand/dynamics.py) against the prior of the calibrated "
+        "and of the hand-set energy at T = PRIOR_TEMPERATURE. 'fitted' figures were calibration targets; the others are checks. "
+        "The individuation index (Hager-Ross & Schieber 2000, instructed single-finger movement) is far from what a prior of "
+        "daily-use correlations implies: a single energy cannot give both correlations of 0.8 in grasping and 2-10% enslaving "
+        "in instructed movement, since both are read from the same H^-1.\n"
+    )
+    write_results("prior", figure_rows, title="Posture prior: published figures, completion, fit from postures", notes=notes,
+                  extra={"completion": completion, "fit": fit_rows, "iwer_postures_deg": postures})
+    print(_md(figure_rows))
+    print(notes)
+
+
+def _md(rows):
+    from benchmarks._common import markdown_table
+
+    return markdown_table(rows)
+
+
+if __name__ == "__main__":
+    main()
