@@ -174,7 +174,8 @@ def main() -> None:
     rw = np.abs(np.asarray(fit.dynamics.gains) / np.asarray(dyn.gains) - 1)
     held = np.asarray(jh.sample_prior(jax.random.key(7), dyn, 200))
     mask = jnp.broadcast_to(jnp.asarray(KNOWN), held.shape)
-    diff = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held))) - np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    diff = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held)))
+    diff = diff - np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
     fit_rows = [{
         "postures": 500, "median |K/K_true - 1|": round(float(np.median(rk)), 3), "median |W/W_true - 1|": round(float(np.median(rw)), 3),
         "median over K and W": round(float(np.median(np.r_[rk, rw])), 3),
@@ -183,7 +184,7 @@ def main() -> None:
         "wide graph: strong couplings (partial > 0.15) found": f"{len(strong & found)}/{len(strong)}",
         "false strong couplings": ", ".join("-".join(k) for k in sorted(found - strong)) or "none",
     }]
-    weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])
+    weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])  # noqa: E501
     notes = (
         "## Completion (thumb and middle finger known)\n\n" + _md(completion)
         + "\n## fit_prior on 500 postures drawn from the calibrated prior\n\n" + _md(fit_rows)

@@ -1,4 +1,5 @@
-"""(The paper's equation (7) with θ₀ = 0: these tests use `handset_dynamics()`, whose springs rest at 0; the calibrated default rests at a curled posture, tests/test_prior.py.)"""
+"""The paper's equation (7) with θ₀ = 0: these tests use `handset_dynamics()`, whose springs rest
+at 0 (the calibrated default rests at a curled posture: tests/test_prior.py)."""
 
 import equinox as eqx
 import jax
