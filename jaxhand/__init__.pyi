@@ -46,6 +46,10 @@ from .kinematics import Kinematics as Kinematics
 from .kinematics import forward_kinematics as forward_kinematics
 from .limits import JointLimits as JointLimits
 from .limits import default_limits as default_limits
+from .prior import conditional_posture as conditional_posture
+from .prior import log_prior as log_prior
+from .prior import posture_covariance as posture_covariance
+from .prior import sample_prior as sample_prior
 from .silhouette import soft_silhouette as soft_silhouette
 from .skeleton import DOF_NAMES as DOF_NAMES
 from .skeleton import Skeleton as Skeleton
