@@ -174,7 +174,7 @@ def check_jvp(f, args, seed, n_dirs=2, eps=1e-6, rtol=1e-6, atol=1e-8):
         np.testing.assert_allclose(lhs, rhs, rtol=1e-9, atol=1e-12)
 
 
-_TEMPLATE = jh.default_dynamics()
+_TEMPLATE = jh.handset_dynamics()
 _MASK, _VALUES = jh.known_angles({"M2x": 0.6, "T3x": 0.3})
 _LIMITS = jh.default_limits()
 
@@ -214,10 +214,10 @@ def test_gradients_match_finite_differences(dyn, point):
     d = eqx.tree_at(lambda d: d.rest, dyn, jnp.asarray(rng.uniform(0.0, 0.3, 25)))
     tau = jnp.asarray(rng.normal(size=(3, 25)) * 1.5)
     if point == "zero":
-        d, tau = jh.default_dynamics(), jnp.zeros((3, 25))
+        d, tau = jh.handset_dynamics(), jnp.zeros((3, 25))
         np.testing.assert_array_equal(np.asarray(jh.natural_posture(d, tau)), 0.0)
     if point == "on_limits":
-        d = jh.default_dynamics()
+        d = jh.handset_dynamics()
         at_zero = np.asarray(_LIMITS.lower) == 0
         tau = jnp.asarray(np.where(at_zero, -0.5, 0.0) * np.ones((3, 1)))
         theta = np.asarray(jh.natural_posture(d, tau, limits=_LIMITS))
@@ -244,7 +244,7 @@ def test_weighted_natural_posture_and_its_structured_jvp(dyn):
     want = np.linalg.solve(h, (np.asarray(tau) + np.asarray(q)[:, None] * bias).T).T
     np.testing.assert_allclose(np.asarray(weighted(d, tau, q)), want, atol=1e-12)
     check_jvp(_weighted, (_leaves(d), tau, q), seed=3)
-    check_jvp(_weighted, (_leaves(jh.default_dynamics()), jnp.zeros((6, 25)), jnp.zeros(6)), seed=4)
+    check_jvp(_weighted, (_leaves(jh.handset_dynamics()), jnp.zeros((6, 25)), jnp.zeros(6)), seed=4)
 
 
 def test_jvp_under_vmap_and_jit_keeps_the_batch_axis(dyn):

@@ -15,7 +15,7 @@ import optimistix as optx
 import pytest
 from jax.test_util import check_grads
 
-from jaxhand.dynamics import default_dynamics
+from jaxhand.dynamics import handset_dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
 from jaxhand.fitting.fit import fit_dynamics, fit_dynamics_batch
 from jaxhand.fitting.parametrisation import DynamicsParametrisation
@@ -36,7 +36,7 @@ N = 200  # postures per data set (one compilation serves every test with this sh
 
 @pytest.fixture(scope="module")
 def ref():
-    return default_dynamics()
+    return handset_dynamics()
 
 
 @pytest.fixture(scope="module")
@@ -317,11 +317,11 @@ _BATCH_SCRIPT = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp, numpy as np
-    from jaxhand.dynamics import default_dynamics
+    from jaxhand.dynamics import handset_dynamics
     from jaxhand.equilibrium import complete_posture
     from jaxhand.fitting import PostureData, fit_dynamics, fit_dynamics_batch, sample_dynamics, sample_postures
     assert len(jax.devices()) == 4
-    ref = default_dynamics()
+    ref = handset_dynamics()
     subjects = [sample_dynamics(ref, jax.random.key(20 + i), slope_spread=0.0) for i in range(8)]
     known = [PostureData(*sample_postures(s, 30, jax.random.key(30 + i), noise_deg=1.0)[:2]) for i, s in enumerate(subjects)]
     rng = np.random.default_rng(0)

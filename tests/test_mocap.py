@@ -7,7 +7,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from jaxhand.dynamics import default_dynamics
+from jaxhand.dynamics import handset_dynamics
 from jaxhand.equilibrium import natural_posture
 from jaxhand.fitting.fit import PostureData, fit_dynamics
 from jaxhand.fitting.mocap import (
@@ -40,7 +40,7 @@ def hand():
 @pytest.fixture(scope="module")
 def subject(hand):
     # A subject well away from the reference model (the fit starts from the reference).
-    truth = sample_dynamics(default_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
+    truth = sample_dynamics(handset_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
     return eqx.tree_at(lambda h: h.dynamics, hand, truth)
 
 
@@ -313,7 +313,7 @@ def test_end_to_end_reproduces_natural_postures(subject, session, measured):
     pairs = [p for p in truth.pair_names if p[0] in observed and p[1] in observed and p[0][0] == p[1][0]]
     assert len(pairs) == 9
     coupling = estimate_coupling(jnp.asarray(angles), pairs, "inverse_variance", jnp.asarray(mask))
-    initial = coupling.to_dynamics(default_dynamics().stiffness)
+    initial = coupling.to_dynamics(handset_dynamics().stiffness)
     result = fit_dynamics(initial, PostureData(session.tau_hat, jnp.asarray(angles)))
     # The session drives flexion one finger at a time: the springs of DOF it never moves (thumb and
     # finger abduction, index/middle CMC) are undetermined, which the fit reports; the solver converges.
@@ -323,7 +323,7 @@ def test_end_to_end_reproduces_natural_postures(subject, session, measured):
     finger = np.asarray(held.finger)
     want = np.asarray(natural_posture(truth, held.tau_hat))
     got = np.asarray(natural_posture(result.dynamics, held.tau_hat))
-    ref = np.asarray(natural_posture(default_dynamics(), held.tau_hat))
+    ref = np.asarray(natural_posture(handset_dynamics(), held.tau_hat))
     err, err_ref = [], []
     for k, f in enumerate("TIMRL"):
         rows = finger == k
