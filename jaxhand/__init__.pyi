@@ -34,10 +34,6 @@ from .equilibrium import direct_inputs as direct_inputs
 from .equilibrium import known_angles as known_angles
 from .equilibrium import natural_posture as natural_posture
 from .experiment import paper_experiment as paper_experiment
-from .prior import conditional_posture as conditional_posture
-from .prior import log_prior as log_prior
-from .prior import posture_covariance as posture_covariance
-from .prior import sample_prior as sample_prior
 from .hand import Hand as Hand
 from .hand import default_hand as default_hand
 from .hand import export_mesh as export_mesh
