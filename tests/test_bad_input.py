@@ -226,14 +226,14 @@ def test_finite_but_large_inputs_are_not_called_nan():
 
 def test_make_dynamics_names_missing_and_unknown_dofs():
     """A stiffness dict without T1z once gave a bare KeyError: 'T1z'."""
-    from jaxhand.dynamics import _DEFAULT_COUPLINGS, _DEFAULT_STIFFNESS
+    from jaxhand.dynamics import _HANDSET_COUPLINGS, _HANDSET_STIFFNESS
 
-    k = dict(_DEFAULT_STIFFNESS)
+    k = dict(_HANDSET_STIFFNESS)
     del k["T1z"]
     with pytest.raises(ValueError, match=r"missing \['T1z'\], unknown \[\]"):
-        make_dynamics(k, _DEFAULT_COUPLINGS)
+        make_dynamics(k, _HANDSET_COUPLINGS)
     with pytest.raises(ValueError, match=r"missing \[\], unknown \['wrist'\]"):
-        make_dynamics({**_DEFAULT_STIFFNESS, "wrist": 1.0}, _DEFAULT_COUPLINGS)
+        make_dynamics({**_HANDSET_STIFFNESS, "wrist": 1.0}, _HANDSET_COUPLINGS)
 
 
 @pytest.mark.parametrize("bad", [None, "default", 3.0])

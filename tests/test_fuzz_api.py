@@ -90,8 +90,8 @@ def fns():
     }
 
 
-# Subnormal angles are left out: XLA's CPU kernels flush them to zero (a 1e-313 rad angle is 0).
-angles = hnp.arrays(np.float64, (3, 25), elements=st.floats(-1.5, 1.5, allow_subnormal=False))
+# Angles subnormal in float32 or float64 are left out: XLA's CPU kernels flush them to zero.
+angles = hnp.arrays(np.float64, (3, 25), elements=st.floats(-1.5, 1.5, width=32, allow_subnormal=False))
 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

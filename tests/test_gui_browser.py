@@ -120,7 +120,7 @@ def test_canvas_is_not_blank(page):
 
 def test_a_pinned_slider_moves_the_free_fingers_as_the_model_says(page, model):
     rest = vertices(page)
-    np.testing.assert_allclose(rest, pose(model, np.zeros(N_DOF)), atol=1e-5)
+    np.testing.assert_allclose(rest, pose(model, model.solve_driven(np.zeros(N_DOF)).theta), atol=1e-5)
     h = act(page, lambda: page.fill('input[data-dof="M2x"]', "60"))
     i = dof_index("M2x")
     assert h["pinned"][i] and sum(h["pinned"]) == 1
@@ -168,7 +168,7 @@ def test_undo_restores_and_one_drag_is_one_step(page, model):
     h = act(page, lambda: page.click("#undo"))
     np.testing.assert_allclose(vertices(page), before, atol=1e-6)  # the whole drag undone at once
     h = act(page, lambda: page.click("#undo"))
-    np.testing.assert_allclose(vertices(page), pose(model, np.zeros(N_DOF)), atol=1e-5)
+    np.testing.assert_allclose(vertices(page), pose(model, model.solve_driven(np.zeros(N_DOF)).theta), atol=1e-5)
     assert not any(h["pinned"])
     h = act(page, lambda: page.click("#redo"))
     assert h["theta"][dof_index("M2x")] == pytest.approx(math.radians(60), abs=1e-9)

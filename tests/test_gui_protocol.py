@@ -140,6 +140,13 @@ def _completed(model, mask, values):
 # ------------------------------------------------------------------------------ basics
 
 
+def _relaxed(model) -> np.ndarray:
+    """The editor's posture with nothing pinned and no input: the energy's relaxed hand (the
+    natural posture of the springs' rest angles θ₀, not θ = 0)."""
+    return model.solve_driven(np.zeros(N_DOF)).theta
+
+
+
 def test_page_and_assets_are_served(server):
     html = urllib.request.urlopen(server.url, timeout=30).read().decode()
     assert '<script src="app.js">' in html and "http" not in html.replace("http-equiv", "")
@@ -162,7 +169,7 @@ def test_init_faces_and_first_frame(client, model):
     np.testing.assert_array_equal(client.faces, np.asarray(model.hand.faces))
     f = client.last
     assert f["mode"] == "pin" and not any(f["pinned"])
-    np.testing.assert_allclose(f["theta"], np.zeros(N_DOF), atol=1e-12)
+    np.testing.assert_allclose(f["theta"], _relaxed(model), atol=1e-12)
     _check_mesh(model, f)
 
 
@@ -294,7 +301,9 @@ def test_pin_keeps_the_shown_angle_and_unpin_lets_it_follow(client, model):
     f = client.request({"type": "set", "name": "R2x", "value": 0.0})
     assert f["theta"][dof_index("L2x")] == pytest.approx(shown, abs=1e-12)  # pinned: stays
     f = client.request({"type": "pin", "name": "L2x", "pinned": False})
-    assert f["theta"][dof_index("L2x")] == pytest.approx(0.0, abs=1e-9)  # free: follows R2x back to rest
+    mask = np.asarray(f["pinned"], bool)
+    want = model.solve_pinned(mask, np.where(mask, f["theta"], 0.0)).theta
+    assert f["theta"][dof_index("L2x")] == pytest.approx(want[dof_index("L2x")], abs=1e-9)  # free: follows R2x back
     f = client.request({"type": "pin", "names": list(DOF_NAMES), "pinned": False})
     assert not any(f["pinned"])
 
@@ -317,7 +326,7 @@ def test_drive_mode_uses_natural_posture(client, model):
     assert f["mode"] == "pin" and not any(f["pinned"])
 
 
-def test_undo_redo_one_drag_is_one_step(client):
+def test_undo_redo_one_drag_is_one_step(client, model):
     before = client.request({"type": "set", "name": "I2x", "value": 0.2})
     for v in (0.4, 0.6, 0.8, 1.0):
         f = client.request({"type": "set", "name": "I2x", "value": v, "gesture": "drag-1"})
@@ -329,7 +338,7 @@ def test_undo_redo_one_drag_is_one_step(client):
     assert f["theta"][dof_index("I2x")] == pytest.approx(1.0)
     f = client.request({"type": "undo"})
     f = client.request({"type": "undo"})  # the first set: back to rest
-    np.testing.assert_allclose(f["theta"], np.zeros(N_DOF), atol=1e-12)
+    np.testing.assert_allclose(f["theta"], _relaxed(model), atol=1e-12)
     seq = client.send({"type": "undo"})
     client.frame(seq)
     assert client.text("notice", seq)["message"] == "nothing to undo"
@@ -351,7 +360,7 @@ def test_presets_and_reset(client, model):
     assert fist["theta"][dof_index("I4x")] > 0.5  # DIPs are free and curl with the PIPs
     f = client.request({"type": "reset"})
     assert not any(f["pinned"]) and f["mode"] == "pin"
-    np.testing.assert_allclose(f["theta"], np.zeros(N_DOF), atol=1e-12)
+    np.testing.assert_allclose(f["theta"], _relaxed(model), atol=1e-12)
     f = client.request({"type": "undo"})
     np.testing.assert_allclose(f["theta"], fist["theta"], atol=1e-12)
 
@@ -374,7 +383,7 @@ def test_moves_that_pile_up_are_solved_once(client, server, model):
     assert f["theta"][dof_index("M2x")] == pytest.approx(0.39, abs=1e-12)
     _check_mesh(model, f)
     f = client.request({"type": "undo"})  # the whole burst was one gesture
-    assert f["theta"][dof_index("M2x")] == pytest.approx(0.0, abs=1e-12)
+    assert f["theta"][dof_index("M2x")] == pytest.approx(_relaxed(model)[dof_index("M2x")], abs=1e-12)
 
 
 def test_the_editor_stays_live_during_an_animation_export(client, server):
@@ -519,7 +528,7 @@ def test_session_round_trip(server, model):
         f = b.request({"type": "hello"})
         np.testing.assert_allclose(f["theta"], state["theta"], atol=1e-12)
         f = b.request({"type": "undo"})  # loading was one undoable step
-        np.testing.assert_allclose(f["theta"], np.zeros(N_DOF), atol=1e-12)
+        np.testing.assert_allclose(f["theta"], _relaxed(model), atol=1e-12)
     finally:
         b.close()
 
