@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from jaxhand.hand import Hand
 from jaxhand.skeleton import N_DOF
@@ -25,7 +25,7 @@ def joint_bounds(hand: Hand, dtype) -> tuple[Float[Array, "25"], Float[Array, "2
     return hand.limits.lower.astype(dtype), hand.limits.upper.astype(dtype)
 
 
-def bounded_angles(u: Float[Array, "*batch 25"], lower: Float[Array, "25"], upper: Float[Array, "25"]) -> Float[Array, "*batch 25"]:
+def bounded_angles(u: Float[ArrayLike, "*batch 25"], lower: Float[ArrayLike, "25"], upper: Float[ArrayLike, "25"]) -> Float[Array, "*batch 25"]:
     """``lower + (upper − lower) · (1 − cos u) / 2`` where both bounds are finite, ``u`` where
     neither is (a one-sided bound: ``bound ± softplus(±u)``). [rad]
 
@@ -44,7 +44,7 @@ def bounded_angles(u: Float[Array, "*batch 25"], lower: Float[Array, "25"], uppe
 
 
 def unbounded_angles(
-    theta: Float[Array, "*batch 25"], lower: Float[Array, "25"], upper: Float[Array, "25"], margin: float = 0.01
+    theta: Float[ArrayLike, "*batch 25"], lower: Float[ArrayLike, "25"], upper: Float[ArrayLike, "25"], margin: float = 0.01
 ) -> Float[Array, "*batch 25"]:
     """The inverse of `bounded_angles` (``u`` in [0, π]); angles on or outside a bound are first
     moved `margin` (a fraction of the range, or radians for one-sided bounds) inside it, where

@@ -24,7 +24,7 @@ from typing import Literal
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxhand.dynamics import Dynamics
 from jaxhand.files import atomic_path
@@ -64,7 +64,7 @@ class CouplingEstimate(eqx.Module):
     pair_names: tuple[tuple[str, str], ...] = eqx.field(static=True)
     weighting: str = eqx.field(static=True)
 
-    def to_dynamics(self, stiffness: Float[Array, "25"] | dict[str, float], *, gain_scale: float = 1.0) -> Dynamics:
+    def to_dynamics(self, stiffness: Float[ArrayLike, "25"] | dict[str, float], *, gain_scale: float = 1.0) -> Dynamics:
         """A `Dynamics` with these couplings and the given springs.
 
         **Arguments:**
@@ -125,10 +125,10 @@ def _fit_line(points: np.ndarray, through_origin: bool):
 
 
 def estimate_coupling(
-    angles: Float[Array, "n_frames 25"],
+    angles: Float[ArrayLike, "n_frames 25"],
     pairs: Sequence[tuple[str, str]] | Dynamics,
     weighting: Weighting = "paper",
-    mask: Bool[Array, "n_frames 25"] | None = None,
+    mask: Bool[ArrayLike, "n_frames 25"] | None = None,
     *,
     through_origin: bool = False,
     gain_scale: float = 1.0,
@@ -251,10 +251,10 @@ def _atomic_savefig(fig, path) -> None:
 
 def plot_coupling(
     result: CouplingEstimate,
-    angles: Float[Array, "n_frames 25"],
+    angles: Float[ArrayLike, "n_frames 25"],
     path: str | os.PathLike | None = None,
     *,
-    mask: Bool[Array, "n_frames 25"] | None = None,
+    mask: Bool[ArrayLike, "n_frames 25"] | None = None,
     ncols: int = 4,
     degrees: bool = True,
 ):

@@ -22,7 +22,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .parametrisation import DynamicsParametrisation
 
@@ -107,12 +107,12 @@ class Identifiability(eqx.Module):
 
 def identifiability(
     parametrisation: DynamicsParametrisation,
-    y: Float[Array, " p"],
-    jacobian: Float[Array, "n p"],
-    residuals: Float[Array, "..."],
-    n_residuals: Int[Array, ""],
-    noise_std: Float[Array, ""] | None,
-    threshold: Float[Array, ""],
+    y: Float[ArrayLike, " p"],
+    jacobian: Float[ArrayLike, "n p"],
+    residuals: Float[ArrayLike, "..."],
+    n_residuals: Int[ArrayLike, ""],
+    noise_std: Float[ArrayLike, ""] | None,
+    threshold: Float[ArrayLike, ""],
 ) -> Identifiability:
     """The report for a fit at ``y`` (works under jit and vmap).
 

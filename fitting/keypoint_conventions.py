@@ -47,7 +47,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from jaxhand.kinematics import Kinematics
 from jaxhand.skeleton import JOINT_NAMES, KEYPOINT_NAMES, N_JOINTS, PARENTS, TIP_PARENTS, Skeleton
@@ -127,7 +127,7 @@ class KeypointConvention(eqx.Module):
         palm = {_KP_INDEX[n] for n in PALM_ANCHORS}
         return np.array([a in palm for a in self.anchors])
 
-    def local_offsets(self, skeleton: Skeleton, scale=1.0) -> tuple[Float[Array, "L 3"], Float[Array, "L 3"]]:
+    def local_offsets(self, skeleton: Skeleton, scale=1.0) -> tuple[Float[ArrayLike, "L 3"], Float[ArrayLike, "L 3"]]:
         """``(o₁, o₂)``: each landmark's rest point in its anchor's and in its partner's frame [m],
         for `skeleton`'s side (mirrored for a left hand) and times `scale`. (NumPy arrays when
         the skeleton and the offsets are concrete, so a fit can compute them outside its
@@ -141,7 +141,7 @@ class KeypointConvention(eqx.Module):
         o2 = xp.einsum("lji,lj->li", rest_r[c], world - rest_p[c])
         return o1 * scale, o2 * scale
 
-    def rest_landmarks(self, skeleton: Skeleton) -> Float[Array, "L 3"]:
+    def rest_landmarks(self, skeleton: Skeleton) -> Float[ArrayLike, "L 3"]:
         """The landmarks [m] of `skeleton` at the rest posture (θ = 0), no root (NumPy when
         concrete, as `local_offsets`)."""
         xp = _xp(skeleton.offsets, skeleton.rest_rotations, skeleton.tip_offsets, self.offsets)
@@ -150,7 +150,7 @@ class KeypointConvention(eqx.Module):
         a = np.asarray(self.anchors)
         return rest_p[a] + xp.einsum("lij,lj->li", rest_r[a], o1)
 
-    def landmarks(self, kinematics: Kinematics, skeleton: Skeleton, scale=1.0) -> Float[Array, "*batch L 3"]:
+    def landmarks(self, kinematics: Kinematics, skeleton: Skeleton, scale=1.0) -> Float[ArrayLike, "*batch L 3"]:
         """World positions [m] of the landmarks of posed `kinematics` (*batch) of `skeleton`
         (its rest posture defines the partner offsets), the offsets times `scale`."""
         o1, o2 = self.local_offsets(skeleton, scale)
@@ -211,7 +211,7 @@ class KeypointConvention(eqx.Module):
         return cls(name, names, anchors, partners, jnp.asarray(offsets, dtype), jnp.asarray(blend, dtype), str(data.get("calibration", "")))
 
 
-def rest_keypoint_frames(skeleton: Skeleton) -> tuple[Float[Array, "25 3 3"], Float[Array, "25 3"]]:
+def rest_keypoint_frames(skeleton: Skeleton) -> tuple[Float[ArrayLike, "25 3 3"], Float[ArrayLike, "25 3"]]:
     """World rotations (25, 3, 3) and positions (25, 3) [m] of the 25 keypoints' frames at the rest
     posture (θ = 0, no root): a joint's own frame; a tip at the tip with its carrier's rotation.
     NumPy arrays when the skeleton is concrete (no compilation), JAX arrays when traced."""
@@ -235,7 +235,7 @@ def _xp(*arrays):
     return jnp if any(isinstance(a, jax.core.Tracer) for a in arrays) else np
 
 
-def keypoint_frames(kinematics: Kinematics) -> tuple[Float[Array, "*batch 25 3 3"], Float[Array, "*batch 25 3"]]:
+def keypoint_frames(kinematics: Kinematics) -> tuple[Float[ArrayLike, "*batch 25 3 3"], Float[ArrayLike, "*batch 25 3"]]:
     """World rotations (*batch, 25, 3, 3) and positions (*batch, 25, 3) [m] of the frames of the
     25 keypoints (`KEYPOINT_NAMES`) of posed `kinematics`: a joint's own frame; a fingertip at
     the tip with the rotation of the joint that carries it."""

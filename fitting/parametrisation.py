@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from jaxhand.dynamics import Dynamics, coupling_pairs
 from jaxhand.skeleton import DOF_NAMES, N_DOF
@@ -167,7 +167,7 @@ class DynamicsParametrisation:
             parts.append(dyn.rest)
         return jnp.concatenate(parts)
 
-    def unpack(self, y: Float[Array, " p"], template: Dynamics) -> Dynamics:
+    def unpack(self, y: Float[ArrayLike, " p"], template: Dynamics) -> Dynamics:
         """The `Dynamics` at ``y``; `template` supplies what is not fitted (and the gauge)."""
         nk, m = len(self.k_free), self.m
         log_k = self.k_map(y.dtype) @ y[:nk] + self.k_fixed(template).astype(y.dtype)
@@ -195,7 +195,7 @@ class DynamicsParametrisation:
             rest = y[i : i + N_DOF]
         return Dynamics(jnp.exp(log_k), coupling, gains, offset, pair_names=template.pair_names, rest=rest)
 
-    def physical_map(self, y: Float[Array, " p"]) -> Float[Array, "q p"]:
+    def physical_map(self, y: Float[ArrayLike, " p"]) -> Float[Array, "q p"]:
         """d(log K, log W, slope, c, θ₀) / dy: to express the covariance in physical parameters."""
         nk, m = len(self.k_free), self.m
         blocks = [jnp.concatenate([self.k_map(y.dtype), jnp.zeros((N_DOF, self.n_params - nk), y.dtype)], 1)]

@@ -27,14 +27,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .rigid import hat, so3_exp
 
 __all__ = ["solve_pnp", "reprojection_rms"]
 
 
-def _normalised(p: Float[Array, "*batch n 3"], intrinsics: Float[Array, "*batch 4"]):
+def _normalised(p: Float[ArrayLike, "*batch n 3"], intrinsics: Float[ArrayLike, "*batch 4"]):
     fx, fy, cx, cy = (intrinsics[..., i, None] for i in range(4))
     return jnp.stack([(p[..., 0] - cx) / fx, (p[..., 1] - cy) / fy], axis=-1)
 
@@ -170,10 +170,10 @@ def _refine(rot, t, p, uv_obs, w, intrinsics, steps):
 
 
 def solve_pnp(
-    points: Float[Array, "*batch n 3"],
-    pixels: Float[Array, "*batch n 2"],
-    intrinsics: Float[Array, "*batch 4"],
-    weights: Float[Array, "*batch n"] | None = None,
+    points: Float[ArrayLike, "*batch n 3"],
+    pixels: Float[ArrayLike, "*batch n 2"],
+    intrinsics: Float[ArrayLike, "*batch 4"],
+    weights: Float[ArrayLike, "*batch n"] | None = None,
     *,
     refine_steps: int = 8,
     plane: tuple | None = None,

@@ -17,7 +17,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from jaxhand.camera import project
 from jaxhand.equilibrium import complete_posture
@@ -66,7 +66,7 @@ def _unit_noise(noise, dtype, default: float = 1.0):
     return jnp.asarray(default, dtype) if noise is None else noise.astype(dtype)
 
 
-def theta_from_free(y: Float[Array, " p"], hand: Hand, obs: Observations, setup: PoseSetup) -> Float[Array, "25"]:
+def theta_from_free(y: Float[ArrayLike, " p"], hand: Hand, obs: Observations, setup: PoseSetup) -> Float[Array, "25"]:
     """The posture [rad] at free variables `y` (see the module docstring)."""
     idx = jnp.asarray(setup.free, dtype=jnp.int32)
     dtype = y.dtype

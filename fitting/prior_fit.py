@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from jaxhand.dynamics import (
     CALIBRATED_GAIN_PAIRS,
@@ -222,7 +222,7 @@ def _check_postures(postures) -> np.ndarray:
 
 
 def fit_prior(
-    postures: Float[Array, "n 25"],
+    postures: Float[ArrayLike, "n 25"],
     template: Dynamics | None = None,
     *,
     candidates: Sequence[tuple[str, str]] | str | None = None,

@@ -11,12 +11,12 @@ Every function takes any leading batch shape.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["hat", "so3_exp", "rigid_matrix", "kabsch", "rotation_angle"]
 
 
-def hat(w: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
+def hat(w: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     """The cross-product matrix ``[w]×`` (``[w]× v = w × v``)."""
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     zero = jnp.zeros_like(x)
@@ -26,7 +26,7 @@ def hat(w: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     )
 
 
-def so3_exp(w: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
+def so3_exp(w: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     """The rotation ``exp([w]×)`` by the angle ``|w|`` [rad] about ``w`` (Rodrigues).
 
     NaN-safe at and near ``w = 0``: below ``|w|² = 1e-6`` the coefficients ``sin θ / θ`` and
@@ -44,7 +44,7 @@ def so3_exp(w: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
-def rigid_matrix(rotation: Float[Array, "*batch 3 3"], translation: Float[Array, "*batch 3"]) -> Float[Array, "*batch 4 4"]:
+def rigid_matrix(rotation: Float[ArrayLike, "*batch 3 3"], translation: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 4 4"]:
     """The (4, 4) transform ``[[R, t], [0, 1]]``."""
     top = jnp.concatenate([rotation, translation[..., None]], axis=-1)
     bottom = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], rotation.dtype), top.shape[:-2] + (1, 4))
@@ -52,9 +52,9 @@ def rigid_matrix(rotation: Float[Array, "*batch 3 3"], translation: Float[Array,
 
 
 def kabsch(
-    source: Float[Array, "*batch n 3"],
-    target: Float[Array, "*batch n 3"],
-    weights: Float[Array, "*batch n"],
+    source: Float[ArrayLike, "*batch n 3"],
+    target: Float[ArrayLike, "*batch n 3"],
+    weights: Float[ArrayLike, "*batch n"],
     *,
     with_scale: bool = False,
 ) -> tuple[Float[Array, "*batch 3 3"], Float[Array, "*batch 3"], Float[Array, " *batch"]]:
@@ -92,7 +92,7 @@ def kabsch(
     return rot, t, s
 
 
-def rotation_angle(a: Float[Array, "*batch 3 3"], b: Float[Array, "*batch 3 3"]) -> Float[Array, " *batch"]:
+def rotation_angle(a: Float[ArrayLike, "*batch 3 3"], b: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, " *batch"]:
     """The angle [rad] of the rotation ``a bᵀ`` (the geodesic distance between two rotations),
     computed from the chord ``|a − b|`` so it is accurate near 0."""
     chord = jnp.sqrt(jnp.sum((a - b) ** 2, axis=(-2, -1)))  # = 2√2 sin(θ/2)

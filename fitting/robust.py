@@ -20,7 +20,7 @@ Steps are accepted on the robust objective itself, so every accepted step lowers
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["LOSSES", "DEFAULT_SCALE", "robust_rho", "robust_weight", "check_loss", "loss_index", "rho_and_weight"]
 
@@ -35,7 +35,7 @@ def check_loss(loss: str) -> str:
     return loss
 
 
-def robust_rho(loss: str, s: Float[Array, "*n"], c) -> Float[Array, "*n"]:
+def robust_rho(loss: str, s: Float[ArrayLike, "*n"], c) -> Float[Array, "*n"]:
     """``ρ(s)`` of squared normalised residuals ``s >= 0`` (see the module docstring)."""
     c2 = jnp.asarray(c, s.dtype) ** 2
     if loss == "l2":
@@ -45,7 +45,7 @@ def robust_rho(loss: str, s: Float[Array, "*n"], c) -> Float[Array, "*n"]:
     return s * c2 / (s + c2)
 
 
-def robust_weight(loss: str, s: Float[Array, "*n"], c) -> Float[Array, "*n"]:
+def robust_weight(loss: str, s: Float[ArrayLike, "*n"], c) -> Float[Array, "*n"]:
     """``ρ'(s)`` in [0, 1]: the weight of each landmark in the reweighted Gauss-Newton step."""
     c2 = jnp.asarray(c, s.dtype) ** 2
     if loss == "l2":
@@ -60,7 +60,7 @@ def loss_index(loss: str) -> int:
     return LOSSES.index(check_loss(loss))
 
 
-def rho_and_weight(index, s: Float[Array, "*n"], c) -> tuple[Float[Array, "*n"], Float[Array, "*n"]]:
+def rho_and_weight(index, s: Float[ArrayLike, "*n"], c) -> tuple[Float[Array, "*n"], Float[Array, "*n"]]:
     """``(ρ(s), ρ'(s))`` of the loss ``LOSSES[index]``, with `index` a traced integer: one compiled
     program serves every loss (all three are a few elementwise operations)."""
     index = jnp.asarray(index)

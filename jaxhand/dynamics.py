@@ -27,7 +27,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite, check_nonnegative, check_positive, check_trailing_shape
 from .skeleton import DOF_NAMES, N_DOF, dof_index
@@ -97,30 +97,30 @@ class Dynamics(eqx.Module):
         """``K + AᵀWA``, the (constant) Hessian of the total energy."""
         return jnp.diag(self.stiffness) + self.coupling.T @ (self.gains[:, None] * self.coupling)
 
-    def rhs(self, tau_hat: Float[Array, "*batch 25"]) -> Float[Array, "*batch 25"]:
+    def rhs(self, tau_hat: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
         """``τ̂ + AᵀWc + Kθ₀``: the right-hand side of eq. (7) (``τ̂`` alone in the paper)."""
         return tau_hat + (self.coupling.T @ (self.gains * self.offset) + self.stiffness * self.rest)
 
 
-def inner_energy(dyn: Dynamics, theta: Float[Array, "*batch 25"]) -> Float[Array, "*batch"]:
+def inner_energy(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch"]:
     """``J = ½ ΘᵀWΘ`` with ``Θ = Aθ − c`` (eq. 2)."""
     check_trailing_shape("theta", theta, (N_DOF,))
     big_theta = theta @ dyn.coupling.T - dyn.offset
     return 0.5 * jnp.sum(dyn.gains * big_theta**2, axis=-1)
 
 
-def inner_force(dyn: Dynamics, theta: Float[Array, "*batch 25"]) -> Float[Array, "*batch 25"]:
+def inner_force(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
     """``τ_c = −∂J/∂θ = −AᵀW(Aθ − c)``, which is ``−AᵀWAθ`` for c = 0 (eqs. 3–4)."""
     check_trailing_shape("theta", theta, (N_DOF,))
     return -((theta @ dyn.coupling.T - dyn.offset) * dyn.gains) @ dyn.coupling
 
 
-def spring_energy(dyn: Dynamics, theta: Float[Array, "*batch 25"]) -> Float[Array, "*batch"]:
+def spring_energy(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch"]:
     """``½ (θ − θ₀)ᵀK(θ − θ₀)``, the energy stored in the virtual springs."""
     return 0.5 * jnp.sum(dyn.stiffness * (theta - dyn.rest) ** 2, axis=-1)
 
 
-def total_energy(dyn: Dynamics, theta: Float[Array, "*batch 25"], tau_hat: Float[Array, "*batch 25"] | None = None) -> Float[Array, "*batch"]:
+def total_energy(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"], tau_hat: Float[ArrayLike, "*batch 25"] | None = None) -> Float[Array, "*batch"]:
     """``½(θ − θ₀)ᵀK(θ − θ₀) + J − τ̂ᵀθ``: the potential whose minimum is the natural posture (eq. 7)."""
     e = spring_energy(dyn, theta) + inner_energy(dyn, theta)
     if tau_hat is not None:

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._checks import check_dynamics, check_finite, check_trailing_shape, has_nan_or_inf
 from .dynamics import Dynamics
@@ -52,7 +52,7 @@ def _spd_solve_impl(h, b):
 
 
 @jax.custom_jvp
-def spd_solve(h: Float[Array, "n n"], b: Float[Array, " n *k"]) -> Float[Array, " n *k"]:
+def spd_solve(h: Float[ArrayLike, "n n"], b: Float[ArrayLike, " n *k"]) -> Float[Array, " n *k"]:
     """``H⁻¹ b`` for a symmetric positive definite H, by Cholesky.
 
     With many right-hand sides (more columns than rows) the inverse is formed once and applied
@@ -139,7 +139,7 @@ def _batched(fn, args, batch):
     return jax.vmap(fn, in_axes=tuple(in_axes))(*flat).reshape(batch + (N_DOF,))
 
 
-def _rows_times(x: Float[Array, "*batch 25"], m: Float[Array, "25 25"], bias: Float[Array, "*#batch 25"]) -> Float[Array, "*batch 25"]:
+def _rows_times(x: Float[ArrayLike, "*batch 25"], m: Float[ArrayLike, "25 25"], bias: Float[ArrayLike, "*#batch 25"]) -> Float[Array, "*batch 25"]:
     """``x @ m + bias`` written as 25 broadcast multiply-adds in four independent chains.
 
     XLA fuses this into one pass over the batch (read x once, write the result once), about
@@ -235,7 +235,7 @@ def _prepare_limits(limits: JointLimits | None, dtype):
 @eqx.filter_jit
 def natural_posture(
     dyn: Dynamics,
-    tau_hat: Float[Array, "*batch 25"],
+    tau_hat: Float[ArrayLike, "*batch 25"],
     *,
     limits: JointLimits | None = None,
 ) -> Float[Array, "*batch 25"]:
@@ -268,8 +268,8 @@ def natural_posture(
 @eqx.filter_jit
 def weighted_natural_posture(
     dyn: Dynamics,
-    tau_hat: Float[Array, "*batch 25"],
-    bias_weight: Float[Array, "*batch"],
+    tau_hat: Float[ArrayLike, "*batch 25"],
+    bias_weight: Float[ArrayLike, "*batch"],
 ) -> Float[Array, "*batch 25"]:
     """``H⁻¹(τ̂ + q (AᵀWc + Kθ₀))`` row by row: eq. (7) with its constant part weighted by q.
 
@@ -307,9 +307,9 @@ def _prepare_inputs(dyn, tau_hat):
 @eqx.filter_jit
 def complete_posture(
     dyn: Dynamics,
-    known_mask: Bool[Array, "*batch 25"],
-    known_values: Float[Array, "*batch 25"],
-    tau_hat: Float[Array, "*batch 25"] | None = None,
+    known_mask: Bool[ArrayLike, "*batch 25"],
+    known_values: Float[ArrayLike, "*batch 25"],
+    tau_hat: Float[ArrayLike, "*batch 25"] | None = None,
     *,
     limits: JointLimits | None = None,
 ) -> Float[Array, "*batch 25"]:

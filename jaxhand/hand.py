@@ -20,7 +20,7 @@ from typing import Any
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
@@ -81,18 +81,18 @@ class Hand(eqx.Module):
         """(F, 3) int32 triangles of the surface."""
         return self.surface.faces
 
-    def kinematics(self, theta: Float[Array, "*batch 25"], root: Float[Array, "*batch 4 4"] | None = None) -> Kinematics:
+    def kinematics(self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None) -> Kinematics:
         """`forward_kinematics` of the hand's skeleton (joint transforms, tips, keypoints)."""
         return forward_kinematics(self.skeleton, theta, root)
 
     def posed_vertices(
-        self, theta: Float[Array, "*batch 25"], root: Float[Array, "*batch 4 4"] | None = None
+        self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> Float[Array, "*batch V 3"]:
         """Posed vertex positions only (see `pose`); (*batch, V, 3) [m], world frame."""
         return skin(self.surface, skinning_transforms(self.skeleton, theta, root))
 
     def pose(
-        self, theta: Float[Array, "*batch 25"], root: Float[Array, "*batch 4 4"] | None = None
+        self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> tuple[Float[Array, "*batch V 3"], Float[Array, "*batch V 3"]]:
         """The posed skin surface.
 
@@ -107,22 +107,22 @@ class Hand(eqx.Module):
         vertices = self.posed_vertices(theta, root)
         return vertices, vertex_normals(vertices, self.surface.faces)
 
-    def natural(self, tau_hat: Float[Array, "*batch 25"]) -> Float[Array, "*batch 25"]:
+    def natural(self, tau_hat: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
         """The natural posture under direct inputs `tau_hat` (*batch, 25) [N·m]:
         `natural_posture(hand.dynamics, tau_hat, limits=hand.limits)`. **Returns:** theta [rad]."""
         return natural_posture(self.dynamics, tau_hat, limits=self.limits)
 
     def complete(
         self,
-        known_mask: Bool[Array, "*batch 25"],
-        known_values: Float[Array, "*batch 25"],
-        tau_hat: Float[Array, "*batch 25"] | None = None,
+        known_mask: Bool[ArrayLike, "*batch 25"],
+        known_values: Float[ArrayLike, "*batch 25"],
+        tau_hat: Float[ArrayLike, "*batch 25"] | None = None,
     ) -> Float[Array, "*batch 25"]:
         """The whole posture from some known angles (`complete_posture` with the hand's
         dynamics and limits). **Returns:** theta (*batch, 25) [rad]."""
         return complete_posture(self.dynamics, known_mask, known_values, tau_hat, limits=self.limits)
 
-    def export(self, path: str | os.PathLike, theta: Float[Array, "25"] | None = None, root=None) -> Path:
+    def export(self, path: str | os.PathLike, theta: Float[ArrayLike, "25"] | None = None, root=None) -> Path:
         """Write the hand posed at `theta` (default: rest) as OBJ, PLY or GLB, with its vertex
         normals (see `export_mesh`). **Returns:** the path written."""
         if theta is None:
@@ -189,9 +189,9 @@ def _check_mesh_for_export(vertices, faces, normals):
 
 def export_mesh(
     path: str | os.PathLike,
-    vertices: Float[Array, "V 3"],
-    faces: Int[Array, "F 3"],
-    normals: Float[Array, "V 3"] | None = None,
+    vertices: Float[ArrayLike, "V 3"],
+    faces: Int[ArrayLike, "F 3"],
+    normals: Float[ArrayLike, "V 3"] | None = None,
 ) -> Path:
     """Write one (posed) surface as OBJ, PLY or GLB through trimesh, atomically.
 

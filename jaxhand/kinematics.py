@@ -11,7 +11,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite, check_rigid, check_trailing_shape, is_concrete
 from .skeleton import (
@@ -115,7 +115,7 @@ _JOINT_FROM_LEVEL_ORDER = np.argsort(_LEVEL_ORDER)
 _TIP_IN_LEVEL_ORDER = np.array([int(np.flatnonzero(_LEVEL_ORDER == p)[0]) for p in TIP_PARENTS])
 
 
-def _fk_kernel(skeleton: Skeleton, theta: Float[Array, "25 B"], root: Float[Array, "4 4 B"] | None):
+def _fk_kernel(skeleton: Skeleton, theta: Float[ArrayLike, "25 B"], root: Float[ArrayLike, "4 4 B"] | None):
     """Forward kinematics of B hands with the batch as the minor axis (see `_mm`)."""
     n_batch = theta.shape[-1]
     # cos and sin of the 25 angles only (then gathered per joint, 1 and 0 for joints without
@@ -153,8 +153,8 @@ def _fk_kernel(skeleton: Skeleton, theta: Float[Array, "25 B"], root: Float[Arra
 
 def forward_kinematics(
     skeleton: Skeleton,
-    theta: Float[Array, "*batch 25"],
-    root: Float[Array, "*batch 4 4"] | None = None,
+    theta: Float[ArrayLike, "*batch 25"],
+    root: Float[ArrayLike, "*batch 4 4"] | None = None,
 ) -> Kinematics:
     """World transforms of every joint frame and the fingertip positions.
 
@@ -206,7 +206,7 @@ def rest_transforms(skeleton: Skeleton) -> Float[Array, "20 4 4"]:
     return forward_kinematics(skeleton, jnp.zeros(N_DOF, skeleton.offsets.dtype)).transforms
 
 
-def rigid_inverse(transforms: Float[Array, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
+def rigid_inverse(transforms: Float[ArrayLike, "*batch 4 4"]) -> Float[Array, "*batch 4 4"]:
     """Inverse of rigid 4x4 transforms (rotation transposed), exact and cheap."""
     r = jnp.swapaxes(transforms[..., :3, :3], -1, -2)
     t = -jnp.einsum("...ab,...b->...a", r, transforms[..., :3, 3])
@@ -217,8 +217,8 @@ def rigid_inverse(transforms: Float[Array, "*batch 4 4"]) -> Float[Array, "*batc
 
 def skinning_transforms(
     skeleton: Skeleton,
-    theta: Float[Array, "*batch 25"],
-    root: Float[Array, "*batch 4 4"] | None = None,
+    theta: Float[ArrayLike, "*batch 25"],
+    root: Float[ArrayLike, "*batch 4 4"] | None = None,
 ) -> Float[Array, "*batch 20 4 4"]:
     """Transforms that carry a rest-pose point rigidly attached to joint frame j to its posed
     place: ``posed_j @ inverse(rest_j)`` (*batch, 20, 4, 4). Feed them to `jaxhand.skin`."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .skeleton import DOF_NAMES, N_DOF
 
@@ -81,10 +81,10 @@ class JointLimits(eqx.Module):
             self.upper,
         )
 
-    def clip(self, theta: Float[Array, "*batch 25"]) -> Float[Array, "*batch 25"]:
+    def clip(self, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
         return jnp.clip(theta, self.lower, self.upper)
 
-    def contains(self, theta: Float[Array, "*batch 25"], tol: float = 0.0) -> Array:
+    def contains(self, theta: Float[ArrayLike, "*batch 25"], tol: float = 0.0) -> Array:
         return jnp.all((theta >= self.lower - tol) & (theta <= self.upper + tol), axis=-1)
 
     @classmethod

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
-from jaxtyping import Array, Bool, Float, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from ._checks import check_trailing_shape
 from .dynamics import PRIOR_TEMPERATURE, Dynamics, PublishedFigure
@@ -175,7 +175,7 @@ def sample_prior(
     n: int,
     *,
     temperature: float | None = None,
-    tau_hat: Float[Array, "25"] | None = None,
+    tau_hat: Float[ArrayLike, "25"] | None = None,
 ) -> Float[Array, "n 25"]:
     """Postures drawn from the prior ``p(θ) ∝ exp(−E(θ)/T)`` (not to be confused with
     `jaxhand.fitting.sample_postures`, natural postures under random inputs).
@@ -204,7 +204,7 @@ def sample_prior(
 @_public(0)
 def log_prior(
     dyn: Dynamics,
-    theta: Float[Array, "*batch 25"],
+    theta: Float[ArrayLike, "*batch 25"],
     *,
     temperature: float | None = None,
 ) -> Float[Array, "*batch"]:
@@ -247,11 +247,11 @@ def log_prior(
 @_public(0)
 def conditional_posture(
     dyn: Dynamics,
-    known_mask: Bool[Array, "*batch 25"],
-    known_values: Float[Array, "*batch 25"],
+    known_mask: Bool[ArrayLike, "*batch 25"],
+    known_values: Float[ArrayLike, "*batch 25"],
     *,
     temperature: float | None = None,
-    tau_hat: Float[Array, "25"] | None = None,
+    tau_hat: Float[ArrayLike, "25"] | None = None,
 ) -> tuple[Float[Array, "*batch 25"], Float[Array, "*batch 25 25"]]:
     """The distribution of the unknown angles given the known ones.
 
@@ -338,7 +338,7 @@ def implied_figures(
     return jnp.stack([figure_from_moments(f, mean, cov) for f in figures])
 
 
-def figure_from_moments(figure: PublishedFigure, mean: Float[Array, "25"], cov: Float[Array, "25 25"]) -> Float[Array, ""]:
+def figure_from_moments(figure: PublishedFigure, mean: Float[ArrayLike, "25"], cov: Float[ArrayLike, "25 25"]) -> Float[Array, ""]:
     """The value of a `PublishedFigure` for a Gaussian of `mean` (25,) [rad] and `cov` (25, 25)
     [rad²] (see `implied_figure`)."""
     idx = [DOF_NAMES.index(d) for d in figure.dofs] if figure.kind != "individuation" else None

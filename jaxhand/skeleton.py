@@ -41,7 +41,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .gltf import WEBXR_JOINT_NAMES, webxr_joint_frames
 
@@ -215,7 +215,7 @@ class Skeleton(eqx.Module):
         offsets = self.offsets.at[1:].multiply(factor)
         return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, self.tip_offsets * factor))
 
-    def with_bone_scales(self, scales: Float[Array, "24"]) -> Skeleton:
+    def with_bone_scales(self, scales: Float[ArrayLike, "24"]) -> Skeleton:
         """The same hand with each bone's length multiplied by its factor (angles keep their
         meaning, joint frames keep their orientations).
 

@@ -16,7 +16,7 @@ gradient two more. No per-vertex 4x4 matrices are formed.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite
 from .surface import NUM_FRAMES, Surface
@@ -36,7 +36,7 @@ def blend_features(surface: Surface) -> Float[Array, "V 80"]:
     return (w[:, :, None] * vh[:, None, :]).reshape(v.shape[0], NUM_FRAMES * 4)
 
 
-def skin(surface: Surface, transforms: Float[Array, "*batch 20 4 4"]) -> Float[Array, "*batch V 3"]:
+def skin(surface: Surface, transforms: Float[ArrayLike, "*batch 20 4 4"]) -> Float[Array, "*batch V 3"]:
     """Linear-blend skinning of `surface` by per-joint skinning transforms.
 
     Pure and differentiable in the surface (vertices, weights) and the transforms; jit and vmap

@@ -12,7 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 __all__ = ["Surface", "vertex_normals", "NUM_FRAMES"]
 
@@ -114,7 +114,7 @@ class Surface(eqx.Module):
         return vertex_normals(self.vertices, self.faces)
 
 
-def _safe_unit(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+def _safe_unit(v: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3"]:
     # Double-where: a zero vector maps to zero with a zero (not NaN) gradient. NaN (from NaN or
     # infinite vertices) is not "zero": it propagates, so bad input never reads as a valid
     # zero normal.
@@ -124,7 +124,7 @@ def _safe_unit(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     return jnp.where(zero, 0.0, v / jnp.sqrt(jnp.where(zero, 1.0, sq)))
 
 
-def _vertex_normals_single(vertices: Float[Array, "V 3"], faces: Int[Array, "F 3"]) -> Float[Array, "V 3"]:
+def _vertex_normals_single(vertices: Float[ArrayLike, "V 3"], faces: Int[ArrayLike, "F 3"]) -> Float[Array, "V 3"]:
     a = vertices[faces[:, 0]]
     b = vertices[faces[:, 1]]
     c = vertices[faces[:, 2]]
@@ -139,7 +139,7 @@ def _vertex_normals_single(vertices: Float[Array, "V 3"], faces: Int[Array, "F 3
 
 
 def vertex_normals(
-    vertices: Float[Array, "*batch V 3"], faces: Int[Array, "F 3"]
+    vertices: Float[ArrayLike, "*batch V 3"], faces: Int[ArrayLike, "F 3"]
 ) -> Float[Array, "*batch V 3"]:
     """Area-weighted unit vertex normals of a triangle mesh.
 

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxhand.camera import project
 from jaxhand.kinematics import forward_kinematics
@@ -25,7 +25,7 @@ and CMC, which a side view cannot see) near 0; a marker moves about 30 px per ra
 default views, so the bias on the determined DOF is negligible."""
 
 
-def reprojection_residuals(q: Float[Array, " k"], args) -> Float[Array, " n"]:
+def reprojection_residuals(q: Float[ArrayLike, " k"], args) -> Float[Array, " n"]:
     """Weighted reprojection residuals [px] of a finger's markers for its DOF values `q` [rad],
     then the prior ``prior * q``: the least-squares function of `fit_finger_angles`.
 
