@@ -18,6 +18,11 @@ import socket
 import sys
 
 DEFAULT_GUI_PORT = 8765
+
+# `jaxhand.skeleton.DOF_NAMES`, copied so that an unknown name is refused before JAX loads
+# (importing the core takes seconds); tests/test_cli.py checks the copy against the core.
+DOF_NAMES = ("T1x", "T1z", "T2x", "T2z", "T3x", "I1x", "I2x", "I2z", "I3x", "I4x", "M1x", "M2x", "M2z", "M3x", "M4x",
+             "R1x", "R2x", "R2z", "R3x", "R4x", "L1x", "L2x", "L2z", "L3x", "L4x")
 """The pose editor's port when ``--port`` is not given (`jaxhand.render.gui.server.DEFAULT_PORT`)."""
 
 
@@ -49,6 +54,8 @@ def _named_values(pairs: list[str], what: str) -> dict[str, float]:
             raise CommandError(f"{what} {name.strip()!r}: {value!r} is not a number") from None
         if not math.isfinite(x):
             raise CommandError(f"{what} {name.strip()!r}: expected a finite number, got {value!r}")
+        if name.strip() not in DOF_NAMES:
+            raise CommandError(f"{what}: unknown DOF name {name.strip()!r}; expected one of {', '.join(DOF_NAMES)}")
         out[name.strip()] = x
     return out
 

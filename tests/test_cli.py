@@ -76,6 +76,26 @@ def no_long_work(monkeypatch):
     monkeypatch.setattr(cli, "_serve_gui", boom)
 
 
+def test_the_clis_dof_names_are_the_cores():
+    from jaxhand.skeleton import DOF_NAMES
+
+    assert cli.DOF_NAMES == DOF_NAMES
+
+
+@pytest.mark.parametrize("args", [["--angle", "X9x=1"], ["--input", "M2x=1", "--input", "T9z=0.1"]])
+def test_an_unknown_dof_name_is_refused_before_jax_loads(tmp_path, args):
+    """Issue 13 item 20: an unknown name is refused in one line, before the seconds JAX takes to import."""
+    code = (
+        "import sys; from jaxhand.render.cli import main; rc = main(sys.argv[1:]); "
+        f"print(rc, sorted({{m.split('.')[0] for m in sys.modules}} & {set(HEAVY) - {'numpy'}!r}))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", code, "pose", *args, "--out", str(tmp_path / "a.png")],
+                         capture_output=True, text=True, cwd=tmp_path, env=env)
+    assert out.stdout.strip() == "2 []", out.stdout + out.stderr[-2000:]
+    assert out.stderr.count("\n") == 1 and "unknown DOF name" in out.stderr, out.stderr
+
+
 def test_pose_errors_are_one_line_before_any_work(tmp_path, capsys, no_long_work):
     ro = tmp_path / "ro"
     ro.mkdir()
