@@ -241,3 +241,44 @@ def test_stiffness_from_silhouettes(hand):
     fit = fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], max_steps=8)
     # started 23% off; 48 px and two views are coarse (the benchmark does 64 px, three views)
     assert abs(float(fit.stiffness[0]) / float(truth.stiffness[i]) - 1) < 0.15, fit.stiffness
+
+
+def test_keypoints_that_cannot_support_a_fit_are_never_consistent(hand, truth, cams):
+    """Issue 13, item 17: all-NaN 3-D or 2-D keypoints (a frame of a batch, the estimated root
+    too) and 2-D keypoints seen by a camera that faces away from the hand are flagged, never
+    ``converged=True, consistent=True`` at the rest posture."""
+    kp = np.asarray(hand.kinematics(truth).keypoints)
+    away = look_at((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), (0.0, 1.0, 0.0), width=S, height=S)
+    uv = np.asarray(project(cams[0], jnp.asarray(kp))[0])
+    # one compiled fit: frame 0 has both kinds, frame 1 nothing but NaN
+    obs = Observations(keypoints_3d=Keypoints3DObs(np.stack([kp, np.full_like(kp, np.nan)])),
+                       keypoints_2d=Keypoints2DObs(np.stack([uv, np.full_like(uv, np.nan)]), [away]))
+    fit = fit_pose(hand, obs, root="estimate", max_steps=10, noise_rounds=1)
+    assert not fit.consistent and not np.asarray(fit.converged)[1], (fit.converged, fit.issues)
+    assert any(m.startswith("keypoints_3d: no visible keypoint (frame 1") for m in fit.issues), fit.issues
+    assert any("view 0: the fitted hand lies behind the camera" in m for m in fit.issues), fit.issues
+    assert any(m.startswith("keypoints_2d: no visible keypoint (frame 1") for m in fit.issues), fit.issues
+
+
+@pytest.mark.parametrize("weight", [np.nan, -1.0, np.inf])
+def test_nan_or_negative_weights_and_a_nan_root_are_refused(hand, truth, cams, weight):
+    """Issue 13, item 17: a weight of NaN, inf or -1 and a NaN root are refused at construction
+    (eagerly; under jit by eqx.error_if), not fitted into a NaN loss."""
+    kp = hand.kinematics(truth).keypoints
+    with pytest.raises(ValueError, match="Keypoints3DObs.weight: expected a finite, non-negative weight"):
+        Keypoints3DObs(kp, weight=weight)
+    with pytest.raises(ValueError, match="Keypoints2DObs.weight: expected a finite, non-negative weight"):
+        Keypoints2DObs(project(cams[0], kp)[0], [cams[0]], weight=weight)
+    with pytest.raises(ValueError, match="SilhouetteObs.weight: expected a finite, non-negative weight"):
+        SilhouetteObs(np.zeros((1, S, S), bool), [cams[0]], weight=weight)
+    root = np.eye(4)
+    root[0, 3] = weight
+    with pytest.raises(ValueError, match="Observations.root: contains NaN or inf" if not np.isfinite(weight) else "rigid"):
+        Observations(keypoints_3d=Keypoints3DObs(kp), root=root if not np.isfinite(weight) else root * 2)
+
+    @jax.jit
+    def traced(r):
+        return Observations(keypoints_3d=Keypoints3DObs(kp), root=r).root
+
+    with pytest.raises(Exception, match="Observations.root: contains NaN or inf"):
+        traced(jnp.asarray(root) * jnp.nan)
