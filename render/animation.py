@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -20,7 +21,7 @@ import numpy as np
 
 from jaxhand.files import atomic_path
 
-__all__ = ["write_png", "write_gif", "write_mp4", "check_destination", "GIF_FPS", "MP4_FPS"]
+__all__ = ["write_png", "write_gif", "write_mp4", "check_destination", "folder_write_problem", "GIF_FPS", "MP4_FPS"]
 
 GIF_FPS = (0.01, 100.0)
 """Frame rates a GIF can carry: its frame delays are whole hundredths of a second (1..65535)."""
@@ -46,6 +47,25 @@ def _as_frame(image, name: str = "image") -> np.ndarray:
             raise ValueError(f"{name} contains NaN or inf")
         return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     raise ValueError(f"{name} must be uint8, bool or float in [0, 1], got dtype {a.dtype}")
+
+
+def folder_write_problem(folder) -> str | None:
+    """Why no file can be created in the existing `folder`, or None when one can.
+
+    Found by creating and removing an empty temporary file there: permission bits alone
+    (`os.access`) miss a read-only file system, a pseudo file system such as ``/proc`` and
+    every folder when running as root. Cheap: one empty file, no data.
+    """
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return "permission denied"
+    try:
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".jaxhand-write-check-")
+    except OSError as err:
+        return err.strerror or str(err)
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(name)
+    return None
 
 
 def check_destination(path, suffix: str | None = None, what: str = "file") -> Path:
@@ -79,6 +99,9 @@ def check_destination(path, suffix: str | None = None, what: str = "file") -> Pa
             f"cannot write {str(path)!r}: this writes {what} data, so the name must end in {suffix} "
             f"(got {path.suffix or 'no extension'!r})"
         )
+    problem = folder_write_problem(parent)  # after the cheap checks: it creates a file
+    if problem is not None:
+        raise PermissionError(f"cannot write {str(path)!r}: the folder {str(parent)!r} is not writable ({problem})")
     return path
 
 

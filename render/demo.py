@@ -14,7 +14,6 @@ so that the command line reports a bad argument at once.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .animation import GIF_FPS, MP4_FPS, check_destination, write_gif, write_mp4, write_png
+from .animation import GIF_FPS, MP4_FPS, check_destination, folder_write_problem, write_gif, write_mp4, write_png
 
 __all__ = [
     "run_demo", "pose_image", "demo_views", "skeleton_overlay", "check_demo_arguments", "check_pose_arguments", "clamp_to_limits",
@@ -118,8 +117,9 @@ def check_demo_arguments(out, *, n_frames: int, size: int, fps: float, mode: str
     if not existing.is_dir():
         what = "exists and is not a folder" if existing == out else f"cannot be created: {str(existing)!r} is a file"
         raise NotADirectoryError(f"out: {str(out)!r} {what}")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise PermissionError(f"out: {str(out)!r} cannot be written: {str(existing)!r} is not writable")
+    problem = folder_write_problem(existing)
+    if problem is not None:
+        raise PermissionError(f"out: {str(out)!r} cannot be written: {str(existing)!r} is not writable ({problem})")
     return out
 
 

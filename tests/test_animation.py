@@ -1,12 +1,14 @@
 """PNG / GIF / MP4 writers: round trips, atomic writes, unwritable destinations."""
 
 import os
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 
 from jaxhand.render import write_gif, write_mp4, write_png
+from jaxhand.render.animation import folder_write_problem
 
 
 def _frames(n=4, h=32, w=48):
@@ -80,6 +82,39 @@ def test_unwritable_destinations(tmp_path):
                 write_png(ro / "a.png", img)
         finally:
             ro.chmod(0o700)
+
+
+def _read_only_file_system(monkeypatch, folder):
+    """Creating a file in `folder` fails as on a read-only mount (which root cannot write either)."""
+    import errno
+    import tempfile
+
+    real = tempfile.mkstemp
+
+    def mkstemp(*args, dir=None, **kwargs):
+        if dir is not None and Path(dir) == folder:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+
+
+def test_folders_that_refuse_new_files_are_found_before_any_work(tmp_path, monkeypatch):
+    """Issue 13 item 20: permission bits say nothing for root, a read-only mount or /proc; the
+    writers (and the command line through them) once found out only when the encoded file was
+    renamed into place, after all the work."""
+    img = _frames(1)[0]
+    if Path("/proc/self").is_dir():  # a real folder that refuses new files, for any user
+        with pytest.raises(PermissionError, match=r"cannot write '/proc/a.png': the folder '/proc' is not writable \("):
+            write_png("/proc/a.png", img)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    _read_only_file_system(monkeypatch, ro)
+    for write, name in ((write_png, "a.png"), (write_gif, "a.gif"), (write_mp4, "a.mp4")):
+        with pytest.raises(PermissionError, match=r"the folder .* is not writable \(Read-only file system\)"):
+            write(ro / name, img if write is write_png else _frames(2))
+    assert not list(ro.iterdir())
+    assert folder_write_problem(tmp_path) is None and sorted(p.name for p in tmp_path.iterdir()) == ["ro"]
 
 
 def test_bad_inputs(tmp_path):

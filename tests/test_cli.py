@@ -116,6 +116,8 @@ def test_pose_errors_are_one_line_before_any_work(tmp_path, capsys, no_long_work
     ]
     if os.geteuid() != 0:  # root ignores permission bits
         cases.append((["--out", str(ro / "a.png")], 1, "is not writable"))
+    if Path("/proc/self").is_dir():  # refuses new files whatever the user (found only after rendering, once)
+        cases.append((["--out", "/proc/a.png"], 1, "cannot write '/proc/a.png': the folder '/proc' is not writable ("))
     try:
         for args, rc, match in cases:
             if "--out" not in args:
@@ -138,7 +140,8 @@ def test_demo_errors_are_one_line_before_any_work(tmp_path, capsys, no_long_work
         (["--frames", "x"], 2, "argument --frames: invalid int value"),
         (["--size", "4"], 2, "--size: expected an integer"),
         (["--mode", "forces"], 2, "invalid choice"),
-    ]:
+    ] + ([(["--out", "/proc/jaxhand-demo"], 1, "--out: '/proc/jaxhand-demo' cannot be written: '/proc' is not writable (")]
+         if Path("/proc/self").is_dir() else []):
         if "--out" not in args:
             args = [*args, "--out", str(tmp_path / "out")]
         if "invalid" in match:  # argparse's own errors exit, in one line too
