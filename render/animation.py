@@ -21,7 +21,7 @@ import numpy as np
 
 from jaxhand.files import atomic_path
 
-__all__ = ["write_png", "write_gif", "write_mp4", "check_destination", "folder_write_problem", "GIF_FPS", "MP4_FPS"]
+__all__ = ["write_png", "write_gif", "write_mp4", "check_destination", "check_output_folder", "folder_write_problem", "GIF_FPS", "MP4_FPS"]
 
 GIF_FPS = (0.01, 100.0)
 """Frame rates a GIF can carry: its frame delays are whole hundredths of a second (1..65535)."""
@@ -103,6 +103,26 @@ def check_destination(path, suffix: str | None = None, what: str = "file") -> Pa
     if problem is not None:
         raise PermissionError(f"cannot write {str(path)!r}: the folder {str(parent)!r} is not writable ({problem})")
     return path
+
+
+def check_output_folder(out, name: str = "out") -> Path:
+    """Check, before any work, that the folder `out` exists and can be written, or can be created.
+
+    **Returns:** `out` as a Path. **Raises:** `NotADirectoryError` when `out` (or a folder above
+    it) is a file; `PermissionError` when the nearest existing folder refuses new files
+    (`folder_write_problem`). Messages start with `name`.
+    """
+    out = Path(out)
+    existing = out
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        what = "exists and is not a folder" if existing == out else f"cannot be created: {str(existing)!r} is a file"
+        raise NotADirectoryError(f"{name}: {str(out)!r} {what}")
+    problem = folder_write_problem(existing)
+    if problem is not None:
+        raise PermissionError(f"{name}: {str(out)!r} cannot be written: {str(existing)!r} is not writable ({problem})")
+    return out
 
 
 def _check_fps(fps, bounds: tuple[float, float], what: str) -> None:

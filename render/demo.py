@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .animation import GIF_FPS, MP4_FPS, check_destination, folder_write_problem, write_gif, write_mp4, write_png
+from .animation import GIF_FPS, MP4_FPS, check_destination, check_output_folder, write_gif, write_mp4, write_png
 
 __all__ = [
     "run_demo", "pose_image", "demo_views", "skeleton_overlay", "check_demo_arguments", "check_pose_arguments", "clamp_to_limits",
@@ -110,17 +110,7 @@ def check_demo_arguments(out, *, n_frames: int, size: int, fps: float, mode: str
         raise ValueError(f"fps: expected a number in [{lo:g}, {hi:g}] frames per second (GIF and MP4), got {fps!r}")
     if mode not in ("angles", "inputs"):
         raise ValueError(f"mode: expected 'angles' or 'inputs', got {mode!r}")
-    out = Path(out)
-    existing = out
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        what = "exists and is not a folder" if existing == out else f"cannot be created: {str(existing)!r} is a file"
-        raise NotADirectoryError(f"out: {str(out)!r} {what}")
-    problem = folder_write_problem(existing)
-    if problem is not None:
-        raise PermissionError(f"out: {str(out)!r} cannot be written: {str(existing)!r} is not writable ({problem})")
-    return out
+    return check_output_folder(out)
 
 
 def run_demo(

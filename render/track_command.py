@@ -35,6 +35,17 @@ _MP_BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (5,
              (9, 13), (13, 14), (14, 15), (15, 16), (13, 17), (0, 17), (17, 18), (18, 19), (19, 20)]
 
 
+def _ffmpeg_message(err: Exception) -> str:
+    """imageio-ffmpeg's message without the ffmpeg log it appends (its banner and build
+    configuration, thousands of characters), keeping the log's last line: ffmpeg's own reason."""
+    text = str(err)
+    head, sep, log = text.partition("=== stderr ===")
+    if not sep:
+        return text
+    lines = [line.strip() for line in log.splitlines() if line.strip()]
+    return head.strip() + (f" (ffmpeg: {lines[-1]})" if lines else "")
+
+
 def _open_video(path: str):
     import imageio.v2 as iio2
 
@@ -48,7 +59,7 @@ def _open_video(path: str):
             reader = iio2.get_reader(str(p), format="FFMPEG")
             meta = reader.get_meta_data()
     except Exception as err:  # imageio raises several kinds for a file ffmpeg cannot decode
-        raise ValueError(f"cannot read video {path!r}: {type(err).__name__}: {err}") from None
+        raise ValueError(f"cannot read video {path!r}: {type(err).__name__}: {_ffmpeg_message(err)}") from None
     fps = float(meta.get("fps") or 0.0)
     if not (fps > 0 and math.isfinite(fps)):
         fps = 30.0
@@ -163,6 +174,9 @@ def run_track(args) -> int:
         raise ValueError(f"--fov: expected a field of view in (0, 180) degrees, got {args.fov}")
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames: expected a positive count, got {args.max_frames}")
+    from .animation import check_output_folder
+
+    check_output_folder(args.out, "--out")
     reader, fps = _open_video(args.video)
     reader.close()
     import jax.numpy as jnp

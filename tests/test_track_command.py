@@ -37,6 +37,28 @@ def test_missing_and_unreadable_videos(tmp_path, capsys):
     assert "--fov" in capsys.readouterr().err
 
 
+def test_errors_are_one_short_line_and_the_output_folder_is_checked_first(tmp_path, capsys):
+    """Issue 13 item 20: ffmpeg's whole log (banner, build configuration: about 4000 characters)
+    was appended to the message; an output folder that cannot be made was found only after the
+    imports and the video's decoding."""
+    pytest.importorskip("mediapipe")
+    bad = tmp_path / "empty.mp4"
+    bad.write_bytes(b"")
+    assert main(["track", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and len(err) < 800 and "configuration:" not in err, err
+    assert err.startswith(f"jaxhand track: cannot read video '{bad}'") and "(ffmpeg: " in err, err
+    (tmp_path / "file").write_text("x")
+    cases = [(tmp_path / "file" / "o", "cannot be created: '" + str(tmp_path / "file") + "' is a file")]
+    if os.path.isdir("/proc/self"):  # refuses new files whatever the user
+        cases.append(("/proc/jaxhand-track", "'/proc' is not writable ("))
+    for out, match in cases:
+        assert main(["track", str(bad), "--out", str(out)]) == 1
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"jaxhand track: --out: '{out}'" in err and match in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.mp4", "file"]
+
+
 def test_a_video_without_a_hand(tmp_path, capsys):
     pytest.importorskip("mediapipe")
     from jaxhand.render.animation import write_mp4
