@@ -338,6 +338,53 @@ def test_oversized_exports_are_refused_with_a_clear_message(page, server):
     assert len(server.server._downloads) == offered  # nothing was made
 
 
+@pytest.mark.parametrize("fmt", ["gif", "mp4"])
+def test_export_frames_are_streamed_to_the_writer_not_held(tmp_path, server, fmt):
+    """Item 4: an export once held every posed frame until it was written. The exporter makes
+    its frames `EXPORT_CHUNK` at a time and the writers take one frame at a time: however long
+    the animation, only a chunk's frames are alive at once."""
+    from jaxhand.render.animation import write_mp4
+    from jaxhand.render.gui.exports import EXPORT_CHUNK, write_gif_stream
+
+    alive: list[weakref.ref] = []
+    n = 6 * EXPORT_CHUNK
+
+    def frames():
+        for k in range(n):
+            gc.collect()
+            assert sum(r() is not None for r in alive) <= 2, f"{fmt}: frames are held (frame {k})"
+            frame = np.full((16, 16, 3), (7 * k) % 256, np.uint8)
+            alive.append(weakref.ref(frame))
+            yield frame
+
+    if fmt == "gif":
+        assert write_gif_stream(tmp_path / "a.gif", frames(), fps=24) == n
+    else:
+        write_mp4(tmp_path / "a.mp4", frames(), fps=24)
+    # the exporter's own frames come a chunk at a time: the first chunk is made before the rest
+    made = []
+    exporter = server.server._exporter
+    model = exporter.model
+    job = type("Job", (), {"keys": [], "frames": n, "times": np.linspace(0.0, 1.0, n), "camera": None, "width": 16, "height": 16})()
+    real_pose = model.pose_vertices
+
+    def counting_pose(theta):
+        made.append(len(theta))
+        return real_pose(theta)
+
+    import jaxhand.render.gui.exports as exports_module
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(model, "pose_vertices", counting_pose)
+        mp.setattr(exports_module, "complete_keys", lambda keys, complete: None)
+        mp.setattr(exports_module, "interpolate_keys", lambda keys, thetas, times: (np.zeros((len(times), 25), bool), np.zeros((len(times), 25))))
+        mp.setattr(exporter.render, "render", lambda vertices, faces, cam, w, h: iter(np.zeros((len(vertices), h, w, 3), np.uint8)))
+        it = exporter.frames(job, threading.Event())
+        next(it)
+        assert made == [EXPORT_CHUNK]
+        assert sum(1 for _ in it) == n - 1 and made == [EXPORT_CHUNK] * (n // EXPORT_CHUNK)
+
+
 def test_one_export_at_a_time_per_page(page, server):
     page.request({"type": "load_session", "session": _keys_session(2, 0.5)})
     gate = threading.Event()
