@@ -331,34 +331,41 @@ _BATCH_SCRIPT = textwrap.dedent(
         theta = complete_posture(s, jnp.asarray(mask), jnp.asarray(values))
         driven.append(PostureData(None, theta, known_mask=jnp.asarray(mask), known_values=jnp.asarray(values)))
     k = {}
-    for nd, datas in ((4, known), (2, known), (4, driven)):
-        for s in (nd, 2 * nd, nd + 1):  # 1, 2 and an uneven count of subjects per device
+    full = os.environ.get("BATCH_GRID") == "full"
+    meshes = ((4, known), (2, known), (4, driven)) if full else ((2, known), (2, driven))
+    for nd, datas in meshes:
+        for s in (nd, 2 * nd, nd + 1) if full else (nd, nd + 1):  # 1, 2 and an uneven count of subjects per device
             out = fit_dynamics_batch([ref] * s, datas[:s], devices=jax.devices()[:nd], max_steps=60)
             assert out.loss.shape == (s,) and bool(np.all(np.asarray(out.converged))), out.status
             k[datas is driven, nd, s] = np.asarray(out.dynamics.stiffness)
             print("driven" if datas is driven else "inputs", nd, "devices", s, "subjects:", out.status, flush=True)
     # a subject's fit depends neither on the others in its round, nor on the padding, nor on the mesh
-    for d, nd in ((False, 4), (False, 2), (True, 4)):
-        np.testing.assert_allclose(k[d, nd, 2 * nd][:nd], k[d, nd, nd], rtol=1e-7)
-        np.testing.assert_allclose(k[d, nd, nd + 1][nd], k[d, nd, 2 * nd][nd], rtol=1e-7)
-    np.testing.assert_allclose(k[False, 2, 4], k[False, 4, 4], rtol=1e-7)
+    for d, nd in ((False, 4), (False, 2), (True, 4)) if full else ((False, 2), (True, 2)):
+        np.testing.assert_allclose(k[d, nd, nd + 1][:nd], k[d, nd, nd], rtol=1e-7)
+        if full:
+            np.testing.assert_allclose(k[d, nd, 2 * nd][:nd], k[d, nd, nd], rtol=1e-7)
+            np.testing.assert_allclose(k[d, nd, nd + 1][nd], k[d, nd, 2 * nd][nd], rtol=1e-7)
+    if full:
+        np.testing.assert_allclose(k[False, 2, 4], k[False, 4, 4], rtol=1e-7)
     # and equals the subject's own fit_dynamics
-    one = fit_dynamics(ref, known[5], max_steps=60)
+    one = fit_dynamics(ref, known[2], max_steps=60)
     assert one.status == "converged"
-    np.testing.assert_allclose(k[False, 4, 8][5], np.asarray(one.dynamics.stiffness), rtol=1e-7)
+    np.testing.assert_allclose(k[False, 2, 3][2], np.asarray(one.dynamics.stiffness), rtol=1e-7)
     print("ok")
     """
 )
 
 
-def test_batch_over_more_subjects_than_devices_finishes():
+@pytest.mark.parametrize("grid", ["small", pytest.param("full", marks=pytest.mark.slow)])
+def test_batch_over_more_subjects_than_devices_finishes(grid):
     """Issue 13, item 16: 8 subjects on 4 devices (or 4 on 2) hung: jaxlib's CPU LAPACK kernels
     wait on the host thread pool that the other devices' solver loops held. 1, 2 and an uneven
     count of subjects per device on meshes of 4 and 2 virtual devices (known inputs; driven
     angles, which hung even at one subject per device), in a fresh process with its own device
     count and a timeout, so that a hang fails the test. Each subject's result equals its own
-    `fit_dynamics`."""
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    `fit_dynamics`. The default run checks 2 and 3 subjects on 2 devices (the uneven count hung
+    too); the slow set the whole grid."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BATCH_GRID": grid}
     proc = subprocess.run([sys.executable, "-c", _BATCH_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     assert proc.stdout.strip().endswith("ok")
