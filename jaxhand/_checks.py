@@ -17,6 +17,8 @@ RIGID_TOL = 1e-4
 """Largest entry of ``|RᵀR − I|`` (and of the last row's difference from (0, 0, 0, 1)) accepted
 for a rigid 4x4 transform; loose enough for rotations built in float64 and stored in float32."""
 
+from .compilation_cache import checks_deferred  # noqa: E402  (importing it turns the cache on)
+
 
 def check_trailing_shape(name: str, x, trailing: tuple[int, ...]) -> None:
     shape = tuple(jnp.shape(x))
@@ -25,12 +27,20 @@ def check_trailing_shape(name: str, x, trailing: tuple[int, ...]) -> None:
         raise ValueError(f"{name}: expected shape ({want}), got {shape}")
 
 
+def error_if(x, pred, msg: str):
+    """`eqx.error_if(x, pred, msg)`, or NaN where `pred` holds while `checks_deferred()`
+    (a host callback would keep JAX from storing the program; `cacheable_jit` re-runs checked)."""
+    if checks_deferred():
+        return eqx.error_if(x, pred, msg, on_error="nan")
+    return eqx.error_if(x, pred, msg)
+
+
 def check_finite(name: str, x):
     """`x` unchanged, raising (under jit too) if it holds NaN or inf."""
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.inexact):
         return x
-    return eqx.error_if(x, has_nan_or_inf(x), f"{name} contains NaN or inf")
+    return error_if(x, has_nan_or_inf(x), f"{name} contains NaN or inf")
 
 
 def has_nan_or_inf(x) -> Array:
@@ -46,12 +56,12 @@ def has_nan_or_inf(x) -> Array:
 
 def check_positive(name: str, x):
     x = check_finite(name, x)
-    return eqx.error_if(x, jnp.any(x <= 0), f"{name} must be positive")
+    return error_if(x, jnp.any(x <= 0), f"{name} must be positive")
 
 
 def check_nonnegative(name: str, x):
     x = check_finite(name, x)
-    return eqx.error_if(x, jnp.any(x < 0), f"{name} must be non-negative")
+    return error_if(x, jnp.any(x < 0), f"{name} must be non-negative")
 
 
 def is_concrete(x) -> bool:

@@ -29,14 +29,14 @@ Masks are data, not static arguments: one compilation serves every mask, under j
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._checks import check_dynamics, check_finite, check_trailing_shape, has_nan_or_inf
+from ._checks import check_dynamics, check_finite, check_trailing_shape, error_if, has_nan_or_inf
+from .compilation_cache import cacheable_jit
 from .dynamics import Dynamics
 from .limits import JointLimits
 from .skeleton import N_DOF, dof_index
@@ -232,7 +232,7 @@ def _prepare_limits(limits: JointLimits | None, dtype):
     return limits.lower.astype(dtype), limits.upper.astype(dtype)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def natural_posture(
     dyn: Dynamics,
     tau_hat: Float[ArrayLike, "*batch 25"],
@@ -256,7 +256,7 @@ def natural_posture(
     lower, upper = _prepare_limits(limits, dtype)
     if lower is None:
         theta = _unconstrained(dyn, tau_hat, jnp.ones((), dtype))
-        return eqx.error_if(theta, has_nan_or_inf(tau_hat), "tau_hat contains NaN or inf")
+        return error_if(theta, has_nan_or_inf(tau_hat), "tau_hat contains NaN or inf")
     tau_hat = check_finite("tau_hat", tau_hat)
     h = dyn.hessian().astype(dtype)
     b = dyn.rhs(tau_hat)
@@ -265,7 +265,7 @@ def natural_posture(
     return _batched(lambda b_: _box_minimum(h, b_, none, zeros, lower, upper), [b], b.shape[:-1])
 
 
-@eqx.filter_jit
+@cacheable_jit
 def weighted_natural_posture(
     dyn: Dynamics,
     tau_hat: Float[ArrayLike, "*batch 25"],
@@ -304,7 +304,7 @@ def _prepare_inputs(dyn, tau_hat):
     return tau_hat.astype(dtype), dyn, dtype
 
 
-@eqx.filter_jit
+@cacheable_jit
 def complete_posture(
     dyn: Dynamics,
     known_mask: Bool[ArrayLike, "*batch 25"],

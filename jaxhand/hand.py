@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from .compilation_cache import cacheable_jit
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
 from .files import atomic_path
@@ -85,12 +86,14 @@ class Hand(eqx.Module):
         """`forward_kinematics` of the hand's skeleton (joint transforms, tips, keypoints)."""
         return forward_kinematics(self.skeleton, theta, root)
 
+    @cacheable_jit  # one stored program per shape, not one per operation
     def posed_vertices(
         self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> Float[Array, "*batch V 3"]:
         """Posed vertex positions only (see `pose`); (*batch, V, 3) [m], world frame."""
         return skin(self.surface, skinning_transforms(self.skeleton, theta, root))
 
+    @cacheable_jit
     def pose(
         self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> tuple[Float[Array, "*batch V 3"], Float[Array, "*batch V 3"]]:

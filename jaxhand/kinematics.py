@@ -14,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite, check_rigid, check_trailing_shape, is_concrete
+from .compilation_cache import cacheable_jit
 from .skeleton import (
     DOF_AXIS,
     DOF_JOINT,
@@ -179,7 +180,7 @@ def forward_kinematics(
     return _forward_kinematics(skeleton, theta, root)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _forward_kinematics(skeleton: Skeleton, theta, root) -> Kinematics:
     theta = jnp.asarray(theta)
     check_trailing_shape("theta", theta, (N_DOF,))

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._checks import error_if
 from .skeleton import DOF_NAMES, N_DOF
 
 _DEFAULT_DEG: dict[str, tuple[float, float]] = {
@@ -77,7 +78,7 @@ class JointLimits(eqx.Module):
         """Self, raising under jit too if a bound pair is invalid (see the class docstring)."""
         bad = _bad_bounds(self.lower, self.upper, jnp)
         return JointLimits(
-            eqx.error_if(self.lower, jnp.any(bad), "limits: lower > upper (or NaN, or a bound infinite on the wrong side)"),
+            error_if(self.lower, jnp.any(bad), "limits: lower > upper (or NaN, or a bound infinite on the wrong side)"),
             self.upper,
         )
 

@@ -1,0 +1,442 @@
+"""Compile once per machine: JAX's persistent compilation cache, on by default for jaxhand.
+
+A new Python process compiles every jitted program again; a fit that runs in milliseconds can
+wait seconds for its compiler. JAX can store compiled programs on disk
+(``jax_compilation_cache_dir``) and load them in later processes. **Importing jaxhand turns that
+cache on, process-wide** (a global side effect: every JAX program of the process, jaxhand's or
+not, may be stored), in the user cache directory::
+
+    <user cache>/jaxhand/xla-<jax version>-<jaxlib version>-jaxhand-<version>/
+
+(``platformdirs.user_cache_dir("jaxhand")``, e.g. ``~/.cache/jaxhand`` on Linux). Importing costs
+no compilation and, when JAX is not imported yet, not even a JAX import: the settings are applied
+right after JAX's own import.
+
+**Control.** The environment variable ``JAXHAND_COMPILATION_CACHE`` is read at import:
+``off`` (or ``0``, ``false``, ``no``) leaves JAX's cache alone; a path moves jaxhand's cache
+under that directory (the versioned subdirectory is still added). At run time,
+`enable_compilation_cache` (optionally with a directory) and `disable_compilation_cache`.
+A cache the user configured already (``jax.config.update("jax_compilation_cache_dir", ...)``
+or ``JAX_COMPILATION_CACHE_DIR`` before jaxhand is imported, or
+``jax_enable_compilation_cache=False``) is respected: jaxhand then changes nothing.
+
+**What is stored.** Programs that took at least `MIN_COMPILE_TIME` seconds to compile (JAX's
+default, 1 s, would leave out most of jaxhand's small programs, which together cost seconds).
+JAX never stores a program that holds a host callback, and `equinox.error_if` (the runtime
+checks of jaxhand and of optimistix) is one: `cacheable_jit` compiles jaxhand's own programs
+with those checks turned into NaN results (no callback), and re-runs the checked program to
+raise the error when a NaN comes out. Use it (instead of ``jax.jit``/``eqx.filter_jit``) for
+your own functions that call jaxhand, to have them stored too.
+
+**Faults.** Each entry is written atomically (a temporary file renamed into place, so two
+processes that start at once, or write the same entry, never see half a file) with a BLAKE2
+digest of its key, the jax, jaxlib and jaxhand versions and its contents. An entry that is
+truncated, corrupt or from other versions fails that check: it is deleted and the program is
+compiled again. A directory that cannot be created or written (read-only home, full disk) turns
+writing off for the process. Each fault is reported once per process, by one warning
+(`CompilationCacheWarning`); the program runs on, never from a wrong or broken entry.
+
+Entries of a jax, jaxlib or jaxhand version no longer installed stay in their own directories
+until removed (delete ``<user cache>/jaxhand`` at any time to clear the cache).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import functools
+import hashlib
+import importlib.abc
+import importlib.util
+import logging
+import os
+import sys
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+__all__ = [
+    "ENV_VAR",
+    "MIN_COMPILE_TIME",
+    "CompilationCacheWarning",
+    "enable_compilation_cache",
+    "disable_compilation_cache",
+    "compilation_cache_dir",
+    "cacheable_jit",
+    "checks_deferred",
+]
+
+ENV_VAR = "JAXHAND_COMPILATION_CACHE"
+"""Environment variable read at import: ``off`` or a directory (see the module docstring)."""
+
+MIN_COMPILE_TIME = 0.0
+"""[s] Programs that compile at least this long are stored: all of them (JAX's default is 1 s;
+a program of one operation compiles in ~20 ms and loads in ~2 ms)."""
+
+_OFF_VALUES = ("off", "0", "false", "no", "none", "disable", "disabled")
+_SUFFIX = ".jaxhand-xla"
+_MAGIC = b"JXHXLA1\n"
+_DIGEST_SIZE = 32
+_logger = logging.getLogger(__name__)
+
+
+class CompilationCacheWarning(UserWarning):
+    """The persistent compilation cache could not be used; programs are compiled instead."""
+
+
+# ----------------------------------------------------------------------------------------------
+# One warning per process.
+
+_warned = False
+_warn_lock = threading.Lock()
+
+
+def _warn_once(message: str) -> None:
+    global _warned
+    with _warn_lock:
+        first, _warned = not _warned, True
+    if first:
+        warnings.warn(f"jaxhand compilation cache: {message}; compiling instead", CompilationCacheWarning, stacklevel=3)
+    else:
+        _logger.debug("compilation cache: %s", message)
+
+
+# ----------------------------------------------------------------------------------------------
+# The versions an entry belongs to.
+
+
+def _versions() -> tuple[str, str, str]:
+    import jax
+    import jaxlib
+
+    from . import __version__
+
+    return jax.__version__, jaxlib.__version__, __version__
+
+
+def _versioned_name() -> str:
+    jax_v, jaxlib_v, ours = _versions()
+    return f"xla-{jax_v}-{jaxlib_v}-jaxhand-{ours}"
+
+
+def _default_root() -> Path:
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("jaxhand"))
+
+
+# ----------------------------------------------------------------------------------------------
+# The store: atomic writes, verified reads.
+
+
+class _VerifiedFileCache:
+    """JAX's cache interface (``get``, ``put``) over one directory, with atomic writes and a
+    digest over (key, versions, contents) checked on every read."""
+
+    def __init__(self, path: Path, tag: bytes):
+        self._path = path  # JAX reads ``_path`` for its log messages
+        self.path = path
+        self.tag = tag
+        self.writable = True
+
+    def _digest(self, key: str, payload: bytes) -> bytes:
+        h = hashlib.blake2b(digest_size=_DIGEST_SIZE, person=b"jaxhand-xla")
+        for part in (key.encode(), self.tag):
+            h.update(len(part).to_bytes(8, "little"))
+            h.update(part)
+        h.update(payload)
+        return h.digest()
+
+    def _file(self, key: str) -> Path:
+        if not key or "/" in key or "\\" in key or key.startswith("."):
+            raise ValueError(f"unexpected cache key {key!r}")
+        return self.path / f"{key}{_SUFFIX}"
+
+    def get(self, key: str) -> bytes | None:
+        file = self._file(key)
+        try:
+            data = file.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            _warn_once(f"cannot read {file} ({e})")
+            return None
+        head = len(_MAGIC) + _DIGEST_SIZE
+        payload = data[head:]
+        if len(data) < head or data[: len(_MAGIC)] != _MAGIC or data[len(_MAGIC) : head] != self._digest(key, payload):
+            _warn_once(f"entry {file.name} is truncated, corrupt or from other versions (deleted)")
+            with contextlib.suppress(OSError):
+                file.unlink()
+            return None
+        return payload
+
+    def put(self, key: str, value: bytes) -> None:
+        if not self.writable:
+            return
+        file = self._file(key)
+        tmp = None
+        try:
+            fd, tmp = tempfile.mkstemp(dir=self.path, prefix=".tmp-", suffix=_SUFFIX)
+            with os.fdopen(fd, "wb") as f:
+                f.write(_MAGIC)
+                f.write(self._digest(key, value))
+                f.write(value)
+            os.replace(tmp, file)  # atomic: readers see the old entry, or none, or the whole new one
+            tmp = None
+        except OSError as e:
+            self.writable = False
+            _warn_once(f"cannot write to {self.path} ({e}); new programs are not stored in this process")
+        finally:
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
+
+
+class _Backend:
+    """What JAX calls: jaxhand's store while ``jax_compilation_cache_dir`` still names it; JAX's
+    own file cache if the user moves the directory later."""
+
+    def __init__(self, store: _VerifiedFileCache):
+        self.store = store
+        self._path = store.path
+        self._other: tuple[str, object] | None = None
+
+    def _target(self):
+        import jax
+
+        current = jax.config.jax_compilation_cache_dir
+        if current == str(self.store.path):
+            return self.store
+        if current is None:
+            return None
+        if self._other is None or self._other[0] != current:
+            from jax._src.compilation_cache import get_file_cache
+
+            self._other = (current, get_file_cache(current)[0])
+        return self._other[1]
+
+    def get(self, key: str):
+        target = self._target()
+        return None if target is None else target.get(key)
+
+    def put(self, key: str, value: bytes) -> None:
+        target = self._target()
+        if target is not None:
+            target.put(key, value)
+
+
+# ----------------------------------------------------------------------------------------------
+# Turning it on and off.
+
+_state_lock = threading.RLock()
+_active: Path | None = None
+
+
+def _jax_cache_module():
+    from jax._src import compilation_cache as cc  # the only way to give JAX another store
+
+    if not all(hasattr(cc, n) for n in ("_cache", "_cache_initialized", "_cache_initialized_mutex", "reset_cache")):
+        return None
+    return cc
+
+
+def _reset_jax_cache() -> None:
+    from jax.experimental.compilation_cache import compilation_cache as public
+
+    public.reset_cache()
+
+
+def _apply(root: Path) -> Path | None:
+    """Point JAX at ``root``'s versioned subdirectory with jaxhand's store; None on failure."""
+    global _active
+    import jax
+
+    directory = Path(os.path.expanduser(str(root))) / _versioned_name()
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        _warn_once(f"cannot create {directory} ({e})")
+        return None
+    store = _VerifiedFileCache(directory, " ".join(_versions()).encode())
+    if not os.access(directory, os.W_OK):
+        store.writable = False
+        _warn_once(f"{directory} is not writable; stored programs are read, new ones are not stored")
+    cc = _jax_cache_module()
+    _reset_jax_cache()
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    if cc is not None:
+        with cc._cache_initialized_mutex:
+            cc._cache = _Backend(store)
+            cc._cache_initialized = True
+    # else: a JAX without that hook uses its own file cache in the same directory
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    _active = directory
+    return directory
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Store compiled programs under ``path`` (default: the user cache directory).
+
+    **Arguments:**
+
+    - ``path``: the cache's root directory; the programs go into its subdirectory
+      ``xla-<jax>-<jaxlib>-jaxhand-<version>``. Default ``<user cache>/jaxhand``.
+
+    **Returns:** the directory programs are stored in, or None when it cannot be created
+    (after one `CompilationCacheWarning`). Replaces any cache configured before, the user's
+    included.
+    """
+    with _state_lock:
+        return _apply(_default_root() if path is None else Path(path))
+
+
+def disable_compilation_cache() -> None:
+    """Stop storing and loading compiled programs in this process (JAX's cache off)."""
+    global _active
+    import jax
+
+    with _state_lock:
+        _reset_jax_cache()
+        jax.config.update("jax_compilation_cache_dir", None)
+        _active = None
+
+
+def compilation_cache_dir() -> Path | None:
+    """The directory jaxhand's cache stores programs in, or None (off, or the user's own)."""
+    import jax
+
+    if _active is not None and jax.config.jax_compilation_cache_dir == str(_active):
+        return _active
+    return None
+
+
+def _enable_default() -> None:
+    """At import: turn the cache on unless the environment or the user's JAX config says not."""
+    import jax
+
+    setting = os.environ.get(ENV_VAR, "").strip()
+    if setting.lower() in _OFF_VALUES:
+        return
+    if jax.config.jax_compilation_cache_dir is not None or not jax.config.jax_enable_compilation_cache:
+        return  # the user's own cache, or the user's choice of none
+    with _state_lock:
+        _apply(Path(setting) if setting else _default_root())
+
+
+def _enable_default_safely() -> None:
+    try:
+        _enable_default()
+    except Exception as e:  # a cache must never stop the program
+        _warn_once(f"not enabled ({type(e).__name__}: {e})")
+
+
+class _AfterJaxImport(importlib.abc.MetaPathFinder):
+    """Runs `_enable_default` right after ``import jax`` completes (jaxhand imported first)."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name != "jax":
+            return None
+        with contextlib.suppress(ValueError):
+            sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        exec_module = spec.loader.exec_module
+
+        def exec_then_enable(module):
+            exec_module(module)
+            _enable_default_safely()
+
+        spec.loader.exec_module = exec_then_enable
+        return spec
+
+
+def _enable_at_import() -> None:
+    if "jax" in sys.modules:
+        _enable_default_safely()
+    elif not any(isinstance(f, _AfterJaxImport) for f in sys.meta_path):
+        sys.meta_path.insert(0, _AfterJaxImport())
+
+
+# ----------------------------------------------------------------------------------------------
+# Programs without host callbacks.
+
+_DEFERRED = contextvars.ContextVar("jaxhand_checks_deferred", default=False)
+
+
+def checks_deferred() -> bool:
+    """True while `cacheable_jit` traces a program: jaxhand's runtime checks then set the checked
+    value to NaN instead of raising through a host callback (which JAX cannot store)."""
+    return _DEFERRED.get()
+
+
+@contextlib.contextmanager
+def _deferring(on: bool):
+    token = _DEFERRED.set(on)
+    try:
+        yield
+    finally:
+        _DEFERRED.reset(token)
+
+
+def _staged(leaves) -> bool:
+    """Whether any leaf is a tracer without a concrete value (inside jit, vmap, a loop...)."""
+    import jax
+
+    tracers = [x for x in leaves if isinstance(x, jax.core.Tracer)]
+    if not tracers:
+        return False
+    try:
+        from jax._src.core import is_concrete
+    except ImportError:
+        return True
+    return not all(is_concrete(x) for x in tracers)
+
+
+def _all_finite(tree):
+    import jax
+    import jax.numpy as jnp
+
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.asarray(True)
+
+
+def cacheable_jit(fun):
+    """``equinox.filter_jit`` whose program the persistent compilation cache can store.
+
+    Called with concrete arrays, ``fun`` runs compiled with jaxhand's runtime checks deferred
+    (`checks_deferred`: a failed check gives NaN, no host callback); if any floating output is
+    NaN or inf, it runs again with the checks on, so a failed check raises as it would under
+    ``jax.jit`` (and a NaN that no check explains is returned as it is). Called inside another
+    trace (``jax.jit``, ``vmap``, a loop), it traces ``fun`` with the checks as that trace has
+    them: raising under the user's ``jax.jit``, deferred inside another `cacheable_jit`.
+
+    **Arguments:** ``fun``: a function of arrays and static Python values (``filter_jit``'s
+    rules: arrays are traced, everything else is static).
+
+    **Returns:** the wrapped function (same signature and outputs).
+    """
+    import equinox as eqx
+    import jax
+
+    @eqx.filter_jit
+    def compiled(deferred, with_flag, args, kwargs):
+        with _deferring(deferred):
+            out = fun(*args, **kwargs)
+        return (out, _all_finite(out)) if with_flag else out
+
+    @functools.wraps(fun)
+    def wrapper(*args, **kwargs):
+        if checks_deferred() or _staged(jax.tree_util.tree_leaves((args, kwargs))):
+            return compiled(checks_deferred(), False, args, kwargs)
+        out, finite = compiled(True, True, args, kwargs)
+        if bool(finite):
+            return out
+        return compiled(False, False, args, kwargs)
+
+    return wrapper
+
+
+_enable_at_import()

@@ -1,0 +1,325 @@
+"""The persistent compilation cache (jaxhand.compilation_cache): where it lives, what it stores,
+and every fault the issue names, each in fresh subprocesses with their own HOME and
+XDG_CACHE_HOME (a corrupt or truncated entry, a read-only home, a read-only cache, a full disk,
+two processes writing the same entries at once, entries of another jax version). Each fault: the
+program still gives the right answer, with at most one warning.
+
+`cacheable_jit` (programs without host callbacks, checks still raising) is tested in-process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import jaxlib
+import numpy as np
+import pytest
+
+import jaxhand
+from jaxhand._checks import check_positive
+from jaxhand.compilation_cache import CompilationCacheWarning, cacheable_jit, checks_deferred
+from jaxhand.kinematics import forward_kinematics
+from jaxhand.skeleton import default_skeleton
+
+VERSIONED = f"xla-{jax.__version__}-{jaxlib.__version__}-jaxhand-{jaxhand.__version__}"
+
+# A fresh process: import jaxhand (which turns the cache on), run one jaxhand program (the
+# forward kinematics, a checked `cacheable_jit` program) and report the cache's events.
+WORKER = r"""
+import json, sys, warnings
+warnings.simplefilter("always")
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    if len(sys.argv) > 1 and sys.argv[1] != "import-only":  # pretend another jax version
+        import jax
+        jax.__version__ = sys.argv[1]
+    import jax
+    events = {"hits": 0, "writes": 0}
+    def on_event(name, **kw):
+        if name == "/jax/compilation_cache/cache_hits":
+            events["hits"] += 1
+        elif name == "/jax/compilation_cache/cache_misses":
+            events["writes"] += 1
+    jax.monitoring.register_event_listener(on_event)
+    import numpy as np
+    import jaxhand
+    from jaxhand.kinematics import forward_kinematics
+    from jaxhand.skeleton import default_skeleton
+    theta = np.linspace(-0.3, 0.6, 25).astype(np.float32)
+    tips = None if "import-only" in sys.argv else np.asarray(forward_kinematics(default_skeleton(), theta).tips).tolist()
+d = jaxhand.compilation_cache.compilation_cache_dir()
+print(json.dumps({
+    "dir": None if d is None else str(d),
+    "jax_dir": jax.config.jax_compilation_cache_dir,
+    "tips": tips,
+    **events,
+    "warnings": [f"{w.category.__name__}: {w.message}" for w in caught if "cache" in str(w.message).lower()],
+}))
+"""
+
+
+def _env(home: Path, **extra) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAXHAND_COMPILATION_CACHE"))}
+    env.update(HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"), JAX_PLATFORMS="cpu", **extra)
+    env.pop("XLA_FLAGS", None)
+    return env
+
+
+def _run(home: Path, *args, prefix=(), background=False, **extra):
+    cmd = [*prefix, sys.executable, "-c", WORKER, *args]
+    if background:
+        return subprocess.Popen(cmd, env=_env(home, **extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out = subprocess.run(cmd, env=_env(home, **extra), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _entries(directory: Path) -> list[Path]:
+    return sorted(p for p in directory.glob("*.jaxhand-xla"))
+
+
+@pytest.fixture(scope="module")
+def populated(tmp_path_factory):
+    """A home whose cache holds the worker's programs, a copy of them, and the worker's answer.
+
+    JAX's cache keys depend on the cache's path (an XLA option names it), so tests reuse this
+    home and restore its entries (`_restore`) instead of copying the cache elsewhere.
+    """
+    home = tmp_path_factory.mktemp("home")
+    first = _run(home)
+    stash = tmp_path_factory.mktemp("stash") / "entries"
+    shutil.copytree(home / ".cache" / "jaxhand" / VERSIONED, stash)
+    return home, first, stash
+
+
+def _restore(populated) -> tuple[Path, Path]:
+    """The populated home with its entries as the first process wrote them."""
+    home, _, stash = populated
+    directory = home / ".cache" / "jaxhand" / VERSIONED
+    for other in (home / ".cache" / "jaxhand").iterdir():
+        shutil.rmtree(other)
+    shutil.copytree(stash, directory)
+    return home, directory
+
+
+# ------------------------------------------------------------------------------------------
+# Where it lives, what it stores, who decides
+
+
+def test_first_process_writes_second_loads(populated):
+    _, first, _ = populated
+    home, directory = _restore(populated)
+    assert first["dir"] == str(directory) == first["jax_dir"]
+    assert first["writes"] > 0 and first["warnings"] == []
+    assert _entries(directory), "the jaxhand program was not stored (a host callback in it?)"
+    second = _run(home)
+    assert second["hits"] >= 1 and second["writes"] == 0 and second["warnings"] == []
+    assert second["tips"] == first["tips"]
+
+
+def test_environment_variable_and_user_config(tmp_path):
+    off = _run(tmp_path, "import-only", JAXHAND_COMPILATION_CACHE="off")
+    assert off["dir"] is None and off["jax_dir"] is None
+    moved = _run(tmp_path, "import-only", JAXHAND_COMPILATION_CACHE=str(tmp_path / "elsewhere"))
+    assert moved["dir"] == moved["jax_dir"] == str(tmp_path / "elsewhere" / VERSIONED)
+    users = _run(tmp_path, "import-only", JAX_COMPILATION_CACHE_DIR=str(tmp_path / "users"))
+    assert users["dir"] is None and users["jax_dir"] == str(tmp_path / "users")  # left alone
+
+
+def test_enable_and_disable_in_process(tmp_path):
+    from jaxhand import compilation_cache as cc
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        directory = cc.enable_compilation_cache(tmp_path / "c")
+        assert directory == tmp_path / "c" / VERSIONED and cc.compilation_cache_dir() == directory
+        assert jax.config.jax_compilation_cache_dir == str(directory)
+        cc.disable_compilation_cache()
+        assert cc.compilation_cache_dir() is None and jax.config.jax_compilation_cache_dir is None
+    finally:
+        cc.disable_compilation_cache()
+        if before is not None:
+            jax.config.update("jax_compilation_cache_dir", before)
+
+
+# ------------------------------------------------------------------------------------------
+# Faults: the right answer, at most one warning
+
+
+def _assert_recovers(result, first, *, warned: bool):
+    assert result["tips"] == first["tips"], "a wrong program was loaded"
+    assert len(result["warnings"]) == (1 if warned else 0), result["warnings"]
+    if warned:
+        assert result["warnings"][0].startswith("CompilationCacheWarning")
+
+
+def test_corrupt_and_truncated_entries(populated):
+    first = populated[1]
+    home, directory = _restore(populated)
+    entries = _entries(directory)
+    assert len(entries) >= 2
+    data = entries[0].read_bytes()
+    entries[0].write_bytes(data[: len(data) // 2])  # truncated
+    data = bytearray(entries[1].read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one byte flipped
+    entries[1].write_bytes(bytes(data))
+    result = _run(home)
+    _assert_recovers(result, first, warned=True)
+    again = _run(home)  # the bad entries were replaced by good ones
+    _assert_recovers(again, first, warned=False)
+    assert again["writes"] == 0
+
+
+def test_another_jax_version_has_its_own_directory(populated):
+    first = populated[1]
+    home, directory = _restore(populated)
+    other = directory.parent / directory.name.replace(f"xla-{jax.__version__}-", "xla-0.0.1-")
+    result = _run(home, "0.0.1")  # its own directory: nothing of ours is even looked at
+    assert result["dir"] == str(other) and result["hits"] == 0
+    _assert_recovers(result, first, warned=False)
+
+
+def test_entries_are_bound_to_key_and_versions(tmp_path, monkeypatch):
+    """An entry read back under another key or by other versions is refused, never loaded."""
+    from jaxhand import compilation_cache as cc
+    from jaxhand.compilation_cache import _VerifiedFileCache
+
+    monkeypatch.setattr(cc, "_warned", False)
+
+    ours = _VerifiedFileCache(tmp_path, b"jax 0.10.2 jaxlib 0.10.2 jaxhand 0.1.0")
+    ours.put("jit_f-1234", b"program bytes")
+    assert ours.get("jit_f-1234") == b"program bytes"
+    (tmp_path / "jit_g-5678.jaxhand-xla").write_bytes((tmp_path / "jit_f-1234.jaxhand-xla").read_bytes())
+    with pytest.warns(CompilationCacheWarning, match="truncated, corrupt or from other versions"):
+        assert ours.get("jit_g-5678") is None  # same bytes, another key
+    assert not (tmp_path / "jit_g-5678.jaxhand-xla").exists()  # and deleted
+    theirs = _VerifiedFileCache(tmp_path, b"jax 0.10.3 jaxlib 0.10.3 jaxhand 0.1.0")
+    assert theirs.get("jit_f-1234") is None  # other versions (warned once per process already)
+    assert ours.get("jit_f-1234") is None  # it was deleted as unusable
+    with pytest.raises(ValueError, match="unexpected cache key"):
+        ours.get("../escape")
+
+
+def test_two_processes_write_the_same_entries_at_once(populated, tmp_path):
+    first = populated[1]
+    procs = [_run(tmp_path, background=True) for _ in range(2)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-3000:]
+        results.append(json.loads(out.strip().splitlines()[-1]))
+    for r in results:
+        _assert_recovers(r, first, warned=False)
+    directory = tmp_path / ".cache" / "jaxhand" / VERSIONED
+    assert not list(directory.glob(".tmp-*")), "a temporary file was left behind"
+    third = _run(tmp_path)
+    _assert_recovers(third, first, warned=False)
+    assert third["hits"] >= 1 and third["writes"] == 0
+
+
+def _unshare() -> list[str]:
+    """A private mount namespace (unprivileged user namespaces) for a tmpfs of our own."""
+    tool = shutil.which("unshare")
+    if tool is None or subprocess.run([tool, "-rm", "true"], capture_output=True).returncode != 0:
+        pytest.skip("needs unshare -rm (user and mount namespaces) to mount a tmpfs")
+    return [tool, "-rm", "sh", "-c", '"$0" "$@"']
+
+
+def _in_tmpfs(mount: Path, options: str, setup: str = ""):
+    """A command prefix: mount a tmpfs with `options` at `mount`, run `setup`, then the worker."""
+    prefix = _unshare()
+    script = f'mount -t tmpfs -o {options} tmpfs "{mount}" && {setup or "true"} && exec "$0" "$@"'
+    return [prefix[0], "-rm", "sh", "-c", script]
+
+
+def test_read_only_home(populated, tmp_path):
+    first = populated[1]
+    home = tmp_path / "home"
+    home.mkdir()
+    result = _run(home, prefix=_in_tmpfs(home, "ro,size=1m"))
+    assert result["dir"] is None
+    _assert_recovers(result, first, warned=True)
+
+
+def test_read_only_cache_is_read(populated):
+    first, stash = populated[1], populated[2]
+    home, directory = _restore(populated)
+    setup = f'cp -a "{stash}/." "{directory}/" && mount -o remount,ro "{directory}"'
+    result = _run(home, prefix=_in_tmpfs(directory, "size=64m", setup))
+    assert result["hits"] >= 1
+    _assert_recovers(result, first, warned=True)
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes to read-only directories")
+def test_read_only_cache_by_chmod(populated):
+    first = populated[1]
+    home, directory = _restore(populated)
+    for entry in _entries(directory):
+        entry.unlink()
+    directory.chmod(0o555)
+    try:
+        result = _run(home)
+    finally:
+        directory.chmod(0o755)
+    _assert_recovers(result, first, warned=True)
+
+
+def test_full_disk(populated, tmp_path):
+    first = populated[1]
+    home = tmp_path / "home"
+    home.mkdir()
+    result = _run(home, prefix=_in_tmpfs(home, "size=8k"))  # room for the directories, not for an entry
+    _assert_recovers(result, first, warned=True)
+    directory = home / ".cache" / "jaxhand" / VERSIONED
+    assert not directory.exists() or not any(directory.iterdir()), "half-written files were left behind"
+
+
+# ------------------------------------------------------------------------------------------
+# cacheable_jit: no host callback in the stored program, the checks still raise
+
+
+def test_cacheable_jit_raises_like_jit_and_differentiates():
+    skel = default_skeleton()
+    theta = jnp.linspace(-0.3, 0.6, 25)
+    with pytest.raises(Exception, match="theta contains NaN or inf"):
+        forward_kinematics(skel, theta.at[3].set(jnp.nan))  # eager: the deferred program, then the checked one
+    with pytest.raises(Exception, match="theta contains NaN or inf"):
+        jax.jit(forward_kinematics)(skel, theta.at[3].set(jnp.nan))  # after the deferred trace of the same shapes
+
+    @cacheable_jit
+    def f(x):
+        return jnp.sum(jnp.sin(check_positive("x", x)) ** 2)
+
+    x = jnp.asarray([0.3, 1.2])
+    np.testing.assert_allclose(np.asarray(jax.grad(f)(x)), np.asarray(jnp.sin(2 * x)), rtol=1e-12)  # eager grad
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(f))(x)), np.asarray(jnp.sin(2 * x)), rtol=1e-12)
+    with pytest.raises(Exception, match="x must be positive"):
+        jax.grad(f)(-x)
+
+
+def test_cacheable_jit_program_holds_no_host_callback():
+    seen = []
+
+    @cacheable_jit
+    def f(x):
+        seen.append(checks_deferred())
+        return check_positive("x", x) * 2.0
+
+    assert float(f(jnp.asarray(3.0))) == 6.0
+    assert seen == [True]  # traced once, deferred
+    text = jax.jit(lambda x: f(x)).lower(jnp.asarray(3.0)).as_text()
+    assert "callback" in text  # under the user's jit the check is a host callback...
+    with pytest.raises(Exception, match="x must be positive"):
+        f(jnp.asarray(-1.0))  # ...and eagerly it still raises, from the re-run
+    assert seen[0] is True and seen[1:] and not any(seen[1:])  # checked traces only after the first
+
+
+def test_warning_category_is_exported():
+    assert issubclass(CompilationCacheWarning, UserWarning)
