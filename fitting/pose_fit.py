@@ -87,6 +87,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxhand.camera import Camera, project
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.equilibrium import complete_posture
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rest_transforms, rigid_inverse
@@ -407,7 +408,7 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 # Step 3b: the optimistix stages (silhouettes, direct inputs, a solver of the caller's)
 
 
-@eqx.filter_jit
+@cacheable_jit  # no host callback: the persistent compilation cache keeps it
 def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
     args = (hand, obs, setup, prior, targets)
     sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)
@@ -421,7 +422,7 @@ def _soft_targets(hand, theta, obs, size, sigma, max_pairs):
     return calibrated_targets(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size, sigma, max_pairs)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _final_theta(y, hand, obs, setup):
     return theta_from_free(y, hand, obs, setup)
 

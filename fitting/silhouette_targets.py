@@ -11,11 +11,11 @@ to a coarser stage.
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from jaxhand.camera import Camera
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.silhouette import soft_silhouette
 
 __all__ = ["REFERENCE_SIZE", "HARD_SIGMA", "pool_masks", "signed_distance", "edge_profile", "calibrated_targets"]
@@ -35,7 +35,7 @@ def pool_masks(masks, size):
     return masks.reshape(c, h, big_h // h, w, big_w // w).mean(axis=(2, 4))
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs):
     soft = soft_silhouette(vertices, faces, cams, size=size, sigma=sigma, max_pairs=max_pairs)
     hard = soft_silhouette(vertices, faces, cams, size=size, sigma=HARD_SIGMA) >= 0.5

@@ -65,8 +65,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._checks import check_finite
+from ._checks import check_finite, error_if
 from .camera import Camera, stack_views
+from .compilation_cache import cacheable_jit
 
 __all__ = [
     "soft_silhouette",
@@ -117,7 +118,7 @@ def _check_sigma(sigma):
         if not (float(sigma) > 0 and math.isfinite(float(sigma))):
             raise ValueError(f"sigma must be positive and finite [px^2], got {float(sigma)}")
         return sigma
-    return eqx.error_if(sigma, ~(sigma > 0) | ~jnp.isfinite(sigma), "sigma must be positive and finite [px^2]")
+    return error_if(sigma, ~(sigma > 0) | ~jnp.isfinite(sigma), "sigma must be positive and finite [px^2]")
 
 
 def _check_mesh(vertices, faces):
@@ -392,7 +393,7 @@ def _render(kernel, vertices, faces, cams, single, height, width, sigma):
     return jax.tree_util.tree_map(reshape, out)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _tiled(vertices, faces, cams, single, height, width, sigma, tile_size, max_pairs):
     if faces.shape[0] == 0:
         return _render(lambda *a: jnp.zeros((height, width)), vertices, faces, cams, single, height, width, sigma)
@@ -401,7 +402,7 @@ def _tiled(vertices, faces, cams, single, height, width, sigma, tile_size, max_p
         max_pairs=max_pairs,
     )
     out, total = _render(kernel, vertices, faces, cams, single, height, width, sigma)
-    return eqx.error_if(
+    return error_if(
         out,
         jnp.any(total > max_pairs),
         "soft_silhouette: the frame needs more (face, tile) pairs than max_pairs; pass a larger "
@@ -409,7 +410,7 @@ def _tiled(vertices, faces, cams, single, height, width, sigma, tile_size, max_p
     )
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _dense(vertices, faces, cams, single, height, width, sigma, fast=True):
     if faces.shape[0] == 0:
         return _render(lambda *a: jnp.zeros((height, width)), vertices, faces, cams, single, height, width, sigma)

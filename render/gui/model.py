@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.dynamics import default_dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
 from jaxhand.limits import default_limits
@@ -143,10 +144,12 @@ class EditorModel:
             nothing = jnp.zeros(N_DOF, bool)
             return mesh(natural_posture(dyn, tau, limits=limits)) + (conditional_std(dyn, nothing, temperature),)
 
-        self._pinned = jax.jit(pinned)
-        self._driven = jax.jit(driven)
-        self._pinned_theta = jax.jit(lambda m, v, t: complete_posture(dyn, m, v, t, limits=limits))
-        self._pose_batch = jax.jit(lambda th: hand_.pose(th)[0].astype(jnp.float32))
+        # cacheable_jit: no host callback in the programs, so a second start loads them from
+        # the persistent compilation cache instead of compiling
+        self._pinned = cacheable_jit(pinned)
+        self._driven = cacheable_jit(driven)
+        self._pinned_theta = cacheable_jit(lambda m, v, t: complete_posture(dyn, m, v, t, limits=limits))
+        self._pose_batch = cacheable_jit(lambda th: hand_.pose(th)[0].astype(jnp.float32))
         self.compile_s = self._warm_up()
 
     def _warm_up(self) -> float:
