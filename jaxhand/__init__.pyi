@@ -4,6 +4,7 @@
 __version__: str
 
 from . import camera as camera
+from . import compilation_cache as compilation_cache
 from . import dynamics as dynamics
 from . import equilibrium as equilibrium
 from . import experiment as experiment

@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import compilation_cache  # noqa: F401  (jaxhand's first JAX module turns the persistent cache on)
+
 __all__ = [
     "Camera",
     "camera_from_world",

@@ -2,17 +2,20 @@
 
 A new Python process compiles every jitted program again; a fit that runs in milliseconds can
 wait seconds for its compiler. JAX can store compiled programs on disk
-(``jax_compilation_cache_dir``) and load them in later processes. **Importing jaxhand turns that
-cache on, process-wide** (a global side effect: every JAX program of the process, jaxhand's or
-not, may be stored), in the user cache directory::
+(``jax_compilation_cache_dir``) and load them in later processes. **The first of jaxhand's JAX
+modules to be imported turns that cache on, process-wide** (``import jaxhand`` alone imports no
+JAX and changes nothing; the first name that computes, ``jaxhand.Hand``, ``jaxhand.fitting`` and
+so on, does; a global side effect: every JAX program of the process, jaxhand's or not, may be
+stored), in the user cache directory::
 
     <user cache>/jaxhand/xla-<jax version>-<jaxlib version>-jaxhand-<version>/
 
-(``platformdirs.user_cache_dir("jaxhand")``, e.g. ``~/.cache/jaxhand`` on Linux). Importing costs
-no compilation and, when JAX is not imported yet, not even a JAX import: the settings are applied
-right after JAX's own import.
+(``platformdirs.user_cache_dir("jaxhand")``, e.g. ``~/.cache/jaxhand`` on Linux). Turning it on
+costs no compilation; importing this module before JAX does not import JAX either (the settings
+are applied right after JAX's own import).
 
-**Control.** The environment variable ``JAXHAND_COMPILATION_CACHE`` is read at import:
+**Control.** The environment variable ``JAXHAND_COMPILATION_CACHE`` is read when the cache is
+turned on:
 ``off`` (or ``0``, ``false``, ``no``) leaves JAX's cache alone; a path moves jaxhand's cache
 under that directory (the versioned subdirectory is still added). At run time,
 `enable_compilation_cache` (optionally with a directory) and `disable_compilation_cache`.
@@ -110,9 +113,14 @@ def _versions() -> tuple[str, str, str]:
     import jax
     import jaxlib
 
-    from . import __version__
+    # the package's own version without importing the package (``jaxhand/__init__`` imports
+    # this module's users lazily; an import here would close a cycle)
+    ours = getattr(sys.modules.get(__name__.rpartition(".")[0]), "__version__", None)
+    if ours is None:
+        from importlib.metadata import version
 
-    return jax.__version__, jaxlib.__version__, __version__
+        ours = version("jaxhand")
+    return jax.__version__, jaxlib.__version__, ours
 
 
 def _versioned_name() -> str:

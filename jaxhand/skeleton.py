@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import compilation_cache  # noqa: F401  (jaxhand's first JAX module turns the persistent cache on)
 from .gltf import WEBXR_JOINT_NAMES, webxr_joint_frames
 
 FINGERS: tuple[str, ...] = ("T", "I", "M", "R", "L")

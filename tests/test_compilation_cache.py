@@ -323,3 +323,23 @@ def test_cacheable_jit_program_holds_no_host_callback():
 
 def test_warning_category_is_exported():
     assert issubclass(CompilationCacheWarning, UserWarning)
+
+
+LAZY = r"""
+import json, sys
+import jaxhand
+before = {"jax": "jax" in sys.modules, "cache_module": "jaxhand.compilation_cache" in sys.modules}
+from jaxhand.camera import Camera  # the first of jaxhand's JAX modules
+import jax
+print(json.dumps({**before, "jax_dir": jax.config.jax_compilation_cache_dir}))
+"""
+
+
+def test_lazy_package_turns_the_cache_on_with_its_first_jax_module(tmp_path):
+    """``import jaxhand`` imports no JAX and leaves JAX's settings alone; the first module that
+    computes (here `jaxhand.camera`) turns the cache on."""
+    out = subprocess.run([sys.executable, "-c", LAZY], env=_env(tmp_path), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["jax"] is False and got["cache_module"] is False
+    assert got["jax_dir"] == str(tmp_path / ".cache" / "jaxhand" / VERSIONED)
