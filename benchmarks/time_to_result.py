@@ -286,12 +286,13 @@ def worker_batched(out):
         from jaxhand.render.rasterizer import Renderer
 
         with Renderer(256, 256) as r:
-            images = [r.render(np.asarray(hand.posed_vertices(thetas[i])), np.asarray(hand.faces), cam) for i in range(16)]
-        images = np.stack([np.asarray(im)[..., :3] for im in images])
-        detect_landmarks(images[:1])
+            images = np.stack([r.rgb(np.asarray(hand.posed_vertices(thetas[i])), np.asarray(hand.faces), cam) for i in range(16)])
+        detect_landmarks(images[:1])  # the models load
         t = time.perf_counter()
-        detect_landmarks(images)
+        found = detect_landmarks(images).found
         out["mediapipe_ms_per_frame"] = 1e3 * (time.perf_counter() - t) / len(images)
+        out["mediapipe_found_fraction"] = float(np.mean(found))
+        out["fit_ms_per_frame"] = 1e3 / out["frames_per_s"]
     out.update(events)
 
 

@@ -101,6 +101,7 @@ from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams,
 from .observations import Observations
 from .pose_residuals import PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
+from .silhouette_solver import stage_hand, stage_max_pairs
 from .silhouette_targets import HARD_SIGMA, calibrated_targets
 from .solvers import default_solver
 
@@ -470,10 +471,19 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     prior = jnp.asarray(plan.prior, dtype)
     for size, sigma in plan.stages:
         setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
-        targets = None
-        if obs.silhouettes is not None and calibrate:
-            targets = _soft_targets(hand, _final_theta(y, hand, obs, setup), obs, size, sigma, max_pairs)
-        y, result, steps, losses = _solve_stage(y, hand, obs, setup, prior, targets, solver, int(max_steps), options, throw)
+        targets, hand_s = None, hand
+        if obs.silhouettes is not None:
+            # the stage's mesh and pair capacity, and the one-pass silhouette Jacobian (silhouette_solver)
+            cams = obs.silhouettes.cameras
+            hand_s = stage_hand(hand, cams, size, obs.root)
+            theta_now = _final_theta(y, hand, obs, setup)
+            pairs = max_pairs
+            if pairs is None:
+                pairs = stage_max_pairs(hand_s.posed_vertices(theta_now, obs.root), hand_s.faces, cams, size, sigma)
+            setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, pairs, options.get("jac", "fwd") == "fwd")
+            if calibrate:
+                targets = _soft_targets(hand_s, theta_now, obs, size, sigma, pairs)
+        y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, solver, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)
         ok = bool(result == optx.RESULTS.successful)

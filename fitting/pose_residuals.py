@@ -27,6 +27,7 @@ from jaxhand.skeleton import N_DOF
 
 from .bounded_angles import bounded_angles, joint_bounds
 from .observations import Observations
+from .silhouette_solver import silhouette_residual
 from .silhouette_targets import REFERENCE_SIZE, pool_masks
 
 __all__ = ["PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss", "DEFAULT_TEMPERATURE", "prior_temperature"]
@@ -56,6 +57,8 @@ class PoseSetup(eqx.Module):
     size: tuple[int, int] | None = eqx.field(static=True)  # silhouette resolution (h, w)
     sigma: float = eqx.field(static=True)
     max_pairs: int | None = eqx.field(static=True)
+    # the silhouette's JVP: one pass for all parameters (`silhouette_solver`), or plain autodiff
+    one_pass_jacobian: bool = eqx.field(static=True, default=False)
 
 
 _MM = 1e-3
@@ -82,6 +85,11 @@ def theta_from_free(y: Float[ArrayLike, " p"], hand: Hand, obs: Observations, se
     return complete_posture(hand.dynamics, obs.known_mask, obs.known_values.astype(dtype), tau, limits=hand.limits)
 
 
+def _posed_vertices(y, model):
+    hand, obs, setup = model
+    return hand.posed_vertices(theta_from_free(y, hand, obs, setup), obs.root)
+
+
 def _prior_residual(y, theta, hand, setup, prior):
     if setup.parametrisation == "inputs":
         return jnp.sqrt(prior) * y
@@ -98,8 +106,12 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
     if obs.silhouettes is not None:
         s = obs.silhouettes
         h, w = setup.size
-        verts = hand.posed_vertices(theta, root)
-        pred = soft_silhouette(verts, hand.faces, s.cameras, size=(h, w), sigma=setup.sigma, max_pairs=setup.max_pairs)
+        if setup.one_pass_jacobian:
+            model = (hand, obs, setup)
+            pred = silhouette_residual(y, model, _posed_vertices, hand.faces, s.cameras, (h, w), setup.sigma, setup.max_pairs)
+        else:
+            verts = hand.posed_vertices(theta, root)
+            pred = soft_silhouette(verts, hand.faces, s.cameras, size=(h, w), sigma=setup.sigma, max_pairs=setup.max_pairs)
         target = (pool_masks(s.masks, (h, w)) if targets is None else targets).astype(pred.dtype)
         out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (pred - target).reshape(-1)
     if obs.keypoints_2d is not None or obs.keypoints_3d is not None:

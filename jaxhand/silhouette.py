@@ -59,7 +59,6 @@ import functools
 import math
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -71,6 +70,7 @@ from .compilation_cache import cacheable_jit
 
 __all__ = [
     "soft_silhouette",
+    "silhouette_jacobian",
     "dense_soft_silhouette",
     "silhouette_loss",
     "silhouette_pairs_needed",
@@ -346,6 +346,82 @@ def _tiled_one(vertices, faces, intrinsics, world_to_camera, sigma, *, height, w
     return -jnp.expm1(log_empty), total
 
 
+def _projected_jacobian(vertices, vertex_jacobian, intrinsics, world_to_camera, near, far):
+    """Pixel coordinates (V, 2) [px] and their Jacobian (V, 2, P) from world vertices (V, 3) and
+    their Jacobian (V, 3, P); zero where a vertex is outside the depth range (its faces drop)."""
+    rot, shift = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    p = vertices @ rot.T + shift
+    dp = jnp.einsum("ij,vjk->vik", rot, vertex_jacobian)
+    z = p[:, 2]
+    ok = (z > near) & (z < far)
+    inv_z = jnp.where(ok, 1.0 / jnp.where(ok, z, 1.0), 0.0)
+    f = intrinsics[:2]
+    uv = f * p[:, :2] * inv_z[:, None] + intrinsics[2:]
+    duv = f[None, :, None] * (dp[:, :2] - p[:, :2, None] * (dp[:, 2:3] * inv_z[:, None, None])) * inv_z[:, None, None]
+    return uv, duv
+
+
+def _truncation_level(weight, rtol, capacity):
+    """The smallest weight kept: ``rtol * max``, or a power of 4 of the max above it where more
+    than ``capacity`` weights would pass (one reduction per level, no sort)."""
+    top = jnp.max(weight)
+    n_levels = max(1, math.ceil(-math.log2(rtol) / 2))
+    levels = top * jnp.exp2(-2.0 * jnp.arange(n_levels, dtype=weight.dtype))
+    levels = levels.at[-1].set(top * rtol)
+    counts = jnp.stack([jnp.sum((weight > levels[i]).astype(jnp.int32)) for i in range(n_levels)])
+    return jnp.min(jnp.where(counts <= capacity, levels, top))
+
+
+def _jacobian_one(
+    vertices, vertex_jacobian, faces, intrinsics, world_to_camera, sigma, *, height, width, near, far, tile_size, max_pairs,
+    rtol, capacity,
+):
+    """One view of `silhouette_jacobian`: ((H, W), (H, W, P), pairs needed)."""
+    tri, valid = _project_faces(vertices, faces, intrinsics, world_to_camera, near, far)
+    _, duv = _projected_jacobian(vertices, vertex_jacobian, intrinsics, world_to_camera, near, far)
+    face, tile, used, total = _pair_list(tri, valid, sigma, height, width, tile_size, max_pairs)
+    ntx, nty = -(-width // tile_size), -(-height // tile_size)
+    local = jnp.arange(tile_size * tile_size)
+    px = ((tile % ntx) * tile_size).astype(tri.dtype)[:, None] + (local % tile_size).astype(tri.dtype) + 0.5
+    py = ((tile // ntx) * tile_size).astype(tri.dtype)[:, None] + (local // tile_size).astype(tri.dtype) + 0.5
+    edge_data = _edge_data(tri)
+    edges = jax.tree_util.tree_map(lambda x: x[face][:, None], edge_data)
+    d2, inside = _geometry(px, py, edges)[:2]
+    x = jnp.where(inside, d2, -d2) / sigma
+    on = used[:, None]
+    log_empty = jax.ops.segment_sum(jnp.where(on, -jax.nn.softplus(x), 0.0), tile, num_segments=ntx * nty)
+    image = -jnp.expm1(log_empty)
+    # d image = -exp(L) d L, d log(1 - D) = C q . ((1 - t) d(start) + t d(end)) along the nearest
+    # edge (see `_log_one_minus_d_jvp`), C = 2 s sigmoid(x) / sigma, s = +1 inside, -1 outside;
+    # c below is -exp(L) C.
+    # Most pairs matter little (deep inside, exp(L) ~ 0; far outside, sigmoid ~ 0): only those
+    # with a term above `rtol` of the largest get the nearest-edge geometry and the corners'
+    # Jacobians, in a compacted list of `capacity` pairs.
+    c = jnp.where(on, jnp.where(inside, -2.0, 2.0) * jax.nn.sigmoid(x) / sigma, 0.0) * jnp.exp(log_empty)[tile]
+    weight = jnp.max(jnp.abs(c) * jnp.sqrt(d2), axis=1)  # |q| = distance to the nearest edge
+    keep = weight > jnp.maximum(_truncation_level(weight, rtol, capacity), jnp.finfo(weight.dtype).tiny)
+    kept = jnp.cumsum(keep.astype(jnp.int32))
+    sel = jnp.minimum(jnp.searchsorted(kept, jnp.arange(1, capacity + 1), side="left"), keep.shape[0] - 1)
+    sel_on = jnp.arange(capacity) < kept[-1]
+    face_s, tile_s = face[sel], tile[sel]
+    edges_s = jax.tree_util.tree_map(lambda x: x[face_s][:, None], edge_data)
+    _, _, best, t, qx, qy = _geometry(px[sel], py[sel], edges_s)
+    c_s = jnp.where(sel_on[:, None], c[sel], 0.0)
+    corner_jac = duv[faces[face_s]]  # (capacity, 3 corners, 2, P)
+    contrib = jnp.zeros(best.shape + (vertex_jacobian.shape[-1],), duv.dtype)
+    for k in range(3):  # corner k: the start (1 - t) or the end (t) of the nearest edge
+        w = c_s * (jnp.where(best == k, 1.0 - t, 0.0) + jnp.where(best == (k - 1) % 3, t, 0.0))
+        contrib = contrib + (w * qx)[..., None] * corner_jac[:, None, k, 0] + (w * qy)[..., None] * corner_jac[:, None, k, 1]
+    d_image = jax.ops.segment_sum(contrib, tile_s, num_segments=ntx * nty)
+
+    def to_image(a):
+        a = a.reshape((nty, ntx, tile_size, tile_size) + a.shape[2:])
+        a = jnp.moveaxis(a, 2, 1).reshape((nty * tile_size, ntx * tile_size) + a.shape[4:])
+        return a[:height, :width]
+
+    return to_image(image), to_image(d_image), total
+
+
 def _dense_one(vertices, faces, intrinsics, world_to_camera, sigma, *, height, width, near, far, fast=True):
     tri, valid = _project_faces(vertices, faces, intrinsics, world_to_camera, near, far)
     edges = jax.tree_util.tree_map(lambda x: x[None], _edge_data(tri))  # (1, F)
@@ -514,6 +590,101 @@ def dense_soft_silhouette(
     return out.astype(vertices.dtype) if faces.shape[0] == 0 else out
 
 
+@cacheable_jit
+def _jacobian(vertices, vertex_jacobian, faces, cams, height, width, sigma, tile_size, max_pairs, rtol, capacity):
+    def one(k):
+        return _jacobian_one(
+            vertices, vertex_jacobian, faces, intr[k], w2c[k], sigma, height=height, width=width, near=cams.near,
+            far=cams.far, tile_size=tile_size, max_pairs=max_pairs, rtol=rtol, capacity=capacity,
+        )
+
+    intr = _scaled_intrinsics(cams, height, width).reshape(-1, 4).astype(vertices.dtype)
+    w2c = cams.world_to_camera.reshape(-1, 4, 4).astype(vertices.dtype)
+    image, d_image, total = jax.lax.map(one, jnp.arange(intr.shape[0]))
+    image = error_if(
+        image,
+        jnp.any(total > max_pairs),
+        "silhouette_jacobian: the frame needs more (face, tile) pairs than max_pairs; pass a larger max_pairs "
+        "(see silhouette_pairs_needed)",
+    )
+    return image, d_image
+
+
+def silhouette_jacobian(
+    vertices: Float[ArrayLike, "V 3"],
+    vertex_jacobian: Float[ArrayLike, "V 3 P"],
+    faces: Int[ArrayLike, "F 3"],
+    camera: Camera | Sequence[Camera],
+    size: int | tuple[int, int] | None = None,
+    sigma: float = DEFAULT_SIGMA,
+    *,
+    tile_size: int = DEFAULT_TILE_SIZE,
+    max_pairs: int | None = None,
+    rtol: float = 1e-3,
+    max_active: int | None = None,
+) -> tuple[Float[Array, "*views H W"], Float[Array, "*views H W P"]]:
+    """The soft silhouette and its Jacobian with respect to P parameters of the vertices.
+
+    The same image as :func:`soft_silhouette` (one mesh) and ``d image / d params`` given
+    ``d vertices / d params``, in one pass over the (face, tile) pairs: each pair's pixels
+    weigh the six projected corner coordinates of its face (only the nearest edge moves a
+    pixel's distance), and those weights meet the corners' projected Jacobian. That is the
+    forward-mode Jacobian of :func:`soft_silhouette` without one pass per parameter (a
+    Gauss-Newton fit needs it every step).
+
+    **Arguments:**
+
+    - ``vertices``: (V, 3) world positions [m] (one mesh).
+    - ``vertex_jacobian``: (V, 3, P) their derivatives with respect to P parameters (e.g.
+      ``jax.jacfwd(hand.posed_vertices)(theta)``) [m per parameter unit].
+    - ``faces``, ``camera``, ``size``, ``sigma``, ``tile_size``, ``max_pairs``: as
+      :func:`soft_silhouette` (``sigma`` a Python float here).
+
+    **Returns:** ``(image, jacobian)``: (*views, H, W) and (*views, H, W, P) [per parameter
+    unit], in the dtype of the vertices and the camera promoted together.
+    """
+    vertices, faces = _check_mesh(vertices, faces)
+    if vertices.ndim != 2:
+        raise ValueError(f"vertices must have shape (V, 3) (one mesh), got {vertices.shape}")
+    vertex_jacobian = jnp.asarray(vertex_jacobian)
+    if vertex_jacobian.ndim != 3 or vertex_jacobian.shape[:2] != vertices.shape:
+        raise ValueError(f"vertex_jacobian must have shape (V, 3, P) = {vertices.shape} + (P,), got {vertex_jacobian.shape}")
+    if not isinstance(sigma, (int, float, np.floating, np.integer)):
+        raise ValueError(f"sigma must be a Python float [px^2] here, got {type(sigma).__name__}")
+    sigma = float(_check_sigma(sigma))
+    if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
+        raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
+    cams, single = stack_views(camera, "camera")
+    height, width = _image_size(cams, size)
+    tile_size = int(min(tile_size, max(height, width)))
+    if max_pairs is None:
+        max_pairs = _default_max_pairs(max(faces.shape[0], 1), height, width, tile_size, sigma)
+    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
+        raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    dtype = jnp.result_type(vertices.dtype, vertex_jacobian.dtype, cams.intrinsics.dtype)
+    if not (isinstance(rtol, (int, float)) and 0 < rtol < 1):
+        raise ValueError(f"rtol must be a float in (0, 1), got {rtol!r}")
+    if max_active is None:
+        max_active = max(1, int(max_pairs) // 2)
+    if isinstance(max_active, bool) or not isinstance(max_active, (int, np.integer)) or max_active < 1:
+        raise ValueError(f"max_active must be a positive integer, got {max_active!r}")
+    image, d_image = _jacobian(
+        vertices.astype(dtype), vertex_jacobian.astype(dtype), faces, cams, height, width, sigma, tile_size, int(max_pairs),
+        float(rtol), int(max_active),
+    )
+    return (image[0], d_image[0]) if single else (image, d_image)
+
+
+@cacheable_jit
+def _pairs_needed(vertices, faces, cams, single, height, width, sigma, tile_size):
+    def kernel(v, f, i, w, s):
+        tri, valid = _project_faces(v, f, i, w, cams.near, cams.far)
+        _, _, nx, ny = _tile_ranges(tri, valid, s, height, width, tile_size)
+        return jnp.sum(nx * ny)
+
+    return _render(kernel, vertices, faces, cams, single, height, width, sigma)
+
+
 def silhouette_pairs_needed(
     vertices: Float[ArrayLike, "*batch V 3"],
     faces: Int[ArrayLike, "F 3"],
@@ -536,12 +707,7 @@ def silhouette_pairs_needed(
     if faces.shape[0] == 0:
         return 0
 
-    def kernel(v, f, i, w, s):
-        tri, valid = _project_faces(v, f, i, w, cams.near, cams.far)
-        _, _, nx, ny = _tile_ranges(tri, valid, s, height, width, tile_size)
-        return jnp.sum(nx * ny)
-
-    totals = eqx.filter_jit(_render)(kernel, vertices, faces, cams, single, height, width, sigma)
+    totals = _pairs_needed(vertices, faces, cams, single, height, width, sigma, tile_size)
     return int(np.max(np.asarray(totals)))
 
 

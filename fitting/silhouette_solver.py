@@ -1,0 +1,184 @@
+"""What makes `fit_pose`'s silhouette stages fast: a mesh per stage and a one-pass Jacobian.
+
+A Levenberg-Marquardt step needs the residual's Jacobian: with plain forward-mode autodiff that
+is one pass of the soft silhouette per free parameter (25). Two things cut it down:
+
+- **One pass for all parameters.** `silhouette_residual` gives the silhouette a JVP rule built
+  on `jaxhand.silhouette.silhouette_jacobian`: the vertices' Jacobian (cheap: the skinning of
+  25 tangents) meets each (face, tile) pair's weights on its corners once, and only the terms
+  that matter (near the outline) are gathered. The optimiser's ``jax.linearize`` runs the rule
+  once per step and then multiplies by a stored matrix.
+- **A coarser mesh where the image is coarse.** A stage at 32 px sees about 1 cm per pixel; the
+  default hand's 3.5 mm triangles are then ten to a pixel, and the cost of a soft silhouette is
+  set by the triangles, not the pixels. `stage_hand` clusters the rest vertices on a grid of
+  about 0.8 px of that stage (`coarse_surface`; weights averaged), so coarse stages run on a few
+  thousand triangles or fewer; the last stage keeps the full surface. Each stage's targets are
+  calibrated against its own mesh (`jaxhand.fitting.silhouette_targets`), so the coarse mesh's
+  slightly different soft edge is no bias.
+
+Figures: ``benchmarks/results/pose_fit.md`` and ``benchmarks/results/time_to_result.md``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+from collections import OrderedDict
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand.camera import Camera
+from jaxhand.hand import Hand
+from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
+from jaxhand.surface import Surface
+
+__all__ = ["coarse_surface", "stage_hand", "stage_max_pairs", "silhouette_residual", "CLUSTER_PIXELS"]
+
+CLUSTER_PIXELS = 1.0
+"""Grid cell of `stage_hand`'s vertex clustering, in pixels of the stage (at the hand's depth)."""
+
+_PAIRS_MARGIN = 1.5  # the stage may move the hand; a frame that needs more pairs is rejected
+
+
+def coarse_surface(surface: Surface, cell: float) -> Surface:
+    """The surface with its rest vertices clustered on a grid of `cell` metres.
+
+    Vertices in one grid cell merge into their mean (their skinning weights too, renormalised);
+    triangles that lose a corner to a merge are dropped, duplicates removed. Coverage is kept
+    (every triangle's area is spanned by its neighbours' merged vertices), the outline moves by
+    at most about a cell.
+
+    **Arguments:** `surface` (a `jaxhand.Surface`); `cell` [m] > 0.
+
+    **Returns:** a `Surface` of the same dtype with fewer vertices and triangles.
+    """
+    if not (cell > 0 and math.isfinite(cell)):
+        raise ValueError(f"cell: expected a positive size [m], got {cell!r}")
+    v = np.asarray(surface.vertices, np.float64)
+    f = np.asarray(surface.faces)
+    w = np.asarray(surface.weights, np.float64)
+    _, which = np.unique(np.floor(v / cell).astype(np.int64), axis=0, return_inverse=True)
+    which = which.reshape(-1)
+    n = int(which.max()) + 1
+    count = np.bincount(which, minlength=n).astype(np.float64)[:, None]
+    merged_v = np.stack([np.bincount(which, weights=v[:, k], minlength=n) for k in range(3)], axis=1) / count
+    merged_w = np.stack([np.bincount(which, weights=w[:, k], minlength=n) for k in range(w.shape[1])], axis=1) / count
+    merged_w /= merged_w.sum(axis=1, keepdims=True)
+    tri = which[f]
+    keep = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+    tri = tri[keep]
+    _, first = np.unique(np.sort(tri, axis=1), axis=0, return_index=True)
+    tri = tri[np.sort(first)]  # one of each, winding kept
+    dtype = surface.vertices.dtype
+    return Surface(jnp.asarray(merged_v, dtype), jnp.asarray(tri, jnp.int32), jnp.asarray(merged_w, dtype))
+
+
+def _pixel_size(hand: Hand, cameras: Camera, size: tuple[int, int], root) -> float:
+    """[m] The smallest footprint of a stage pixel at the hand's mean depth over the views."""
+    v = np.asarray(hand.posed_vertices(jnp.zeros(25, hand.surface.vertices.dtype), root), np.float64)
+    w2c = np.asarray(cameras.world_to_camera, np.float64).reshape(-1, 4, 4)
+    f = np.asarray(cameras.intrinsics, np.float64).reshape(-1, 4)[:, :2]
+    depth = np.array([np.mean(v @ m[:3, :3].T[:, 2] + m[2, 3]) for m in w2c])
+    scale = np.array([size[1] / cameras.width, size[0] / cameras.height])
+    return float(np.min(depth / np.max(f * scale, axis=1)))
+
+
+_CACHE: OrderedDict = OrderedDict()
+_CACHE_LOCK = threading.Lock()
+
+
+def _surface_key(surface: Surface, cell: float) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for a in (surface.vertices, surface.faces, surface.weights):
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(str((a.shape, a.dtype)).encode())
+        h.update(a.tobytes())
+    return f"{h.hexdigest()}-{cell:.6g}"
+
+
+def stage_hand(hand: Hand, cameras: Camera, size: tuple[int, int], root=None) -> Hand:
+    """The hand with the surface a silhouette stage of `size` pixels should use.
+
+    Where a stage pixel (at the hand's depth) is coarser than the surface's triangles, the rest
+    vertices are clustered on a grid of `CLUSTER_PIXELS` stage pixels (`coarse_surface`, kept in
+    a small in-memory cache); otherwise the hand is returned as it is.
+
+    **Arguments:** `hand`; `cameras` (the views, batched); `size` (h, w) of the stage [px];
+    `root` the hand's (4, 4) world transform or None.
+    """
+    cell = CLUSTER_PIXELS * _pixel_size(hand, cameras, size, root)
+    v = np.asarray(hand.surface.vertices)
+    f = np.asarray(hand.faces)
+    edge = float(np.median(np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=-1))) if len(f) else 0.0
+    if cell <= 1.2 * edge:
+        return hand
+    key = _surface_key(hand.surface, cell)
+    with _CACHE_LOCK:
+        surface = _CACHE.get(key)
+        if surface is not None:
+            _CACHE.move_to_end(key)
+    if surface is None:
+        surface = coarse_surface(hand.surface, cell)
+        with _CACHE_LOCK:
+            _CACHE[key] = surface
+            while len(_CACHE) > 8:
+                _CACHE.popitem(last=False)
+    return eqx.tree_at(lambda h: h.surface, hand, surface)
+
+
+def stage_max_pairs(vertices, faces, cameras: Camera, size, sigma: float) -> int:
+    """A pair capacity for a stage: at least 1.5 x what the frames need now
+    (`silhouette_pairs_needed`; the stage may move the hand toward the camera), rounded up to
+    a power of 2^(1/4) times 1024, so that other postures of a hand mostly reuse one compiled
+    stage (the capacity is a static shape)."""
+    need = max(silhouette_pairs_needed(vertices, faces, cameras, size=size, sigma=sigma), 1)
+    return int(math.ceil(1024 * 2.0 ** (math.ceil(4 * math.log2(max(_PAIRS_MARGIN * need / 1024, 1.0))) / 4)))
+
+
+# The images are computed in float32 (whatever the fit's dtype): half the memory traffic, and
+# pixel coordinates of a few hundred px keep ~1e-5 px in float32.
+_IMAGE_DTYPE = jnp.float32
+
+
+def _in_image_dtype(cameras: Camera) -> Camera:
+    return jax.tree_util.tree_map(lambda a: a.astype(_IMAGE_DTYPE), cameras)
+
+
+@eqx.filter_custom_jvp
+def _images(y, model, *, vertices_of, faces, cameras, size, sigma, max_pairs):
+    v = vertices_of(y, model).astype(_IMAGE_DTYPE)
+    image = soft_silhouette(v, faces, _in_image_dtype(cameras), size=size, sigma=sigma, max_pairs=max_pairs)
+    return image.astype(y.dtype)
+
+
+@_images.def_jvp
+def _images_jvp(primals, tangents, *, vertices_of, faces, cameras, size, sigma, max_pairs):
+    (y, model), (dy, d_model) = primals, tangents
+    if any(t is not None for t in jax.tree_util.tree_leaves(d_model, is_leaf=lambda t: t is None)):
+        raise ValueError("silhouette_residual: differentiable in y only (the model's arrays are constants)")
+    if dy is None:
+        return _images(y, model, vertices_of=vertices_of, faces=faces, cameras=cameras, size=size, sigma=sigma, max_pairs=max_pairs), None
+    v = vertices_of(y, model).astype(_IMAGE_DTYPE)
+    jac = jax.jacfwd(vertices_of)(y, model).astype(_IMAGE_DTYPE)  # (V, 3, p): p JVPs of the skinning, cheap
+    image, d_image = silhouette_jacobian(v, jac, faces, _in_image_dtype(cameras), size=size, sigma=sigma, max_pairs=max_pairs)
+    return image.astype(y.dtype), (d_image @ dy.astype(_IMAGE_DTYPE)).astype(y.dtype)
+
+
+def silhouette_residual(y, model, vertices_of, faces, cameras: Camera, size, sigma: float, max_pairs: int | None):
+    """The soft silhouettes (C, h, w) of the mesh ``vertices_of(y, model)``, differentiable in
+    `y` with the one-pass Jacobian (forward mode; reverse mode by transposition).
+
+    **Arguments:** `y` (p,) parameters; `model` a pytree of constants (arrays are not
+    differentiated); `vertices_of` a function ``(y, model) -> (V, 3)`` world vertices [m]
+    (not a closure over traced values); `faces`, `cameras`, `size`, `sigma`, `max_pairs` as
+    `jaxhand.soft_silhouette`.
+
+    **Returns:** (C, h, w) silhouettes in [0, 1].
+    """
+    return _images(
+        y, model, vertices_of=vertices_of, faces=faces, cameras=cameras, size=size, sigma=sigma, max_pairs=max_pairs
+    )
