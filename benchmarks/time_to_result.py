@@ -22,7 +22,9 @@ Cases:
 - ``silhouettes``: `fit_pose` from 3 views at 128x128 (``parametrisation="inputs"``, the ``auto``
   schedule, 15 steps a stage, as ``benchmarks/pose_fit.py``) of a natural posture, masks rendered
   with the moderngl `Renderer` (not with `soft_silhouette`); first call, then a second posture
-  (same shapes); steps, time per step, mean angle [deg] and vertex [mm] errors.
+  (same shapes); steps, time per step, mean angle [deg] and vertex [mm] errors. Baseline row:
+  the same with the stages' Jacobian by JAX's forward mode through `soft_silhouette` on the
+  full mesh (what `fit_pose` did before `jaxhand.fitting.silhouette_solver`).
 - ``batched``: `fit_pose` over 1,024 frames of 21 landmarks at once, root estimated: frames/s
   (best of 3), against the single-frame `fit_pose` called frame by frame (the naive loop) and
   MediaPipe's own detection time per frame (`jaxhand.fitting.detect_landmarks`) where
@@ -232,6 +234,21 @@ def worker_silhouettes(out):
     out.update(events)
 
 
+def worker_silhouettes_autodiff(out):
+    """The baseline: the same fits with the stages' Jacobian by JAX's forward mode through
+    `soft_silhouette` (one pass per parameter) on the full mesh with the default pair capacity,
+    as `fit_pose` did before `jaxhand.fitting.silhouette_solver` (its choices switched off here)."""
+    from jaxhand.fitting import pose_fit
+    from jaxhand.fitting.pose_residuals import PoseSetup
+
+    pose_fit.stage_hand = lambda hand, *args, **kwargs: hand
+    pose_fit.stage_max_pairs = lambda *args, **kwargs: None  # soft_silhouette's default capacity
+    pose_fit.PoseSetup = lambda parametrisation, free, size, sigma, max_pairs, one_pass=False: PoseSetup(
+        parametrisation, free, size, sigma, max_pairs, False
+    )
+    worker_silhouettes(out)
+
+
 def worker_batched(out):
     import jax
     import numpy as np
@@ -301,6 +318,7 @@ WORKERS = {
     "pose": worker_pose,
     "editor": worker_editor,
     "silhouettes": worker_silhouettes,
+    "silhouettes_autodiff": worker_silhouettes_autodiff,
     "batched": worker_batched,
 }
 
@@ -380,6 +398,16 @@ def main() -> None:
                 print(row, flush=True)
         finally:
             shutil.rmtree(cache, ignore_errors=True)
+    # the baseline of the silhouette rows: one process with an empty cache (the run dominates)
+    cache = Path(tempfile.mkdtemp(prefix="jaxhand-ttr-baseline-"))
+    try:
+        out = run_worker("silhouettes_autodiff", cache)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    row = {"case": "silhouettes, baseline: autodiff Jacobian on the full mesh, empty cache"}
+    row.update(out)
+    rows.append(row)
+    print(row, flush=True)
     notes = (
         "Each row is a fresh subprocess; 'empty cache' points JAXHAND_COMPILATION_CACHE at a new folder, 'warm cache' is a "
         "second process on the same folder. Times [s]: import_s (imports), setup_s (hand, cameras, observations), "

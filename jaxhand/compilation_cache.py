@@ -429,11 +429,15 @@ def cacheable_jit(fun):
     import equinox as eqx
     import jax
 
-    @eqx.filter_jit
     def compiled(deferred, with_flag, args, kwargs):
         with _deferring(deferred):
             out = fun(*args, **kwargs)
         return (out, _all_finite(out)) if with_flag else out
+
+    # the program is named after `fun` (in JAX's logs and profiles)
+    compiled.__name__ = getattr(fun, "__name__", "cacheable_jit")
+    compiled.__qualname__ = getattr(fun, "__qualname__", compiled.__name__)
+    compiled = eqx.filter_jit(compiled)
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
