@@ -423,8 +423,14 @@ def _soft_targets(hand, theta, obs, size, sigma, max_pairs):
     return calibrated_targets(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size, sigma, max_pairs)
 
 
-@cacheable_jit
 def _final_theta(y, hand, obs, setup):
+    # the posture depends on the parametrisation and the free DOF only: one program for every
+    # stage (not one per image size, sigma and pair capacity)
+    return _theta_jit(y, hand, obs, PoseSetup(setup.parametrisation, setup.free, None, 0.0, None))
+
+
+@cacheable_jit
+def _theta_jit(y, hand, obs, setup):
     return theta_from_free(y, hand, obs, setup)
 
 
