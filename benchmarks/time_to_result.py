@@ -416,8 +416,22 @@ def main() -> None:
         "persistent-cache events. Float32 (JAX's default, what a new user gets). "
         f"{'Quick mode. ' if QUICK else ''}Load average at the end: {os.getloadavg()}."
     )
-    write_results("time_to_result", rows, title="Time to first result (issue 15)", notes=notes,
+    write_results("time_to_result", ordered(rows), title="Time to first result (issue 15)", notes=notes,
                   extra={"load_average": os.getloadavg(), "quick": QUICK})
+
+
+ORDER = (
+    "case", "first_call_s", "warm_call_s", "target", "met", "ready_s", "process_s", "import_s", "setup_s", "cache_hits",
+    "cache_misses", "angle_error_deg", "vertex_error_mm", "joint_error_mm", "steps_warm", "warm_s_per_step", "frames",
+    "frames_per_s", "fit_ms_per_frame", "loop_frames_per_s", "mediapipe_ms_per_frame",
+)
+
+
+def ordered(rows: list[dict]) -> list[dict]:
+    """The rows with the key columns first (the Markdown table takes its columns in order) and
+    the command-line rows last."""
+    rows = sorted(rows, key=lambda r: r["case"].startswith("cli"))
+    return [{k: r[k] for k in ORDER if k in r} | {k: v for k, v in r.items() if k not in ORDER} for r in rows]
 
 
 if __name__ == "__main__":
