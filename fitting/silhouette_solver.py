@@ -16,7 +16,7 @@ is one pass of the soft silhouette per free parameter (25). Two things cut it do
   calibrated against its own mesh (`jaxhand.fitting.silhouette_targets`), so the coarse mesh's
   slightly different soft edge is no bias.
 
-Figures: ``benchmarks/results/pose_fit.md`` and ``benchmarks/results/time_to_result.md``.
+Figures (against the autodiff Jacobian on the full mesh): ``benchmarks/results/time_to_result.md``.
 """
 
 from __future__ import annotations
