@@ -87,6 +87,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxhand.camera import Camera, project
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.equilibrium import complete_posture
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rest_transforms, rigid_inverse
@@ -100,6 +101,7 @@ from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams,
 from .observations import Observations
 from .pose_residuals import PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
+from .silhouette_solver import stage_hand, stage_max_pairs
 from .silhouette_targets import HARD_SIGMA, calibrated_targets
 from .solvers import default_solver
 
@@ -407,7 +409,7 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 # Step 3b: the optimistix stages (silhouettes, direct inputs, a solver of the caller's)
 
 
-@eqx.filter_jit
+@cacheable_jit  # no host callback: the persistent compilation cache keeps it
 def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
     args = (hand, obs, setup, prior, targets)
     sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)
@@ -421,8 +423,14 @@ def _soft_targets(hand, theta, obs, size, sigma, max_pairs):
     return calibrated_targets(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size, sigma, max_pairs)
 
 
-@eqx.filter_jit
 def _final_theta(y, hand, obs, setup):
+    # the posture depends on the parametrisation and the free DOF only: one program for every
+    # stage (not one per image size, sigma and pair capacity)
+    return _theta_jit(y, hand, obs, PoseSetup(setup.parametrisation, setup.free, None, 0.0, None))
+
+
+@cacheable_jit
+def _theta_jit(y, hand, obs, setup):
     return theta_from_free(y, hand, obs, setup)
 
 
@@ -469,10 +477,19 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     prior = jnp.asarray(plan.prior, dtype)
     for size, sigma in plan.stages:
         setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
-        targets = None
-        if obs.silhouettes is not None and calibrate:
-            targets = _soft_targets(hand, _final_theta(y, hand, obs, setup), obs, size, sigma, max_pairs)
-        y, result, steps, losses = _solve_stage(y, hand, obs, setup, prior, targets, solver, int(max_steps), options, throw)
+        targets, hand_s = None, hand
+        if obs.silhouettes is not None:
+            # the stage's mesh and pair capacity, and the one-pass silhouette Jacobian (silhouette_solver)
+            cams = obs.silhouettes.cameras
+            hand_s = stage_hand(hand, cams, size, obs.root)
+            theta_now = _final_theta(y, hand, obs, setup)
+            pairs = max_pairs
+            if pairs is None:
+                pairs = stage_max_pairs(hand_s.posed_vertices(theta_now, obs.root), hand_s.faces, cams, size, sigma)
+            setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, pairs, options.get("jac", "fwd") == "fwd")
+            if calibrate:
+                targets = _soft_targets(hand_s, theta_now, obs, size, sigma, pairs)
+        y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, solver, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)
         ok = bool(result == optx.RESULTS.successful)
