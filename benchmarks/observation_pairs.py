@@ -307,7 +307,18 @@ def flexion_video(subject=None, frames_per_finger: int = 24, *, size: int = SIZE
 def _cache_file(split: str, n_postures: int, views: tuple[str, ...]) -> Path:
     from jaxhand.hand import cache_dir
 
-    key = json.dumps([VERSION, split, n_postures, list(views), SIZE, FOV_Y_DEG, MAX_TILT_DEG, DISTANCE, CATEGORIES])
+    import jax
+
+    import jaxhand as jh
+
+    # the postures are completions under the default hand's dynamics and limits: key on them, so
+    # that a new default (e.g. the posture prior) regenerates the split (5 digits, 1e-5 absolute:
+    # the same key with and without float64)
+    hand = jh.default_hand()
+    leaves = jax.tree_util.tree_leaves((hand.dynamics, hand.limits))
+    model = ",".join(f"{v:.5g}" for leaf in leaves for v in np.round(np.asarray(leaf, np.float64), 5).ravel() + 0.0)
+    key = json.dumps([VERSION, split, n_postures, list(views), SIZE, FOV_Y_DEG, MAX_TILT_DEG, DISTANCE, CATEGORIES,
+                      hashlib.sha1(model.encode()).hexdigest()])
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return cache_dir() / "observation_pairs" / f"{split}_{n_postures}_{digest}.npz"
 
@@ -349,4 +360,7 @@ def main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # as the benchmarks that use the splits
     main(sys.argv[1:])

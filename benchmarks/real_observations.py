@@ -79,7 +79,10 @@ class BatchFit:
         self.theta = np.asarray(fit.theta)
         self.root = np.asarray(fit.root)
         self.scale = np.asarray(fit.scale)
-        self.keypoints = np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints)
+        # the fitted skeleton's leaves are batched (one size per frame): map over frames
+        self.keypoints = np.asarray(
+            jax.vmap(lambda skel, t, r: jh.forward_kinematics(skel, t, r).keypoints)(fit.skeleton, fit.theta, fit.root)
+        )
         self.converged = np.asarray(fit.converged)
 
 
