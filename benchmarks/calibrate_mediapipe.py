@@ -62,7 +62,7 @@ def main(argv: list[str]) -> None:
     ev = pairs.paired_data("evaluation", N_EVALUATION)
     idx = np.flatnonzero(_usable(cal))
     shipped = keypoint_convention("mediapipe21")
-    start = shipped.replace(offsets=np.zeros((len(shipped), 3)), blend=np.zeros(len(shipped)))  # from the joint centres
+    start = shipped.replace(offsets=np.zeros((len(shipped), 3)), blend=np.zeros(len(shipped)), noise=None)  # from the joint centres
     text = (
         f"calibrate_convention on {len(idx)} renders of the default hand (benchmarks/observation_pairs.py, "
         f"calibration split: {N_CALIBRATION} postures, palm and back views, 384 px, MediaPipe Hands "
@@ -80,6 +80,7 @@ def main(argv: list[str]) -> None:
         off = 1e3 * np.asarray(conv.offsets[i])
         print(f"{name:<20} {float(res.rms_before[i]):10.2f} {float(res.rms_after[i]):10.2f} {before_ev[i]:11.2f} {after_ev[i]:10.2f}  "
               f"{off[0]:5.1f} {off[1]:5.1f} {off[2]:5.1f}  {float(conv.blend[i]):.2f}")
+    print(f"noise level: {conv.noise:.4f} of the landmarks' spread")
     print(f"median: calibration {float(res.median_before):.2f} -> {float(res.median_after):.2f} px; "
           f"evaluation RMS mean {before_ev.mean():.2f} -> {after_ev.mean():.2f} px")
     if "--dry-run" in argv:

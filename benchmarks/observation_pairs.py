@@ -305,11 +305,10 @@ def flexion_video(subject=None, frames_per_finger: int = 24, *, size: int = SIZE
 
 
 def _cache_file(split: str, n_postures: int, views: tuple[str, ...]) -> Path:
-    from jaxhand.hand import cache_dir
-
     import jax
 
     import jaxhand as jh
+    from jaxhand.hand import cache_dir
 
     # the postures are completions under the default hand's dynamics and limits: key on them, so
     # that a new default (e.g. the posture prior) regenerates the split (5 digits, 1e-5 absolute:

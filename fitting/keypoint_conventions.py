@@ -62,6 +62,7 @@ __all__ = [
     "PALM_ANCHORS",
     "KEYPOINT_JOINT",
     "rest_keypoint_frames",
+    "landmark_spread",
 ]
 
 FORMAT = "jaxhand-keypoint-conventions/1"
@@ -88,6 +89,12 @@ class KeypointConvention(eqx.Module):
     - `offsets`: (L, 3) the landmark's offset in the anchor's frame at rest [m], right hand.
     - `blend`: (L,) the partner's weight β in [0, 1] (0 where there is no partner).
     - `calibration`: how the offsets were obtained (static text).
+    - `noise`: the detector's landmark noise level (per coordinate) as a fraction of the
+      landmarks' spread (their RMS distance from their centroid, in the image or in 3-D), as its
+      calibration measured it (a robust, median-based figure), or None (static). `fit_pose`
+      uses ``noise · spread`` of each frame as the noise level where none is given, instead of
+      estimating one from the residuals (which a fit with about as many parameters as
+      landmarks underestimates).
     """
 
     name: str = eqx.field(static=True)
@@ -97,6 +104,7 @@ class KeypointConvention(eqx.Module):
     offsets: Float[Array, "L 3"]
     blend: Float[Array, " L"]
     calibration: str = eqx.field(static=True, default="")
+    noise: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         n = len(self.names)
@@ -112,6 +120,8 @@ class KeypointConvention(eqx.Module):
             raise ValueError(f"KeypointConvention {self.name!r}: offsets must have shape ({n}, 3), got {jnp.shape(self.offsets)}")
         if jnp.shape(self.blend) != (n,):
             raise ValueError(f"KeypointConvention {self.name!r}: blend must have shape ({n},), got {jnp.shape(self.blend)}")
+        if self.noise is not None and not (isinstance(self.noise, float) and np.isfinite(self.noise) and self.noise > 0):
+            raise ValueError(f"KeypointConvention {self.name!r}: noise must be a positive finite float or None, got {self.noise!r}")
 
     def __len__(self) -> int:
         return len(self.names)
@@ -162,8 +172,9 @@ class KeypointConvention(eqx.Module):
         beta = jnp.asarray(self.blend, q1.dtype)[:, None]
         return (1.0 - beta) * q1 + beta * q2
 
-    def replace(self, *, name: str | None = None, offsets=None, blend=None, calibration: str | None = None) -> KeypointConvention:
-        """A copy with new offsets, blends, name or calibration text."""
+    def replace(self, *, name: str | None = None, offsets=None, blend=None, calibration: str | None = None,
+                noise: float | None | str = "keep") -> KeypointConvention:
+        """A copy with new offsets, blends, name, calibration text or noise fraction (None drops it)."""
         return KeypointConvention(
             name=self.name if name is None else name,
             names=self.names,
@@ -172,6 +183,7 @@ class KeypointConvention(eqx.Module):
             offsets=self.offsets if offsets is None else jnp.asarray(offsets),
             blend=self.blend if blend is None else jnp.asarray(blend),
             calibration=self.calibration if calibration is None else calibration,
+            noise=self.noise if isinstance(noise, str) and noise == "keep" else (None if noise is None else float(noise)),
         )
 
     def to_dict(self) -> dict:
@@ -187,7 +199,10 @@ class KeypointConvention(eqx.Module):
             }
             for i, (n, a, p) in enumerate(zip(self.names, self.anchors, self.partners))
         ]
-        return {"calibration": self.calibration, "landmarks": landmarks}
+        out = {"calibration": self.calibration, "landmarks": landmarks}
+        if self.noise is not None:
+            out["noise_fraction"] = round(float(self.noise), 5)
+        return out
 
     @classmethod
     def from_dict(cls, name: str, data: dict, dtype=None) -> KeypointConvention:
@@ -207,8 +222,14 @@ class KeypointConvention(eqx.Module):
         if not (np.all(np.isfinite(offsets)) and np.all((blend >= 0) & (blend <= 1))):
             raise ValueError(f"keypoint convention {name!r}: offsets must be finite and blends in [0, 1]")
         blend = np.where(np.array(partners) < 0, 0.0, blend)
+        noise = data.get("noise_fraction")
+        try:
+            noise = None if noise is None else float(noise)
+        except (TypeError, ValueError):
+            raise ValueError(f"keypoint convention {name!r}: noise_fraction must be a number, got {noise!r}") from None
         dtype = dtype or jnp.result_type(float)
-        return cls(name, names, anchors, partners, jnp.asarray(offsets, dtype), jnp.asarray(blend, dtype), str(data.get("calibration", "")))
+        return cls(name, names, anchors, partners, jnp.asarray(offsets, dtype), jnp.asarray(blend, dtype), str(data.get("calibration", "")),
+                   noise)
 
 
 def rest_keypoint_frames(skeleton: Skeleton) -> tuple[Float[ArrayLike, "25 3 3"], Float[ArrayLike, "25 3"]]:
@@ -245,6 +266,20 @@ def keypoint_frames(kinematics: Kinematics) -> tuple[Float[ArrayLike, "*batch 25
 
 # ------------------------------------------------------------------------------------------
 # Named conventions (data)
+
+
+def landmark_spread(points: Float[Array, "*batch L D"], weights: Float[Array, "*batch L"]) -> Float[Array, " *batch"]:
+    """RMS distance of the weighted landmarks from their weighted centroid (the unit of
+    `KeypointConvention.noise`): pixels for (..., L, 2), metres for (..., L, 3); 0 where no
+    landmark has weight."""
+    w = jnp.asarray(weights, points.dtype)
+    ws = jnp.sum(w, -1)
+    safe = jnp.where(ws > 0, ws, 1.0)
+    x = jnp.where(w[..., None] > 0, points, 0.0)
+    mu = jnp.sum(w[..., None] * x, -2) / safe[..., None]
+    d2 = jnp.sum((x - mu[..., None, :]) ** 2, -1)
+    var = jnp.sum(w * d2, -1) / safe
+    return jnp.where(var > 0, jnp.sqrt(jnp.where(var > 0, var, 1.0)), 0.0)  # (NaN-safe at 0)
 
 
 def convention_names() -> tuple[str, ...]:

@@ -31,7 +31,7 @@ from jaxhand.kinematics import forward_kinematics
 from jaxhand.skeleton import N_DOF
 
 from .bounded_angles import bounded_angles, unbounded_angles
-from .keypoint_conventions import KeypointConvention, keypoint_convention, keypoint_frames, rest_keypoint_frames
+from .keypoint_conventions import KeypointConvention, keypoint_convention, keypoint_frames, landmark_spread, rest_keypoint_frames
 from .robust import robust_weight
 
 __all__ = ["ConventionCalibration", "calibrate_convention"]
@@ -238,7 +238,14 @@ def calibrate_convention(
         f"median landmark error {float(jnp.nanmedian(before)):.4g} -> {float(jnp.nanmedian(after)):.4g} {units}"
     )
     blend = jnp.where(jnp.asarray(np.asarray(conv.partners) >= 0), beta, 0.0)
-    new = conv.replace(name=name or conv.name, offsets=offsets, blend=blend, calibration=text)
+    # the noise level per coordinate relative to each frame's landmark spread, median-based (a
+    # 2-D Gaussian error's norm has median σ √(2 ln 2), a 3-D one about 1.538 σ)
+    spread = landmark_spread(target, finite)  # (N, C) [px] or (N, 1) [m]
+    rel = after / jnp.where(spread > 0, spread, jnp.nan)[..., None]
+    median_norm = np.sqrt(2 * np.log(2)) if cams is not None else 1.5382
+    noise = float(jnp.nanmedian(rel)) / median_norm
+    new = conv.replace(name=name or conv.name, offsets=offsets, blend=blend, calibration=text,
+                       noise=noise if np.isfinite(noise) and noise > 0 else None)
     return ConventionCalibration(
         convention=new,
         rms_before=rms(before),

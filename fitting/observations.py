@@ -176,6 +176,8 @@ class Keypoints2DObs(eqx.Module):
         self.pixels = jnp.where(vis[..., None], pixels, 0.0)
         self.visible = vis
         self.confidence = jnp.where(vis, conf, 0.0)
+        if noise is not None and n == 1 and jnp.ndim(noise) >= 2 and jnp.shape(noise) == shape[:-2] + (lm,):
+            noise = jnp.asarray(noise)[..., None, :]  # (*batch, L) with one camera, as for `confidence`
         self.noise = None if noise is None else _per_landmark("Keypoints2DObs.noise", noise, shape, pixels.dtype, "noise")
         self.cameras = cams
         self.weight = _check_weight("Keypoints2DObs.weight", weight, pixels.dtype)

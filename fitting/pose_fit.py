@@ -15,7 +15,9 @@ offset, and may carry per-landmark confidences and noise levels. Keypoint arrays
 batch of frames: every frame is fitted in one compiled program (see `fit_pose`'s Returns).
 
 **The keypoint objective is a posterior.** Each landmark's error is divided by its noise level
-σ (pixels in 2-D, metres in 3-D; given, or estimated per frame from the residuals), so
+σ (pixels in 2-D, metres in 3-D; given, else the convention's calibrated level times the
+frame's landmark spread (`KeypointConvention.noise`), else estimated per frame from the
+residuals), so
 
     ½ Σ_l ρ(c_l |e_l|² / σ_l²)  +  E(θ) / T  [+ ½ (log s / σ_s)²  + ½ Σ_b (log b_b / σ_b)²]
 
@@ -97,6 +99,7 @@ from jaxhand.skinning import skin
 from jaxhand.surface import Surface
 
 from .bounded_angles import joint_bounds, unbounded_angles
+from .keypoint_conventions import landmark_spread
 from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, KeypointSolution, model_arrays, solve_keypoints
 from .observations import Observations
 from .pose_residuals import PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
@@ -261,6 +264,8 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
         raise ValueError(f"root={root!r}, shape={shape!r}: estimating the root or the shape needs keypoints (2-D or 3-D)")
     needs_stages = obs.silhouettes is not None or parametrisation == "inputs" or solver is not None or not keypoints
     batch = obs.batch_shape
+    if any(n == 0 for n in batch):
+        raise ValueError(f"observations: the keypoints' batch shape {batch} holds no frame; expected at least one")
     if batch and needs_stages:
         raise ValueError(
             "observations: a batch of frames is fitted by the keypoint solver only: no silhouettes, "
@@ -361,6 +366,13 @@ def _flat(x, batch, trailing: int):
     return jnp.broadcast_to(x, tuple(batch) + tail).reshape((-1,) + tail)
 
 
+def _calibrated_noise(fraction: float, x, conf, floor):
+    """(..., L) noise levels: a convention's calibrated `fraction` of each frame's (and view's)
+    landmark spread (`landmark_spread`), at least `floor` (frames without landmarks)."""
+    level = jnp.maximum(fraction * landmark_spread(x, (conf > 0).astype(x.dtype)), floor)
+    return jnp.broadcast_to(level[..., None], conf.shape)
+
+
 def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) -> tuple[KeypointData, bool, bool]:
     batch = plan.batch
     k2, k3 = obs.keypoints_2d, obs.keypoints_3d
@@ -369,14 +381,20 @@ def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
     est2 = est3 = False
     if k2 is not None:
         pixels, conf2 = f(k2.pixels, 3), f(k2.confidence, 2)
-        est2 = k2.noise is None
-        noise2 = jnp.ones_like(conf2) if est2 else f(k2.noise, 2)
+        est2 = k2.noise is None and k2.convention.noise is None
+        if k2.noise is None and not est2:  # the convention's calibrated level, times each view's spread
+            noise2 = _calibrated_noise(k2.convention.noise, pixels, conf2, 1e-3)
+        else:
+            noise2 = jnp.ones_like(conf2) if est2 else f(k2.noise, 2)
         w2 = k2.weight.astype(dtype)
     points = conf3 = noise3 = w3 = None
     if k3 is not None:
         points, conf3 = f(k3.points, 2), f(k3.confidence, 1)
-        est3 = k3.noise is None
-        noise3 = jnp.ones_like(conf3) if est3 else f(k3.noise, 1)
+        est3 = k3.noise is None and k3.convention.noise is None
+        if k3.noise is None and not est3:
+            noise3 = _calibrated_noise(k3.convention.noise, points, conf3, 1e-6)
+        else:
+            noise3 = jnp.ones_like(conf3) if est3 else f(k3.noise, 1)
         w3 = k3.weight.astype(dtype)
     root = jnp.eye(4, dtype=dtype) if obs.root is None else obs.root
     data = KeypointData(

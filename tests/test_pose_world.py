@@ -1,0 +1,153 @@
+"""`fit_pose` on what the world observes: an unknown root and hand size, per-bone lengths,
+keypoint conventions and their calibration, robust losses, and bad keypoint input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import jaxhand as jh
+from jaxhand import fitting
+from jaxhand.fitting.keypoint_conventions import keypoint_convention
+from jaxhand.skeleton import N_BONES
+
+B = 2  # every batched fit below has B frames: one compilation per configuration
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return jh.default_hand()
+
+
+@pytest.fixture(scope="module")
+def cam():
+    f = 0.5 * 384 / np.tan(np.radians(25.0))
+    return jh.Camera(np.array([f, f, 192.0, 192.0]), np.eye(4), 384, 384, near=0.05, far=2.0)
+
+
+@pytest.fixture(scope="module")
+def truth(hand):
+    """B postures (mild flexions about the prior's mean) and roots facing the camera from 0.4 m."""
+    rng = np.random.default_rng(3)
+    base = np.asarray(hand.dynamics.rest)
+    theta = np.clip(base + np.radians(rng.uniform(-15, 15, size=(B, 25))), np.asarray(hand.limits.lower), np.asarray(hand.limits.upper))
+    palm = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # palm toward the camera, fingers up
+    root = np.tile(np.eye(4), (B, 1, 1))
+    centre = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints).mean(0)
+    for b in range(B):
+        rot = Rotation.from_rotvec(np.radians(25.0) * Rotation.random(random_state=b).as_rotvec() / np.pi).as_matrix() @ palm
+        root[b, :3, :3] = rot
+        root[b, :3, 3] = np.array([0.0, 0.0, 0.4]) - rot @ centre
+    return theta, root
+
+
+def _rot_deg(a, b):
+    r = np.swapaxes(np.asarray(a)[..., :3, :3], -1, -2) @ np.asarray(b)[..., :3, :3]
+    return np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+
+
+def _pixels(hand, cam, theta, root, convention="joints21"):
+    conv = keypoint_convention(convention)
+    return np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(theta, root), hand.skeleton))[0])
+
+
+def test_root_and_size_from_one_view_of_exact_landmarks(hand, cam, truth):
+    theta, root = truth
+    px = _pixels(hand, cam, theta, root)
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21"))
+    fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
+    assert fit.theta.shape == (B, 25) and fit.root.shape == (B, 4, 4) and fit.scale.shape == (B,)
+    assert bool(np.all(fit.converged))
+    assert _rot_deg(fit.root, root).max() < 2.0
+    assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).mean() < 2.0
+    assert float(np.max(fit.keypoint_rms_px)) < 0.5
+
+
+@pytest.mark.slow
+def test_bones_recover_joint_positions_within_a_millimetre(hand, truth):
+    """3-D keypoints of a skeleton with bones up to 15% off the default: shape='bones' (the
+    issue's acceptance figure)."""
+    theta, root = truth
+    factors = np.random.default_rng(7).uniform(0.85, 1.15, size=N_BONES)
+    skel = hand.skeleton.with_bone_scales(jnp.asarray(factors))
+    points = np.asarray(jh.forward_kinematics(skel, jnp.asarray(theta), jnp.asarray(root)).keypoints)
+    obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(points))
+    fit = fitting.fit_pose(hand, obs, root="estimate", shape="bones")
+    assert fit.bone_scales.shape == (B, N_BONES)
+    kp = _fitted_keypoints(fit)
+    err_mm = 1e3 * np.linalg.norm(kp - points, axis=-1)
+    assert err_mm.max() < 1.0, err_mm.max()
+    known = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
+    assert 1e3 * np.linalg.norm(_fitted_keypoints(known) - points, axis=-1).max() > 2.0  # one size cannot
+
+
+def _fitted_keypoints(fit):
+    """(B, 25, 3) keypoints of a batched fit (its skeleton's leaves are batched too)."""
+    return np.asarray(jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)(fit.skeleton, fit.theta, fit.root))
+
+
+@pytest.mark.slow
+def test_a_robust_loss_bends_the_hand_a_third_of_the_plain_loss_at_most(hand, cam, truth):
+    """3 of 21 landmarks displaced by 30% of the palm length (the issue's robustness figure)."""
+    theta, root = truth
+    px = _pixels(hand, cam, theta, root)
+    palm = np.linalg.norm(px[:, 9] - px[:, 0], axis=-1)
+    rng = np.random.default_rng(11)
+    bad = px.copy()  # (a read-only view of a JAX array otherwise)
+    for b in range(B):
+        idx = rng.choice(21, 3, replace=False)
+        d = rng.normal(size=(3, 2))
+        bad[b, idx] += 0.3 * palm[b] * d / np.linalg.norm(d, axis=-1, keepdims=True)
+    noise = 0.01 * palm[:, None] * np.ones((1, 21))
+    moved = {}
+    for loss in ("l2", "cauchy", "geman-mcclure"):
+        fits = [fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(p, cam, convention="joints21", noise=noise)),
+                                 root="estimate", shape="scale", loss=loss) for p in (px, bad)]
+        moved[loss] = np.degrees(np.abs(np.asarray(fits[1].theta) - np.asarray(fits[0].theta))).mean()
+    # the redescending loss rejects them (the target); Cauchy's pull decays only like 1/|r|
+    assert moved["geman-mcclure"] <= moved["l2"] / 3, moved
+    assert moved["cauchy"] <= moved["l2"] / 2, moved
+
+
+@pytest.mark.slow
+def test_calibrate_convention_recovers_known_offsets(hand, truth):
+    theta, root = truth
+    conv0 = keypoint_convention("mediapipe21")
+    offsets = np.random.default_rng(5).normal(scale=0.004, size=(21, 3))
+    true = conv0.replace(offsets=offsets, blend=np.zeros(21))
+    thetas = np.concatenate([theta, np.asarray(hand.dynamics.rest)[None] * np.array([[0.2], [1.5]])]).clip(
+        np.asarray(hand.limits.lower), np.asarray(hand.limits.upper))
+    roots = np.concatenate([root, root])
+    points = np.asarray(true.landmarks(hand.kinematics(thetas, roots), hand.skeleton))
+    res = fitting.calibrate_convention(hand, conv0.replace(offsets=np.zeros((21, 3)), blend=np.zeros(21)), thetas, roots=roots, points=points,
+                                       fit_blend=False, offset_sigma=1.0)
+    assert 1e3 * np.abs(np.asarray(res.convention.offsets) - offsets).max() < 0.1
+    assert float(res.median_after) < 1e-5 < float(res.median_before)
+    assert res.convention.noise is not None and res.convention.noise < 1e-3  # exact data: a tiny level
+
+
+def test_wrong_convention_length_is_named(cam):
+    with pytest.raises(ValueError, match=r"Keypoints2DObs.pixels: expected shape .*L=21.*'mediapipe21'"):
+        fitting.Keypoints2DObs(np.zeros((25, 2)), cam, convention="mediapipe21")
+    with pytest.raises(ValueError, match=r"Keypoints3DObs.points: expected shape .*21.*'joints21'"):
+        fitting.Keypoints3DObs(np.zeros((4, 25, 3)), convention="joints21")
+    with pytest.raises(ValueError, match="convention"):
+        fitting.Keypoints2DObs(np.zeros((21, 2)), cam, convention="openpose99")
+
+
+def test_all_nan_and_empty_frames_are_reported_not_fitted(hand, cam, truth):
+    theta, root = truth
+    px = _pixels(hand, cam, theta, root).copy()
+    px[1] = np.nan  # a frame where the detector found nothing
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21"))
+    fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
+    assert bool(fit.converged[0]) and not bool(fit.converged[1])
+    assert not bool(fit.frame_consistent[1]) and not fit.consistent
+    assert any("1" in m for m in fit.issues), fit.issues
+    assert np.all(np.isfinite(np.asarray(fit.theta))) and np.all(np.isfinite(np.asarray(fit.root)))
+    with pytest.raises(ValueError, match="pixels"):
+        fitting.Keypoints2DObs(np.zeros((0, 21)), cam, convention="joints21")
+    empty = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(np.zeros((0, 21, 2)), cam, convention="joints21"))
+    with pytest.raises(ValueError, match="observations: .*holds no frame"):
+        fitting.fit_pose(hand, empty, root="estimate", shape="scale")
