@@ -16,8 +16,16 @@ Rows:
   palm length (wrist to middle MCP, in pixels of each image). Mean absolute angle error over the
   25 DOF [deg], mean joint position error [mm], root rotation error [deg] and wrist position
   error [mm], on the frames where MediaPipe found the hand. **Baseline**: doing nothing, the
-  rest pose (θ = 0). Targets: the MediaPipe fit's angle error <= 60% of the rest pose's; root
-  rotation error <= 5 deg.
+  rest pose (θ = 0), and beside it the prior's natural posture. Targets: the MediaPipe fit's
+  angle error <= 60% of the rest pose's; root rotation error <= 5 deg.
+- **robust loss**: the exact projected joints with 3 of 21 landmarks per frame displaced by 30%
+  of the palm length: the mean change of the fitted angles from the clean fit, for the plain
+  (``"l2"``), Cauchy and Geman-McClure losses, with the noise level estimated and given.
+  Target: a robust loss moves them at most a third of the plain loss.
+- **bones**: 3-D keypoints of the evaluation postures on skeletons whose 24 bones are each
+  scaled by a random factor in [0.85, 1.15]: ``shape="bones"`` (root estimated) against one size
+  factor, the noise level given (0.1 mm: the points are exact) and estimated. Target: joint
+  positions within 1 mm.
 - **speed**: 256 frames (the found frames, cycled): MediaPipe's own detection of them (its
   static-image mode, one warm detector) against the batched fit of their landmarks (one call,
   warm), and the fit's first-call compile time. Target: fit >= 10x faster; compile <= 10 s.
@@ -127,6 +135,12 @@ def main() -> None:
     true_kp = data["keypoints_3d"][idx]
     rows.append({"row": "rest pose (baseline)", "frames": len(idx), "angle_deg": rest_deg,
                  "joint_mm": float(1e3 * np.mean(np.linalg.norm(rest_kp - true_kp, axis=-1)))})
+    # a second naive answer: the prior's own natural posture (no input), whatever was observed
+    mean_theta = np.asarray(jh.natural_posture(hand.dynamics, jnp.zeros(25)))
+    mean_kp = np.asarray(hand.kinematics(jnp.broadcast_to(jnp.asarray(mean_theta), (len(idx), 25)), jnp.asarray(root_true)).keypoints)
+    rows.append({"row": "prior's natural posture (baseline)", "frames": len(idx),
+                 "angle_deg": float(np.degrees(np.mean(np.abs(theta_true - mean_theta)))),
+                 "joint_mm": float(1e3 * np.mean(np.linalg.norm(mean_kp - true_kp, axis=-1)))})
 
     exact = data["keypoints_2d"][idx][:, MP_TO_WEBXR]
     palm_px = np.linalg.norm(exact[:, 9] - exact[:, 0], axis=-1)
@@ -146,6 +160,9 @@ def main() -> None:
         single[name] = e
         rows.append({"row": f"fit from {name}", "frames": len(idx), **e, "vs_rest": e["angle_deg"] / rest_deg,
                      "first_call_s": first})
+
+    rows += robustness(hand, cam, exact)
+    rows += bones(hand, data)
 
     # Speed: 256 frames, MediaPipe's detection against the batched fit of its landmarks.
     take = np.resize(idx, N_SPEED)
@@ -177,6 +194,54 @@ def main() -> None:
     write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
                   notes=notes)
     print(notes)
+
+
+def robustness(hand, camera, exact) -> list[dict]:
+    """3 of 21 exact landmarks per frame displaced by 30% of the palm length (random directions):
+    how far the fitted angles move from the fit of the clean landmarks, per loss, with the noise
+    level estimated (the default) and given (1% of the palm length)."""
+    rng = np.random.default_rng(1)
+    palm = np.linalg.norm(exact[:, 9] - exact[:, 0], axis=-1)
+    bad = exact.copy()
+    for b in range(len(exact)):
+        idx = rng.choice(21, 3, replace=False)
+        d = rng.normal(size=(3, 2))
+        bad[b, idx] += 0.3 * palm[b] * d / np.linalg.norm(d, axis=-1, keepdims=True)
+    rows = []
+    for noise_name, noise in (("estimated", None), ("given: 1% of the palm", 0.01 * palm[:, None] * np.ones((1, 21)))):
+        moved = {}
+        for loss in ("l2", "cauchy", "geman-mcclure"):
+            thetas = []
+            for px in (exact, bad):
+                kp = fitting.Keypoints2DObs(px[:, None], camera, convention="joints21", noise=noise)
+                fit = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp), root="estimate", shape="scale", loss=loss)
+                thetas.append(np.asarray(fit.theta))
+            moved[loss] = float(np.degrees(np.mean(np.abs(thetas[1] - thetas[0]))))
+        for loss in ("l2", "cauchy", "geman-mcclure"):
+            rows.append({"row": f"robust: 3 of 21 landmarks off by 30% palm, {loss}, noise {noise_name}", "frames": len(exact),
+                         "moved_deg": moved[loss], "vs_l2": moved[loss] / moved["l2"]})
+    return rows
+
+
+def bones(hand, data) -> list[dict]:
+    """3-D keypoints (our 25, exact) of a skeleton whose 24 bones are each scaled by a factor in
+    [0.85, 1.15]: ``shape="bones"`` against one size factor (``"scale"``), root estimated."""
+    n = len(data["theta"])
+    factors = np.random.default_rng(2).uniform(0.85, 1.15, size=(n, 24))
+    skel = jax.vmap(hand.skeleton.with_bone_scales)(jnp.asarray(factors))
+    pts = np.asarray(jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)(skel, data["theta"], data["root"]))
+    rows = []
+    # the points are exact: say so (noise 0.1 mm); beside it the noise level estimated (the
+    # default), whose floor (3% of the points' spread, about 1.5 mm) lets the bones' prior pull
+    for shape, noise in (("bones", 1e-4), ("bones", None), ("scale", 1e-4)):
+        obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(pts, noise=noise))
+        fit = fitting.fit_pose(hand, obs, root="estimate", shape=shape)
+        kp = BatchFit(fit).keypoints
+        err = 1e3 * np.linalg.norm(kp - pts, axis=-1)
+        label = "noise 0.1 mm given" if noise else "noise estimated"
+        rows.append({"row": f"3-D keypoints, bones up to 15% off: shape={shape!r}, {label}", "frames": n, "joint_mm": float(err.mean()),
+                     "max_joint_mm": float(err.max()), "angle_deg": float(np.degrees(np.mean(np.abs(np.asarray(fit.theta) - data["theta"]))))})
+    return rows
 
 
 def tracking(hand, single_frame_deg: float) -> list[dict]:
@@ -220,14 +285,29 @@ def notes_text(rows, rest_deg) -> str:
     mp = by["fit from MediaPipe landmarks"]
     sp = next(r for r in rows if r["row"].startswith("speed"))
     tr = by["tracking (jaxhand track)"]
+    bones_row = "3-D keypoints, bones up to 15% off: shape='bones', noise 0.1 mm given"
+    bones_est = by[bones_row.replace("noise 0.1 mm given", "noise estimated")]
+    robust = lambda loss: by[f"robust: 3 of 21 landmarks off by 30% palm, {loss}, noise estimated"]["moved_deg"]
+    exact, noisy = by["fit from exact projected joints"], by["fit from exact joints + 4% palm noise"]
+    prior = by["prior's natural posture (baseline)"]
+    kw = by["K/W from the tracked angles"]
+    kw_true = by["K/W from the true angles"]
+    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
     return (
         f"MediaPipe found the hand in {by['detection']['detection_rate']:.0%} of the frames. Its landmarks fit to "
-        f"{mp['angle_deg']:.2f} deg mean angle error, {mp['vs_rest']:.0%} of the rest pose's {rest_deg:.2f} deg (target <= 60%); "
-        f"root rotation error {mp['root_rot_deg']:.2f} deg (target <= 5). {sp['row']}: MediaPipe {sp['mediapipe_s']:.2f} s, "
-        f"the batched fit {sp['fit_s']:.3f} s ({sp['speedup']:.1f}x; target >= 10x), first call {sp['first_call_s']:.1f} s. "
+        f"{mp['angle_deg']:.2f} deg mean angle error, {mp['vs_rest']:.0%} of the rest pose's {rest_deg:.2f} deg (target <= 60%; "
+        f"the prior's natural posture: {prior['angle_deg']:.2f} deg); root rotation error {mp['root_rot_deg']:.2f} deg "
+        f"(target <= 5; exact keypoints {exact['root_rot_deg']:.2f}, exact + 4% noise {noisy['root_rot_deg']:.2f}). "
+        f"Bones up to 15% off from 3-D keypoints: shape='bones' {by[bones_row]['max_joint_mm']:.3f} mm max joint error "
+        f"(target <= 1 mm; {bones_est['max_joint_mm']:.2f} mm with the noise level estimated). "
+        f"Robust loss, 3 of 21 landmarks off by 30% palm (noise estimated): angles move {robust('cauchy'):.2f} deg (Cauchy), "
+        f"{robust('geman-mcclure'):.2f} deg (Geman-McClure) vs {robust('l2'):.2f} deg (plain; target <= a third). "
+        f"{sp['row']}: MediaPipe {sp['mediapipe_s']:.2f} s, the batched fit {sp['fit_s']:.3f} s ({sp['speedup']:.1f}x; "
+        f"target >= 10x), first call {sp['first_call_s']:.1f} s (target <= 10 s). "
         f"Tracking the flexion video: {tr['angle_deg']:.2f} deg (per-frame fits {tr['per_frame_fit_deg']:.2f} deg, single-frame "
-        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). Machine: {os.cpu_count()} CPUs; git "
-        f"{subprocess.run(['git', 'rev-parse', '--short', 'HEAD'], capture_output=True, text=True, cwd=ROOT).stdout.strip()}."
+        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). K/W from the tracked angles: {kw['within_10pct']} of "
+        f"{kw['determined']} determined parameters within 10% (from the true angles: {kw_true['within_10pct']} of "
+        f"{kw_true['determined']}). Machine: {os.cpu_count()} CPUs; git {git}."
     )
 
 

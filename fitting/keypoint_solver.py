@@ -26,7 +26,9 @@ at most 56). Jacobians are analytic: a revolute DOF moves an attached point ``q`
 ``axis × (q − joint)``, the root rotation by ``ω × (q − wrist)``, the size by ``q − wrist``, a
 bone factor by the bone's vector. All frames run in one program with the frame as a leading
 axis (no ``vmap`` of a solver loop); each stops updating when its own step converges and the
-loop ends when all have. With an unknown noise level, `rounds` passes re-estimate it between
+loop ends when all have. A first round runs with a robust scale `WIDE_SCALE` times wider
+(graduated non-convexity), so that landmarks far from the start are not rejected before the
+fit has come near them. With an unknown noise level, `rounds` passes re-estimate it between
 solves from the weighted residuals, with the effective number of parameters
 ``tr(H_data H⁻¹)`` subtracted (the prior takes up part of the parameters) and a weak prior (two
 pseudo-observations at 3% of the landmarks' spread) so that data that fit exactly do not drive
@@ -61,6 +63,8 @@ __all__ = ["KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSo
 
 TRANSLATION_UNIT = 0.1
 """[m] The root translation increment's unit (a hand's size, so all parameters are O(1))."""
+WIDE_SCALE = 10.0
+"""The first round's robust scale, in units of the loss's own (see `solve_keypoints`)."""
 NOISE_PRIOR_COUNT = 2.0
 NOISE_PRIOR_FRACTION = 0.03
 
@@ -798,8 +802,9 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     xtol = jnp.maximum(prm.xtol, jnp.sqrt(jnp.finfo(dtype).eps))
     eye_p = jnp.eye(p, dtype=dtype)
 
-    def evaluate(state, s2, s3):
-        return _evaluate(state, hand, data, pd, cfg, prm, consts, s2, s3)
+    def evaluate(state, s2, s3, wide=False):
+        scaled = eqx.tree_at(lambda q: q.robust_scale, prm, prm.robust_scale * jnp.where(wide, WIDE_SCALE, 1.0).astype(dtype))
+        return _evaluate(state, hand, data, pd, cfg, scaled, consts, s2, s3)
 
     def newton_step(ev, lam, theta):
         """The damped Gauss-Newton step with the angles on a limit whose gradient points out
@@ -819,7 +824,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         pred = -(jnp.sum(g * step, -1) + 0.5 * jnp.einsum("bp,bpq,bq->b", step, h, step))
         return step, pred
 
-    def run_round(carry):
+    def run_round(carry, wide):
         state, ev, s2, s3, steps, _ = carry
         # the round's first iteration evaluates `state` itself and accepts it (cost = inf)
         ev = eqx.tree_at(lambda e: e.cost, ev, jnp.full(b, jnp.inf, dtype))
@@ -832,7 +837,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
 
         def body(c):
             i, state, ev, trial, step_max, pred, lam, nu, steps, done = c
-            ev_t = evaluate(trial, s2, s3)
+            ev_t = evaluate(trial, s2, s3, wide)
             first = ~jnp.isfinite(ev.cost)
             gain = (ev.cost - ev_t.cost) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
             accept = ~done & jnp.isfinite(ev_t.cost) & (ev_t.cost < ev.cost)
@@ -851,7 +856,9 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
             return i + 1, state, ev, trial, step_max, new_pred, lam, nu, steps, done
 
         _, state, ev, _, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, init)
-        # re-estimate the noise levels from the weighted residuals
+        # re-estimate the noise levels from the weighted residuals (not after the wide round,
+        # whose weights still count the outliers in)
+        s2_in, s3_in = s2, s3
         h = ev.h2 + ev.h3 + ev.hp
         chol = jnp.linalg.cholesky(h + 1e-12 * eye_p)
         if data.pixels is not None and cfg.estimate_noise2:
@@ -862,13 +869,17 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
             peff = jnp.trace(jsl.cho_solve((chol, True), ev.h3), axis1=-2, axis2=-1)
             var = (ev.ss3 + NOISE_PRIOR_COUNT * sig3_0**2) / (jnp.maximum(ev.n3 - peff, 0.0) + NOISE_PRIOR_COUNT)
             s3 = jnp.maximum(jnp.sqrt(jnp.where(jnp.isfinite(var), var, sig3_0**2)), 1e-3 * sig3_0)
+        s2, s3 = jnp.where(wide, s2_in, s2), jnp.where(wide, s3_in, s3)
         return state, ev, s2, s3, steps, done & jnp.isfinite(ev.cost)
 
     ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, state0, sig2_0, sig3_0))
     carry = (state0, ev0, sig2_0, sig3_0, jnp.zeros(b, dtype), jnp.zeros(b, bool))
     rounds = cfg.rounds if (cfg.estimate_noise2 or cfg.estimate_noise3) else 1
-    # the last round solves at the final noise levels; the levels it re-estimates are reported
-    state, ev, s2, s3, steps, conv = jax.lax.fori_loop(0, rounds, lambda i, c: run_round(c), carry)
+    # a first round with a wide loss (graduated non-convexity): from the relaxed start a whole
+    # finger may lie many noise levels off, and the robust loss would reject it as an outlier
+    # (the prior then holds it at its mean); the wide round brings it in. The last round solves
+    # at the final noise levels; the levels it re-estimates are reported.
+    state, ev, s2, s3, steps, conv = jax.lax.fori_loop(0, rounds + 1, lambda i, c: run_round(c, i == 0), carry)
     theta = jnp.where(known, kv, state.theta)
     log_bones = state.log_b[:, _BONES_FROM_INTERNAL]
     return KeypointSolution(

@@ -2,7 +2,8 @@
 
 A video gives postures but not the direct inputs that made them. `fit_track_dynamics` follows
 the paper's protocol (one finger flexed at a time, the others relaxed): in each frame the finger
-that is flexed most is taken as the driven one, and its base joint (the MCP's flexion and
+that is flexed most beyond the relaxed hand (the initial dynamics' natural posture without
+input) is taken as the driven one, and its base joint (the MCP's flexion and
 abduction of a finger, the CMC's of the thumb; ``driven="base"``) or all its joints
 (``driven="finger"``) are held at the tracked angles; the other angles are the model's
 completion (`complete_posture`, the minimum of the energy with those held), and
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxhand.dynamics import Dynamics
+from jaxhand.equilibrium import natural_posture
 from jaxhand.skeleton import DOF_NAMES, FINGERS, N_DOF
 
 from .fit import FitResult, PostureData, fit_dynamics, posture_residuals
@@ -107,8 +109,11 @@ def _log_params(dyn: Dynamics) -> np.ndarray:
     return np.log(np.concatenate([np.asarray(dyn.stiffness, np.float64), np.asarray(dyn.gains, np.float64)]))
 
 
-def _driven_frames(theta: np.ndarray, valid: np.ndarray, driven: str, min_flexion_deg: float):
-    flex = np.stack([theta[:, [DOF_NAMES.index(d) for d in FLEXION_DOF[f]]].mean(axis=1) for f in FINGERS], axis=1)
+def _driven_frames(theta: np.ndarray, valid: np.ndarray, driven: str, min_flexion_deg: float, relaxed: np.ndarray):
+    # flexion beyond the relaxed hand's (the natural posture without input: a posture prior's
+    # rest is curled, and every finger would count as flexed)
+    lift = theta - relaxed
+    flex = np.stack([lift[:, [DOF_NAMES.index(d) for d in FLEXION_DOF[f]]].mean(axis=1) for f in FINGERS], axis=1)
     finger = np.argmax(flex, axis=1)
     used = valid & (np.rad2deg(flex.max(axis=1)) > min_flexion_deg)
     known = np.zeros(theta.shape, bool)
@@ -139,7 +144,8 @@ def fit_track_dynamics(
     - `valid`: (T,) bool, the frames to use (default: all; a `Track`'s unfilled frames).
     - `driven`: ``"base"`` (hold the driven finger's base joint) or ``"finger"`` (all its
       joints).
-    - `min_flexion_deg`: a frame is used when its most flexed finger's mean flexion exceeds this.
+    - `min_flexion_deg`: a frame is used when its most flexed finger's mean flexion beyond the
+      relaxed hand's exceeds this.
     - `threshold`: standard error (of the log) above which a parameter counts as undetermined.
     - `fit_options`: passed to `fit_dynamics` (default gauge ``"geometric_mean"``).
 
@@ -160,7 +166,8 @@ def fit_track_dynamics(
     if valid.shape != (len(theta),):
         raise ValueError(f"valid: expected shape ({len(theta)},), got {valid.shape}")
     valid = valid & np.all(np.isfinite(theta), axis=1)
-    finger, used, known = _driven_frames(theta, valid, driven, float(min_flexion_deg))
+    relaxed = np.asarray(natural_posture(initial, jnp.zeros(N_DOF, initial.stiffness.dtype)), np.float64)
+    finger, used, known = _driven_frames(theta, valid, driven, float(min_flexion_deg), relaxed)
     if used.sum() < 2:
         raise ValueError(
             f"no usable frames: {int(used.sum())} of {len(theta)} frames have a finger flexed by more than {min_flexion_deg} deg "
