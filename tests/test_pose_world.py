@@ -151,3 +151,21 @@ def test_all_nan_and_empty_frames_are_reported_not_fitted(hand, cam, truth):
     empty = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(np.zeros((0, 21, 2)), cam, convention="joints21"))
     with pytest.raises(ValueError, match="observations: .*holds no frame"):
         fitting.fit_pose(hand, empty, root="estimate", shape="scale")
+
+
+def test_a_batch_of_frames_is_one_call_and_one_compilation(hand, cam, truth, monkeypatch):
+    """The speed acceptance's premise (timed in benchmarks/real_observations.py): a batch of
+    frames is one program, and new landmarks of the same shape do not recompile it."""
+    import jaxhand.fitting.pose_fit as pose_fit
+
+    traces = []
+    inner = pose_fit.solve_keypoints
+    monkeypatch.setattr(pose_fit, "solve_keypoints", lambda *a: (traces.append(1), inner(*a))[1])
+    theta, root = truth
+    px = _pixels(hand, cam, theta, root)
+    fits = []
+    for shift in (0.0, 0.5):
+        obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px + shift, cam, convention="joints21"))
+        fits.append(fitting.fit_pose(hand, obs, root="estimate", shape="scale"))
+    assert len(traces) <= 1  # (0 when an earlier test compiled the same program)
+    assert fits[1].theta.shape == (B, 25) and not np.allclose(fits[0].root, fits[1].root)
