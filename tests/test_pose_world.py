@@ -169,3 +169,18 @@ def test_a_batch_of_frames_is_one_call_and_one_compilation(hand, cam, truth, mon
         fits.append(fitting.fit_pose(hand, obs, root="estimate", shape="scale"))
     assert len(traces) <= 1  # (0 when an earlier test compiled the same program)
     assert fits[1].theta.shape == (B, 25) and not np.allclose(fits[0].root, fits[1].root)
+
+
+def test_the_shipped_mediapipe_convention_carries_its_calibration(tmp_path):
+    from jaxhand.fitting.keypoint_conventions import load_convention, save_convention
+
+    conv = keypoint_convention("mediapipe21")
+    assert conv.noise is not None and 0.01 < conv.noise < 0.2  # a fraction of the landmarks' spread
+    assert "calibrate_convention" in conv.calibration
+    assert 1e3 * float(np.linalg.norm(np.asarray(conv.offsets[0]))) > 5  # MediaPipe's wrist is not our W
+    save_convention(tmp_path / "mine.json", conv.replace(noise=0.05))
+    back = load_convention(tmp_path / "mine.json")
+    assert back.noise == 0.05 and np.allclose(back.offsets, conv.offsets, atol=1e-6)
+    assert keypoint_convention("joints21").noise is None
+    with pytest.raises(ValueError, match="noise must be a positive finite float"):
+        conv.replace(noise=-1.0)
