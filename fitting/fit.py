@@ -299,7 +299,7 @@ def fit_dynamics_batch(
     datas: PostureData | Sequence[PostureData],
     *,
     shard: bool = True,
-    devices: Sequence[jax.Device] | None = None,
+    devices: Sequence[jax.Device] | None = None,  # pyright: ignore[reportInvalidTypeForm]  (jax.Device is a class, re-exported by assignment)
     solver: optx.AbstractLeastSquaresSolver | None = None,
     fit_coupling: bool = False,
     fit_offset: bool = False,
@@ -362,6 +362,6 @@ def fit_dynamics_batch(
     sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("subject",)), jax.sharding.PartitionSpec("subject"))
     outs = []
     for r in range(rounds):
-        part = jax.device_put(jax.tree.map(lambda x: x[r * nd : (r + 1) * nd], args), sharding)
-        outs.append(_batch_jit(*part, noise, thr, solver, settings))
+        part_initials, part_datas = jax.device_put(jax.tree.map(lambda x: x[r * nd : (r + 1) * nd], args), sharding)
+        outs.append(_batch_jit(part_initials, part_datas, noise, thr, solver, settings))
     return jax.tree.map(lambda *xs: jnp.asarray(np.concatenate([np.asarray(x) for x in xs])[:s]), *outs)

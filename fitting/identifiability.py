@@ -127,6 +127,7 @@ def identifiability(
 
     **Returns:** an `Identifiability`.
     """
+    y, jacobian = jnp.asarray(y), jnp.asarray(jacobian)
     dtype = y.dtype
     eps = jnp.finfo(dtype).eps
     p = parametrisation.n_params

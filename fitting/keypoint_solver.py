@@ -464,8 +464,8 @@ class _Prepared(eqx.Module):
     points: Array | None  # (L, 3, B)
     conf3: Array | None  # (L, B)
     noise3: Array | None
-    off2: tuple | None  # (o1, o2, beta)
-    off3: tuple | None
+    off2: tuple[Array, Array, Array] | None  # (o1, o2, beta)
+    off3: tuple[Array, Array, Array] | None
     lay2: _Layout | None = eqx.field(static=True)
     lay3: _Layout | None = eqx.field(static=True)
 
@@ -586,7 +586,7 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
     g = jnp.zeros((b, p), dtype)
     if data.pixels is not None:
         lay = pd.lay2
-        q, jac = _landmarks(fr, lay, *pd.off2, size, want_jac, cfg, gprime.T)
+        q, jac = _landmarks(fr, lay, *pd.off2, size, want_jac, cfg, gprime.T)  # pyright: ignore[reportCallIssue]  (_prepare sets off2 with pixels)
         uv, z, pj = _project(data.cameras, q, jac, lay)  # (C, L, 2, B)
         err = uv - pd.pixels
         lev = sigma2 * pd.noise2  # (C, L, B)
@@ -611,7 +611,7 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
         )
     if data.points is not None:
         lay = pd.lay3
-        q, jac = _landmarks(fr, lay, *pd.off3, size, want_jac, cfg, gprime.T)
+        q, jac = _landmarks(fr, lay, *pd.off3, size, want_jac, cfg, gprime.T)  # pyright: ignore[reportCallIssue]  (_prepare sets off3 with points)
         err = q - pd.points  # (L, 3, B)
         lev = sigma3 * pd.noise3
         e2 = jnp.sum(err**2, 1)

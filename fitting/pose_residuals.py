@@ -105,7 +105,7 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
     root = obs.root
     if obs.silhouettes is not None:
         s = obs.silhouettes
-        h, w = setup.size
+        h, w = setup.size  # pyright: ignore[reportGeneralTypeIssues]  (stages with silhouettes always carry a size)
         if setup.one_pass_jacobian:
             model = (hand, obs, setup)
             pred = silhouette_residual(y, model, _posed_vertices, hand.faces, s.cameras, (h, w), setup.sigma, setup.max_pairs)

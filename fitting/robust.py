@@ -37,6 +37,7 @@ def check_loss(loss: str) -> str:
 
 def robust_rho(loss: str, s: Float[ArrayLike, "*n"], c) -> Float[Array, "*n"]:
     """``ρ(s)`` of squared normalised residuals ``s >= 0`` (see the module docstring)."""
+    s = jnp.asarray(s)  # the annotated return is a JAX array, for NumPy input too
     c2 = jnp.asarray(c, s.dtype) ** 2
     if loss == "l2":
         return s
@@ -47,6 +48,7 @@ def robust_rho(loss: str, s: Float[ArrayLike, "*n"], c) -> Float[Array, "*n"]:
 
 def robust_weight(loss: str, s: Float[ArrayLike, "*n"], c) -> Float[Array, "*n"]:
     """``ρ'(s)`` in [0, 1]: the weight of each landmark in the reweighted Gauss-Newton step."""
+    s = jnp.asarray(s)
     c2 = jnp.asarray(c, s.dtype) ** 2
     if loss == "l2":
         return jnp.ones_like(s)

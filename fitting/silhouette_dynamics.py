@@ -247,6 +247,7 @@ def fit_dynamics_silhouettes(
     if solver is None:
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     y, total = y0, 0
+    result = loss = None  # set by the first round (rounds >= 1 is checked above)
     for _ in range(rounds if calibrate else 1):
         if calibrate:
             verts0 = hand.posed_vertices(motion_postures(layout.unpack(y, initial), data), data.root)

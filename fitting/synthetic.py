@@ -200,7 +200,8 @@ def flexion_cycles(
         driven = [DOF_NAMES.index(d) for d in FLEXION_DOF[f]]
         abd = [DOF_NAMES.index(d) for d in DOF_NAMES if d[0] == f and d.endswith("z")]
         for _ in range(n_cycles):
-            frames = int(rng.integers(lo, hi + 1))
+            # np.isscalar above does not narrow `frames_per_cycle` (int or pair) for pyright; lo, hi are ints
+            frames = int(rng.integers(lo, hi + 1))  # pyright: ignore[reportCallIssue]
             phase = np.linspace(0.0, 1.0, frames)
             ramp = np.sin(np.pi * phase)
             tau = np.zeros((frames, N_DOF))

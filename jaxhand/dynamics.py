@@ -99,7 +99,7 @@ class Dynamics(eqx.Module):
 
     def rhs(self, tau_hat: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
         """``τ̂ + AᵀWc + Kθ₀``: the right-hand side of eq. (7) (``τ̂`` alone in the paper)."""
-        return tau_hat + (self.coupling.T @ (self.gains * self.offset) + self.stiffness * self.rest)
+        return jnp.asarray(tau_hat) + (self.coupling.T @ (self.gains * self.offset) + self.stiffness * self.rest)
 
 
 def inner_energy(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch"]:
@@ -112,7 +112,7 @@ def inner_energy(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[A
 def inner_force(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
     """``τ_c = −∂J/∂θ = −AᵀW(Aθ − c)``, which is ``−AᵀWAθ`` for c = 0 (eqs. 3–4)."""
     check_trailing_shape("theta", theta, (N_DOF,))
-    return -((theta @ dyn.coupling.T - dyn.offset) * dyn.gains) @ dyn.coupling
+    return -((jnp.asarray(theta) @ dyn.coupling.T - dyn.offset) * dyn.gains) @ dyn.coupling
 
 
 def spring_energy(dyn: Dynamics, theta: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch"]:

@@ -146,6 +146,7 @@ def _rows_times(x: Float[ArrayLike, "*batch 25"], m: Float[ArrayLike, "25 25"], 
     twice as fast on CPU as its GEMM for a 25-wide inner dimension, which keeps
     `natural_posture` near the memory floor of copying its input.
     """
+    x, m, bias = jnp.asarray(x), jnp.asarray(m), jnp.asarray(bias)
     chains = [bias + x[..., 0:1] * m[0]] + [x[..., j : j + 1] * m[j] for j in (1, 2, 3)]
     for j in range(4, m.shape[0]):
         chains[j % 4] = chains[j % 4] + x[..., j : j + 1] * m[j]
@@ -194,8 +195,7 @@ def _equilibrium_rows_jvp(primals, tangents):
     terms = []
     if not _is_zero(dk):  # db = q dK ⊙ θ₀, dH θ = dK ⊙ θ
         terms.append(dk * (qc * rest - theta))
-    if not (_is_zero(dw) and _is_zero(da)):
-        a_theta = theta @ a.T  # (..., m)
+    a_theta = None if _is_zero(dw) and _is_zero(da) else theta @ a.T  # (..., m)
     if not _is_zero(dw):  # db = q Aᵀ(dW ⊙ c), dH θ = Aᵀ(dW ⊙ Aθ)
         terms.append((dw * (qc * c - a_theta)) @ a)
     if not _is_zero(da):  # db = q dAᵀWc, dH θ = dAᵀW(Aθ) + AᵀW(dA θ)

@@ -29,7 +29,7 @@ import os
 import struct
 import urllib.parse
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, TypeGuard, cast
 
 import numpy as np
 
@@ -119,7 +119,7 @@ class GltfDocument:
 # ------------------------------------------------------------------------------------------
 
 
-def _is_int(x) -> bool:
+def _is_int(x) -> TypeGuard[int]:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
@@ -462,7 +462,7 @@ def node_world_transforms(doc: GltfDocument) -> np.ndarray:
             for j in reversed(chain):
                 above = above @ local[j]
                 world[j] = above
-    out = np.stack(world) if world else np.zeros((0, 4, 4))
+    out = np.stack(cast(list[np.ndarray], world)) if world else np.zeros((0, 4, 4))  # every entry is set above
     if not np.all(np.isfinite(out)):
         raise doc.error("node transforms overflow to infinity when composed")
     return out

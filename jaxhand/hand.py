@@ -402,7 +402,7 @@ def _ray_backend() -> dict[str, str]:
     import trimesh
     import trimesh.ray
 
-    return {"trimesh": trimesh.__version__, "ray": "embree" if trimesh.ray.has_embree else "triangle"}
+    return {"trimesh": str(trimesh.__version__), "ray": "embree" if trimesh.ray.has_embree else "triangle"}
 
 
 def _cache_key(settings: dict[str, Any]) -> dict[str, Any]:
@@ -427,8 +427,8 @@ def _build_surface(method: str | None, settings: dict[str, Any]) -> tuple[np.nda
     import trimesh
 
     from .scan import scan_replica
+    from .surface_build import surface_from_scans  # the callers checked `_builder()` first
 
-    surface_from_scans = _builder()
     replica = trimesh.load(default_data_path("right.glb"), force="mesh", process=False)
     scan_kw = {k: settings[k] for k in ("resolution", "noise", "seed") if k in settings}
     palm, back = scan_replica(replica, **scan_kw)

@@ -118,7 +118,7 @@ _TIP_IN_LEVEL_ORDER = np.array([int(np.flatnonzero(_LEVEL_ORDER == p)[0]) for p 
 
 def _fk_kernel(skeleton: Skeleton, theta: Float[ArrayLike, "25 B"], root: Float[ArrayLike, "4 4 B"] | None):
     """Forward kinematics of B hands with the batch as the minor axis (see `_mm`)."""
-    n_batch = theta.shape[-1]
+    n_batch = jnp.shape(theta)[-1]
     # cos and sin of the 25 angles only (then gathered per joint, 1 and 0 for joints without
     # that DOF): transcendentals are the costly part of this kernel on CPU.
     one, zero_row = jnp.ones((1, n_batch), theta.dtype), jnp.zeros((1, n_batch), theta.dtype)

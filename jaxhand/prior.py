@@ -341,7 +341,7 @@ def implied_figures(
 def figure_from_moments(figure: PublishedFigure, mean: Float[ArrayLike, "25"], cov: Float[ArrayLike, "25 25"]) -> Float[Array, ""]:
     """The value of a `PublishedFigure` for a Gaussian of `mean` (25,) [rad] and `cov` (25, 25)
     [rad²] (see `implied_figure`)."""
-    idx = [DOF_NAMES.index(d) for d in figure.dofs] if figure.kind != "individuation" else None
+    idx = [DOF_NAMES.index(d) for d in figure.dofs] if figure.kind != "individuation" else []  # finger letters there
     deg2 = (180.0 / math.pi) ** 2
     if figure.kind == "mean":
         return jnp.rad2deg(mean[idx[0]])

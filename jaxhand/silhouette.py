@@ -191,7 +191,7 @@ def _geometry(px, py, edges):
     edge (the first on ties), ``t`` the clamped position of the closest point on it and
     ``(qx, qy)`` the pixel minus that point.
     """
-    d2 = best = pos = neg = None
+    d2 = best = pos = neg = tb = qxb = qyb = None  # all set by the first of the three edges
     for k, (ox, oy, ex, ey, inv_len2) in enumerate(edges):
         dx, dy = px - ox, py - oy
         cross = ex * dy - ey * dx  # edge function

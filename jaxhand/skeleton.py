@@ -211,7 +211,7 @@ class Skeleton(eqx.Module):
             if not (np.isfinite(length) and length > 0):
                 raise ValueError(f"scaled: length must be positive and finite [m], got {length}")
             factor = length / self.length()
-        elif not (np.isfinite(factor) and factor > 0):
+        elif factor is None or not (np.isfinite(factor) and factor > 0):  # None is ruled out above
             raise ValueError(f"scaled: factor must be positive and finite, got {factor}")
         offsets = self.offsets.at[1:].multiply(factor)
         return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, self.tip_offsets * factor))

@@ -292,7 +292,7 @@ def _implicit_mesh(points, normals, voxel_size, k, sigma, band_voxels, smooth_it
     f[near], _ = fld(grid[near])
     far = (~near).reshape(shape)
     # Far from the cloud the tangent planes say little: the sign comes from a flood fill.
-    labels, _ = ndimage.label(far)
+    labels, _ = ndimage.label(far)  # pyright: ignore[reportGeneralTypeIssues]  (scipy's stub also allows an int: that is for output=)
     border = np.unique(
         np.concatenate(
             [labels[0].ravel(), labels[-1].ravel(), labels[:, 0].ravel(), labels[:, -1].ravel(),

@@ -142,6 +142,13 @@ class RenderResult:
 _OUTPUTS = ("rgb", "depth", "mask")
 
 
+def _requested(image: np.ndarray | None) -> np.ndarray:
+    """An output `render` was asked for (so never None)."""
+    if image is None:
+        raise RuntimeError("Renderer.render returned no image for a requested output")
+    return image
+
+
 class Renderer:
     """Headless rasterizer of triangle meshes at a fixed image size.
 
@@ -702,7 +709,8 @@ class Renderer:
                     src.read_into(depth[b, c], components=1, attachment=att, dtype="f4", alignment=1)
         if depth is not None:
             empty = depth.min(axis=(-2, -1)) == np.inf  # cheaper than isfinite(...).any()
-        mask = np.isfinite(depth, out=mask_out) if want_mask else None
+        # depth is allocated whenever want_mask (above)
+        mask = np.isfinite(depth, out=mask_out) if want_mask else None  # pyright: ignore[reportCallIssue]
         return self._finish(rgba, depth if want_depth else None, mask, empty, batched, has_views)
 
     def _finish(self, rgba, depth, mask, empty, batched, has_views) -> RenderResult:
@@ -821,7 +829,7 @@ class Renderer:
         see nothing issue an :class:`EmptyViewWarning`.
         """
         prev = None if out is None else RenderResult(None, None, out, np.zeros(()))
-        return self.render(vertices, faces, cameras, outputs=("mask",), out=prev).mask
+        return _requested(self.render(vertices, faces, cameras, outputs=("mask",), out=prev).mask)
 
     def depth(self, vertices, faces, cameras, *, out: np.ndarray | None = None) -> np.ndarray:
         """Metric depth maps only: (..., H, W) float32 camera-frame z [m], +inf on the background.
@@ -829,9 +837,9 @@ class Renderer:
         ``out``: an earlier result (a C-contiguous float32 array of the output shape) to overwrite.
         """
         prev = None if out is None else RenderResult(None, out, None, np.zeros(()))
-        return self.render(vertices, faces, cameras, outputs=("depth",), out=prev).depth
+        return _requested(self.render(vertices, faces, cameras, outputs=("depth",), out=prev).depth)
 
     def rgb(self, vertices, faces, cameras, **kwargs) -> np.ndarray:
         """Shaded images only: (..., H, W, 3) uint8; keyword arguments as in :meth:`render`."""
-        return self.render(vertices, faces, cameras, outputs=("rgb",), **kwargs).rgb
+        return _requested(self.render(vertices, faces, cameras, outputs=("rgb",), **kwargs).rgb)
 

@@ -68,13 +68,14 @@ def _open_video(path: str):
 
 def _frames(path: str, max_frames: int | None):
     reader, _ = _open_video(path)
+    k = -1  # the last frame read: the first read can fail too
     try:
         for k, frame in enumerate(reader):
             if max_frames is not None and k >= max_frames:
                 break
             yield np.asarray(frame)[..., :3]
     except Exception as err:
-        raise ValueError(f"cannot read video {path!r} past frame {k}: {type(err).__name__}: {err}") from None
+        raise ValueError(f"cannot read video {path!r} at frame {k + 1}: {type(err).__name__}: {err}") from None
     finally:
         reader.close()
 

@@ -94,7 +94,7 @@ def remove_platform(
     _check_scan(scan, name)
     hand = scan.mask & (scan.points[..., 2] > threshold)
     if min_region > 1 and hand.any():
-        labels = label(hand, connectivity=2)
+        labels = np.asarray(label(hand, connectivity=2))  # an array already: skimage's signature also allows (labels, n)
         sizes = np.bincount(labels.ravel())
         big = sizes >= min_region
         big[0] = False

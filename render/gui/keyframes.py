@@ -10,7 +10,7 @@ key's time), in batches of `KEY_CHUNK`, so one compiled shape serves any number 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -65,7 +65,7 @@ def complete_keys(keys: list[Key], complete: Callable[[np.ndarray, np.ndarray], 
             k.theta = _frozen(th.copy())
     if not keys:
         return np.zeros((0, N_DOF))
-    return np.stack([k.theta for k in keys])
+    return np.stack(cast(list[np.ndarray], [k.theta for k in keys]))  # every theta is completed above
 
 
 def interpolate_keys(keys: list[Key], thetas: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

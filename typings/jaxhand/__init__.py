@@ -1,0 +1,1 @@
+../../jaxhand/__init__.py

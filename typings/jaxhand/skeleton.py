@@ -1,0 +1,1 @@
+../../jaxhand/skeleton.py

@@ -1,0 +1,1 @@
+../../jaxhand/surface_cache.py
