@@ -120,7 +120,7 @@ def _versions() -> tuple[str, str, str]:
         from importlib.metadata import version
 
         ours = version("jaxhand")
-    return jax.__version__, jaxlib.__version__, ours
+    return jax.__version__, jaxlib.__version__, ours  # pyright: ignore[reportPrivateImportUsage]  (jaxlib's documented version)
 
 
 def _versioned_name() -> str:

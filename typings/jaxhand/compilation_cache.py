@@ -1,0 +1,1 @@
+../../jaxhand/compilation_cache.py
