@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from ._checks import check_rigid, check_trailing_shape, is_concrete
 from .compilation_cache import cacheable_jit
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
@@ -59,6 +60,14 @@ MESH_FORMATS = (".obj", ".ply", ".glb")
 """File extensions `export_mesh` writes."""
 
 
+
+def _check_concrete_root(root) -> None:
+    """As `forward_kinematics` does, a concrete root is checked rigid before the compiled
+    program: inside it the root is traced, and only its finiteness can be checked."""
+    if root is not None and is_concrete(root):
+        check_trailing_shape("root", root, (4, 4))
+        check_rigid("root", root)
+
 class Hand(eqx.Module):
     """A complete hand model.
 
@@ -86,14 +95,17 @@ class Hand(eqx.Module):
         """`forward_kinematics` of the hand's skeleton (joint transforms, tips, keypoints)."""
         return forward_kinematics(self.skeleton, theta, root)
 
-    @cacheable_jit  # one stored program per shape, not one per operation
     def posed_vertices(
         self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> Float[Array, "*batch V 3"]:
         """Posed vertex positions only (see `pose`); (*batch, V, 3) [m], world frame."""
+        _check_concrete_root(root)
+        return self._posed_vertices(theta, root)
+
+    @cacheable_jit  # one stored program per shape, not one per operation
+    def _posed_vertices(self, theta, root):
         return skin(self.surface, skinning_transforms(self.skeleton, theta, root))
 
-    @cacheable_jit
     def pose(
         self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> tuple[Float[Array, "*batch V 3"], Float[Array, "*batch V 3"]]:
@@ -107,7 +119,12 @@ class Hand(eqx.Module):
         **Returns:** `(vertices, normals)`, each (*batch, V, 3): positions [m] and unit
         area-weighted normals, in the world frame. Faces are `hand.faces`.
         """
-        vertices = self.posed_vertices(theta, root)
+        _check_concrete_root(root)
+        return self._pose(theta, root)
+
+    @cacheable_jit
+    def _pose(self, theta, root):
+        vertices = self._posed_vertices(theta, root)
         return vertices, vertex_normals(vertices, self.surface.faces)
 
     def natural(self, tau_hat: Float[ArrayLike, "*batch 25"]) -> Float[Array, "*batch 25"]:
