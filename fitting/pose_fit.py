@@ -55,8 +55,12 @@ solver).
 
 - ``parametrisation="angles"``: the free variables are the unknown angles, each through a smooth
   bounded map onto its joint range (`bounded_angles`), with the prior ``prior · E(θ)``.
-- ``"inputs"``: direct inputs τ̂ [N·m] on `input_dofs` through `complete_posture`, with
-  ``½ prior · |τ̂|²``.
+- ``"inputs"``: direct inputs τ̂ [N·m] on `input_dofs` through `complete_posture`, with the
+  same prior ``prior · E(θ(τ̂))``.
+- silhouette-only fits are posteriors too: the silhouette term below counts mismatched area in
+  pixels of a 64 x 64 image, each with noise `SILHOUETTE_NOISE` (σ), so the prior's default
+  weight is ``σ² / T`` (the objective times σ² is the negative log posterior under
+  ``exp(−E(θ)/T)``). Keypoint fits ("angles") weigh it ``1 / T``; other "inputs" fits 1e-3.
 - silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel (`soft_silhouette` against the
   target mask at the stage's resolution): the mismatched area in pixels of a 64 x 64 image;
   coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 2.0), (64, 1.0), (H, 0.25)``
@@ -102,7 +106,7 @@ from .bounded_angles import joint_bounds, unbounded_angles
 from .keypoint_conventions import landmark_spread
 from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams, KeypointSolution, model_arrays, solve_keypoints
 from .observations import Observations
-from .pose_residuals import PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
+from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
 from .silhouette_solver import stage_hand, stage_max_pairs
 from .silhouette_targets import HARD_SIGMA, calibrated_targets
@@ -288,7 +292,14 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
             raise ValueError(f"input_dofs: unknown DOF names {unknown}; expected names from DOF_NAMES")
         free = tuple(sorted({DOF_NAMES.index(n) for n in input_dofs}))
     stages = tuple(_resolve_schedule(schedule, obs)) if needs_stages else ()
-    stage_prior = prior_v if prior_v is not None else ((1.0 / temp) if keypoints and parametrisation == "angles" else 1e-3)
+    if prior_v is not None:
+        stage_prior = prior_v
+    elif keypoints and parametrisation == "angles":
+        stage_prior = 1.0 / temp
+    elif obs.silhouettes is not None and not keypoints:
+        stage_prior = SILHOUETTE_NOISE**2 / temp  # the posterior (module docstring)
+    else:
+        stage_prior = 1e-3
     return _Plan(
         parametrisation=parametrisation, root=root, shape=shape, free=free, stages=stages, keypoints=keypoints,
         needs_stages=needs_stages, batch=batch, loss=loss, max_steps=None if max_steps is None else int(max_steps),
@@ -710,8 +721,9 @@ def fit_pose(
     - `prior`, `temperature`: the prior's weight; give at most one. With keypoints the weight of
       E(θ) is ``1 / temperature`` (default: the core's calibrated temperature, else
       `DEFAULT_TEMPERATURE`), which makes the objective the posterior; `prior` sets that weight
-      directly. Silhouette-only fits: ``prior · E(θ)``, default 1e-3. ``"inputs"``:
-      ``½ prior · |τ̂|²``, default 1e-3.
+      directly. Silhouette-only fits: ``prior · E(θ)``, default ``SILHOUETTE_NOISE² /
+      temperature`` (the posterior, see the module docstring). Other ``"inputs"`` fits: default
+      1e-3.
     - `loss`: the keypoints' robust loss, ``"cauchy"`` (default), ``"geman-mcclure"`` or ``"l2"``;
       `robust_scale`: its scale in noise levels (default `DEFAULT_SCALE`).
     - `size_sigma`, `bone_sigma`: the log-normal priors' widths of the size and bone factors.

@@ -30,7 +30,10 @@ from .observations import Observations
 from .silhouette_solver import silhouette_residual
 from .silhouette_targets import REFERENCE_SIZE, pool_masks
 
-__all__ = ["PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss", "DEFAULT_TEMPERATURE", "prior_temperature"]
+__all__ = [
+    "PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss", "DEFAULT_TEMPERATURE", "prior_temperature",
+    "SILHOUETTE_NOISE",
+]
 
 DEFAULT_TEMPERATURE = 0.2
 """The posture prior's temperature T used until the calibrated prior (`jaxhand.prior`) provides
@@ -39,6 +42,14 @@ one: ``exp(−E(θ)/T)`` with the default energy then has marginal standard devi
 spread of postures in everyday use (Bain et al. 2015, "The functional range of motion of the
 finger joints", J Hand Surg Eur 40(4): 19-71, 23-87 and 10-64 degrees over 90% of tasks at the
 MCP, PIP and DIP)."""
+
+
+SILHOUETTE_NOISE = 0.5
+"""The noise σ of one silhouette residual (coverage of a 64 x 64 px pixel; `fit_pose` scales
+finer stages to that area): the hard target's edge pixels differ from the model's smooth
+coverage by up to 1, about 0.5 on average. Silhouette-only fits weigh the prior ``σ² / T``, the
+posterior; a weight of 1e-3, tuned for the hand-set energy, let the calibrated prior's soft
+springs drift (benchmarks/results/pose_fit.md)."""
 
 
 def prior_temperature() -> float:
@@ -91,8 +102,9 @@ def _posed_vertices(y, model):
 
 
 def _prior_residual(y, theta, hand, setup, prior):
-    if setup.parametrisation == "inputs":
-        return jnp.sqrt(prior) * y
+    # the posture prior E(θ) in both parametrisations: under "inputs" E(θ(τ̂)) = ½ τ̂ᵀH⁻¹τ̂ + const
+    # (joint limits inactive), the prior's law of τ̂, not an isotropic |τ̂|² that the calibrated
+    # springs (stiffnesses a hundred times apart) would make meaningless
     dyn = hand.dynamics
     big = theta @ dyn.coupling.T - dyn.offset
     # E(θ) = ½|√K (θ − θ₀)|² + ½|√W (Aθ − c)|² (`jaxhand.total_energy` at τ̂ = 0)

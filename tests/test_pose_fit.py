@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from jaxhand.camera import default_views, look_at, project
+from jaxhand.dynamics import total_energy
 from jaxhand.equilibrium import direct_inputs
 from jaxhand.fitting.bounded_angles import bounded_angles, unbounded_angles
 from jaxhand.fitting.observations import Keypoints2DObs, Keypoints3DObs, Observations, SilhouetteObs
 from jaxhand.fitting.pose_fit import fit_pose
-from jaxhand.fitting.pose_residuals import PoseSetup, pose_loss
+from jaxhand.fitting.pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_loss, prior_temperature, residual_terms, theta_from_free
 from jaxhand.fitting.silhouette_dynamics import SilhouetteMotions, fit_dynamics_silhouettes
 from jaxhand.hand import default_hand
 from jaxhand.skeleton import DOF_NAMES
@@ -82,6 +83,9 @@ def test_silhouettes_perturbed_start_converges(hand, truth, cams, renderer):
     assert fit.consistent, fit.issues
     assert np.all(np.asarray(fit.iou) > 0.95)
     assert set(fit.losses) == {"silhouette", "prior"}
+    # silhouette-only: the default prior weight is the posterior's, SILHOUETTE_NOISE² / T
+    weight = SILHOUETTE_NOISE**2 / prior_temperature()
+    np.testing.assert_allclose(fit.losses["prior"], weight * total_energy(hand.dynamics, fit.theta), rtol=1e-8)
 
 
 def test_keypoints_3d_and_2d(hand, truth, cams):
@@ -144,6 +148,18 @@ def test_loss_gradient_matches_finite_differences(hand, truth, cams, renderer):
         eps = 1e-6
         fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(3)])
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+
+
+def test_inputs_prior_is_the_posture_energy(hand, truth):
+    """"inputs": the prior term is E(θ(τ̂)) (the posture prior's law of τ̂), not |τ̂|², whose
+    scale the calibrated springs (a hundred times apart) make meaningless."""
+    known = _known_except(["I2x", "M2x"])
+    obs = Observations(known_mask=known, known_values=truth)
+    setup = PoseSetup("inputs", tuple(int(i) for i in np.flatnonzero(~np.asarray(known))), None, 1.0, None)
+    tau = jnp.array([0.3, -0.2])
+    terms = residual_terms(tau, hand, obs, setup, jnp.asarray(0.7))
+    theta = theta_from_free(tau, hand, obs, setup)
+    np.testing.assert_allclose(0.5 * jnp.sum(terms["prior"] ** 2), 0.7 * total_energy(hand.dynamics, theta), rtol=1e-10)
 
 
 def test_bad_input(hand, truth, cams, renderer):
