@@ -188,17 +188,24 @@ def main():
         masks = r.silhouette(np.asarray(hand.posed_vertices(thetas)), faces, cams_s)
     data = SilhouetteMotions(masks, cams_s, tau_hat=tau)
     t0 = time.perf_counter()
-    kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps)
+    try:
+        kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps)
+    except Exception as e:  # a failed fit is a result too: the table says so instead of losing the run
+        print("K/W failed:", type(e).__name__, str(e).splitlines()[0], flush=True)
+        rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
+                     "target": "<= 15%", "met": False, "note": f"failed: {type(e).__name__}: {str(e).splitlines()[0]}"})
+        kw = None
     wall = time.perf_counter() - t0
-    rel_k = np.asarray(kw.stiffness) / np.asarray(truth_dyn.stiffness)[[DOF_NAMES.index(n) for n in k_names]] - 1
-    rel_w = np.asarray(kw.gains) / np.asarray(truth_dyn.gains)[[labels.index(n) for n in w_names]] - 1
-    rel = {f"K[{n}]": float(e) for n, e in zip(k_names, rel_k)} | {f"W[{n}]": float(e) for n, e in zip(w_names, rel_w)}
-    print("K/W relative errors", rel, "steps", int(kw.n_steps), "wall", wall, flush=True)
-    worst = float(np.max(np.abs(list(rel.values()))))
-    rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
-                 "steps": int(kw.n_steps), "first_call_s": wall, "max_rel_error": worst,
-                 "target": "<= 15%", "met": bool(worst <= 0.15),
-                 "note": "; ".join(f"{n} {100 * e:+.1f}%" for n, e in rel.items()) + " (start errors -20%, +25%, -17%, +33%)"})
+    if kw is not None:
+        rel_k = np.asarray(kw.stiffness) / np.asarray(truth_dyn.stiffness)[[DOF_NAMES.index(n) for n in k_names]] - 1
+        rel_w = np.asarray(kw.gains) / np.asarray(truth_dyn.gains)[[labels.index(n) for n in w_names]] - 1
+        rel = {f"K[{n}]": float(e) for n, e in zip(k_names, rel_k)} | {f"W[{n}]": float(e) for n, e in zip(w_names, rel_w)}
+        print("K/W relative errors", rel, "steps", int(kw.n_steps), "wall", wall, flush=True)
+        worst = float(np.max(np.abs(list(rel.values()))))
+        rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
+                     "steps": int(kw.n_steps), "first_call_s": wall, "max_rel_error": worst,
+                     "target": "<= 15%", "met": bool(worst <= 0.15),
+                     "note": "; ".join(f"{n} {100 * e:+.1f}%" for n, e in rel.items()) + " (start errors -20%, +25%, -17%, +33%)"})
     renderer.close()
     notes = (
         "float64 on CPU (2 cores shared with other work); each fit_pose row: the default schedule (32 px, sigma 2), "
