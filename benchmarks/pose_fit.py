@@ -24,6 +24,7 @@ Run: ``python benchmarks/pose_fit.py [--quick]`` (writes benchmarks/results/pose
 from __future__ import annotations
 
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -191,9 +192,11 @@ def main():
     try:
         kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps)
     except Exception as e:  # a failed fit is a result too: the table says so instead of losing the run
-        print("K/W failed:", type(e).__name__, str(e).splitlines()[0], flush=True)
+        inner = re.findall(r"Error: (.+)", str(e))  # equinox puts the message of the check inside
+        msg = inner[-1] if inner else (str(e).splitlines() or [""])[0]
+        print("K/W failed:", type(e).__name__, msg, flush=True)
         rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
-                     "target": "<= 15%", "met": False, "note": f"failed: {type(e).__name__}: {str(e).splitlines()[0]}"})
+                     "target": "<= 15%", "met": False, "note": f"failed: {type(e).__name__}: {msg}"})
         kw = None
     wall = time.perf_counter() - t0
     if kw is not None:
