@@ -22,12 +22,22 @@ energy's scale), so that `jaxhand.prior` functions at that temperature reproduce
 Gaussian.
 
 *A wider candidate graph* (`candidate_pairs`): every pair of neighbouring fingers at each joint
-level and every pair within each digit, each a line of slope 1 (so W >= 0 allows only positive
-partial correlations, the sign a shared tendon or muscle gives), with an L1 penalty
-``λ Σ_k |P_ab,k| / sqrt(D_a D_b)`` on each coupling's share of the precision P = H/T, scaled by
-the diagonal D of the data's own precision (so that λ is on the scale of partial correlations,
-whatever the joints' spreads; still convex); the report lists each candidate's fitted partial correlation and whether it was
-kept (partial correlation at least `keep`); the returned energy holds the kept couplings only.
+level and every pair within each digit, each a line ``θ_b = s·θ_a`` whose slope s > 0 is fitted
+with its gain (W >= 0 and s > 0 allow only positive partial correlations, the sign a shared
+tendon or muscle gives), with an L1 penalty ``λ Σ_k |P_ab,k| / sqrt(D_a D_b)`` on each
+coupling's share of the precision P = H/T, scaled by the diagonal D of the data's own precision
+(so that λ is on the scale of partial correlations, whatever the joints' spreads). Fitted
+slopes matter: with K > 0, lines of fixed slope 1 can only build precisions whose diagonal
+outweighs the row's couplings, and a hand with soft PIP springs held by strong couplings (the
+calibrated default) is not of that kind; the fit then misses part of the true couplings and
+invents neighbouring ones to make up for it. With free slopes the reachable precisions are all
+``K + Σ_k (rank-one 2x2 block on pair k)``, a convex set holding every energy of this form on
+the candidate graph, so the problem stays convex in P (the optimiser works on K, W and log s;
+the split of a pair's diagonal between K and its line is a gauge the postures do not fix). The
+report lists each candidate's fitted partial correlation, slope and whether it was kept
+(partial correlation at least `keep`); the returned energy holds the kept couplings only, the
+dropped lines' diagonal shares added to the springs (so it differs from the fit only by the
+dropped couplings' weak off-diagonal entries).
 
 *Missing angles* (NaN): expectation-maximisation. The E-step fills each posture's missing angles
 with their conditional mean under the current Gaussian and adds their conditional covariance
@@ -111,21 +121,34 @@ def _graph(template: Dynamics | None, pairs, scale=None) -> tuple[np.ndarray, tu
 # The complete-data fit (M-step)
 
 
-def _neg_loglik(params, args):
-    """``tr(S P) − log det P + λ Σ w`` per posture, P = diag(k) + Aᵀ diag(w) A (precision)."""
-    scatter, rows, penalty = args
-    log_k, log_w = params
+def _precision(params, rows, ends):
+    """P = diag(k) + Aᵀ diag(w) A and the rows A: fixed `rows`, or (``log_s`` given) candidate
+    lines ``θ_b = s·θ_a`` through the pairs `ends` = (a, b) with slopes ``s = exp(log_s)``."""
+    log_k, log_w, log_s = params
     k, w = jnp.exp(log_k), jnp.exp(log_w)
-    p = jnp.diag(k) + rows.T @ (w[:, None] * rows)
+    if log_s is not None:
+        s = jnp.exp(log_s)
+        norm = jnp.sqrt(1.0 + s * s)  # s > 0: no hypot needed, and its gradient is finite
+        j = jnp.arange(s.shape[0])
+        rows = jnp.zeros((s.shape[0], N_DOF), s.dtype).at[j, ends[0]].set(-s / norm).at[j, ends[1]].set(1.0 / norm)
+    return jnp.diag(k) + rows.T @ (w[:, None] * rows), rows
+
+
+def _neg_loglik(params, args):
+    """``tr(S P) − log det P + Σ_j λ_j |P_ab,j|`` per posture (P the precision, `_precision`)."""
+    scatter, rows, ends, penalty = args
+    p, rows = _precision(params, rows, ends)
     chol = jnp.linalg.cholesky(p)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))
-    return jnp.sum(scatter * p) - logdet + jnp.sum(penalty * w)
+    j = jnp.arange(rows.shape[0])
+    off = jnp.exp(params[1]) * jnp.abs(rows[j, ends[0]] * rows[j, ends[1]])  # each line's |P_ab|
+    return jnp.sum(scatter * p) - logdet + jnp.sum(penalty * off)
 
 
 @eqx.filter_jit
-def _m_step(scatter, rows, penalty, log_k, log_w, rtol, atol, max_steps):
+def _m_step(scatter, rows, ends, penalty, params, rtol, atol, max_steps):
     solver = optx.BFGS(rtol=rtol, atol=atol)
-    sol = optx.minimise(_neg_loglik, solver, (log_k, log_w), args=(scatter, rows, penalty), max_steps=max_steps, throw=False)
+    sol = optx.minimise(_neg_loglik, solver, params, args=(scatter, rows, ends, penalty), max_steps=max_steps, throw=False)
     return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
 
@@ -165,13 +188,15 @@ class CouplingReport:
 
     **Fields:** `pair` (dof_a, dof_b); `gain` W [N·m/rad] at the fit's temperature;
     `partial_correlation` of the pair under the fitted prior; `kept` (partial correlation at
-    least the fit's `keep`).
+    least the fit's `keep`); `slope` of the coupling's line ``θ_b = slope·θ_a`` (fitted for
+    candidates, the template's otherwise).
     """
 
     pair: tuple[str, str]
     gain: float
     partial_correlation: float
     kept: bool
+    slope: float
 
 
 @dataclass(frozen=True)
@@ -233,7 +258,7 @@ def fit_prior(
     em_tol: float = 1e-6,
     rtol: float = 1e-8,
     atol: float = 1e-8,
-    max_steps: int = 2000,
+    max_steps: int = 10000,
 ) -> PriorFit:
     """The energy whose posture prior is the maximum-likelihood Gaussian of `postures`.
 
@@ -243,7 +268,7 @@ def fit_prior(
     - `template`: the coupling graph (rows of A and offsets c) to fit; default
       `jaxhand.default_dynamics()`'s. Ignored when `candidates` is given.
     - `candidates`: ``"wide"`` for `candidate_pairs()`, or a sequence of ``(dof_a, dof_b)``
-      pairs (slope-1 lines), instead of the template's graph.
+      pairs (lines of fitted slope), instead of the template's graph.
     - `sparsity`: λ >= 0, the L1 penalty on the gains (per posture, on the scale of partial
       correlations; see the module docstring).
     - `keep`: partial correlation at or above which a coupling counts as kept.
@@ -281,19 +306,26 @@ def fit_prior(
     if n < n_params:
         raise ValueError(f"postures: {n} postures cannot determine {n_params} parameters (25 stiffnesses, 25 means, {m} gains); give at least {n_params}")  # noqa: E501
     var = np.maximum(np.var(filled, axis=0), 1e-8)
-    log_k = jnp.asarray(np.log(1.0 / var))
-    log_w = jnp.full(m, float(np.log(0.1 / np.mean(var))))
+    free_slopes = candidates is not None
+    if free_slopes:
+        ends = (np.array([DOF_NAMES.index(p[0]) for p in names], int), np.array([DOF_NAMES.index(p[1]) for p in names], int))
+    else:
+        ends = (np.array([int(np.flatnonzero(r)[0]) for r in rows], int), np.array([int(np.flatnonzero(r)[-1]) for r in rows], int))
+    params = (
+        jnp.asarray(np.log(1.0 / var)),
+        jnp.full(m, float(np.log(0.1 / np.mean(var)))),
+        jnp.zeros(m) if free_slopes else None,  # candidates start as slope-1 lines
+    )
     rows_j = jnp.asarray(rows)
+    ends_j = tuple(jnp.asarray(e) for e in ends)
     x_j = jnp.asarray(x)
     # the L1 weights: a row's off-diagonal share of P is w·|a_a a_b|; over sqrt(D_a D_b) of the
     # data's precision diagonal it is on the scale of a partial correlation
-    a_i = [int(np.flatnonzero(r)[0]) for r in rows]
-    b_i = [int(np.flatnonzero(r)[-1]) for r in rows]
-    penalty = jnp.asarray(float(sparsity) * np.abs(rows[np.arange(m), a_i] * rows[np.arange(m), b_i]) / np.sqrt(d[a_i] * d[b_i])) if m else jnp.zeros(0)  # noqa: E501
+    penalty = jnp.asarray(float(sparsity) / np.sqrt(d[ends[0]] * d[ends[1]])) if m else jnp.zeros(0)
     converged, ll_prev, steps = True, -np.inf, 0
     for steps in range(1, (em_steps if missing.any() else 1) + 1):  # noqa: B007
         if missing.any():
-            precision = jnp.diag(jnp.exp(log_k)) + rows_j.T @ (jnp.exp(log_w)[:, None] * rows_j)
+            precision, _ = _precision(params, rows_j, ends_j)
             filled_j, scatter, ll = _e_step(x_j, jnp.asarray(mean), precision)
             new_mean = np.asarray(jnp.mean(filled_j, axis=0))
             # the scatter was taken about the old mean: move it to the new one
@@ -305,23 +337,28 @@ def fit_prior(
                 break
             ll_prev = ll
         else:
-            d = x - mean
-            scatter = jnp.asarray(d.T @ d / n)
-        (log_k, log_w), ok, _ = _m_step(jnp.asarray(scatter), rows_j, penalty, log_k, log_w, rtol, atol, max_steps)
+            dev = x - mean
+            scatter = jnp.asarray(dev.T @ dev / n)
+        params, ok, _ = _m_step(jnp.asarray(scatter), rows_j, ends_j, penalty, params, rtol, atol, max_steps)
         converged = converged and bool(ok)
     else:
         if missing.any():
             converged = False
-    k, w = np.exp(np.asarray(log_k)), np.exp(np.asarray(log_w))
-    precision = np.diag(k) + rows.T @ (w[:, None] * rows)
-    prec_ll = jnp.asarray(precision)
-    _, _, ll = _e_step(x_j, jnp.asarray(mean), prec_ll)
-    a_idx = [int(np.flatnonzero(r)[0]) for r in rows]
-    b_idx = [int(np.flatnonzero(r)[-1]) for r in rows]
-    partial = np.array([-precision[a, b] / np.sqrt(precision[a, a] * precision[b, b]) for a, b in zip(a_idx, b_idx)])
+    precision, rows = (np.asarray(v) for v in _precision(params, rows_j, ends_j))
+    k, w = np.exp(np.asarray(params[0])), np.exp(np.asarray(params[1]))
+    _, _, ll = _e_step(x_j, jnp.asarray(mean), jnp.asarray(precision))
+    a_idx, b_idx = ends
+    partial = -precision[a_idx, b_idx] / np.sqrt(precision[a_idx, a_idx] * precision[b_idx, b_idx])
+    slope = -rows[np.arange(m), a_idx] / rows[np.arange(m), b_idx]
     kept = partial >= keep
-    report = tuple(CouplingReport(tuple(nm), float(t * wi), float(pc), bool(kp)) for nm, wi, pc, kp in zip(names, w, partial, kept))
+    report = tuple(
+        CouplingReport(tuple(nm), float(t * wi), float(pc), bool(kp), float(sl)) for nm, wi, pc, kp, sl in zip(names, w, partial, kept, slope)
+    )
     sel = np.flatnonzero(kept) if candidates is not None else np.arange(m)
+    # a dropped line's diagonal share of P goes to the springs: the returned energy differs
+    # from the fit only by the dropped (weak) off-diagonal entries
+    drop = np.setdiff1d(np.arange(m), sel)
+    k = k + (w[drop, None] * rows[drop] ** 2).sum(axis=0)
     dyn = Dynamics(
         jnp.asarray(t * k),
         jnp.asarray(rows[sel]),

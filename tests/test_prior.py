@@ -158,17 +158,21 @@ def test_fit_prior_recovers_the_energy_from_500_postures(dyn, samples):
 
 def test_fit_prior_wide_graph_finds_the_strong_couplings_only(dyn, samples):
     fit = fit_prior(samples, candidates="wide", sparsity=0.02)
-    assert len(fit.couplings) == len(candidate_pairs())
+    assert fit.converged and len(fit.couplings) == len(candidate_pairs())
     p = np.asarray(prior.posture_precision(dyn))
     strong = {(DOF_NAMES[a], DOF_NAMES[b]) for a in range(25) for b in range(a + 1, 25) if -p[a, b] / np.sqrt(p[a, a] * p[b, b]) > 0.15}
     found = {c.pair for c in fit.couplings if c.partial_correlation > 0.15}
-    # every strong coupling is found; slope-1 candidates cannot represent the DIP lines (slope
-    # 37/55) of springs this soft exactly, which leaves at most a neighbouring DIP pair spurious
-    # (benchmarks/results/prior.md lists them)
-    assert strong and strong <= found
-    assert all(a[1:] == b[1:] == "4x" for a, b in found - strong) and len(found - strong) <= 1
+    # regression: with slope-1 candidate lines the soft-PIP default could not be represented
+    # (K > 0 forces a diagonally dominant precision) and I4x-M4x came out spurious at 0.17
+    assert strong and found == strong
     assert set(fit.kept_pairs()) >= strong
     assert fit.dynamics.n_couplings == len(fit.kept_pairs())
+    # the returned (kept-only) energy completes held-out postures like the truth
+    held = np.asarray(jh.sample_prior(jax.random.key(7), dyn, 200))
+    mask = jnp.broadcast_to(jnp.asarray([d[0] in "TM" for d in DOF_NAMES]), held.shape)
+    a = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held)))
+    b = np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    assert np.degrees(np.sqrt(np.mean((a - b) ** 2))) < 1.0
 
 
 def test_fit_prior_with_missing_angles_by_em(dyn, samples):
