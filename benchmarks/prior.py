@@ -17,7 +17,8 @@ partial postures against the naive baselines, and the fit from postures alone.
    ``packages/iwer/src/device/configs/hand/``.
 3. `fit_prior` on 500 postures drawn from the calibrated prior: median relative error of K and
    W, couplings found by the wide candidate graph, held-out completions against the truth's;
-   the fit's wall time (compile apart).
+   the fit's wall time (compile apart); the sampling error of maximum likelihood itself at 500
+   postures (Cramer-Rao bound and ten independent samples), against which those errors are read.
 
 Run: ``python benchmarks/prior.py`` (CPU, float64); ``--calibrate`` reruns the calibration and
 prints the numbers stored in jaxhand/dynamics.py.
@@ -129,6 +130,36 @@ def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
     return rows
 
 
+def ml_sampling_error(dyn, n: int, seeds=range(1, 11)) -> list[dict]:
+    """The sampling error of the ML fit at `n` postures: its Cramer-Rao asymptotic distribution,
+    and `fit_prior` over independent samples."""
+    k, w, a = np.asarray(dyn.stiffness), np.asarray(dyn.gains), np.asarray(dyn.coupling)
+    cov = np.linalg.inv(np.diag(k) + a.T @ (w[:, None] * a))  # up to T: the relative errors are scale-free
+    basis = [np.diag(np.eye(len(k))[i]) for i in range(len(k))] + [np.outer(r, r) for r in a]
+    sb = [cov @ b for b in basis]
+    fisher = np.array([[0.5 * np.sum(x * y.T) for y in sb] for x in sb])  # per posture, in (K, W)
+    theta = np.r_[k, w]
+    draws = np.random.default_rng(0).multivariate_normal(np.zeros(len(theta)), np.linalg.inv(fisher) / n, size=4000) / theta
+    med_k, med_w = np.median(np.abs(draws[:, : len(k)]), axis=1), np.median(np.abs(draws[:, len(k):]), axis=1)
+    rows = [{"estimate": f"Cramer-Rao asymptotic, n = {n}", "median |K/K_true - 1|": f"{med_k.mean():.3f} ± {med_k.std():.3f}",
+             "median |W/W_true - 1|": f"{med_w.mean():.3f} ± {med_w.std():.3f}",
+             "share with median W error < 10%": round(float(np.mean(med_w < 0.1)), 2),
+             "postures for a 10% mean of the median W error": int(round(n * (med_w.mean() / 0.1) ** 2, -1)),
+             "median over W of the mean signed error": "0 (asymptotically unbiased)"}]
+    ek, ew, sw = [], [], []
+    for s in seeds:
+        fit = fit_prior(np.asarray(jh.sample_prior(jax.random.key(s), dyn, n)), dyn)
+        ek.append(np.median(np.abs(np.asarray(fit.dynamics.stiffness) / k - 1)))
+        ew.append(np.median(np.abs(np.asarray(fit.dynamics.gains) / w - 1)))
+        sw.append(np.asarray(fit.dynamics.gains) / w - 1)
+    ek, ew = np.array(ek), np.array(ew)
+    rows.append({"estimate": f"fit_prior, {len(ew)} samples of n = {n}", "median |K/K_true - 1|": f"{ek.mean():.3f} ± {ek.std():.3f}",
+                 "median |W/W_true - 1|": f"{ew.mean():.3f} ± {ew.std():.3f}", "share with median W error < 10%": round(float(np.mean(ew < 0.1)), 2),
+                 "postures for a 10% mean of the median W error": int(round(n * (ew.mean() / 0.1) ** 2, -1)),
+                 "median over W of the mean signed error": f"{np.median(np.mean(sw, axis=0)):+.3f}"})
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--calibrate", action="store_true", help="rerun calibrate_dynamics and print the stored numbers")
@@ -184,10 +215,20 @@ def main() -> None:
         "wide graph: strong couplings (partial > 0.15) found": f"{len(strong & found)}/{len(strong)}",
         "false strong couplings": ", ".join("-".join(k) for k in sorted(found - strong)) or "none",
     }]
+    wide_diff = np.asarray(jh.complete_posture(wide.dynamics, mask, jnp.asarray(held)))
+    wide_diff = wide_diff - np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    fit_rows[0]["wide graph: held-out completion vs truth's (deg RMS)"] = round(float(np.degrees(np.sqrt(np.mean(wide_diff**2)))), 3)
+    spread_rows = ml_sampling_error(dyn, 500)
     weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])  # noqa: E501
     notes = (
         "## Completion (thumb and middle finger known)\n\n" + _md(completion)
         + "\n## fit_prior on 500 postures drawn from the calibrated prior\n\n" + _md(fit_rows)
+        + "\n### How far maximum likelihood itself lands from the truth with 500 postures\n\n" + _md(spread_rows)
+        + "\nThe first row is the Cramer-Rao (Fisher information) asymptotic distribution of the ML estimate of K and W on "
+        "the default's graph, the median over parameters of |relative error| averaged over 4000 draws of it; the second "
+        "is `fit_prior` on ten independent sets of 500 postures (seeds 1-10; seed 1 is the fit above). The fits are "
+        "stationary and their errors unbiased (last column): W's error at 500 postures is the sampling error of maximum "
+        "likelihood, not a fitting error; the 'postures for 10%' column scales the mean by 1/sqrt(n).\n"
         + "\nWeaker couplings of the wide fit (fitted partial correlation 0.05-0.15; true value beside): "
         + ", ".join(f"{'-'.join(pr)} {pc:.2f} (true {tv:.2f})" for pr, pc, tv in weak) + ".\n"
         + "\nThe first table: each published figure (source in jaxhand/dynamics.py) against the prior of the calibrated "
@@ -197,7 +238,7 @@ def main() -> None:
         "in instructed movement, since both are read from the same H^-1.\n"
     )
     write_results("prior", figure_rows, title="Posture prior: published figures, completion, fit from postures", notes=notes,
-                  extra={"completion": completion, "fit": fit_rows, "iwer_postures_deg": postures})
+                  extra={"completion": completion, "fit": fit_rows, "ml_sampling_error": spread_rows, "iwer_postures_deg": postures})
     print(_md(figure_rows))
     print(notes)
 
