@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -41,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from _common import write_results  # noqa: E402
 
 from jaxhand.camera import default_views  # noqa: E402
-from jaxhand.equilibrium import complete_posture, direct_inputs  # noqa: E402
+from jaxhand.equilibrium import complete_posture  # noqa: E402
 from jaxhand.fitting import Observations, SilhouetteObs, fit_pose  # noqa: E402
 from jaxhand.fitting.silhouette_dynamics import SilhouetteMotions, fit_dynamics_silhouettes  # noqa: E402
 from jaxhand.hand import default_hand  # noqa: E402
@@ -179,9 +180,19 @@ def main():
     w = dyn0.gains
     for n, s in zip(w_names, scale_w):
         w = w.at[labels.index(n)].multiply(s)
-    truth_dyn = type(dyn0)(k, dyn0.coupling, w, dyn0.offset, pair_names=dyn0.pair_names)
+    truth_dyn = eqx.tree_at(lambda d: (d.stiffness, d.gains), dyn0, (k, w))  # θ₀, A, c kept
+    # Each motion drives its DOF to the given angles [rad] above the relaxed hand under the
+    # truth's energy: the inputs are scaled to the springs (the calibrated energy's springs
+    # differ a hundredfold, so fixed inputs in N·m would close the whole hand on some DOF).
     motions = [{"I2x": 0.7}, {"I3x": 0.8}, {"I4x": 0.6}, {"M2x": 0.7}, {"I2x": 0.4, "I3x": 0.4}]
-    tau = jnp.stack([direct_inputs(m) for m in motions])
+    h_inv = np.linalg.inv(np.asarray(truth_dyn.hessian()))
+    taus = []
+    for m in motions:
+        idx = [DOF_NAMES.index(n) for n in m]
+        t = np.zeros(len(DOF_NAMES))
+        t[idx] = np.linalg.solve(h_inv[np.ix_(idx, idx)], np.array(list(m.values())))
+        taus.append(t)
+    tau = jnp.asarray(np.stack(taus))
     from jaxhand.equilibrium import natural_posture
 
     thetas = natural_posture(truth_dyn, tau)
