@@ -499,6 +499,20 @@ def _dense(vertices, faces, cams, single, height, width, sigma, fast=True):
 # ----------------------------------------------------------------------------------------------
 # Public API.
 
+def _tiling(faces, camera, size, sigma, tile_size, max_pairs):
+    """The checked cameras, image size, tile size and pair capacity of a tiled silhouette."""
+    if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
+        raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
+    cams, single = stack_views(camera, "camera")
+    height, width = _image_size(cams, size)
+    tile_size = int(min(tile_size, max(height, width)))
+    if max_pairs is None:
+        max_pairs = _default_max_pairs(max(faces.shape[0], 1), height, width, tile_size, sigma)
+    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
+        raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    return cams, single, height, width, tile_size, int(max_pairs)
+
+
 
 def soft_silhouette(
     vertices: Float[ArrayLike, "*batch V 3"],
@@ -557,15 +571,7 @@ def soft_silhouette(
     """
     vertices, faces = _check_mesh(vertices, faces)
     sigma = _check_sigma(sigma)
-    if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
-        raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
-    cams, single = stack_views(camera, "camera")
-    height, width = _image_size(cams, size)
-    tile_size = int(min(tile_size, max(height, width)))
-    if max_pairs is None:
-        max_pairs = _default_max_pairs(max(faces.shape[0], 1), height, width, tile_size, sigma)
-    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
-        raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    cams, single, height, width, tile_size, max_pairs = _tiling(faces, camera, size, sigma, tile_size, max_pairs)
     out = _tiled(vertices, faces, cams, single, height, width, sigma, tile_size, int(max_pairs))
     return out.astype(vertices.dtype) if faces.shape[0] == 0 else out
 
@@ -652,15 +658,7 @@ def silhouette_jacobian(
     if not isinstance(sigma, (int, float, np.floating, np.integer)):
         raise ValueError(f"sigma must be a Python float [px^2] here, got {type(sigma).__name__}")
     sigma = float(_check_sigma(sigma))
-    if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
-        raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
-    cams, single = stack_views(camera, "camera")
-    height, width = _image_size(cams, size)
-    tile_size = int(min(tile_size, max(height, width)))
-    if max_pairs is None:
-        max_pairs = _default_max_pairs(max(faces.shape[0], 1), height, width, tile_size, sigma)
-    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
-        raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    cams, single, height, width, tile_size, max_pairs = _tiling(faces, camera, size, sigma, tile_size, max_pairs)
     dtype = jnp.result_type(vertices.dtype, vertex_jacobian.dtype, cams.intrinsics.dtype)
     if not (isinstance(rtol, (int, float)) and 0 < rtol < 1):
         raise ValueError(f"rtol must be a float in (0, 1), got {rtol!r}")

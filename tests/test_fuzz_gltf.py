@@ -4,13 +4,12 @@ time limit. Every file gives a hand whose arrays are all finite, or a `GltfError
 `ValueError`) naming the file: never a hang, never another exception. A fast deterministic
 subset runs by default; a larger one is marked slow."""
 
-import contextlib
 import json
-import signal
 import struct
 
 import numpy as np
 import pytest
+from test_gltf import time_limit  # one SIGALRM guard for both glTF test files
 
 from jaxhand.gltf import GltfError
 from jaxhand.hand import Hand, load_gltf_hand
@@ -19,20 +18,6 @@ from jaxhand.skeleton import default_data_path
 RIGHT = default_data_path("right.glb")
 TIME_LIMIT_S = 20.0  # per file; a load takes milliseconds (the limit only catches hangs)
 JUNK = [None, -1, 0, 10**12, 10**400, 1.5, -1e308, "x", [], {}, [0, 0], True, float("nan"), float("inf")]
-
-
-@contextlib.contextmanager
-def time_limit(seconds: float):
-    def on_alarm(signum, frame):
-        raise TimeoutError(f"took longer than {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
 
 
 def _parts() -> tuple[bytes, dict, bytes]:
