@@ -85,6 +85,15 @@ def check_rigid(name: str, x, tol: float = RIGID_TOL) -> None:
         )
 
 
+
+def check_concrete_root(root) -> None:
+    """A root transform checked before a compiled program: where it is concrete, (*batch, 4, 4)
+    and rigid (`check_rigid`); inside the program it is traced, and only its finiteness can be
+    checked."""
+    if root is not None and is_concrete(root):
+        check_trailing_shape("root", root, (4, 4))
+        check_rigid("root", root)
+
 def check_dynamics(dyn, name: str = "dyn"):
     """`dyn.checked()` (values checked under jit too), or `ValueError` if `dyn` is not a
     `jaxhand.Dynamics` (duck-typed: this module sits below `jaxhand.dynamics`)."""

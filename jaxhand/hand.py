@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._checks import check_rigid, check_trailing_shape, is_concrete
+from ._checks import check_concrete_root
 from .compilation_cache import cacheable_jit
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
@@ -61,12 +61,6 @@ MESH_FORMATS = (".obj", ".ply", ".glb")
 
 
 
-def _check_concrete_root(root) -> None:
-    """As `forward_kinematics` does, a concrete root is checked rigid before the compiled
-    program: inside it the root is traced, and only its finiteness can be checked."""
-    if root is not None and is_concrete(root):
-        check_trailing_shape("root", root, (4, 4))
-        check_rigid("root", root)
 
 class Hand(eqx.Module):
     """A complete hand model.
@@ -99,7 +93,7 @@ class Hand(eqx.Module):
         self, theta: Float[ArrayLike, "*batch 25"], root: Float[ArrayLike, "*batch 4 4"] | None = None
     ) -> Float[Array, "*batch V 3"]:
         """Posed vertex positions only (see `pose`); (*batch, V, 3) [m], world frame."""
-        _check_concrete_root(root)
+        check_concrete_root(root)
         return self._posed_vertices(theta, root)
 
     @cacheable_jit  # one stored program per shape, not one per operation
@@ -119,7 +113,7 @@ class Hand(eqx.Module):
         **Returns:** `(vertices, normals)`, each (*batch, V, 3): positions [m] and unit
         area-weighted normals, in the world frame. Faces are `hand.faces`.
         """
-        _check_concrete_root(root)
+        check_concrete_root(root)
         return self._pose(theta, root)
 
     @cacheable_jit

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import check_finite, check_rigid, check_trailing_shape, is_concrete
+from ._checks import check_concrete_root, check_finite, check_trailing_shape
 from .compilation_cache import cacheable_jit
 from .skeleton import (
     DOF_AXIS,
@@ -174,9 +174,7 @@ def forward_kinematics(
     det +1, last row 0 0 0 1). A traced root is only checked to be finite: inside your own jit,
     keep it rigid yourself (e.g. build it from a rotation parametrisation).
     """
-    if root is not None and is_concrete(root):
-        check_trailing_shape("root", root, (4, 4))
-        check_rigid("root", root)
+    check_concrete_root(root)
     return _forward_kinematics(skeleton, theta, root)
 
 
