@@ -221,7 +221,7 @@ def main() -> None:
     load_before = os.getloadavg()
     hand, load_s = timed(load_default_hand)
     model, build_s = timed(lambda: EditorModel(hand))
-    rows = [{"measure": "compile both solvers once (startup)", "median_ms": 1e3 * model.compile_s, "p95_ms": None, "mean_ms": None, "n": 1}]
+    rows = [{"measure": "compile the live solver once (startup)", "median_ms": 1e3 * model.compile_s, "p95_ms": None, "mean_ms": None, "n": 1}]
     rows += server_rows(model)
     with ServerThread(model, port=0) as server:
         brows, info = browser_rows(server)

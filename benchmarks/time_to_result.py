@@ -17,7 +17,7 @@ Cases:
 - ``keypoints``: `fit_pose` of one frame from 21 2-D landmarks (``joints21``) in one 256 px view,
   the root estimated; the error against the true posture.
 - ``pose``: `Hand.pose` of the default hand, and the gradient of a scalar of its vertices.
-- ``editor``: the pose editor's `EditorModel` built (its two solvers compiled) and its first
+- ``editor``: the pose editor's `EditorModel` built (its live solver compiled) and its first
   pinned solve (the first frame the page can show).
 - ``silhouettes``: `fit_pose` from 3 views at 128x128 (``parametrisation="inputs"``, the ``auto``
   schedule, 15 steps a stage, as ``benchmarks/pose_fit.py``) of a natural posture, masks rendered

@@ -341,3 +341,15 @@ def test_rest_posture_of_the_springs():
         jh.Dynamics(dyn.stiffness, dyn.coupling, dyn.gains, dyn.offset, rest=jnp.zeros(3))
     made = jh.make_dynamics({n: 1.0 for n in DOF_NAMES}, [], rest={"I3x": 0.2})
     assert float(made.rest[jh.dof_index("I3x")]) == 0.2
+
+
+def test_completion_with_nothing_known_is_the_natural_posture():
+    """The pose editor's drive mode runs `complete_posture` with an empty mask as
+    `natural_posture` (one compiled program): the two agree, within the limits and without."""
+    dyn, limits = jh.default_dynamics(), jh.default_limits()
+    tau = np.random.default_rng(3).normal(size=(2, len(DOF_NAMES))) * np.array([[0.05], [1.0]])
+    nothing, values = np.zeros(len(DOF_NAMES), bool), np.zeros(len(DOF_NAMES))
+    for t in tau:
+        for lim in (None, limits):
+            want = np.asarray(jh.natural_posture(dyn, t, limits=lim))
+            np.testing.assert_allclose(np.asarray(jh.complete_posture(dyn, nothing, values, t, limits=lim)), want, atol=1e-12)

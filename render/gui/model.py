@@ -1,19 +1,23 @@
 """The editor's model side: the hand, its solvers compiled once, and the posed mesh per request.
 
 `EditorModel` wraps a hand (anything with ``pose(theta) -> (vertices, normals)``, ``faces``,
-``kinematics(theta)``, ``dynamics`` and ``limits``, i.e. a `jaxhand.hand.Hand`) and compiles two
-functions once, with the mask as data:
+``kinematics(theta)``, ``dynamics`` and ``limits``, i.e. a `jaxhand.hand.Hand`) and compiles one
+function once, with the mask as data:
 
 - ``pinned(mask, values, tau)``: ``complete_posture`` (the free angles follow the pinned ones),
   then the posed mesh;
-- ``driven(tau)``: ``natural_posture`` under direct inputs, then the posed mesh.
+- driven (``natural_posture`` under direct inputs, then the posed mesh) is the same program with
+  nothing pinned: with an empty mask ``complete_posture`` is ``natural_posture`` (tested), so the
+  page's first frame waits for one program only.
 
-Both also return the uncertainty cue the page draws on the sliders: per free DOF, the standard
+It also returns the uncertainty cue the page draws on the sliders: per free DOF, the standard
 deviation of its angle given the pinned ones under the model's Gaussian prior
 (`conditional_std`).
 
 Both run within the joint limits (the free angles are box-constrained; pinned angles are clamped
-by the session before they get here). Batched variants serve keyframes and animations.
+by the session before they get here). Batched variants serve keyframes and animations; the first
+of them is compiled on a background thread after the live program, so it never delays the first
+frame.
 
 The compiled functions hold no state and take no lock: the live solver thread and the export
 thread call them side by side (a first call that compiles a new batch size on the export thread
@@ -22,6 +26,7 @@ never holds up a live solve).
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
@@ -31,7 +36,7 @@ import numpy as np
 
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.dynamics import default_dynamics
-from jaxhand.equilibrium import complete_posture, natural_posture
+from jaxhand.equilibrium import complete_posture
 from jaxhand.limits import default_limits
 from jaxhand.skeleton import DOF_NAMES, KEYPOINT_NAMES, N_DOF
 
@@ -111,7 +116,7 @@ class Posed:
 
 
 class EditorModel:
-    """A hand with its two solvers compiled once.
+    """A hand with its solver compiled once (pinned and driven postures share one program).
 
     **Arguments:**
 
@@ -140,14 +145,9 @@ class EditorModel:
         def pinned(mask, values, tau):
             return mesh(complete_posture(dyn, mask, values, tau, limits=limits)) + (conditional_std(dyn, mask, temperature),)
 
-        def driven(tau):
-            nothing = jnp.zeros(N_DOF, bool)
-            return mesh(natural_posture(dyn, tau, limits=limits)) + (conditional_std(dyn, nothing, temperature),)
-
         # cacheable_jit: no host callback in the programs, so a second start loads them from
         # the persistent compilation cache instead of compiling
         self._pinned = cacheable_jit(pinned)
-        self._driven = cacheable_jit(driven)
         self._pinned_theta = cacheable_jit(lambda m, v, t: complete_posture(dyn, m, v, t, limits=limits))
         self._pose_batch = cacheable_jit(lambda th: hand_.pose(th)[0].astype(jnp.float32))
         self.compile_s = self._warm_up()
@@ -156,9 +156,17 @@ class EditorModel:
         start = time.perf_counter()
         z = np.zeros(N_DOF)
         self.solve_pinned(np.zeros(N_DOF, bool), z, z)
-        self.solve_driven(z)
-        self.complete_theta(np.zeros((1, N_DOF), bool), np.zeros((1, N_DOF)))
-        return time.perf_counter() - start
+        compile_s = time.perf_counter() - start
+        # the keyframe program is needed only once the user adds keyframes: compile it beside the
+        # live session (a call before it is ready simply compiles it on the caller's thread too).
+        # Not a daemon: a process that ends meanwhile waits for it, as XLA aborts the process if
+        # the interpreter shuts down under a compiling thread.
+        self._batch_warm_up = threading.Thread(
+            target=self.complete_theta, args=(np.zeros((1, N_DOF), bool), np.zeros((1, N_DOF))),
+            name="jaxhand-editor-warm-up",
+        )
+        self._batch_warm_up.start()
+        return compile_s
 
     @property
     def num_vertices(self) -> int:
@@ -181,7 +189,9 @@ class EditorModel:
     def solve_driven(self, tau) -> Posed:
         """`natural_posture` under direct inputs `tau` (25,) [N·m]."""
         start = time.perf_counter()
-        return self._finish(self._driven(jnp.asarray(tau, self.dtype)), start)
+        nothing = jnp.zeros(N_DOF, bool)
+        out = self._pinned(nothing, jnp.zeros(N_DOF, self.dtype), jnp.asarray(tau, self.dtype))
+        return self._finish(out, start)
 
     def complete_theta(self, mask, values) -> np.ndarray:
         """Only the angles of `complete_posture`, for (N, 25) masks and values.
