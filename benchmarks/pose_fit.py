@@ -16,9 +16,12 @@ Rows:
   each of the three views in turn (the orbit azimuths 0, 120, 240 deg about the finger axis).
 - ``K/W``: `fit_dynamics_silhouettes` of K[I2x], K[I3x], K[M2x], W[I3x-I4x] from 3 views at
   64x64 of driven motions (known τ̂), truth = default dynamics with those four scaled by
-  1.25, 0.8, 1.2, 0.75; start = the default. Target: every parameter within 15%.
+  1.25, 0.8, 1.2, 0.75; start = the default. Target: every parameter within 15%. The row also
+  gives the fit's status and the parameters its identifiability report flags (relative
+  standard error above 10%): a parameter the motions hardly move is flagged, not trusted.
 
-Run: ``python benchmarks/pose_fit.py [--quick]`` (writes benchmarks/results/pose_fit.json, .md).
+Run: ``python benchmarks/pose_fit.py [--quick]`` (writes benchmarks/results/pose_fit.json, .md);
+``--kw-only`` reruns the K/W row alone into the existing results.
 """
 
 from __future__ import annotations
@@ -67,6 +70,70 @@ def errors(hand, theta, truth):
     deg = float(np.rad2deg(np.mean(np.abs(np.asarray(theta - truth)))))
     mm = float(1e3 * np.mean(np.linalg.norm(np.asarray(hand.posed_vertices(theta) - hand.posed_vertices(truth)), axis=-1)))
     return deg, mm
+
+
+def kw_rows(hand, steps) -> list[dict]:
+    """K and W from silhouettes: `fit_dynamics_silhouettes` of four parameters, with its
+    identifiability report (status, flagged parameters and their standard errors)."""
+    faces = np.asarray(hand.faces)
+    rest = hand.posed_vertices(jnp.zeros(25))
+    rows = []
+    small = 64
+    cams_s = default_views(rest, n=3, width=small, height=small)
+    k_names, w_names = ("I2x", "I3x", "M2x"), ("I3x-I4x",)
+    scale_k, scale_w = (1.25, 0.8, 1.2), (0.75,)
+    dyn0 = hand.dynamics
+    labels = [f"{a}-{b}" for a, b in dyn0.pair_names]
+    k = dyn0.stiffness
+    for n, s in zip(k_names, scale_k):
+        k = k.at[DOF_NAMES.index(n)].multiply(s)
+    w = dyn0.gains
+    for n, s in zip(w_names, scale_w):
+        w = w.at[labels.index(n)].multiply(s)
+    truth_dyn = eqx.tree_at(lambda d: (d.stiffness, d.gains), dyn0, (k, w))  # θ₀, A, c kept
+    # Each motion drives its DOF to the given angles [rad] above the relaxed hand under the
+    # truth's energy: the inputs are scaled to the springs (the calibrated energy's springs
+    # differ a hundredfold, so fixed inputs in N·m would close the whole hand on some DOF).
+    motions = [{"I2x": 0.7}, {"I3x": 0.8}, {"I4x": 0.6}, {"M2x": 0.7}, {"I2x": 0.4, "I3x": 0.4}]
+    h_inv = np.linalg.inv(np.asarray(truth_dyn.hessian()))
+    taus = []
+    for m in motions:
+        idx = [DOF_NAMES.index(n) for n in m]
+        t = np.zeros(len(DOF_NAMES))
+        t[idx] = np.linalg.solve(h_inv[np.ix_(idx, idx)], np.array(list(m.values())))
+        taus.append(t)
+    tau = jnp.asarray(np.stack(taus))
+    from jaxhand.equilibrium import natural_posture
+
+    thetas = natural_posture(truth_dyn, tau)
+    with Renderer(small, small) as r:
+        masks = r.silhouette(np.asarray(hand.posed_vertices(thetas)), faces, cams_s)
+    data = SilhouetteMotions(masks, cams_s, tau_hat=tau)
+    t0 = time.perf_counter()
+    try:
+        kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps)
+    except Exception as e:  # a failed fit is a result too: the table says so instead of losing the run
+        inner = re.findall(r"Error: (.+)", str(e))  # equinox puts the message of the check inside
+        msg = inner[-1] if inner else (str(e).splitlines() or [""])[0]
+        print("K/W failed:", type(e).__name__, msg, flush=True)
+        rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
+                     "target": "<= 15%", "met": False, "note": f"failed: {type(e).__name__}: {msg}"})
+        kw = None
+    wall = time.perf_counter() - t0
+    if kw is not None:
+        rel_k = np.asarray(kw.stiffness) / np.asarray(truth_dyn.stiffness)[[DOF_NAMES.index(n) for n in k_names]] - 1
+        rel_w = np.asarray(kw.gains) / np.asarray(truth_dyn.gains)[[labels.index(n) for n in w_names]] - 1
+        rel = {f"K[{n}]": float(e) for n, e in zip(k_names, rel_k)} | {f"W[{n}]": float(e) for n, e in zip(w_names, rel_w)}
+        print("K/W relative errors", rel, "steps", int(kw.n_steps), "wall", wall, flush=True)
+        worst = float(np.max(np.abs(list(rel.values()))))
+        rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
+                     "steps": int(kw.n_steps), "first_call_s": wall, "max_rel_error": worst,
+                     "target": "<= 15%", "met": bool(worst <= 0.15), "status": kw.status,
+                     "flagged": "; ".join(f"{n} std error {se:.0%}" for n, se, bad in zip(
+                         kw.report.names, np.asarray(kw.report.std_error), np.asarray(kw.report.poorly_determined)) if bad) or "none",
+                     "note": "; ".join(f"{n} {100 * e:+.1f}%" for n, e in rel.items()) + " (start errors -20%, +25%, -17%, +33%)"})
+        print(kw.report.summary(), flush=True)
+    return rows
 
 
 def main():
@@ -167,59 +234,7 @@ def main():
                      "reduction_angle": float(1 - d / np.mean([e[0] for e in c_err])),
                      "reduction_vertex": float(1 - m / np.mean([e[1] for e in c_err]))})
 
-    # --- K and W from silhouettes
-    small = 64
-    cams_s = default_views(rest, n=3, width=small, height=small)
-    k_names, w_names = ("I2x", "I3x", "M2x"), ("I3x-I4x",)
-    scale_k, scale_w = (1.25, 0.8, 1.2), (0.75,)
-    dyn0 = hand.dynamics
-    labels = [f"{a}-{b}" for a, b in dyn0.pair_names]
-    k = dyn0.stiffness
-    for n, s in zip(k_names, scale_k):
-        k = k.at[DOF_NAMES.index(n)].multiply(s)
-    w = dyn0.gains
-    for n, s in zip(w_names, scale_w):
-        w = w.at[labels.index(n)].multiply(s)
-    truth_dyn = eqx.tree_at(lambda d: (d.stiffness, d.gains), dyn0, (k, w))  # θ₀, A, c kept
-    # Each motion drives its DOF to the given angles [rad] above the relaxed hand under the
-    # truth's energy: the inputs are scaled to the springs (the calibrated energy's springs
-    # differ a hundredfold, so fixed inputs in N·m would close the whole hand on some DOF).
-    motions = [{"I2x": 0.7}, {"I3x": 0.8}, {"I4x": 0.6}, {"M2x": 0.7}, {"I2x": 0.4, "I3x": 0.4}]
-    h_inv = np.linalg.inv(np.asarray(truth_dyn.hessian()))
-    taus = []
-    for m in motions:
-        idx = [DOF_NAMES.index(n) for n in m]
-        t = np.zeros(len(DOF_NAMES))
-        t[idx] = np.linalg.solve(h_inv[np.ix_(idx, idx)], np.array(list(m.values())))
-        taus.append(t)
-    tau = jnp.asarray(np.stack(taus))
-    from jaxhand.equilibrium import natural_posture
-
-    thetas = natural_posture(truth_dyn, tau)
-    with Renderer(small, small) as r:
-        masks = r.silhouette(np.asarray(hand.posed_vertices(thetas)), faces, cams_s)
-    data = SilhouetteMotions(masks, cams_s, tau_hat=tau)
-    t0 = time.perf_counter()
-    try:
-        kw = fit_dynamics_silhouettes(dyn0, hand, data, stiffness=k_names, gains=w_names, sigma=0.5, max_steps=steps)
-    except Exception as e:  # a failed fit is a result too: the table says so instead of losing the run
-        inner = re.findall(r"Error: (.+)", str(e))  # equinox puts the message of the check inside
-        msg = inner[-1] if inner else (str(e).splitlines() or [""])[0]
-        print("K/W failed:", type(e).__name__, msg, flush=True)
-        rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
-                     "target": "<= 15%", "met": False, "note": f"failed: {type(e).__name__}: {msg}"})
-        kw = None
-    wall = time.perf_counter() - t0
-    if kw is not None:
-        rel_k = np.asarray(kw.stiffness) / np.asarray(truth_dyn.stiffness)[[DOF_NAMES.index(n) for n in k_names]] - 1
-        rel_w = np.asarray(kw.gains) / np.asarray(truth_dyn.gains)[[labels.index(n) for n in w_names]] - 1
-        rel = {f"K[{n}]": float(e) for n, e in zip(k_names, rel_k)} | {f"W[{n}]": float(e) for n, e in zip(w_names, rel_w)}
-        print("K/W relative errors", rel, "steps", int(kw.n_steps), "wall", wall, flush=True)
-        worst = float(np.max(np.abs(list(rel.values()))))
-        rows.append({"case": "K/W from silhouettes (3 views, 64 px, 5 driven motions)", "size_px": small,
-                     "steps": int(kw.n_steps), "first_call_s": wall, "max_rel_error": worst,
-                     "target": "<= 15%", "met": bool(worst <= 0.15),
-                     "note": "; ".join(f"{n} {100 * e:+.1f}%" for n, e in rel.items()) + " (start errors -20%, +25%, -17%, +33%)"})
+    rows += kw_rows(hand, steps)
     renderer.close()
     notes = (
         "float64 on CPU (2 cores shared with other work); each fit_pose row: the default schedule (32 px, sigma 2), "
@@ -232,5 +247,18 @@ def main():
     write_results("pose_fit", rows, title="fit_pose and K/W from silhouettes (issue 6)", notes=notes, extra={"quick": QUICK})
 
 
+def kw_only() -> None:
+    """Rerun only the K/W rows and put them in place of those in the existing results."""
+    import json
+
+    path = Path(__file__).resolve().parent / "results" / "pose_fit.json"
+    old = json.loads(path.read_text())
+    new = kw_rows(default_hand(), 6 if QUICK else 15)
+    rows = [r for r in old["rows"] if not r["case"].startswith("K/W")] + new
+    notes = old["notes"].split("\n\nK/W rows rerun")[0]
+    notes += "\n\nK/W rows rerun alone (`python benchmarks/pose_fit.py --kw-only`) after the rest of the table."
+    write_results("pose_fit", rows, title=old["title"], notes=notes, extra={"quick": old.get("quick", QUICK)})
+
+
 if __name__ == "__main__":
-    main()
+    kw_only() if "--kw-only" in sys.argv else main()

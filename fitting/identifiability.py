@@ -19,12 +19,26 @@ flagged too: nothing is ever reported as well determined over a NaN.
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .parametrisation import DynamicsParametrisation
+
+@runtime_checkable
+class ParameterMap(Protocol):
+    """What the report needs of a fit's parametrisation (a `DynamicsParametrisation`, or the
+    log-parameters of `fit_dynamics_silhouettes`): the free parameters ``y`` (p,) and the
+    physical parameters they map to."""
+
+    names: tuple[str, ...]
+
+    @property
+    def n_params(self) -> int: ...
+
+    def physical_map(self, y: Float[ArrayLike, " p"]) -> Float[Array, "q p"]: ...
 
 
 class Identifiability(eqx.Module):
@@ -54,6 +68,8 @@ class Identifiability(eqx.Module):
     - `n_residuals`: () residual entries (observed, not driven angles).
     - `condition`: () ``s_max / s_min`` of the Jacobian (inf when rank deficient).
     - `identifiable`: () bool, ``n_residuals > n_params`` and ``rank == n_params``.
+    - `residual_unit`: static, the residuals' unit (``"rad"`` for angle fits; silhouette fits
+      report in their own scaled pixel units).
     """
 
     std_error: Float[Array, " q"]
@@ -70,6 +86,7 @@ class Identifiability(eqx.Module):
     condition: Float[Array, ""]
     identifiable: Bool[Array, ""]
     names: tuple[str, ...] = eqx.field(static=True)
+    residual_unit: str = eqx.field(static=True, default="rad")
 
     def flagged(self) -> list[str]:
         """Names of the poorly determined parameters (one subject)."""
@@ -94,7 +111,8 @@ class Identifiability(eqx.Module):
             why = f"{n_res} residuals for {p} free parameters" if n_res <= p else f"Jacobian rank {rank} of {p}"
             head = f"NOT IDENTIFIABLE ({why}): {int(undet.sum())} of {len(self.names)} parameters undetermined by the data"
         sigma = float(self.noise_std)
-        noise = f"noise σ = {np.rad2deg(sigma):.3g} deg" if np.isfinite(sigma) else "noise σ cannot be estimated (no more residuals than the rank)"
+        value = f"{np.rad2deg(sigma):.3g} deg" if self.residual_unit == "rad" else f"{sigma:.3g} ({self.residual_unit})"
+        noise = f"noise σ = {value}" if np.isfinite(sigma) else "noise σ cannot be estimated (no more residuals than the rank)"
         lines = [head, f"{noise}; flagged (undetermined, or std error > {float(self.threshold):g}):"]
         for i in np.flatnonzero(np.asarray(self.poorly_determined)):
             what = "undetermined" if undet[i] else f"std error {se[i]:.3g}"
@@ -106,23 +124,25 @@ class Identifiability(eqx.Module):
 
 
 def identifiability(
-    parametrisation: DynamicsParametrisation,
+    parametrisation: ParameterMap,
     y: Float[ArrayLike, " p"],
     jacobian: Float[ArrayLike, "n p"],
     residuals: Float[ArrayLike, "..."],
     n_residuals: Int[ArrayLike, ""],
     noise_std: Float[ArrayLike, ""] | None,
     threshold: Float[ArrayLike, ""],
+    residual_unit: str = "rad",
 ) -> Identifiability:
     """The report for a fit at ``y`` (works under jit and vmap).
 
     **Arguments:**
 
-    - `parametrisation`: the fit's `DynamicsParametrisation`.
+    - `parametrisation`: the fit's `DynamicsParametrisation` (any `ParameterMap`).
     - `y`: (p,) the solution; `jacobian`: (n, p) the residual Jacobian there.
     - `residuals`: the data's residuals at ``y`` [rad] (any shape; unused entries 0).
     - `n_residuals`: () how many residual entries are data (observed and not driven).
     - `noise_std`: () angle noise [rad], or None to estimate it.
+    - `residual_unit`: the residuals' unit, for `Identifiability.summary` (default radians).
     - `threshold`: () standard error above which a parameter is flagged.
 
     **Returns:** an `Identifiability`.
@@ -182,4 +202,5 @@ def identifiability(
         condition=condition,
         identifiable=(n_residuals > p) & (rank == p),
         names=parametrisation.names,
+        residual_unit=residual_unit,
     )

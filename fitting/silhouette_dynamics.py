@@ -23,6 +23,7 @@ import math
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -36,6 +37,7 @@ from jaxhand.hand import Hand
 from jaxhand.silhouette import soft_silhouette
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
+from .identifiability import Identifiability, identifiability
 from .silhouette_targets import REFERENCE_SIZE, calibrated_targets, pool_masks
 
 __all__ = ["SilhouetteMotions", "SilhouetteDynamicsFit", "fit_dynamics_silhouettes", "motion_postures"]
@@ -108,11 +110,22 @@ def motion_postures(dyn: Dynamics, data: SilhouetteMotions) -> Float[Array, "n 2
 
 
 class _Layout(eqx.Module):
+    """The free parameters ``y = (log K[k_idx], log W[w_idx])`` and the rendering settings; as
+    the report's `ParameterMap`, the physical parameters are those logs themselves."""
+
     k_idx: tuple[int, ...] = eqx.field(static=True)
     w_idx: tuple[int, ...] = eqx.field(static=True)
     size: tuple[int, int] = eqx.field(static=True)
     sigma: float = eqx.field(static=True)
     max_pairs: int | None = eqx.field(static=True)
+    names: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def n_params(self) -> int:
+        return len(self.k_idx) + len(self.w_idx)
+
+    def physical_map(self, y):
+        return jnp.eye(self.n_params, dtype=jnp.asarray(y).dtype)
 
     def unpack(self, y, template: Dynamics) -> Dynamics:
         nk = len(self.k_idx)
@@ -144,6 +157,15 @@ def _solve(y0, template, hand, data, layout, targets, solver, max_steps, throw):
     return sol.value, sol.result, sol.stats["num_steps"], 0.5 * jnp.sum(r**2)
 
 
+@eqx.filter_jit
+def _report(y, template, hand, data, layout, targets, threshold):
+    # the final round's residuals and their forward Jacobian (p silhouette JVPs, p small)
+    args = (template, hand, data, layout, targets)
+    r = _residuals(y, args)
+    jac = jax.jacfwd(_residuals)(y, args)
+    return identifiability(layout, y, jac, r, r.size, None, threshold, residual_unit="scaled px")
+
+
 class SilhouetteDynamicsFit(eqx.Module):
     """The outcome of `fit_dynamics_silhouettes`.
 
@@ -153,7 +175,13 @@ class SilhouetteDynamicsFit(eqx.Module):
     - `stiffness_names`, `gain_names`: static names of the fitted entries.
     - `stiffness`: (k,) fitted K of those DOF [N·m/rad]; `gains`: (w,) fitted W.
     - `loss`: () final ``½ Σ r²``; `n_steps`: (); `result`: optimistix RESULTS;
-      `converged`: () bool.
+      `converged`: () bool, the solver succeeded **and** the silhouettes determine every fitted
+      parameter (`report.identifiable`).
+    - `report`: the `Identifiability` of ``log K`` and ``log W`` (relative standard errors,
+      Gauss–Newton at the solution, the noise estimated from the residuals). Pixels of a
+      silhouette are not independent observations, so these errors are a lower bound: a
+      parameter the motions hardly move still shows as *poorly determined* (its error above
+      `threshold`), and its correlation with the parameter it trades against.
     """
 
     dynamics: Dynamics
@@ -163,8 +191,21 @@ class SilhouetteDynamicsFit(eqx.Module):
     n_steps: Int[Array, ""]
     result: optx.RESULTS
     converged: Bool[Array, ""]
+    report: Identifiability
     stiffness_names: tuple[str, ...] = eqx.field(static=True)
     gain_names: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def status(self) -> str:
+        """``"converged"``, ``"not identifiable"``, ``"max steps reached"`` or ``"solver failed"``
+        (as `FitResult.status`)."""
+        if not bool(self.report.identifiable):
+            return "not identifiable"
+        code = self.result._value
+        if code == optx.RESULTS.successful._value:
+            return "converged"
+        steps = (optx.RESULTS.max_steps_reached._value, optx.RESULTS.nonlinear_max_steps_reached._value)
+        return "max steps reached" if code in steps else "solver failed"
 
 
 def _pair_label(dyn: Dynamics, k: int) -> str:
@@ -187,6 +228,7 @@ def fit_dynamics_silhouettes(
     max_pairs: int | None = None,
     calibrate: bool = True,
     rounds: int = 2,
+    threshold: float = 0.1,
     throw: bool = False,
 ) -> SilhouetteDynamicsFit:
     """Fit chosen springs K and gains W to multi-view silhouettes of driven motions.
@@ -203,6 +245,7 @@ def fit_dynamics_silhouettes(
     - `solver`, `max_steps` (per round), `rtol`, `atol`, `max_pairs`, `calibrate`, `throw`: as
       `fit_pose`.
     - `rounds`: solves, each after re-calibrating the soft targets at the current estimate.
+    - `threshold`: relative standard error above which the report flags a parameter.
 
     **Returns:** a `SilhouetteDynamicsFit`.
     """
@@ -236,7 +279,10 @@ def fit_dynamics_silhouettes(
     w_idx = tuple(labels.index(n) for n in gains)
     if np.any(np.asarray(initial.stiffness)[list(k_idx)] <= 0) or np.any(np.asarray(initial.gains)[list(w_idx)] <= 0):
         raise ValueError("initial: the fitted stiffnesses and gains must be positive (log parametrisation)")
-    layout = _Layout(k_idx, w_idx, size, float(sigma), max_pairs)
+    if isinstance(threshold, bool) or not (float(threshold) > 0) or not math.isfinite(float(threshold)):
+        raise ValueError(f"threshold: expected a finite number > 0, got {threshold!r}")
+    names = tuple(f"K[{n}]" for n in stiffness) + tuple(f"W[{n}]" for n in gains)
+    layout = _Layout(k_idx, w_idx, size, float(sigma), max_pairs, names)
     dtype = jnp.result_type(initial.stiffness.dtype, float)
     y0 = jnp.concatenate(
         [jnp.log(initial.stiffness[jnp.asarray(k_idx, int)]) if k_idx else jnp.zeros(0, dtype),
@@ -247,7 +293,7 @@ def fit_dynamics_silhouettes(
     if solver is None:
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     y, total = y0, 0
-    result = loss = None  # set by the first round (rounds >= 1 is checked above)
+    result = loss = targets = None  # set by the first round (rounds >= 1 is checked above)
     for _ in range(rounds if calibrate else 1):
         if calibrate:
             verts0 = hand.posed_vertices(motion_postures(layout.unpack(y, initial), data), data.root)
@@ -259,6 +305,7 @@ def fit_dynamics_silhouettes(
         total += int(steps)
     steps = jnp.asarray(total)
     dyn = layout.unpack(y, initial)
+    report = _report(y, initial, hand, data, layout, targets, float(threshold))
     return SilhouetteDynamicsFit(
         dynamics=dyn,
         stiffness=dyn.stiffness[jnp.asarray(k_idx, int)] if k_idx else jnp.zeros(0, dtype),
@@ -266,7 +313,8 @@ def fit_dynamics_silhouettes(
         loss=loss,
         n_steps=steps,
         result=result,
-        converged=result == optx.RESULTS.successful,
+        converged=(result == optx.RESULTS.successful) & report.identifiable,
+        report=report,
         stiffness_names=tuple(stiffness),
         gain_names=tuple(gains),
     )
