@@ -17,7 +17,9 @@ Rows:
   25 DOF [deg], mean joint position error [mm], root rotation error [deg] and wrist position
   error [mm], on the frames where MediaPipe found the hand. **Baseline**: doing nothing, the
   rest pose (θ = 0), and beside it the prior's natural posture. Targets: the MediaPipe fit's
-  angle error <= 60% of the rest pose's; root rotation error <= 5 deg.
+  angle error <= 60% of the rest pose's; root rotation error <= 5 deg. Beside them, the root
+  fitted from MediaPipe's landmarks with the true posture given (only root and size free): how
+  much of the root error the landmarks alone cause.
 - **robust loss**: the exact projected joints with 3 of 21 landmarks per frame displaced by 30%
   of the palm length: the mean change of the fitted angles from the clean fit, for the plain
   (``"l2"``), Cauchy and Geman-McClure losses, with the noise level estimated and given.
@@ -94,12 +96,14 @@ class BatchFit:
         self.converged = np.asarray(fit.converged)
 
 
-def fit_batch(hand, camera, pixels, confidence, convention):
-    """One batched `fit_pose` (root and size estimated) of (B, 21, 2) pixels in one view."""
+def fit_batch(hand, camera, pixels, confidence, convention, known=None):
+    """One batched `fit_pose` (root and size estimated) of (B, 21, 2) pixels in one view; with
+    `known` (B, 25) every angle is given and only the root and size are fitted."""
     seen = np.all(np.isfinite(pixels), axis=-1) & (confidence > 0)
     kp = fitting.Keypoints2DObs(np.where(seen[..., None], pixels, 0.0)[:, None], camera, visible=seen[:, None],
                                 convention=convention, confidence=np.where(seen, confidence, 0.0)[:, None])
-    return fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp), root="estimate", shape="scale")
+    given = {} if known is None else {"known_mask": np.ones(np.shape(known), bool), "known_values": known}
+    return fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp, **given), root="estimate", shape="scale")
 
 
 def errors(hand, fit, theta_true, root_true) -> dict:
@@ -160,6 +164,14 @@ def main() -> None:
         single[name] = e
         rows.append({"row": f"fit from {name}", "frames": len(idx), **e, "vs_rest": e["angle_deg"] / rest_deg,
                      "first_call_s": first})
+
+    # How much of the root error is the landmarks' own: the same fit with the true posture given
+    # (every angle known, only the root and size fitted).
+    px, conf, conv = sources[0][1:]
+    fit = fit_batch(hand, cam, px, conf, conv, known=theta_true)
+    e = errors(hand, BatchFit(fit), theta_true, root_true)
+    rows.append({"row": "root from MediaPipe landmarks, true posture given", "frames": len(idx),
+                 "root_rot_deg": e["root_rot_deg"], "wrist_mm": e["wrist_mm"], "joint_mm": e["joint_mm"]})
 
     rows += robustness(hand, cam, exact)
     rows += bones(hand, data)
@@ -290,6 +302,7 @@ def notes_text(rows, rest_deg) -> str:
     robust = lambda loss: by[f"robust: 3 of 21 landmarks off by 30% palm, {loss}, noise estimated"]["moved_deg"]
     exact, noisy = by["fit from exact projected joints"], by["fit from exact joints + 4% palm noise"]
     prior = by["prior's natural posture (baseline)"]
+    given = by["root from MediaPipe landmarks, true posture given"]
     kw = by["K/W from the tracked angles"]
     kw_true = by["K/W from the true angles"]
     git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
@@ -297,7 +310,9 @@ def notes_text(rows, rest_deg) -> str:
         f"MediaPipe found the hand in {by['detection']['detection_rate']:.0%} of the frames. Its landmarks fit to "
         f"{mp['angle_deg']:.2f} deg mean angle error, {mp['vs_rest']:.0%} of the rest pose's {rest_deg:.2f} deg (target <= 60%; "
         f"the prior's natural posture: {prior['angle_deg']:.2f} deg); root rotation error {mp['root_rot_deg']:.2f} deg "
-        f"(target <= 5; exact keypoints {exact['root_rot_deg']:.2f}, exact + 4% noise {noisy['root_rot_deg']:.2f}). "
+        f"(target <= 5; exact keypoints {exact['root_rot_deg']:.2f}, exact + 4% noise {noisy['root_rot_deg']:.2f}; with the "
+        f"true posture given, the root from the same landmarks is still {given['root_rot_deg']:.2f} deg off: most of the "
+        "error is the landmarks' own, mostly about the axis across the palm, which one view sees only by foreshortening). "
         f"Bones up to 15% off from 3-D keypoints: shape='bones' {by[bones_row]['max_joint_mm']:.3f} mm max joint error "
         f"(target <= 1 mm; {bones_est['max_joint_mm']:.2f} mm with the noise level estimated). "
         f"Robust loss, 3 of 21 landmarks off by 30% palm (noise estimated): angles move {robust('cauchy'):.2f} deg (Cauchy), "
