@@ -385,41 +385,102 @@ def _landmarks(fr: _Frames, lay: _Layout, o1, o2, beta, scale, want_jac: bool, c
     return q, _Jac(local, jnp.stack(glob, 1) if glob else None)
 
 
-def _project(cameras: Camera, q, jac: _Jac | None, lay: _Layout):
-    """All views at once: pixels (C, L, 2, B), depth (C, L, B) and the projected `_Jac`
-    (blocks (C, L_f, n, 2, B)), from landmarks (L, 3, B) and their `_Jac` (blocks (L_f, n, 3, B))."""
+def _project(cameras: Camera, q, want_jac: bool):
+    """All views at once: pixels (C, L, 2, B), depth (C, L, B) and, if asked, the derivative of
+    each landmark's pixels by its world position (C, L, 2, 3, B), from landmarks (L, 3, B)."""
     dtype = q.dtype
     tiny = jnp.finfo(dtype).tiny ** 0.5
     rot = cameras.world_to_camera[:, :3, :3].astype(dtype)
     t = cameras.world_to_camera[:, :3, 3].astype(dtype)
     f = cameras.intrinsics.astype(dtype)
-
-    def to_cam(v, shift):
-        # v (..., 3, B) -> (C, ..., 3, B)
-        ex = (slice(None),) + (None,) * (v.ndim - 2)
-        out = jnp.sum(rot[ex + (slice(None), slice(None), None)] * v[None, ..., None, :, :], axis=-2)
-        return out if shift is None else out + t[ex + (slice(None), None)]
-
-    x = to_cam(q, t)  # (C, L, 3, B)
+    x = jnp.sum(rot[:, None, :, :, None] * q[None, :, None, :, :], axis=-2) + t[:, None, :, None]  # (C, L, 3, B)
     z = x[:, :, 2]
     zs = jnp.where(jnp.abs(z) > tiny, z, tiny)
     u, v = x[:, :, 0] / zs, x[:, :, 1] / zs
     fx, fy, cx, cy = (f[:, i, None, None] for i in range(4))
     uv = jnp.stack([fx * u + cx, fy * v + cy], 2)
-    if jac is None:
+    if not want_jac:
         return uv, z, None
-    fx, fy = fx[..., None], fy[..., None]
+    # d uv = (f / z) (dx − (x / z) dz), dx = R dq
+    r = rot[:, None, :, :, None]  # (C, 1, 3, 3, 1)
+    inv = (1.0 / zs)[:, :, None]
+    du = fx[..., None] * inv * (r[:, :, 0] - u[:, :, None] * r[:, :, 2])
+    dv = fy[..., None] * inv * (r[:, :, 1] - v[:, :, None] * r[:, :, 2])
+    return uv, z, jnp.stack([du, dv], 2)
 
-    def proj(jb, sl):
-        # d uv = (f / z) (dx − (x / z) dz), per landmark of the slice
-        rj = to_cam(jb, None)  # (C, L_f, n, 3, B)
-        inv = (1.0 / zs[:, sl])[:, :, None]
-        du = fx * inv * (rj[:, :, :, 0] - u[:, sl][:, :, None] * rj[:, :, :, 2])
-        dv = fy * inv * (rj[:, :, :, 1] - v[:, sl][:, :, None] * rj[:, :, :, 2])
-        return jnp.stack([du, dv], 3)
 
-    local = [None if jb is None else proj(jb, slice(*sl)) for jb, sl in zip(jac.local, lay.slices)]
-    return uv, z, _Jac(local, None if jac.glob is None else proj(jac.glob, slice(None)))
+def _weighted_jt(m, j):
+    """Σ_c m[l, a, c] j[l, n, c]: landmark 3x3 weights m (L, 3, 3, B) times rows j (L, n, 3, B)."""
+    return jnp.sum(m[:, None] * j[:, :, None], axis=-2)
+
+
+def _gram(a, mb):
+    """Σ_{l, a} a[l, i, a] mb[l, j, a] -> (n_i, n_j, B), frame minor (a fused loop over B)."""
+    return jnp.sum(a[:, :, None] * mb[:, None], axis=(0, 3))
+
+
+def _normal(cfg, jac: _Jac, m, v, lay: _Layout):
+    """Gauss-Newton matrix H (B, P, P) and gradient g (B, P) of landmark rows through their
+    3-D Jacobian `jac`: ``H = Σ_l J_lᵀ M_l J_l``, ``g = Σ_l J_lᵀ v_l`` with each landmark's
+    weight M_l (L, 3, 3, B) and weighted residual v_l (L, 3, B) (for pixels ``M = Σ_c w Pᵀ P``
+    and ``v = Σ_c w Pᵀ e`` over the views, P the projection's derivative). By blocks: a finger's
+    landmarks move its own parameters and the global ones only; the blocks are placed by one
+    static gather (cheaper than updating a (B, P, P) array block by block, each update a copy)."""
+    p, ng = _n_params(cfg), _n_global(cfg)
+    g0 = p - ng
+    nb = m.shape[-1]
+    hidx, gidx = np.full((p, p), -1), np.full(p, -1)
+    hs, gs = [], []
+    count = {"h": 0, "g": 0}
+
+    def place_h(block, rows, cols, transpose=False):
+        n = block.shape[0] * block.shape[1]
+        k = count["h"] + np.arange(n).reshape(block.shape[:2])
+        hidx[np.ix_(rows, cols)] = k
+        if transpose:
+            hidx[np.ix_(cols, rows)] = k.T
+        hs.append(block.reshape(n, nb))
+        count["h"] += n
+
+    def place_g(vec, rows):
+        gidx[rows] = count["g"] + np.arange(len(rows))
+        gs.append(vec)
+        count["g"] += len(rows)
+
+    glob = jac.glob
+    mg = None if glob is None else _weighted_jt(m, glob)  # (L, n_g, 3, B)
+    gcols = np.arange(g0, p)
+    for f in range(5):
+        lo, hi = lay.slices[f]
+        jf = jac.local[f]
+        if jf is None:
+            continue
+        cols = np.concatenate([np.arange(a, z) for a, z in _normal_columns(cfg, f)])
+        mj = _weighted_jt(m[lo:hi], jf)
+        place_h(_gram(jf, mj), cols, cols)
+        place_g(jnp.sum(jf * v[lo:hi, None], axis=(0, 2)), cols)
+        if glob is not None:
+            place_h(_gram(jf, mg[lo:hi]), cols, gcols, transpose=True)
+    if glob is not None:
+        place_h(_gram(glob, mg), gcols, gcols)
+        place_g(jnp.sum(glob * v[:, None], axis=(0, 2)), gcols)
+    dtype = m.dtype
+    zero = jnp.zeros((1, nb), dtype)
+    hflat = jnp.concatenate(hs + [zero])
+    gflat = jnp.concatenate(gs + [zero])
+    h = hflat[np.where(hidx < 0, count["h"], hidx).reshape(-1)].reshape(p, p, nb)
+    g = gflat[np.where(gidx < 0, count["g"], gidx)]
+    return jnp.transpose(h, (2, 0, 1)), g.T
+
+
+def _normal_columns(cfg, f):
+    """Where finger f's local parameters sit: its angles, then (bones) its bones."""
+    dofs = _FINGER_DOFS[f]
+    cols = [(int(dofs[0]), int(dofs[-1]) + 1)]
+    if cfg.shape == "bones":
+        start = N_DOF + sum(len(x) for x in _FINGER_BONES[:f])
+        cols.append((start, start + len(_FINGER_BONES[f])))
+    return cols
 
 
 # ------------------------------------------------------------------------------------------
@@ -495,77 +556,8 @@ def _prepare(hand: Hand, data: KeypointData) -> _Prepared:
     return _Prepared(**out)
 
 
-class _Normal:
-    """Accumulates the Gauss-Newton matrix and gradient of one kind of rows by blocks."""
-
-    def __init__(self, cfg, b, dtype):
-        self.cfg, self.b, self.dtype = cfg, b, dtype
-        self.p = _n_params(cfg)
-        self.h = jnp.zeros((b, self.p, self.p), dtype)
-        self.g = jnp.zeros((b, self.p), dtype)
-
-    @staticmethod
-    def _rows(x):
-        """(C, L, n, d, B) -> (B, C L d, n)."""
-        return jnp.transpose(x, (4, 0, 1, 3, 2)).reshape(x.shape[4], -1, x.shape[2])
-
-    def _columns(self, f):
-        """Where finger f's local parameters sit: its angles, then (bones) its bones."""
-        dofs = _FINGER_DOFS[f]
-        cols = [(int(dofs[0]), int(dofs[-1]) + 1)]
-        if self.cfg.shape == "bones":
-            start = N_DOF + sum(len(x) for x in _FINGER_BONES[:f])
-            cols.append((start, start + len(_FINGER_BONES[f])))
-        return cols
-
-    def add(self, jac: _Jac, r, w, lay: _Layout):
-        """Rows: `jac` blocks (C, L_f, n, d, B), residuals r (C, L, d, B), weights w (C, L, B)."""
-        rr = jnp.transpose(r, (3, 0, 1, 2))  # (B, C, L, d)
-        ww = jnp.broadcast_to(jnp.transpose(w, (2, 0, 1))[..., None], rr.shape)
-        ng = _n_global(self.cfg)
-        g0 = self.p - ng
-        g_rows = None if jac.glob is None else self._rows(jac.glob)
-        for f in range(5):
-            if jac.local[f] is None:
-                continue
-            lo, hi = lay.slices[f]
-            jl = self._rows(jac.local[f])
-            wf = ww[:, :, lo:hi].reshape(self.b, -1)
-            wj = jl * wf[..., None]
-            hff = jnp.einsum("bkp,bkq->bpq", wj, jl)
-            gf = jnp.einsum("bkp,bk->bp", wj, rr[:, :, lo:hi].reshape(self.b, -1))
-            cols = self._columns(f)
-            n0 = cols[0][1] - cols[0][0]
-            spans = [(c, (0, n0) if i == 0 else (n0, n0 + c[1] - c[0])) for i, c in enumerate(cols)]
-            for (ra, (la, lb)) in spans:
-                self.g = self.g.at[:, ra[0] : ra[1]].add(gf[:, la:lb])
-                for (ca, (ma, mb)) in spans:
-                    self.h = self.h.at[:, ra[0] : ra[1], ca[0] : ca[1]].add(hff[:, la:lb, ma:mb])
-            if g_rows is not None:
-                gr = jnp.transpose(jac.glob[:, lo:hi], (4, 0, 1, 3, 2)).reshape(self.b, -1, ng)
-                hfg = jnp.einsum("bkp,bkq->bpq", wj, gr)
-                for (ra, (la, lb)) in spans:
-                    self.h = self.h.at[:, ra[0] : ra[1], g0:].add(hfg[:, la:lb])
-                    self.h = self.h.at[:, g0:, ra[0] : ra[1]].add(jnp.swapaxes(hfg[:, la:lb], -1, -2))
-        if g_rows is not None:
-            wg = g_rows * ww.reshape(self.b, -1)[..., None]
-            self.h = self.h.at[:, g0:, g0:].add(jnp.einsum("bkp,bkq->bpq", wg, g_rows))
-            self.g = self.g.at[:, g0:].add(jnp.einsum("bkp,bk->bp", wg, rr.reshape(self.b, -1)))
-
-    def matrix(self):
-        """(H (B, P, P), g (B, P)) in the order [angles | bones (internal) | global]."""
-        return self.h, self.g
-
-
 def _loss(cfg, prm):
     return prm.loss if cfg.loss is None else loss_index(cfg.loss)
-
-
-def _scaled(jac: _Jac, sc, lay: _Layout, axis: int) -> _Jac:
-    """Each landmark's rows of `jac` times its factor `sc` (landmarks along `axis`)."""
-    cut = lambda lo, hi: sc[(slice(None),) * axis + (slice(lo, hi),)]
-    local = [None if x is None else x * cut(lo, hi) for x, (lo, hi) in zip(jac.local, lay.slices)]
-    return _Jac(local, None if jac.glob is None else jac.glob * sc)
 
 
 def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, consts, sigma2, sigma3, want_jac=True) -> _Eval:
@@ -587,7 +579,7 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
     if data.pixels is not None:
         lay = pd.lay2
         q, jac = _landmarks(fr, lay, *pd.off2, size, want_jac, cfg, gprime.T)  # pyright: ignore[reportCallIssue]  (_prepare sets off2 with pixels)
-        uv, z, pj = _project(data.cameras, q, jac, lay)  # (C, L, 2, B)
+        uv, z, dproj = _project(data.cameras, q, want_jac)  # (C, L, 2, B), (C, L, 2, 3, B)
         err = uv - pd.pixels
         lev = sigma2 * pd.noise2  # (C, L, B)
         e2 = jnp.sum(err**2, 2)
@@ -597,10 +589,10 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
         ss2 = jnp.sum(rw * pd.conf2 * e2 / pd.noise2**2, axis=(0, 1))
         n2 = 2.0 * jnp.sum(rw * (pd.conf2 > 0), axis=(0, 1))
         if want_jac:
-            acc = _Normal(cfg, b, dtype)
-            row = jnp.sqrt(pd.conf2) / lev  # (C, L, B)
-            acc.add(_scaled(pj, row[:, :, None, None], lay, 1), err * row[:, :, None], data.weight2 * rw, lay)
-            h2, g2 = acc.matrix()
+            wrow = data.weight2 * rw * pd.conf2 / lev**2  # (C, L, B): each row's weight, its scale squared
+            m = jnp.sum(wrow[:, :, None, None] * jnp.sum(dproj[:, :, :, :, None] * dproj[:, :, :, None, :], axis=2), axis=0)
+            v = jnp.sum((wrow[:, :, None, None] * dproj * err[:, :, :, None]).sum(axis=2), axis=0)  # (L, 3, B)
+            h2, g2 = _normal(cfg, jac, m, v, lay)
             g = g + g2
         # per-landmark outputs, batch leading, the convention's order
         inv = lay.inverse
@@ -621,11 +613,9 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
         ss3 = jnp.sum(rw * pd.conf3 * e2 / pd.noise3**2, axis=0)
         n3 = 3.0 * jnp.sum(rw * (pd.conf3 > 0), axis=0)
         if want_jac:
-            acc = _Normal(cfg, b, dtype)
-            row = jnp.sqrt(pd.conf3) / lev  # (L, B)
-            views = _Jac([None if x is None else x[None] for x in jac.local], None if jac.glob is None else jac.glob[None])
-            acc.add(_scaled(views, row[None, :, None, None], lay, 1), (err * row[:, None])[None], (data.weight3 * rw)[None], lay)
-            h3, g3 = acc.matrix()
+            wrow = data.weight3 * rw * pd.conf3 / lev**2  # (L, B)
+            m = wrow[:, None, None] * jnp.eye(3, dtype=dtype)[None, :, :, None]
+            h3, g3 = _normal(cfg, jac, m, wrow[:, None] * err, lay)
             g = g + g3
         out.update(robust3=rw.T[:, lay.inverse], q3=jnp.transpose(q, (2, 0, 1))[:, lay.inverse])
     # the prior: E(θ)/T, and the size and bone priors
