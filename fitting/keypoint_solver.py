@@ -415,8 +415,9 @@ def _weighted_jt(m, j):
 
 
 def _gram(a, mb):
-    """Σ_{l, a} a[l, i, a] mb[l, j, a] -> (n_i, n_j, B), frame minor (a fused loop over B)."""
-    return jnp.sum(a[:, :, None] * mb[:, None], axis=(0, 3))
+    """Σ_{l, a} a[l, i, a] mb[l, j, a] -> (B, n_i, n_j): a batched product (XLA's reduction of
+    the broadcast product over two non-minor axes is ten times slower)."""
+    return jnp.einsum("liab,ljab->bij", a, mb)
 
 
 def _normal(cfg, jac: _Jac, m, v, lay: _Layout):
@@ -434,12 +435,12 @@ def _normal(cfg, jac: _Jac, m, v, lay: _Layout):
     count = {"h": 0, "g": 0}
 
     def place_h(block, rows, cols, transpose=False):
-        n = block.shape[0] * block.shape[1]
-        k = count["h"] + np.arange(n).reshape(block.shape[:2])
+        n = block.shape[1] * block.shape[2]
+        k = count["h"] + np.arange(n).reshape(block.shape[1:])
         hidx[np.ix_(rows, cols)] = k
         if transpose:
             hidx[np.ix_(cols, rows)] = k.T
-        hs.append(block.reshape(n, nb))
+        hs.append(block.reshape(nb, n))
         count["h"] += n
 
     def place_g(vec, rows):
@@ -458,19 +459,18 @@ def _normal(cfg, jac: _Jac, m, v, lay: _Layout):
         cols = np.concatenate([np.arange(a, z) for a, z in _normal_columns(cfg, f)])
         mj = _weighted_jt(m[lo:hi], jf)
         place_h(_gram(jf, mj), cols, cols)
-        place_g(jnp.sum(jf * v[lo:hi, None], axis=(0, 2)), cols)
+        place_g(jnp.einsum("liab,lab->bi", jf, v[lo:hi]), cols)
         if glob is not None:
             place_h(_gram(jf, mg[lo:hi]), cols, gcols, transpose=True)
     if glob is not None:
         place_h(_gram(glob, mg), gcols, gcols)
-        place_g(jnp.sum(glob * v[:, None], axis=(0, 2)), gcols)
+        place_g(jnp.einsum("liab,lab->bi", glob, v), gcols)
     dtype = m.dtype
-    zero = jnp.zeros((1, nb), dtype)
-    hflat = jnp.concatenate(hs + [zero])
-    gflat = jnp.concatenate(gs + [zero])
-    h = hflat[np.where(hidx < 0, count["h"], hidx).reshape(-1)].reshape(p, p, nb)
-    g = gflat[np.where(gidx < 0, count["g"], gidx)]
-    return jnp.transpose(h, (2, 0, 1)), g.T
+    zero = jnp.zeros((nb, 1), dtype)
+    hflat = jnp.concatenate(hs + [zero], 1)
+    gflat = jnp.concatenate(gs + [zero], 1)
+    h = hflat[:, np.where(hidx < 0, count["h"], hidx).reshape(-1)].reshape(nb, p, p)
+    return h, gflat[:, np.where(gidx < 0, count["g"], gidx)]
 
 
 def _normal_columns(cfg, f):

@@ -81,6 +81,7 @@ they never raise. A frame with no data that can support its answer is never ``co
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Literal
@@ -370,6 +371,17 @@ def _solve_keypoints_jit(hand, data, cfg, prm):
     return solve_keypoints(hand, data, cfg, prm)
 
 
+SMALL_BATCH = 16
+"""Keypoint fits of at most this many frames compile with XLA's backend optimisation off:
+that halves the compile of their first call (seconds), and their run, a millisecond or two,
+barely changes (larger batches compile optimised: there the run time is what counts)."""
+
+
+@functools.partial(eqx.filter_jit, compiler_options={"xla_backend_optimization_level": 0})
+def _solve_keypoints_small(hand, data, cfg, prm):
+    return solve_keypoints(hand, data, cfg, prm)
+
+
 def _flat(x, batch, trailing: int):
     """(*batch, *trailing) -> (B, *trailing), broadcasting unbatched arrays."""
     x = jnp.asarray(x)
@@ -431,7 +443,8 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
         robust_scale=a(plan.robust_scale),
         size_sigma=a(plan.size_sigma), bone_sigma=a(plan.bone_sigma), rtol=a(1e-6), xtol=a(1e-6), atol=a(1e-3),
     )
-    return _solve_keypoints_jit(hand, data, cfg, prm), data
+    solve = _solve_keypoints_small if data.init.shape[0] <= SMALL_BATCH else _solve_keypoints_jit
+    return solve(hand, data, cfg, prm), data
 
 
 # ------------------------------------------------------------------------------------------
