@@ -72,6 +72,13 @@ from jaxhand import fitting  # noqa: E402
 from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # noqa: E402
 
 QUICK = "--quick" in sys.argv
+# ``--only fits,speed``: rerun only those row groups (of detection, fits, robust, bones, speed,
+# tracking; detection and the baselines always run) and merge them into the results file
+ONLY = set(sys.argv[sys.argv.index("--only") + 1].split(",")) if "--only" in sys.argv else None
+
+
+def _wanted(group: str) -> bool:
+    return ONLY is None or group in ONLY
 N_POSTURES = 16 if QUICK else 48
 N_SPEED = 64 if QUICK else 256
 FRAMES_PER_FINGER = 12 if QUICK else 24
@@ -156,7 +163,7 @@ def main() -> None:
         ("exact joints + 4% palm noise", noisy, ones, "joints21"),
     ]
     single = {}
-    for name, px, conf, conv in sources:
+    for name, px, conf, conv in sources if _wanted("fits") else ():
         start = time.perf_counter()
         fit = BatchFit(jax.block_until_ready(fit_batch(hand, cam, px, conf, conv)))
         first = time.perf_counter() - start
@@ -165,18 +172,41 @@ def main() -> None:
         rows.append({"row": f"fit from {name}", "frames": len(idx), **e, "vs_rest": e["angle_deg"] / rest_deg,
                      "first_call_s": first})
 
-    # How much of the root error is the landmarks' own: the same fit with the true posture given
-    # (every angle known, only the root and size fitted).
-    px, conf, conv = sources[0][1:]
-    fit = fit_batch(hand, cam, px, conf, conv, known=theta_true)
-    e = errors(hand, BatchFit(fit), theta_true, root_true)
-    rows.append({"row": "root from MediaPipe landmarks, true posture given", "frames": len(idx),
-                 "root_rot_deg": e["root_rot_deg"], "wrist_mm": e["wrist_mm"], "joint_mm": e["joint_mm"]})
+    if _wanted("fits"):
+        # How much of the root error is the landmarks' own: the same fit with the true posture
+        # given (every angle known, only the root and size fitted).
+        px, conf, conv = sources[0][1:]
+        fit = fit_batch(hand, cam, px, conf, conv, known=theta_true)
+        e = errors(hand, BatchFit(fit), theta_true, root_true)
+        rows.append({"row": "root from MediaPipe landmarks, true posture given", "frames": len(idx),
+                     "root_rot_deg": e["root_rot_deg"], "wrist_mm": e["wrist_mm"], "joint_mm": e["joint_mm"]})
 
-    rows += robustness(hand, cam, exact)
-    rows += bones(hand, data)
+    if _wanted("robust"):
+        rows += robustness(hand, cam, exact)
+    if _wanted("bones"):
+        rows += bones(hand, data)
+    if _wanted("speed"):
+        rows += speed(hand, cam, data, idx)
+    if _wanted("tracking"):
+        rows += tracking(hand, single["MediaPipe landmarks"]["angle_deg"] if single else float("nan"))
+    if ONLY is not None:  # merge into the last full run's rows
+        import json
 
-    # Speed: 256 frames, MediaPipe's detection against the batched fit of its landmarks.
+        old = json.loads((ROOT / "benchmarks" / "results" / "real_observations.json").read_text())["rows"]
+        new = {r["row"]: r for r in rows}
+        rows = [new.pop(r["row"], r) for r in old] + list(new.values())
+    notes = notes_text(rows, rest_deg)
+    if ONLY is not None:
+        notes += f" Rows rerun in this run: {', '.join(sorted(ONLY))} (the others from the previous full run)."
+    notes += f" Load average at the end: {tuple(round(x, 2) for x in os.getloadavg())}."
+    write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
+                  notes=notes)
+    print(notes)
+
+
+def speed(hand, cam, data, idx) -> list[dict]:
+    """256 frames: MediaPipe's detection against the batched fit of its landmarks (its first
+    call, a new batch size, compiles)."""
     take = np.resize(idx, N_SPEED)
     images = pairs.render_images(data, take)
     with LandmarkDetector() as det:
@@ -197,15 +227,9 @@ def main() -> None:
         jax.block_until_ready(fit_batch(hand, cam, px + 1e-4 * (k + 2), conf, "mediapipe21").theta)
         runs.append(time.perf_counter() - start)
     fit_s = min(runs)
-    rows.append({"row": f"speed, {N_SPEED} frames", "mediapipe_s": mp_s, "mediapipe_ms_per_frame": 1e3 * mp_s / N_SPEED,
-                 "fit_s": fit_s, "fit_ms_per_frame": 1e3 * fit_s / N_SPEED, "speedup": mp_s / fit_s,
-                 "first_call_s": first_s, "compile_s_est": first_s - fit_s})
-
-    rows += tracking(hand, single["MediaPipe landmarks"]["angle_deg"])
-    notes = notes_text(rows, rest_deg)
-    write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
-                  notes=notes)
-    print(notes)
+    return [{"row": f"speed, {N_SPEED} frames", "mediapipe_s": mp_s, "mediapipe_ms_per_frame": 1e3 * mp_s / N_SPEED,
+             "fit_s": fit_s, "fit_ms_per_frame": 1e3 * fit_s / N_SPEED, "speedup": mp_s / fit_s,
+             "first_call_s": first_s, "compile_s_est": first_s - fit_s}]
 
 
 def robustness(hand, camera, exact) -> list[dict]:

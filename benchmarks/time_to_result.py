@@ -31,9 +31,10 @@ Cases:
   ``mediapipe`` imports (the ``detect`` extra).
 - ``cli``: ``jaxhand --help`` and each subcommand's ``--help`` (a fresh process each).
 
-Run: ``python benchmarks/time_to_result.py [--quick]`` (writes
+Run: ``python benchmarks/time_to_result.py [--quick] [--cases keypoints,batched]`` (writes
 benchmarks/results/time_to_result.json and .md). ``--quick``: 64 px silhouettes, 4 steps a
-stage, 256 frames.
+stage, 256 frames. ``--cases``: only those cases (``cli`` for the command-line rows), their rows
+merged into the results file.
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ from pathlib import Path  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 QUICK = "--quick" in sys.argv
+# ``--cases keypoints,batched``: run only those cases (and the command-line rows only if "cli"
+# is named) and merge their rows into the results file
+CASES = sys.argv[sys.argv.index("--cases") + 1].split(",") if "--cases" in sys.argv else None
 N_BATCH = 256 if QUICK else 1024
 
 
@@ -370,11 +374,13 @@ def main() -> None:
     sys.path.insert(0, str(HERE))
     from _common import write_results
 
-    rows = cli_rows()
+    rows = cli_rows() if CASES is None or "cli" in CASES else []
     for r in rows:
         print(r, flush=True)
     details = {}
     for case in ("keypoints", "pose", "editor", "silhouettes", "batched"):
+        if CASES is not None and case not in CASES:
+            continue
         cache = Path(tempfile.mkdtemp(prefix=f"jaxhand-ttr-{case}-"))
         try:
             for label in ("empty cache (first run ever)", "warm cache (second process)"):
@@ -399,22 +405,29 @@ def main() -> None:
         finally:
             shutil.rmtree(cache, ignore_errors=True)
     # the baseline of the silhouette rows: one process with an empty cache (the run dominates)
-    cache = Path(tempfile.mkdtemp(prefix="jaxhand-ttr-baseline-"))
-    try:
-        out = run_worker("silhouettes_autodiff", cache)
-    finally:
-        shutil.rmtree(cache, ignore_errors=True)
-    row = {"case": "silhouettes, baseline: autodiff Jacobian on the full mesh, empty cache"}
-    row.update(out)
-    rows.append(row)
-    print(row, flush=True)
+    if CASES is None or "silhouettes" in CASES:
+        cache = Path(tempfile.mkdtemp(prefix="jaxhand-ttr-baseline-"))
+        try:
+            out = run_worker("silhouettes_autodiff", cache)
+        finally:
+            shutil.rmtree(cache, ignore_errors=True)
+        row = {"case": "silhouettes, baseline: autodiff Jacobian on the full mesh, empty cache"}
+        row.update(out)
+        rows.append(row)
+        print(row, flush=True)
+    rerun = ""
+    if CASES is not None:  # merge into the previous run's rows
+        old = json.loads((HERE / "results" / "time_to_result.json").read_text())["rows"]
+        new = {r["case"]: r for r in rows}
+        rows = [new.pop(r["case"], r) for r in old] + list(new.values())
+        rerun = f"Rows rerun in this run: {', '.join(CASES)} (the others from the previous full run). "
     notes = (
         "Each row is a fresh subprocess; 'empty cache' points JAXHAND_COMPILATION_CACHE at a new folder, 'warm cache' is a "
         "second process on the same folder. Times [s]: import_s (imports), setup_s (hand, cameras, observations), "
         "first_call_s (the first call: compile or cache load, plus run), warm_call_s (the call again, run only), ready_s "
         "(process start to first result), process_s (the whole subprocess). cache_hits / cache_misses: JAX's "
         "persistent-cache events. Float32 (JAX's default, what a new user gets). "
-        f"{'Quick mode. ' if QUICK else ''}Load average at the end: {os.getloadavg()}."
+        f"{'Quick mode. ' if QUICK else ''}{rerun}Load average at the end: {os.getloadavg()}."
     )
     write_results("time_to_result", ordered(rows), title="Time to first result (issue 15)", notes=notes,
                   extra={"load_average": os.getloadavg(), "quick": QUICK})
