@@ -202,8 +202,6 @@ class KeypointFitConfig(eqx.Module):
     shape: str = eqx.field(static=True)  # "known" | "scale" | "bones"
     estimate_noise2: bool = eqx.field(static=True)
     estimate_noise3: bool = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
-    rounds: int = eqx.field(static=True)
     loss: str | None = eqx.field(static=True, default=None)  # fixes the loss at compile time (else `KeypointFitParams.loss`)
 
 
@@ -218,6 +216,8 @@ class KeypointFitParams(eqx.Module):
     xtol: Float[Array, ""]
     atol: Float[Array, ""]  # [nats] a predicted decrease this small is negligible against the posterior
     loss: Int[Array, ""] = 1  # index into robust.LOSSES (traced: one program for every loss); default Cauchy
+    max_steps: Int[Array, ""] = 30  # steps per round (traced: one program for every count)
+    rounds: Int[Array, ""] = 2  # noise-estimation rounds (with an unknown noise level)
 
 
 class KeypointSolution(eqx.Module):
@@ -823,7 +823,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
 
         def cond(c):
             i, *_, done = c
-            return (i < cfg.max_steps + 1) & ~jnp.all(done)
+            return (i < prm.max_steps + 1) & ~jnp.all(done)
 
         def body(c):
             i, state, ev, trial, step_max, pred, lam, nu, steps, done = c
@@ -864,7 +864,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
 
     ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, state0, sig2_0, sig3_0))
     carry = (state0, ev0, sig2_0, sig3_0, jnp.zeros(b, dtype), jnp.zeros(b, bool))
-    rounds = cfg.rounds if (cfg.estimate_noise2 or cfg.estimate_noise3) else 1
+    rounds = prm.rounds if (cfg.estimate_noise2 or cfg.estimate_noise3) else 1
     # a first round with a wide loss (graduated non-convexity): from the relaxed start a whole
     # finger may lie many noise levels off, and the robust loss would reject it as an outlier
     # (the prior then holds it at its mean); the wide round brings it in. The last round solves

@@ -435,13 +435,13 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
     data, est2, est3 = _keypoint_data(hand, obs, plan, theta0, dtype)
     cfg = KeypointFitConfig(
         root=plan.root, shape=plan.shape, estimate_noise2=est2, estimate_noise3=est3,
-        max_steps=plan.max_steps or KEYPOINT_MAX_STEPS, rounds=plan.noise_rounds,
     )
     a = lambda v: jnp.asarray(v, dtype)
     prm = KeypointFitParams(
         temperature=a(1.0 / plan.kp_prior if plan.kp_prior > 0 else np.inf), loss=jnp.asarray(loss_index(plan.loss)),
         robust_scale=a(plan.robust_scale),
         size_sigma=a(plan.size_sigma), bone_sigma=a(plan.bone_sigma), rtol=a(1e-6), xtol=a(1e-6), atol=a(1e-3),
+        max_steps=jnp.asarray(plan.max_steps or KEYPOINT_MAX_STEPS, jnp.int32), rounds=jnp.asarray(plan.noise_rounds, jnp.int32),
     )
     solve = _solve_keypoints_small if data.init.shape[0] <= SMALL_BATCH else _solve_keypoints_jit
     return solve(hand, data, cfg, prm), data

@@ -1,0 +1,93 @@
+"""Batched keypoint fits: a batch gives each frame the answer of its own fit, and its
+convergence flags are honest (a frame that did not converge, or had nothing to fit, is never
+reported converged)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhand as jh
+from jaxhand import fitting
+from jaxhand.fitting.keypoint_conventions import keypoint_convention
+from jaxhand.fitting.pose_fit import SMALL_BATCH
+
+# one more frame than SMALL_BATCH: the batch runs the optimised program, each frame alone the
+# small-batch one (both compiled once for the module)
+B = SMALL_BATCH + 1
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return jh.default_hand()
+
+
+@pytest.fixture(scope="module")
+def cam(hand):
+    return jh.default_views(hand.posed_vertices(jnp.zeros(25)), n=1, width=256, height=256)[0]
+
+
+@pytest.fixture(scope="module")
+def frames(hand, cam):
+    """B natural postures under sparse flexion inputs, their 21 projected landmarks (B, 21, 2)."""
+    rng = np.random.default_rng(11)
+    tau = rng.uniform(0.0, 0.8, (B, 25)) * (rng.uniform(size=(B, 25)) < 0.3)
+    theta = np.asarray(hand.natural(jnp.asarray(tau)))
+    conv = keypoint_convention("joints21")
+    px = np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(jnp.asarray(theta)), hand.skeleton))[0])
+    return theta, px
+
+
+def _fit(hand, cam, px, **kw):
+    """Frames (B, 21, 2) as (B, 1 view, 21, 2), or one frame (21, 2)."""
+    px = px[:, None] if px.ndim == 3 else px
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21"))
+    return fitting.fit_pose(hand, obs, root="estimate", **kw)
+
+
+@pytest.fixture(scope="module")
+def batch_fit(hand, cam, frames):
+    return _fit(hand, cam, frames[1])
+
+
+def test_batch_equals_frame_by_frame(hand, cam, frames, batch_fit):
+    theta, px = frames
+    assert batch_fit.theta.shape == (B, 25) and batch_fit.converged.shape == (B,)
+    assert np.all(np.asarray(batch_fit.converged))
+    for i in range(B):
+        one = _fit(hand, cam, px[i])
+        assert one.theta.shape == (25,)
+        np.testing.assert_allclose(np.asarray(batch_fit.theta[i]), np.asarray(one.theta), atol=np.radians(0.05))
+        np.testing.assert_allclose(np.asarray(batch_fit.root[i]), np.asarray(one.root), atol=1e-4)
+        assert bool(one.converged) == bool(batch_fit.converged[i])
+    # and the fit recovers the postures (exact landmarks)
+    assert np.degrees(np.mean(np.abs(np.asarray(batch_fit.theta) - theta))) < 1.0
+
+
+def test_converged_frames_are_at_the_optimum(hand, cam, frames, batch_fit):
+    """A frame reported converged does not move when the solver is given many more steps."""
+    longer = _fit(hand, cam, frames[1], max_steps=120)
+    ok = np.asarray(batch_fit.converged)
+    assert ok.any()
+    d = np.degrees(np.max(np.abs(np.asarray(longer.theta) - np.asarray(batch_fit.theta)), axis=-1))
+    assert np.all(d[ok] < 0.1), d
+
+
+def test_too_few_steps_are_not_converged(hand, cam, frames):
+    fit = _fit(hand, cam, frames[1], max_steps=1)
+    assert not np.any(np.asarray(fit.converged))
+    assert any("max_steps" in m for m in fit.issues)
+    assert np.all(np.asarray(fit.n_steps) >= 1)
+
+
+def test_a_frame_without_landmarks_is_not_converged(hand, cam, frames):
+    """One empty frame in a batch: that frame is flagged and not converged, the others fit as before."""
+    _, px = frames
+    vis = np.ones((B, 1, px.shape[1]), bool)
+    vis[3] = False
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px[:, None], cam, convention="joints21", visible=vis))
+    fit = fitting.fit_pose(hand, obs, root="estimate")
+    conv = np.asarray(fit.converged)
+    assert not conv[3] and not bool(fit.frame_consistent[3])
+    assert np.all(conv[np.arange(B) != 3])
+    assert any("no visible keypoint" in m for m in fit.issues)
+    assert np.all(np.isfinite(np.asarray(fit.theta)))
