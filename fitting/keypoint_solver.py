@@ -24,7 +24,12 @@ on the robust objective, its Gauss-Newton matrix from the weights ``ρ'`` of the
 residuals (iterative reweighting inside the solve), Cholesky on the p x p normal equations (p
 at most 56). Jacobians are analytic: a revolute DOF moves an attached point ``q`` by
 ``axis × (q − joint)``, the root rotation by ``ω × (q − wrist)``, the size by ``q − wrist``, a
-bone factor by the bone's vector. All frames run in one program with the frame as a leading
+bone factor by the bone's vector. The normal matrix goes through the 3-D Jacobian: each
+landmark's pixel rows in every view fold into one 3x3 weight ``Σ_c w Pᵀ P`` (P the projection's
+derivative), and each finger's landmarks fill only its own and the global parameters' blocks.
+`max_steps` and the number of rounds are traced (one program for every count); fits of a few
+frames are compiled with XLA's backend optimisation off (`jaxhand.fitting.pose_fit.SMALL_BATCH`).
+All frames run in one program with the frame as a leading
 axis (no ``vmap`` of a solver loop); each stops updating when its own step converges and the
 loop ends when all have. A first round runs with a robust scale `WIDE_SCALE` times wider
 (graduated non-convexity), so that landmarks far from the start are not rejected before the
