@@ -198,7 +198,10 @@ def main() -> None:
     notes = notes_text(rows, rest_deg)
     if ONLY is not None:
         notes += f" Rows rerun in this run: {', '.join(sorted(ONLY))} (the others from the previous full run)."
-    notes += f" Load average at the end: {tuple(round(x, 2) for x in os.getloadavg())}."
+    cache = os.environ.get("JAXHAND_COMPILATION_CACHE")
+    where = "the default compilation cache" if not cache else "JAXHAND_COMPILATION_CACHE=off" if cache == "off" else "its own compilation cache"
+    notes += (f" first_call_s with {where} (an empty cache compiles; entries of an earlier run load instead)."
+              f" Load average at the end: {tuple(round(x, 2) for x in os.getloadavg())}.")
     write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
                   notes=notes)
     print(notes)
