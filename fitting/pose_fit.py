@@ -109,8 +109,8 @@ from .keypoint_solver import KeypointData, KeypointFitConfig, KeypointFitParams,
 from .observations import Observations
 from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
-from .silhouette_solver import stage_hand, stage_max_pairs
-from .silhouette_targets import HARD_SIGMA, calibrated_targets
+from .silhouette_solver import SilhouetteStage, stage_cameras, stage_hand, stage_max_pairs
+from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, pool_masks
 from .solvers import default_solver
 
 __all__ = ["PoseFit", "fit_pose", "RELAXED_INPUT"]
@@ -460,9 +460,35 @@ def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, option
     return sol.value, sol.result, sol.stats["num_steps"], losses
 
 
-def _soft_targets(hand, theta, obs, size, sigma, max_pairs):
+def _stage_data(hand, theta, obs, size, sigma, max_pairs, cams_s, calibrate, dtype) -> SilhouetteStage:
+    """A stage's `SilhouetteStage` on the masks' canvas (`cams_s`: `stage_cameras`)."""
     sil = obs.silhouettes
-    return calibrated_targets(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size, sigma, max_pairs)
+    big_h, big_w = sil.cameras.height, sil.cameras.width
+    if calibrate:
+        v = hand.posed_vertices(theta, obs.root)
+        small = calibrated_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
+    else:
+        small = pool_masks(sil.masks, size)
+    targets = np.zeros(small.shape[:-2] + (big_h, big_w))
+    targets[..., : size[0], : size[1]] = np.asarray(small)
+    active = np.zeros((big_h, big_w))
+    active[: size[0], : size[1]] = 1.0
+    return SilhouetteStage(
+        jnp.asarray(targets, dtype), jnp.asarray(active, dtype), cams_s.intrinsics.astype(dtype), jnp.asarray(sigma, dtype),
+        jnp.asarray(REFERENCE_SIZE / math.sqrt(size[0] * size[1]), dtype),
+    )
+
+
+def _all_stages_pairs(hand, obs, plan, theta) -> int:
+    """The largest pair capacity that the stages need at `theta`: one capacity (one program)
+    for every stage unless the fit moves the hand into needing more."""
+    cams = obs.silhouettes.cameras
+    canvas = (cams.height, cams.width)
+    out = 0
+    for size, sigma in plan.stages:
+        hand_s = stage_hand(hand, cams, size, obs.root, pad=True)
+        out = max(out, stage_max_pairs(hand_s.posed_vertices(theta, obs.root), hand_s.faces, stage_cameras(cams, size), canvas, sigma))
+    return out
 
 
 def _final_theta(y, hand, obs, setup):
@@ -517,20 +543,22 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     total, stage_steps, converged, issues = 0, [], True, []
     result, losses = optx.RESULTS.successful, {}
     prior = jnp.asarray(plan.prior, dtype)
+    pairs = max_pairs
     for size, sigma in plan.stages:
         setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
         targets, hand_s = None, hand
         if obs.silhouettes is not None:
-            # the stage's mesh and pair capacity, and the one-pass silhouette Jacobian (silhouette_solver)
+            # every stage on one canvas, with padded meshes and traced data: one program for all
+            # stages (silhouette_solver), the stage's own mesh, and the one-pass Jacobian
             cams = obs.silhouettes.cameras
-            hand_s = stage_hand(hand, cams, size, obs.root)
+            canvas, cams_s = (cams.height, cams.width), stage_cameras(cams, size)
+            hand_s = stage_hand(hand, cams, size, obs.root, pad=True)
             theta_now = _final_theta(y, hand, obs, setup)
-            pairs = max_pairs
-            if pairs is None:
-                pairs = stage_max_pairs(hand_s.posed_vertices(theta_now, obs.root), hand_s.faces, cams, size, sigma)
-            setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, pairs, options.get("jac", "fwd") == "fwd")
-            if calibrate:
-                targets = _soft_targets(hand_s, theta_now, obs, size, sigma, pairs)
+            if max_pairs is None:  # the largest capacity so far: later stages mostly reuse the program
+                need = stage_max_pairs(hand_s.posed_vertices(theta_now, obs.root), hand_s.faces, cams_s, canvas, sigma)
+                pairs = max(pairs or _all_stages_pairs(hand, obs, plan, theta_now), need)
+            setup = PoseSetup(plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, options.get("jac", "fwd") == "fwd")
+            targets = _stage_data(hand_s, theta_now, obs, size, sigma, pairs, cams_s, calibrate, dtype)
         y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, solver, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)

@@ -27,7 +27,7 @@ from jaxhand.skeleton import N_DOF
 
 from .bounded_angles import bounded_angles, joint_bounds
 from .observations import Observations
-from .silhouette_solver import silhouette_residual
+from .silhouette_solver import SilhouetteStage, silhouette_residual
 from .silhouette_targets import REFERENCE_SIZE, pool_masks
 
 __all__ = [
@@ -118,14 +118,21 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
     if obs.silhouettes is not None:
         s = obs.silhouettes
         h, w = setup.size  # pyright: ignore[reportGeneralTypeIssues]  (stages with silhouettes always carry a size)
+        cams, sigma = s.cameras, setup.sigma
+        if isinstance(targets, SilhouetteStage):  # a stage on the (h, w) canvas, its data traced
+            cams, sigma = eqx.tree_at(lambda c: c.intrinsics, cams, targets.intrinsics), targets.sigma
         if setup.one_pass_jacobian:
             model = (hand, obs, setup)
-            pred = silhouette_residual(y, model, _posed_vertices, hand.faces, s.cameras, (h, w), setup.sigma, setup.max_pairs)
+            pred = silhouette_residual(y, model, _posed_vertices, hand.faces, cams, (h, w), sigma, setup.max_pairs)
         else:
             verts = hand.posed_vertices(theta, root)
-            pred = soft_silhouette(verts, hand.faces, s.cameras, size=(h, w), sigma=setup.sigma, max_pairs=setup.max_pairs)
-        target = (pool_masks(s.masks, (h, w)) if targets is None else targets).astype(pred.dtype)
-        out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (pred - target).reshape(-1)
+            pred = soft_silhouette(verts, hand.faces, cams, size=(h, w), sigma=sigma, max_pairs=setup.max_pairs)
+        if isinstance(targets, SilhouetteStage):
+            scale = jnp.sqrt(s.weight) * targets.scale * targets.active
+            out["silhouette"] = (scale * (pred - targets.targets.astype(pred.dtype))).reshape(-1)
+        else:
+            target = (pool_masks(s.masks, (h, w)) if targets is None else targets).astype(pred.dtype)
+            out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (pred - target).reshape(-1)
     if obs.keypoints_2d is not None or obs.keypoints_3d is not None:
         kin = hand.kinematics(theta, root)
         if obs.keypoints_2d is not None:
@@ -146,7 +153,8 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
 
 def pose_residuals(y, args) -> Float[Array, " n"]:
     """The stacked residual vector of `fit_pose` (``args = (hand, obs, setup, prior, targets)``;
-    `targets`: the stage's (C, h, w) soft targets, or None for the area-averaged masks)."""
+    `targets`: the stage's (C, h, w) soft targets, None for the area-averaged masks, or a
+    `SilhouetteStage` (a stage drawn on a canvas of ``setup.size``, its sigma traced))."""
     hand, obs, setup, prior, targets = args
     terms = residual_terms(y, hand, obs, setup, prior, targets)
     if not terms:

@@ -16,6 +16,13 @@ is one pass of the soft silhouette per free parameter (25). Two things cut it do
   calibrated against its own mesh (`jaxhand.fitting.silhouette_targets`), so the coarse mesh's
   slightly different soft edge is no bias.
 
+**One program for every stage.** A stage's mesh is padded to the full surface's vertex and face
+counts (`padded_surface`: faces ``(0, 0, 0)`` are skipped by the renderer), its image is drawn in
+the top-left corner of a canvas of the masks' full size (`stage_cameras`: the intrinsics of the
+stage on the canvas; `SilhouetteStage` masks the pixels outside it) and its sigma, pixel scale
+and targets are arrays (`SilhouetteStage`): every stage of a fit then runs the same compiled
+solver, only the pair capacity (static; the largest that the stages need) could differ.
+
 Figures (against the autodiff Jacobian on the full mesh): ``benchmarks/results/time_to_result.md``.
 """
 
@@ -36,7 +43,10 @@ from jaxhand.hand import Hand
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
 
-__all__ = ["coarse_surface", "stage_hand", "stage_max_pairs", "silhouette_residual", "CLUSTER_PIXELS"]
+__all__ = [
+    "coarse_surface", "padded_surface", "stage_hand", "stage_cameras", "stage_max_pairs", "SilhouetteStage", "silhouette_residual",
+    "CLUSTER_PIXELS",
+]
 
 CLUSTER_PIXELS = 1.0
 """Grid cell of `stage_hand`'s vertex clustering, in pixels of the stage (at the hand's depth)."""
@@ -77,6 +87,49 @@ def coarse_surface(surface: Surface, cell: float) -> Surface:
     return Surface(jnp.asarray(merged_v, dtype), jnp.asarray(tri, jnp.int32), jnp.asarray(merged_w, dtype))
 
 
+def padded_surface(surface: Surface, n_vertices: int, n_faces: int) -> Surface:
+    """The surface padded to `n_vertices` vertices and `n_faces` faces (at least its own).
+
+    Padding vertices copy vertex 0 (position and weights); padding faces are ``(0, 0, 0)``,
+    which `jaxhand.soft_silhouette` skips: the silhouette is that of the surface, and surfaces
+    of several sizes share one compiled program.
+
+    **Arguments:** `surface`; `n_vertices`, `n_faces` the counts to pad to.
+
+    **Returns:** a `Surface` of those counts.
+    """
+    v, f, w = (np.asarray(a) for a in (surface.vertices, surface.faces, surface.weights))
+    if n_vertices < v.shape[0] or n_faces < f.shape[0]:
+        raise ValueError(f"padded_surface: cannot pad {v.shape[0]} vertices, {f.shape[0]} faces to {n_vertices}, {n_faces}")
+    rows = np.concatenate([np.arange(v.shape[0]), np.zeros(n_vertices - v.shape[0], int)])
+    f = np.concatenate([f, np.zeros((n_faces - f.shape[0], 3), f.dtype)])
+    return Surface(jnp.asarray(v[rows]), jnp.asarray(f), jnp.asarray(w[rows]))
+
+
+def stage_cameras(cameras: Camera, size: tuple[int, int]) -> Camera:
+    """The cameras with the intrinsics of a stage of `size` (h, w) [px] drawn on a canvas of the
+    cameras' own size: the stage's image is the canvas's top-left (h, w) corner."""
+    sx, sy = size[1] / cameras.width, size[0] / cameras.height
+    scale = jnp.asarray([sx, sy, sx, sy], cameras.intrinsics.dtype)
+    return eqx.tree_at(lambda c: c.intrinsics, cameras, cameras.intrinsics * scale)
+
+
+class SilhouetteStage(eqx.Module):
+    """The traced data of one silhouette stage on a canvas of the masks' size (C views, H x W).
+
+    **Fields:** `targets` (C, H, W) in [0, 1] (zero outside the stage's corner); `active`
+    (H, W) 1 on the stage's (h, w) corner, else 0; `intrinsics` (C, 4) the stage's
+    (`stage_cameras`); `sigma` () [px² of the stage]; `scale` () the residual's factor
+    ``REFERENCE_SIZE / sqrt(h w)``.
+    """
+
+    targets: jax.Array
+    active: jax.Array
+    intrinsics: jax.Array
+    sigma: jax.Array
+    scale: jax.Array
+
+
 def _pixel_size(hand: Hand, cameras: Camera, size: tuple[int, int], root) -> float:
     """[m] The smallest footprint of a stage pixel at the hand's mean depth over the views."""
     v = np.asarray(hand.posed_vertices(jnp.zeros(25, hand.surface.vertices.dtype), root), np.float64)
@@ -100,7 +153,7 @@ def _surface_key(surface: Surface, cell: float) -> str:
     return f"{h.hexdigest()}-{cell:.6g}"
 
 
-def stage_hand(hand: Hand, cameras: Camera, size: tuple[int, int], root=None) -> Hand:
+def stage_hand(hand: Hand, cameras: Camera, size: tuple[int, int], root=None, *, pad: bool = False) -> Hand:
     """The hand with the surface a silhouette stage of `size` pixels should use.
 
     Where a stage pixel (at the hand's depth) is coarser than the surface's triangles, the rest
@@ -108,7 +161,8 @@ def stage_hand(hand: Hand, cameras: Camera, size: tuple[int, int], root=None) ->
     a small in-memory cache); otherwise the hand is returned as it is.
 
     **Arguments:** `hand`; `cameras` (the views, batched); `size` (h, w) of the stage [px];
-    `root` the hand's (4, 4) world transform or None.
+    `root` the hand's (4, 4) world transform or None; `pad`: pad the coarse surface to the
+    hand's own counts (`padded_surface`), so that every stage has the same shapes.
     """
     cell = CLUSTER_PIXELS * _pixel_size(hand, cameras, size, root)
     v = np.asarray(hand.surface.vertices)
@@ -127,6 +181,8 @@ def stage_hand(hand: Hand, cameras: Camera, size: tuple[int, int], root=None) ->
             _CACHE[key] = surface
             while len(_CACHE) > 8:
                 _CACHE.popitem(last=False)
+    if pad:
+        surface = padded_surface(surface, hand.surface.vertices.shape[0], hand.faces.shape[0])
     return eqx.tree_at(lambda h: h.surface, hand, surface)
 
 
@@ -135,6 +191,7 @@ def stage_max_pairs(vertices, faces, cameras: Camera, size, sigma: float) -> int
     (`silhouette_pairs_needed`; the stage may move the hand toward the camera), rounded up to
     a power of 2^(1/4) times 1024, so that other postures of a hand mostly reuse one compiled
     stage (the capacity is a static shape)."""
+    sigma = jnp.asarray(sigma, jnp.result_type(vertices))  # traced: one program for every stage
     need = max(silhouette_pairs_needed(vertices, faces, cameras, size=size, sigma=sigma), 1)
     return int(math.ceil(1024 * 2.0 ** (math.ceil(4 * math.log2(max(_PAIRS_MARGIN * need / 1024, 1.0))) / 4)))
 

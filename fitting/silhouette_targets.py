@@ -73,7 +73,7 @@ def edge_profile(soft: np.ndarray, hard: np.ndarray, sigma: float):
     return centres, means
 
 
-def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pairs):
+def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pairs, *, on_canvas: bool = False):
     """Soft targets (..., C, h, w) for masks (..., C, H, W): each target mask's signed distance
     mapped through the edge profile that the soft silhouette of `vertices` (..., V, 3) shows
     around its own hard contour (per image).
@@ -86,9 +86,18 @@ def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pa
     posture; adding the model's own departure from the profile (``soft − profile(sd_model)``)
     removes the fixed pattern of the mesh too, so the residual at the estimate is the profile
     of the target's contour minus that of the model's: exactly zero when they coincide.
+
+    `on_canvas`: `cams` hold the stage's intrinsics on a canvas of their own size
+    (`jaxhand.fitting.silhouette_solver.stage_cameras`); the model is rendered there, with
+    `sigma` traced (one program for every stage), and cropped to `size`.
     """
-    soft, hard = _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs)
-    soft, hard = np.asarray(soft), np.asarray(hard)
+    if on_canvas:
+        canvas = (cams.height, cams.width)
+        soft, hard = _soft_and_hard(vertices, faces, cams, canvas, jnp.asarray(sigma, vertices.dtype), max_pairs)
+        soft, hard = np.asarray(soft)[..., : size[0], : size[1]], np.asarray(hard)[..., : size[0], : size[1]]
+    else:
+        soft, hard = _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs)
+        soft, hard = np.asarray(soft), np.asarray(hard)
     big = np.asarray(masks)
     lead = big.shape[:-2]
     target = np.asarray(pool_masks(jnp.asarray(big.reshape((-1,) + big.shape[-2:])), size)) >= 0.5

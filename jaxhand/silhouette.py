@@ -25,7 +25,9 @@ with a guarded (double ``where``) division, so values and gradients stay finite.
 
 **Degenerate triangles.** A zero-area projected triangle has no inside: it contributes as a
 segment (``D <= 1/2`` on it), as in SoftRas, so the image is continuous when a triangle flattens.
-Zero-length edges are guarded with a double ``where``; values and gradients are finite.
+Zero-length edges are guarded with a double ``where``; values and gradients are finite. A face
+whose three indices are equal, ``(i, i, i)``, is padding (a mesh padded to a fixed face count,
+so that meshes of several sizes share one compiled program) and is skipped.
 
 **How memory stays bounded** (:func:`soft_silhouette`): the image is cut into square tiles of
 ``tile_size`` pixels. Each face's screen bounding box, dilated by ``sqrt(20 sigma)`` pixels
@@ -164,7 +166,8 @@ def _project_faces(vertices, faces, intrinsics, world_to_camera, near, far):
     u = jnp.where(ok, fx * p[:, 0] / z_safe, 0.0) + cx
     v = jnp.where(ok, fy * p[:, 1] / z_safe, 0.0) + cy
     uv = jnp.stack([u, v], axis=-1)
-    return uv[faces], jnp.all(ok[faces], axis=-1)
+    padding = (faces[:, 0] == faces[:, 1]) & (faces[:, 1] == faces[:, 2])  # (i, i, i): no extent, skipped
+    return uv[faces], jnp.all(ok[faces], axis=-1) & ~padding
 
 
 def _edge_data(tri):
@@ -622,7 +625,7 @@ def silhouette_jacobian(
     faces: Int[ArrayLike, "F 3"],
     camera: Camera | Sequence[Camera],
     size: int | tuple[int, int] | None = None,
-    sigma: float = DEFAULT_SIGMA,
+    sigma: float | Float[ArrayLike, ""] = DEFAULT_SIGMA,
     *,
     tile_size: int = DEFAULT_TILE_SIZE,
     max_pairs: int | None = None,
@@ -644,7 +647,8 @@ def silhouette_jacobian(
     - ``vertex_jacobian``: (V, 3, P) their derivatives with respect to P parameters (e.g.
       ``jax.jacfwd(hand.posed_vertices)(theta)``) [m per parameter unit].
     - ``faces``, ``camera``, ``size``, ``sigma``, ``tile_size``, ``max_pairs``: as
-      :func:`soft_silhouette` (``sigma`` a Python float here).
+      :func:`soft_silhouette` (``sigma`` a Python float, static, or a scalar array, traced:
+      then pass ``max_pairs``).
 
     **Returns:** ``(image, jacobian)``: (*views, H, W) and (*views, H, W, P) [per parameter
     unit], in the dtype of the vertices and the camera promoted together.
@@ -655,9 +659,11 @@ def silhouette_jacobian(
     vertex_jacobian = jnp.asarray(vertex_jacobian)
     if vertex_jacobian.ndim != 3 or vertex_jacobian.shape[:2] != vertices.shape:
         raise ValueError(f"vertex_jacobian must have shape (V, 3, P) = {vertices.shape} + (P,), got {vertex_jacobian.shape}")
+    sigma = _check_sigma(sigma)
     if not isinstance(sigma, (int, float, np.floating, np.integer)):
-        raise ValueError(f"sigma must be a Python float [px^2] here, got {type(sigma).__name__}")
-    sigma = float(_check_sigma(sigma))
+        sigma = sigma.astype(vertices.dtype)  # traced: one program for every sigma
+    else:
+        sigma = float(sigma)
     cams, single, height, width, tile_size, max_pairs = _tiling(faces, camera, size, sigma, tile_size, max_pairs)
     dtype = jnp.result_type(vertices.dtype, vertex_jacobian.dtype, cams.intrinsics.dtype)
     if not (isinstance(rtol, (int, float)) and 0 < rtol < 1):

@@ -74,8 +74,8 @@ def test_jacobian_bad_input(scene):
     jac = jax.jacfwd(vertices_of)(jnp.zeros(5), model)
     with pytest.raises(ValueError, match="vertex_jacobian must have shape"):
         silhouette_jacobian(v, jac[:-1], f, cams)
-    with pytest.raises(ValueError, match="sigma must be a Python float"):
-        silhouette_jacobian(v, jac, f, cams, sigma=jnp.asarray(0.5))
+    with pytest.raises(ValueError, match="sigma must be positive"):
+        silhouette_jacobian(v, jac, f, cams, sigma=jnp.asarray(-0.5))
     with pytest.raises(ValueError, match="rtol must be a float"):
         silhouette_jacobian(v, jac, f, cams, rtol=2.0)
     with pytest.raises(ValueError, match="one mesh"):
