@@ -240,13 +240,13 @@ def worker_silhouettes(out):
 
 def worker_silhouettes_autodiff(out):
     """The baseline: the same fits with the stages' Jacobian by JAX's forward mode through
-    `soft_silhouette` (one pass per parameter) on the full mesh with the default pair capacity,
-    as `fit_pose` did before `jaxhand.fitting.silhouette_solver` (its choices switched off here)."""
+    `soft_silhouette` (one pass per parameter) on the full mesh, as `fit_pose` did before
+    `jaxhand.fitting.silhouette_solver` (its coarse meshes and one-pass Jacobian switched off
+    here; the stages share one program and a measured pair capacity, as `fit_pose` now does)."""
     from jaxhand.fitting import pose_fit
     from jaxhand.fitting.pose_residuals import PoseSetup
 
     pose_fit.stage_hand = lambda hand, *args, **kwargs: hand
-    pose_fit.stage_max_pairs = lambda *args, **kwargs: None  # soft_silhouette's default capacity
     pose_fit.PoseSetup = lambda parametrisation, free, size, sigma, max_pairs, one_pass=False: PoseSetup(
         parametrisation, free, size, sigma, max_pairs, False
     )

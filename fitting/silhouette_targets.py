@@ -11,6 +11,7 @@ to a coarser stage.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -37,6 +38,12 @@ def pool_masks(masks, size):
 
 @cacheable_jit
 def _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs):
+    if max_pairs is not None:
+        # one kernel for both images (a loop of two over sigma): half the program to compile; the
+        # sharp image needs fewer pairs than the soft one
+        sigmas = jnp.stack([jnp.asarray(sigma, vertices.dtype), jnp.asarray(HARD_SIGMA, vertices.dtype)])
+        both = jax.lax.map(lambda s: soft_silhouette(vertices, faces, cams, size=size, sigma=s, max_pairs=max_pairs), sigmas)
+        return both[0], both[1] >= 0.5
     soft = soft_silhouette(vertices, faces, cams, size=size, sigma=sigma, max_pairs=max_pairs)
     hard = soft_silhouette(vertices, faces, cams, size=size, sigma=HARD_SIGMA) >= 0.5
     return soft, hard
