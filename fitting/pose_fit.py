@@ -110,7 +110,7 @@ from .observations import Observations
 from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
 from .silhouette_solver import SilhouetteStage, stage_cameras, stage_hand, stage_max_pairs
-from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, pool_masks
+from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, model_silhouettes, pool_masks
 from .solvers import default_solver
 
 __all__ = ["PoseFit", "fit_pose", "RELAXED_INPUT"]
@@ -574,7 +574,7 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
         converged &= ok
         if not ok:
             issues.append(f"solver stage {size} px, sigma {sigma}: {optx.RESULTS[result]} after {int(steps)} steps")
-    return y, result, total, tuple(stage_steps), converged, issues, losses
+    return y, result, total, tuple(stage_steps), converged, issues, losses, pairs
 
 
 # ------------------------------------------------------------------------------------------
@@ -660,10 +660,21 @@ def _keypoint_report(obs: Observations, plan: _Plan, kp: KeypointSolution, data:
     return ok, supported, msgs, rms_px, rms_mm
 
 
-def _iou(hand, theta, obs):
+def _iou(hand, theta, obs, sigma, pairs):
+    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask, through the program
+    of the stages' calibrated targets (the last stage's `sigma` and pair capacity `pairs`):
+    nothing more to compile."""
     sil = obs.silhouettes
     size = (sil.cameras.height, sil.cameras.width)
-    return _iou_jit(hand.posed_vertices(theta, obs.root), hand.faces, sil.cameras, sil.masks, size)
+    v = hand.posed_vertices(theta, obs.root)
+    if pairs is None:
+        return _iou_jit(v, hand.faces, sil.cameras, sil.masks, size)
+    cams = stage_cameras(sil.cameras, size)
+    pairs = max(pairs, stage_max_pairs(v, hand.faces, cams, size, sigma))  # the last stage's mesh may be coarser
+    _, pred = model_silhouettes(v, hand.faces, cams, size, sigma, pairs, on_canvas=True)
+    target = np.asarray(sil.masks) >= 0.5
+    inter, union = np.sum(pred & target, axis=(-2, -1)), np.sum(pred | target, axis=(-2, -1))
+    return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
 
 
 @eqx.filter_jit
@@ -677,8 +688,8 @@ def _iou_jit(vertices, faces, cams, masks, size):
     return jnp.where(union > 0, inter / jnp.maximum(union, 1), jnp.nan)
 
 
-def _silhouette_report(hand, theta, obs, issues_pre):
-    iou = _iou(hand, theta, obs)
+def _silhouette_report(hand, theta, obs, issues_pre, plan, pairs):
+    iou = _iou(hand, theta, obs, plan.stages[-1][1], pairs)
     out = []
     for k, value in enumerate(np.asarray(iou)):
         if np.isfinite(value) and value < IOU_THRESHOLD and not any(m.startswith(f"silhouette view {k}:") for m in issues_pre):
@@ -903,7 +914,9 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     if obs.silhouettes is not None:
         out.issues += _silhouette_precheck(stage_hand, stage_obs, _final_theta(y, stage_hand, stage_obs, setup))
     if plan.free:
-        y, result, steps, out.stage_steps, ok, s_issues, out.losses = _solve_stages(stage_hand, stage_obs, plan, y, dtype=dtype, **solve)
+        y, result, steps, out.stage_steps, ok, s_issues, out.losses, pairs = _solve_stages(
+            stage_hand, stage_obs, plan, y, dtype=dtype, **solve
+        )
         out.solver_issues += s_issues
         out.result = result
     else:
@@ -918,7 +931,7 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     out.converged = out.converged & ok & out.supported
     out.root = stage_obs.root
     if obs.silhouettes is not None:
-        out.iou, sil_issues = _silhouette_report(stage_hand, out.theta, stage_obs, out.issues)
+        out.iou, sil_issues = _silhouette_report(stage_hand, out.theta, stage_obs, out.issues, plan, pairs)
         out.issues += sil_issues
     if plan.keypoints:
         rms_px, rms_mm, msgs = _stage_keypoint_check(stage_hand, out.theta, stage_obs)

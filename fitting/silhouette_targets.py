@@ -19,7 +19,7 @@ from jaxhand.camera import Camera
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.silhouette import soft_silhouette
 
-__all__ = ["REFERENCE_SIZE", "HARD_SIGMA", "pool_masks", "signed_distance", "edge_profile", "calibrated_targets"]
+__all__ = ["REFERENCE_SIZE", "HARD_SIGMA", "pool_masks", "model_silhouettes", "signed_distance", "edge_profile", "calibrated_targets"]
 
 REFERENCE_SIZE = 64.0
 """Silhouette residuals are scaled to pixels of an image this many pixels on a side."""
@@ -47,6 +47,19 @@ def _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs):
     soft = soft_silhouette(vertices, faces, cams, size=size, sigma=sigma, max_pairs=max_pairs)
     hard = soft_silhouette(vertices, faces, cams, size=size, sigma=HARD_SIGMA) >= 0.5
     return soft, hard
+
+
+def model_silhouettes(vertices, faces, cams: Camera, size, sigma, max_pairs, *, on_canvas: bool = False):
+    """The model's soft silhouettes at `sigma` and its hard ones (``HARD_SIGMA``, >= 0.5), as
+    NumPy arrays (..., C, h, w) for `size` (h, w); with `on_canvas`, `cams` hold a stage's
+    intrinsics on a canvas of their own size (`jaxhand.fitting.silhouette_solver.stage_cameras`),
+    the images are rendered there with `sigma` traced (one program for every stage) and cropped."""
+    if on_canvas:
+        canvas = (cams.height, cams.width)
+        soft, hard = _soft_and_hard(vertices, faces, cams, canvas, jnp.asarray(sigma, vertices.dtype), max_pairs)
+        return np.asarray(soft)[..., : size[0], : size[1]], np.asarray(hard)[..., : size[0], : size[1]]
+    soft, hard = _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs)
+    return np.asarray(soft), np.asarray(hard)
 
 
 _PROFILE_BINS = np.arange(-6.0, 6.0 + 1e-9, 0.25)  # signed distance bins [px]
@@ -98,13 +111,7 @@ def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pa
     (`jaxhand.fitting.silhouette_solver.stage_cameras`); the model is rendered there, with
     `sigma` traced (one program for every stage), and cropped to `size`.
     """
-    if on_canvas:
-        canvas = (cams.height, cams.width)
-        soft, hard = _soft_and_hard(vertices, faces, cams, canvas, jnp.asarray(sigma, vertices.dtype), max_pairs)
-        soft, hard = np.asarray(soft)[..., : size[0], : size[1]], np.asarray(hard)[..., : size[0], : size[1]]
-    else:
-        soft, hard = _soft_and_hard(vertices, faces, cams, size, sigma, max_pairs)
-        soft, hard = np.asarray(soft), np.asarray(hard)
+    soft, hard = model_silhouettes(vertices, faces, cams, size, sigma, max_pairs, on_canvas=on_canvas)
     big = np.asarray(masks)
     lead = big.shape[:-2]
     target = np.asarray(pool_masks(jnp.asarray(big.reshape((-1,) + big.shape[-2:])), size)) >= 0.5
