@@ -30,11 +30,14 @@ Cases:
   MediaPipe's own detection time per frame (`jaxhand.fitting.detect_landmarks`) where
   ``mediapipe`` imports (the ``detect`` extra).
 - ``cli``: ``jaxhand --help`` and each subcommand's ``--help`` (a fresh process each).
+- ``silhouette_options``: the silhouette fit with each of `SILHOUETTE_OPTIONS` (prior weight,
+  steps a stage, schedule) in one process: warm time, steps, time per step and errors.
 
 Run: ``python benchmarks/time_to_result.py [--quick] [--cases keypoints,batched]`` (writes
 benchmarks/results/time_to_result.json and .md). ``--quick``: 64 px silhouettes, 4 steps a
-stage, 256 frames. ``--cases``: only those cases (``cli`` for the command-line rows), their rows
-merged into the results file.
+stage, 256 frames. ``--cases``: only those cases (``cli`` for the command-line rows;
+``silhouettes`` includes its autodiff baseline; ``silhouette_options``), their rows merged into
+the results file.
 """
 
 from __future__ import annotations
@@ -238,6 +241,64 @@ def worker_silhouettes(out):
     out.update(events)
 
 
+# The options of the silhouette fit (issue 15's table): (label, fit_pose keywords); 15 steps a
+# stage unless given. One process: each option's first fit compiles where its static shapes are
+# new, its second (the other posture) is timed warm.
+SILHOUETTE_OPTIONS = (
+    ("default: sigmas (32, 1), (64, 0.5), (128, 0.25), prior 3.75 (noise 0.61), 15 steps a stage", {}),
+    ("prior 2.5 (noise 0.5)", {"prior": 2.5}),
+    ("prior 5 (noise 0.71)", {"prior": 5.0}),
+    ("sigmas (32, 2), (64, 1), (128, 0.25), prior 2.5 (the earlier default)", {"schedule": ((32, 2.0), (64, 1.0), (128, 0.25)), "prior": 2.5}),
+    ("sigmas (32, 2), (64, 1), (128, 0.25)", {"schedule": ((32, 2.0), (64, 1.0), (128, 0.25))}),
+    ("final sigma 0.1", {"schedule": ((32, 1.0), (64, 0.5), (128, 0.1))}),
+    ("20 steps a stage", {"max_steps": 20}),
+    ("10 steps a stage", {"max_steps": 10}),
+)
+
+
+def worker_silhouette_options(out):
+    """`fit_pose` from 3 silhouettes at 128 px with each of `SILHOUETTE_OPTIONS`: steps, warm time
+    per step, angle and vertex errors (mean over the two postures)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import jax
+    import numpy as np
+
+    import jaxhand as jh
+    from jaxhand import fitting
+    from jaxhand.render.rasterizer import Renderer
+
+    size = 64 if QUICK else 128
+    hand = jh.default_hand()
+    faces = np.asarray(hand.faces)
+    cams = jh.default_views(hand.posed_vertices(np.zeros(25, np.float32)), n=3, width=size, height=size)
+    truths = [_random_posture(hand, 100 + p) for p in range(2)]
+    with Renderer(size, size) as r:
+        masks = [r.silhouette(np.asarray(hand.posed_vertices(t)), faces, cams) for t in truths]
+    rows = []
+    for label, kw in SILHOUETTE_OPTIONS:
+        kw = dict(kw)
+        kw.setdefault("max_steps", 4 if QUICK else 15)
+        if QUICK and "schedule" in kw:
+            kw["schedule"] = tuple((h // 2, sg) for h, sg in kw["schedule"])
+        times, degs, mms, steps = [], [], [], []
+        for m, truth in zip(masks, truths):
+            obs = fitting.Observations(silhouettes=fitting.SilhouetteObs(m, cams))
+            t = time.perf_counter()
+            fit = jax.block_until_ready(fitting.fit_pose(hand, obs, parametrisation="inputs", **kw))
+            times.append(time.perf_counter() - t)
+            steps.append(int(fit.n_steps))
+            degs.append(float(np.degrees(np.mean(np.abs(np.asarray(fit.theta) - truth)))))
+            d = np.asarray(hand.posed_vertices(fit.theta)) - np.asarray(hand.posed_vertices(truth))
+            mms.append(float(1e3 * np.mean(np.linalg.norm(d, axis=-1))))
+        rows.append({
+            "case": f"silhouettes option: {label}", "warm_call_s": times[1], "steps_warm": steps[1],
+            "warm_s_per_step": times[1] / max(steps[1], 1), "angle_error_deg": float(np.mean(degs)),
+            "vertex_error_mm": float(np.mean(mms)), "angle_error_deg_per_posture": [round(d, 2) for d in degs], "size_px": size,
+        })
+        print(rows[-1], flush=True)
+    out["rows"] = rows
+
+
 def worker_silhouettes_autodiff(out):
     """The baseline: the same fits with the stages' Jacobian by JAX's forward mode through
     `soft_silhouette` (one pass per parameter) on the full mesh, as `fit_pose` did before
@@ -323,6 +384,7 @@ WORKERS = {
     "editor": worker_editor,
     "silhouettes": worker_silhouettes,
     "silhouettes_autodiff": worker_silhouettes_autodiff,
+    "silhouette_options": worker_silhouette_options,
     "batched": worker_batched,
 }
 
@@ -415,6 +477,12 @@ def main() -> None:
         row.update(out)
         rows.append(row)
         print(row, flush=True)
+    if CASES is None or "silhouette_options" in CASES:
+        cache = Path(tempfile.mkdtemp(prefix="jaxhand-ttr-options-"))
+        try:
+            rows += run_worker("silhouette_options", cache)["rows"]
+        finally:
+            shutil.rmtree(cache, ignore_errors=True)
     rerun = ""
     if CASES is not None:  # merge into the previous run's rows
         old = json.loads((HERE / "results" / "time_to_result.json").read_text())["rows"]

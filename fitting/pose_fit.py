@@ -63,7 +63,7 @@ solver).
   ``exp(−E(θ)/T)``). Keypoint fits ("angles") weigh it ``1 / T``; other "inputs" fits 1e-3.
 - silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel (`soft_silhouette` against the
   target mask at the stage's resolution): the mismatched area in pixels of a 64 x 64 image;
-  coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 2.0), (64, 1.0), (H, 0.25)``
+  coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 1.0), (64, 0.5), (H, 0.25)``
   for H = 128 masks (the stages below H that divide it, then H with sigma 0.25, or 0.5 below 128).
 - With keypoints too, the keypoint fit runs first (it places the root and size and estimates the
   noise levels and the robust weights), then the stages refine the angles with everything held.
@@ -315,7 +315,7 @@ def _resolve_schedule(schedule, obs: Observations):
         return [(None, 1.0)]
     big_h, big_w = obs.silhouettes.cameras.height, obs.silhouettes.cameras.width
     if schedule is None or schedule == "auto":
-        coarse = [(h, sg) for h, sg in ((32, 2.0), (64, 1.0)) if h < big_h and big_h % h == 0 and (big_w * h) % big_h == 0]
+        coarse = [(h, sg) for h, sg in ((32, 1.0), (64, 0.5)) if h < big_h and big_h % h == 0 and (big_w * h) % big_h == 0]
         coarse = [(h, sg) for h, sg in coarse if big_w % (big_w * h // big_h) == 0]
         schedule = coarse + [(big_h, 0.25 if big_h >= 128 else 0.5)]
     out = []

@@ -44,12 +44,15 @@ finger joints", J Hand Surg Eur 40(4): 19-71, 23-87 and 10-64 degrees over 90% o
 MCP, PIP and DIP)."""
 
 
-SILHOUETTE_NOISE = 0.5
+SILHOUETTE_NOISE = math.sqrt(1.5) / 2
 """The noise σ of one silhouette residual (coverage of a 64 x 64 px pixel; `fit_pose` scales
 finer stages to that area): the hard target's edge pixels differ from the model's smooth
-coverage by up to 1, about 0.5 on average. Silhouette-only fits weigh the prior ``σ² / T``, the
-posterior; a weight of 1e-3, tuned for the hand-set energy, let the calibrated prior's soft
-springs drift (benchmarks/results/pose_fit.md)."""
+coverage by anything from 0 to 1 (RMS 1/√3 ≈ 0.58 if uniform), and neighbouring edge pixels err
+together. Silhouette-only fits weigh the prior ``σ² / T``, the posterior. σ = √1.5 / 2 (weight
+1.5 times that of σ = 0.5) gave the smallest angle error of the weights tried
+(benchmarks/results/time_to_result.md, the silhouette options); a weight of 1e-3, tuned for
+the hand-set energy, let the calibrated prior's soft springs drift
+(benchmarks/results/pose_fit.md)."""
 
 
 def prior_temperature() -> float:
