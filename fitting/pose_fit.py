@@ -455,15 +455,7 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
     args = (hand, obs, setup, prior, targets)
     sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)
-    f_info = getattr(sol.state, "f_info", None)
-    if isinstance(getattr(f_info, "residual", None), jax.Array):
-        # Gauss-Newton-type solvers keep the residual at the accepted point (sol.value): split it
-        # by the terms' sizes instead of evaluating the residual (a second silhouette program) again
-        shapes = jax.eval_shape(residual_terms, sol.value, hand, obs, setup, prior, targets)
-        ends = np.cumsum([v.shape[0] for v in shapes.values()])
-        terms = dict(zip(shapes, jnp.split(f_info.residual, ends[:-1])))
-    else:
-        terms = residual_terms(sol.value, hand, obs, setup, prior, targets)
+    terms = residual_terms(sol.value, hand, obs, setup, prior, targets)
     losses = {k: 0.5 * jnp.sum(v**2) for k, v in terms.items()}
     return sol.value, sol.result, sol.stats["num_steps"], losses
 
@@ -920,7 +912,7 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
         out.solver_issues += s_issues
         out.result = result
     else:
-        steps, ok = 0, True
+        steps, ok, pairs = 0, True, None
         terms = residual_terms(y, stage_hand, stage_obs, setup, jnp.asarray(plan.prior, dtype))
         out.losses = {k: 0.5 * jnp.sum(v**2) for k, v in terms.items()}
     out.theta = _final_theta(y, stage_hand, stage_obs, setup)
