@@ -494,7 +494,9 @@ def main() -> None:
         "second process on the same folder. Times [s]: import_s (imports), setup_s (hand, cameras, observations), "
         "first_call_s (the first call: compile or cache load, plus run), warm_call_s (the call again, run only), ready_s "
         "(process start to first result), process_s (the whole subprocess). cache_hits / cache_misses: JAX's "
-        "persistent-cache events. Float32 (JAX's default, what a new user gets). "
+        "persistent-cache events. Float32 (JAX's default, what a new user gets). 'silhouettes option' rows: one process "
+        "(cache empty at its start), each option's fit of the second posture timed (warm where the option's programs "
+        "exist already), errors the mean over both postures (angle_error_deg_per_posture). "
         f"{'Quick mode. ' if QUICK else ''}{rerun}Load average at the end: {os.getloadavg()}."
     )
     write_results("time_to_result", ordered(rows), title="Time to first result (issue 15)", notes=notes,
