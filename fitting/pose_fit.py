@@ -666,7 +666,7 @@ def _iou(hand, theta, obs, sigma, pairs):
     _, pred = model_silhouettes(v, hand.faces, cams, size, sigma, pairs, on_canvas=True)
     target = np.asarray(sil.masks) >= 0.5
     inter, union = np.sum(pred & target, axis=(-2, -1)), np.sum(pred | target, axis=(-2, -1))
-    return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+    return jnp.asarray(np.where(union > 0, inter / np.maximum(union, 1), np.nan), v.dtype)
 
 
 @eqx.filter_jit
