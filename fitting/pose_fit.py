@@ -22,7 +22,7 @@ residuals), so
     ½ Σ_l ρ(c_l |e_l|² / σ_l²)  +  E(θ) / T  [+ ½ (log s / σ_s)²  + ½ Σ_b (log b_b / σ_b)²]
 
 is the negative log posterior of the posture under the Gaussian prior ``exp(−E(θ)/T)`` (``E`` =
-`jaxhand.total_energy` at τ̂ = 0, T the prior's temperature) and landmark noise that is Gaussian
+`jaxhand.dynamics.total_energy` at τ̂ = 0, T the prior's temperature) and landmark noise that is Gaussian
 for ``ρ(s) = s`` and heavier-tailed for the robust losses (`jaxhand.fitting.robust`; default
 Cauchy, so that a few wrong landmarks cannot bend the hand), ``c_l`` the landmark's
 confidence. The minimiser is the maximum a posteriori posture. Its solver is

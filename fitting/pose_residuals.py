@@ -110,7 +110,7 @@ def _prior_residual(y, theta, hand, setup, prior):
     # springs (stiffnesses a hundred times apart) would make meaningless
     dyn = hand.dynamics
     big = theta @ dyn.coupling.T - dyn.offset
-    # E(θ) = ½|√K (θ − θ₀)|² + ½|√W (Aθ − c)|² (`jaxhand.total_energy` at τ̂ = 0)
+    # E(θ) = ½|√K (θ − θ₀)|² + ½|√W (Aθ − c)|² (`jaxhand.dynamics.total_energy` at τ̂ = 0)
     return jnp.sqrt(prior) * jnp.concatenate([jnp.sqrt(dyn.stiffness) * (theta - dyn.rest), jnp.sqrt(dyn.gains) * big])
 
 

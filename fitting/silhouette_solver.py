@@ -62,7 +62,7 @@ def coarse_surface(surface: Surface, cell: float) -> Surface:
     (every triangle's area is spanned by its neighbours' merged vertices), the outline moves by
     at most about a cell.
 
-    **Arguments:** `surface` (a `jaxhand.Surface`); `cell` [m] > 0.
+    **Arguments:** `surface` (a `jaxhand.surface.Surface`); `cell` [m] > 0.
 
     **Returns:** a `Surface` of the same dtype with fewer vertices and triangles.
     """

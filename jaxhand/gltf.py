@@ -64,7 +64,7 @@ WEBXR_JOINT_NAMES: tuple[str, ...] = ("wrist",) + tuple(
     ]
     for part in parts
 )
-"""The 25 WebXR hand joints, in the order of `jaxhand.Kinematics.keypoints`."""
+"""The 25 WebXR hand joints, in the order of `jaxhand.kinematics.Kinematics.keypoints`."""
 
 _GLB_MAGIC = 0x46546C67  # b"glTF"
 _CHUNK_JSON = 0x4E4F534A

@@ -4,7 +4,7 @@ These work on NumPy arrays in float32, as the GPU does, and serve the per-frame 
 :class:`~jaxhand.render.Renderer`: **unnormalised**, area-weighted vertex normals (the shader
 normalises them), the vertex-face incidence they are summed with, whether a mesh is closed and
 consistently oriented (which decides back-face culling), and bone pairs from a parent list.
-For unit vertex normals in JAX (differentiable) use :func:`jaxhand.vertex_normals`.
+For unit vertex normals in JAX (differentiable) use :func:`jaxhand.surface.vertex_normals`.
 """
 
 from __future__ import annotations
