@@ -330,23 +330,35 @@ _BATCH_SCRIPT = textwrap.dedent(
         mask, values = rng.random((30, 25)) < 0.3, rng.uniform(-0.2, 1.0, (30, 25))
         theta = complete_posture(s, jnp.asarray(mask), jnp.asarray(values))
         driven.append(PostureData(None, theta, known_mask=jnp.asarray(mask), known_values=jnp.asarray(values)))
-    k = {}
     full = os.environ.get("BATCH_GRID") == "full"
-    meshes = ((4, known), (2, known), (4, driven)) if full else ((2, known), (2, driven))
+    if not full:
+        # 3 subjects on 2 devices (an uneven count: it hung too), known inputs and driven angles:
+        # each subject's result equals its own fit_dynamics (so it depends neither on the other
+        # subjects of its round nor on the padding)
+        for datas in (known, driven):
+            out = fit_dynamics_batch([ref] * 3, datas[:3], devices=jax.devices()[:2], max_steps=60)
+            assert out.loss.shape == (3,) and bool(np.all(np.asarray(out.converged))), out.status
+            print("driven" if datas is driven else "inputs", 2, "devices", 3, "subjects:", out.status, flush=True)
+            for i in range(3):
+                one = fit_dynamics(ref, datas[i], max_steps=60)
+                assert one.status == "converged"
+                np.testing.assert_allclose(np.asarray(out.dynamics.stiffness[i]), np.asarray(one.dynamics.stiffness), rtol=1e-7)
+        print("ok")
+        raise SystemExit
+    k = {}
+    meshes = ((4, known), (2, known), (4, driven))
     for nd, datas in meshes:
-        for s in (nd, 2 * nd, nd + 1) if full else (nd, nd + 1):  # 1, 2 and an uneven count of subjects per device
+        for s in (nd, 2 * nd, nd + 1):  # 1, 2 and an uneven count of subjects per device
             out = fit_dynamics_batch([ref] * s, datas[:s], devices=jax.devices()[:nd], max_steps=60)
             assert out.loss.shape == (s,) and bool(np.all(np.asarray(out.converged))), out.status
             k[datas is driven, nd, s] = np.asarray(out.dynamics.stiffness)
             print("driven" if datas is driven else "inputs", nd, "devices", s, "subjects:", out.status, flush=True)
     # a subject's fit depends neither on the others in its round, nor on the padding, nor on the mesh
-    for d, nd in ((False, 4), (False, 2), (True, 4)) if full else ((False, 2), (True, 2)):
+    for d, nd in ((False, 4), (False, 2), (True, 4)):
         np.testing.assert_allclose(k[d, nd, nd + 1][:nd], k[d, nd, nd], rtol=1e-7)
-        if full:
-            np.testing.assert_allclose(k[d, nd, 2 * nd][:nd], k[d, nd, nd], rtol=1e-7)
-            np.testing.assert_allclose(k[d, nd, nd + 1][nd], k[d, nd, 2 * nd][nd], rtol=1e-7)
-    if full:
-        np.testing.assert_allclose(k[False, 2, 4], k[False, 4, 4], rtol=1e-7)
+        np.testing.assert_allclose(k[d, nd, 2 * nd][:nd], k[d, nd, nd], rtol=1e-7)
+        np.testing.assert_allclose(k[d, nd, nd + 1][nd], k[d, nd, 2 * nd][nd], rtol=1e-7)
+    np.testing.assert_allclose(k[False, 2, 4], k[False, 4, 4], rtol=1e-7)
     # and equals the subject's own fit_dynamics
     one = fit_dynamics(ref, known[2], max_steps=60)
     assert one.status == "converged"
@@ -363,8 +375,8 @@ def test_batch_over_more_subjects_than_devices_finishes(grid):
     count of subjects per device on meshes of 4 and 2 virtual devices (known inputs; driven
     angles, which hung even at one subject per device), in a fresh process with its own device
     count and a timeout, so that a hang fails the test. Each subject's result equals its own
-    `fit_dynamics`. The default run checks 2 and 3 subjects on 2 devices (the uneven count hung
-    too); the slow set the whole grid."""
+    `fit_dynamics`. The default run checks 3 subjects on 2 devices (the uneven count hung too),
+    each against its own `fit_dynamics`; the slow set the whole grid."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BATCH_GRID": grid}
     proc = subprocess.run([sys.executable, "-c", _BATCH_SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]

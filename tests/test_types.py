@@ -1,8 +1,16 @@
 """The tree passes the static type checker configured in pyproject.toml ([tool.pyright]): no
 possibly-unbound names, calls with the wrong number of arguments, wrong return types, invalid
 annotations or unresolved imports. The rules that are only noise for JAX code are turned off
-there, each with its reason."""
+there, each with its reason.
 
+pyright takes about 45 s of CPU, a sixth of the default run: a clean report is remembered under
+the digest of everything it read (the checked tree and the links of typings/, pyproject.toml,
+the interpreter and the version of every installed distribution, pyright's among them), so an
+unchanged tree is not checked twice; any edit to those inputs checks it again.
+``JAXHAND_PYRIGHT_RECHECK=1`` checks regardless."""
+
+import hashlib
+import importlib.metadata
 import importlib.util
 import json
 import os
@@ -45,7 +53,30 @@ def test_pyright_sees_the_installed_layout():
         assert link.resolve() == want[name].resolve(), f"typings/jaxhand/{name} points to {os.readlink(link)}"
 
 
+def _inputs_digest() -> str:
+    """The digest of every input of the check (see the module docstring)."""
+    h = hashlib.sha256(sys.version.encode())
+    dists = sorted(f"{d.metadata['Name']}=={d.version}" for d in importlib.metadata.distributions())
+    h.update("\n".join(dists).encode())
+    h.update((ROOT / "pyproject.toml").read_bytes())
+    for link in sorted(MIRROR.iterdir()):
+        h.update(f"{link.name}->{os.readlink(link) if link.is_symlink() else 'not a link'}".encode())
+    for folder in ("jaxhand", "fitting", "render"):
+        for path in sorted(p for p in (ROOT / folder).rglob("*") if p.suffix in (".py", ".pyi") and p.is_file()):
+            h.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _clean_marker() -> Path:
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("jaxhand")) / "pyright-clean" / _inputs_digest()
+
+
 def test_pyright_is_clean():
+    marker = _clean_marker()
+    if marker.exists() and os.environ.get("JAXHAND_PYRIGHT_RECHECK") != "1":
+        return  # this very tree, config and environment were checked clean before
     try:
         probe = _pyright("--version", timeout=300)
     except subprocess.TimeoutExpired:
@@ -65,3 +96,8 @@ def test_pyright_is_clean():
     ]
     assert report["summary"]["filesAnalyzed"] > 50, report["summary"]  # the whole tree, not a stray config
     assert not errors, f"{len(errors)} pyright errors:\n" + "\n".join(lines)
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps(report["summary"]))
+    except OSError:
+        pass  # nothing remembered: the next run checks again
