@@ -3,11 +3,11 @@
 import os
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 import jaxhand.hand as hand_mod
 from jaxhand.equilibrium import complete_posture, natural_posture
@@ -69,15 +69,59 @@ def test_root_moves_the_whole_hand_rigidly(glb_hand):
     np.testing.assert_allclose(np.asarray(nr), np.asarray(n) @ root[:3, :3].T, atol=1e-10)
 
 
-@pytest.mark.parametrize("at_zero", [True, False])
-def test_pose_gradient_wrt_theta(small_hand, at_zero):
-    theta = jnp.zeros(25) if at_zero else _theta(3)
-    check_grads(jax.jit(lambda t: _pose(small_hand, t)), (theta,), order=1, modes=("fwd", "rev"), eps=1e-6)
+_EPS = 1e-6
+
+
+@eqx.filter_jit
+def _derivatives(f, x, v, u):
+    """J v (forward mode), central differences along v, and Jᵀu (reverse mode) of f at x."""
+    _, jv = jax.jvp(f, (x,), (v,))
+    fd = jax.tree.map(lambda a, b: (a - b) / (2 * _EPS), f(x + _EPS * v), f(x - _EPS * v))
+    _, pullback = jax.vjp(f, x)
+    return jv, fd, pullback(u)[0]
+
+
+def _check_derivatives(f, x, seed):
+    """Random-direction checks in float64 (optimistix's style): J v against central differences
+    and <u, J v> against <Jᵀu, v>, in two directions; one compilation per `f`."""
+    rng = np.random.default_rng(seed)
+    out = jax.eval_shape(f, x)
+    for _ in range(2):
+        v = jnp.asarray(rng.normal(size=x.shape))
+        u = jax.tree.map(lambda o: jnp.asarray(rng.normal(size=o.shape)), out)
+        jv, fd, ju = _derivatives(f, x, v, u)
+        for a, b in zip(jax.tree.leaves(jv), jax.tree.leaves(fd)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+        lhs = sum(float(jnp.vdot(a, b)) for a, b in zip(jax.tree.leaves(u), jax.tree.leaves(jv)))
+        np.testing.assert_allclose(lhs, float(jnp.vdot(ju, v)), rtol=1e-9)
+
+
+class _PoseOf(eqx.Module):
+    """h.pose as a function of θ alone (a Module, so one compilation serves both points)."""
+
+    hand: Hand
+
+    def __call__(self, theta):
+        return self.hand.pose(theta)
+
+
+class _VerticesOfRoot(eqx.Module):
+    hand: Hand
+    theta: jax.Array
+
+    def __call__(self, root):
+        return self.hand.posed_vertices(self.theta, root)
+
+
+def test_pose_gradient_wrt_theta(small_hand):
+    """At θ = 0 and at a generic posture (vertices and normals)."""
+    for seed, theta in ((0, jnp.zeros(25)), (1, _theta(3))):
+        _check_derivatives(_PoseOf(small_hand), theta, seed)
 
 
 def test_pose_gradient_wrt_root(small_hand):
     root = jnp.eye(4).at[:3, 3].set(jnp.array([0.01, 0.02, -0.03]))
-    check_grads(jax.jit(lambda r: small_hand.posed_vertices(_theta(4), r)), (root,), order=1, modes=("rev",), eps=1e-6)
+    _check_derivatives(_VerticesOfRoot(small_hand, _theta(4)), root, 2)
 
 
 def test_natural_and_complete_delegate(glb_hand):
