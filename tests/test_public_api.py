@@ -71,3 +71,77 @@ def test_no_module_imports_another_modules_private_name():
                         if alias.name.startswith("_") and not alias.name.startswith("__"):
                             offenders.append(f"{path.relative_to(ROOT)}: from {node.module} import {alias.name}")
     assert not offenders, "\n".join(offenders)
+
+
+# Exported types that no test names, because the tests receive them from the public function
+# named beside each (and check their fields there); the guard below keeps this list honest.
+_RECEIVED_FROM = {
+    "Kinematics": "forward_kinematics",
+    "RenderResult": "Renderer",
+    "Calibration": "calibrate_dynamics",
+    "ConventionCalibration": "calibrate_convention",
+    "CouplingEstimate": "estimate_coupling",
+    "CouplingReport": "fit_prior",
+    "FitResult": "fit_dynamics",
+    "FlexionSession": "flexion_cycles",
+    "Identifiability": "fit_dynamics",  # its .report
+    "PoseFit": "fit_pose",
+    "PriorFit": "fit_prior",
+    "SilhouetteDynamicsFit": "fit_dynamics_silhouettes",
+    "TrackDynamics": "fit_track_dynamics",
+    "LandmarkDetector": "detect_landmarks",  # the detector detect_landmarks opens (MediaPipe)
+}
+
+
+def _default_run_sources() -> str:
+    """The source of every test module, less the tests marked slow (the default run's tests; a
+    case slow by its parameters still counts: its fast cases run) and this module's table above."""
+    import ast
+
+    texts = []
+    for path in sorted((ROOT / "tests").glob("*.py")):
+        text = path.read_text()
+        slow = []
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.AnnAssign | ast.Assign) and "_RECEIVED_FROM" in ast.unparse(node).split("=")[0]:
+                slow.append((node.lineno, node.end_lineno))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                if any(ast.unparse(d).startswith("pytest.mark.slow") for d in node.decorator_list):
+                    slow.append((node.decorator_list[0].lineno, node.end_lineno))
+        lines = text.splitlines(keepends=True)
+        texts.append("".join(line for i, line in enumerate(lines, 1) if not any(a <= i <= b for a, b in slow)))
+    return "\n".join(texts)
+
+
+def test_every_export_is_used_by_the_default_test_run():
+    """No loss of coverage of the public API: every function, class and constant that
+    `jaxhand`, `jaxhand.fitting` and `jaxhand.render` export is named by a test module outside
+    the slow tests (a source scan), or is a result type received from a named, used producer."""
+    import re
+
+    source = _default_run_sources()
+
+    def used(name):
+        return re.search(rf"\b{re.escape(name)}\b", source) is not None
+
+    unused, exempt_used = [], []
+    for module in (jaxhand, fitting, render):
+        names = getattr(module, "__all__", None) or [n for n, _ in _exports(module)]
+        for name in names:
+            if inspect.ismodule(getattr(module, name)):
+                continue  # a submodule: its own exports are what the tests call
+            if name in _RECEIVED_FROM:
+                if used(name):
+                    exempt_used.append(name)
+                elif not used(_RECEIVED_FROM[name]):
+                    unused.append(f"{module.__name__}.{name} (nor its producer {_RECEIVED_FROM[name]})")
+            elif not used(name):
+                unused.append(f"{module.__name__}.{name}")
+    assert not unused, f"exports no default-run test uses: {unused}"
+    assert not exempt_used, f"named by a test now: drop from _RECEIVED_FROM: {exempt_used}"
+
+
+def test_every_keypoint_convention_named_loads():
+    for name in fitting.convention_names():
+        conv = fitting.keypoint_convention(name)
+        assert isinstance(conv, fitting.KeypointConvention) and conv.name == name
