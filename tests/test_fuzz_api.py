@@ -42,6 +42,7 @@ from jaxhand import (
     soft_silhouette,
 )
 from jaxhand.camera import look_at
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.kinematics import skinning_transforms
 
 EXPLAINED = re.compile(
@@ -83,10 +84,10 @@ def _rigid(rng, batch, max_t=1.0):
 def fns():
     """One compiled function per API entry, reused by every example."""
     return {
-        "fk": jax.jit(lambda s, t, r: forward_kinematics(s, t, r).keypoints),
-        "natural": jax.jit(lambda d, t, lim: natural_posture(d, t, limits=lim)),
-        "complete": jax.jit(lambda d, m, v: complete_posture(d, m, v)),
-        "pose": jax.jit(lambda h, t: h.pose(t)),
+        "fk": cacheable_jit(lambda s, t, r: forward_kinematics(s, t, r).keypoints),
+        "natural": cacheable_jit(lambda d, t, lim: natural_posture(d, t, limits=lim)),
+        "complete": cacheable_jit(lambda d, m, v: complete_posture(d, m, v)),
+        "pose": cacheable_jit(lambda h, t: h.pose(t)),
     }
 
 
