@@ -9,6 +9,7 @@ import pytest
 import scipy.optimize
 
 import jaxhand as jh
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.skeleton import DOF_NAMES
 
 
@@ -148,15 +149,16 @@ _COMPILED: dict = {}
 def check_jvp(f, args, seed, n_dirs=2, eps=1e-6, rtol=1e-6, atol=1e-8):
     """Forward mode against central differences along random directions, and reverse mode
     against forward mode (``<u, J v> == <Jᵀu, v>``), in float64. `f` should be a module-level
-    function: its two compiled helpers are reused by every call with the same shapes."""
+    function: its two compiled helpers are reused by every call with the same shapes (and, through
+    cacheable_jit, stored by the persistent compilation cache)."""
     if f not in _COMPILED:
-        fd = jax.jit(lambda x, v: (jax.vmap(lambda s: f(jax.tree.map(lambda a, d: a + s * d, x, v)))(jnp.asarray([eps, -eps]))))
+        fd = cacheable_jit(lambda x, v: (jax.vmap(lambda s: f(jax.tree.map(lambda a, d: a + s * d, x, v)))(jnp.asarray([eps, -eps]))))
 
         def derivs(x, v, u):
             y, dy = jax.jvp(f, (x,), (v,))
             return dy, jax.vjp(f, x)[1](u)[0]
 
-        _COMPILED[f] = fd, jax.jit(derivs)
+        _COMPILED[f] = fd, cacheable_jit(derivs)
     fd, derivs = _COMPILED[f]
     rng = np.random.default_rng(seed)
     flat, tree = jax.tree.flatten(args)

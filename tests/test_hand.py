@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import jaxhand.hand as hand_mod
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.equilibrium import complete_posture, natural_posture
 from jaxhand.hand import Hand, default_hand, export_mesh, load_gltf_hand
 from jaxhand.skeleton import default_data_path, dof_index
@@ -36,8 +37,10 @@ def small_hand(glb_hand):
     return Hand(glb_hand.skeleton, glb_hand.dynamics, glb_hand.limits, s)
 
 
-_pose = jax.jit(lambda h, theta, root=None: h.pose(theta, root))
-_posed_vertices = jax.jit(lambda h, theta, root=None: h.posed_vertices(theta, root))
+# cacheable_jit: stored by the persistent compilation cache (a jax.jit program holding jaxhand's
+# checks has host callbacks and is compiled again in every process)
+_pose = cacheable_jit(lambda h, theta, root=None: h.pose(theta, root))
+_posed_vertices = cacheable_jit(lambda h, theta, root=None: h.posed_vertices(theta, root))
 
 
 def _theta(seed=0, scale=0.4):
@@ -72,7 +75,7 @@ def test_root_moves_the_whole_hand_rigidly(glb_hand):
 _EPS = 1e-6
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _derivatives(f, x, v, u):
     """J v (forward mode), central differences along v, and Jᵀu (reverse mode) of f at x."""
     _, jv = jax.jvp(f, (x,), (v,))
@@ -370,7 +373,7 @@ def test_grad_reaches_model_parameters(small_hand):
 
     target = small_hand.posed_vertices(_theta(9)) + 0.01
 
-    @eqx.filter_jit
+    @cacheable_jit
     @eqx.filter_grad
     def loss_grad(h):
         return jnp.sum((h.posed_vertices(_theta(9)) - target) ** 2)

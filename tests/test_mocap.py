@@ -27,6 +27,7 @@ from jaxhand.hand import default_hand
 from jaxhand.skeleton import DOF_NAMES
 
 pytest.importorskip("moderngl")
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.render.capture import capture_and_estimate, capture_session  # noqa: E402
 
 SIZE = 256
@@ -363,7 +364,7 @@ def test_reprojection_jacobian_matches_finite_differences(session, subject):
     cam = session.camera_of(f)
     uv = jnp.asarray(session.markers_uv[session.frames_of(f)[5], :5])
     args = (uv, jnp.ones(5), cam, subject.skeleton, jnp.asarray(finger_dofs(f)), jnp.asarray(reprojection.marker_index(f)), jnp.asarray(0.5))
-    fun = jax.jit(lambda q: reprojection.reprojection_residuals(q, args))
+    fun = cacheable_jit(lambda q: reprojection.reprojection_residuals(q, args))
     q = jnp.asarray([0.05, 0.4, -0.1, 0.6, 0.3])
     eps = 1e-6
     for d in np.random.default_rng(0).normal(size=(3, 5)):
@@ -391,8 +392,8 @@ def test_skeleton_fit_is_one_solve_and_matches_scipy(session, subject):
     err_new, err_scipy = [], []
     markers = jnp.asarray(reprojection.marker_index(f))
     fdof = jnp.asarray(finger_dofs(f))
-    fun = jax.jit(reprojection.reprojection_residuals)
-    jac = jax.jit(jax.jacfwd(reprojection.reprojection_residuals))
+    fun = cacheable_jit(reprojection.reprojection_residuals)
+    jac = cacheable_jit(jax.jacfwd(reprojection.reprojection_residuals))
     flexion = [list(finger_dofs(f)).index(DOF_NAMES.index(d)) for d in OBSERVED_DOF[f]]
     checked = 0
     for i in range(len(idx)):

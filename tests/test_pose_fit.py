@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jaxhand.camera import default_views, look_at, project
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.dynamics import total_energy
 from jaxhand.equilibrium import direct_inputs
 from jaxhand.fitting.bounded_angles import bounded_angles, unbounded_angles
@@ -143,7 +144,7 @@ def test_loss_gradient_matches_finite_differences(hand, truth, cams, renderer):
     for mode, y in (("angles", jnp.array([0.3, -0.2, 0.1])), ("inputs", jnp.array([0.4, 0.3, 0.2]))):
         setup = PoseSetup(mode, free, (32, 32), 2.0, None)
         args = (hand, obs, setup, jnp.asarray(1e-2), None)
-        f = jax.jit(lambda y: pose_loss(y, args))
+        f = cacheable_jit(lambda y: pose_loss(y, args))
         g = jax.grad(lambda y: pose_loss(y, args))(y)
         eps = 1e-6
         fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(3)])

@@ -9,6 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import jaxhand as jh
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.skeleton import KEYPOINT_NAMES, WEBXR_JOINT_NAMES
 
 N = 8  # every refined fit below has 8 frames: the solver compiles once
@@ -134,8 +135,8 @@ def test_to_webxr_joints_frames_and_gradient():
     bone = poses[k + 1, :3, 3] - poses[k, :3, 3]
     assert -poses[k, :3, 2] @ bone / np.linalg.norm(bone) > 0.99
     # JVP against central differences, at rest and at a random posture.
-    f = jax.jit(lambda t: jh.to_webxr_joints(skel, t, _roots(9, 1)[0]))
-    jvp = jax.jit(lambda t, d: jax.jvp(f, (t,), (d,))[1])
+    f = cacheable_jit(lambda t: jh.to_webxr_joints(skel, t, _roots(9, 1)[0]))
+    jvp = cacheable_jit(lambda t, d: jax.jvp(f, (t,), (d,))[1])
     rng = np.random.default_rng(10)
     for t0 in (jnp.zeros(25), jnp.asarray(_postures(11, 1)[0])):
         d = jnp.asarray(rng.normal(size=25))
