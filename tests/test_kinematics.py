@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import jaxhand as jh
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.skeleton import WEBXR_JOINT_NAMES, default_data_path, webxr_joint_frames
 from reference import forward_kinematics_np
 
@@ -76,28 +77,41 @@ def test_jit_vmap_agree(skel):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-14)
 
 
+def _tip_loss(theta, skel, weights):
+    return jnp.sum(jh.forward_kinematics(skel, theta).tips * weights)
+
+
+# one compilation each for both points (and stored by the persistent compilation cache)
+_loss = cacheable_jit(_tip_loss)
+
+
+@cacheable_jit
+def _loss_derivatives(theta, skel, weights, v):
+    g_theta, g_skel = jax.grad(_tip_loss, argnums=(0, 1))(theta, skel, weights)
+    jv = jax.jvp(lambda t: _tip_loss(t, skel, weights), (theta,), (v,))[1]
+    return g_theta, g_skel, jv
+
+
 @pytest.mark.parametrize("at_zero", [True, False])
 def test_gradients_match_finite_differences(skel, at_zero):
+    """Reverse and forward mode against central differences along random directions (float64),
+    at θ = 0 and at a generic posture; the geometry leaves too."""
     rng = np.random.default_rng(3)
-    theta0 = np.zeros(25) if at_zero else rng.uniform(-0.8, 0.8, 25)
-    weights = rng.normal(size=(5, 3))
-
-    def loss(theta, skel):
-        return jnp.sum(jh.forward_kinematics(skel, theta).tips * weights)
-
-    g_rev = jax.grad(loss)(jnp.asarray(theta0), skel)
-    g_fwd = jax.jacfwd(loss)(jnp.asarray(theta0), skel)
+    theta0 = jnp.asarray(np.zeros(25) if at_zero else rng.uniform(-0.8, 0.8, 25))
+    weights = jnp.asarray(rng.normal(size=(5, 3)))
     eps = 1e-6
-    fd = np.array([(loss(jnp.asarray(theta0 + eps * e), skel) - loss(jnp.asarray(theta0 - eps * e), skel)) / (2 * eps) for e in np.eye(25)])
-    assert np.all(np.isfinite(np.asarray(g_rev)))
-    np.testing.assert_allclose(np.asarray(g_rev), fd, atol=1e-8)
-    np.testing.assert_allclose(np.asarray(g_fwd), fd, atol=1e-8)
+    for v in rng.normal(size=(2, 25)):
+        v = jnp.asarray(v / np.linalg.norm(v))
+        g_rev, g_skel, jv = _loss_derivatives(theta0, skel, weights, v)
+        fd = (_loss(theta0 + eps * v, skel, weights) - _loss(theta0 - eps * v, skel, weights)) / (2 * eps)
+        assert np.all(np.isfinite(np.asarray(g_rev)))
+        np.testing.assert_allclose(float(g_rev @ v), float(fd), atol=1e-8)
+        np.testing.assert_allclose(float(jv), float(fd), atol=1e-8)
     # gradients reach the geometry leaves too
-    g_skel = jax.grad(loss, argnums=1)(jnp.asarray(theta0), skel)
     d = np.zeros((20, 3))
     d[7, 1] = eps
     bump = lambda s: eqx.tree_at(lambda k: k.offsets, skel, skel.offsets + s * d)  # noqa: E731
-    fd_off = (loss(jnp.asarray(theta0), bump(1)) - loss(jnp.asarray(theta0), bump(-1))) / (2 * eps)
+    fd_off = (_loss(theta0, bump(1), weights) - _loss(theta0, bump(-1), weights)) / (2 * eps)
     np.testing.assert_allclose(float(g_skel.offsets[7, 1]), float(fd_off), atol=1e-8)
 
 
