@@ -81,7 +81,6 @@ they never raise. A frame with no data that can support its answer is never ``co
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 from typing import Literal
@@ -377,9 +376,14 @@ that halves the compile of their first call (seconds), and their run, a millisec
 barely changes (larger batches compile optimised: there the run time is what counts)."""
 
 
-@functools.partial(eqx.filter_jit, compiler_options={"xla_backend_optimization_level": 0})
-def _solve_keypoints_small(hand, data, cfg, prm):
+def _solve_keypoints_small_impl(hand, data, cfg, prm):
     return solve_keypoints(hand, data, cfg, prm)
+
+
+# equinox passes **jitkwargs on to jax.jit; its type overloads do not list them
+_solve_keypoints_small = eqx.filter_jit(  # pyright: ignore[reportCallIssue]
+    _solve_keypoints_small_impl, compiler_options={"xla_backend_optimization_level": 0}
+)
 
 
 def _flat(x, batch, trailing: int):
