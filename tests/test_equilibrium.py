@@ -38,7 +38,8 @@ def test_natural_posture_solves_equation_7(dyn):
 def test_inner_force_is_minus_energy_gradient_and_paper_form_at_zero_offset():
     dyn = jh.handset_dynamics()
     theta = jnp.asarray(np.random.default_rng(1).normal(size=25))
-    np.testing.assert_allclose(np.asarray(jh.dynamics.inner_force(dyn, theta)), -np.asarray(jax.grad(jh.inner_energy, 1)(dyn, theta)), atol=1e-12)
+    grad = jax.grad(jh.dynamics.inner_energy, 1)(dyn, theta)
+    np.testing.assert_allclose(np.asarray(jh.dynamics.inner_force(dyn, theta)), -np.asarray(grad), atol=1e-12)
     a, w = np.asarray(dyn.coupling), np.asarray(dyn.gains)
     np.testing.assert_allclose(np.asarray(jh.dynamics.inner_force(dyn, theta)), -(a.T @ np.diag(w) @ a) @ np.asarray(theta), atol=1e-12)
 
@@ -328,7 +329,7 @@ def test_rest_posture_of_the_springs():
     rest = jnp.asarray(rng.uniform(0.0, 0.5, size=25))
     curled = eqx.tree_at(lambda d: d.rest, dyn, rest)
     theta = jh.natural_posture(curled, tau)
-    grad = jax.grad(jh.total_energy, 1)(curled, theta, tau)
+    grad = jax.grad(jh.dynamics.total_energy, 1)(curled, theta, tau)
     np.testing.assert_allclose(np.asarray(grad), 0.0, atol=1e-10)  # the minimum of the total energy
     # no couplings: each joint sits at its rest angle plus its input over its stiffness
     springs = jh.Dynamics(dyn.stiffness, dyn.coupling[:0], dyn.gains[:0], dyn.offset[:0], rest=rest)
@@ -337,7 +338,7 @@ def test_rest_posture_of_the_springs():
     mask, values = jh.known_angles({"M2x": 0.9})
     completed = jh.complete_posture(curled, mask, values)
     free = ~np.asarray(mask)
-    g = np.asarray(jax.grad(jh.total_energy, 1)(curled, completed))
+    g = np.asarray(jax.grad(jh.dynamics.total_energy, 1)(curled, completed))
     np.testing.assert_allclose(g[free], 0.0, atol=1e-10)
     with pytest.raises(ValueError, match=r"Dynamics.rest: expected shape \(25,\)"):
         jh.Dynamics(dyn.stiffness, dyn.coupling, dyn.gains, dyn.offset, rest=jnp.zeros(3))

@@ -30,7 +30,6 @@ from hypothesis.extra import numpy as hnp
 
 from jaxhand import (
     Hand,
-    Surface,
     complete_posture,
     default_dynamics,
     default_limits,
@@ -44,6 +43,7 @@ from jaxhand import (
 from jaxhand.camera import look_at
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.kinematics import skinning_transforms
+from jaxhand.surface import Surface
 
 EXPLAINED = re.compile(
     r"contains NaN or inf|expected shape|must have shape|expected rigid 4x4|lower > upper|must be positive|"

@@ -46,7 +46,7 @@ def scenes():
             # The palm faces the wrist frame's z axis: world -x on the right hand, +x on its mirror image.
             normal = np.asarray(hand.skeleton.rest_rotations[0])[:, 2]
             np.testing.assert_allclose(normal, [-1.0 if name == "right" else 1.0, 0.0, 0.0], atol=1e-6)
-            cam = jh.look_at(centre + 0.45 * normal, centre, up=(0.0, -1.0, 0.0), width=SIZE, height=SIZE, fov_y=np.radians(40))
+            cam = jh.camera.look_at(centre + 0.45 * normal, centre, up=(0.0, -1.0, 0.0), width=SIZE, height=SIZE, fov_y=np.radians(40))
             image = np.ascontiguousarray(r.render(hand.posed_vertices(theta), hand.faces, cam, outputs=("rgb",)).rgb)
             uv = np.asarray(jh.project(cam, kp)[0])[ld.MP_TO_WEBXR]
             out[name] = (image, uv)

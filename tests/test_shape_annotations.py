@@ -50,7 +50,7 @@ _SCRIPT = textwrap.dedent(
     hand = jh.default_hand()
     verts, normals = hand.pose(jnp.asarray(theta_np))
     jh.skin(hand.surface, jh.kinematics.skinning_transforms(skel, theta_np))
-    cam = jh.look_at(np.array([0.0, -0.1, 0.5]), np.array([0.0, 0.0, 0.08]), width=32, height=32)
+    cam = jh.camera.look_at(np.array([0.0, -0.1, 0.5]), np.array([0.0, 0.0, 0.08]), width=32, height=32)
     jh.project(cam, np.asarray(kin.keypoints))
     jh.soft_silhouette(verts, hand.faces, cam)
 
