@@ -12,7 +12,6 @@ from jaxhand import (
     Hand,
     JointLimits,
     Skeleton,
-    Surface,
     complete_posture,
     default_dynamics,
     default_hand,
@@ -23,10 +22,10 @@ from jaxhand import (
     natural_posture,
     skin,
     soft_silhouette,
-    vertex_normals,
 )
 from jaxhand.camera import look_at
 from jaxhand.kinematics import skinning_transforms
+from jaxhand.surface import Surface, vertex_normals
 
 
 @pytest.fixture(scope="module")
