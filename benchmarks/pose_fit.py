@@ -5,8 +5,8 @@ silhouettes), never with `soft_silhouette`, so the fits are not circular. Ground
 are natural postures (with joint limits) under random sparse inputs on every finger.
 
 Rows:
-- ``pose, 3 views (inputs)``: `fit_pose` ("inputs": τ̂ on all 25 DOF, L2 prior) from 3 views at 128x128 (the default schedule: 32 px / sigma 2 px²,
-  64 px / sigma 1 px², 128 px / sigma 0.25 px², 15 steps each), started from the rest posture (completion at τ̂ = 0): first call
+- ``pose, 3 views (inputs)``: `fit_pose` ("inputs": τ̂ on all 25 DOF, L2 prior) from 3 views at 128x128 (the default schedule: 32 px / sigma 1 px²,
+  64 px / sigma 0.5 px², 128 px / sigma 0.25 px², 15 steps each), started from the rest posture (completion at τ̂ = 0): first call
   (compile + run) and the call for a second posture (same shapes: run only), steps, mean joint-angle error [deg], mean vertex
   error [mm]. Targets: <= 3 deg and <= 3 mm. ``(angles)``: the bounded-angle parametrisation
   with the energy prior, for comparison.
@@ -148,7 +148,7 @@ def main():
     def masks_of(theta, cameras):
         return renderer.silhouette(np.asarray(hand.posed_vertices(theta)), faces, cameras)
 
-    schedule = "auto"  # (32 px, sigma 2), (64 px, sigma 1), (128 px, sigma 0.25)
+    schedule = "auto"  # (32 px, sigma 1), (64 px, sigma 0.5), (128 px, sigma 0.25)
     steps = 6 if QUICK else 15
     n_postures = 1 if QUICK else 2
 
@@ -237,8 +237,8 @@ def main():
     rows += kw_rows(hand, steps)
     renderer.close()
     notes = (
-        "float64 on CPU (2 cores shared with other work); each fit_pose row: the default schedule (32 px, sigma 2), "
-        "(64 px, sigma 1), (128 px, sigma 0.25), "
+        "float64 on CPU (2 cores shared with other work); each fit_pose row: the default schedule (32 px, sigma 1), "
+        "(64 px, sigma 0.5), (128 px, sigma 0.25), "
         f"max {steps} Levenberg-Marquardt steps per stage, start at the rest posture; angle errors are means over the "
         "25 DOF, vertex errors means over the skin vertices. Targets rendered by the moderngl rasterizer. "
         "K/W: four parameters (K of I2x, I3x, M2x; W of the I3x-I4x coupling), the rest held at the truth: "
