@@ -386,11 +386,15 @@ _solve_keypoints_small = eqx.filter_jit(  # pyright: ignore[reportCallIssue]
 )
 
 
-def _flat(x, batch, trailing: int):
-    """(*batch, *trailing) -> (B, *trailing), broadcasting unbatched arrays."""
-    x = jnp.asarray(x)
+def _flat(x, batch, trailing: int, dtype=None):
+    """(*batch, *trailing) -> (B, *trailing), broadcasting unbatched arrays (optionally cast).
+
+    On the host: the observations are concrete, and each eager JAX op on a new shape would
+    compile a program of its own in a user's first call."""
+    x = np.asarray(x)
     tail = x.shape[x.ndim - trailing :] if trailing else ()
-    return jnp.broadcast_to(x, tuple(batch) + tail).reshape((-1,) + tail)
+    x = np.broadcast_to(x, tuple(batch) + tail).reshape((-1,) + tail)
+    return jax.device_put(x if dtype is None else x.astype(dtype))
 
 
 def _calibrated_noise(fraction: float, x, conf, floor):
@@ -403,7 +407,7 @@ def _calibrated_noise(fraction: float, x, conf, floor):
 def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) -> tuple[KeypointData, bool, bool]:
     batch = plan.batch
     k2, k3 = obs.keypoints_2d, obs.keypoints_3d
-    f = lambda x, t: None if x is None else _flat(x, batch, t).astype(dtype)
+    f = lambda x, t: None if x is None else _flat(x, batch, t, dtype)
     pixels = conf2 = noise2 = w2 = None
     est2 = est3 = False
     if k2 is not None:
@@ -413,7 +417,7 @@ def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
             noise2 = _calibrated_noise(k2.convention.noise, pixels, conf2, 1e-3)
         else:
             noise2 = jnp.ones_like(conf2) if est2 else f(k2.noise, 2)
-        w2 = k2.weight.astype(dtype)
+        w2 = jax.device_put(np.asarray(k2.weight).astype(dtype))
     points = conf3 = noise3 = w3 = None
     if k3 is not None:
         points, conf3 = f(k3.points, 2), f(k3.confidence, 1)
@@ -422,8 +426,8 @@ def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
             noise3 = _calibrated_noise(k3.convention.noise, points, conf3, 1e-6)
         else:
             noise3 = jnp.ones_like(conf3) if est3 else f(k3.noise, 1)
-        w3 = k3.weight.astype(dtype)
-    root = jnp.eye(4, dtype=dtype) if obs.root is None else obs.root
+        w3 = jax.device_put(np.asarray(k3.weight).astype(dtype))
+    root = np.eye(4) if obs.root is None else obs.root
     data = KeypointData(
         pixels=pixels, conf2=conf2, noise2=noise2, weight2=w2, cameras=None if k2 is None else k2.cameras,
         conv2=None if k2 is None else k2.convention, points=points, conf3=conf3, noise3=noise3, weight3=w3,
@@ -821,14 +825,16 @@ def fit_pose(
         _run_stages(out, hand, obs, plan, start, kp, data, skeleton, scale, dtype, init is not None, solver=solver, rtol=rtol, atol=atol,
                     options=options, max_pairs=max_pairs, calibrate=calibrate, throw=throw)
     batch = plan.batch
-    shaped = lambda x: None if x is None else jnp.asarray(x).reshape(batch)
-    flat = lambda x: None if x is None else x.reshape(tuple(batch) + x.shape[1:])
+    # the outputs are concrete here: shape them on the host (each eager jnp op on a new shape
+    # would compile a program of its own in a user's first call)
+    shaped = lambda x: None if x is None else jax.device_put(np.asarray(x).reshape(batch))
+    flat = lambda x: None if x is None else jax.device_put(np.asarray(x).reshape(tuple(batch) + x.shape[1:]))
     noise_px = noise_mm = None
     if kp is not None and kp.robust2 is not None:
         noise_px = shaped(kp.noise2 * jnp.mean(data.noise2, axis=(1, 2)))
     if kp is not None and kp.robust3 is not None:
         noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
-    root_out = out.root if out.root is not None else (jnp.eye(4, dtype=dtype) if obs.root is None else obs.root.astype(dtype))
+    root_out = out.root if out.root is not None else (jax.device_put(np.eye(4, dtype=dtype)) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
         theta=out.theta,
         root=root_out,
@@ -837,18 +843,18 @@ def fit_pose(
         skeleton=skeleton,
         tau_hat=out.tau,
         losses=out.losses,
-        loss=jnp.asarray(sum(out.losses.values())) if out.losses else jnp.zeros(batch, dtype),
+        loss=jax.device_put(sum(np.asarray(v) for v in out.losses.values())) if out.losses else jax.device_put(np.zeros(batch, dtype)),
         noise_px=noise_px,
         noise_mm=noise_mm,
         keypoint_weights_2d=None if kp is None else flat(kp.robust2),
         keypoint_weights_3d=None if kp is None else flat(kp.robust3),
-        n_steps=jnp.asarray(out.n_steps).reshape(batch),
+        n_steps=shaped(out.n_steps),
         result=out.result,
-        converged=jnp.asarray(out.converged).reshape(batch),
+        converged=shaped(out.converged),
         iou=out.iou,
         keypoint_rms_px=shaped(out.rms_px),
         keypoint_rms_mm=shaped(out.rms_mm),
-        frame_consistent=jnp.asarray(out.frame_ok).reshape(batch),
+        frame_consistent=shaped(out.frame_ok),
         stage_steps=out.stage_steps,
         consistent=not out.issues,
         issues=tuple(out.issues + out.solver_issues),
@@ -878,12 +884,13 @@ class _Outcome:
         self.supported &= supported
         self.issues += _group(msgs, bool(batch))
         self.rms_px, self.rms_mm = rms_px, rms_mm
-        self.theta = kp.theta.reshape(tuple(batch) + (N_DOF,))
-        self.root = kp.root.reshape(tuple(batch) + (4, 4))
+        host = lambda x, shape: jax.device_put(np.asarray(x).reshape(shape))  # no eager program to compile
+        self.theta = host(kp.theta, tuple(batch) + (N_DOF,))
+        self.root = host(kp.root, tuple(batch) + (4, 4))
         solved = np.asarray(kp.converged)
         self.converged = solved & self.supported
         self.n_steps = np.asarray(kp.steps).astype(int)
-        self.losses = {"keypoints": kp.data_cost.reshape(batch), "prior": kp.prior_cost.reshape(batch)}
+        self.losses = {"keypoints": host(kp.data_cost, batch), "prior": host(kp.prior_cost, batch)}
         stuck = ~solved & self.supported  # (frames without data are reported as such)
         if stuck.any():
             steps = plan.max_steps or KEYPOINT_MAX_STEPS
