@@ -512,14 +512,18 @@ def _theta_jit(y, hand, obs, setup):
 
 def _visible_fraction(hand: Hand, theta, root, cams: Camera):
     """Per view: the fraction of posed vertices that project inside the image, in front."""
-    v = hand.posed_vertices(theta, root)
+    return np.asarray(_inside_fraction(hand.posed_vertices(theta, root), cams))
 
+
+@cacheable_jit
+def _inside_fraction(v, cams: Camera):
+    # one program (eagerly, each of these ops would compile its own in a first call)
     def one(c):
         uv, z = project(c, v)
         inside = (z > c.near) & (z < c.far) & (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
         return jnp.mean(inside.astype(v.dtype))
 
-    return np.asarray(jax.vmap(one)(cams))
+    return jax.vmap(one)(cams)
 
 
 def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData, scale) -> Observations:

@@ -84,7 +84,8 @@ def coarse_surface(surface: Surface, cell: float) -> Surface:
     _, first = np.unique(np.sort(tri, axis=1), axis=0, return_index=True)
     tri = tri[np.sort(first)]  # one of each, winding kept
     dtype = surface.vertices.dtype
-    return Surface(jnp.asarray(merged_v, dtype), jnp.asarray(tri, jnp.int32), jnp.asarray(merged_w, dtype))
+    # host arrays: Surface puts them on the device without compiling a conversion per shape
+    return Surface(np.asarray(merged_v, dtype), np.asarray(tri, np.int32), np.asarray(merged_w, dtype))
 
 
 def padded_surface(surface: Surface, n_vertices: int, n_faces: int) -> Surface:

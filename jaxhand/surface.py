@@ -28,6 +28,14 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def _on_device(x):
+    """`jnp.asarray` that compiles nothing for host data (NumPy, lists): ``jax.device_put``,
+    where an eager ``jnp.asarray`` compiles a small program per new shape in a first call."""
+    if isinstance(x, jax.Array) or not _is_concrete(x):
+        return jnp.asarray(x)
+    return jax.device_put(np.asarray(x))
+
+
 class Surface(eqx.Module):
     """A triangle mesh at rest with per-vertex linear-blend skinning weights.
 
@@ -57,14 +65,16 @@ class Surface(eqx.Module):
         **Raises:** `ValueError` on a wrong shape, a NaN or infinite vertex, a face index outside
         `[0, V)`, a negative weight or a weight row that does not sum to 1.
         """
-        vertices = jnp.asarray(vertices)
-        weights = jnp.asarray(weights)
+        vertices = _on_device(vertices)
+        weights = _on_device(weights)
+        faces_np = None
         if _is_concrete(faces):
             faces_np = np.asarray(faces)
             if faces_np.size and not np.issubdtype(faces_np.dtype, np.integer):
                 if not np.all(faces_np == np.round(faces_np)):
                     raise ValueError(f"faces must hold integer vertex indices, got dtype {faces_np.dtype}")
-            faces = jnp.asarray(faces_np.astype(np.int32))
+            faces_np = faces_np.astype(np.int32)
+            faces = jax.device_put(faces_np)
         else:
             faces = faces.astype(jnp.int32)
         if not jnp.issubdtype(vertices.dtype, jnp.floating):
@@ -81,8 +91,8 @@ class Surface(eqx.Module):
                 f"weights must have shape (V, {NUM_FRAMES}) = ({n}, {NUM_FRAMES}) for {n} vertices, "
                 f"got {weights.shape}"
             )
-        if _is_concrete(faces) and faces.size:
-            lo, hi = int(faces.min()), int(faces.max())
+        if faces_np is not None and faces_np.size:
+            lo, hi = int(faces_np.min()), int(faces_np.max())
             if lo < 0 or hi >= n:
                 raise ValueError(f"faces index vertices out of range [0, {n}): min {lo}, max {hi}")
         if _is_concrete(vertices) and n and not np.all(np.isfinite(np.asarray(vertices))):
