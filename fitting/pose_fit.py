@@ -481,9 +481,10 @@ def _stage_data(hand, theta, obs, size, sigma, max_pairs, cams_s, calibrate, dty
     targets[..., : size[0], : size[1]] = np.asarray(small)
     active = np.zeros((big_h, big_w))
     active[: size[0], : size[1]] = 1.0
+    host = lambda x: jax.device_put(np.asarray(x, dtype))  # no eager conversion program per stage
     return SilhouetteStage(
-        jnp.asarray(targets, dtype), jnp.asarray(active, dtype), cams_s.intrinsics.astype(dtype), jnp.asarray(sigma, dtype),
-        jnp.asarray(REFERENCE_SIZE / math.sqrt(size[0] * size[1]), dtype),
+        host(targets), host(active), host(cams_s.intrinsics), host(sigma),
+        host(REFERENCE_SIZE / math.sqrt(size[0] * size[1])),
     )
 
 
@@ -707,7 +708,7 @@ def _silhouette_report(hand, theta, obs, issues_pre, plan, pairs):
 def _silhouette_precheck(hand, obs, theta0):
     sil = obs.silhouettes
     frac = _visible_fraction(hand, theta0, obs.root, sil.cameras)
-    area = np.asarray(jnp.sum(sil.masks, axis=(-2, -1)))
+    area = np.sum(np.asarray(sil.masks), axis=(-2, -1))
     issues = []
     for k in range(len(frac)):
         if frac[k] == 0:

@@ -114,7 +114,7 @@ def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pa
     soft, hard = model_silhouettes(vertices, faces, cams, size, sigma, max_pairs, on_canvas=on_canvas)
     big = np.asarray(masks)
     lead = big.shape[:-2]
-    target = np.asarray(pool_masks(jnp.asarray(big.reshape((-1,) + big.shape[-2:])), size)) >= 0.5
+    target = pool_masks(big.reshape((-1,) + big.shape[-2:]).astype(np.float64), size) >= 0.5
     soft = soft.reshape(target.shape)
     hard = hard.reshape(target.shape)
     out = np.empty(target.shape)
@@ -125,6 +125,6 @@ def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pa
         # the profile of the target's contour, plus the model's own departure from its profile
         # (a fixed pattern of the mesh that cancels to first order near the estimate)
         out[k] = np.interp(sd_target, centres, means) + soft[k] - np.interp(sd_model, centres, means)
-    return jnp.asarray(out.reshape(lead + tuple(size)), soft.dtype)
+    return jax.device_put(out.reshape(lead + tuple(size)).astype(soft.dtype))  # host data: no eager program
 
 
