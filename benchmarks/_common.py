@@ -1,4 +1,4 @@
-"""Shared helpers for the benchmark scripts: timing and result files.
+"""Shared helpers for the benchmark scripts: timing, result files and test postures.
 
 Every benchmark warms up first, blocks on its outputs, reports compile time apart from run
 time, and writes ``benchmarks/results/<name>.json`` plus ``<name>.md``.
@@ -16,6 +16,22 @@ from pathlib import Path
 from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def sparse_flexion_inputs(seed: int):
+    """(25,) direct inputs [N·m] of the fit benchmarks' test postures: one or two flexion inputs
+    per finger, each uniform in [0.1, 0.9] (their natural posture is the truth to recover)."""
+    import numpy as np
+
+    from jaxhand.skeleton import DOF_NAMES
+
+    rng = np.random.default_rng(seed)
+    tau = np.zeros(len(DOF_NAMES))
+    for f in "TIMRL":
+        names = [n for n in DOF_NAMES if n.startswith(f) and n.endswith("x") and n[1] != "1"] if f != "T" else ["T1x", "T2x", "T3x"]
+        for n in rng.choice(names, size=rng.integers(1, 3), replace=False):
+            tau[DOF_NAMES.index(n)] = rng.uniform(0.1, 0.9)
+    return tau
 
 
 def block(x: Any) -> Any:

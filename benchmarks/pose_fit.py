@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from _common import write_results  # noqa: E402
+from _common import sparse_flexion_inputs, write_results  # noqa: E402
 
 from jaxhand.camera import default_views  # noqa: E402
 from jaxhand.equilibrium import complete_posture  # noqa: E402
@@ -56,14 +56,9 @@ QUICK = "--quick" in sys.argv
 
 
 def random_posture(hand, key):
-    """A natural posture under sparse inputs: one or two flexion inputs per finger."""
-    rng = np.random.default_rng(key)
-    tau = np.zeros(25)
-    for f in "TIMRL":
-        names = [n for n in DOF_NAMES if n.startswith(f) and n.endswith("x") and n[1] != "1"] if f != "T" else ["T1x", "T2x", "T3x"]
-        for n in rng.choice(names, size=rng.integers(1, 3), replace=False):
-            tau[DOF_NAMES.index(n)] = rng.uniform(0.1, 0.9)
-    return hand.natural(jnp.asarray(tau)), jnp.asarray(tau)
+    """A natural posture under sparse inputs (`sparse_flexion_inputs`) and those inputs."""
+    tau = jnp.asarray(sparse_flexion_inputs(key))
+    return hand.natural(tau), tau
 
 
 def errors(hand, theta, truth):

@@ -86,20 +86,15 @@ def _cache_events():
 
 
 def _random_posture(hand, seed):
-    """A natural posture under sparse inputs: one or two flexion inputs per finger (as
-    benchmarks/pose_fit.py)."""
+    """A natural posture under sparse inputs (`_common.sparse_flexion_inputs`, as
+    benchmarks/pose_fit.py), float32."""
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxhand.skeleton import DOF_NAMES
+    sys.path.insert(0, str(HERE))
+    from _common import sparse_flexion_inputs
 
-    rng = np.random.default_rng(seed)
-    tau = np.zeros(25)
-    for f in "TIMRL":
-        names = [n for n in DOF_NAMES if n.startswith(f) and n.endswith("x") and n[1] != "1"] if f != "T" else ["T1x", "T2x", "T3x"]
-        for n in rng.choice(names, size=rng.integers(1, 3), replace=False):
-            tau[DOF_NAMES.index(n)] = rng.uniform(0.1, 0.9)
-    return np.asarray(hand.natural(jnp.asarray(tau, jnp.float32)))
+    return np.asarray(hand.natural(jnp.asarray(sparse_flexion_inputs(seed), jnp.float32)))
 
 
 def _keypoint_frames(hand, cam, thetas):

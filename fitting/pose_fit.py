@@ -93,7 +93,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxhand.camera import Camera, project
-from jaxhand.compilation_cache import cacheable_jit
+from jaxhand.compilation_cache import cacheable_jit, on_device
 from jaxhand.equilibrium import complete_posture
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rest_transforms, rigid_inverse
@@ -394,7 +394,7 @@ def _flat(x, batch, trailing: int, dtype=None):
     x = np.asarray(x)
     tail = x.shape[x.ndim - trailing :] if trailing else ()
     x = np.broadcast_to(x, tuple(batch) + tail).reshape((-1,) + tail)
-    return jax.device_put(x if dtype is None else x.astype(dtype))
+    return on_device(x, dtype)
 
 
 def _calibrated_noise(fraction: float, x, conf, floor):
@@ -417,7 +417,7 @@ def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
             noise2 = _calibrated_noise(k2.convention.noise, pixels, conf2, 1e-3)
         else:
             noise2 = jnp.ones_like(conf2) if est2 else f(k2.noise, 2)
-        w2 = jax.device_put(np.asarray(k2.weight).astype(dtype))
+        w2 = on_device(np.asarray(k2.weight), dtype)
     points = conf3 = noise3 = w3 = None
     if k3 is not None:
         points, conf3 = f(k3.points, 2), f(k3.confidence, 1)
@@ -426,7 +426,7 @@ def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
             noise3 = _calibrated_noise(k3.convention.noise, points, conf3, 1e-6)
         else:
             noise3 = jnp.ones_like(conf3) if est3 else f(k3.noise, 1)
-        w3 = jax.device_put(np.asarray(k3.weight).astype(dtype))
+        w3 = on_device(np.asarray(k3.weight), dtype)
     root = np.eye(4) if obs.root is None else obs.root
     data = KeypointData(
         pixels=pixels, conf2=conf2, noise2=noise2, weight2=w2, cameras=None if k2 is None else k2.cameras,
@@ -481,7 +481,7 @@ def _stage_data(hand, theta, obs, size, sigma, max_pairs, cams_s, calibrate, dty
     targets[..., : size[0], : size[1]] = np.asarray(small)
     active = np.zeros((big_h, big_w))
     active[: size[0], : size[1]] = 1.0
-    host = lambda x: jax.device_put(np.asarray(x, dtype))  # no eager conversion program per stage
+    host = lambda x: on_device(np.asarray(x), dtype)
     return SilhouetteStage(
         host(targets), host(active), host(cams_s.intrinsics), host(sigma),
         host(REFERENCE_SIZE / math.sqrt(size[0] * size[1])),
@@ -832,14 +832,14 @@ def fit_pose(
     batch = plan.batch
     # the outputs are concrete here: shape them on the host (each eager jnp op on a new shape
     # would compile a program of its own in a user's first call)
-    shaped = lambda x: None if x is None else jax.device_put(np.asarray(x).reshape(batch))
-    flat = lambda x: None if x is None else jax.device_put(np.asarray(x).reshape(tuple(batch) + x.shape[1:]))
+    shaped = lambda x: None if x is None else on_device(np.asarray(x).reshape(batch))
+    flat = lambda x: None if x is None else on_device(np.asarray(x).reshape(tuple(batch) + x.shape[1:]))
     noise_px = noise_mm = None
     if kp is not None and kp.robust2 is not None:
         noise_px = shaped(kp.noise2 * jnp.mean(data.noise2, axis=(1, 2)))
     if kp is not None and kp.robust3 is not None:
         noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
-    root_out = out.root if out.root is not None else (jax.device_put(np.eye(4, dtype=dtype)) if obs.root is None else obs.root.astype(dtype))
+    root_out = out.root if out.root is not None else (on_device(np.eye(4), dtype) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
         theta=out.theta,
         root=root_out,
@@ -848,7 +848,7 @@ def fit_pose(
         skeleton=skeleton,
         tau_hat=out.tau,
         losses=out.losses,
-        loss=jax.device_put(sum(np.asarray(v) for v in out.losses.values())) if out.losses else jax.device_put(np.zeros(batch, dtype)),
+        loss=on_device(sum(np.asarray(v) for v in out.losses.values())) if out.losses else on_device(np.zeros(batch), dtype),
         noise_px=noise_px,
         noise_mm=noise_mm,
         keypoint_weights_2d=None if kp is None else flat(kp.robust2),
@@ -889,7 +889,7 @@ class _Outcome:
         self.supported &= supported
         self.issues += _group(msgs, bool(batch))
         self.rms_px, self.rms_mm = rms_px, rms_mm
-        host = lambda x, shape: jax.device_put(np.asarray(x).reshape(shape))  # no eager program to compile
+        host = lambda x, shape: on_device(np.asarray(x).reshape(shape))
         self.theta = host(kp.theta, tuple(batch) + (N_DOF,))
         self.root = host(kp.root, tuple(batch) + (4, 4))
         solved = np.asarray(kp.converged)

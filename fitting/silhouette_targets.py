@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxhand.camera import Camera
-from jaxhand.compilation_cache import cacheable_jit
+from jaxhand.compilation_cache import cacheable_jit, on_device
 from jaxhand.silhouette import soft_silhouette
 
 __all__ = ["REFERENCE_SIZE", "HARD_SIGMA", "pool_masks", "model_silhouettes", "signed_distance", "edge_profile", "calibrated_targets"]
@@ -125,6 +125,6 @@ def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pa
         # the profile of the target's contour, plus the model's own departure from its profile
         # (a fixed pattern of the mesh that cancels to first order near the estimate)
         out[k] = np.interp(sd_target, centres, means) + soft[k] - np.interp(sd_model, centres, means)
-    return jax.device_put(out.reshape(lead + tuple(size)).astype(soft.dtype))  # host data: no eager program
+    return on_device(out.reshape(lead + tuple(size)), soft.dtype)
 
 

@@ -68,6 +68,7 @@ __all__ = [
     "compilation_cache_dir",
     "cacheable_jit",
     "checks_deferred",
+    "on_device",
 ]
 
 ENV_VAR = "JAXHAND_COMPILATION_CACHE"
@@ -372,6 +373,28 @@ def _enable_at_import() -> None:
 # Programs without host callbacks.
 
 _DEFERRED = contextvars.ContextVar("jaxhand_checks_deferred", default=False)
+
+
+def on_device(x, dtype=None):
+    """``jnp.asarray(x, dtype)`` that compiles nothing for host data.
+
+    Eagerly, ``jnp.asarray`` of a NumPy array and ``.astype`` of a JAX array each compile a small
+    program per new shape and dtype, which a fresh process waits for; host data (NumPy arrays,
+    scalars, lists) is converted on the host and copied with ``jax.device_put`` instead. JAX
+    arrays and tracers go through ``jnp.asarray`` unchanged.
+
+    **Arguments:** ``x``: an array-like; ``dtype``: the result's dtype (default ``x``'s, as
+    ``jnp.asarray`` canonicalises it).
+
+    **Returns:** a ``jax.Array``.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype)
+    return jax.device_put(np.asarray(x, dtype))
 
 
 def checks_deferred() -> bool:

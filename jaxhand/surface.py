@@ -16,6 +16,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 __all__ = ["Surface", "vertex_normals", "NUM_FRAMES"]
 
+from .compilation_cache import on_device
 from .skeleton import N_JOINTS
 
 NUM_FRAMES = N_JOINTS
@@ -26,14 +27,6 @@ _WEIGHT_SUM_TOL = 1e-4  # loose enough for float32 weights read from files
 
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
-
-
-def _on_device(x):
-    """`jnp.asarray` that compiles nothing for host data (NumPy, lists): ``jax.device_put``,
-    where an eager ``jnp.asarray`` compiles a small program per new shape in a first call."""
-    if isinstance(x, jax.Array) or not _is_concrete(x):
-        return jnp.asarray(x)
-    return jax.device_put(np.asarray(x))
 
 
 class Surface(eqx.Module):
@@ -65,8 +58,8 @@ class Surface(eqx.Module):
         **Raises:** `ValueError` on a wrong shape, a NaN or infinite vertex, a face index outside
         `[0, V)`, a negative weight or a weight row that does not sum to 1.
         """
-        vertices = _on_device(vertices)
-        weights = _on_device(weights)
+        vertices = on_device(vertices)
+        weights = on_device(weights)
         faces_np = None
         if _is_concrete(faces):
             faces_np = np.asarray(faces)
@@ -74,7 +67,7 @@ class Surface(eqx.Module):
                 if not np.all(faces_np == np.round(faces_np)):
                     raise ValueError(f"faces must hold integer vertex indices, got dtype {faces_np.dtype}")
             faces_np = faces_np.astype(np.int32)
-            faces = jax.device_put(faces_np)
+            faces = on_device(faces_np)
         else:
             faces = faces.astype(jnp.int32)
         if not jnp.issubdtype(vertices.dtype, jnp.floating):

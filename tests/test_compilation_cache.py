@@ -10,6 +10,7 @@ program still gives the right answer, with at most one warning.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -24,7 +25,7 @@ import pytest
 
 import jaxhand
 from jaxhand._checks import check_positive
-from jaxhand.compilation_cache import CompilationCacheWarning, cacheable_jit, checks_deferred
+from jaxhand.compilation_cache import CompilationCacheWarning, cacheable_jit, checks_deferred, on_device
 from jaxhand.kinematics import forward_kinematics
 from jaxhand.skeleton import default_skeleton
 
@@ -343,3 +344,20 @@ def test_lazy_package_turns_the_cache_on_with_its_first_jax_module(tmp_path):
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["jax"] is False and got["cache_module"] is False
     assert got["jax_dir"] == str(tmp_path / ".cache" / "jaxhand" / VERSIONED)
+
+
+def test_on_device_compiles_nothing_for_host_data(caplog):
+    """`on_device` copies host data without an eager conversion program (a fresh process would
+    wait for one per new shape); the control shows `jnp.asarray` compiling one for the same data."""
+    def compiles(fn, shape):
+        caplog.clear()
+        with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+            out = jax.block_until_ready(fn(np.full(shape, 1.5)))
+        return out, [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling")]
+
+    out, logged = compiles(lambda x: on_device(x, jnp.float32), (7, 13, 3))
+    assert logged == [] and isinstance(out, jax.Array) and out.dtype == jnp.float32 and float(out[0, 0, 0]) == 1.5
+    _, logged = compiles(lambda x: jnp.asarray(x, jnp.float32), (7, 13, 5))
+    assert logged, "control: an eager jnp.asarray of a new shape compiles"
+    traced = jax.jit(lambda t: on_device(t, jnp.float32) * 2)(np.ones(3))  # tracers pass through jnp.asarray
+    np.testing.assert_array_equal(np.asarray(traced), 2.0)
