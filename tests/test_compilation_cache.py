@@ -73,6 +73,18 @@ def _env(home: Path, **extra) -> dict:
     return env
 
 
+@pytest.fixture(autouse=True)
+def _same_cache_after():
+    """Every test leaves this process's cache as it found it (the later test files of the same
+    worker load their programs from it: a test that left JAX's own file cache on jaxhand's folder
+    once made them all compile again)."""
+    from jaxhand import compilation_cache as cc
+
+    before = cc.compilation_cache_dir(), jax.config.jax_compilation_cache_dir
+    yield
+    assert (cc.compilation_cache_dir(), jax.config.jax_compilation_cache_dir) == before, "the test moved the cache"
+
+
 def _run(home: Path, *args, prefix=(), background=False, **extra):
     cmd = [*prefix, sys.executable, "-c", WORKER, *args]
     if background:
@@ -137,7 +149,7 @@ def test_environment_variable_and_user_config(tmp_path):
 def test_enable_and_disable_in_process(tmp_path):
     from jaxhand import compilation_cache as cc
 
-    before = jax.config.jax_compilation_cache_dir
+    before = cc.compilation_cache_dir()
     try:
         directory = cc.enable_compilation_cache(tmp_path / "c")
         assert directory == tmp_path / "c" / VERSIONED and cc.compilation_cache_dir() == directory
@@ -145,9 +157,11 @@ def test_enable_and_disable_in_process(tmp_path):
         cc.disable_compilation_cache()
         assert cc.compilation_cache_dir() is None and jax.config.jax_compilation_cache_dir is None
     finally:
+        # back to the store this process had (jaxhand's, not JAX's own file cache on the same
+        # folder: the later test files of this worker load their programs from it)
         cc.disable_compilation_cache()
         if before is not None:
-            jax.config.update("jax_compilation_cache_dir", before)
+            assert cc.enable_compilation_cache(before.parent) == before
 
 
 # ------------------------------------------------------------------------------------------
