@@ -30,6 +30,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.dynamics import Dynamics
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
@@ -121,6 +122,12 @@ def _scaled_residuals(y, args):
     return _SOLVER_SCALE * _residual_vector(y, args)
 
 
+def _fitted(result: FitResult):
+    """What is finite in every fit whose checks passed (the report's standard errors may be
+    inf: undetermined parameters)."""
+    return result.dynamics, result.loss
+
+
 def _fit_one(y0, template, data, noise_std, threshold, solver, settings: _Settings) -> FitResult:
     param = settings.parametrisation
     rows = compress_postures(data) if settings.compress else data
@@ -147,14 +154,14 @@ def _fit_one(y0, template, data, noise_std, threshold, solver, settings: _Settin
     )
 
 
-@eqx.filter_jit
+@cacheable_jit(finite=_fitted)
 def _fit_jit(template, data, noise_std, threshold, solver, settings):
     # packing and the report inside the one compiled call (eager ops cost ~ms per call); the
     # solver is an argument (its arrays traced, the rest static)
     return _fit_one(settings.parametrisation.pack(template), template, data, noise_std, threshold, solver, settings)
 
 
-@eqx.filter_jit
+@cacheable_jit(finite=_fitted)
 def _batch_jit(initials, datas, noise_std, threshold, solver, settings):
     pack = jax.vmap(settings.parametrisation.pack)
     return jax.vmap(lambda y, t, d: _fit_one(y, t, d, noise_std, threshold, solver, settings))(pack(initials), initials, datas)

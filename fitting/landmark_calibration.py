@@ -26,6 +26,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from jaxhand.camera import Camera, stack_views
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.hand import Hand
 from jaxhand.kinematics import forward_kinematics
 from jaxhand.skeleton import N_DOF
@@ -108,14 +109,14 @@ def _residuals(y, args):
     return jnp.concatenate([r, prior])
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _solve(y0, args, max_steps):
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(_residuals, solver, y0, args=args, max_steps=max_steps, throw=False)
     return sol.value, sol.result
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _frames_of(skeleton, thetas, roots):
     return keypoint_frames(forward_kinematics(skeleton, thetas, roots))
 

@@ -29,6 +29,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxhand.camera import Camera, stack_views
+from jaxhand.compilation_cache import error_if
 from jaxhand.skeleton import N_DOF
 
 from .keypoint_conventions import KeypointConvention, keypoint_convention
@@ -47,7 +48,7 @@ def _check_weight(name: str, weight, dtype) -> Array:
         raise ValueError(f"{name}: expected a scalar weight, got shape {w.shape}")
     if _is_concrete(w) and not (math.isfinite(float(w)) and float(w) >= 0):
         raise ValueError(f"{name}: expected a finite, non-negative weight, got {float(w)!r}")
-    return eqx.error_if(w, ~(jnp.isfinite(w) & (w >= 0)), f"{name}: expected a finite, non-negative weight")
+    return error_if(w, ~(jnp.isfinite(w) & (w >= 0)), f"{name}: expected a finite, non-negative weight")
 
 
 def _float(x) -> Array:
@@ -68,7 +69,7 @@ def _per_landmark(name: str, value, shape: tuple[int, ...], dtype, kind: str) ->
     want = "positive, finite levels" if kind == "noise" else "values in [0, 1]"
     if _is_concrete(v) and not bool(jnp.all(ok)):
         raise ValueError(f"{name}: expected {want}")
-    return eqx.error_if(v, ~jnp.all(ok), f"{name}: expected {want}")
+    return error_if(v, ~jnp.all(ok), f"{name}: expected {want}")
 
 
 class SilhouetteObs(eqx.Module):
@@ -260,7 +261,7 @@ def _check_root(root) -> Array:
         ortho = np.abs(np.swapaxes(rot, -1, -2) @ rot - np.eye(3)).max() if rot.size else 0.0
         if ortho > 1e-4 or np.any(np.linalg.det(rot) <= 0) or np.abs(r[..., 3, :] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
             raise ValueError("Observations.root: expected rigid transforms (an orthonormal rotation with det +1, bottom row 0 0 0 1)")
-    return eqx.error_if(root, ~jnp.all(jnp.isfinite(root)), "Observations.root: contains NaN or inf")
+    return error_if(root, ~jnp.all(jnp.isfinite(root)), "Observations.root: contains NaN or inf")
 
 
 class Observations(eqx.Module):

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from jaxhand.compilation_cache import error_if
 from jaxhand.dynamics import Dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture, weighted_natural_posture
 from jaxhand.skeleton import DOF_NAMES, N_DOF
@@ -27,7 +28,7 @@ def _require_finite(name: str, x, where=None):
     entry for concrete arrays, an `eqx.error_if` under jit."""
     bad = ~jnp.isfinite(x) if where is None else where & ~jnp.isfinite(x)
     if isinstance(x, jax.core.Tracer) or isinstance(bad, jax.core.Tracer):
-        return eqx.error_if(x, jnp.any(bad), f"PostureData.{name} contains NaN or inf")
+        return error_if(x, jnp.any(bad), f"PostureData.{name} contains NaN or inf")
     bad = np.asarray(bad)
     if bad.any():
         idx = [int(i) for i in np.argwhere(bad)[0]]

@@ -7,7 +7,6 @@ same kind of message; a solver that fails reports it in its result and raises on
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,7 +16,7 @@ RIGID_TOL = 1e-4
 """Largest entry of ``|RᵀR − I|`` (and of the last row's difference from (0, 0, 0, 1)) accepted
 for a rigid 4x4 transform; loose enough for rotations built in float64 and stored in float32."""
 
-from .compilation_cache import checks_deferred  # noqa: E402  (importing it turns the cache on)
+from .compilation_cache import error_if as error_if  # noqa: E402  (importing it turns the cache on)
 
 
 def check_trailing_shape(name: str, x, trailing: tuple[int, ...]) -> None:
@@ -25,14 +24,6 @@ def check_trailing_shape(name: str, x, trailing: tuple[int, ...]) -> None:
     if len(shape) < len(trailing) or shape[len(shape) - len(trailing):] != tuple(trailing):
         want = ", ".join(["*batch"] + [str(t) for t in trailing])
         raise ValueError(f"{name}: expected shape ({want}), got {shape}")
-
-
-def error_if(x, pred, msg: str):
-    """`eqx.error_if(x, pred, msg)`, or NaN where `pred` holds while `checks_deferred()`
-    (a host callback would keep JAX from storing the program; `cacheable_jit` re-runs checked)."""
-    if checks_deferred():
-        return eqx.error_if(x, pred, msg, on_error="nan")
-    return eqx.error_if(x, pred, msg)
 
 
 def check_finite(name: str, x):

@@ -68,6 +68,7 @@ __all__ = [
     "compilation_cache_dir",
     "cacheable_jit",
     "checks_deferred",
+    "error_if",
     "on_device",
 ]
 
@@ -403,6 +404,18 @@ def checks_deferred() -> bool:
     return _DEFERRED.get()
 
 
+def error_if(x, pred, msg: str):
+    """``equinox.error_if(x, pred, msg)``, or NaN where `pred` holds while `checks_deferred()`
+    (a host callback would keep JAX from storing the program; `cacheable_jit` re-runs the
+    program checked, which raises). Use it for the runtime checks of functions that
+    `cacheable_jit` compiles."""
+    import equinox as eqx
+
+    if checks_deferred():
+        return eqx.error_if(x, pred, msg, on_error="nan")
+    return eqx.error_if(x, pred, msg)
+
+
 @contextlib.contextmanager
 def _deferring(on: bool):
     token = _DEFERRED.set(on)
@@ -434,7 +447,7 @@ def _all_finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.asarray(True)
 
 
-def cacheable_jit(fun):
+def cacheable_jit(fun=None, *, finite=None, **jit_options):
     """``equinox.filter_jit`` whose program the persistent compilation cache can store.
 
     Called with concrete arrays, ``fun`` runs compiled with jaxhand's runtime checks deferred
@@ -444,30 +457,39 @@ def cacheable_jit(fun):
     trace (``jax.jit``, ``vmap``, a loop), it traces ``fun`` with the checks as that trace has
     them: raising under the user's ``jax.jit``, deferred inside another `cacheable_jit`.
 
-    **Arguments:** ``fun``: a function of arrays and static Python values (``filter_jit``'s
-    rules: arrays are traced, everything else is static).
+    **Arguments:**
+
+    - ``fun``: a function of arrays and static Python values (``filter_jit``'s rules: arrays
+      are traced, everything else is static). Without it, a decorator with these options.
+    - ``finite``: for a function whose outputs may hold NaN or inf as answers (a standard
+      error of an undetermined parameter, say), a function of the outputs giving the part
+      that is finite whenever every check passed (the fitted values, say): only that part is
+      tested for the re-run. Default: every floating output.
+    - ``jit_options``: passed on to ``jax.jit`` (e.g. ``compiler_options``).
 
     **Returns:** the wrapped function (same signature and outputs).
     """
+    if fun is None:
+        return functools.partial(cacheable_jit, finite=finite, **jit_options)
     import equinox as eqx
     import jax
 
     def compiled(deferred, with_flag, args, kwargs):
         with _deferring(deferred):
             out = fun(*args, **kwargs)
-        return (out, _all_finite(out)) if with_flag else out
+        return (out, _all_finite(out if finite is None else finite(out))) if with_flag else out
 
     # the program is named after `fun` (in JAX's logs and profiles)
     compiled.__name__ = getattr(fun, "__name__", "cacheable_jit")
     compiled.__qualname__ = getattr(fun, "__qualname__", compiled.__name__)
-    compiled = eqx.filter_jit(compiled)
+    compiled = eqx.filter_jit(compiled, **jit_options)
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
         if checks_deferred() or _staged(jax.tree_util.tree_leaves((args, kwargs))):
             return compiled(checks_deferred(), False, args, kwargs)
-        out, finite = compiled(True, True, args, kwargs)
-        if bool(finite):
+        out, finite_ = compiled(True, True, args, kwargs)
+        if bool(finite_):
             return out
         return compiled(False, False, args, kwargs)
 

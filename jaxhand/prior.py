@@ -43,7 +43,8 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
-from ._checks import check_trailing_shape
+from ._checks import check_trailing_shape, error_if
+from .compilation_cache import cacheable_jit
 from .dynamics import PRIOR_TEMPERATURE, Dynamics, PublishedFigure
 from .equilibrium import natural_posture
 from .limits import default_limits
@@ -57,7 +58,7 @@ def _temperature(temperature, dtype):
     t = jnp.asarray(t, dtype)
     if jnp.ndim(t) != 0:
         raise ValueError(f"temperature: expected a scalar, got shape {jnp.shape(t)}")
-    return eqx.error_if(t, ~(t > 0), "temperature must be positive")
+    return error_if(t, ~(t > 0), "temperature must be positive")
 
 
 def _precheck(dyn: Dynamics) -> None:
@@ -76,11 +77,11 @@ def _precheck(dyn: Dynamics) -> None:
 
 
 def _public(dyn_arg: int = 0):
-    """Compile a public function with `eqx.filter_jit`, checking its `Dynamics` argument (number
-    `dyn_arg`) before tracing."""
+    """Compile a public function with `cacheable_jit` (a stored program), checking its
+    `Dynamics` argument (number `dyn_arg`) before tracing."""
 
     def wrap(fn):
-        compiled = eqx.filter_jit(fn)
+        compiled = cacheable_jit(fn)
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
@@ -98,14 +99,14 @@ def _checked(dyn: Dynamics) -> Dynamics:
     limits = default_limits(dyn.rest.dtype)
     outside = (dyn.rest < limits.lower) | (dyn.rest > limits.upper)
     # attached to K, which every result depends on, so that jit cannot drop the check
-    k = eqx.error_if(dyn.stiffness, jnp.any(outside), "Dynamics.rest: the springs' rest posture lies outside the joint limits")
+    k = error_if(dyn.stiffness, jnp.any(outside), "Dynamics.rest: the springs' rest posture lies outside the joint limits")
     return eqx.tree_at(lambda d: d.stiffness, dyn, k)
 
 
 def _cholesky(h):
     """Cholesky factor of H, raising (under jit too) if H is not positive definite."""
     chol = jnp.linalg.cholesky(h)
-    return eqx.error_if(chol, ~jnp.all(jnp.isfinite(chol)), "the energy's Hessian H = K + AᵀWA is not positive definite")
+    return error_if(chol, ~jnp.all(jnp.isfinite(chol)), "the energy's Hessian H = K + AᵀWA is not positive definite")
 
 
 def _spd_inverse(h):
@@ -225,7 +226,7 @@ def log_prior(
     dtype = jnp.result_type(theta.dtype, dyn.stiffness.dtype, float)
     mean = prior_mean(dyn).astype(dtype)
     cov = posture_covariance(dyn, temperature).astype(dtype)
-    theta = eqx.error_if(theta.astype(dtype), jnp.any(jnp.isinf(theta)), "theta contains inf")
+    theta = error_if(theta.astype(dtype), jnp.any(jnp.isinf(theta)), "theta contains inf")
 
     def one(x):
         obs = ~jnp.isnan(x)
@@ -286,7 +287,7 @@ def conditional_posture(
     check_trailing_shape("tau_hat", tau, (N_DOF,))
     b = dyn.rhs(tau).astype(dtype)
     values = jnp.where(known_mask, known_values, 0.0).astype(dtype)
-    values = eqx.error_if(values, ~jnp.all(jnp.isfinite(values)), "known_values contains NaN or inf")
+    values = error_if(values, ~jnp.all(jnp.isfinite(values)), "known_values contains NaN or inf")
 
     def one(mask, v):
         free = (~mask).astype(dtype)

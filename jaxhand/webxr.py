@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from .compilation_cache import cacheable_jit
 from .kinematics import forward_kinematics
 from .skeleton import (
     DOF_AXIS,
@@ -106,7 +107,7 @@ class WebXRFit(eqx.Module):
         return jnp.sqrt(jnp.mean(self.residual_mm**2, axis=-1))
 
 
-@eqx.filter_jit
+@cacheable_jit
 def to_webxr_joints(
     skeleton: Skeleton,
     theta: Float[ArrayLike, "*batch 25"],
@@ -197,7 +198,7 @@ def _rigid(rot, t):
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _closed_form(skeleton: Skeleton, rot, pos):
     """Angles and root of B frames from the joints' relative rotations (our axes).
 
@@ -228,7 +229,7 @@ def _residual(y, args):
     return ((kp - target) / _MM).reshape(-1)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _refine(skeleton, target, theta0, root_r0, root_t0, max_steps, rtol, atol):
     import optimistix as optx
 
@@ -249,7 +250,7 @@ def _refine(skeleton, target, theta0, root_r0, root_t0, max_steps, rtol, atol):
     return jax.vmap(one)(target, theta0, root_r0, root_t0)
 
 
-@eqx.filter_jit
+@cacheable_jit
 def _closed_form_residual(skeleton, target, theta, root_r, root_t):
     root = _rigid(root_r, root_t)
     return theta, root, jnp.linalg.norm(forward_kinematics(skeleton, theta, root).keypoints - target, axis=-1) / _MM

@@ -137,7 +137,6 @@ def run_demo(
     (`check_demo_arguments`).
     """
     out = check_demo_arguments(out, n_frames=n_frames, size=size, fps=fps, mode=mode)
-    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -158,10 +157,8 @@ def run_demo(
         jax.block_until_ready(exp.theta)
         paths.update({f"skeleton_{k}": v for k, v in save_experiment(exp, out).items()})
     with stage("skinning (hand.pose, batched)"):
-        pose = eqx.filter_jit(hand.pose)
-        vertices, _ = pose(exp.theta)
-        vertices = np.asarray(vertices)
-        rest_vertices = np.asarray(pose(jnp.zeros(25))[0])
+        vertices = np.asarray(hand.posed_vertices(exp.theta))  # a stored program (cacheable_jit)
+        rest_vertices = np.asarray(hand.posed_vertices(jnp.zeros(25)))
     faces = np.asarray(hand.faces)
     rest_keypoints = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints)
     with stage("posed meshes (OBJ)"):

@@ -145,6 +145,11 @@ def test_skin_refuses_nan_transforms(tiny_hand):
 # ------------------------------------------------------------------ item 22
 
 
+@jax.jit
+def _solve_with_traced_limits(lo, hi):
+    return natural_posture(default_dynamics(), jnp.zeros(25), limits=JointLimits(lo, hi))
+
+
 @pytest.mark.parametrize(
     "lower, upper",
     [(np.inf, np.inf), (-np.inf, -np.inf), (0.5, -0.5), (np.nan, 1.0), (np.inf, 1.0), (-1.0, -np.inf)],
@@ -156,10 +161,9 @@ def test_limits_that_are_no_interval_are_refused(lower, upper):
     lo[3], hi[3] = lower, upper
     with pytest.raises(ValueError, match=r"lower > upper \(or NaN, or a bound infinite on the wrong side\) at T2z .*; each DOF needs lower <= upper"):
         JointLimits(jnp.asarray(lo), jnp.asarray(hi))
-    # traced limits: natural_posture checks them inside jit
-    solve = jax.jit(lambda lo, hi: natural_posture(default_dynamics(), jnp.zeros(25), limits=JointLimits(lo, hi)))
+    # traced limits: natural_posture checks them inside jit (one program for every case)
     with pytest.raises(Exception, match=r"limits: lower > upper \(or NaN, or a bound infinite on the wrong side\)"):
-        jax.block_until_ready(solve(jnp.asarray(lo), jnp.asarray(hi)))
+        jax.block_until_ready(_solve_with_traced_limits(jnp.asarray(lo), jnp.asarray(hi)))
 
 
 def test_fixed_and_open_limits_are_fine():

@@ -336,6 +336,46 @@ def test_cacheable_jit_program_holds_no_host_callback():
     assert seen[0] is True and seen[1:] and not any(seen[1:])  # checked traces only after the first
 
 
+def test_finite_selects_what_must_be_finite():
+    """An answer that may hold inf (here: a standard error) runs once; a failed check, which
+    turns the selected part into NaN, still raises from the checked re-run."""
+    seen = []
+
+    @cacheable_jit(finite=lambda out: out[0])
+    def f(x):
+        seen.append(checks_deferred())
+        x = check_positive("x", x)
+        return 2.0 * x, jnp.where(x > 1.0, jnp.inf, 1.0)
+
+    value, se = f(jnp.asarray(3.0))
+    assert float(value) == 6.0 and float(se) == np.inf and seen == [True]  # no re-run over the inf
+    with pytest.raises(Exception, match="x must be positive"):
+        f(jnp.asarray(-1.0))
+    assert seen == [True, False]
+
+
+def test_fitting_webxr_and_prior_programs_are_stored(caplog):
+    """The programs of fit_dynamics, the WebXR import, the marker-free prior and the prior's
+    functions hold no host callback, so the persistent cache stores them (they once held
+    jaxhand's raising checks, and every process compiled them again). JAX logs each program it
+    cannot store; shapes no other test of this file uses, so each is compiled (or loaded) here."""
+    import jaxhand as jh
+    from jaxhand.fitting.fit import fit_dynamics
+    from jaxhand.fitting.posture_data import PostureData
+    from jaxhand.fitting.synthetic import sample_postures
+
+    dyn = jh.handset_dynamics()
+    tau, theta, _ = sample_postures(dyn, 7, jax.random.key(0))
+    matrices = jh.to_webxr_joints(jh.default_skeleton(), np.full((3, 25), 0.2), np.broadcast_to(np.eye(4), (3, 4, 4)))
+    with caplog.at_level(logging.DEBUG, logger="jax._src.compiler"):
+        fit_dynamics(dyn, PostureData(tau, theta), max_steps=3)
+        jh.from_webxr_joints(matrices)
+        jh.log_prior(dyn, jnp.zeros((3, 25)))
+        jh.sample_prior(jax.random.key(1), dyn, 3)
+    unstored = [r.getMessage() for r in caplog.records if "because it uses host callbacks" in r.getMessage()]
+    assert not unstored, unstored
+
+
 def test_warning_category_is_exported():
     assert issubclass(CompilationCacheWarning, UserWarning)
 

@@ -13,8 +13,8 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 import pytest
-from jax.test_util import check_grads
 
+from gradcheck import check_jvp
 from jaxhand.dynamics import handset_dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
 from jaxhand.fitting.fit import fit_dynamics, fit_dynamics_batch
@@ -106,12 +106,12 @@ def test_residual_derivatives_match_finite_differences(truth, kind):
         data = PostureData(jnp.zeros((4, 25)), jnp.zeros((4, 25)))
         np.testing.assert_array_equal(np.asarray(predict_postures(dyn, data)), 0.0)
 
-    @jax.jit
-    def residuals(k, w, a, c, r):
+    def residuals(args):
+        k, w, a, c, r = args
         return posture_residuals(_with(dyn, stiffness=k, gains=w, coupling=a, offset=c, rest=r), data)
 
     args = (dyn.stiffness, dyn.gains, dyn.coupling, dyn.offset, dyn.rest)
-    check_grads(residuals, args, order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+    check_jvp(residuals, args, seed=4, n_dirs=3, rtol=1e-6, atol=1e-6)
 
 
 def test_compressed_residual_has_same_loss_normal_matrix_and_gradient(ref, truth):

@@ -4,7 +4,6 @@ Levenberg-Marquardt (optimistix), all frames of a finger in one vmapped, compile
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +11,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from jaxhand.camera import project
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.kinematics import forward_kinematics
 from jaxhand.skeleton import JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, Skeleton
 
@@ -55,7 +55,7 @@ def _scaled_residuals(q, args):
     return reprojection_residuals(q, tuple(args)) / scale
 
 
-@eqx.filter_jit
+@cacheable_jit(finite=lambda out: out[0])
 def _solve_frames(uv, weight, camera, skeleton, finger_dof, markers, prior, tol: float, max_steps: int):
     solver = optx.LevenbergMarquardt(rtol=tol, atol=tol)
 
