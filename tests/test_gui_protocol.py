@@ -118,10 +118,10 @@ def _posed(model, theta):
     """`hand.pose` and the keypoints of `theta`, compiled once per model (eager dispatch of the
     skinning is slow)."""
     if id(model) not in _POSE:
-        import jax
+        from jaxhand.compilation_cache import cacheable_jit
 
         hand = model.hand
-        _POSE[id(model)] = jax.jit(lambda th: (*hand.pose(th), hand.kinematics(th).keypoints))
+        _POSE[id(model)] = cacheable_jit(lambda th: (*hand.pose(th), hand.kinematics(th).keypoints))
     return _POSE[id(model)](jnp.asarray(theta))
 
 

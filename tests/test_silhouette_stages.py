@@ -14,6 +14,7 @@ import pytest
 import trimesh
 
 from jaxhand.camera import look_at, stack_views
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.fitting.silhouette_solver import padded_surface, silhouette_residual, stage_cameras
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
@@ -82,13 +83,14 @@ def test_traced_sigma_jacobian_and_residual(scene):
     v, jac = vertices_of(y, model), jax.jacfwd(vertices_of)(y, model)
     pairs = 2 * silhouette_pairs_needed(v, f, cams, sigma=1.0)
     ref = silhouette_jacobian(v, jac, f, cams, sigma=0.6, max_pairs=pairs)
-    run = jax.jit(lambda s: silhouette_jacobian(v, jac, f, cams, sigma=s, max_pairs=pairs))
+    # cacheable_jit: a stored program (jax.jit's would hold the checks' host callbacks)
+    run = cacheable_jit(lambda s: silhouette_jacobian(v, jac, f, cams, sigma=s, max_pairs=pairs))
     for sigma in (0.6, 1.0):
         got = run(jnp.asarray(sigma))
         want = ref if sigma == 0.6 else silhouette_jacobian(v, jac, f, cams, sigma=sigma, max_pairs=pairs)
         np.testing.assert_allclose(got[0], want[0], atol=1e-12)
         np.testing.assert_allclose(got[1], want[1], atol=1e-9)
-    res = jax.jit(jax.jacfwd(lambda y_, s: silhouette_residual(y_, model, vertices_of, f, cams, (24, 24), s, pairs)))
+    res = cacheable_jit(jax.jacfwd(lambda y_, s: silhouette_residual(y_, model, vertices_of, f, cams, (24, 24), s, pairs)))
     res_ref = jax.jacfwd(lambda y_: silhouette_residual(y_, model, vertices_of, f, cams, (24, 24), 0.6, pairs))(y)
     got = res(y, jnp.asarray(0.6))  # images and their Jacobian in float32
     assert float(jnp.linalg.norm(got - res_ref) / jnp.linalg.norm(res_ref)) < 1e-5
