@@ -145,7 +145,7 @@ def test_loss_gradient_matches_finite_differences(hand, truth, cams, renderer):
         setup = PoseSetup(mode, free, (32, 32), 2.0, None)
         args = (hand, obs, setup, jnp.asarray(1e-2), None)
         f = cacheable_jit(lambda y: pose_loss(y, args))
-        g = jax.grad(lambda y: pose_loss(y, args))(y)
+        g = cacheable_jit(jax.grad(lambda y: pose_loss(y, args)))(y)  # compiled: eager grad dispatches op by op
         eps = 1e-6
         fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(3)])
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
