@@ -11,6 +11,7 @@ import pytest
 import trimesh
 
 from jaxhand.camera import Camera, default_views, look_at
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.silhouette import (
     _dense,
     dense_soft_silhouette,
@@ -89,8 +90,9 @@ def test_equals_dense():
     def dense_plain(x):
         return _dense(x, jnp.asarray(f), Camera.stack(cams), False, 21, 28, sigma, fast=False)
 
-    g_tiled = jax.grad(lambda x: jnp.sum(w * soft_silhouette(x, f, cams, sigma=sigma)))(jnp.asarray(batch))
-    g_dense = jax.grad(lambda x: jnp.sum(w * dense_plain(x)))(jnp.asarray(batch))
+    # compiled (cacheable_jit: stored programs); eager gradients dispatch op by op
+    g_tiled = cacheable_jit(jax.grad(lambda x: jnp.sum(w * soft_silhouette(x, f, cams, sigma=sigma))))(jnp.asarray(batch))
+    g_dense = cacheable_jit(jax.grad(lambda x: jnp.sum(w * dense_plain(x))))(jnp.asarray(batch))
     # the degenerate faces' vertices have legitimately different (sub)gradients at ties
     keep = np.ones(len(v), bool)
     keep[-3:] = False
@@ -143,7 +145,7 @@ def test_gradients_against_finite_differences():
         )
 
     x, t, sigma = jnp.asarray(v), jnp.zeros(3), jnp.asarray(0.7)
-    gx, gt, gs = jax.grad(loss, argnums=(0, 1, 2))(x, t, sigma)
+    gx, gt, gs = cacheable_jit(jax.grad(loss, argnums=(0, 1, 2)))(x, t, sigma)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in (gx, gt, gs))
     rng = np.random.default_rng(3)
     dx = jnp.asarray(rng.normal(size=v.shape))

@@ -11,6 +11,7 @@ import pytest
 import trimesh
 
 from jaxhand.camera import look_at
+from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.fitting.silhouette_solver import coarse_surface, silhouette_residual
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
@@ -34,7 +35,7 @@ def scene():
 def _reference(scene, y, sigma, max_pairs):
     _, f, cams, model, vertices_of = scene
     fun = lambda y_: soft_silhouette(vertices_of(y_, model), f, cams, sigma=sigma, max_pairs=max_pairs)  # noqa: E731
-    return fun(y), jax.jacfwd(fun)(y)
+    return cacheable_jit(lambda y_: (fun(y_), jax.jacfwd(fun)(y_)))(y)  # one stored program
 
 
 def test_jacobian_matches_forward_mode(scene):
@@ -62,10 +63,10 @@ def test_residual_jvp_and_vjp(scene):
     fun = lambda y_: silhouette_residual(y_, model, vertices_of, f, cams, (20, 24), sigma, pairs)  # noqa: E731
     ref, ref_jac = _reference(scene, y, sigma, pairs)
     np.testing.assert_allclose(fun(y), ref, atol=1e-6)  # images in float32
-    jac = jax.jacfwd(fun)(y)
+    jac = cacheable_jit(jax.jacfwd(fun))(y)
     assert float(jnp.linalg.norm(jac - ref_jac) / jnp.linalg.norm(ref_jac)) < 2e-2
     w = jnp.asarray(np.random.default_rng(1).normal(size=ref.shape))
-    grad = jax.grad(lambda y_: jnp.sum(w * fun(y_)))(y)  # reverse mode: the JVP transposed
+    grad = cacheable_jit(jax.grad(lambda y_: jnp.sum(w * fun(y_))))(y)  # reverse mode: the JVP transposed
     np.testing.assert_allclose(grad, jnp.einsum("chw,chwp->p", w, jac), rtol=1e-4, atol=1e-6)
 
 

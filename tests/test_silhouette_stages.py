@@ -46,8 +46,8 @@ def test_padding_faces_are_skipped(scene):
     # a single face (i, i, i) draws nothing; (i, i, j) is still a segment
     assert float(jnp.max(soft_silhouette(v, jnp.asarray([[5, 5, 5]], jnp.int32), cams, sigma=0.7))) == 0.0
     assert float(jnp.max(soft_silhouette(v, jnp.asarray([[5, 5, 6]], jnp.int32), cams, sigma=0.7))) > 0.0
-    g = jax.grad(lambda x: jnp.sum(soft_silhouette(x, f_pad, cams, sigma=0.7) ** 2))(v)
-    g_ref = jax.grad(lambda x: jnp.sum(soft_silhouette(x, f, cams, sigma=0.7) ** 2))(v)
+    g = cacheable_jit(jax.grad(lambda x: jnp.sum(soft_silhouette(x, f_pad, cams, sigma=0.7) ** 2)))(v)
+    g_ref = cacheable_jit(jax.grad(lambda x: jnp.sum(soft_silhouette(x, f, cams, sigma=0.7) ** 2)))(v)
     np.testing.assert_allclose(g, g_ref, atol=1e-12)
 
 
@@ -91,7 +91,7 @@ def test_traced_sigma_jacobian_and_residual(scene):
         np.testing.assert_allclose(got[0], want[0], atol=1e-12)
         np.testing.assert_allclose(got[1], want[1], atol=1e-9)
     res = cacheable_jit(jax.jacfwd(lambda y_, s: silhouette_residual(y_, model, vertices_of, f, cams, (24, 24), s, pairs)))
-    res_ref = jax.jacfwd(lambda y_: silhouette_residual(y_, model, vertices_of, f, cams, (24, 24), 0.6, pairs))(y)
+    res_ref = cacheable_jit(jax.jacfwd(lambda y_: silhouette_residual(y_, model, vertices_of, f, cams, (24, 24), 0.6, pairs)))(y)
     got = res(y, jnp.asarray(0.6))  # images and their Jacobian in float32
     assert float(jnp.linalg.norm(got - res_ref) / jnp.linalg.norm(res_ref)) < 1e-5
 
