@@ -781,6 +781,24 @@ def _or_fallback(ok, rot, t, log_s, data: KeypointData):
 # The solve
 
 
+COMPACT_FRAMES = 512
+"""Batches of at least this many frames (per call) finish each solver round's last frames in a
+sub-batch of ``B // COMPACT_FRACTION`` frames (a second compiled loop body: smaller batches
+keep one, for the compile time of their first call)."""
+COMPACT_FRACTION = 8
+
+
+def _take_frames(frames, idx):
+    """The (data, prepared data, known mask, known values) of frames `idx` (K,): data and masks
+    hold the frame first, the prepared arrays last."""
+    data, pd, known, kv = frames
+    first = lambda x: None if x is None else x[idx]
+    last = lambda x: None if x is None else jnp.take(x, idx, axis=-1)
+    data = dataclasses.replace(data, **{f: first(getattr(data, f)) for f in _FRAME_FIELDS})
+    pd = dataclasses.replace(pd, **{f: last(getattr(pd, f)) for f in ("pixels", "conf2", "noise2", "points", "conf3", "noise3")})
+    return data, pd, known[idx], kv[idx]
+
+
 def _spread(x, w):
     """RMS distance [px or m] of the weighted points from their centroid, per frame."""
     axes = tuple(range(1, w.ndim))
@@ -800,7 +818,6 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     dyn = hand.dynamics
     hprior = dyn.hessian().astype(dtype)
     bprior = dyn.rhs(jnp.zeros(N_DOF, dtype)).astype(dtype)
-    consts = (lower, upper, known, kv, hprior, bprior)
     pd = _prepare(hand, data)
     theta0 = jnp.where(known, kv, data.init.astype(dtype))
     u0 = jnp.clip(theta0, lower, upper)
@@ -829,17 +846,22 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     xtol = jnp.maximum(prm.xtol, jnp.sqrt(jnp.finfo(dtype).eps))
     eye_p = jnp.eye(p, dtype=dtype)
 
-    def evaluate(state, s2, s3, wide=False):
+    # what evaluations need of each frame (`_take_frames` picks a sub-batch of it)
+    frames0 = (data, pd, known, kv)
+
+    def evaluate(frames, state, s2, s3, wide=False):
+        fdata, fpd, fknown, fkv = frames
         scaled = eqx.tree_at(lambda q: q.robust_scale, prm, prm.robust_scale * jnp.where(wide, WIDE_SCALE, 1.0).astype(dtype))
-        return _evaluate(state, hand, data, pd, cfg, scaled, consts, s2, s3)
+        return _evaluate(state, hand, fdata, fpd, cfg, scaled, (lower, upper, fknown, fkv, hprior, bprior), s2, s3)
 
     def newton_step(ev, lam, theta):
         """The damped Gauss-Newton step with the angles on a limit whose gradient points out
         of the box held (an active set: the projected step then meets the bound exactly)."""
+        nb = theta.shape[0]
         h = ev.h2 + ev.h3 + ev.hp
         g_ang = ev.g[:, :N_DOF]
         active = ((theta <= lower) & (g_ang > 0)) | ((theta >= upper) & (g_ang < 0))
-        m = jnp.concatenate([(~active).astype(dtype), jnp.ones((b, p - N_DOF), dtype)], -1)
+        m = jnp.concatenate([(~active).astype(dtype), jnp.ones((nb, p - N_DOF), dtype)], -1)
         h = h * m[:, :, None] * m[:, None, :] + (1.0 - m)[:, :, None] * eye_p
         g = ev.g * m
         diag = jnp.diagonal(h, axis1=-2, axis2=-1)
@@ -851,20 +873,17 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         pred = -(jnp.sum(g * step, -1) + 0.5 * jnp.einsum("bp,bpq,bq->b", step, h, step))
         return step, pred
 
-    def run_round(carry, wide):
-        state, ev, s2, s3, steps, _ = carry
-        # the round's first iteration evaluates `state` itself and accepts it (cost = inf)
-        ev = eqx.tree_at(lambda e: e.cost, ev, jnp.full(b, jnp.inf, dtype))
-        zero = jnp.zeros(b, dtype)
-        init = (jnp.asarray(0), state, ev, state, zero, zero, jnp.full(b, 1e-3, dtype), jnp.full(b, 2.0, dtype), steps, jnp.zeros(b, bool))
+    def lm_loop(frames, s2, s3, wide, init, stop):
+        """Levenberg-Marquardt iterations of a round over the frames of `init`, until every
+        frame is done or at most `stop` are left (or the steps run out)."""
 
         def cond(c):
             i, *_, done = c
-            return (i < prm.max_steps + 1) & ~jnp.all(done)
+            return (i < prm.max_steps + 1) & (jnp.sum(~done) > stop)
 
         def body(c):
             i, state, ev, trial, step_max, pred, lam, nu, steps, done = c
-            ev_t = evaluate(trial, s2, s3, wide)
+            ev_t = evaluate(frames, trial, s2, s3, wide)
             first = ~jnp.isfinite(ev.cost)
             gain = (ev.cost - ev_t.cost) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
             accept = ~done & jnp.isfinite(ev_t.cost) & (ev_t.cost < ev.cost)
@@ -882,7 +901,28 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
             trial = _apply_step(state, new_step, ev.wrist, cfg, lower, upper)
             return i + 1, state, ev, trial, step_max, new_pred, lam, nu, steps, done
 
-        _, state, ev, _, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, init)
+        return jax.lax.while_loop(cond, body, init)
+
+    # large batches finish each round's last frames in a sub-batch: most frames converge in a
+    # few steps, and every iteration over the whole batch costs as much as its slowest frame's
+    compact = b // COMPACT_FRACTION if b >= COMPACT_FRAMES else 0
+
+    def run_round(carry, wide):
+        state, ev, s2, s3, steps, _ = carry
+        # the round's first iteration evaluates `state` itself and accepts it (cost = inf)
+        ev = eqx.tree_at(lambda e: e.cost, ev, jnp.full(b, jnp.inf, dtype))
+        zero = jnp.zeros(b, dtype)
+        init = (jnp.asarray(0), state, ev, state, zero, zero, jnp.full(b, 1e-3, dtype), jnp.full(b, 2.0, dtype), steps, jnp.zeros(b, bool))
+        out = lm_loop(frames0, s2, s3, wide, init, compact)
+        if compact:
+            # the (at most `compact`) frames left, padded with done copies of the last frame
+            idx = jnp.nonzero(~out[-1], size=compact, fill_value=b)[0]
+            take = jnp.minimum(idx, b - 1)
+            sub = jax.tree_util.tree_map(lambda x: x[take], out[1:])
+            sub = sub[:-1] + (sub[-1] | (idx >= b),)
+            sub_out = lm_loop(_take_frames(frames0, take), s2[take], s3[take], wide, (out[0],) + sub, 0)
+            out = (sub_out[0],) + jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y, mode="drop"), out[1:], sub_out[1:])
+        _, state, ev, _, _, _, _, _, steps, done = out
         # re-estimate the noise levels from the weighted residuals (not after the wide round,
         # whose weights still count the outliers in)
         s2_in, s3_in = s2, s3
@@ -899,7 +939,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         s2, s3 = jnp.where(wide, s2_in, s2), jnp.where(wide, s3_in, s3)
         return state, ev, s2, s3, steps, done & jnp.isfinite(ev.cost)
 
-    ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, state0, sig2_0, sig3_0))
+    ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, frames0, state0, sig2_0, sig3_0))
     carry = (state0, ev0, sig2_0, sig3_0, jnp.zeros(b, dtype), jnp.zeros(b, bool))
     rounds = prm.rounds if (cfg.estimate_noise2 or cfg.estimate_noise3) else 1
     # a first round with a wide loss (graduated non-convexity): from the relaxed start a whole

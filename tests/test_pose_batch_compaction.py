@@ -1,0 +1,113 @@
+"""Large keypoint batches: cut into parts run at once (one per core) and finishing each solver
+round's last frames in a compacted sub-batch, they still give each frame the answer of its own
+fit, with honest convergence flags. The thresholds are lowered here so that a small batch takes
+both paths (one compiled program for the module)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhand as jh
+from jaxhand import fitting
+from jaxhand.fitting import keypoint_solver, pose_fit
+from jaxhand.fitting.keypoint_conventions import keypoint_convention
+from jaxhand.fitting.pose_fit import SMALL_BATCH
+
+PART = SMALL_BATCH + 1  # frames per part: the optimised program
+B = 2 * PART - 1  # two parts, the second padded with one copy
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return jh.default_hand()
+
+
+@pytest.fixture(scope="module")
+def cam(hand):
+    return jh.default_views(hand.posed_vertices(jnp.zeros(25)), n=1, width=256, height=256)[0]
+
+
+@pytest.fixture(scope="module")
+def frames(hand, cam):
+    """B natural postures, their 21 projected landmarks with 1 px of noise (B, 21, 2)."""
+    rng = np.random.default_rng(5)
+    tau = rng.uniform(0.0, 0.8, (B, 25)) * (rng.uniform(size=(B, 25)) < 0.3)
+    theta = np.asarray(hand.natural(jnp.asarray(tau)))
+    conv = keypoint_convention("joints21")
+    px = np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(jnp.asarray(theta)), hand.skeleton))[0])
+    return theta, px + rng.normal(0.0, 1.0, px.shape)
+
+
+@pytest.fixture(scope="module")
+def large(request):
+    """Two parts of PART frames, each compacting its rounds' last PART // 8 frames; counts the
+    sub-batches traced."""
+    mp = pytest.MonkeyPatch()
+    request.addfinalizer(mp.undo)
+    mp.setattr(pose_fit, "_frame_parts", lambda b: 2 if b == B else 1)
+    mp.setattr(keypoint_solver, "COMPACT_FRAMES", PART)
+    taken = []
+    take = keypoint_solver._take_frames
+    mp.setattr(keypoint_solver, "_take_frames", lambda frames, idx: taken.append(idx.shape) or take(frames, idx))
+    return taken
+
+
+def _fit(hand, cam, px, vis=None, **kw):
+    """Frames (B, 21, 2) as (B, 1 view, 21, 2), or one frame (21, 2)."""
+    px = px[:, None] if px.ndim == 3 else px
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21", visible=vis))
+    return fitting.fit_pose(hand, obs, root="estimate", **kw)
+
+
+@pytest.fixture(scope="module")
+def batch_fit(hand, cam, frames, large):
+    return _fit(hand, cam, frames[1])
+
+
+def test_split_and_join_frames():
+    """Parts of equal size, the last padded with copies of the last frame; joined back exactly."""
+    rng = np.random.default_rng(0)
+    f = lambda *shape: jnp.asarray(rng.normal(size=(7,) + shape))
+    data = keypoint_solver.KeypointData(
+        pixels=f(1, 21, 2), conf2=f(1, 21), noise2=f(1, 21), weight2=None, cameras=None, conv2=None, points=None, conf3=None,
+        noise3=None, weight3=None, conv3=None, known_mask=f(25) > 0, known_values=f(25), root=f(4, 4), init=f(25),
+    )
+    parts = keypoint_solver.split_frames(data, 3)
+    assert [p.pixels.shape[0] for p in parts] == [3, 3, 3]
+    np.testing.assert_array_equal(np.asarray(parts[2].pixels), np.asarray(data.pixels)[[6, 6, 6]])
+    joined = keypoint_solver.join_frames(parts, 7)
+    for name in ("pixels", "conf2", "noise2", "known_mask", "known_values", "root", "init"):
+        np.testing.assert_array_equal(np.asarray(getattr(joined, name)), np.asarray(getattr(data, name)))
+        assert getattr(joined, name).dtype == getattr(data, name).dtype
+
+
+def test_parts_with_compaction_equal_frame_by_frame(hand, cam, frames, batch_fit, large):
+    theta, px = frames
+    assert large and all(s == (PART // keypoint_solver.COMPACT_FRACTION,) for s in large)  # the compacted loop was traced
+    assert batch_fit.theta.shape == (B, 25) and batch_fit.converged.shape == (B,)
+    assert np.all(np.asarray(batch_fit.converged))
+    for i in range(B):
+        one = _fit(hand, cam, px[i])
+        np.testing.assert_allclose(np.asarray(batch_fit.theta[i]), np.asarray(one.theta), atol=np.radians(0.05))
+        np.testing.assert_allclose(np.asarray(batch_fit.root[i]), np.asarray(one.root), atol=1e-4)
+        assert bool(one.converged) == bool(batch_fit.converged[i])
+        assert float(one.n_steps) == float(batch_fit.n_steps[i])
+    assert np.degrees(np.mean(np.abs(np.asarray(batch_fit.theta) - theta))) < 5.0  # 1 px of noise
+
+
+def test_compacted_too_few_steps_are_not_converged(hand, cam, frames, large):
+    fit = _fit(hand, cam, frames[1], max_steps=2)
+    assert not np.all(np.asarray(fit.converged))
+    assert any("max_steps" in m for m in fit.issues)
+
+
+def test_compacted_frame_without_landmarks_is_not_converged(hand, cam, frames, large):
+    _, px = frames
+    vis = np.ones((B, 1, px.shape[1]), bool)
+    vis[B - 1] = False  # the last frame: the padding copies it
+    vis[2] = False
+    fit = _fit(hand, cam, px, vis)
+    conv = np.asarray(fit.converged)
+    assert not conv[2] and not conv[B - 1]
+    assert np.all(conv[(np.arange(B) != 2) & (np.arange(B) != B - 1)])
+    assert np.all(np.isfinite(np.asarray(fit.theta)))
