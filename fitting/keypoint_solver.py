@@ -30,8 +30,10 @@ derivative), and each finger's landmarks fill only its own and the global parame
 `max_steps` and the number of rounds are traced (one program for every count); fits of a few
 frames are compiled with XLA's backend optimisation off (`jaxhand.fitting.pose_fit.SMALL_BATCH`).
 All frames run in one program with the frame as a leading
-axis (no ``vmap`` of a solver loop); each stops updating when its own step converges and the
-loop ends when all have. A first round runs with a robust scale `WIDE_SCALE` times wider
+axis (no ``vmap`` of a solver loop); each stops updating when its own step converges. A round
+over more than `LOOP_FRAMES` frames runs that many at a time, each iteration on the first
+frames not yet finished, so that the few slow frames of a large batch do not hold up every
+frame's iterations (most converge in two to five steps). A first round runs with a robust scale `WIDE_SCALE` times wider
 (graduated non-convexity), so that landmarks far from the start are not rejected before the
 fit has come near them. With an unknown noise level, `rounds` passes re-estimate it between
 solves from the weighted residuals, with the effective number of parameters
@@ -781,11 +783,9 @@ def _or_fallback(ok, rot, t, log_s, data: KeypointData):
 # The solve
 
 
-COMPACT_FRAMES = 512
-"""Batches of at least this many frames (per call) finish each solver round's last frames in a
-sub-batch of ``B // COMPACT_FRACTION`` frames (a second compiled loop body: smaller batches
-keep one, for the compile time of their first call)."""
-COMPACT_FRACTION = 8
+LOOP_FRAMES = 64
+"""The solver loop's batch: a round over more frames runs them this many at a time, each
+iteration on the first frames not yet finished (see `solve_keypoints`)."""
 
 
 def _take_frames(frames, idx):
@@ -873,56 +873,53 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         pred = -(jnp.sum(g * step, -1) + 0.5 * jnp.einsum("bp,bpq,bq->b", step, h, step))
         return step, pred
 
-    def lm_loop(frames, s2, s3, wide, init, stop):
-        """Levenberg-Marquardt iterations of a round over the frames of `init`, until every
-        frame is done or at most `stop` are left (or the steps run out)."""
+    def lm_iteration(frames, s2, s3, wide, c, active):
+        """One Levenberg-Marquardt iteration of the frames of `c` (state, evaluation, trial,
+        predicted decrease, lambda, nu, steps, done, iterations); frames not `active` keep
+        their state, evaluation, counts and flags."""
+        state, ev, trial, pred, lam, nu, steps, done, iters = c
+        ev_t = evaluate(frames, trial, s2, s3, wide)
+        live = active & ~done
+        first = ~jnp.isfinite(ev.cost)
+        gain = (ev.cost - ev_t.cost) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
+        accept = live & jnp.isfinite(ev_t.cost) & (ev_t.cost < ev.cost)
+        state = _where(accept, trial, state)
+        ev = _where(accept, ev_t, ev)
+        lam = jnp.where(first, lam, jnp.where(accept, lam * jnp.where(gain > 0.75, 0.1, jnp.where(gain > 0.25, 1.0, 2.0)), lam * 10.0))
+        nu = jnp.where(accept | first, 2.0, 2.0 * nu)
+        lam = jnp.clip(lam, 1e-12, 1e16)
+        new_step, new_pred = newton_step(ev, lam, state.theta)
+        # converged: the model predicts no useful decrease, or the step is below xtol
+        small = (new_pred <= jnp.maximum(rtol * jnp.abs(ev.cost), prm.atol)) | (jnp.max(jnp.abs(new_step), -1) <= xtol)
+        stalled = (lam >= 1e16) | (new_pred <= 0)
+        steps = steps + (live & ~first).astype(dtype)
+        done = done | (active & (small | stalled | (first & ~jnp.isfinite(ev.cost))))
+        trial = _apply_step(state, new_step, ev.wrist, cfg, lower, upper)
+        return state, ev, trial, new_pred, lam, nu, steps, done, iters + active
 
-        def cond(c):
-            i, *_, done = c
-            return (i < prm.max_steps + 1) & (jnp.sum(~done) > stop)
-
-        def body(c):
-            i, state, ev, trial, step_max, pred, lam, nu, steps, done = c
-            ev_t = evaluate(frames, trial, s2, s3, wide)
-            first = ~jnp.isfinite(ev.cost)
-            gain = (ev.cost - ev_t.cost) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
-            accept = ~done & jnp.isfinite(ev_t.cost) & (ev_t.cost < ev.cost)
-            state = _where(accept, trial, state)
-            ev = _where(accept, ev_t, ev)
-            lam = jnp.where(first, lam, jnp.where(accept, lam * jnp.where(gain > 0.75, 0.1, jnp.where(gain > 0.25, 1.0, 2.0)), lam * 10.0))
-            nu = jnp.where(accept | first, 2.0, 2.0 * nu)
-            lam = jnp.clip(lam, 1e-12, 1e16)
-            new_step, new_pred = newton_step(ev, lam, state.theta)
-            # converged: the model predicts no useful decrease, or the step is below xtol
-            small = (new_pred <= jnp.maximum(rtol * jnp.abs(ev.cost), prm.atol)) | (jnp.max(jnp.abs(new_step), -1) <= xtol)
-            stalled = (lam >= 1e16) | (new_pred <= 0)
-            steps = steps + (~done & ~first).astype(dtype)
-            done = done | small | stalled | (first & ~jnp.isfinite(ev.cost))
-            trial = _apply_step(state, new_step, ev.wrist, cfg, lower, upper)
-            return i + 1, state, ev, trial, step_max, new_pred, lam, nu, steps, done
-
-        return jax.lax.while_loop(cond, body, init)
-
-    # large batches finish each round's last frames in a sub-batch: most frames converge in a
-    # few steps, and every iteration over the whole batch costs as much as its slowest frame's
-    compact = b // COMPACT_FRACTION if b >= COMPACT_FRAMES else 0
+    # the loop runs `slots` frames at a time: each iteration takes the first unfinished frames,
+    # so a frame that finishes makes room for the next one, and the slow frames of a round hold
+    # up only a loop of `slots` frames, not the whole batch (one compiled loop body)
+    slots = min(b, LOOP_FRAMES)
 
     def run_round(carry, wide):
         state, ev, s2, s3, steps, _ = carry
-        # the round's first iteration evaluates `state` itself and accepts it (cost = inf)
+        # a frame's first iteration evaluates `state` itself and accepts it (cost = inf)
         ev = eqx.tree_at(lambda e: e.cost, ev, jnp.full(b, jnp.inf, dtype))
         zero = jnp.zeros(b, dtype)
-        init = (jnp.asarray(0), state, ev, state, zero, zero, jnp.full(b, 1e-3, dtype), jnp.full(b, 2.0, dtype), steps, jnp.zeros(b, bool))
-        out = lm_loop(frames0, s2, s3, wide, init, compact)
-        if compact:
-            # the (at most `compact`) frames left, padded with done copies of the last frame
-            idx = jnp.nonzero(~out[-1], size=compact, fill_value=b)[0]
+        init = (state, ev, state, zero, jnp.full(b, 1e-3, dtype), jnp.full(b, 2.0, dtype), steps, jnp.zeros(b, bool), jnp.zeros(b, jnp.int32))
+        finished = lambda c: c[7] | (c[8] >= prm.max_steps + 1)
+
+        def body(c):
+            if slots == b:
+                return lm_iteration(frames0, s2, s3, wide, c, ~finished(c))
+            idx = jnp.nonzero(~finished(c), size=slots, fill_value=b)[0]  # b: an empty slot
             take = jnp.minimum(idx, b - 1)
-            sub = jax.tree_util.tree_map(lambda x: x[take], out[1:])
-            sub = sub[:-1] + (sub[-1] | (idx >= b),)
-            sub_out = lm_loop(_take_frames(frames0, take), s2[take], s3[take], wide, (out[0],) + sub, 0)
-            out = (sub_out[0],) + jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y, mode="drop"), out[1:], sub_out[1:])
-        _, state, ev, _, _, _, _, _, steps, done = out
+            sub = jax.tree_util.tree_map(lambda x: x[take], c)
+            sub = lm_iteration(_take_frames(frames0, take), s2[take], s3[take], wide, sub, idx < b)
+            return jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y, mode="drop"), c, sub)
+
+        state, ev, _, _, _, _, steps, done, _ = jax.lax.while_loop(lambda c: ~jnp.all(finished(c)), body, init)
         # re-estimate the noise levels from the weighted residuals (not after the wide round,
         # whose weights still count the outliers in)
         s2_in, s3_in = s2, s3

@@ -1,7 +1,7 @@
-"""Large keypoint batches: cut into parts run at once (one per core) and finishing each solver
-round's last frames in a compacted sub-batch, they still give each frame the answer of its own
-fit, with honest convergence flags. The thresholds are lowered here so that a small batch takes
-both paths (one compiled program for the module)."""
+"""Large keypoint batches: cut into parts run at once (one per core), each solver round running
+`LOOP_FRAMES` frames at a time, they still give each frame the answer of its own fit, with honest
+convergence flags. The thresholds are lowered here so that a small batch takes both paths (one
+compiled program for the module)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +15,7 @@ from jaxhand.fitting.pose_fit import SMALL_BATCH
 
 PART = SMALL_BATCH + 1  # frames per part: the optimised program
 B = 2 * PART - 1  # two parts, the second padded with one copy
+SLOTS = 4  # frames at a time in a part's solver loop
 
 
 @pytest.fixture(scope="module")
@@ -40,12 +41,12 @@ def frames(hand, cam):
 
 @pytest.fixture(scope="module")
 def large(request):
-    """Two parts of PART frames, each compacting its rounds' last PART // 8 frames; counts the
-    sub-batches traced."""
+    """Two parts of PART frames, each looping over SLOTS frames at a time; records the shapes of
+    the sub-batches traced."""
     mp = pytest.MonkeyPatch()
     request.addfinalizer(mp.undo)
     mp.setattr(pose_fit, "_frame_parts", lambda b: 2 if b == B else 1)
-    mp.setattr(keypoint_solver, "COMPACT_FRAMES", PART)
+    mp.setattr(keypoint_solver, "LOOP_FRAMES", SLOTS)
     taken = []
     take = keypoint_solver._take_frames
     mp.setattr(keypoint_solver, "_take_frames", lambda frames, idx: taken.append(idx.shape) or take(frames, idx))
@@ -81,9 +82,9 @@ def test_split_and_join_frames():
         assert getattr(joined, name).dtype == getattr(data, name).dtype
 
 
-def test_parts_with_compaction_equal_frame_by_frame(hand, cam, frames, batch_fit, large):
+def test_parts_with_slots_equal_frame_by_frame(hand, cam, frames, batch_fit, large):
     theta, px = frames
-    assert large and all(s == (PART // keypoint_solver.COMPACT_FRACTION,) for s in large)  # the compacted loop was traced
+    assert large and all(s == (SLOTS,) for s in large)  # the loop over slots was traced
     assert batch_fit.theta.shape == (B, 25) and batch_fit.converged.shape == (B,)
     assert np.all(np.asarray(batch_fit.converged))
     for i in range(B):
@@ -95,13 +96,13 @@ def test_parts_with_compaction_equal_frame_by_frame(hand, cam, frames, batch_fit
     assert np.degrees(np.mean(np.abs(np.asarray(batch_fit.theta) - theta))) < 5.0  # 1 px of noise
 
 
-def test_compacted_too_few_steps_are_not_converged(hand, cam, frames, large):
+def test_too_few_steps_are_not_converged(hand, cam, frames, large):
     fit = _fit(hand, cam, frames[1], max_steps=2)
     assert not np.all(np.asarray(fit.converged))
     assert any("max_steps" in m for m in fit.issues)
 
 
-def test_compacted_frame_without_landmarks_is_not_converged(hand, cam, frames, large):
+def test_a_frame_without_landmarks_is_not_converged(hand, cam, frames, large):
     _, px = frames
     vis = np.ones((B, 1, px.shape[1]), bool)
     vis[B - 1] = False  # the last frame: the padding copies it
