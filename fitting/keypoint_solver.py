@@ -783,9 +783,11 @@ def _or_fallback(ok, rot, t, log_s, data: KeypointData):
 # The solve
 
 
-LOOP_FRAMES = 64
+LOOP_FRAMES = 128
 """The solver loop's batch: a round over more frames runs them this many at a time, each
-iteration on the first frames not yet finished (see `solve_keypoints`)."""
+iteration on the first frames not yet finished (see `solve_keypoints`). Smaller batches keep the
+plain loop, whose program compiles a little faster (64 to 256 frames at a time do about the
+same work for a batch of 1,024)."""
 
 
 def _take_frames(frames, idx):
