@@ -96,10 +96,18 @@ def test_parts_with_slots_equal_frame_by_frame(hand, cam, frames, batch_fit, lar
     assert np.degrees(np.mean(np.abs(np.asarray(batch_fit.theta) - theta))) < 5.0  # 1 px of noise
 
 
-def test_too_few_steps_are_not_converged(hand, cam, frames, large):
-    fit = _fit(hand, cam, frames[1], max_steps=2)
-    assert not np.all(np.asarray(fit.converged))
-    assert any("max_steps" in m for m in fit.issues)
+def test_too_few_steps_cut_each_frame_as_its_own_fit(hand, cam, frames, large):
+    """A frame waiting for a slot gets the same step budget as in its own fit: the same steps,
+    the same answer, and not converged where its own fit is not."""
+    _, px = frames
+    fit = _fit(hand, cam, px, max_steps=2)
+    conv = np.asarray(fit.converged)
+    assert not conv.all() and any("max_steps" in m for m in fit.issues)
+    for i in range(B):
+        one = _fit(hand, cam, px[i], max_steps=2)
+        assert bool(one.converged) == bool(conv[i]) and float(one.n_steps) == float(fit.n_steps[i])
+        np.testing.assert_allclose(np.asarray(fit.theta[i]), np.asarray(one.theta), atol=np.radians(0.05))
+    assert not np.any(np.asarray(_fit(hand, cam, px, max_steps=1).converged))
 
 
 def test_a_frame_without_landmarks_is_not_converged(hand, cam, frames, large):
