@@ -382,9 +382,9 @@ def _solve_keypoints_arrays(arrays, rest):
 
 
 def _solve_keypoints_jit(hand, data, cfg, prm):
-    """`solve_keypoints` compiled. `jax.jit` of the arrays rather than `eqx.filter_jit`, which
-    waits for the result (to word run-time errors; this program raises none) and so would run
-    a batch's parts (`PARALLEL_FRAMES`) one after another."""
+    """`solve_keypoints` compiled. `jax.jit` of the arrays rather than `eqx.filter_jit`, whose
+    call here returns only once the result is ready (this program holds no run-time check), so
+    that a batch's parts (`PARALLEL_FRAMES`) run at once instead of one after another."""
     arrays, rest = eqx.partition((hand, data, cfg, prm), eqx.is_array)
     return _solve_keypoints_arrays(arrays, rest)
 
