@@ -30,8 +30,10 @@ derivative), and each finger's landmarks fill only its own and the global parame
 `max_steps` and the number of rounds are traced (one program for every count); fits of a few
 frames are compiled with XLA's backend optimisation off (`jaxhand.fitting.pose_fit.SMALL_BATCH`).
 All frames run in one program with the frame as a leading
-axis (no ``vmap`` of a solver loop); each stops updating when its own step converges and the
-loop ends when all have. A first round runs with a robust scale `WIDE_SCALE` times wider
+axis (no ``vmap`` of a solver loop); each stops updating when its own step converges. A round
+over more than `LOOP_FRAMES` frames runs that many at a time, each iteration on the first
+frames not yet finished, so that the few slow frames of a large batch do not hold up every
+frame's iterations (most converge in two to five steps). A first round runs with a robust scale `WIDE_SCALE` times wider
 (graduated non-convexity), so that landmarks far from the start are not rejected before the
 fit has come near them. With an unknown noise level, `rounds` passes re-estimate it between
 solves from the weighted residuals, with the effective number of parameters
@@ -45,6 +47,8 @@ and throughput are part of the task: see benchmarks/results/pose_world.md (the o
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -53,6 +57,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.camera import Camera
+from jaxhand.compilation_cache import on_device
 from jaxhand.dynamics import total_energy
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rigid_inverse
@@ -64,7 +69,10 @@ from .pnp import solve_pnp
 from .rigid import kabsch, rigid_matrix, so3_exp
 from .robust import loss_index, rho_and_weight
 
-__all__ = ["KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSolution", "solve_keypoints", "model_arrays", "TRANSLATION_UNIT"]
+__all__ = [
+    "KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSolution", "solve_keypoints", "model_arrays", "split_frames",
+    "join_frames", "TRANSLATION_UNIT",
+]
 
 TRANSLATION_UNIT = 0.1
 """[m] The root translation increment's unit (a hand's size, so all parameters are O(1))."""
@@ -183,6 +191,32 @@ class KeypointData(eqx.Module):
     init: Float[Array, "B 25"]
     model2: tuple | None = None  # (o1, o2, rest landmarks, palm plane (centre, basis)): `model_arrays`
     model3: tuple | None = None
+
+
+_FRAME_FIELDS = ("pixels", "conf2", "noise2", "points", "conf3", "noise3", "known_mask", "known_values", "root", "init")
+
+
+def split_frames(data: KeypointData, parts: int) -> list[KeypointData]:
+    """The frames of `data` in `parts` batches of ``ceil(B / parts)`` frames each, the last
+    padded with copies of the last frame, so that every part runs the same compiled program
+    (`join_frames` drops the copies). Cut on the host: eager slices of device arrays would
+    compile a program per shape in a user's first call.
+
+    **Arguments:** `data` (B frames); `parts` >= 1.
+
+    **Returns:** a list of `parts` `KeypointData`.
+    """
+    b = data.init.shape[0]
+    m = -(-b // parts)
+    rows = np.minimum(np.arange(parts * m), b - 1).reshape(parts, m)
+    host = {f: np.asarray(getattr(data, f)) for f in _FRAME_FIELDS if getattr(data, f) is not None}
+    return [dataclasses.replace(data, **{f: on_device(x[r]) for f, x in host.items()}) for r in rows]
+
+
+def join_frames(parts: list[KeypointSolution], b: int) -> KeypointSolution:
+    """The solutions of `split_frames`'s parts as one of the first `b` frames (on the host,
+    then back on the device)."""
+    return jax.tree_util.tree_map(lambda *x: on_device(np.concatenate([np.asarray(a) for a in x])[:b]), *parts)
 
 
 def model_arrays(hand: Hand, conv: KeypointConvention, dtype) -> tuple:
@@ -749,6 +783,24 @@ def _or_fallback(ok, rot, t, log_s, data: KeypointData):
 # The solve
 
 
+LOOP_FRAMES = 128
+"""The solver loop's batch: a round over more frames runs them this many at a time, each
+iteration on the first frames not yet finished (see `solve_keypoints`). Smaller batches keep the
+plain loop, whose program compiles a little faster (64 to 256 frames at a time do about the
+same work for a batch of 1,024)."""
+
+
+def _take_frames(frames, idx):
+    """The (data, prepared data, known mask, known values) of frames `idx` (K,): data and masks
+    hold the frame first, the prepared arrays last."""
+    data, pd, known, kv = frames
+    first = lambda x: None if x is None else x[idx]
+    last = lambda x: None if x is None else jnp.take(x, idx, axis=-1)
+    data = dataclasses.replace(data, **{f: first(getattr(data, f)) for f in _FRAME_FIELDS})
+    pd = dataclasses.replace(pd, **{f: last(getattr(pd, f)) for f in ("pixels", "conf2", "noise2", "points", "conf3", "noise3")})
+    return data, pd, known[idx], kv[idx]
+
+
 def _spread(x, w):
     """RMS distance [px or m] of the weighted points from their centroid, per frame."""
     axes = tuple(range(1, w.ndim))
@@ -768,7 +820,6 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     dyn = hand.dynamics
     hprior = dyn.hessian().astype(dtype)
     bprior = dyn.rhs(jnp.zeros(N_DOF, dtype)).astype(dtype)
-    consts = (lower, upper, known, kv, hprior, bprior)
     pd = _prepare(hand, data)
     theta0 = jnp.where(known, kv, data.init.astype(dtype))
     u0 = jnp.clip(theta0, lower, upper)
@@ -797,17 +848,22 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     xtol = jnp.maximum(prm.xtol, jnp.sqrt(jnp.finfo(dtype).eps))
     eye_p = jnp.eye(p, dtype=dtype)
 
-    def evaluate(state, s2, s3, wide=False):
+    # what evaluations need of each frame (`_take_frames` picks a sub-batch of it)
+    frames0 = (data, pd, known, kv)
+
+    def evaluate(frames, state, s2, s3, wide=False):
+        fdata, fpd, fknown, fkv = frames
         scaled = eqx.tree_at(lambda q: q.robust_scale, prm, prm.robust_scale * jnp.where(wide, WIDE_SCALE, 1.0).astype(dtype))
-        return _evaluate(state, hand, data, pd, cfg, scaled, consts, s2, s3)
+        return _evaluate(state, hand, fdata, fpd, cfg, scaled, (lower, upper, fknown, fkv, hprior, bprior), s2, s3)
 
     def newton_step(ev, lam, theta):
         """The damped Gauss-Newton step with the angles on a limit whose gradient points out
         of the box held (an active set: the projected step then meets the bound exactly)."""
+        nb = theta.shape[0]
         h = ev.h2 + ev.h3 + ev.hp
         g_ang = ev.g[:, :N_DOF]
         active = ((theta <= lower) & (g_ang > 0)) | ((theta >= upper) & (g_ang < 0))
-        m = jnp.concatenate([(~active).astype(dtype), jnp.ones((b, p - N_DOF), dtype)], -1)
+        m = jnp.concatenate([(~active).astype(dtype), jnp.ones((nb, p - N_DOF), dtype)], -1)
         h = h * m[:, :, None] * m[:, None, :] + (1.0 - m)[:, :, None] * eye_p
         g = ev.g * m
         diag = jnp.diagonal(h, axis1=-2, axis2=-1)
@@ -819,38 +875,53 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         pred = -(jnp.sum(g * step, -1) + 0.5 * jnp.einsum("bp,bpq,bq->b", step, h, step))
         return step, pred
 
+    def lm_iteration(frames, s2, s3, wide, c, active):
+        """One Levenberg-Marquardt iteration of the frames of `c` (state, evaluation, trial,
+        predicted decrease, lambda, nu, steps, done, iterations); frames not `active` keep
+        their state, evaluation, counts and flags."""
+        state, ev, trial, pred, lam, nu, steps, done, iters = c
+        ev_t = evaluate(frames, trial, s2, s3, wide)
+        live = active & ~done
+        first = ~jnp.isfinite(ev.cost)
+        gain = (ev.cost - ev_t.cost) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
+        accept = live & jnp.isfinite(ev_t.cost) & (ev_t.cost < ev.cost)
+        state = _where(accept, trial, state)
+        ev = _where(accept, ev_t, ev)
+        lam = jnp.where(first, lam, jnp.where(accept, lam * jnp.where(gain > 0.75, 0.1, jnp.where(gain > 0.25, 1.0, 2.0)), lam * 10.0))
+        nu = jnp.where(accept | first, 2.0, 2.0 * nu)
+        lam = jnp.clip(lam, 1e-12, 1e16)
+        new_step, new_pred = newton_step(ev, lam, state.theta)
+        # converged: the model predicts no useful decrease, or the step is below xtol
+        small = (new_pred <= jnp.maximum(rtol * jnp.abs(ev.cost), prm.atol)) | (jnp.max(jnp.abs(new_step), -1) <= xtol)
+        stalled = (lam >= 1e16) | (new_pred <= 0)
+        steps = steps + (live & ~first).astype(dtype)
+        done = done | (active & (small | stalled | (first & ~jnp.isfinite(ev.cost))))
+        trial = _apply_step(state, new_step, ev.wrist, cfg, lower, upper)
+        return state, ev, trial, new_pred, lam, nu, steps, done, iters + active
+
+    # the loop runs `slots` frames at a time: each iteration takes the first unfinished frames,
+    # so a frame that finishes makes room for the next one, and the slow frames of a round hold
+    # up only a loop of `slots` frames, not the whole batch (one compiled loop body)
+    slots = min(b, LOOP_FRAMES)
+
     def run_round(carry, wide):
         state, ev, s2, s3, steps, _ = carry
-        # the round's first iteration evaluates `state` itself and accepts it (cost = inf)
+        # a frame's first iteration evaluates `state` itself and accepts it (cost = inf)
         ev = eqx.tree_at(lambda e: e.cost, ev, jnp.full(b, jnp.inf, dtype))
         zero = jnp.zeros(b, dtype)
-        init = (jnp.asarray(0), state, ev, state, zero, zero, jnp.full(b, 1e-3, dtype), jnp.full(b, 2.0, dtype), steps, jnp.zeros(b, bool))
-
-        def cond(c):
-            i, *_, done = c
-            return (i < prm.max_steps + 1) & ~jnp.all(done)
+        init = (state, ev, state, zero, jnp.full(b, 1e-3, dtype), jnp.full(b, 2.0, dtype), steps, jnp.zeros(b, bool), jnp.zeros(b, jnp.int32))
+        finished = lambda c: c[7] | (c[8] >= prm.max_steps + 1)
 
         def body(c):
-            i, state, ev, trial, step_max, pred, lam, nu, steps, done = c
-            ev_t = evaluate(trial, s2, s3, wide)
-            first = ~jnp.isfinite(ev.cost)
-            gain = (ev.cost - ev_t.cost) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
-            accept = ~done & jnp.isfinite(ev_t.cost) & (ev_t.cost < ev.cost)
-            state = _where(accept, trial, state)
-            ev = _where(accept, ev_t, ev)
-            lam = jnp.where(first, lam, jnp.where(accept, lam * jnp.where(gain > 0.75, 0.1, jnp.where(gain > 0.25, 1.0, 2.0)), lam * 10.0))
-            nu = jnp.where(accept | first, 2.0, 2.0 * nu)
-            lam = jnp.clip(lam, 1e-12, 1e16)
-            new_step, new_pred = newton_step(ev, lam, state.theta)
-            # converged: the model predicts no useful decrease, or the step is below xtol
-            small = (new_pred <= jnp.maximum(rtol * jnp.abs(ev.cost), prm.atol)) | (jnp.max(jnp.abs(new_step), -1) <= xtol)
-            stalled = (lam >= 1e16) | (new_pred <= 0)
-            steps = steps + (~done & ~first).astype(dtype)
-            done = done | small | stalled | (first & ~jnp.isfinite(ev.cost))
-            trial = _apply_step(state, new_step, ev.wrist, cfg, lower, upper)
-            return i + 1, state, ev, trial, step_max, new_pred, lam, nu, steps, done
+            if slots == b:
+                return lm_iteration(frames0, s2, s3, wide, c, ~finished(c))
+            idx = jnp.nonzero(~finished(c), size=slots, fill_value=b)[0]  # b: an empty slot
+            take = jnp.minimum(idx, b - 1)
+            sub = jax.tree_util.tree_map(lambda x: x[take], c)
+            sub = lm_iteration(_take_frames(frames0, take), s2[take], s3[take], wide, sub, idx < b)
+            return jax.tree_util.tree_map(lambda x, y: x.at[idx].set(y, mode="drop"), c, sub)
 
-        _, state, ev, _, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, init)
+        state, ev, _, _, _, _, steps, done, _ = jax.lax.while_loop(lambda c: ~jnp.all(finished(c)), body, init)
         # re-estimate the noise levels from the weighted residuals (not after the wide round,
         # whose weights still count the outliers in)
         s2_in, s3_in = s2, s3
@@ -867,7 +938,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         s2, s3 = jnp.where(wide, s2_in, s2), jnp.where(wide, s3_in, s3)
         return state, ev, s2, s3, steps, done & jnp.isfinite(ev.cost)
 
-    ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, state0, sig2_0, sig3_0))
+    ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, frames0, state0, sig2_0, sig3_0))
     carry = (state0, ev0, sig2_0, sig3_0, jnp.zeros(b, dtype), jnp.zeros(b, bool))
     rounds = prm.rounds if (cfg.estimate_noise2 or cfg.estimate_noise3) else 1
     # a first round with a wide loss (graduated non-convexity): from the relaxed start a whole
