@@ -234,6 +234,13 @@ def model_arrays(hand: Hand, conv: KeypointConvention, dtype) -> tuple:
     return cast(o1), cast(o2), cast(rest), (cast(centre), cast(basis))
 
 
+LOOP_FRAMES = 128
+"""The solver loop's batch: a round over more frames runs them this many at a time, each
+iteration on the first frames not yet finished (see `solve_keypoints`). Smaller batches keep the
+plain loop, whose program compiles a little faster (64 to 256 frames at a time do about the
+same work for a batch of 1,024)."""
+
+
 class KeypointFitConfig(eqx.Module):
     """Static choices of a keypoint fit (one compiled program per combination)."""
 
@@ -242,6 +249,7 @@ class KeypointFitConfig(eqx.Module):
     estimate_noise2: bool = eqx.field(static=True)
     estimate_noise3: bool = eqx.field(static=True)
     loss: str | None = eqx.field(static=True, default=None)  # fixes the loss at compile time (else `KeypointFitParams.loss`)
+    loop_frames: int = eqx.field(static=True, default=LOOP_FRAMES)  # the solver loop's batch
 
 
 class KeypointFitParams(eqx.Module):
@@ -783,13 +791,6 @@ def _or_fallback(ok, rot, t, log_s, data: KeypointData):
 # The solve
 
 
-LOOP_FRAMES = 128
-"""The solver loop's batch: a round over more frames runs them this many at a time, each
-iteration on the first frames not yet finished (see `solve_keypoints`). Smaller batches keep the
-plain loop, whose program compiles a little faster (64 to 256 frames at a time do about the
-same work for a batch of 1,024)."""
-
-
 def _take_frames(frames, idx):
     """The (data, prepared data, known mask, known values) of frames `idx` (K,): data and masks
     hold the frame first, the prepared arrays last."""
@@ -902,7 +903,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     # the loop runs `slots` frames at a time: each iteration takes the first unfinished frames,
     # so a frame that finishes makes room for the next one, and the slow frames of a round hold
     # up only a loop of `slots` frames, not the whole batch (one compiled loop body)
-    slots = min(b, LOOP_FRAMES)
+    slots = min(b, cfg.loop_frames)
 
     def run_round(carry, wide):
         state, ev, s2, s3, steps, _ = carry

@@ -104,6 +104,7 @@ from jaxhand.skeleton import DOF_NAMES, N_BONES, N_DOF, Skeleton
 from jaxhand.skinning import skin
 from jaxhand.surface import Surface
 
+from . import keypoint_solver
 from .bounded_angles import joint_bounds, unbounded_angles
 from .keypoint_conventions import landmark_spread
 from .keypoint_solver import (
@@ -475,7 +476,7 @@ def _keypoint_data(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) -> tuple[KeypointSolution, KeypointData]:
     data, est2, est3 = _keypoint_data(hand, obs, plan, theta0, dtype)
     cfg = KeypointFitConfig(
-        root=plan.root, shape=plan.shape, estimate_noise2=est2, estimate_noise3=est3,
+        root=plan.root, shape=plan.shape, estimate_noise2=est2, estimate_noise3=est3, loop_frames=keypoint_solver.LOOP_FRAMES,
     )
     a = lambda v: jnp.asarray(v, dtype)
     prm = KeypointFitParams(
