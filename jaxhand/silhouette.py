@@ -84,6 +84,7 @@ _CUTOFF = 20.0
 DEFAULT_SIGMA = 0.5  # [px^2]
 DEFAULT_TILE_SIZE = 4  # [px] fastest of 4, 8, 16 for the default hand at 128 and 256 px on CPU
 _TRACED_SIGMA_BOUND = 4.0  # [px^2] the default max_pairs assumes this when sigma is traced
+_JACOBIAN_CHUNK = 1024  # kept pairs per iteration of `silhouette_jacobian`'s loop
 
 
 # ----------------------------------------------------------------------------------------------
@@ -404,18 +405,32 @@ def _jacobian_one(
     weight = jnp.max(jnp.abs(c) * jnp.sqrt(d2), axis=1)  # |q| = distance to the nearest edge
     keep = weight > jnp.maximum(_truncation_level(weight, rtol, capacity), jnp.finfo(weight.dtype).tiny)
     kept = jnp.cumsum(keep.astype(jnp.int32))
-    sel = jnp.minimum(jnp.searchsorted(kept, jnp.arange(1, capacity + 1), side="left"), keep.shape[0] - 1)
-    sel_on = jnp.arange(capacity) < kept[-1]
-    face_s, tile_s = face[sel], tile[sel]
-    edges_s = jax.tree_util.tree_map(lambda x: x[face_s][:, None], edge_data)
-    _, _, best, t, qx, qy = _geometry(px[sel], py[sel], edges_s)
-    c_s = jnp.where(sel_on[:, None], c[sel], 0.0)
-    corner_jac = duv[faces[face_s]]  # (capacity, 3 corners, 2, P)
-    contrib = jnp.zeros(best.shape + (vertex_jacobian.shape[-1],), duv.dtype)
-    for k in range(3):  # corner k: the start (1 - t) or the end (t) of the nearest edge
-        w = c_s * (jnp.where(best == k, 1.0 - t, 0.0) + jnp.where(best == (k - 1) % 3, t, 0.0))
-        contrib = contrib + (w * qx)[..., None] * corner_jac[:, None, k, 0] + (w * qy)[..., None] * corner_jac[:, None, k, 1]
-    d_image = jax.ops.segment_sum(contrib, tile_s, num_segments=ntx * nty)
+    # The kept pairs, compacted and cut into chunks of `_JACOBIAN_CHUNK`: a loop over as many
+    # chunks as hold kept pairs (a traced bound), so the cost follows the pairs that matter, not
+    # the static capacity (a coarse stage in a program sized for the finest keeps a tenth).
+    chunk = min(_JACOBIAN_CHUNK, capacity)
+    n_slots = -(-capacity // chunk) * chunk
+    sel = jnp.minimum(jnp.searchsorted(kept, jnp.arange(1, n_slots + 1), side="left"), keep.shape[0] - 1)
+    n_sel = jnp.minimum(kept[-1], capacity)
+    sel_on = jnp.arange(n_slots) < n_sel
+    p_count = vertex_jacobian.shape[-1]
+
+    def add_chunk(i, d_tiles):
+        sel_i = jax.lax.dynamic_slice_in_dim(sel, i * chunk, chunk)
+        on_i = jax.lax.dynamic_slice_in_dim(sel_on, i * chunk, chunk)
+        face_s, tile_s = face[sel_i], tile[sel_i]
+        edges_s = jax.tree_util.tree_map(lambda x: x[face_s][:, None], edge_data)
+        _, _, best, t, qx, qy = _geometry(px[sel_i], py[sel_i], edges_s)
+        c_s = jnp.where(on_i[:, None], c[sel_i], 0.0)
+        corner_jac = duv[faces[face_s]]  # (chunk, 3 corners, 2, P)
+        contrib = jnp.zeros(best.shape + (p_count,), duv.dtype)
+        for k in range(3):  # corner k: the start (1 - t) or the end (t) of the nearest edge
+            w = c_s * (jnp.where(best == k, 1.0 - t, 0.0) + jnp.where(best == (k - 1) % 3, t, 0.0))
+            contrib = contrib + (w * qx)[..., None] * corner_jac[:, None, k, 0] + (w * qy)[..., None] * corner_jac[:, None, k, 1]
+        return d_tiles.at[tile_s].add(contrib)
+
+    d_tiles = jnp.zeros((ntx * nty, tile_size * tile_size, p_count), duv.dtype)
+    d_image = jax.lax.fori_loop(0, (n_sel + chunk - 1) // chunk, add_chunk, d_tiles)
 
     def to_image(a):
         a = a.reshape((nty, ntx, tile_size, tile_size) + a.shape[2:])
