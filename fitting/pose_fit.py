@@ -120,7 +120,7 @@ from .keypoint_solver import (
 from .observations import Observations
 from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
-from .silhouette_solver import SilhouetteStage, stage_cameras, stage_hand, stage_max_pairs
+from .silhouette_solver import SilhouetteStage, stage_cameras, stage_hand, stage_max_pairs, stage_solver
 from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, model_silhouettes, pool_masks
 from .solvers import default_solver
 
@@ -588,7 +588,8 @@ def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData,
 def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max_pairs, calibrate, throw, dtype):
     """The optimistix stages from free variables `y`. Returns (y, result, steps, stage_steps,
     converged, solver issues, losses)."""
-    solver = default_solver(rtol, atol) if solver is None else solver
+    if solver is None:  # silhouette stages stop when they settle (`StageLevenbergMarquardt`)
+        solver = default_solver(rtol, atol) if obs.silhouettes is None else stage_solver(rtol, atol)
     options = {} if options is None else dict(options)
     max_steps = plan.max_steps or 64
     total, stage_steps, converged, issues = 0, [], True, []

@@ -23,7 +23,14 @@ stage on the canvas; `SilhouetteStage` masks the pixels outside it) and its sigm
 and targets are arrays (`SilhouetteStage`): every stage of a fit then runs the same compiled
 solver, only the pair capacity (static; the largest that the stages need) could differ.
 
-Figures (against the autodiff Jacobian on the full mesh): ``benchmarks/results/time_to_result.md``.
+**Stages may stop when they stop gaining.** `StageLevenbergMarquardt` is the default solver's
+Levenberg-Marquardt with one more test: an accepted step that lowers the loss by less than
+`ftol` of it ends the stage (MINPACK's ``ftol``). Optimistix's own test (every residual's
+change below ``atol + rtol |r|``) is seldom met by a float32 silhouette, so a stage runs to
+``max_steps`` unless `ftol` stops it.
+
+Figures (against the autodiff Jacobian on the full mesh, and per option):
+``benchmarks/results/time_to_result.md``.
 """
 
 from __future__ import annotations
@@ -36,20 +43,27 @@ from collections import OrderedDict
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
+import optimistix as optx
 
 from jaxhand.camera import Camera
 from jaxhand.hand import Hand
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
 
+from .solvers import print_progress
+
 __all__ = [
     "coarse_surface", "padded_surface", "stage_hand", "stage_cameras", "stage_max_pairs", "SilhouetteStage", "silhouette_residual",
-    "CLUSTER_PIXELS",
+    "CLUSTER_PIXELS", "STAGE_FTOL", "StageLevenbergMarquardt", "stage_solver",
 ]
 
 CLUSTER_PIXELS = 1.0
 """Grid cell of `stage_hand`'s vertex clustering, in pixels of the stage (at the hand's depth)."""
+
+STAGE_FTOL = 1e-3
+"""A silhouette stage ends at an accepted step that lowers its loss by less than this fraction."""
 
 _PAIRS_MARGIN = 1.5  # the stage may move the hand; a frame that needs more pairs is rejected
 
@@ -240,3 +254,53 @@ def silhouette_residual(y, model, vertices_of, faces, cameras: Camera, size, sig
     return _images(
         y, model, vertices_of=vertices_of, faces=faces, cameras=cameras, size=size, sigma=sigma, max_pairs=max_pairs
     )
+
+
+def _quiet(**kwargs) -> None:
+    del kwargs
+
+
+def _sum_squares(tree) -> jax.Array:
+    return sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree))
+
+
+class StageLevenbergMarquardt(optx.AbstractGaussNewton):
+    """Levenberg-Marquardt (optimistix's, with the normal equations solved by Cholesky, as
+    `jaxhand.fitting.solvers.default_solver`) that also stops at an accepted step whose relative
+    decrease of the loss ``½|r|²`` is below `ftol` (MINPACK's ``ftol`` test; optimistix's
+    ``rtol``/``atol`` test still applies). A stage that stops so reports success; one that
+    runs out of steps does not.
+
+    **Arguments:** `rtol`, `atol` as `optimistix.LevenbergMarquardt`; `ftol` >= 0 (0: never
+    stop early); `verbose` as `default_solver`.
+    """
+
+    rtol: float
+    atol: float
+    ftol: float
+    norm: object
+    descent: optx.DampedNewtonDescent
+    search: optx.ClassicalTrustRegion
+    verbose: object
+
+    def __init__(self, rtol: float, atol: float, ftol: float = STAGE_FTOL, verbose=False):
+        if not (ftol >= 0 and math.isfinite(ftol)):
+            raise ValueError(f"ftol: expected a finite fraction >= 0, got {ftol!r}")
+        self.rtol, self.atol, self.ftol = rtol, atol, float(ftol)
+        self.norm = optx.max_norm
+        self.descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+        self.search = optx.ClassicalTrustRegion()
+        self.verbose = print_progress if verbose is True else (verbose or _quiet)  # module-level: one program
+
+    def step(self, fn, y, args, options, state, tags):
+        y, new_state, aux = super().step(fn, y, args, options, state, tags)
+        before, after = _sum_squares(state.f_info.residual), _sum_squares(new_state.f_info.residual)
+        accepted = new_state.num_accepted_steps > state.num_accepted_steps
+        # the first step only evaluates the start (its "previous" loss is a placeholder)
+        settled = accepted & ~state.first_step & (before - after <= self.ftol * before)
+        return y, eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | settled), aux
+
+
+def stage_solver(rtol: float, atol: float, ftol: float = STAGE_FTOL) -> StageLevenbergMarquardt:
+    """The silhouette stages' default solver: `StageLevenbergMarquardt` (rtol, atol, ftol)."""
+    return StageLevenbergMarquardt(rtol, atol, ftol)
