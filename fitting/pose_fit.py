@@ -120,7 +120,7 @@ from .keypoint_solver import (
 from .observations import Observations
 from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
 from .robust import DEFAULT_SCALE, check_loss, loss_index
-from .silhouette_solver import SilhouetteStage, stage_cameras, stage_hand, stage_max_pairs, stage_solver
+from .silhouette_solver import SilhouetteStage, StageLevenbergMarquardt, stage_cameras, stage_hand, stage_max_pairs, stage_solver
 from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, model_silhouettes, pool_masks
 from .solvers import default_solver
 
@@ -596,7 +596,8 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     result, losses = optx.RESULTS.successful, {}
     prior = jnp.asarray(plan.prior, dtype)
     pairs = max_pairs
-    for size, sigma in plan.stages:
+    for k, (size, sigma) in enumerate(plan.stages):
+        stage_solver_k = solver.final_stage() if isinstance(solver, StageLevenbergMarquardt) and k == len(plan.stages) - 1 else solver
         setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
         targets, hand_s = None, hand
         if obs.silhouettes is not None:
@@ -611,7 +612,7 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
                 pairs = max(pairs or _all_stages_pairs(hand, obs, plan, theta_now), need)
             setup = PoseSetup(plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, options.get("jac", "fwd") == "fwd")
             targets = _stage_data(hand_s, theta_now, obs, size, sigma, pairs, cams_s, calibrate, dtype)
-        y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, solver, int(max_steps), options, throw)
+        y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, stage_solver_k, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)
         ok = bool(result == optx.RESULTS.successful)

@@ -48,6 +48,7 @@ import numpy as np
 import optimistix as optx
 
 from jaxhand.camera import Camera
+from jaxhand.compilation_cache import on_device
 from jaxhand.hand import Hand
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
@@ -56,14 +57,18 @@ from .solvers import print_progress
 
 __all__ = [
     "coarse_surface", "padded_surface", "stage_hand", "stage_cameras", "stage_max_pairs", "SilhouetteStage", "silhouette_residual",
-    "CLUSTER_PIXELS", "STAGE_FTOL", "StageLevenbergMarquardt", "stage_solver",
+    "CLUSTER_PIXELS", "STAGE_FTOL", "FINAL_STAGE_FTOL", "StageLevenbergMarquardt", "stage_solver",
 ]
 
 CLUSTER_PIXELS = 1.0
 """Grid cell of `stage_hand`'s vertex clustering, in pixels of the stage (at the hand's depth)."""
 
 STAGE_FTOL = 1e-3
-"""A silhouette stage ends at an accepted step that lowers its loss by less than this fraction."""
+"""A coarse silhouette stage ends at an accepted step that lowers its loss by less than this
+fraction (`StageLevenbergMarquardt`)."""
+
+FINAL_STAGE_FTOL = 0.0
+"""The same for the last stage (0: it runs to ``max_steps`` or optimistix's own test)."""
 
 _PAIRS_MARGIN = 1.5  # the stage may move the hand; a frame that needs more pairs is rejected
 
@@ -269,38 +274,47 @@ class StageLevenbergMarquardt(optx.AbstractGaussNewton):
     `jaxhand.fitting.solvers.default_solver`) that also stops at an accepted step whose relative
     decrease of the loss ``½|r|²`` is below `ftol` (MINPACK's ``ftol`` test; optimistix's
     ``rtol``/``atol`` test still applies). A stage that stops so reports success; one that
-    runs out of steps does not.
+    runs out of steps does not. `fit_pose` runs its last silhouette stage with `final_ftol`
+    (`final_stage`); both are arrays (traced), so every stage shares one program.
 
-    **Arguments:** `rtol`, `atol` as `optimistix.LevenbergMarquardt`; `ftol` >= 0 (0: never
-    stop early); `verbose` as `default_solver`.
+    **Arguments:** `rtol`, `atol` as `optimistix.LevenbergMarquardt`; `ftol`, `final_ftol` >= 0
+    (0: never stop early); `verbose` as `default_solver`.
     """
 
     rtol: float
     atol: float
-    ftol: float
+    ftol: jax.Array
+    final_ftol: jax.Array
     norm: object
     descent: optx.DampedNewtonDescent
     search: optx.ClassicalTrustRegion
     verbose: object
 
-    def __init__(self, rtol: float, atol: float, ftol: float = STAGE_FTOL, verbose=False):
-        if not (ftol >= 0 and math.isfinite(ftol)):
-            raise ValueError(f"ftol: expected a finite fraction >= 0, got {ftol!r}")
-        self.rtol, self.atol, self.ftol = rtol, atol, float(ftol)
+    def __init__(self, rtol: float, atol: float, ftol: float = STAGE_FTOL, final_ftol: float = FINAL_STAGE_FTOL, verbose=False):
+        for name, value in (("ftol", ftol), ("final_ftol", final_ftol)):
+            if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{name}: expected a finite fraction >= 0, got {value!r}")
+        self.rtol, self.atol = rtol, atol
+        self.ftol, self.final_ftol = on_device(float(ftol)), on_device(float(final_ftol))
         self.norm = optx.max_norm
         self.descent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
         self.search = optx.ClassicalTrustRegion()
         self.verbose = print_progress if verbose is True else (verbose or _quiet)  # module-level: one program
+
+    def final_stage(self) -> StageLevenbergMarquardt:
+        """The solver of the last stage: `ftol` replaced by `final_ftol`."""
+        return eqx.tree_at(lambda s: s.ftol, self, self.final_ftol)
 
     def step(self, fn, y, args, options, state, tags):
         y, new_state, aux = super().step(fn, y, args, options, state, tags)
         before, after = _sum_squares(state.f_info.residual), _sum_squares(new_state.f_info.residual)
         accepted = new_state.num_accepted_steps > state.num_accepted_steps
         # the first step only evaluates the start (its "previous" loss is a placeholder)
-        settled = accepted & ~state.first_step & (before - after <= self.ftol * before)
+        settled = accepted & ~state.first_step & (before - after <= self.ftol.astype(before.dtype) * before)
         return y, eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | settled), aux
 
 
-def stage_solver(rtol: float, atol: float, ftol: float = STAGE_FTOL) -> StageLevenbergMarquardt:
-    """The silhouette stages' default solver: `StageLevenbergMarquardt` (rtol, atol, ftol)."""
-    return StageLevenbergMarquardt(rtol, atol, ftol)
+def stage_solver(rtol: float, atol: float) -> StageLevenbergMarquardt:
+    """The silhouette stages' default solver: `StageLevenbergMarquardt` with `STAGE_FTOL` and
+    `FINAL_STAGE_FTOL`."""
+    return StageLevenbergMarquardt(rtol, atol, STAGE_FTOL, FINAL_STAGE_FTOL)

@@ -315,7 +315,10 @@ def _pair_list(tri, valid, sigma, height, width, tile_size, max_pairs):
     ends = jnp.cumsum(counts)
     total = ends[-1]
     pair = jnp.arange(max_pairs, dtype=ends.dtype)
-    face = jnp.minimum(jnp.searchsorted(ends, pair, side="right"), counts.shape[0] - 1)
+    # the face of each pair, #{f : ends[f] <= pair} (searchsorted(ends, pair, "right")), as a
+    # histogram of the ends and its running sum: a third of a binary search's time on CPU
+    starts_after = jnp.zeros(max_pairs, ends.dtype).at[ends].add(1, mode="drop")
+    face = jnp.minimum(jnp.cumsum(starts_after), counts.shape[0] - 1)
     local = pair - (ends[face] - counts[face])
     nx_f = jnp.maximum(nx[face], 1)
     tile = (ty0[face] + local // nx_f) * ntx + tx0[face] + local % nx_f
@@ -355,7 +358,9 @@ def _projected_jacobian(vertices, vertex_jacobian, intrinsics, world_to_camera, 
     their Jacobian (V, 3, P); zero where a vertex is outside the depth range (its faces drop)."""
     rot, shift = world_to_camera[:3, :3], world_to_camera[:3, 3]
     p = vertices @ rot.T + shift
-    dp = jnp.einsum("ij,vjk->vik", rot, vertex_jacobian)
+    # rot @ each vertex's (3, P) block, unrolled: XLA:CPU runs this tiny-contraction einsum ten
+    # times slower than the nine multiply-adds
+    dp = jnp.stack([sum(rot[i, j] * vertex_jacobian[:, j] for j in range(3)) for i in range(3)], axis=1)
     z = p[:, 2]
     ok = (z > near) & (z < far)
     inv_z = jnp.where(ok, 1.0 / jnp.where(ok, z, 1.0), 0.0)
