@@ -31,7 +31,8 @@ Cases:
   ``mediapipe`` imports (the ``detect`` extra).
 - ``cli``: ``jaxhand --help`` and each subcommand's ``--help`` (a fresh process each).
 - ``silhouette_options``: the silhouette fit with each of `SILHOUETTE_OPTIONS` (prior weight,
-  steps a stage, schedule) in one process: warm time, steps, time per step and errors.
+  steps a stage, schedule, the stages' early stop) in one process: warm time, steps (per stage
+  too), time per step and errors.
 
 Run: ``python benchmarks/time_to_result.py [--quick] [--cases keypoints,batched]`` (writes
 benchmarks/results/time_to_result.json and .md). ``--quick``: 64 px silhouettes, 4 steps a
@@ -226,6 +227,7 @@ def worker_silhouettes(out):
             out["ready_s"] = _since_start()
     out["first_call_s"], out["warm_call_s"] = times
     out["steps_first"], out["steps_warm"] = int(fits[0].n_steps), int(fits[1].n_steps)
+    out["stage_steps"] = [list(f.stage_steps) for f in fits]
     out["warm_s_per_step"] = times[1] / max(int(fits[1].n_steps), 1)
     degs, mms = [], []
     for fit, truth in zip(fits, truths):
@@ -240,7 +242,12 @@ def worker_silhouettes(out):
 # stage unless given. One process: each option's first fit compiles where its static shapes are
 # new, its second (the other posture) is timed warm.
 SILHOUETTE_OPTIONS = (
-    ("default: sigmas (32, 1), (64, 0.5), (128, 0.25), prior 3.75 (noise 0.61), 15 steps a stage", {}),
+    ("default: sigmas (32, 1), (64, 0.5), (128, 0.25), prior 3.75 (noise 0.61), 15 steps a stage, coarse stages "
+     "end at a gain below 1e-3 (ftol)", {}),
+    ("no early stop (ftol 0: every stage to max_steps)", {"ftol": (0.0, 0.0)}),
+    ("ftol 1e-3 on every stage", {"ftol": (1e-3, 1e-3)}),
+    ("ftol 3e-3 on the coarse stages", {"ftol": (3e-3, 0.0)}),
+    ("ftol 1e-2 on the coarse stages, 20 steps a stage", {"ftol": (1e-2, 0.0), "max_steps": 20}),
     ("prior 2.5 (noise 0.5)", {"prior": 2.5}),
     ("prior 5 (noise 0.71)", {"prior": 5.0}),
     ("sigmas (32, 2), (64, 1), (128, 0.25), prior 2.5 (the earlier default)", {"schedule": ((32, 2.0), (64, 1.0), (128, 0.25)), "prior": 2.5}),
@@ -260,6 +267,7 @@ def worker_silhouette_options(out):
 
     import jaxhand as jh
     from jaxhand import fitting
+    from jaxhand.fitting.silhouette_solver import StageLevenbergMarquardt
     from jaxhand.render.rasterizer import Renderer
 
     size = 64 if QUICK else 128
@@ -273,15 +281,19 @@ def worker_silhouette_options(out):
     for label, kw in SILHOUETTE_OPTIONS:
         kw = dict(kw)
         kw.setdefault("max_steps", 4 if QUICK else 15)
+        if "ftol" in kw:  # (coarse stages, last stage): the stages' solver with those ftols
+            coarse, final = kw.pop("ftol")
+            kw["solver"] = StageLevenbergMarquardt(1e-5, 1e-5, ftol=coarse, final_ftol=final)
         if QUICK and "schedule" in kw:
             kw["schedule"] = tuple((h // 2, sg) for h, sg in kw["schedule"])
-        times, degs, mms, steps = [], [], [], []
+        times, degs, mms, steps, stage_steps = [], [], [], [], []
         for m, truth in zip(masks, truths):
             obs = fitting.Observations(silhouettes=fitting.SilhouetteObs(m, cams))
             t = time.perf_counter()
             fit = jax.block_until_ready(fitting.fit_pose(hand, obs, parametrisation="inputs", **kw))
             times.append(time.perf_counter() - t)
             steps.append(int(fit.n_steps))
+            stage_steps.append(list(fit.stage_steps))
             degs.append(float(np.degrees(np.mean(np.abs(np.asarray(fit.theta) - truth)))))
             d = np.asarray(hand.posed_vertices(fit.theta)) - np.asarray(hand.posed_vertices(truth))
             mms.append(float(1e3 * np.mean(np.linalg.norm(d, axis=-1))))
@@ -289,6 +301,7 @@ def worker_silhouette_options(out):
             "case": f"silhouettes option: {label}", "warm_call_s": times[1], "steps_warm": steps[1],
             "warm_s_per_step": times[1] / max(steps[1], 1), "angle_error_deg": float(np.mean(degs)),
             "vertex_error_mm": float(np.mean(mms)), "angle_error_deg_per_posture": [round(d, 2) for d in degs], "size_px": size,
+            "stage_steps": stage_steps,
         })
         print(rows[-1], flush=True)
     out["rows"] = rows

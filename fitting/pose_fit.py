@@ -834,7 +834,9 @@ def fit_pose(
     - `size_sigma`, `bone_sigma`: the log-normal priors' widths of the size and bone factors.
     - `noise_rounds`: solves with the noise levels re-estimated in between (keypoints without
       given noise levels).
-    - `solver`: an optimistix least-squares solver for the stages (default Levenberg-Marquardt).
+    - `solver`: an optimistix least-squares solver for the stages (default Levenberg-Marquardt;
+      with silhouettes `jaxhand.fitting.silhouette_solver.StageLevenbergMarquardt`, whose coarse
+      stages end once a step gains less than `STAGE_FTOL` of the loss).
     - `schedule`: ``"auto"`` or ``(height_px, sigma_px²)`` silhouette stages.
     - `max_steps`: solver steps per stage (default 64) or per keypoint round (default
       `KEYPOINT_MAX_STEPS`); `rtol`, `atol`: the stages' default solver's tolerances.
