@@ -671,7 +671,9 @@ def silhouette_jacobian(
       then pass ``max_pairs``).
 
     **Returns:** ``(image, jacobian)``: (*views, H, W) and (*views, H, W, P) [per parameter
-    unit], in the dtype of the vertices and the camera promoted together.
+    unit], in the dtype of the vertices and the camera promoted together. The kept pairs are
+    summed in a loop whose length follows them (a traced bound), so the outputs can be
+    differentiated in forward mode only (the image's reverse mode: `soft_silhouette`).
     """
     vertices, faces = _check_mesh(vertices, faces)
     if vertices.ndim != 2:
