@@ -501,7 +501,20 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
     args = (hand, obs, setup, prior, targets)
     sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)
-    terms = residual_terms(sol.value, hand, obs, setup, prior, targets)
+    names: list[str] = []
+
+    def term_list(y):  # the terms in `pose_residuals`' order (a dict output would come back sorted)
+        terms = residual_terms(y, hand, obs, setup, prior, targets)
+        names.extend(terms)
+        return list(terms.values())
+
+    sizes = [t.size for t in jax.eval_shape(term_list, y0)]
+    residual = getattr(getattr(sol.state, "f_info", None), "residual", None)  # Gauss-Newton solvers: r(sol.value)
+    if names and isinstance(residual, jax.Array) and residual.shape == (sum(sizes),):
+        # the solver's own residual at its answer: no second (primal) silhouette kernel in the program
+        terms = dict(zip(names, jnp.split(residual, np.cumsum(sizes)[:-1])))
+    else:
+        terms = residual_terms(sol.value, hand, obs, setup, prior, targets)
     losses = {k: 0.5 * jnp.sum(v**2) for k, v in terms.items()}
     return sol.value, sol.result, sol.stats["num_steps"], losses
 
