@@ -494,6 +494,8 @@ def main() -> None:
     rerun = ""
     if CASES is not None:  # merge into the previous run's rows
         old = json.loads((HERE / "results" / "time_to_result.json").read_text())["rows"]
+        if "silhouette_options" in CASES:  # the options rerun as a set (a renamed option leaves no stale row)
+            old = [r for r in old if not r["case"].startswith("silhouettes option")]
         new = {r["case"]: r for r in rows}
         rows = [new.pop(r["case"], r) for r in old] + list(new.values())
         rerun = f"Rows rerun in this run: {', '.join(CASES)} (the others from the previous full run). "

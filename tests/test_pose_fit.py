@@ -4,6 +4,7 @@ Targets come from the moderngl rasterizer (not from soft_silhouette), so the fit
 circular. Images are small (48 to 64 px) and few DOF are free, to keep the file lean.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -247,7 +248,8 @@ def test_stiffness_from_silhouettes(hand):
     cams = default_views(hand.posed_vertices(jnp.zeros(25)), n=2, width=size, height=size)
     truth = hand.dynamics
     i = DOF_NAMES.index("I2x")
-    truth = type(truth)(truth.stiffness.at[i].multiply(1.3), truth.coupling, truth.gains, truth.offset, pair_names=truth.pair_names)
+    # only K of I2x differs (every other leaf, the springs' rest posture included, as the model's)
+    truth = eqx.tree_at(lambda d: d.stiffness, truth, truth.stiffness.at[i].multiply(1.3))
     tau = jnp.stack([direct_inputs({"I2x": 1.0}), direct_inputs({"I2x": 0.5})])
     import jaxhand.render.rasterizer as rr
     from jaxhand.equilibrium import natural_posture
