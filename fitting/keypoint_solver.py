@@ -57,7 +57,6 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.camera import Camera
-from jaxhand.compilation_cache import on_device
 from jaxhand.dynamics import total_energy
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rigid_inverse
@@ -70,8 +69,7 @@ from .rigid import kabsch, rigid_matrix, so3_exp
 from .robust import loss_index, rho_and_weight
 
 __all__ = [
-    "KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSolution", "solve_keypoints", "model_arrays", "split_frames",
-    "join_frames", "TRANSLATION_UNIT",
+    "KeypointData", "KeypointFitConfig", "KeypointFitParams", "KeypointSolution", "solve_keypoints", "model_arrays", "TRANSLATION_UNIT",
 ]
 
 TRANSLATION_UNIT = 0.1
@@ -194,29 +192,6 @@ class KeypointData(eqx.Module):
 
 
 _FRAME_FIELDS = ("pixels", "conf2", "noise2", "points", "conf3", "noise3", "known_mask", "known_values", "root", "init")
-
-
-def split_frames(data: KeypointData, parts: int) -> list[KeypointData]:
-    """The frames of `data` in `parts` batches of ``ceil(B / parts)`` frames each, the last
-    padded with copies of the last frame, so that every part runs the same compiled program
-    (`join_frames` drops the copies). Cut on the host: eager slices of device arrays would
-    compile a program per shape in a user's first call.
-
-    **Arguments:** `data` (B frames); `parts` >= 1.
-
-    **Returns:** a list of `parts` `KeypointData`.
-    """
-    b = data.init.shape[0]
-    m = -(-b // parts)
-    rows = np.minimum(np.arange(parts * m), b - 1).reshape(parts, m)
-    host = {f: np.asarray(getattr(data, f)) for f in _FRAME_FIELDS if getattr(data, f) is not None}
-    return [dataclasses.replace(data, **{f: on_device(x[r]) for f, x in host.items()}) for r in rows]
-
-
-def join_frames(parts: list[KeypointSolution], b: int) -> KeypointSolution:
-    """The solutions of `split_frames`'s parts as one of the first `b` frames (on the host,
-    then back on the device)."""
-    return jax.tree_util.tree_map(lambda *x: on_device(np.concatenate([np.asarray(a) for a in x])[:b]), *parts)
 
 
 def model_arrays(hand: Hand, conv: KeypointConvention, dtype) -> tuple:

@@ -81,9 +81,7 @@ they never raise. A frame with no data that can support its answer is never ``co
 
 from __future__ import annotations
 
-import functools
 import math
-import os
 from collections.abc import Sequence
 from typing import Literal
 
@@ -112,10 +110,8 @@ from .keypoint_solver import (
     KeypointFitConfig,
     KeypointFitParams,
     KeypointSolution,
-    join_frames,
     model_arrays,
     solve_keypoints,
-    split_frames,
 )
 from .observations import Observations
 from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
@@ -377,17 +373,9 @@ def _initialise(hand: Hand, obs: Observations, plan: _Plan, init, dtype):
 # Step 3a: the keypoint fit (root, shape, angles, noise levels, robust weights), all frames
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _solve_keypoints_arrays(arrays, rest):
-    return solve_keypoints(*eqx.combine(arrays, rest))
-
-
+@eqx.filter_jit
 def _solve_keypoints_jit(hand, data, cfg, prm):
-    """`solve_keypoints` compiled. `jax.jit` of the arrays rather than `eqx.filter_jit`, whose
-    call here returns only once the result is ready (this program holds no run-time check), so
-    that a batch's parts (`PARALLEL_FRAMES`) run at once instead of one after another."""
-    arrays, rest = eqx.partition((hand, data, cfg, prm), eqx.is_array)
-    return _solve_keypoints_arrays(arrays, rest)
+    return solve_keypoints(hand, data, cfg, prm)
 
 
 SMALL_BATCH = 16
@@ -404,20 +392,6 @@ def _solve_keypoints_small_impl(hand, data, cfg, prm):
 _solve_keypoints_small = eqx.filter_jit(  # pyright: ignore[reportCallIssue]
     _solve_keypoints_small_impl, compiler_options={"xla_backend_optimization_level": 0}
 )
-
-
-PARALLEL_FRAMES = 128
-"""On the CPU a keypoint batch of at least twice this many frames is cut into parts of equal
-size, one per core and at least this many frames each, and each part is dispatched as a call
-of its own: XLA runs one call's solver loop on one core, while calls in flight at once run on
-separate cores (the parts share one compiled program)."""
-
-
-def _frame_parts(b: int) -> int:
-    if jax.default_backend() != "cpu":
-        return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(cores, b // PARALLEL_FRAMES))
 
 
 def _flat(x, batch, trailing: int, dtype=None):
@@ -485,12 +459,8 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
         size_sigma=a(plan.size_sigma), bone_sigma=a(plan.bone_sigma), rtol=a(1e-6), xtol=a(1e-6), atol=a(1e-3),
         max_steps=jnp.asarray(plan.max_steps or KEYPOINT_MAX_STEPS, jnp.int32), rounds=jnp.asarray(plan.noise_rounds, jnp.int32),
     )
-    b = data.init.shape[0]
-    parts = split_frames(data, n) if (n := _frame_parts(b)) > 1 else [data]
-    solve = _solve_keypoints_small if parts[0].init.shape[0] <= SMALL_BATCH else _solve_keypoints_jit
-    # dispatched asynchronously: the parts run at once
-    solutions = [solve(hand, d, cfg, prm) for d in parts]
-    return (solutions[0] if n == 1 else join_frames(solutions, b)), data
+    solve = _solve_keypoints_small if data.init.shape[0] <= SMALL_BATCH else _solve_keypoints_jit
+    return solve(hand, data, cfg, prm), data
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
-"""Large keypoint batches: cut into parts run at once (one per core), each solver round running
-`LOOP_FRAMES` frames at a time, they still give each frame the answer of its own fit, with honest
-convergence flags. The thresholds are lowered here so that a small batch takes both paths (one
-compiled program for the module)."""
+"""Large keypoint batches, each solver round running `LOOP_FRAMES` frames at a time (a finished
+frame's slot goes to the next frame waiting): every frame gets the answer of its own fit, with
+honest convergence flags. The loop's batch is lowered here so that a small batch takes that path
+(one compiled program for the module)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -9,13 +9,12 @@ import pytest
 
 import jaxhand as jh
 from jaxhand import fitting
-from jaxhand.fitting import keypoint_solver, pose_fit
+from jaxhand.fitting import keypoint_solver
 from jaxhand.fitting.keypoint_conventions import keypoint_convention
 from jaxhand.fitting.pose_fit import SMALL_BATCH
 
-PART = SMALL_BATCH + 1  # frames per part: the optimised program
-B = 2 * PART - 1  # two parts, the second padded with one copy
-SLOTS = 4  # frames at a time in a part's solver loop
+B = 2 * SMALL_BATCH + 1  # the optimised program (more than SMALL_BATCH frames)
+SLOTS = 4  # frames at a time in the solver loop
 
 
 @pytest.fixture(scope="module")
@@ -41,11 +40,10 @@ def frames(hand, cam):
 
 @pytest.fixture(scope="module")
 def large(request):
-    """Two parts of PART frames, each looping over SLOTS frames at a time; records the shapes of
-    the sub-batches traced."""
+    """The solver looping over SLOTS frames at a time; records the shapes of the sub-batches
+    traced."""
     mp = pytest.MonkeyPatch()
     request.addfinalizer(mp.undo)
-    mp.setattr(pose_fit, "_frame_parts", lambda b: 2 if b == B else 1)
     mp.setattr(keypoint_solver, "LOOP_FRAMES", SLOTS)
     taken = []
     take = keypoint_solver._take_frames
@@ -65,24 +63,7 @@ def batch_fit(hand, cam, frames, large):
     return _fit(hand, cam, frames[1])
 
 
-def test_split_and_join_frames():
-    """Parts of equal size, the last padded with copies of the last frame; joined back exactly."""
-    rng = np.random.default_rng(0)
-    f = lambda *shape: jnp.asarray(rng.normal(size=(7,) + shape))
-    data = keypoint_solver.KeypointData(
-        pixels=f(1, 21, 2), conf2=f(1, 21), noise2=f(1, 21), weight2=None, cameras=None, conv2=None, points=None, conf3=None,
-        noise3=None, weight3=None, conv3=None, known_mask=f(25) > 0, known_values=f(25), root=f(4, 4), init=f(25),
-    )
-    parts = keypoint_solver.split_frames(data, 3)
-    assert [p.pixels.shape[0] for p in parts] == [3, 3, 3]
-    np.testing.assert_array_equal(np.asarray(parts[2].pixels), np.asarray(data.pixels)[[6, 6, 6]])
-    joined = keypoint_solver.join_frames(parts, 7)
-    for name in ("pixels", "conf2", "noise2", "known_mask", "known_values", "root", "init"):
-        np.testing.assert_array_equal(np.asarray(getattr(joined, name)), np.asarray(getattr(data, name)))
-        assert getattr(joined, name).dtype == getattr(data, name).dtype
-
-
-def test_parts_with_slots_equal_frame_by_frame(hand, cam, frames, batch_fit, large):
+def test_slots_equal_frame_by_frame(hand, cam, frames, batch_fit, large):
     theta, px = frames
     assert large and all(s == (SLOTS,) for s in large)  # the loop over slots was traced
     assert batch_fit.theta.shape == (B, 25) and batch_fit.converged.shape == (B,)
@@ -113,7 +94,7 @@ def test_too_few_steps_cut_each_frame_as_its_own_fit(hand, cam, frames, large):
 def test_a_frame_without_landmarks_is_not_converged(hand, cam, frames, large):
     _, px = frames
     vis = np.ones((B, 1, px.shape[1]), bool)
-    vis[B - 1] = False  # the last frame: the padding copies it
+    vis[B - 1] = False  # the last frame: the last to get a slot
     vis[2] = False
     fit = _fit(hand, cam, px, vis)
     conv = np.asarray(fit.converged)
