@@ -266,7 +266,8 @@ def _quiet(**kwargs) -> None:
 
 
 def _sum_squares(tree) -> jax.Array:
-    return sum(jnp.sum(jnp.square(x)) for x in jax.tree_util.tree_leaves(tree))
+    leaves = jax.tree_util.tree_leaves(tree)
+    return sum((jnp.sum(jnp.square(x)) for x in leaves[1:]), jnp.sum(jnp.square(leaves[0])))
 
 
 class StageLevenbergMarquardt(optx.AbstractGaussNewton):
