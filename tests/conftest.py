@@ -38,3 +38,25 @@ def server(model):
 
     with ServerThread(model, port=0) as srv:
         yield srv
+
+
+# The longest test files first (their measured share of a default run, longest first): pytest-xdist
+# hands files to its workers in collection order, so a long file collected last would run alone
+# at the end while the other worker idles. Files not named keep their order, after these.
+_LONGEST_FIRST = (
+    "test_types.py",  # pyright: about 40 s of one core whenever the tree changed
+    "test_compilation_cache.py",
+    "test_pose_fit.py",
+    "test_fit.py",
+    "test_mocap.py",
+    "test_silhouette.py",
+    "test_shape_annotations.py",
+    "test_gui_browser.py",
+    "test_webxr.py",
+    "test_silhouette_stages.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
