@@ -2,14 +2,13 @@
 convergence flags are honest (a frame that did not converge, or had nothing to fit, is never
 reported converged)."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxhand as jh
 from jaxhand import fitting
-from jaxhand.fitting.keypoint_conventions import keypoint_convention
 from jaxhand.fitting.pose_fit import SMALL_BATCH
+from landmark_frames import front_camera, natural_frames
 
 # one more frame than SMALL_BATCH: the batch runs the optimised program, each frame alone the
 # small-batch one (both compiled once for the module)
@@ -23,18 +22,13 @@ def hand():
 
 @pytest.fixture(scope="module")
 def cam(hand):
-    return jh.default_views(hand.posed_vertices(jnp.zeros(25)), n=1, width=256, height=256)[0]
+    return front_camera(hand)
 
 
 @pytest.fixture(scope="module")
 def frames(hand, cam):
     """B natural postures under sparse flexion inputs, their 21 projected landmarks (B, 21, 2)."""
-    rng = np.random.default_rng(11)
-    tau = rng.uniform(0.0, 0.8, (B, 25)) * (rng.uniform(size=(B, 25)) < 0.3)
-    theta = np.asarray(hand.natural(jnp.asarray(tau)))
-    conv = keypoint_convention("joints21")
-    px = np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(jnp.asarray(theta)), hand.skeleton))[0])
-    return theta, px
+    return natural_frames(hand, cam, B, seed=11)
 
 
 def _fit(hand, cam, px, **kw):

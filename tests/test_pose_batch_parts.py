@@ -3,15 +3,14 @@ frame's slot goes to the next frame waiting): every frame gets the answer of its
 honest convergence flags. The loop's batch is lowered here so that a small batch takes that path
 (one compiled program for the module)."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxhand as jh
 from jaxhand import fitting
 from jaxhand.fitting import keypoint_solver
-from jaxhand.fitting.keypoint_conventions import keypoint_convention
 from jaxhand.fitting.pose_fit import SMALL_BATCH
+from landmark_frames import front_camera, natural_frames
 
 B = 2 * SMALL_BATCH + 1  # the optimised program (more than SMALL_BATCH frames)
 SLOTS = 4  # frames at a time in the solver loop
@@ -24,18 +23,13 @@ def hand():
 
 @pytest.fixture(scope="module")
 def cam(hand):
-    return jh.default_views(hand.posed_vertices(jnp.zeros(25)), n=1, width=256, height=256)[0]
+    return front_camera(hand)
 
 
 @pytest.fixture(scope="module")
 def frames(hand, cam):
     """B natural postures, their 21 projected landmarks with 1 px of noise (B, 21, 2)."""
-    rng = np.random.default_rng(5)
-    tau = rng.uniform(0.0, 0.8, (B, 25)) * (rng.uniform(size=(B, 25)) < 0.3)
-    theta = np.asarray(hand.natural(jnp.asarray(tau)))
-    conv = keypoint_convention("joints21")
-    px = np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(jnp.asarray(theta)), hand.skeleton))[0])
-    return theta, px + rng.normal(0.0, 1.0, px.shape)
+    return natural_frames(hand, cam, B, seed=5, noise_px=1.0)
 
 
 @pytest.fixture(scope="module")
