@@ -601,7 +601,9 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
         ok = bool(result == optx.RESULTS.successful)
         converged &= ok
         if not ok:
-            issues.append(f"solver stage {size} px, sigma {sigma}: {optx.RESULTS[result]} after {int(steps)} steps")
+            # RESULTS[item] is equinox's message lookup; pyright reads it as type arguments
+            message = optx.RESULTS[result]  # pyright: ignore[reportInvalidTypeArguments]
+            issues.append(f"solver stage {size} px, sigma {sigma}: {message} after {int(steps)} steps")
     return y, result, total, tuple(stage_steps), converged, issues, losses, pairs
 
 
