@@ -29,7 +29,8 @@ JAX never stores a program that holds a host callback, and `equinox.error_if` (t
 checks of jaxhand and of optimistix) is one: `cacheable_jit` compiles jaxhand's own programs
 with those checks turned into NaN results (no callback), and re-runs the checked program to
 raise the error when a NaN comes out. Use it (instead of ``jax.jit``/``eqx.filter_jit``) for
-your own functions that call jaxhand, to have them stored too.
+your own functions that call jaxhand, to have them stored too. For jaxhand's own functions it
+also stores the traced program (`jaxhand.program_store`), so a later process skips tracing too.
 
 **Faults.** Each entry is written atomically (a temporary file renamed into place, so two
 processes that start at once, or write the same entry, never see half a file) with a BLAKE2
@@ -241,6 +242,7 @@ class _Backend:
 
 _state_lock = threading.RLock()
 _active: Path | None = None
+_active_store: _VerifiedFileCache | None = None
 
 
 def _jax_cache_module():
@@ -259,7 +261,7 @@ def _reset_jax_cache() -> None:
 
 def _apply(root: Path) -> Path | None:
     """Point JAX at ``root``'s versioned subdirectory with jaxhand's store; None on failure."""
-    global _active
+    global _active, _active_store
     import jax
 
     directory = Path(os.path.expanduser(str(root))) / _versioned_name()
@@ -282,7 +284,7 @@ def _apply(root: Path) -> Path | None:
     # else: a JAX without that hook uses its own file cache in the same directory
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    _active = directory
+    _active, _active_store = directory, store
     return directory
 
 
@@ -311,6 +313,11 @@ def disable_compilation_cache() -> None:
         _reset_jax_cache()
         jax.config.update("jax_compilation_cache_dir", None)
         _active = None
+
+
+def _program_store() -> _VerifiedFileCache | None:
+    """jaxhand's store while it is JAX's cache (`jaxhand.program_store` keeps traces in it)."""
+    return _active_store if compilation_cache_dir() is not None else None
 
 
 def compilation_cache_dir() -> Path | None:
@@ -467,32 +474,41 @@ def cacheable_jit(fun=None, *, finite=None, **jit_options):
       tested for the re-run. Default: every floating output.
     - ``jit_options``: passed on to ``jax.jit`` (e.g. ``compiler_options``).
 
-    **Returns:** the wrapped function (same signature and outputs).
+    **Returns:** the wrapped function (same signature and outputs). For jaxhand's own
+    functions the traced program is stored as well (`jaxhand.program_store`): a later process
+    loads it instead of tracing ``fun``.
     """
     if fun is None:
         return functools.partial(cacheable_jit, finite=finite, **jit_options)
     import equinox as eqx
     import jax
 
-    def compiled(deferred, with_flag, args, kwargs):
+    from .program_store import StoredPrograms
+
+    def run(deferred, with_flag, args, kwargs):
         with _deferring(deferred):
             out = fun(*args, **kwargs)
         return (out, _all_finite(out if finite is None else finite(out))) if with_flag else out
 
     # the program is named after `fun` (in JAX's logs and profiles)
-    compiled.__name__ = getattr(fun, "__name__", "cacheable_jit")
-    compiled.__qualname__ = getattr(fun, "__qualname__", compiled.__name__)
-    compiled = eqx.filter_jit(compiled, **jit_options)
+    run.__name__ = getattr(fun, "__name__", "cacheable_jit")
+    run.__qualname__ = getattr(fun, "__qualname__", run.__name__)
+    compiled = eqx.filter_jit(run, **jit_options)
+    # traced once per machine (jaxhand.program_store); jit options other than the defaults
+    # would not reach the stored program, so such functions are always traced
+    stored = StoredPrograms(fun, lambda args, kwargs: run(True, True, args, kwargs), _program_store) if not jit_options else None
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
         if checks_deferred() or _staged(jax.tree_util.tree_leaves((args, kwargs))):
             return compiled(checks_deferred(), False, args, kwargs)
-        out, finite_ = compiled(True, True, args, kwargs)
+        hit = None if stored is None else stored(args, kwargs)
+        out, finite_ = hit if hit is not None else compiled(True, True, args, kwargs)
         if bool(finite_):
             return out
         return compiled(False, False, args, kwargs)
 
+    wrapper.stored_programs = stored  # pyright: ignore[reportFunctionMemberAccess]  (for tests and inspection)
     return wrapper
 
 

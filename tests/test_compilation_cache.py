@@ -38,7 +38,7 @@ import json, sys, warnings
 warnings.simplefilter("always")
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    if len(sys.argv) > 1 and sys.argv[1] != "import-only":  # pretend another jax version
+    if len(sys.argv) > 1 and sys.argv[1] not in ("import-only", "untraced"):  # pretend another jax version
         import jax
         jax.__version__ = sys.argv[1]
     import jax
@@ -53,6 +53,11 @@ with warnings.catch_warnings(record=True) as caught:
     import jaxhand
     from jaxhand.kinematics import forward_kinematics
     from jaxhand.skeleton import default_skeleton
+    if "untraced" in sys.argv:  # the kinematics cannot be traced: only a stored program answers
+        import jaxhand.kinematics
+        def untraceable(*args):
+            raise RuntimeError("traced")
+        jaxhand.kinematics._fk_kernel = untraceable
     theta = np.linspace(-0.3, 0.6, 25).astype(np.float32)
     tips = None if "import-only" in sys.argv else np.asarray(forward_kinematics(default_skeleton(), theta).tips).tolist()
 d = jaxhand.compilation_cache.compilation_cache_dir()
@@ -132,9 +137,10 @@ def test_first_process_writes_second_loads(populated):
     assert first["dir"] == str(directory) == first["jax_dir"]
     assert first["writes"] > 0 and first["warnings"] == []
     assert _entries(directory), "the jaxhand program was not stored (a host callback in it?)"
-    second = _run(home)
+    second = _run(home, "untraced")  # loads its programs untraced (jaxhand.program_store)
     assert second["hits"] >= 1 and second["writes"] == 0 and second["warnings"] == []
     assert second["tips"] == first["tips"]
+    assert any(p.name.startswith("exported-_forward_kinematics-") for p in _entries(directory))
 
 
 def test_environment_variable_and_user_config(tmp_path):

@@ -55,7 +55,7 @@ _SCRIPT = textwrap.dedent(
     jh.soft_silhouette(verts, hand.faces, cam)
 
     matrices = jh.to_webxr_joints(skel, theta_np, root)
-    jh.from_webxr_joints(matrices)
+    jh.from_webxr_joints(matrices, refine=False)  # the public annotations; the refinement is optimistix's
     keypoints = np.asarray(jh.forward_kinematics(skel, theta_np).keypoints)
     fit = fitting.fit_pose(hand, fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(keypoints)))
     assert fit.theta.shape == (25,)
@@ -67,6 +67,9 @@ _SCRIPT = textwrap.dedent(
         assert "25" in str(e), e
     else:
         raise AssertionError("a (24,) tau_hat was accepted")
+    # checked while tracing, so never loaded from jaxhand.program_store untraced
+    from jaxhand import program_store
+    assert not program_store._storable_function(jh.kinematics._forward_kinematics.__wrapped__)
     print("annotations hold", checked)
     """
 )

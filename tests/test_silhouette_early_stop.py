@@ -10,6 +10,7 @@ import optimistix as optx
 import pytest
 import trimesh
 
+import jaxhand.program_store as program_store
 import jaxhand.silhouette as silhouette
 from jaxhand.camera import look_at
 from jaxhand.fitting.silhouette_solver import StageLevenbergMarquardt
@@ -61,7 +62,11 @@ def test_jacobian_chunks_match(monkeypatch):
     run = lambda capacity: silhouette_jacobian(v, jac, f, cams, sigma=0.7, max_pairs=pairs, rtol=1e-6, max_active=capacity)  # noqa: E731
     one_chunk = run(pairs)  # capacity <= the default chunk: a single iteration
     monkeypatch.setattr(silhouette, "_JACOBIAN_CHUNK", 7)
-    chunked = run(pairs - 1)  # a new static capacity: traced again with chunks of 7
+    before = program_store.store_programs(False)  # traced here, with the patched chunk
+    try:
+        chunked = run(pairs - 1)  # a new static capacity: traced again with chunks of 7
+    finally:
+        program_store.store_programs(before)
     assert pairs > 7 * 4
     np.testing.assert_allclose(chunked[0], one_chunk[0], atol=1e-14)
     np.testing.assert_allclose(chunked[1], one_chunk[1], rtol=1e-9, atol=1e-12)

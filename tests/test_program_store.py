@@ -1,0 +1,122 @@
+"""Programs traced once per machine (jaxhand.program_store): a stored program is loaded instead of
+traced, gives the traced program's answer, and is kept only when its key holds everything that
+shapes its trace. In-process, over a store in a dict (the compilation cache's store is tested in
+test_compilation_cache.py, whose second process loads the forward kinematics untraced)."""
+
+from __future__ import annotations
+
+import pickle
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhand.kinematics as kinematics
+from jaxhand import program_store
+from jaxhand.program_store import StoredPrograms, _static_pickle, _storable_function, _Unstorable
+from jaxhand.skeleton import default_skeleton
+
+FUN = kinematics._forward_kinematics.__wrapped__  # jaxhand's own, module level: storable
+
+
+class DictStore:
+    def __init__(self):
+        self.entries: dict[str, bytes] = {}
+
+    def get(self, key):
+        return self.entries.get(key)
+
+    def put(self, key, value):
+        self.entries[key] = value
+
+
+def _programs(store):
+    """The forward kinematics' `StoredPrograms` as a new process has it (nothing in memory), over
+    `store`; its body is cacheable_jit's (the checks deferred, the finite flag)."""
+    return StoredPrograms(FUN, kinematics._forward_kinematics.stored_programs.body, lambda: store)
+
+
+def _untraceable(*args, **kwargs):
+    raise AssertionError("traced although the program was stored")
+
+
+def test_a_stored_program_loads_untraced_and_answers_the_same(monkeypatch):
+    store, skel = DictStore(), default_skeleton()
+    theta = np.linspace(-0.4, 0.7, 25)
+    out, finite = _programs(store)((skel, theta, None), {})
+    assert bool(finite) and [k.split("-")[1] for k in store.entries] == ["_forward_kinematics"]
+    ref = kinematics.forward_kinematics(skel, theta)
+    np.testing.assert_allclose(out.tips, ref.tips, rtol=1e-6, atol=1e-7)
+    assert type(out) is type(ref) and out.transforms.shape == (20, 4, 4)
+
+    # a new process: the kernel cannot be traced, yet the stored program answers
+    ref2 = kinematics.forward_kinematics(skel, theta + 0.1)
+    monkeypatch.setattr(kinematics, "_fk_kernel", _untraceable)
+    again, _ = _programs(store)((skel, theta + 0.1, None), {})
+    np.testing.assert_allclose(again.tips, ref2.tips, rtol=1e-6, atol=1e-7)
+    with pytest.raises(AssertionError, match="traced although"):  # the patch bites when traced
+        FUN(skel, jnp.asarray(theta), None)
+
+
+def test_new_shapes_and_static_arguments_get_their_own_programs(monkeypatch):
+    store, skel = DictStore(), default_skeleton()
+    programs = _programs(store)
+    programs((skel, np.zeros(25), None), {})
+    programs((skel, np.zeros((3, 25)), None), {})
+    programs((skel, np.zeros((3, 25)), np.eye(4)), {})
+    assert len(store.entries) == 3
+    programs((skel, np.ones((3, 25)), np.eye(4)), {})  # same shapes: the same program
+    assert len(store.entries) == 3
+
+
+def test_a_corrupt_entry_is_traced_again_and_replaced():
+    store, skel = DictStore(), default_skeleton()
+    _programs(store)((skel, np.zeros(25), None), {})
+    (key,) = store.entries
+    store.entries[key] = pickle.dumps((b"not a program", None))
+    out, _ = _programs(store)((skel, np.full(25, 0.2), None), {})
+    np.testing.assert_allclose(out.tips, kinematics.forward_kinematics(skel, np.full(25, 0.2)).tips, rtol=1e-6)
+    assert store.entries[key] != pickle.dumps((b"not a program", None))
+
+
+def test_what_is_never_stored():
+    skel = default_skeleton()
+    local = 1.0
+
+    def closure(x):
+        return x * local
+
+    assert _storable_function(FUN)
+    assert not _storable_function(closure)  # a closed-over value would be a constant of the program
+    assert not _storable_function(lambda x: x)
+    assert not _storable_function(np.sin)  # not jaxhand's: its code changes without our digest
+
+    class Mine:  # a user's class among the static arguments
+        pass
+
+    with pytest.raises(_Unstorable, match="Mine"):
+        _static_pickle((skel, Mine()))
+    with pytest.raises(_Unstorable):
+        _static_pickle((lambda: 0,))
+    _static_pickle((skel, 3, "text", (1.5, None), jnp.float32))  # jaxhand's, the builtins', jax's
+
+    store = DictStore()
+    programs = _programs(store)
+    seen = []
+    jax.jvp(lambda t: seen.append(programs((skel, t, None), {})) or t, (jnp.zeros(25),), (jnp.ones(25),))
+    assert seen == [None] and store.entries == {}  # under a transformation: traced, not stored
+    assert programs((skel, jnp.zeros(25), None), {}) is not None
+    before = program_store.store_programs(False)
+    try:
+        assert programs((skel, jnp.zeros(24), None), {}) is None  # off: the caller traces
+    finally:
+        program_store.store_programs(before)
+
+
+def test_bad_input_raises_as_when_traced():
+    store, skel = DictStore(), default_skeleton()
+    assert _programs(store)((skel, np.zeros(24), None), {}) is None  # the export failed: trace instead
+    assert store.entries == {}
+    with pytest.raises(ValueError, match="theta"):
+        kinematics.forward_kinematics(skel, np.zeros(24))

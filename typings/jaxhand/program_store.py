@@ -1,0 +1,1 @@
+../../jaxhand/program_store.py
