@@ -12,6 +12,11 @@ folder (every later run). Times inside a process are measured from the process's
 - ``warm_call_s``: the same call again in the same process (run only); ``ready_s``: process
   start to the first result; ``process_s``: the whole subprocess, Python's start included.
 
+For ``keypoints``, ``pose`` and ``editor`` a third process on the warm folder runs with
+`jaxhand.program_store` off (``--traced``): every program traced again, its compiled form still
+loaded from the cache (the baseline of the stored traces; a first such process fills the
+cache with the compiled forms of the traced programs, the second is timed).
+
 Cases:
 
 - ``keypoints``: `fit_pose` of one frame from 21 2-D landmarks (``joints21``) in one 256 px view,
@@ -401,9 +406,12 @@ WORKERS = {
 # The driver
 
 
-def run_worker(case: str, cache: Path) -> dict:
+def run_worker(case: str, cache: Path, *, traced: bool = False) -> dict:
+    """One case in a fresh process over the cache folder `cache`; `traced`: with
+    `jaxhand.program_store` off (every program traced, its compiled form still loaded)."""
     env = dict(os.environ, JAXHAND_COMPILATION_CACHE=str(cache))
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", case] + (["--quick"] if QUICK else [])
+    cmd += ["--traced"] if traced else []
     t = time.perf_counter()
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t
@@ -453,8 +461,13 @@ def main() -> None:
             continue
         cache = Path(tempfile.mkdtemp(prefix=f"jaxhand-ttr-{case}-"))
         try:
-            for label in ("empty cache (first run ever)", "warm cache (second process)"):
-                out = run_worker(case, cache)
+            labels = ["empty cache (first run ever)", "warm cache (second process)"]
+            if case in ("keypoints", "pose", "editor"):  # the baseline: programs traced in every process
+                labels.append("warm cache, traced (baseline: no stored traces)")
+            for label in labels:
+                if "traced" in label:  # a first traced process stores the traced programs' compiled forms
+                    run_worker(case, cache, traced=True)
+                out = run_worker(case, cache, traced="traced" in label)
                 details[f"{case}, {label}"] = out
                 row = {"case": f"{case}, {label}"}
                 row.update(out)
@@ -530,6 +543,10 @@ def ordered(rows: list[dict]) -> list[dict]:
 if __name__ == "__main__":
     if "--worker" in sys.argv:
         result: dict = {}
+        if "--traced" in sys.argv:
+            from jaxhand import program_store
+
+            program_store.store_programs(False)
         WORKERS[sys.argv[sys.argv.index("--worker") + 1]](result)
         print("RESULT " + json.dumps(result), flush=True)
     else:
