@@ -14,7 +14,8 @@ instead of tracing, and JAX's cache then supplies its executable.
 - every class and function among its non-array arguments comes from jaxhand, equinox,
   optimistix, lineax, jax, NumPy or the standard library (user code changes without a version),
   and those arguments pickle;
-- the key holds the function's module and name, a digest of jaxhand's source files, the
+- the key holds the function's module and name, a digest of jaxhand's source files (of its
+  layer and those below: the core, jaxhand.fitting, jaxhand.render), the
   versions of jax, jaxlib, equinox, optimistix and lineax, the JAX settings that change a trace
   (64-bit mode, default matmul precision, dtype and rank promotion), the backend, the arrays'
   shapes, dtypes and weak types, and the pickle of the non-array arguments.
@@ -91,15 +92,32 @@ class _Slot:
 # The key
 
 
+# jaxhand's layers, each importing only those before it: a program of a layer runs only the
+# code of that layer and the ones below (and of the classes and functions among its arguments).
+_LAYERS = ("jaxhand", "jaxhand.fitting", "jaxhand.render")
+
+
+def _layer(module: str) -> int:
+    """Index in `_LAYERS` of the layer that holds `module` (0 for the core and anything else)."""
+    return max((i for i, p in enumerate(_LAYERS) if module == p or module.startswith(p + ".")), default=0)
+
+
 @functools.cache
-def _source_digest() -> bytes:
-    """BLAKE2 of every .py/.pyi file of jaxhand, jaxhand.fitting and jaxhand.render (once per process)."""
-    h = hashlib.blake2b(digest_size=32, person=b"jaxhand-src")
-    for package in ("jaxhand", "jaxhand.fitting", "jaxhand.render"):
+def _source_digest(layer: int) -> bytes:
+    """BLAKE2 of every .py/.pyi file of the layers up to `layer` (once per process each), so an
+    edit of jaxhand.render leaves the traces of the core and of jaxhand.fitting valid."""
+    folders = {}
+    for package in _LAYERS:
         spec = importlib.util.find_spec(package)
-        for folder in (spec.submodule_search_locations or []) if spec else []:
-            root = Path(folder)
-            for path in sorted(p for p in root.rglob("*.py*") if p.suffix in (".py", ".pyi") and "node_modules" not in p.parts):
+        folders[package] = [Path(f).resolve() for f in ((spec.submodule_search_locations or []) if spec else [])]
+    h = hashlib.blake2b(digest_size=32, person=b"jaxhand-src")
+    for package in _LAYERS[: layer + 1]:
+        # an installed wheel nests the upper layers inside jaxhand/: each file counts for its own layer
+        others = [f for p, fs in folders.items() if p != package and p.startswith(package + ".") for f in fs]
+        for root in folders[package]:
+            for path in sorted(root.rglob("*.py*")):
+                if path.suffix not in (".py", ".pyi") or "node_modules" in path.parts or any(path.is_relative_to(o) for o in others):
+                    continue
                 h.update(f"{package}/{path.relative_to(root)}".encode() + b"\0" + path.read_bytes() + b"\0")
     return h.digest()
 
@@ -131,7 +149,10 @@ def _root(module: str) -> str:
 
 
 class _KeyPickler(pickle.Pickler):
-    """Pickles static arguments, refusing classes and functions from untrusted packages."""
+    """Pickles static arguments, refusing classes and functions from untrusted packages and
+    noting the highest jaxhand layer among them (`layer`)."""
+
+    layer = 0
 
     def reducer_override(self, obj):
         if isinstance(obj, type | types.FunctionType | types.BuiltinFunctionType | types.MethodType | functools.partial):
@@ -139,20 +160,26 @@ class _KeyPickler(pickle.Pickler):
             module = getattr(target, "__module__", None) or ""
             if _root(module) not in _TRUSTED or "<locals>" in getattr(target, "__qualname__", "<locals>"):
                 raise _Unstorable(f"{getattr(target, '__qualname__', target)!r} of {module or 'no module'}")
-        elif _root(type(obj).__module__) not in _TRUSTED:
-            raise _Unstorable(f"an argument of type {type(obj).__qualname__} ({type(obj).__module__})")
+        else:
+            module = type(obj).__module__
+            if _root(module) not in _TRUSTED:
+                raise _Unstorable(f"an argument of type {type(obj).__qualname__} ({module})")
+        if _root(module) == "jaxhand":
+            self.layer = max(self.layer, _layer(module))
         return NotImplemented
 
 
-def _static_pickle(structure) -> bytes:
+def _static_pickle(structure) -> tuple[bytes, int]:
+    """The pickle of `structure` and the highest jaxhand layer of its classes and functions."""
     buf = io.BytesIO()
+    pickler = _KeyPickler(buf, protocol=5)
     try:
-        _KeyPickler(buf, protocol=5).dump(structure)
+        pickler.dump(structure)
     except _Unstorable:
         raise
     except Exception as e:  # anything that does not pickle
         raise _Unstorable(f"the arguments do not pickle ({type(e).__name__})") from e
-    return buf.getvalue()
+    return buf.getvalue(), pickler.layer
 
 
 def _storable_function(fun) -> bool:
@@ -267,9 +294,11 @@ class StoredPrograms:
         try:
             taken = set(arrays)
             static = jax.tree_util.tree_unflatten(treedef, [_Slot(i) if i in taken else x for i, x in enumerate(leaves)])
+            statics, layer = _static_pickle(static)
             h = hashlib.blake2b(digest_size=20, person=b"jaxhand-trace")
-            for part in (_FORMAT, f"{self.fun.__module__}:{self.fun.__qualname__}".encode(), _source_digest(),
-                         _library_versions().encode(), _settings().encode(), repr(avals).encode(), _static_pickle(static)):
+            for part in (_FORMAT, f"{self.fun.__module__}:{self.fun.__qualname__}".encode(),
+                         _source_digest(max(layer, _layer(self.fun.__module__))),
+                         _library_versions().encode(), _settings().encode(), repr(avals).encode(), statics):
                 h.update(len(part).to_bytes(8, "little"))
                 h.update(part)
         except _Unstorable:

@@ -14,7 +14,7 @@ import pytest
 
 import jaxhand.kinematics as kinematics
 from jaxhand import program_store
-from jaxhand.program_store import StoredPrograms, _static_pickle, _storable_function, _Unstorable
+from jaxhand.program_store import StoredPrograms, _source_digest, _static_pickle, _storable_function, _Unstorable
 from jaxhand.skeleton import default_skeleton
 
 FUN = kinematics._forward_kinematics.__wrapped__  # jaxhand's own, module level: storable
@@ -99,7 +99,11 @@ def test_what_is_never_stored():
         _static_pickle((skel, Mine()))
     with pytest.raises(_Unstorable):
         _static_pickle((lambda: 0,))
-    _static_pickle((skel, 3, "text", (1.5, None), jnp.float32))  # jaxhand's, the builtins', jax's
+    assert _static_pickle((skel, 3, "text", (1.5, None), jnp.float32))[1] == 0  # jaxhand's core, the builtins', jax's
+    from jaxhand.fitting.pose_fit import KeypointFitConfig
+
+    assert _static_pickle((KeypointFitConfig,))[1] == 1  # jaxhand.fitting's sources are then in the key too
+    assert _source_digest(0) != _source_digest(1) != _source_digest(2)
 
     store = DictStore()
     programs = _programs(store)
