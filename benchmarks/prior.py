@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 
@@ -112,15 +113,19 @@ def copy_middle(theta: np.ndarray) -> np.ndarray:
     return out
 
 
-def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
-    theta = np.atleast_2d(theta)
+def _predictions(theta: np.ndarray) -> dict:
     mask = jnp.broadcast_to(jnp.asarray(KNOWN), theta.shape)
-    preds = {
+    return {
         "complete_posture, calibrated default": np.asarray(jh.complete_posture(jh.default_dynamics(), mask, jnp.asarray(theta))),
         "complete_posture, hand-set energy": np.asarray(jh.complete_posture(handset_dynamics(), mask, jnp.asarray(theta))),
         "baseline: rest (unknown angles 0)": np.where(KNOWN, theta, 0.0),
         "baseline: copy the middle finger's flexions": copy_middle(theta),
     }
+
+
+def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
+    theta = np.atleast_2d(theta)
+    preds = _predictions(theta)
     truth = np.asarray(hand.posed_vertices(jnp.asarray(theta)))
     rows = []
     for what, p in preds.items():
@@ -128,6 +133,52 @@ def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
         rms = np.degrees(np.sqrt(np.mean((p - theta)[:, ~KNOWN] ** 2)))
         rows.append({"case": case, "prediction": what, "vertex_mm": round(float(err * 1e3), 2), "angle_rms_deg": round(float(rms), 2)})
     return rows
+
+
+def tracked_completion_rows(hand) -> tuple[list[dict], dict]:
+    """The paper's case on the 110 Quest-tracked poses (`tracked_poses`): each pose read as our
+    angles, thumb and middle known, the rest predicted. Beside `completion_rows`' predictions, two
+    that learn from real postures, each without the pose being predicted (both hands' versions
+    of its name left out): the mean of the other poses, and `fit_prior` on them (the default's
+    graph). Errors: mean distance of the predicted index, ring and little finger joints (MCP to
+    tip, each pose's fitted skeleton and placement) from the tracked ones [mm], the vertex error
+    of the default hand as in `completion_rows`, the angle RMS against the fitted angles."""
+    import tracked_poses
+
+    points, names = tracked_poses.joints()
+    fit = tracked_poses.fit_angles(hand, points)
+    theta = np.asarray(fit.theta)
+    fit_mm = 1e3 * np.linalg.norm(tracked_poses.fitted_keypoints(fit) - points, axis=-1)
+    base = np.array([n.split(":", 1)[1] for n in names])
+    mask = jnp.broadcast_to(jnp.asarray(KNOWN), theta.shape)
+    mean, learned, floored = np.empty_like(theta), np.empty_like(theta), set()
+    template = jh.default_dynamics()
+    for b in np.unique(base):
+        test, train = base == b, base != b
+        mean[test] = np.where(KNOWN, theta[test], theta[train].mean(0))
+        pf = fit_prior(theta[train], template)
+        floored |= set(pf.floored)
+        learned[test] = np.asarray(jh.complete_posture(pf.dynamics, mask[test], jnp.asarray(theta[test])))
+    preds = _predictions(theta)
+    preds["learned: mean of the other tracked poses"] = mean
+    preds["learned: fit_prior on the other tracked poses"] = learned
+    fingers = [j for j, n in enumerate(WEBXR_JOINT_NAMES) if n.split("-")[0] in ("index", "ring", "pinky") and "metacarpal" not in n]
+    truth_v = np.asarray(hand.posed_vertices(jnp.asarray(theta)))
+    case = f"{len(theta)} Quest-tracked poses (Handy.js; fit {fit_mm.mean():.2f} mm)"
+    kp_of = jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)
+    rows = []
+    for what, p in preds.items():
+        kp = np.asarray(kp_of(fit.skeleton, jnp.asarray(p), fit.root))
+        rows.append({
+            "case": case, "prediction": what,
+            "vertex_mm": round(float(1e3 * np.linalg.norm(np.asarray(hand.posed_vertices(jnp.asarray(p))) - truth_v, axis=-1).mean()), 2),
+            "angle_rms_deg": round(float(np.degrees(np.sqrt(np.mean((p - theta)[:, ~KNOWN] ** 2)))), 2),
+            "tracked_joint_mm": round(float(1e3 * np.linalg.norm(kp[:, fingers] - points[:, fingers], axis=-1).mean()), 2),
+        })
+    info = {"poses": len(theta), "fit_mm": float(fit_mm.mean()), "fit_mm_right": float(fit_mm[:55].mean()),
+            "fit_mm_left_mirrored": float(fit_mm[55:].mean()), "converged": float(np.mean(np.asarray(fit.converged))),
+            "fit_prior_floored_springs": sorted(floored)}
+    return rows, info
 
 
 def ml_sampling_error(dyn, n: int, seeds=range(1, 11)) -> list[dict]:
@@ -191,6 +242,9 @@ def main() -> None:
     for name, rec in postures.items():
         completion += completion_rows(f"IWER {name} hand (fit {rec['fit_mm']} mm)", np.radians(np.array(rec["theta"])), hand)
 
+    tracked_rows, tracked_info = tracked_completion_rows(hand)
+    completion += tracked_rows
+
     fit_samples = np.asarray(jh.sample_prior(jax.random.key(1), dyn, 500))
     fit_prior(fit_samples[:100].repeat(5, axis=0), dyn)  # compile
     t0 = time.perf_counter()
@@ -222,6 +276,14 @@ def main() -> None:
     weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])  # noqa: E501
     notes = (
         "## Completion (thumb and middle finger known)\n\n" + _md(completion)
+        + f"\nThe Quest-tracked poses (`benchmarks/tracked_poses.py`): 55 poses of each hand of one person (rest, flat, "
+        "pinch, grab, each finger crooked alone, thumb up, the ASL alphabet and numbers), read as our angles by fit_pose "
+        f"(3-D joints, root and bones fitted: {tracked_info['fit_mm']:.2f} mm mean, right {tracked_info['fit_mm_right']:.2f}, "
+        f"left mirrored {tracked_info['fit_mm_left_mirrored']:.2f}; the source rounds to 1 mm). tracked_joint_mm: the "
+        "predicted index, ring and little finger joints against the tracked ones. The 'learned' rows leave out both hands' "
+        "versions of the pose predicted (55 folds); fit_prior on 108 poses held these springs at its floor in some fold: "
+        f"{', '.join(tracked_info['fit_prior_floored_springs']) or 'none'}. These are instructed, individuated postures "
+        "(sign language), not the grasps of daily use the calibrated prior's correlations come from.\n"
         + "\n## fit_prior on 500 postures drawn from the calibrated prior\n\n" + _md(fit_rows)
         + "\n### How far maximum likelihood itself lands from the truth with 500 postures\n\n" + _md(spread_rows)
         + "\nThe first row is the Cramer-Rao (Fisher information) asymptotic distribution of the ML estimate of K and W on "
@@ -238,7 +300,8 @@ def main() -> None:
         "in instructed movement, since both are read from the same H^-1.\n"
     )
     write_results("prior", figure_rows, title="Posture prior: published figures, completion, fit from postures", notes=notes,
-                  extra={"completion": completion, "fit": fit_rows, "ml_sampling_error": spread_rows, "iwer_postures_deg": postures})
+                  extra={"completion": completion, "tracked_poses": tracked_info, "fit": fit_rows, "ml_sampling_error": spread_rows,
+                         "iwer_postures_deg": postures})
     print(_md(figure_rows))
     print(notes)
 

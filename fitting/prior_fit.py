@@ -80,6 +80,11 @@ from jaxhand.limits import default_limits
 from jaxhand.prior import figure_from_moments, implied_figures
 from jaxhand.skeleton import DOF_NAMES, FINGERS, N_DOF
 
+STIFFNESS_FLOOR = 1e-6
+"""The least spring `fit_prior` returns, as a fraction of the postures' own precision of its DOF
+(the diagonal of their inverse covariance). The calibrated default's softest spring is 1.6e-3 of
+its prior's."""
+
 # --------------------------------------------------------------------------------------------
 # Candidate graphs
 
@@ -214,6 +219,9 @@ class PriorFit:
       log-likelihood below `em_tol`) within `em_steps`.
     - `em_steps`: EM iterations run (1 without missing angles).
     - `n_postures`, `n_missing`: postures used and missing angles filled.
+    - `floored`: the DOF whose spring the postures do not need (their precision is all in their
+      couplings: maximum likelihood runs the spring toward 0), held at `STIFFNESS_FLOOR` of the
+      data's own precision of that DOF.
     """
 
     dynamics: Dynamics
@@ -225,6 +233,7 @@ class PriorFit:
     em_steps: int
     n_postures: int
     n_missing: int
+    floored: tuple[str, ...] = ()
 
     def kept_pairs(self) -> tuple[tuple[str, str], ...]:
         """The couplings kept."""
@@ -344,8 +353,15 @@ def fit_prior(
     else:
         if missing.any():
             converged = False
-    precision, rows = (np.asarray(v) for v in _precision(params, rows_j, ends_j))
     k, w = np.exp(np.asarray(params[0])), np.exp(np.asarray(params[1]))
+    # A spring the postures do not need runs toward K = 0, the boundary of K > 0 (real postures
+    # do this: on 110 tracked hand poses some springs ended below 1e-60, some at exactly 0, which
+    # no Dynamics accepts). Held at a floor far below any spring the data can tell from zero.
+    floor = STIFFNESS_FLOOR * d
+    floored = tuple(DOF_NAMES[i] for i in np.flatnonzero(k < floor))
+    k = np.maximum(k, floor)
+    params = (jnp.asarray(np.log(k)), *params[1:])
+    precision, rows = (np.asarray(v) for v in _precision(params, rows_j, ends_j))
     _, _, ll = _e_step(x_j, jnp.asarray(mean), jnp.asarray(precision))
     a_idx, b_idx = ends
     partial = -precision[a_idx, b_idx] / np.sqrt(precision[a_idx, a_idx] * precision[b_idx, b_idx])
@@ -375,7 +391,7 @@ def fit_prior(
         raise ValueError(
             f"fit_prior: the postures' mean (the springs' rest posture θ₀) lies outside the joint limits at {names_out}"
         )
-    return PriorFit(dyn, t, np.asarray(mean), float(ll), report, converged, steps, n, int(missing.sum()))
+    return PriorFit(dyn, t, np.asarray(mean), float(ll), report, converged, steps, n, int(missing.sum()), floored)
 
 
 # --------------------------------------------------------------------------------------------

@@ -187,6 +187,29 @@ def test_fit_prior_with_missing_angles_by_em(dyn, samples):
     assert np.median(np.concatenate([rk, rw])) < 0.15
 
 
+def test_fit_prior_holds_a_spring_the_postures_do_not_need_at_the_floor(dyn, samples):
+    """Maximum likelihood runs a spring the couplings make redundant toward K = 0 (on real
+    tracked poses to exactly 0, which no Dynamics accepts): here I4x on its line with I3x."""
+    from jaxhand.fitting.prior_fit import STIFFNESS_FLOOR
+
+    x = samples[:300].copy()
+    i3, i4 = DOF_NAMES.index("I3x"), DOF_NAMES.index("I4x")
+    slope = -float(dyn.coupling[0, i3] / dyn.coupling[0, i4])  # the template's I3x-I4x line
+    x[:, i4] = slope * x[:, i3] + np.random.default_rng(0).normal(0.0, 1e-3, len(x))
+    fit = fit_prior(x, dyn)
+    assert fit.converged and "I4x" in fit.floored  # (and some of the default's soft springs, at 300)
+    k = np.asarray(fit.dynamics.stiffness) / fit.temperature
+    d = np.diag(np.linalg.inv(np.cov(x.T, bias=True)))
+    np.testing.assert_allclose(k[i4], STIFFNESS_FLOOR * d[i4], rtol=1e-9)  # was 7e-66 of it
+    assert np.all(k > STIFFNESS_FLOOR * d * (1 - 1e-9))
+    fit.dynamics.checked()
+    held = np.asarray(jh.sample_prior(jax.random.key(7), dyn, 20))
+    mask = jnp.broadcast_to(jnp.asarray([n[0] in "TM" for n in DOF_NAMES]), held.shape)
+    out = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held)))
+    assert np.all(np.isfinite(out))
+    np.testing.assert_allclose(out[:, i4], slope * out[:, i3], atol=1e-3)  # the line holds
+
+
 def test_default_dynamics_has_the_published_figures(dyn):
     """The calibrated default meets each fitted figure within its tolerance; the hand-set one
     does not."""
