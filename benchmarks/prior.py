@@ -141,12 +141,13 @@ def tracked_completion_rows(hand) -> tuple[list[dict], dict]:
     that learn from real postures, each without the pose being predicted (both hands' versions
     of its name left out): the mean of the other poses, and `fit_prior` on them (the default's
     graph). Errors: mean distance of the predicted index, ring and little finger joints (MCP to
-    tip, each pose's fitted skeleton and placement) from the tracked ones [mm], the vertex error
+    tip, with the person's measured skeleton and each pose's fitted placement) from the tracked
+    ones [mm], the vertex error
     of the default hand as in `completion_rows`, the angle RMS against the fitted angles."""
     import tracked_poses
 
     points, names = tracked_poses.joints()
-    fit = tracked_poses.fit_angles(hand, points)
+    fit, subject = tracked_poses.fit_angles(hand, points)
     theta = np.asarray(fit.theta)
     fit_mm = 1e3 * np.linalg.norm(tracked_poses.fitted_keypoints(fit) - points, axis=-1)
     base = np.array([n.split(":", 1)[1] for n in names])
@@ -165,10 +166,10 @@ def tracked_completion_rows(hand) -> tuple[list[dict], dict]:
     fingers = [j for j, n in enumerate(WEBXR_JOINT_NAMES) if n.split("-")[0] in ("index", "ring", "pinky") and "metacarpal" not in n]
     truth_v = np.asarray(hand.posed_vertices(jnp.asarray(theta)))
     case = f"{len(theta)} Quest-tracked poses (Handy.js; fit {fit_mm.mean():.2f} mm)"
-    kp_of = jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)
+    kp_of = jax.vmap(lambda t, r: jh.forward_kinematics(subject.skeleton, t, r).keypoints)
     rows = []
     for what, p in preds.items():
-        kp = np.asarray(kp_of(fit.skeleton, jnp.asarray(p), fit.root))
+        kp = np.asarray(kp_of(jnp.asarray(p), fit.root))
         rows.append({
             "case": case, "prediction": what,
             "vertex_mm": round(float(1e3 * np.linalg.norm(np.asarray(hand.posed_vertices(jnp.asarray(p))) - truth_v, axis=-1).mean()), 2),
@@ -278,7 +279,7 @@ def main() -> None:
         "## Completion (thumb and middle finger known)\n\n" + _md(completion)
         + f"\nThe Quest-tracked poses (`benchmarks/tracked_poses.py`): 55 poses of each hand of one person (rest, flat, "
         "pinch, grab, each finger crooked alone, thumb up, the ASL alphabet and numbers), read as our angles by fit_pose "
-        f"(3-D joints, root and bones fitted: {tracked_info['fit_mm']:.2f} mm mean, right {tracked_info['fit_mm_right']:.2f}, "
+        f"(3-D joints, the person's measured skeleton, root fitted: {tracked_info['fit_mm']:.2f} mm mean, right {tracked_info['fit_mm_right']:.2f}, "
         f"left mirrored {tracked_info['fit_mm_left_mirrored']:.2f}; the source rounds to 1 mm). tracked_joint_mm: the "
         "predicted index, ring and little finger joints against the tracked ones. The 'learned' rows leave out both hands' "
         "versions of the pose predicted (55 folds); fit_prior on 108 poses held these springs at its floor in some fold: "

@@ -28,6 +28,13 @@ Rows:
   scaled by a random factor in [0.85, 1.15]: ``shape="bones"`` (root estimated) against one size
   factor, the noise level given (0.1 mm: the points are exact) and estimated. Target: joint
   positions within 1 mm.
+- **xr** (another person's hand): the 110 Quest-tracked poses of `tracked_poses` (one person's
+  two hands, 25 WebXR joints each, rounded to 1 mm by the source) as 3-D keypoints, root
+  estimated, noise given as 1 mm: one size factor, per-bone lengths per pose with the default
+  bones' prior (and more steps) and a wider one, and the person's skeleton measured once
+  (`jaxhand.webxr.measured_skeleton`) with the robust and the plain loss. Mean and tip joint
+  error [mm], poses with a joint over 10 mm off, share converged. **Baseline**: the rest pose
+  of the measured skeleton, placed.
 - **speed**: 256 frames (the found frames, cycled): MediaPipe's own detection of them (its
   static-image mode, one warm detector) against the batched fit of their landmarks (one call,
   warm), and the fit's first-call compile time. Target: fit >= 10x faster; compile <= 10 s.
@@ -70,10 +77,11 @@ from _common import write_results  # noqa: E402
 import jaxhand as jh  # noqa: E402
 from jaxhand import fitting  # noqa: E402
 from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # noqa: E402
+from jaxhand.skeleton import WEBXR_JOINT_NAMES  # noqa: E402
 
 QUICK = "--quick" in sys.argv
-# ``--only fits,speed``: rerun only those row groups (of detection, fits, robust, bones, speed,
-# tracking; detection and the baselines always run) and merge them into the results file
+# ``--only fits,speed``: rerun only those row groups (of detection, fits, robust, bones, xr,
+# speed, tracking; detection and the baselines always run) and merge them into the results file
 ONLY = set(sys.argv[sys.argv.index("--only") + 1].split(",")) if "--only" in sys.argv else None
 
 
@@ -185,6 +193,8 @@ def main() -> None:
         rows += robustness(hand, cam, exact)
     if _wanted("bones"):
         rows += bones(hand, data)
+    if _wanted("xr"):
+        rows += tracked_joints(hand)
     if _wanted("speed"):
         rows += speed(hand, cam, data, idx)
     if _wanted("tracking"):
@@ -283,6 +293,41 @@ def bones(hand, data) -> list[dict]:
     return rows
 
 
+def tracked_joints(hand) -> list[dict]:
+    """Another person's hand: the 110 Quest-tracked poses of `tracked_poses` (25 WebXR joints
+    each, 1 mm rounding) fitted as 3-D keypoints, root estimated, noise given as 1 mm: one size
+    factor per pose, per-bone lengths per pose (the default bones' prior, more steps, a wider
+    prior), and the person's skeleton measured once (`jaxhand.webxr.measured_skeleton`) with the
+    default robust loss and with plain least squares; beside them the baseline of fitting no
+    angles (the rest pose of the measured skeleton, placed)."""
+    import tracked_poses
+
+    points, _ = tracked_poses.joints()
+    n = len(points)
+    subject = tracked_poses.subject_hand(hand, points)
+    tips = [i for i, name in enumerate(WEBXR_JOINT_NAMES) if name.endswith("tip")]
+    rest = {"known_mask": np.ones((n, 25), bool), "known_values": np.zeros((n, 25))}
+    runs = [
+        ("measured skeleton, rest pose placed (baseline)", subject, dict(shape="known"), rest),
+        ("shape='scale'", hand, dict(shape="scale"), {}),
+        ("shape='bones' (bone_sigma 0.1, the default)", hand, dict(shape="bones"), {}),
+        ("shape='bones', max_steps=400", hand, dict(shape="bones", max_steps=400), {}),
+        ("shape='bones', bone_sigma=0.3", hand, dict(shape="bones", bone_sigma=0.3), {}),
+        ("measured skeleton, shape='known' (robust loss, the default)", subject, dict(shape="known"), {}),
+        ("measured skeleton, shape='known', loss='l2' (tracked_poses' reading)", subject, dict(shape="known", loss="l2"), {}),
+    ]
+    rows = []
+    for label, who, opts, given in runs:
+        obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(points, noise=0.001), **given)
+        fit = fitting.fit_pose(who, obs, root="estimate", prior=None, **opts)
+        err = 1e3 * np.linalg.norm(tracked_poses.fitted_keypoints(fit) - points, axis=-1)
+        rows.append({"row": f"Quest-tracked joints, 110 poses: {label}", "frames": n, "joint_mm": float(err.mean()),
+                     "tip_mm": float(err[:, tips].mean()), "max_joint_mm": float(err.max()),
+                     "poses_over_10mm": int(np.sum(err.max(axis=1) > 10.0)),
+                     "converged_rate": float(np.mean(np.asarray(fit.converged)))})
+    return rows
+
+
 def tracking(hand, single_frame_deg: float) -> list[dict]:
     """The rendered flexion video through `jaxhand track`, then K and W from its angles."""
     from jaxhand.render.animation import write_mp4
@@ -319,6 +364,15 @@ def tracking(hand, single_frame_deg: float) -> list[dict]:
     return rows
 
 
+def _xr_text(by) -> str:
+    xr = {k.split(": ", 1)[1]: r for k, r in by.items() if k.startswith("Quest-tracked joints")}
+    if not xr:
+        return ""
+    fmt = lambda r: (f"{r['joint_mm']:.2f} mm (tips {r['tip_mm']:.2f}, {r['poses_over_10mm']} poses with a joint over 10 mm, "  # noqa: E731
+                     f"{r['converged_rate']:.0%} converged)")
+    return ("Quest-tracked joints of another person's hand (110 poses): " + "; ".join(f"{k} {fmt(r)}" for k, r in xr.items()) + ". ")
+
+
 def notes_text(rows, rest_deg) -> str:
     by = {r["row"]: r for r in rows}
     mp = by["fit from MediaPipe landmarks"]
@@ -349,7 +403,7 @@ def notes_text(rows, rest_deg) -> str:
         f"Tracking the flexion video: {tr['angle_deg']:.2f} deg (per-frame fits {tr['per_frame_fit_deg']:.2f} deg, single-frame "
         f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). K/W from the tracked angles: {kw['within_10pct']} of "
         f"{kw['determined']} determined parameters within 10% (from the true angles: {kw_true['within_10pct']} of "
-        f"{kw_true['determined']}). Machine: {os.cpu_count()} CPUs; git {git}."
+        f"{kw_true['determined']}). {_xr_text(by)}Machine: {os.cpu_count()} CPUs; git {git}."
     )
 
 

@@ -4,12 +4,15 @@ from), read as our 25 angles.
 
 `joints()` gives the tracked joint positions as a right hand (the left hand's poses mirrored
 across the wrist frame's x = 0 plane: WebXR's joint spaces of the two hands are mirror images),
-in metres in the wrist's frame. `fit_angles()` reads each pose as our angles, placement and
-per-bone lengths: `fit_pose` on the 25 joints as 3-D keypoints (``"webxr25"``), root and bones
-estimated, the noise level given as the source's 1 mm rounding, no energy prior. The Quest's
-skeleton is not ours (its tips lie about twice as far beyond the last joint, its metacarpal
-joints 40% farther from the wrist), so the bones' prior is widened to ``bone_sigma=0.3``; with
-the default 0.1 the fit leaves 3.2 mm and 7 mm at the tips (see `real_observations.py`).
+in metres in the wrist's frame. `fit_angles()` reads each pose as our angles and placement the
+way a user with position-only tracker joints would: the person's skeleton measured once from all
+the poses (`jaxhand.webxr.measured_skeleton`: the mean length of every bone; both hands of one
+person), then `fit_pose` on the 25 joints as 3-D keypoints (``"webxr25"``) with that skeleton
+held, root estimated, the noise level given as the source's 1 mm rounding, no energy prior, and
+the plain least-squares loss (a tracker's joints hold no outliers; a robust loss at 1 mm gives up
+on a folded finger our joints cannot bend exactly like the Quest's, see `real_observations.py`).
+The Quest's skeleton is not ours: its tips lie about twice as far beyond the last joint, its
+metacarpal joints 40% farther from the wrist.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "handy_poses.json"
-BONE_SIGMA = 0.3
+FIT_OPTIONS = dict(root="estimate", shape="known", prior=None, loss="l2")
 
 
 def joints() -> tuple[np.ndarray, list[str]]:
@@ -37,18 +40,32 @@ def joints() -> tuple[np.ndarray, list[str]]:
     return np.stack(points), names
 
 
-def fit_angles(hand, points: np.ndarray, *, bone_sigma: float = BONE_SIGMA, max_steps: int | None = None):
-    """One batched `fit_pose` of (N, 25, 3) joint positions: angles, root and bones."""
+def subject_hand(hand, points: np.ndarray):
+    """`hand` with the skeleton measured from (N, 25, 3) joint positions (for keypoint fits: its
+    surface is not reshaped)."""
+    import equinox as eqx
+
+    from jaxhand.webxr import measured_skeleton
+
+    return eqx.tree_at(lambda h: h.skeleton, hand, measured_skeleton(points, hand.skeleton.side, skeleton=hand.skeleton))
+
+
+def fit_angles(hand, points: np.ndarray, **options):
+    """One batched `fit_pose` of (N, 25, 3) joint positions with the measured skeleton; returns
+    the fit and the subject's hand."""
     from jaxhand import fitting
 
+    subject = subject_hand(hand, points)
     obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(points, noise=0.001))
-    return fitting.fit_pose(hand, obs, root="estimate", shape="bones", prior=None, bone_sigma=bone_sigma, max_steps=max_steps)
+    return fitting.fit_pose(subject, obs, **{**FIT_OPTIONS, **options}), subject
 
 
 def fitted_keypoints(fit) -> np.ndarray:
-    """(N, 25, 3) keypoints of a batched fit (its skeleton is batched: one per pose)."""
+    """(N, 25, 3) keypoints of a batched fit (its skeleton one per pose, or one for all)."""
     import jax
 
     import jaxhand as jh
 
-    return np.asarray(jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)(fit.skeleton, fit.theta, fit.root))
+    fk = lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints  # noqa: E731
+    batched = fit.skeleton.offsets.ndim == 3
+    return np.asarray(jax.vmap(fk, in_axes=(0 if batched else None, 0, 0))(fit.skeleton, fit.theta, fit.root))

@@ -55,7 +55,7 @@ from .skeleton import (
     default_skeleton,
 )
 
-__all__ = ["WebXRFit", "from_webxr_joints", "to_webxr_joints", "WEBXR_JOINT_NAMES"]
+__all__ = ["WebXRFit", "from_webxr_joints", "measured_skeleton", "to_webxr_joints", "WEBXR_JOINT_NAMES"]
 
 _MM = 1e-3
 # Tolerances on the input: float32 runtimes give |RᵀR − I| ~ 1e-7; anything past 1e-3 is not a
@@ -271,6 +271,66 @@ def _with_bone_factors(skeleton: Skeleton, factors: np.ndarray) -> Skeleton:
     return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), skeleton, (offsets, skeleton.tip_offsets * tip_f[:, None]))
 
 
+def _bone_factors(skeleton: Skeleton, points: np.ndarray, shape: str) -> np.ndarray:
+    """(24,) each bone's length factor over `skeleton`'s from (n, 25, 3) joint positions: every
+    bone measured (``"bones"``, the mean over frames), one least-squares factor (``"scale"``) or
+    none (``"known"``)."""
+    base = _bone_lengths(np.asarray(forward_kinematics(skeleton, jnp.zeros(N_DOF, skeleton.offsets.dtype)).keypoints, np.float64))
+    measured = _bone_lengths(points).mean(axis=0)
+    if shape == "bones":
+        return measured / base
+    if shape == "scale":
+        return np.full(N_KEYPOINTS - 1, float(measured @ base / (base @ base)))
+    return np.ones(N_KEYPOINTS - 1)
+
+
+def measured_skeleton(
+    points: Float[ArrayLike, "*batch 25 3"],
+    side: Literal["right", "left"] = "right",
+    *,
+    shape: Literal["bones", "scale"] = "bones",
+    skeleton: Skeleton | None = None,
+) -> Skeleton:
+    """A skeleton of a tracked person's proportions from joint positions alone.
+
+    For trackers and logs that keep the 25 WebXR joints' positions without their orientations
+    (a pose library, a motion-capture export, 3-D landmarks in WebXR's order): each bone's length
+    is the mean over the frames of the distance between its two joints (``shape="bones"``), or
+    one factor fits them all (``"scale"``), as `from_webxr_joints` measures it. Lengths do not
+    depend on the frames' placement or posture, so any frames of the person serve. The angles then
+    come from `jaxhand.fitting.fit_pose` on the same points as 3-D keypoints, with this skeleton
+    held (``shape="known"``).
+
+    **Arguments:** `points` (*batch, 25, 3) joint positions [m] in `WEBXR_JOINT_NAMES` order, of
+    one hand of one person; `side` its side; `skeleton` the base skeleton whose bone directions
+    and rest frames are kept (default `default_skeleton(side)`).
+
+    **Returns:** the `Skeleton`. **Raises:** `ValueError` for a wrong shape, NaN or inf, a
+    zero-length bone, a bad `shape` or `skeleton`.
+    """
+    if side not in ("right", "left"):
+        raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
+    if shape not in ("bones", "scale"):
+        raise ValueError(f"shape: expected 'bones' or 'scale', got {shape!r}")
+    if skeleton is None:
+        skeleton = default_skeleton(side)
+    elif not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton: expected a jaxhand Skeleton or None, got {type(skeleton).__name__}")
+    elif skeleton.side != side:
+        raise ValueError(f"skeleton: a {skeleton.side} hand's skeleton for side={side!r}")
+    p = np.asarray(points, np.float64)
+    if p.ndim < 2 or p.shape[-2:] != (N_KEYPOINTS, 3) or p.size == 0:
+        raise ValueError(f"points: expected shape (..., {N_KEYPOINTS}, 3) of WebXR joint positions [m], got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points: contains NaN or inf")
+    p = p.reshape(-1, N_KEYPOINTS, 3)
+    lengths = _bone_lengths(p)
+    if np.any(lengths.mean(axis=0) <= 0):
+        bad = [WEBXR_JOINT_NAMES[k + 1] for k in np.flatnonzero(lengths.mean(axis=0) <= 0)]
+        raise ValueError(f"points: zero-length bones (coincident joints) ending at {', '.join(bad)}")
+    return _with_bone_factors(skeleton, _bone_factors(skeleton, p, shape))
+
+
 def _check_side(rot, pos, side: str) -> None:
     """Across the palm, the thumb's CMC lies on the wrist frame's +x side of the little finger's
     on a right hand (ours and WebXR's conventions), on its -x side on a left hand."""
@@ -347,14 +407,7 @@ def from_webxr_joints(
         skeleton = skeleton.mirrored()
 
     dtype = skeleton.offsets.dtype
-    base_lengths = _bone_lengths(np.asarray(forward_kinematics(skeleton, jnp.zeros(N_DOF, dtype)).keypoints, np.float64))
-    measured = _bone_lengths(pos_np).mean(axis=0)
-    if shape == "bones":
-        factors = measured / base_lengths
-    elif shape == "scale":
-        factors = np.full(N_KEYPOINTS - 1, float(measured @ base_lengths / (base_lengths @ base_lengths)))
-    else:
-        factors = np.ones(N_KEYPOINTS - 1)
+    factors = _bone_factors(skeleton, pos_np, shape)
     fitted = _with_bone_factors(skeleton, factors) if shape != "known" else skeleton
 
     rot, pos = jnp.asarray(rot_np, dtype), jnp.asarray(pos_np, dtype)

@@ -35,19 +35,23 @@ def test_the_file_is_both_hands_in_the_wrist_frame():
 
 @pytest.mark.slow
 def test_fit_and_prior_on_the_tracked_poses():
+    """The reading of benchmarks/tracked_poses.py: the person's skeleton measured from the
+    positions, then the angles by least squares; fit_prior on the angles."""
+    import equinox as eqx
     import jax
 
     from jaxhand import fitting
 
     x, left = _joints()
     hand = jh.default_hand()
-    fit = fitting.fit_pose(
-        hand, fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(x, noise=0.001)), root="estimate", shape="bones", prior=None, bone_sigma=0.3
-    )
-    kp = np.asarray(jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)(fit.skeleton, fit.theta, fit.root))
+    subject = eqx.tree_at(lambda h: h.skeleton, hand, jh.webxr.measured_skeleton(x))
+    obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(x, noise=0.001))
+    fit = fitting.fit_pose(subject, obs, root="estimate", shape="known", prior=None, loss="l2")
+    kp = np.asarray(jax.vmap(lambda t, r: jh.forward_kinematics(subject.skeleton, t, r).keypoints)(fit.theta, fit.root))
     err = np.linalg.norm(kp - x, axis=-1)
-    assert np.mean(np.asarray(fit.converged)) > 0.95
+    assert np.all(np.asarray(fit.converged))
     assert err.mean() < 2.5e-3 and abs(err[left].mean() - err[~left].mean()) < 0.5e-3, (err.mean(), err[left].mean())
+    assert np.sum(err.max(axis=1) > 10e-3) <= 6  # a few poses our joints cannot make (4 of 110)
     theta = np.asarray(fit.theta)
     # maximum likelihood on real postures runs some springs to 0 (regression: exactly 0, which
     # the Dynamics check rejected); they are held at the floor and the energy is usable

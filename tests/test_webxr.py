@@ -199,3 +199,30 @@ def test_tracked_poses_of_another_hand_fit_better_with_per_bone_lengths():
     # The fitted hand, placed by its root, lies where the tracked one is.
     kp = np.asarray(jh.forward_kinematics(bones.skeleton, bones.theta, bones.root).keypoints)
     np.testing.assert_allclose(np.linalg.norm(kp - poses[..., :3, 3], axis=-1) * 1e3, bones.residual_mm, atol=1e-6)
+
+
+def test_measured_skeleton_from_positions_alone():
+    """Positions without orientations (a pose library, a mocap export) give the person's bone
+    lengths; both sides, any placement; the same skeleton `from_webxr_joints` measures."""
+    truth = np.random.default_rng(5).uniform(0.85, 1.15, 24)
+    for side in ("right", "left"):
+        skel = _with_bones(jh.default_skeleton(side), truth)
+        theta, root = _postures(6, 3), _roots(7, 3)
+        points = np.asarray(jh.to_webxr_joints(skel, theta, root))[..., :3, 3]
+        got = jh.webxr.measured_skeleton(points, side)
+        assert got.side == side
+        for t in (theta[0], np.zeros(25)):  # the same hand at any posture
+            np.testing.assert_allclose(jh.forward_kinematics(got, t).keypoints, jh.forward_kinematics(skel, t).keypoints, atol=1e-12)
+        poses = jh.to_webxr_joints(skel, theta, root)
+        np.testing.assert_allclose(got.offsets, jh.from_webxr_joints(poses, side, refine=False).skeleton.offsets, atol=1e-12)
+    one = jh.webxr.measured_skeleton(points[0], "left", shape="scale")  # one frame, one factor
+    ratio = np.asarray(one.offsets[1:]) / np.asarray(jh.default_skeleton("left").offsets[1:])
+    assert np.ptp(ratio[np.isfinite(ratio)]) < 1e-9
+    with pytest.raises(ValueError, match=r"points: expected shape \(\.\.\., 25, 3\)"):
+        jh.webxr.measured_skeleton(points[..., :2])
+    with pytest.raises(ValueError, match="NaN or inf"):
+        jh.webxr.measured_skeleton(np.full((25, 3), np.nan))
+    with pytest.raises(ValueError, match="zero-length bones.*ending at index-finger-phalanx-proximal"):
+        jh.webxr.measured_skeleton(np.where(np.arange(25)[:, None] == 6, points[0, 5], points[0]))
+    with pytest.raises(ValueError, match="shape: expected 'bones' or 'scale'"):
+        jh.webxr.measured_skeleton(points, shape="known")
