@@ -46,7 +46,9 @@ Rows:
 - **K/W from the video** (``--fit-dynamics``, `fit_track_dynamics`: driven-angle completion):
   the parameters the motion determines and their errors against the subject's truth, up to
   each coupled group's scale; beside the same fit from the true angles (the motion's own limit).
-  Target: within 10% where the motion excites them.
+  Target: within 10% where the motion excites them. Beside them the true angles with 1, 2 and
+  3 deg of Gaussian noise added: how accurate tracked angles must be for this motion to
+  determine anything.
 
 Run: ``python benchmarks/real_observations.py [--quick]`` (writes
 benchmarks/results/real_observations.json, .md).
@@ -352,7 +354,10 @@ def tracking(hand, single_frame_deg: float) -> list[dict]:
                  "single_frame_benchmark_deg": single_frame_deg, "rest_deg": float(np.degrees(np.mean(np.abs(theta)))),
                  "wall_s": track_s})
     dyn0 = hand.dynamics
-    for name, angles in (("K/W from the tracked angles", tracked), ("K/W from the true angles", theta)):
+    # how accurate tracked angles would have to be: the true angles with Gaussian noise added
+    rng = np.random.default_rng(0)
+    noisy = [(f"K/W from the true angles + {s} deg noise", theta + np.radians(s) * rng.normal(size=theta.shape)) for s in (1, 2, 3)]
+    for name, angles in (("K/W from the tracked angles", tracked), ("K/W from the true angles", theta), *noisy):
         res = fitting.fit_track_dynamics(angles, dyn0, valid=~filled if angles is tracked else None)
         diff = res.identifiable_difference(subject)
         det = res.determined
@@ -403,7 +408,9 @@ def notes_text(rows, rest_deg) -> str:
         f"Tracking the flexion video: {tr['angle_deg']:.2f} deg (per-frame fits {tr['per_frame_fit_deg']:.2f} deg, single-frame "
         f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). K/W from the tracked angles: {kw['within_10pct']} of "
         f"{kw['determined']} determined parameters within 10% (from the true angles: {kw_true['within_10pct']} of "
-        f"{kw_true['determined']}). {_xr_text(by)}Machine: {os.cpu_count()} CPUs; git {git}."
+        f"{kw_true['determined']}; with 1/2/3 deg of noise on the true angles: "
+        + "/".join(str(by.get(f"K/W from the true angles + {s} deg noise", {}).get("determined", "-")) for s in (1, 2, 3))
+        + f" determined). {_xr_text(by)}Machine: {os.cpu_count()} CPUs; git {git}."
     )
 
 
