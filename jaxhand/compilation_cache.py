@@ -40,8 +40,11 @@ compiled again. A directory that cannot be created or written (read-only home, f
 writing off for the process. Each fault is reported once per process, by one warning
 (`CompilationCacheWarning`); the program runs on, never from a wrong or broken entry.
 
-Entries of a jax, jaxlib or jaxhand version no longer installed stay in their own directories
-until removed (delete ``<user cache>/jaxhand`` at any time to clear the cache).
+**Size.** The directory is kept within `MAX_CACHE_BYTES` (2 GiB; `enable_compilation_cache`'s
+``max_bytes``): a write that takes it past the bound deletes the least recently used entries
+(each load marks an entry used) down to three quarters of it. Entries of a jax, jaxlib or
+jaxhand version no longer installed stay in their own directories until removed (delete
+``<user cache>/jaxhand`` at any time to clear the cache).
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ from pathlib import Path
 
 __all__ = [
     "ENV_VAR",
+    "MAX_CACHE_BYTES",
     "MIN_COMPILE_TIME",
     "CompilationCacheWarning",
     "enable_compilation_cache",
@@ -79,6 +83,10 @@ ENV_VAR = "JAXHAND_COMPILATION_CACHE"
 MIN_COMPILE_TIME = 0.0
 """[s] Programs that compile at least this long are stored: all of them (JAX's default is 1 s;
 a program of one operation compiles in ~20 ms and loads in ~2 ms)."""
+
+MAX_CACHE_BYTES = 2 * 1024**3
+"""[bytes] The default bound on the store's size: past it, the least recently used entries are
+deleted, down to three quarters of it (each load of an entry marks it used)."""
 
 _OFF_VALUES = ("off", "0", "false", "no", "none", "disable", "disabled")
 _SUFFIX = ".jaxhand-xla"
@@ -145,11 +153,13 @@ class _VerifiedFileCache:
     """JAX's cache interface (``get``, ``put``) over one directory, with atomic writes and a
     digest over (key, versions, contents) checked on every read."""
 
-    def __init__(self, path: Path, tag: bytes):
+    def __init__(self, path: Path, tag: bytes, max_bytes: int | None = None):
         self._path = path  # JAX reads ``_path`` for its log messages
         self.path = path
         self.tag = tag
         self.writable = True
+        self.max_bytes = max_bytes
+        self._size: int | None = None  # the directory's bytes, counted at this process's first write
 
     def _digest(self, key: str, payload: bytes) -> bytes:
         h = hashlib.blake2b(digest_size=_DIGEST_SIZE, person=b"jaxhand-xla")
@@ -180,6 +190,9 @@ class _VerifiedFileCache:
             with contextlib.suppress(OSError):
                 file.unlink()
             return None
+        if self.max_bytes is not None and self.writable:
+            with contextlib.suppress(OSError):
+                os.utime(file)  # used now: the least recently used entries go first
         return payload
 
     def put(self, key: str, value: bytes) -> None:
@@ -195,6 +208,7 @@ class _VerifiedFileCache:
                 f.write(value)
             os.replace(tmp, file)  # atomic: readers see the old entry, or none, or the whole new one
             tmp = None
+            self._account(len(_MAGIC) + _DIGEST_SIZE + len(value))
         except OSError as e:
             self.writable = False
             _warn_once(f"cannot write to {self.path} ({e}); new programs are not stored in this process")
@@ -202,6 +216,35 @@ class _VerifiedFileCache:
             if tmp is not None:
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
+
+
+    def _entries(self) -> list[tuple[float, int, str]]:
+        out = []
+        with os.scandir(self.path) as it:
+            for e in it:
+                if e.name.endswith(_SUFFIX) and not e.name.startswith("."):
+                    with contextlib.suppress(OSError):
+                        st = e.stat()
+                        out.append((st.st_mtime, st.st_size, e.path))
+        return out
+
+    def _account(self, added: int) -> None:
+        """Keep the directory within `max_bytes`: count it once, then add each write; past the
+        bound, delete the least recently used entries (other processes may be deleting too)."""
+        if self.max_bytes is None:
+            return
+        self._size = sum(size for _, size, _ in self._entries()) if self._size is None else self._size + added
+        if self._size <= self.max_bytes:
+            return
+        entries = sorted(self._entries())
+        total = sum(size for _, size, _ in entries)
+        for _, size, path in entries:
+            if total <= 0.75 * self.max_bytes:
+                break
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+            total -= size
+        self._size = total
 
 
 class _Backend:
@@ -259,7 +302,7 @@ def _reset_jax_cache() -> None:
     public.reset_cache()
 
 
-def _apply(root: Path) -> Path | None:
+def _apply(root: Path, max_bytes: int | None = MAX_CACHE_BYTES) -> Path | None:
     """Point JAX at ``root``'s versioned subdirectory with jaxhand's store; None on failure."""
     global _active, _active_store
     import jax
@@ -270,7 +313,7 @@ def _apply(root: Path) -> Path | None:
     except OSError as e:
         _warn_once(f"cannot create {directory} ({e})")
         return None
-    store = _VerifiedFileCache(directory, " ".join(_versions()).encode())
+    store = _VerifiedFileCache(directory, " ".join(_versions()).encode(), max_bytes)
     if not os.access(directory, os.W_OK):
         store.writable = False
         _warn_once(f"{directory} is not writable; stored programs are read, new ones are not stored")
@@ -288,20 +331,24 @@ def _apply(root: Path) -> Path | None:
     return directory
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+def enable_compilation_cache(path: str | os.PathLike | None = None, *, max_bytes: int | None = MAX_CACHE_BYTES) -> Path | None:
     """Store compiled programs under ``path`` (default: the user cache directory).
 
     **Arguments:**
 
     - ``path``: the cache's root directory; the programs go into its subdirectory
       ``xla-<jax>-<jaxlib>-jaxhand-<version>``. Default ``<user cache>/jaxhand``.
+    - ``max_bytes``: the bound on that subdirectory's size (default `MAX_CACHE_BYTES`; None for
+      none): past it, the least recently used entries are deleted.
 
     **Returns:** the directory programs are stored in, or None when it cannot be created
     (after one `CompilationCacheWarning`). Replaces any cache configured before, the user's
     included.
     """
+    if max_bytes is not None and (isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes <= 0):
+        raise ValueError(f"max_bytes: expected a positive number of bytes or None, got {max_bytes!r}")
     with _state_lock:
-        return _apply(_default_root() if path is None else Path(path))
+        return _apply(_default_root() if path is None else Path(path), max_bytes)
 
 
 def disable_compilation_cache() -> None:

@@ -18,6 +18,7 @@ cache folder on purpose (they could as well edit the installed package).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -30,10 +31,14 @@ import numpy as np
 from .files import atomic_path
 from .surface import Surface
 
-__all__ = ["CACHE_ENV", "CACHE_FORMAT", "cache_dir", "content_digest", "cache_file", "load_surface", "save_surface"]
+__all__ = ["CACHE_ENV", "CACHE_FORMAT", "KEEP_ENTRIES", "cache_dir", "content_digest", "cache_file", "load_surface", "save_surface"]
 
 CACHE_ENV = "JAXHAND_CACHE_DIR"
 """Environment variable that overrides `cache_dir`."""
+
+KEEP_ENTRIES = 4
+"""Entries kept per name prefix (``default_hand-*``): each build of other sources or settings
+writes a new one, and past this many the least recently used are deleted."""
 
 CACHE_FORMAT = 2
 """Version of the entry layout; part of every key (format 1 entries had no content hash)."""
@@ -95,6 +100,8 @@ def load_surface(file: Path, key: dict[str, Any]) -> tuple[np.ndarray, np.ndarra
     except Exception as err:  # corrupted, truncated, foreign, tampered or stale: rebuild
         warnings.warn(f"default_hand: ignoring unreadable cache file {file} ({err}); rebuilding", stacklevel=3)
         return None
+    with contextlib.suppress(OSError):
+        os.utime(file)  # used now (see `KEEP_ENTRIES`)
     return arrays[0], arrays[1], arrays[2], meta
 
 
@@ -109,3 +116,18 @@ def save_surface(file: Path, vertices, faces, weights, key: dict[str, Any], meta
             np.savez(fh, vertices=arrays[0], faces=arrays[1], weights=arrays[2], meta=np.array(json.dumps(record, default=repr)))
     except OSError as err:  # read-only home and the like
         warnings.warn(f"default_hand: could not write the cache file {file} ({err})", stacklevel=3)
+        return
+    _prune(file)
+
+
+def _prune(file: Path) -> None:
+    """Delete all but the `KEEP_ENTRIES` most recently used entries of `file`'s prefix."""
+    prefix = file.name.rsplit("-", 1)[0]
+    try:
+        entries = [(p.stat().st_mtime, p) for p in file.parent.glob(f"{prefix}-*.npz") if p.name.rsplit("-", 1)[0] == prefix]
+    except OSError:
+        return
+    for _, old in sorted(entries, reverse=True)[KEEP_ENTRIES:]:
+        if old != file:
+            with contextlib.suppress(OSError):
+                old.unlink()

@@ -421,3 +421,35 @@ def test_on_device_compiles_nothing_for_host_data(caplog):
     assert logged, "control: an eager jnp.asarray of a new shape compiles"
     traced = jax.jit(lambda t: on_device(t, jnp.float32) * 2)(np.ones(3))  # tracers pass through jnp.asarray
     np.testing.assert_array_equal(np.asarray(traced), 2.0)
+
+
+def test_the_store_keeps_within_its_size_bound_least_recently_used_first(tmp_path):
+    import time
+
+    from jaxhand.compilation_cache import _VerifiedFileCache
+
+    store = _VerifiedFileCache(tmp_path, b"tag", max_bytes=10_000)
+    blob = b"x" * 1_900  # about 1,950 bytes on disk: five entries fit, six do not
+    for i in range(5):
+        store.put(f"k{i}", blob)
+        os.utime(tmp_path / f"k{i}.jaxhand-xla", (1e9 + i, 1e9 + i))  # written in this order
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"k{i}.jaxhand-xla" for i in range(5)]
+    assert store.get("k0") == blob  # k0 used now: k1 is the least recently used
+    assert (tmp_path / "k0.jaxhand-xla").stat().st_mtime > time.time() - 60
+    store.put("k5", blob)  # past the bound: down to three quarters of it
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["k0.jaxhand-xla", "k4.jaxhand-xla", "k5.jaxhand-xla"], left
+    assert sum(p.stat().st_size for p in tmp_path.iterdir()) <= 7_500
+    assert store.get("k1") is None and store.get("k5") == blob
+    unbounded = _VerifiedFileCache(tmp_path, b"tag")
+    for i in range(6, 12):
+        unbounded.put(f"k{i}", blob)
+    assert len(list(tmp_path.iterdir())) == 9
+
+
+def test_enable_compilation_cache_checks_its_bound(tmp_path):
+    from jaxhand import compilation_cache as cc
+
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="max_bytes: expected a positive number of bytes or None"):
+            cc.enable_compilation_cache(tmp_path, max_bytes=bad)

@@ -381,3 +381,27 @@ def test_grad_reaches_model_parameters(small_hand):
     g = loss_grad(small_hand)
     for leaf in (g.skeleton.offsets, g.skeleton.rest_rotations, g.surface.vertices, g.surface.weights):
         assert np.all(np.isfinite(np.asarray(leaf))) and np.abs(np.asarray(leaf)).max() > 0
+
+
+def test_surface_cache_keeps_the_most_recently_used_entries(tmp_path, monkeypatch):
+    """Each source version writes a new default_hand-*.npz; past KEEP_ENTRIES the least
+    recently used go (a load marks an entry used)."""
+    from jaxhand import surface_cache as sc
+
+    monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    f = np.array([[0, 1, 2]], np.int32)
+    w = np.zeros((3, 20))
+    w[:, 0] = 1.0
+    (tmp_path / "other-1.npz").write_bytes(b"another prefix: left alone")
+    files = []
+    for i in range(sc.KEEP_ENTRIES + 2):
+        files.append(sc.cache_file("default_hand", {"i": i}))
+        sc.save_surface(files[-1], v, f, w, {"i": i}, {})
+        os.utime(files[-1], (1e9 + i, 1e9 + i))
+        if i == 0:
+            assert sc.load_surface(files[0], {"i": 0}) is not None  # used now: kept below
+            os.utime(files[0], (2e9, 2e9))
+    left = {p.name for p in tmp_path.glob("default_hand-*.npz")}
+    assert left == {files[0].name, *(p.name for p in files[-(sc.KEEP_ENTRIES - 1):])}, left
+    assert (tmp_path / "other-1.npz").exists()
