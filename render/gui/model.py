@@ -103,6 +103,31 @@ def default_temperature(dyn, limits) -> float:
     return float(np.median((span / 4.0) ** 2 / var))
 
 
+# The compiled programs: module-level functions of the model (hand, dynamics, limits) and the
+# request, so that `jaxhand.program_store` keeps their traces and a second start skips tracing.
+
+
+@cacheable_jit
+def _pinned_frame(hand, dyn, limits, temperature, mask, values, tau):
+    """`complete_posture` with `mask` pinned, the posed mesh, keypoints and `conditional_std`."""
+    theta = complete_posture(dyn, mask, values, tau, limits=limits)
+    v, n = hand.pose(theta)
+    kp = hand.kinematics(theta).keypoints
+    return theta, v.astype(jnp.float32), n.astype(jnp.float32), kp.astype(jnp.float32), conditional_std(dyn, mask, temperature)
+
+
+@cacheable_jit
+def _completed(dyn, limits, mask, values, tau):
+    """The angles of `complete_posture` (batched masks and values)."""
+    return complete_posture(dyn, mask, values, tau, limits=limits)
+
+
+@cacheable_jit
+def _posed_vertices(hand, theta):
+    """(N, V, 3) float32 posed vertices."""
+    return hand.pose(theta)[0].astype(jnp.float32)
+
+
 @dataclass
 class Posed:
     """One solved frame: angles [rad] and the posed mesh (float32, world frame [m])."""
@@ -134,22 +159,9 @@ class EditorModel:
         self.faces = np.asarray(self.hand.faces, np.int32)
         self.dtype = jnp.result_type(float)
         self.temperature = default_temperature(dyn, limits)
-        temperature = self.temperature
-        hand_ = self.hand
-
-        def mesh(theta):
-            v, n = hand_.pose(theta)
-            kp = hand_.kinematics(theta).keypoints
-            return theta, v.astype(jnp.float32), n.astype(jnp.float32), kp.astype(jnp.float32)
-
-        def pinned(mask, values, tau):
-            return mesh(complete_posture(dyn, mask, values, tau, limits=limits)) + (conditional_std(dyn, mask, temperature),)
-
-        # cacheable_jit: no host callback in the programs, so a second start loads them from
-        # the persistent compilation cache instead of compiling
-        self._pinned = cacheable_jit(pinned)
-        self._pinned_theta = cacheable_jit(lambda m, v, t: complete_posture(dyn, m, v, t, limits=limits))
-        self._pose_batch = cacheable_jit(lambda th: hand_.pose(th)[0].astype(jnp.float32))
+        # the model's arrays on the device once (each call passes them to the compiled programs)
+        self._hand, self._dyn, self._limits = jax.device_put((self.hand, dyn, limits))
+        self._temperature = jnp.asarray(self.temperature, self.dtype)
         self.compile_s = self._warm_up()
 
     def _warm_up(self) -> float:
@@ -186,6 +198,9 @@ class EditorModel:
         out = self._pinned(jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.asarray(tau, self.dtype))
         return self._finish(out, start)
 
+    def _pinned(self, mask, values, tau):
+        return _pinned_frame(self._hand, self._dyn, self._limits, self._temperature, mask, values, tau)
+
     def solve_driven(self, tau) -> Posed:
         """`natural_posture` under direct inputs `tau` (25,) [N·m]."""
         start = time.perf_counter()
@@ -204,7 +219,7 @@ class EditorModel:
         m = _bucket(n)
         mask = np.concatenate([mask, np.zeros((m - n, N_DOF), bool)])
         values = np.concatenate([values, np.zeros((m - n, N_DOF))])
-        out = self._pinned_theta(jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.zeros(N_DOF, self.dtype))
+        out = _completed(self._dyn, self._limits, jnp.asarray(mask, bool), jnp.asarray(values, self.dtype), jnp.zeros(N_DOF, self.dtype))
         return np.asarray(out, np.float64)[:n]
 
     def pose_vertices(self, theta) -> np.ndarray:
@@ -212,7 +227,7 @@ class EditorModel:
         theta = np.atleast_2d(theta)
         n = len(theta)
         theta = np.concatenate([theta, np.zeros((_bucket(n) - n, N_DOF))])
-        return np.asarray(self._pose_batch(jnp.asarray(theta, self.dtype)))[:n]
+        return np.asarray(_posed_vertices(self._hand, jnp.asarray(theta, self.dtype)))[:n]
 
     def limits_dict(self) -> dict[str, tuple[float, float]]:
         return {n: (float(lo), float(hi)) for n, lo, hi in zip(DOF_NAMES, self.lower, self.upper)}
