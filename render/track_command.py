@@ -207,8 +207,9 @@ def run_track(args) -> int:
     side = None if args.side == "auto" else args.side
     track = fitting.track_landmarks(landmarks, jh.default_hand(), camera, side=side, motion_deg=args.motion or None,
                                     progress=True)
-    print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in; "
-          f"median reprojection error {np.nanmedian(track.residual_px):.2f} px")
+    fitted = track.residual_px[np.isfinite(track.residual_px)]
+    error = f"median reprojection error {np.median(fitted):.2f} px" if fitted.size else "no frame fitted"
+    print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in; {error}")
 
     paths = {}
     with atomic_path(out / "angles.csv", ".csv") as tmp:
