@@ -35,6 +35,15 @@ Rows:
   (`jaxhand.webxr.measured_skeleton`) with the robust and the plain loss. Mean and tip joint
   error [mm], poses with a joint over 10 mm off, share converged. **Baseline**: the rest pose
   of the measured skeleton, placed.
+- **photos** (a real hand in photographs): MediaPipe's landmarks on six photos of MediaPipe's
+  own test set (thumb up, pointing up, victory, fist; thumb up and pointing up also rotated;
+  tests/data/mediapipe_gestures.json) fitted in one batch, root and size estimated, at assumed
+  fields of view of 40, 50 and 60 deg (the photos' is unknown). No angles are known: each
+  finger reads right when its MCP + PIP + DIP flexion exceeds 100 deg where the gesture flexes
+  it and stays under 90 deg where not; and a rotated photo should give the unrotated one's
+  angles (mean |difference| over the 25 DOF). **Baselines**: the rest pose, the prior's natural
+  posture, and (a peer) the flexion of MediaPipe's own world landmarks (the angles between their
+  bones; its rotation figure is per joint, over the 12 flexions).
 - **speed**: 256 frames (the found frames, cycled): MediaPipe's own detection of them (its
   static-image mode, one warm detector) against the batched fit of their landmarks (one call,
   warm), and the fit's first-call compile time. Target: fit >= 10x faster; compile <= 10 s.
@@ -83,7 +92,7 @@ from jaxhand.skeleton import WEBXR_JOINT_NAMES  # noqa: E402
 
 QUICK = "--quick" in sys.argv
 # ``--only fits,speed``: rerun only those row groups (of detection, fits, robust, bones, xr,
-# speed, tracking; detection and the baselines always run) and merge them into the results file
+# photos, speed, tracking; detection and the baselines always run) and merge them into the results file
 ONLY = set(sys.argv[sys.argv.index("--only") + 1].split(",")) if "--only" in sys.argv else None
 
 
@@ -197,6 +206,8 @@ def main() -> None:
         rows += bones(hand, data)
     if _wanted("xr"):
         rows += tracked_joints(hand)
+    if _wanted("photos"):
+        rows += gesture_photos(hand)
     if _wanted("speed"):
         rows += speed(hand, cam, data, idx)
     if _wanted("tracking"):
@@ -330,6 +341,67 @@ def tracked_joints(hand) -> list[dict]:
     return rows
 
 
+GESTURE_FLEXED = {"thumb_up": "IMRL", "thumb_up_rotated": "IMRL", "pointing_up": "MRL", "pointing_up_rotated": "MRL", "victory": "RL",
+                  "fist": "IMRL"}
+
+
+def _finger_sums(theta_deg: np.ndarray) -> np.ndarray:
+    return np.stack([theta_deg[:, [jh.DOF_NAMES.index(f + j) for j in ("2x", "3x", "4x")]].sum(1) for f in "IMRL"], axis=1)
+
+
+def _flexion_text(names, sums) -> str:
+    return "; ".join(f"{n} " + "/".join(str(round(float(x))) for x in r) for n, r in zip(names, sums)) + " (I/M/R/L)"
+
+
+def _read_right(names, sums) -> int:
+    """Fingers whose MCP + PIP + DIP flexion reads the gesture: > 100 deg where it flexes them,
+    < 90 deg where it does not."""
+    return int(sum((t > 100) if f in GESTURE_FLEXED[n] else (t < 90) for n, row in zip(names, sums) for f, t in zip("IMRL", row)))
+
+
+def gesture_photos(hand) -> list[dict]:
+    """MediaPipe's landmarks on six photographs of a real hand (tests/data/mediapipe_gestures.json)
+    fitted in one batch, root and size estimated, at three assumed fields of view (the photos'
+    is unknown): fingers read right, the rotated photographs' agreement with the unrotated ones.
+    Beside them: the rest pose, the prior's natural posture, and the flexion MediaPipe's own world
+    landmarks give (the angles between their bones)."""
+    import json
+
+    data = json.loads((ROOT / "tests" / "data" / "mediapipe_gestures.json").read_text())["gestures"]
+    names = list(data)
+    pixels = np.array([data[k]["normalized"] for k in names])[:, None, :, :2] * 1000.0
+    pairs_ = [(names.index(a), names.index(f"{a}_rotated")) for a in ("thumb_up", "pointing_up")]
+    rows = []
+    for fov in (40.0, 50.0, 60.0):
+        camera = fitting.video_camera(1000, 1000, fov_deg=fov)
+        obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(pixels, camera, convention="mediapipe21"))
+        fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale", max_steps=100)
+        theta = np.degrees(np.asarray(fit.theta))
+        sums = _finger_sums(theta)
+        rows.append({"row": f"photos: fit of MediaPipe's landmarks, field of view {fov:g} deg", "frames": len(names),
+                     "fingers_right": _read_right(names, sums), "of_fingers": 4 * len(names),
+                     "thumb_up_rotation_deg": float(np.abs(theta[pairs_[0][0]] - theta[pairs_[0][1]]).mean()),
+                     "pointing_up_rotation_deg": float(np.abs(theta[pairs_[1][0]] - theta[pairs_[1][1]]).mean()),
+                     "rms_px": float(np.mean(np.asarray(fit.keypoint_rms_px))), "converged_rate": float(np.mean(np.asarray(fit.converged))),
+                     "finger_flexion_deg": _flexion_text(names, sums)})
+    mean = np.degrees(np.asarray(jh.natural_posture(hand.dynamics, jnp.zeros(25))))
+    naive = (("rest pose (baseline)", np.zeros((len(names), 25))), ("prior's natural posture (baseline)", np.tile(mean, (len(names), 1))))
+    for label, theta in naive:
+        rows.append({"row": f"photos: {label}", "frames": len(names), "fingers_right": _read_right(names, _finger_sums(theta)),
+                     "of_fingers": 4 * len(names)})
+    world = np.array([data[k]["world"] for k in names])
+    bones = [(0, 5 + 4 * i, 6 + 4 * i, 7 + 4 * i, 8 + 4 * i) for i in range(4)]
+    def bend(a, b):  # noqa: E306
+        return np.degrees(np.arccos(np.clip(np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1), -1, 1)))
+    mp = np.stack([sum(bend(world[:, c[k]] - world[:, c[k - 1]], world[:, c[k + 1]] - world[:, c[k]]) for k in (1, 2, 3)) for c in bones], axis=1)
+    rows.append({"row": "photos: MediaPipe's world landmarks, angles between their bones (peer)", "frames": len(names),
+                 "fingers_right": _read_right(names, mp), "of_fingers": 4 * len(names),
+                 "thumb_up_rotation_deg": float(np.abs(mp[pairs_[0][0]] - mp[pairs_[0][1]]).mean() / 3),
+                 "pointing_up_rotation_deg": float(np.abs(mp[pairs_[1][0]] - mp[pairs_[1][1]]).mean() / 3),
+                 "finger_flexion_deg": _flexion_text(names, mp)})
+    return rows
+
+
 def tracking(hand, single_frame_deg: float) -> list[dict]:
     """The rendered flexion video through `jaxhand track`, then K and W from its angles."""
     from jaxhand.render.animation import write_mp4
@@ -378,6 +450,21 @@ def _xr_text(by) -> str:
     return ("Quest-tracked joints of another person's hand (110 poses): " + "; ".join(f"{k} {fmt(r)}" for k, r in xr.items()) + ". ")
 
 
+def _photos_text(by) -> str:
+    fits = [r for k, r in by.items() if k.startswith("photos: fit")]
+    if not fits:
+        return ""
+    peer = by["photos: MediaPipe's world landmarks, angles between their bones (peer)"]
+    rest, prior = by["photos: rest pose (baseline)"], by["photos: prior's natural posture (baseline)"]
+    return ("Photos of a real hand (MediaPipe's test set): fingers read right "
+            + ", ".join(f"{r['fingers_right']}/{r['of_fingers']}" for r in fits) + " at 40/50/60 deg field of view "
+            f"(rest pose {rest['fingers_right']}, natural posture {prior['fingers_right']}, MediaPipe's world landmarks "
+            f"{peer['fingers_right']}); a rotated photo's angles differ by "
+            + "/".join(f"{r['thumb_up_rotation_deg']:.1f}" for r in fits) + " deg (thumb up) and "
+            + "/".join(f"{r['pointing_up_rotation_deg']:.1f}" for r in fits) + " deg (pointing up: its curled fingers have two "
+            "fits of nearly equal cost, one less curled). ")
+
+
 def notes_text(rows, rest_deg) -> str:
     by = {r["row"]: r for r in rows}
     mp = by["fit from MediaPipe landmarks"]
@@ -410,7 +497,7 @@ def notes_text(rows, rest_deg) -> str:
         f"{kw['determined']} determined parameters within 10% (from the true angles: {kw_true['within_10pct']} of "
         f"{kw_true['determined']}; with 1/2/3 deg of noise on the true angles: "
         + "/".join(str(by.get(f"K/W from the true angles + {s} deg noise", {}).get("determined", "-")) for s in (1, 2, 3))
-        + f" determined). {_xr_text(by)}Machine: {os.cpu_count()} CPUs; git {git}."
+        + f" determined). {_xr_text(by)}{_photos_text(by)}Machine: {os.cpu_count()} CPUs; git {git}."
     )
 
 
