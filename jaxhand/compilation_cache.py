@@ -217,7 +217,6 @@ class _VerifiedFileCache:
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
 
-
     def _entries(self) -> list[tuple[float, int, str]]:
         out = []
         with os.scandir(self.path) as it:
