@@ -142,8 +142,8 @@ def tracked_completion_rows(hand) -> tuple[list[dict], dict]:
     of its name left out): the mean of the other poses, and `fit_prior` on them (the default's
     graph). Errors: mean distance of the predicted index, ring and little finger joints (MCP to
     tip, with the person's measured skeleton and each pose's fitted placement) from the tracked
-    ones [mm], the vertex error
-    of the default hand as in `completion_rows`, the angle RMS against the fitted angles."""
+    ones [mm], the vertex error of the default hand as in `completion_rows`, and the angle RMS
+    against the fitted angles."""
     import tracked_poses
 
     points, names = tracked_poses.joints()
