@@ -815,7 +815,12 @@ def fit_pose(
       temperature`` (the posterior, see the module docstring). Other ``"inputs"`` fits: default
       1e-3.
     - `loss`: the keypoints' robust loss, ``"cauchy"`` (default), ``"geman-mcclure"`` or ``"l2"``;
-      `robust_scale`: its scale in noise levels (default `DEFAULT_SCALE`).
+      `robust_scale`: its scale in noise levels (default `DEFAULT_SCALE`). A robust loss treats
+      what the model cannot explain as outliers: for keypoints without outliers whose hand our
+      joints fit only within several noise levels (a tracker's joints, whose skeleton is not
+      ours), use ``"l2"``. On 110 Quest-tracked poses at their 1 mm rounding, the Cauchy loss
+      left a whole finger off by more than 10 mm in 19, least squares in 4
+      (benchmarks/real_observations.py).
     - `size_sigma`, `bone_sigma`: the log-normal priors' widths of the size and bone factors.
     - `noise_rounds`: solves with the noise levels re-estimated in between (keypoints without
       given noise levels).
