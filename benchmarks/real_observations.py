@@ -493,9 +493,9 @@ def notes_text(rows, rest_deg) -> str:
         f"{sp['row']}: MediaPipe {sp['mediapipe_s']:.2f} s, the batched fit {sp['fit_s']:.3f} s ({sp['speedup']:.1f}x; "
         f"target >= 10x), first call {sp['first_call_s']:.1f} s (target <= 10 s). "
         f"Tracking the flexion video: {tr['angle_deg']:.2f} deg (per-frame fits {tr['per_frame_fit_deg']:.2f} deg, single-frame "
-        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). K/W from the tracked angles: {kw['within_10pct']} of "
-        f"{kw['determined']} determined parameters within 10% (from the true angles: {kw_true['within_10pct']} of "
-        f"{kw_true['determined']}; with 1/2/3 deg of noise on the true angles: "
+        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). K/W from the tracked angles: the motion determines {kw['determined']} of "
+        f"{kw['of']} parameters ({kw['within_10pct']} within 10%; from the true angles: {kw_true['determined']}, "
+        f"{kw_true['within_10pct']} within 10%; with 1/2/3 deg of noise on the true angles: "
         + "/".join(str(by.get(f"K/W from the true angles + {s} deg noise", {}).get("determined", "-")) for s in (1, 2, 3))
         + f" determined). {_xr_text(by)}{_photos_text(by)}Machine: {os.cpu_count()} CPUs; git {git}."
     )
