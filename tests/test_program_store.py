@@ -124,3 +124,24 @@ def test_bad_input_raises_as_when_traced():
     assert store.entries == {}
     with pytest.raises(ValueError, match="theta"):
         kinematics.forward_kinematics(skel, np.zeros(24))
+
+
+def test_the_pose_editors_live_program_is_stored():
+    """The editor's programs are module-level functions of the model (not closures), so a second
+    start of `jaxhand gui` loads its live program instead of tracing it."""
+    from jaxhand.hand import default_hand
+    from jaxhand.render.gui import model
+
+    assert all(f.stored_programs.storable for f in (model._pinned_frame, model._completed, model._posed_vertices))
+    hand = default_hand()
+    store = DictStore()
+    programs = StoredPrograms(model._pinned_frame.__wrapped__, model._pinned_frame.stored_programs.body, lambda: store)
+    mask = np.zeros(25, bool)
+    mask[6] = True
+    values = np.where(mask, 0.6, 0.0)
+    args = (hand, hand.dynamics, hand.limits, 0.05, mask, values, np.zeros(25))
+    (theta, vertices, *_), finite = programs(args, {})
+    assert bool(finite) and [k.split("-")[1] for k in store.entries] == ["_pinned_frame"]
+    ref = model._pinned_frame(*args)
+    np.testing.assert_allclose(theta, ref[0], atol=1e-9)
+    np.testing.assert_allclose(vertices, ref[1], atol=1e-6)
