@@ -47,7 +47,7 @@ from ._checks import check_trailing_shape, error_if
 from .compilation_cache import cacheable_jit
 from .dynamics import PRIOR_TEMPERATURE, Dynamics, PublishedFigure
 from .equilibrium import natural_posture
-from .limits import default_limits
+from .limits import JointLimits, default_limits
 from .skeleton import DOF_NAMES, N_DOF
 
 
@@ -169,6 +169,35 @@ def _sample(key, mean, cov, n):
     return mean + z @ chol.T
 
 
+MAX_REJECTION_ROUNDS = 1000
+"""`sample_prior` with limits draws rounds of n postures and keeps those inside; past this many
+rounds it raises (the prior then has less than about 0.1% of its mass inside the box)."""
+
+
+def _sample_within(key, mean, cov, n, lower, upper):
+    """n draws of the Gaussian restricted to the box [lower, upper], by rejection: rounds of n
+    draws, each posture inside the box kept in order (so the kept ones are independent draws of
+    the restricted Gaussian), until n are kept."""
+    chol = jnp.linalg.cholesky(cov)
+
+    def more(state):
+        return (state[2] < n) & (state[3] < MAX_REJECTION_ROUNDS)
+
+    def draw(state):
+        key, out, count, rounds = state
+        key, sub = jax.random.split(key)
+        x = mean + jax.random.normal(sub, (n, N_DOF), cov.dtype) @ chol.T
+        inside = jnp.all((x >= lower) & (x <= upper), axis=1)
+        kept = jnp.cumsum(inside, dtype=jnp.int32)
+        slot = jnp.where(inside, count + kept - 1, n)  # n: past the end, dropped
+        return key, out.at[slot].set(x, mode="drop"), count + kept[-1], rounds + 1
+
+    state = (key, jnp.zeros((n, N_DOF), cov.dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+    _, out, count, _ = jax.lax.while_loop(more, draw, state)
+    return error_if(out, count < n, f"limits: the prior has too little mass inside the limits (fewer than {n} of "
+                    f"{n * MAX_REJECTION_ROUNDS} draws fell inside); widen them or raise the temperature")
+
+
 @_public(1)
 def sample_prior(
     key: PRNGKeyArray,
@@ -177,6 +206,7 @@ def sample_prior(
     *,
     temperature: float | None = None,
     tau_hat: Float[ArrayLike, "25"] | None = None,
+    limits: JointLimits | None = None,
 ) -> Float[Array, "n 25"]:
     """Postures drawn from the prior ``p(θ) ∝ exp(−E(θ)/T)`` (not to be confused with
     `jaxhand.fitting.sample_postures`, natural postures under random inputs).
@@ -188,8 +218,13 @@ def sample_prior(
     - `n`: number of postures (a positive int).
     - `temperature`: T [N·m] > 0 (default `PRIOR_TEMPERATURE`).
     - `tau_hat`: optional (25,) direct inputs [N·m]: samples about the natural posture under them.
+    - `limits`: optional `JointLimits` (e.g. `default_limits()`): draws of the prior restricted
+      to them (the Gaussian truncated to the box, by rejection; a hand can only take postures
+      within its ranges of motion). Without, the Gaussian itself: at the default temperature,
+      77% of the default prior's draws have some angle outside `default_limits()`, most often
+      a CMC flexion or the thumb MCP's abduction, whose rest lies near a limit.
 
-    **Returns:** (n, 25) angles [rad]. Joint limits are not applied (the prior is Gaussian).
+    **Returns:** (n, 25) angles [rad].
     """
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n: expected a positive number of postures, got {n!r}")
@@ -198,7 +233,12 @@ def sample_prior(
     tau = jnp.zeros(N_DOF, dtype) if tau_hat is None else jnp.asarray(tau_hat, dtype)
     check_trailing_shape("tau_hat", tau, (N_DOF,))
     mean = natural_posture(dyn, tau)
-    return _sample(key, mean, posture_covariance(dyn, temperature), n)
+    if limits is None:
+        return _sample(key, mean, posture_covariance(dyn, temperature), n)
+    if not isinstance(limits, JointLimits):
+        raise ValueError(f"limits: expected a jaxhand JointLimits or None, got {type(limits).__name__}")
+    limits = limits.checked()
+    return _sample_within(key, mean, posture_covariance(dyn, temperature), n, limits.lower.astype(dtype), limits.upper.astype(dtype))
 
 
 

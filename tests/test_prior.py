@@ -39,6 +39,29 @@ def test_covariance_is_temperature_times_inverse_hessian_and_samples_follow_it(d
     np.testing.assert_allclose(np.asarray(prior.prior_mean(dyn)), np.asarray(dyn.rest), atol=1e-10)
 
 
+def test_samples_within_the_joint_limits_are_the_truncated_prior(dyn):
+    """With limits, the draws are the prior restricted to the box: all inside, distributed as the
+    plain draws that happen to fall inside (77% of which do not)."""
+    limits = jh.default_limits()
+    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    inside = lambda x: np.all((x >= lo) & (x <= hi), axis=1)  # noqa: E731
+    plain = np.asarray(jh.sample_prior(jax.random.key(3), dyn, 20000))
+    kept = plain[inside(plain)]
+    assert 0.15 < len(kept) / len(plain) < 0.35
+    got = np.asarray(jh.sample_prior(jax.random.key(4), dyn, 4000, limits=limits))
+    assert got.shape == (4000, 25) and np.all(inside(got))
+    se = np.sqrt(kept.var(0) / len(kept) + got.var(0) / len(got))
+    assert np.all(np.abs(got.mean(0) - kept.mean(0)) < 5 * se)
+    assert np.all(np.abs(got.std(0) / kept.std(0) - 1) < 0.1)
+    np.testing.assert_array_equal(got, np.asarray(jh.sample_prior(jax.random.key(4), dyn, 4000, limits=limits)))
+    # a box the prior hardly reaches: a clear error, not a short or NaN sample
+    far = jh.JointLimits(jnp.asarray(np.where(np.arange(25) == 6, np.radians(89.9), lo)), limits.upper)
+    with pytest.raises(Exception, match="too little mass inside the limits"):
+        jh.sample_prior(jax.random.key(0), dyn, 8, limits=far)
+    with pytest.raises(ValueError, match="limits: expected a jaxhand JointLimits"):
+        jh.sample_prior(jax.random.key(0), dyn, 8, limits=(lo, hi))
+
+
 def test_complete_posture_is_exactly_the_conditional_mean(dyn):
     """The Gaussian identity Σ_fk Σ_kk⁻¹ = −H_ff⁻¹ H_fk: completion = conditional mean, any T."""
     rng = np.random.default_rng(0)
