@@ -240,6 +240,8 @@ def main() -> None:
     hand = jh.default_hand()
     samples = np.asarray(jh.sample_prior(jax.random.key(0), dyn, 500))
     completion = completion_rows("500 postures from the calibrated prior", samples, hand)
+    within = np.asarray(jh.sample_prior(jax.random.key(0), dyn, 500, limits=jh.default_limits()))
+    completion += completion_rows("500 postures from the calibrated prior within the joint limits", within, hand)
     for name, rec in postures.items():
         completion += completion_rows(f"IWER {name} hand (fit {rec['fit_mm']} mm)", np.radians(np.array(rec["theta"])), hand)
 
