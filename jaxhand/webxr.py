@@ -284,6 +284,19 @@ def _bone_factors(skeleton: Skeleton, points: np.ndarray, shape: str) -> np.ndar
     return np.ones(N_KEYPOINTS - 1)
 
 
+def _base_skeleton(side: str, skeleton: Skeleton | None) -> Skeleton:
+    """The base skeleton of a hand of `side`: `skeleton` checked, or the default one."""
+    if side not in ("right", "left"):
+        raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
+    if skeleton is None:
+        return default_skeleton(side)
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton: expected a jaxhand Skeleton or None, got {type(skeleton).__name__}")
+    if skeleton.side != side:
+        raise ValueError(f"skeleton: a {skeleton.side} hand's skeleton for side={side!r}")
+    return skeleton
+
+
 def measured_skeleton(
     points: Float[ArrayLike, "*batch 25 3"],
     side: Literal["right", "left"] = "right",
@@ -308,16 +321,9 @@ def measured_skeleton(
     **Returns:** the `Skeleton`. **Raises:** `ValueError` for a wrong shape, NaN or inf, a
     zero-length bone, a bad `shape` or `skeleton`.
     """
-    if side not in ("right", "left"):
-        raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
     if shape not in ("bones", "scale"):
         raise ValueError(f"shape: expected 'bones' or 'scale', got {shape!r}")
-    if skeleton is None:
-        skeleton = default_skeleton(side)
-    elif not isinstance(skeleton, Skeleton):
-        raise ValueError(f"skeleton: expected a jaxhand Skeleton or None, got {type(skeleton).__name__}")
-    elif skeleton.side != side:
-        raise ValueError(f"skeleton: a {skeleton.side} hand's skeleton for side={side!r}")
+    skeleton = _base_skeleton(side, skeleton)
     p = np.asarray(points, np.float64)
     if p.ndim < 2 or p.shape[-2:] != (N_KEYPOINTS, 3) or p.size == 0:
         raise ValueError(f"points: expected shape (..., {N_KEYPOINTS}, 3) of WebXR joint positions [m], got {p.shape}")
@@ -384,12 +390,7 @@ def from_webxr_joints(
         raise ValueError(f"shape: expected 'bones', 'scale' or 'known', got {shape!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
-    if skeleton is None:
-        skeleton = default_skeleton(side)
-    elif not isinstance(skeleton, Skeleton):
-        raise ValueError(f"skeleton: expected a jaxhand Skeleton or None, got {type(skeleton).__name__}")
-    elif skeleton.side != side:
-        raise ValueError(f"skeleton: a {skeleton.side} hand's skeleton for side={side!r}")
+    skeleton = _base_skeleton(side, skeleton)
     m = _check_matrices(matrices)
     batch = m.shape[:-3]
     flat = m.reshape(-1, N_KEYPOINTS, 4, 4).astype(np.float64)

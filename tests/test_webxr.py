@@ -226,3 +226,7 @@ def test_measured_skeleton_from_positions_alone():
         jh.webxr.measured_skeleton(np.where(np.arange(25)[:, None] == 6, points[0, 5], points[0]))
     with pytest.raises(ValueError, match="shape: expected 'bones' or 'scale'"):
         jh.webxr.measured_skeleton(points, shape="known")
+    with pytest.raises(ValueError, match="side: expected"):
+        jh.webxr.measured_skeleton(points, side="both")
+    with pytest.raises(ValueError, match="skeleton: a left hand"):
+        jh.webxr.measured_skeleton(points, "right", skeleton=jh.default_skeleton("left"))
