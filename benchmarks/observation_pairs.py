@@ -310,11 +310,12 @@ def _cache_file(split: str, n_postures: int, views: tuple[str, ...]) -> Path:
     import jaxhand as jh
     from jaxhand.hand import cache_dir
 
-    # the postures are completions under the default hand's dynamics and limits: key on them, so
-    # that a new default (e.g. the posture prior) regenerates the split (5 digits, 1e-5 absolute:
+    # the postures are completions under the default hand's dynamics and limits, the truth its
+    # skeleton's joints and tips, the renders its surface: key on them, so that a new default
+    # (e.g. the posture prior, or the fingertips) regenerates the split (5 digits, 1e-5 absolute:
     # the same key with and without float64)
     hand = jh.default_hand()
-    leaves = jax.tree_util.tree_leaves((hand.dynamics, hand.limits))
+    leaves = jax.tree_util.tree_leaves((hand.dynamics, hand.limits, hand.skeleton, hand.surface.vertices))
     model = ",".join(f"{v:.5g}" for leaf in leaves for v in np.round(np.asarray(leaf, np.float64), 5).ravel() + 0.0)
     key = json.dumps([VERSION, split, n_postures, list(views), SIZE, FOV_Y_DEG, MAX_TILT_DEG, DISTANCE, CATEGORIES,
                       hashlib.sha1(model.encode()).hexdigest()])

@@ -11,8 +11,8 @@ person), then `fit_pose` on the 25 joints as 3-D keypoints (``"webxr25"``) with 
 held, root estimated, the noise level given as the source's 1 mm rounding, no energy prior, and
 the plain least-squares loss (a tracker's joints hold no outliers; a robust loss at 1 mm gives up
 on a folded finger our joints cannot bend exactly like the Quest's, see `real_observations.py`).
-The Quest's skeleton is not ours: its tips lie about twice as far beyond the last joint, its
-metacarpal joints 40% farther from the wrist.
+The Quest's skeleton is not ours: its metacarpal joints lie 40% farther from the wrist. Its
+tips, like ours, are the ends of the fingers, 21-25 mm beyond the last joint (within 8% of ours).
 """
 
 from __future__ import annotations

@@ -48,6 +48,7 @@ from .skeleton import DOF_NAMES as DOF_NAMES
 from .skeleton import Skeleton as Skeleton
 from .skeleton import default_skeleton as default_skeleton
 from .skeleton import dof_index as dof_index
+from .skeleton import fingertips_on_skin as fingertips_on_skin
 from .skinning import skin as skin
 from .webxr import from_webxr_joints as from_webxr_joints
 from .webxr import to_webxr_joints as to_webxr_joints

@@ -39,6 +39,7 @@ from .skeleton import (
     Skeleton,
     default_data_path,
     default_skeleton,
+    fingertips_on_skin,
     skeleton_from_webxr_frames,
 )
 from .skinning import skin
@@ -316,11 +317,14 @@ def load_gltf_hand(
     side: str | None = None,
     dynamics: Dynamics | None = None,
     limits: JointLimits | str | None = "default",
+    tips: str = "skin",
     dtype=None,
 ) -> Hand:
     """A `Hand` from a rigged glTF hand with WebXR joint names (e.g. ``jaxhand/data/right.glb``).
 
-    The skeleton is built from the file's joint nodes (`skeleton_from_webxr_frames`), the surface
+    The skeleton is built from the file's joint nodes (`skeleton_from_webxr_frames`), with each
+    fingertip where its last bone leaves the file's skin (`tips="skin"`, as in the default
+    hand), the surface
     from its skinned mesh in file vertex order, with weights mapped onto our 20 joint frames
     (`skin_frame_weights`), so ``theta = 0`` gives the file's own glTF skinning at rest back
     (`jaxhand.gltf.gltf_rest_vertices`: ``sum_k w_k (jointWorld_k @ IBM_k) v``; for files whose
@@ -332,11 +336,14 @@ def load_gltf_hand(
     - `side`: ``"right"``, ``"left"`` or None to detect it from the joint layout.
     - `dynamics`: a `Dynamics` (default `default_dynamics()`).
     - `limits`: a `JointLimits`, None for none, or ``"default"`` (`default_limits()`).
+    - `tips`: ``"skin"``: each fingertip at the end of its finger on the file's mesh
+      (`jaxhand.fingertips.fingertips_on_skin`), where hand trackers and keypoint data sets put
+      it; ``"file"``: the file's ``*-tip`` nodes as they are.
     - `dtype`: floating dtype of the arrays (default: JAX's default float).
 
     **Returns:** a `Hand`.
 
-    **Raises:** `ValueError` for a bad `side` or `limits`; `jaxhand.gltf.GltfError` (a
+    **Raises:** `ValueError` for a bad `side`, `limits` or `tips`; `jaxhand.gltf.GltfError` (a
     `ValueError`) naming the file for anything wrong in it: missing WebXR joints, a malformed
     skin, a node hierarchy that is not a tree, NaN or infinite data, refused buffer URIs.
     """
@@ -347,19 +354,24 @@ def load_gltf_hand(
         raise ValueError(f"side must be 'right', 'left' or None, got {side!r}")
     if isinstance(limits, str) and limits != "default":
         raise ValueError(f"limits must be a JointLimits, None or 'default', got {limits!r}")
+    if tips not in ("skin", "file"):
+        raise ValueError(f"tips must be 'skin' or 'file', got {tips!r}")
     skin_data = read_gltf_skin(path)
     dtype = dtype or jnp.result_type(float)
     try:
         if side is None:
             side = _detect_side(skin_data.frames)
         skeleton = skeleton_from_webxr_frames(skin_data.frames, side=side)
+        rest_vertices = gltf_rest_vertices(skin_data)
+        if tips == "skin":
+            skeleton = fingertips_on_skin(skeleton, rest_vertices, skin_data.faces)
         skeleton = Skeleton(
             jnp.asarray(skeleton.offsets, dtype),
             jnp.asarray(skeleton.rest_rotations, dtype),
             jnp.asarray(skeleton.tip_offsets, dtype),
             side=side,
         )
-        surface = Surface(jnp.asarray(gltf_rest_vertices(skin_data), dtype), skin_data.faces, jnp.asarray(skin_frame_weights(skin_data), dtype))
+        surface = Surface(jnp.asarray(rest_vertices, dtype), skin_data.faces, jnp.asarray(skin_frame_weights(skin_data), dtype))
     except GltfError:
         raise
     except ValueError as err:  # the file's data made an invalid model: say which file
@@ -391,6 +403,7 @@ _BUILDER_SOURCES = (
     "surface_build.py",
     "gltf.py",
     "skeleton.py",
+    "fingertips.py",
 )
 
 

@@ -6,7 +6,8 @@ array leaves, so `jax.grad` reaches the bone lengths and rest frames too.
 **Joints.** Twenty joint frames: the wrist ``W`` (the root; its link is the palm), the thumb's
 ``T1, T2, T3`` (CMC, MCP, IP) and ``I1..I4``, ``M1..M4``, ``R1..R4``, ``L1..L4`` (CMC, MCP, PIP,
 DIP) of the index, middle, ring and little fingers. Each finger ends in a tip
-(``T_tip .. L_tip``), carried by its last joint. Link ``j`` is the bone from joint ``j`` to its
+(``T_tip .. L_tip``), carried by its last joint: the end of the finger on the skin, where hand
+trackers and keypoint data sets put their fingertips (`fingertips_on_skin`). Link ``j`` is the bone from joint ``j`` to its
 child (or tip), rigidly attached to joint frame ``j``.
 
 **Degrees of freedom.** Joint 1 of the thumb and joint 2 of every finger (the thumb included,
@@ -25,7 +26,9 @@ axis so that an angle keeps its anatomical meaning on both hands. A two-DOF join
 ``R = Rz(abduction) @ Rx(flexion)``: the finger first swings in the palm plane, then flexes in
 its own plane.
 
-**The default hand** comes from the WebXR generic hand (``jaxhand/data/right.glb``, MIT). A WebXR
+**The default hand** comes from the WebXR generic hand (``jaxhand/data/right.glb``, MIT): its
+joints, and its fingertips moved from the file's tip nodes (about 1 cm inside the finger) along
+their bones to the skin. A WebXR
 joint's local −z points along the bone and its local +y out of the back of the hand, so our axes
 are ``x = −x_webxr``, ``y = −z_webxr``, ``z = −y_webxr``: WebXR's negative "curl" about x is our
 positive flexion, and its abduction about y is ours about z.
@@ -253,6 +256,63 @@ class Skeleton(eqx.Module):
         return Skeleton(offsets, rest, self.tip_offsets @ s, side="left" if self.side == "right" else "right")
 
 
+def rest_frames_numpy(skeleton: Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World rotations (20, 3, 3), joint positions (20, 3) and fingertips (5, 3) at θ = 0, in
+    NumPy float64: the chain of `jaxhand.kinematics.forward_kinematics` at zero angles, without
+    tracing JAX (for building models from meshes)."""
+    offsets = np.asarray(skeleton.offsets, dtype=np.float64)
+    rest = np.asarray(skeleton.rest_rotations, dtype=np.float64)
+    world_r = np.zeros_like(rest)
+    world_t = np.zeros_like(offsets)
+    for j, parent in enumerate(PARENTS):  # parents precede children
+        if parent < 0:
+            world_r[j], world_t[j] = rest[j], offsets[j]
+        else:
+            world_r[j] = world_r[parent] @ rest[j]
+            world_t[j] = world_r[parent] @ offsets[j] + world_t[parent]
+    tp = np.asarray(TIP_PARENTS)
+    tips = np.einsum("jab,jb->ja", world_r[tp], np.asarray(skeleton.tip_offsets, dtype=np.float64)) + world_t[tp]
+    return world_r, world_t, tips
+
+
+def fingertips_on_skin(skeleton: Skeleton, vertices: Float[ArrayLike, "V 3"], faces) -> Skeleton:
+    """`skeleton` with each fingertip at the end of its finger on the skin
+    (`jaxhand.fingertips`): moved along the line of its last bone to where that line leaves the
+    surface for the last time.
+
+    **Arguments:**
+
+    - `skeleton`: the skeleton, at rest inside the mesh (both in the same world frame).
+    - `vertices`: (V, 3) the surface's vertices at the skeleton's rest posture (θ = 0) [m].
+    - `faces`: (F, 3) its triangles (vertex indices).
+
+    **Returns:** a `Skeleton` whose `tip_offsets` point the same way as `skeleton`'s, each as
+    long as the distance from the joint that carries the tip to the skin along that direction.
+
+    **Raises:** `ValueError` for a bad mesh (`jaxhand.fingertips.skin_reach`), a tip that lies on
+    its joint, or a finger whose bone line never crosses the surface.
+    """
+    from .fingertips import skin_reach
+
+    world_r, world_t, _ = rest_frames_numpy(skeleton)
+    old = np.asarray(skeleton.tip_offsets, dtype=np.float64)
+    length = np.linalg.norm(old, axis=1)
+    flat = [f"{FINGER_NAMES[f]} ({f}_tip)" for f, n in zip(FINGERS, length) if not n > 0]
+    if flat:
+        raise ValueError(f"fingertips_on_skin: the tip of the {', '.join(flat)} lies on its joint: no bone direction")
+    local = old / length[:, None]
+    joints = np.asarray(TIP_PARENTS)
+    reach = skin_reach(world_t[joints], np.einsum("kab,kb->ka", world_r[joints], local), vertices, faces)
+    missing = [f"{FINGER_NAMES[f]} ({f}_tip)" for f, r in zip(FINGERS, reach) if not np.isfinite(r)]
+    if missing:
+        raise ValueError(
+            f"fingertips_on_skin: the line of the last bone of the {', '.join(missing)} never crosses the surface "
+            "(the mesh does not hold that finger at the skeleton's rest posture)"
+        )
+    tips = jnp.asarray(reach[:, None] * local, jnp.asarray(skeleton.tip_offsets).dtype)
+    return Skeleton(skeleton.offsets, skeleton.rest_rotations, tips, side=skeleton.side)
+
+
 def skeleton_from_webxr_frames(frames: dict[str, np.ndarray], side: Literal["right", "left"] = "right") -> Skeleton:
     """Build a `Skeleton` from world transforms of the 25 WebXR joints (see `webxr_joint_frames`).
 
@@ -292,13 +352,23 @@ def _default_frames() -> dict[str, np.ndarray]:
     return webxr_joint_frames(default_data_path("right.glb"))
 
 
+@cache
+def _default_tip_offsets() -> np.ndarray:
+    from .gltf import gltf_rest_vertices, read_gltf_skin
+
+    skin = read_gltf_skin(default_data_path("right.glb"))
+    skel = fingertips_on_skin(skeleton_from_webxr_frames(_default_frames()), gltf_rest_vertices(skin), skin.faces)
+    return np.asarray(skel.tip_offsets)
+
+
 def default_skeleton(side: Literal["right", "left"] = "right") -> Skeleton:
-    """A realistic adult right hand (about 0.18 m wrist to middle tip), from the WebXR generic
+    """A realistic adult right hand (about 0.19 m wrist to middle tip), from the WebXR generic
     hand: its joint positions exactly, in the file's world frame, so the skeleton sits inside
-    that mesh. ``side="left"`` returns its mirror image."""
-    skel = skeleton_from_webxr_frames(_default_frames())
-    if side == "left":
-        return skel.mirrored()
-    if side != "right":
+    that mesh, and each fingertip at the end of its finger, where its last bone leaves the
+    file's skin (`jaxhand.fingertips.fingertips_on_skin`; the file's own tip nodes sit about
+    1 cm inside, near the fingertip pad's centre). ``side="left"`` returns its mirror image."""
+    if side not in ("right", "left"):
         raise ValueError(f"default_skeleton: side must be 'right' or 'left', got {side!r}")
-    return skel
+    skel = skeleton_from_webxr_frames(_default_frames())
+    skel = Skeleton(skel.offsets, skel.rest_rotations, jnp.asarray(_default_tip_offsets()), side="right")
+    return skel.mirrored() if side == "left" else skel

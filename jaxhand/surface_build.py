@@ -47,7 +47,7 @@ from typing import Literal
 import numpy as np
 from jaxtyping import Float, Int
 
-from .skeleton import JOINT_NAMES, PARENTS, TIP_PARENTS, Skeleton
+from .skeleton import JOINT_NAMES, PARENTS, TIP_PARENTS, Skeleton, rest_frames_numpy
 
 __all__ = [
     "SurfaceBuild",
@@ -92,23 +92,11 @@ class SurfaceBuild:
 
 
 def _rest_geometry(skeleton: Skeleton):
-    """Joint positions (20, 3) and tips (5, 3) at θ = 0, in NumPy (the same chain as
-    `jaxhand.kinematics.forward_kinematics` at zero angles, without tracing JAX)."""
+    """Joint positions (20, 3) and tips (5, 3) at θ = 0, in NumPy (`rest_frames_numpy`)."""
     if not isinstance(skeleton, Skeleton):
         raise ValueError(f"`skeleton` must be a jaxhand Skeleton, got {type(skeleton).__name__}")
-    offsets = np.asarray(skeleton.offsets, dtype=np.float64)
-    rest = np.asarray(skeleton.rest_rotations, dtype=np.float64)
-    world_r = np.zeros_like(rest)
-    world_t = np.zeros_like(offsets)
-    for j, parent in enumerate(PARENTS):  # parents precede children
-        if parent < 0:
-            world_r[j], world_t[j] = rest[j], offsets[j]
-        else:
-            world_r[j] = world_r[parent] @ rest[j]
-            world_t[j] = world_r[parent] @ offsets[j] + world_t[parent]
-    tp = np.asarray(TIP_PARENTS)
-    tips = np.einsum("jab,jb->ja", world_r[tp], np.asarray(skeleton.tip_offsets, dtype=np.float64)) + world_t[tp]
-    return world_t, tips
+    _, positions, tips = rest_frames_numpy(skeleton)
+    return positions, tips
 
 
 def skeleton_links(skeleton: Skeleton) -> tuple[Float[np.ndarray, "20 3"], Float[np.ndarray, "20 3"]]:

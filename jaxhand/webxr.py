@@ -5,7 +5,8 @@ thumb metacarpal, phalanx-proximal, phalanx-distal, tip; then metacarpal, phalan
 -intermediate, -distal and tip of the index, middle, ring and pinky fingers). A joint's pose is a
 rigid 4x4 transform from the joint's frame to the reference space [m]: its origin at the joint,
 ``-z`` along the bone that follows it toward the fingertip, ``+y`` out of the back of the hand;
-a tip has the orientation of its distal joint. OpenXR's ``XR_EXT_hand_tracking`` uses the same
+a tip, the end of the finger (a tracking runtime puts it there, and so does our skeleton,
+`jaxhand.fingertips`), has the orientation of its distal joint. OpenXR's ``XR_EXT_hand_tracking`` uses the same
 axes with a 26th joint, the palm, first: drop it (``matrices[..., 1:, :, :]``).
 
 Our joint frames are WebXR's with other axes (``jaxhand.skeleton.WEBXR_FROM_OURS``: x = −x_webxr,

@@ -33,9 +33,11 @@ def test_against_numpy_reference_on_random_postures(skel, side):
 
 
 def test_rest_pose_reproduces_webxr_joint_positions(skel):
+    """The file's joints exactly (its tips lie farther along their bones: test_fingertips.py)."""
     frames = webxr_joint_frames(default_data_path("right.glb"))
-    expected = np.array([frames[n][:3, 3] for n in WEBXR_JOINT_NAMES])
-    got = np.asarray(jh.forward_kinematics(skel, jnp.zeros(25)).keypoints)
+    joints = [k for k, n in enumerate(WEBXR_JOINT_NAMES) if not n.endswith("tip")]
+    expected = np.array([frames[WEBXR_JOINT_NAMES[k]][:3, 3] for k in joints])
+    got = np.asarray(jh.forward_kinematics(skel, jnp.zeros(25)).keypoints)[joints]
     np.testing.assert_allclose(got, expected, atol=1e-12)
 
 

@@ -10,7 +10,6 @@ from jaxhand.skeleton import (
     KEYPOINT_NAMES,
     WEBXR_JOINT_NAMES,
     default_data_path,
-    skeleton_from_webxr_frames,
     webxr_joint_frames,
 )
 
@@ -81,7 +80,9 @@ def test_mirrored_hand_is_mirror_image_with_same_angle_meaning(rng=np.random.def
 
 
 def test_left_glb_is_close_to_mirrored_right():
-    left_file = skeleton_from_webxr_frames(webxr_joint_frames(default_data_path("left.glb")), side="left")
+    from jaxhand.hand import load_gltf_hand
+
+    left_file = load_gltf_hand(default_data_path("left.glb"), side="left").skeleton  # tips on its own skin
     mirrored = jh.default_skeleton().mirrored()
     zero = jnp.zeros(25)
     a = np.asarray(jh.forward_kinematics(left_file, zero).keypoints)

@@ -122,14 +122,20 @@ def test_left_hand_round_trip_float32_and_the_mirror_convention():
 def test_to_webxr_joints_frames_and_gradient():
     skel = jh.default_skeleton()
     poses = np.asarray(jh.to_webxr_joints(skel, jnp.zeros(25)))
-    # At rest our skeleton is the WebXR hand of jaxhand/data: the file's joint positions exactly.
+    # At rest our skeleton is the WebXR hand of jaxhand/data: the file's joint positions exactly,
+    # its fingertips farther along the same lines, at the ends of the fingers.
     from jaxhand.skeleton import default_data_path, webxr_joint_frames
 
     frames = webxr_joint_frames(default_data_path("right.glb"))
     for k, name in enumerate(WEBXR_JOINT_NAMES):
-        np.testing.assert_allclose(poses[k, :3, 3], frames[name][:3, 3], atol=1e-9)
         if not name.endswith("tip"):
+            np.testing.assert_allclose(poses[k, :3, 3], frames[name][:3, 3], atol=1e-9)
             np.testing.assert_allclose(poses[k, :3, :3], frames[name][:3, :3], atol=1e-9)
+            continue
+        ours, file, joint = poses[k, :3, 3], frames[name][:3, 3], frames[WEBXR_JOINT_NAMES[k - 1]][:3, 3]
+        along = (ours - joint) / np.linalg.norm(ours - joint)
+        np.testing.assert_allclose(along, (file - joint) / np.linalg.norm(file - joint), atol=1e-9)
+        assert 0.005 < np.linalg.norm(ours - joint) - np.linalg.norm(file - joint) < 0.015, name
     # -z of the index's proximal phalanx points along its bone, toward the next joint.
     k = WEBXR_JOINT_NAMES.index("index-finger-phalanx-proximal")
     bone = poses[k + 1, :3, 3] - poses[k, :3, 3]
@@ -178,7 +184,8 @@ def test_bad_input_is_named():
 
 def test_tracked_poses_of_another_hand_fit_better_with_per_bone_lengths():
     """Three left-hand poses of Meta's WebXR emulator (tests/data/README.md): a hand of other
-    proportions than ours. Per-bone lengths halve the residual that one overall scale leaves."""
+    proportions than ours. Per-bone lengths cut the residual that one overall scale leaves by
+    about a third."""
     import json
     from pathlib import Path
 
@@ -191,8 +198,8 @@ def test_tracked_poses_of_another_hand_fit_better_with_per_bone_lengths():
     scale = jh.from_webxr_joints(poses, side="left", shape="scale")
     bones = jh.from_webxr_joints(poses, side="left", shape="bones")
     assert bool(jnp.all(scale.converged)) and bool(jnp.all(bones.converged))
-    assert np.all(np.asarray(bones.rms_mm) < 3.0) and np.all(np.asarray(scale.rms_mm) > 4.0)
-    assert np.all(np.asarray(bones.rms_mm) < 0.6 * np.asarray(scale.rms_mm))
+    assert np.all(np.asarray(bones.rms_mm) < 3.0) and np.all(np.asarray(scale.rms_mm) > 3.0)
+    assert np.all(np.asarray(bones.rms_mm) < 0.75 * np.asarray(scale.rms_mm))
     # The fit reads the postures: the pinch curls the index finger, the point keeps it straight.
     i2x = np.degrees(np.asarray(bones.theta)[:, jh.dof_index("I2x")])
     assert i2x[1] > 45 and abs(i2x[2]) < 15 and abs(i2x[0]) < 15

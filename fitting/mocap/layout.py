@@ -10,10 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxhand.kinematics import forward_kinematics
-from jaxhand.skeleton import DOF_NAMES, FINGERS, JOINT_NAMES, N_DOF, TIP_NAMES, Skeleton
+from jaxhand.skeleton import DOF_NAMES, FINGERS, JOINT_NAMES, N_DOF, TIP_NAMES, TIP_PARENTS, Skeleton
 
 __all__ = [
     "MARKERS",
+    "TIP_MARKER_AT",
     "MARKER_COLORS",
     "OBSERVED_DOF",
     "check_finger",
@@ -29,6 +30,10 @@ MARKERS: dict[str, tuple[str, ...]] = {
     **{f: (f"{f}1", f"{f}2", f"{f}3", f"{f}4", f"{f}_tip") for f in "IMRL"},
 }
 """The markers of each finger, in order along the finger (joints, then the tip)."""
+
+TIP_MARKER_AT = 0.5
+"""Where the tip marker sits along the last bone: this fraction of the way from the last joint
+to the fingertip (see `marker_positions`)."""
 
 MARKER_COLORS = np.array([(255, 255, 0), (0, 255, 0), (0, 0, 255), (255, 0, 255), (0, 255, 255)], np.uint8)
 """Colours (uint8 RGB) of the markers along a finger: yellow (CMC), green (MCP), blue (PIP /
@@ -65,12 +70,18 @@ def finger_dofs(finger: str) -> np.ndarray:
 
 
 def marker_positions(positions, tips, finger: str) -> np.ndarray:
-    """World positions (..., n_markers, 3) [m] of a finger's joint centres and tip (`MARKERS`)
-    from `Kinematics.positions` (..., 20, 3) and `Kinematics.tips` (..., 5, 3)."""
+    """World positions (..., n_markers, 3) [m] of a finger's joint centres and its tip marker
+    (`MARKERS`) from `Kinematics.positions` (..., 20, 3) and `Kinematics.tips` (..., 5, 3).
+
+    The tip marker sits over the middle of the last bone (`TIP_MARKER_AT` of the way from the
+    last joint to the fingertip), as a marker stuck on a fingertip does: the fingertip keypoint
+    itself is the finger's end on the skin, where a marker would hang off the finger."""
     idx = [JOINT_NAMES.index(n) for n in MARKERS[check_finger(finger)][:-1]]
     tip = TIP_NAMES.index(MARKERS[finger][-1])
     positions, tips = np.asarray(positions), np.asarray(tips)
-    return np.concatenate([positions[..., idx, :], tips[..., tip : tip + 1, :]], axis=-2)
+    last = positions[..., TIP_PARENTS[tip] : TIP_PARENTS[tip] + 1, :]
+    marker = last + TIP_MARKER_AT * (tips[..., tip : tip + 1, :] - last)
+    return np.concatenate([positions[..., idx, :], marker], axis=-2)
 
 
 def flexion_plane(skeleton: Skeleton, finger: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

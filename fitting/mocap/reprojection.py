@@ -13,9 +13,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from jaxhand.camera import project
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.kinematics import forward_kinematics
-from jaxhand.skeleton import JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, Skeleton
+from jaxhand.skeleton import JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, TIP_PARENTS, Skeleton
 
-from .layout import MARKERS, check_finger, finger_dofs
+from .layout import MARKERS, TIP_MARKER_AT, check_finger, finger_dofs
 
 __all__ = ["PRIOR_PX_PER_RAD", "reprojection_residuals", "marker_index", "fit_finger_angles"]
 
@@ -32,20 +32,22 @@ def reprojection_residuals(q: Float[ArrayLike, " k"], args) -> Float[Array, " n"
     `args` is ``(uv, weight, camera, skeleton, finger_dof, marker_index, prior)``: the (m, 2)
     found pixel positions, the (m,) weights (0 for unused markers), the camera, the skeleton,
     the (k,) DOF indices of the finger, the (m,) index of each marker among the stacked joint
-    positions and tips (`marker_index`) and the prior weight.
+    positions and tip markers (`marker_index`) and the prior weight.
     """
     uv, weight, camera, skeleton, finger_dof, marker_index, prior = args
     theta = jnp.zeros(N_DOF, q.dtype).at[finger_dof].set(q)
     kin = forward_kinematics(skeleton, theta)
-    pts = jnp.concatenate([kin.positions, kin.tips], axis=0)[marker_index]
+    last = kin.positions[np.asarray(TIP_PARENTS)]
+    tip_markers = last + TIP_MARKER_AT * (kin.tips - last)  # as `marker_positions`
+    pts = jnp.concatenate([kin.positions, tip_markers], axis=0)[marker_index]
     r = (project(camera, pts)[0] - uv) * weight[:, None]
     return jnp.concatenate([r.reshape(-1), prior * q])
 
 
 def marker_index(finger: str, size: int | None = None) -> np.ndarray:
-    """Index of each of the finger's `MARKERS` among the 25 stacked joint positions and tips
-    (``concatenate([Kinematics.positions, Kinematics.tips])``), padded with 0 to `size` (the
-    padded markers get weight 0)."""
+    """Index of each of the finger's `MARKERS` among the 20 joint positions and the 5 tip markers
+    stacked (``concatenate([Kinematics.positions, tip markers])``, the tip markers placed as in
+    `marker_positions`), padded with 0 to `size` (the padded markers get weight 0)."""
     idx = [JOINT_NAMES.index(n) for n in MARKERS[check_finger(finger)][:-1]] + [N_JOINTS + TIP_NAMES.index(MARKERS[finger][-1])]
     return np.array(idx + [0] * ((size or len(idx)) - len(idx)), int)
 

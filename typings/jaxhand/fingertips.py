@@ -1,0 +1,1 @@
+../../jaxhand/fingertips.py
