@@ -13,8 +13,8 @@ partial postures against the naive baselines, and the fit from postures alone.
    MIT licence; 25 WebXR joint poses of a left hand captured by hand tracking), read as our 25
    angles by a least-squares fit of the default (mirrored) skeleton, scale and placement to
    their 25 joint positions. The angles are stored below (IWER_POSTURES_DEG) with their fit
-   residual; ``--iwer DIR`` refits them from the files ``{relaxed,pinch,point}.ts`` of
-   ``packages/iwer/src/device/configs/hand/``.
+   residual; ``--refit-iwer`` refits them from the poses vendored in
+   ``tests/data/iwer_hand_poses.json``.
 3. `fit_prior` on 500 postures drawn from the calibrated prior: median relative error of K and
    W, couplings found by the wide candidate graph, held-out completions against the truth's;
    the fit's wall time (compile apart); the sampling error of maximum likelihood itself at 500
@@ -52,22 +52,27 @@ from jaxhand.skeleton import DOF_NAMES, KEYPOINT_NAMES, WEBXR_JOINT_NAMES  # noq
 # module docstring; `fit_mm` is the mean joint-position residual of that fit (the captured
 # hand's proportions differ from ours).
 IWER_POSTURES_DEG = {
-    "relaxed": dict(fit_mm=4.55, theta=[
-        -13.0, 7.2, 15.0, 0.8, 11.7, -0.1, -2.6, -9.5, 14.0, 7.7, -0.8, -5.7, 1.8, 17.0, 9.1,
-        -1.4, -10.2, -1.3, 15.2, 5.0, -2.3, -13.0, 7.0, 21.0, 1.3]),
-    "pinch": dict(fit_mm=4.82, theta=[
-        28.5, -21.2, 11.9, 1.5, 5.9, -5.0, 61.9, -20.0, 41.8, 7.3, -2.8, 19.5, -6.2, 17.7, 8.8,
-        -0.8, -3.7, -7.9, 22.3, 2.9, 3.1, -22.0, 2.1, 26.6, 0.0]),
-    "point": dict(fit_mm=4.87, theta=[
-        -20.0, 17.9, 18.2, -4.3, -5.4, 1.7, 1.7, -4.2, 5.0, 1.1, -0.4, 62.9, 1.9, 92.5, 46.2,
-        -1.2, 73.7, -3.2, 95.1, 43.9, -1.7, 77.1, 10.5, 99.1, 38.4]),
+    "relaxed": dict(fit_mm=2.39, theta=[
+        -14.9, 6.5, 16.1, 3.4, 12.9, -1.3, -3.4, -9.8, 14.2, 8.2, -2.2, -6.8, 1.6, 18.4, 8.7,
+        -3.0, -10.7, -1.2, 15.3, 5.9, -4.5, -12.7, 7.1, 21.7, 1.1]),
+    "pinch": dict(fit_mm=2.77, theta=[
+        26.8, -22.1, 13.8, 4.0, 5.8, -5.0, 56.8, -20.0, 46.3, 7.3, -3.2, 16.9, -6.0, 20.1, 8.4,
+        -1.5, -4.8, -7.4, 22.6, 3.9, 1.5, -21.3, 2.6, 26.7, 0.0]),
+    "point": dict(fit_mm=2.97, theta=[
+        -20.0, 18.9, 18.7, -2.9, -7.4, -0.3, 1.2, -4.5, 6.6, 0.0, -1.5, 57.5, 2.0, 87.0, 58.8,
+        -2.3, 69.0, -2.9, 88.9, 56.4, -2.8, 71.3, 8.5, 94.4, 50.0]),
 }
 
 KNOWN = np.array([d[0] in "TM" for d in DOF_NAMES])
 
 
-def iwer_angles(folder: Path) -> dict:
-    """Refit IWER_POSTURES_DEG from the IWER pose files in `folder` (scipy least squares)."""
+IWER_FILE = Path(__file__).resolve().parents[1] / "tests" / "data" / "iwer_hand_poses.json"
+
+
+def iwer_angles(path: Path = IWER_FILE) -> dict:
+    """Refit IWER_POSTURES_DEG from IWER's poses as vendored in `path` (scipy least squares)."""
+    import json
+
     import scipy.optimize as so
     from scipy.spatial.transform import Rotation
 
@@ -75,15 +80,14 @@ def iwer_angles(folder: Path) -> dict:
     lim = jh.default_limits()
     lo, hi = np.asarray(lim.lower), np.asarray(lim.upper)
     kp = jax.jit(lambda th: jh.forward_kinematics(skel, th).keypoints)
+    data = json.loads(Path(path).read_text(encoding="utf-8"))
+    if data["joints"] != list(WEBXR_JOINT_NAMES):
+        raise ValueError(f"{path}: expected the 25 WebXR joints in order")
     out = {}
     for name in ("relaxed", "pinch", "point"):
-        txt = (folder / f"{name}.ts").read_text()
-        pts = []
-        for joint in WEBXR_JOINT_NAMES:
-            i = txt.index((f"'{joint}'" if "-" in joint else joint) + ": {")
-            j = txt.index("offsetMatrix: [", i)
-            vals = [float(v) for v in txt[j + 15 : txt.index("]", j)].replace("\n", " ").split(",") if v.strip()]
-            pts.append(np.array(vals).reshape(4, 4).T[:3, 3] * np.array([-1.0, 1.0, 1.0]))  # left → right
+        # column-major 4x4 per joint (WebXR's layout); the left hand mirrored to a right one
+        matrices = np.asarray(data["poses"][name]["matrices"], float).reshape(25, 4, 4).transpose(0, 2, 1)
+        pts = list(matrices[:, :3, 3] * np.array([-1.0, 1.0, 1.0]))
         target = np.stack(pts)
         fk0 = np.asarray(kp(jnp.zeros(25)))
         palm = [KEYPOINT_NAMES.index(n) for n in ("W", "I1", "M1", "R1", "L1", "I2", "M2", "R2", "L2")]
@@ -215,7 +219,7 @@ def ml_sampling_error(dyn, n: int, seeds=range(1, 11)) -> list[dict]:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--calibrate", action="store_true", help="rerun calibrate_dynamics and print the stored numbers")
-    parser.add_argument("--iwer", type=Path, help="folder of IWER's relaxed/pinch/point.ts to refit the real postures")
+    parser.add_argument("--refit-iwer", action="store_true", help="refit the real postures from tests/data/iwer_hand_poses.json")
     args = parser.parse_args()
     if args.calibrate:
         t0 = time.perf_counter()
@@ -223,8 +227,8 @@ def main() -> None:
         print(f"calibration: converged={cal.converged}, {cal.steps} steps, {time.perf_counter() - t0:.1f} s")
         print("_CALIBRATED_K =", {k: float(f"{v:.4g}") for k, v in cal.stiffness.items()})
         print("_CALIBRATED_W =", {k: float(f"{v:.4g}") for k, v in cal.gains.items()})
-    postures = iwer_angles(args.iwer) if args.iwer else IWER_POSTURES_DEG
-    if args.iwer:
+    postures = iwer_angles() if args.refit_iwer else IWER_POSTURES_DEG
+    if args.refit_iwer:
         print(postures)
 
     dyn, old = jh.default_dynamics(), handset_dynamics()
