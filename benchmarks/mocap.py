@@ -19,7 +19,8 @@ Rows, all measured in this run:
 - **End to end**: render → detect → angles → `estimate_coupling` (both weightings) →
   `fit_dynamics`; RMS error of the natural postures for held-out flexion cycles on the DOF the
   capture observes (`OBSERVED_DOF` of the driven finger), against the reference model the fit
-  started from.
+  started from. The subject's energy is drawn around the hand-set one (`handset_dynamics`),
+  whose single-finger motion is as individuated as real fingers' (see `main`).
 
 Run: ``python benchmarks/mocap.py`` (``BENCH_QUICK=1`` for a short run).
 """
@@ -196,7 +197,7 @@ def angle_rows(session, hand, size, methods=("plane", "image", "auto")):
 
 
 def main():
-    from jaxhand.dynamics import default_dynamics
+    from jaxhand.dynamics import handset_dynamics
     from jaxhand.equilibrium import natural_posture
     from jaxhand.fitting.coupling import estimate_coupling
     from jaxhand.fitting.fit import PostureData, fit_dynamics
@@ -207,7 +208,12 @@ def main():
     from jaxhand.skeleton import DOF_NAMES
 
     hand = default_hand()
-    truth = sample_dynamics(default_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
+    # The subject flexes one finger at a time, as the paper's did: around the hand-set energy,
+    # whose instructed single-finger motion matches the published individuation of real
+    # fingers (benchmarks/results/prior.md: 0.77-0.94 against Hager-Ross & Schieber's
+    # 0.91-0.98). The calibrated prior's daily-use coupling (individuation 0.41-0.58) flexes
+    # the index with the middle finger, hiding the middle finger's markers in every frame.
+    truth = sample_dynamics(handset_dynamics(), jax.random.PRNGKey(3), spread=0.5, slope_spread=0.05)
     subject = eqx.tree_at(lambda h: h.dynamics, hand, truth)
     rows, angle_table, chain_table = [], [], []
 
@@ -252,18 +258,19 @@ def main():
         err = [(got - want)[finger == k][:, [DOF_NAMES.index(d) for d in OBSERVED_DOF[f]]].ravel() for k, f in enumerate("TIMRL")]
         return float(np.rad2deg(np.sqrt(np.mean(np.concatenate(err) ** 2))))
 
-    chain_table.append({"what": "reference model (the fit's start)", "rms_deg": held_rms(default_dynamics())})
+    chain_table.append({"what": "reference model (the fit's start)", "rms_deg": held_rms(handset_dynamics())})
     for size, sess in ((256, s256), (512, s512)):
         angles, mask = session_angles(sess, subject.skeleton)
         for weighting in ("paper", "inverse_variance"):
             coupling = estimate_coupling(jnp.asarray(angles), pairs, weighting, jnp.asarray(mask))
             chain_table.append({"what": "coupling lines only (eq. 8 gains, K of the reference)", "size": size,
-                         "weighting": weighting, "rms_deg": held_rms(coupling.to_dynamics(default_dynamics().stiffness))})
+                         "weighting": weighting, "rms_deg": held_rms(coupling.to_dynamics(handset_dynamics().stiffness))})
             t0 = time.perf_counter()
-            res = fit_dynamics(coupling.to_dynamics(default_dynamics().stiffness), PostureData(sess.tau_hat, jnp.asarray(angles)))
+            res = fit_dynamics(coupling.to_dynamics(handset_dynamics().stiffness), PostureData(sess.tau_hat, jnp.asarray(angles)))
             fit_s = time.perf_counter() - t0
             chain_table.append({"what": "after fit_dynamics (K, W; A, c from the lines)", "size": size, "weighting": weighting,
-                         "rms_deg": held_rms(res.dynamics), "converged": bool(res.converged), "fit_s_incl_compile": fit_s,
+                         "rms_deg": held_rms(res.dynamics), "converged": bool(res.converged),
+                         "status": res.status, "fit_s_incl_compile": fit_s,
                          "frames": sess.n_frames, "pairs": len(pairs)})
 
     det = rows[1]
@@ -276,7 +283,10 @@ def main():
         + f"\nTarget (issue 5): within 3 degrees RMS: {'met' if all(r['rms_deg'] < 3.0 for r in fitted) else 'NOT met'} "
         f"(worst {max(r['rms_deg'] for r in fitted):.2f} deg). The coupling lines alone carry eq. 8's gains, "
         "normalised to a maximum of 1 and with no scale relative to K, so without fit_dynamics they are worse "
-        "than the reference model; fit_dynamics refits W from either weighting to the same optimum.\n\n"
+        "than the reference model; fit_dynamics refits W from either weighting to the same optimum. "
+        "Where it reports 'not identifiable' (converged False), the captured motion leaves some of "
+        "K and W undetermined (its identifiability report); the held-out postures, motions of the "
+        "same kind, do not need them.\n\n"
     )
     fit = rows[2]
     notes += (
