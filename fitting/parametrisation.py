@@ -28,6 +28,11 @@ from jaxtyping import Array, ArrayLike, Float
 from jaxhand.dynamics import Dynamics, coupling_pairs
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
+LOG_BOUND = 80.0
+"""|log K| and |log W| are held within this bound when unpacked (e^±80 is finite and non-zero in
+float32 and float64): an undamped step (Gauss-Newton) that throws a log-parameter to -1000 would
+otherwise make a spring exactly 0, and the equilibrium solve refuse it, mid-fit."""
+
 
 def resolve_gauge(gauge: str, has_inputs: bool) -> str:
     """``"auto"`` -> ``"none"`` with nonzero inputs, else ``"geometric_mean"``; other values
@@ -172,7 +177,7 @@ class DynamicsParametrisation:
         nk, m = len(self.k_free), self.m
         log_k = self.k_map(y.dtype) @ y[:nk] + self.k_fixed(template).astype(y.dtype)
         i = nk
-        gains = jnp.exp(y[i : i + m])
+        gains = jnp.exp(jnp.clip(y[i : i + m], -LOG_BOUND, LOG_BOUND))
         i += m
         coupling, offset, rest = template.coupling, template.offset, template.rest
         if self.fit_coupling:
@@ -193,6 +198,7 @@ class DynamicsParametrisation:
             i += m
         if self.fit_rest:
             rest = y[i : i + N_DOF]
+        log_k = jnp.clip(log_k, -LOG_BOUND, LOG_BOUND)
         return Dynamics(jnp.exp(log_k), coupling, gains, offset, pair_names=template.pair_names, rest=rest)
 
     def physical_map(self, y: Float[ArrayLike, " p"]) -> Float[Array, "q p"]:

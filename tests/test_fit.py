@@ -15,7 +15,7 @@ import optimistix as optx
 import pytest
 
 from gradcheck import check_jvp
-from jaxhand.dynamics import handset_dynamics
+from jaxhand.dynamics import default_dynamics, handset_dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
 from jaxhand.fitting.fit import fit_dynamics, fit_dynamics_batch
 from jaxhand.fitting.parametrisation import DynamicsParametrisation
@@ -476,3 +476,20 @@ def test_nan_inputs_or_driven_angles_raise_instead_of_a_nan_loss(ref):
 
     with pytest.raises(Exception, match="PostureData.tau_hat contains NaN or inf"):
         build(tau.at[0, 0].set(jnp.nan))
+
+
+def test_unpacked_springs_and_gains_stay_positive_and_finite_whatever_the_step():
+    """An undamped Gauss-Newton step once threw a log-spring to about -1000 on the calibrated
+    default: K became exactly 0 and the equilibrium solve raised mid-fit. Unpacking holds the
+    log-parameters within LOG_BOUND, so the fit can finish and report its status."""
+    from jaxhand.fitting.parametrisation import LOG_BOUND
+
+    ref = default_dynamics()
+    param = DynamicsParametrisation.create(ref)
+    y = jnp.asarray(param.pack(ref))
+    for big in (-1e3, 1e3):
+        dyn = param.unpack(jnp.full_like(y, big), ref)
+        for leaf in (dyn.stiffness, dyn.gains):
+            assert bool(jnp.all(jnp.isfinite(leaf) & (leaf > 0)))
+        assert float(jnp.log(dyn.stiffness).max()) <= LOG_BOUND + 1e-9
+    np.testing.assert_allclose(np.asarray(param.pack(param.unpack(y, ref))), np.asarray(y), atol=1e-12)
