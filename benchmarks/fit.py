@@ -12,7 +12,8 @@
    differ; the overall gain scale, which eq. 8 leaves open, is either 1 or the best on the
    training session. Last, `fit_dynamics` refits K and W on the session from each estimate.
 
-Run: ``python benchmarks/fit.py`` (CPU; float64).
+Subjects are drawn around the hand-set energy (`REFERENCE`). Run: ``python benchmarks/fit.py``
+(CPU; float64).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import optimistix as optx  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 from benchmarks._common import best_time, block, timed, write_results  # noqa: E402
-from jaxhand.dynamics import Dynamics, default_dynamics  # noqa: E402
+from jaxhand.dynamics import Dynamics, handset_dynamics  # noqa: E402
 from jaxhand.equilibrium import natural_posture  # noqa: E402
 from jaxhand.fitting.coupling import estimate_coupling  # noqa: E402
 from jaxhand.fitting.fit import PostureData, fit_dynamics  # noqa: E402
@@ -44,10 +45,15 @@ from jaxhand.fitting.synthetic import flexion_cycles, sample_dynamics, sample_po
 
 N_POSTURES = 200
 NOISE_DEG = 2.0
+# The energy the subjects are drawn around and the fits start from: the paper's hand-set one,
+# on which these figures were first published. (Around the calibrated default, whose springs
+# span 0.01-20 N·m/rad, the same 200 postures leave some of K and W undetermined and the
+# fit takes about 480 Levenberg-Marquardt steps, beyond fit_dynamics' default 256.)
+REFERENCE = handset_dynamics
 
 
 def speed_rows(repeat: int) -> tuple[list[dict], dict]:
-    ref = default_dynamics()
+    ref = REFERENCE()
     truth = sample_dynamics(ref, jax.random.key(1), slope_spread=0.0)
     tau, theta, _ = sample_postures(truth, N_POSTURES, jax.random.key(2), noise_deg=NOISE_DEG)
     data = PostureData(tau, theta)
@@ -68,12 +74,13 @@ def speed_rows(repeat: int) -> tuple[list[dict], dict]:
         return np.asarray(res_jit(jnp.asarray(y)))
 
     tau_np, theta_np, mask_np = (np.asarray(x) for x in (data.tau_hat, data.theta, data.observed_mask))
-    a_np = np.asarray(ref.coupling)
+    a_np, c_np, rest_np = (np.asarray(x) for x in (ref.coupling, ref.offset, ref.rest))
 
     def res_numpy(y):
+        # (K + AᵀWA) θ = τ̂ + AᵀWc + Kθ₀ (`Dynamics.rhs`; the fit moves K and W only)
         k, w = np.exp(y[:25]), np.exp(y[25:])
         h = np.diag(k) + a_np.T @ (w[:, None] * a_np)
-        pred = np.linalg.solve(h, tau_np.T).T
+        pred = np.linalg.solve(h, (tau_np + a_np.T @ (w * c_np) + k * rest_np).T).T
         return np.where(mask_np, pred - theta_np, 0.0).ravel()
 
     assert np.allclose(res_numpy(y0), res_np_from_jax(y0), atol=1e-12)
@@ -162,7 +169,7 @@ def _rms_deg(a, b) -> float:
 
 
 def weighting_rows(n_subjects: int) -> tuple[list[dict], dict]:
-    ref = default_dynamics()
+    ref = REFERENCE()
     scales = np.geomspace(1e-2, 1e4, 61)
     results: dict[tuple[str, str], list[tuple[float, float]]] = {}
     best_scale: dict[str, list[float]] = {"paper": [], "inverse_variance": []}
