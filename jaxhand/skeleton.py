@@ -292,6 +292,12 @@ def fingertips_on_skin(skeleton: Skeleton, vertices: Float[ArrayLike, "V 3"], fa
     **Raises:** `ValueError` for a bad mesh (`jaxhand.fingertips.skin_reach`), a tip that lies on
     its joint, or a finger whose bone line never crosses the surface.
     """
+    tips = jnp.asarray(_tip_offsets_on_skin(skeleton, vertices, faces), jnp.asarray(skeleton.tip_offsets).dtype)
+    return Skeleton(skeleton.offsets, skeleton.rest_rotations, tips, side=skeleton.side)
+
+
+def _tip_offsets_on_skin(skeleton: Skeleton, vertices, faces) -> np.ndarray:
+    """`fingertips_on_skin`'s tip offsets (5, 3), in NumPy float64."""
     from .fingertips import skin_reach
 
     world_r, world_t, _ = rest_frames_numpy(skeleton)
@@ -309,8 +315,7 @@ def fingertips_on_skin(skeleton: Skeleton, vertices: Float[ArrayLike, "V 3"], fa
             f"fingertips_on_skin: the line of the last bone of the {', '.join(missing)} never crosses the surface "
             "(the mesh does not hold that finger at the skeleton's rest posture)"
         )
-    tips = jnp.asarray(reach[:, None] * local, jnp.asarray(skeleton.tip_offsets).dtype)
-    return Skeleton(skeleton.offsets, skeleton.rest_rotations, tips, side=skeleton.side)
+    return reach[:, None] * local
 
 
 def skeleton_from_webxr_frames(frames: dict[str, np.ndarray], side: Literal["right", "left"] = "right") -> Skeleton:
@@ -356,9 +361,9 @@ def _default_frames() -> dict[str, np.ndarray]:
 def _default_tip_offsets() -> np.ndarray:
     from .gltf import gltf_rest_vertices, read_gltf_skin
 
+    # NumPy float64, so that a later jax_enable_x64 gets float64 tips like the other leaves
     skin = read_gltf_skin(default_data_path("right.glb"))
-    skel = fingertips_on_skin(skeleton_from_webxr_frames(_default_frames()), gltf_rest_vertices(skin), skin.faces)
-    return np.asarray(skel.tip_offsets)
+    return _tip_offsets_on_skin(skeleton_from_webxr_frames(_default_frames()), gltf_rest_vertices(skin), skin.faces)
 
 
 def default_skeleton(side: Literal["right", "left"] = "right") -> Skeleton:
