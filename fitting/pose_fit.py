@@ -579,6 +579,12 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     result, losses = optx.RESULTS.successful, {}
     prior = jnp.asarray(plan.prior, dtype)
     pairs = max_pairs
+    y = jnp.asarray(y)
+    if len(plan.stages) > 1 and len(y.devices()) == 1:
+        # every later stage starts from the previous one's output, an array committed to its
+        # device; commit the first start alike, or JAX compiles the stage solver twice (once
+        # per argument placement) and the stages no longer share one program
+        y = jax.device_put(y, next(iter(y.devices())))
     for k, (size, sigma) in enumerate(plan.stages):
         stage_solver_k = solver.final_stage() if isinstance(solver, StageLevenbergMarquardt) and k == len(plan.stages) - 1 else solver
         setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
