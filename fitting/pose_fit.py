@@ -580,7 +580,8 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     prior = jnp.asarray(plan.prior, dtype)
     pairs = max_pairs
     y = jnp.asarray(y)
-    if len(plan.stages) > 1 and len(y.devices()) == 1:
+    n_stages = len(plan.stages)
+    if n_stages > 1 and len(y.devices()) == 1:
         # every later stage starts from the previous one's output, an array committed to its
         # device; commit the first start alike, or JAX compiles the stage solver twice (once
         # per argument placement) and the stages no longer share one program
