@@ -120,3 +120,22 @@ def test_fingertips_on_skin_names_a_finger_the_mesh_does_not_hold():
     flat = eqx.tree_at(lambda s: s.tip_offsets, skel, skel.tip_offsets.at[0].set(0.0))
     with pytest.raises(ValueError, match=r"thumb \(T_tip\) lies on its joint"):
         jh.fingertips_on_skin(flat, v, f)
+
+
+def test_default_tips_follow_the_dtype_of_each_call():
+    """The tips are computed once per process; a float32 first call must not pin them to float32
+    when float64 is turned on later (the other leaves follow JAX's default dtype)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, jaxhand as jh\n"
+        "a = jh.default_skeleton()\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "b = jh.default_skeleton()\n"
+        "print(a.tip_offsets.dtype, b.tip_offsets.dtype, b.offsets.dtype)\n"
+    )
+    env = {**os.environ, "JAX_ENABLE_X64": "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120, env=env)
+    assert out.stdout.split() == ["float32", "float64", "float64"], out.stdout + out.stderr
