@@ -351,8 +351,12 @@ def complete_posture(
     b = dyn.rhs(tau_hat)
     lower, upper = _prepare_limits(limits, dtype)
     if lower is None:
-        return _batched(lambda m, v, b_: _masked_solve(h, b_, m, v), [known_mask, known_values, b], batch)
-    return _batched(lambda m, v, b_: _box_minimum(h, b_, m, v, lower, upper), [known_mask, known_values, b], batch)
+        theta = _batched(lambda m, v, b_: _masked_solve(h, b_, m, v), [known_mask, known_values, b], batch)
+    else:
+        theta = _batched(lambda m, v, b_: _box_minimum(h, b_, m, v, lower, upper), [known_mask, known_values, b], batch)
+    # With every angle known the answer does not depend on tau_hat, so a deferred check of it
+    # (cacheable_jit: NaN instead of raising) would never reach the output: attach it there too.
+    return error_if(theta, has_nan_or_inf(tau_hat), "tau_hat contains NaN or inf")
 
 
 def known_angles(angles: dict[str, float], dtype=None) -> tuple[Bool[Array, "25"], Float[Array, "25"]]:

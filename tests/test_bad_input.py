@@ -248,6 +248,19 @@ def test_dynamics_must_be_a_dynamics(bad):
         complete_posture(bad, jnp.zeros(25, bool), jnp.zeros(25))
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_complete_posture_refuses_a_nan_input_even_with_every_angle_known(dtype):
+    """Found by the slow API fuzz: with every angle known the answer does not depend on tau_hat,
+    so its deferred check (NaN instead of raising, inside the stored program) never reached the
+    output and a NaN tau_hat passed silently."""
+    from jaxhand import default_dynamics
+
+    tau = np.full(25, np.nan, dtype)
+    for mask in (np.ones(25, bool), np.zeros(25, bool)):
+        with pytest.raises(Exception, match="tau_hat contains NaN or inf"):
+            jax.block_until_ready(complete_posture(default_dynamics(dtype), mask, np.zeros(25, dtype), tau))
+
+
 @pytest.mark.parametrize("noise", [np.nan, np.inf, -1e-4])
 def test_default_hand_refuses_nonsense_noise(tmp_path, monkeypatch, noise):
     """noise=nan once silently meant no noise."""
