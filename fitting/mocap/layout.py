@@ -20,6 +20,7 @@ __all__ = [
     "check_finger",
     "finger_dofs",
     "marker_positions",
+    "tip_markers",
     "flexion_plane",
     "finger_camera",
     "expected_marker_area",
@@ -79,9 +80,14 @@ def marker_positions(positions, tips, finger: str) -> np.ndarray:
     idx = [JOINT_NAMES.index(n) for n in MARKERS[check_finger(finger)][:-1]]
     tip = TIP_NAMES.index(MARKERS[finger][-1])
     positions, tips = np.asarray(positions), np.asarray(tips)
-    last = positions[..., TIP_PARENTS[tip] : TIP_PARENTS[tip] + 1, :]
-    marker = last + TIP_MARKER_AT * (tips[..., tip : tip + 1, :] - last)
-    return np.concatenate([positions[..., idx, :], marker], axis=-2)
+    return np.concatenate([positions[..., idx, :], tip_markers(positions, tips)[..., tip : tip + 1, :]], axis=-2)
+
+
+def tip_markers(positions, tips):
+    """The five tip markers (..., 5, 3) [m]: `TIP_MARKER_AT` of the way from each finger's last
+    joint to its fingertip (NumPy or JAX arrays, as given)."""
+    last = positions[..., np.asarray(TIP_PARENTS), :]
+    return last + TIP_MARKER_AT * (tips - last)
 
 
 def flexion_plane(skeleton: Skeleton, finger: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -13,9 +13,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from jaxhand.camera import project
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.kinematics import forward_kinematics
-from jaxhand.skeleton import JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, TIP_PARENTS, Skeleton
+from jaxhand.skeleton import JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, Skeleton
 
-from .layout import MARKERS, TIP_MARKER_AT, check_finger, finger_dofs
+from .layout import MARKERS, check_finger, finger_dofs, tip_markers
 
 __all__ = ["PRIOR_PX_PER_RAD", "reprojection_residuals", "marker_index", "fit_finger_angles"]
 
@@ -37,9 +37,7 @@ def reprojection_residuals(q: Float[ArrayLike, " k"], args) -> Float[Array, " n"
     uv, weight, camera, skeleton, finger_dof, marker_index, prior = args
     theta = jnp.zeros(N_DOF, q.dtype).at[finger_dof].set(q)
     kin = forward_kinematics(skeleton, theta)
-    last = kin.positions[np.asarray(TIP_PARENTS)]
-    tip_markers = last + TIP_MARKER_AT * (kin.tips - last)  # as `marker_positions`
-    pts = jnp.concatenate([kin.positions, tip_markers], axis=0)[marker_index]
+    pts = jnp.concatenate([kin.positions, tip_markers(kin.positions, kin.tips)], axis=0)[marker_index]
     r = (project(camera, pts)[0] - uv) * weight[:, None]
     return jnp.concatenate([r.reshape(-1), prior * q])
 
