@@ -345,7 +345,7 @@ def complete_posture(
     else:
         tau_hat = jnp.asarray(tau_hat)
         check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
-        tau_hat = check_finite("tau_hat", tau_hat).astype(dtype)
+        tau_hat = tau_hat.astype(dtype)  # checked on the output (below)
         batch = jnp.broadcast_shapes(batch, tau_hat.shape[:-1])
     h = dyn.hessian().astype(dtype)
     b = dyn.rhs(tau_hat)
@@ -354,8 +354,9 @@ def complete_posture(
         theta = _batched(lambda m, v, b_: _masked_solve(h, b_, m, v), [known_mask, known_values, b], batch)
     else:
         theta = _batched(lambda m, v, b_: _box_minimum(h, b_, m, v, lower, upper), [known_mask, known_values, b], batch)
-    # With every angle known the answer does not depend on tau_hat, so a deferred check of it
-    # (cacheable_jit: NaN instead of raising) would never reach the output: attach it there too.
+    # tau_hat's check sits on the output: with every angle known the answer does not depend on
+    # tau_hat, so a deferred check on the input (cacheable_jit: NaN instead of raising) would
+    # never reach the output.
     return error_if(theta, has_nan_or_inf(tau_hat), "tau_hat contains NaN or inf")
 
 
