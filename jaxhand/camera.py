@@ -153,6 +153,24 @@ class Camera(eqx.Module):
         w2c = self.world_to_camera.reshape(-1, 4, 4)
         return [Camera(intr[i], w2c[i], self.width, self.height, self.near, self.far) for i in range(intr.shape[0])]
 
+    def crop(self, x0: float, y0: float, width: float, height: float, *, size: tuple[int, int] | None = None) -> Camera:
+        """The camera of a region of this one's image: ``x0 <= u < x0 + width``,
+        ``y0 <= v < y0 + height`` [px], resampled to `size` (height, width) pixels (default: the
+        region's own, rounded). A mask or image cropped (and resized) to that region is then
+        its image. The region may reach past the image's edges.
+
+        **Raises:** `ValueError` for a region or size that is not positive and finite."""
+        region = (x0, y0, width, height)
+        if not all(isinstance(x, (int, float, np.integer, np.floating)) and math.isfinite(x) for x in region):
+            raise ValueError(f"crop: expected finite numbers x0, y0, width, height [px], got {region!r}")
+        if width <= 0 or height <= 0:
+            raise ValueError(f"crop: width and height must be positive, got {width!r}, {height!r}")
+        out_h, out_w = (max(1, round(height)), max(1, round(width))) if size is None else size
+        sx, sy = out_w / width, out_h / height
+        scale = jnp.asarray([sx, sy, sx, sy], self.intrinsics.dtype)
+        shift = jnp.asarray([0.0, 0.0, x0, y0], self.intrinsics.dtype)
+        return Camera((self.intrinsics - shift) * scale, self.world_to_camera, out_w, out_h, self.near, self.far)
+
     @staticmethod
     def stack(cameras: Sequence[Camera]) -> Camera:
         """Stack cameras of one image size and depth range into a batched Camera (C,)."""

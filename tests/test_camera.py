@@ -31,6 +31,21 @@ def test_project_formula_and_frame():
     assert uv.shape == (7, 2) and depth.shape == (7,)
 
 
+def test_crop_projects_into_the_region():
+    cam = _camera()
+    pts = np.random.default_rng(1).normal(scale=0.05, size=(9, 3))
+    uv = np.asarray(project(cam, pts)[0])
+    same = cam.crop(10.0, 5.0, 40.0, 30.0)  # the region at its own resolution
+    assert (same.width, same.height) == (40, 30)
+    np.testing.assert_allclose(project(same, pts)[0], uv - [10.0, 5.0], atol=1e-10)
+    big = cam.crop(10.0, 5.0, 40.0, 30.0, size=(120, 80))  # resampled: 2 x across, 4 x down
+    np.testing.assert_allclose(project(big, pts)[0], (uv - [10.0, 5.0]) * [2.0, 4.0], atol=1e-10)
+    np.testing.assert_allclose(project(big, pts)[1], project(cam, pts)[1])
+    for bad in ((0.0, 0.0, 0.0, 10.0), (0.0, 0.0, 10.0, -1.0), (float("nan"), 0.0, 10.0, 10.0)):
+        with pytest.raises(ValueError, match="crop"):
+            cam.crop(*bad)
+
+
 def test_look_at_orientation():
     cam = look_at((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), width=64, height=48)
     rot = np.asarray(cam.world_to_camera[:3, :3])

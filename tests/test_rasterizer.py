@@ -98,6 +98,19 @@ def test_silhouette_and_depth_match_ray_cast(renderer, mesh, cams):
         assert np.all(res.rgb[k][res.mask[k]].min(axis=-1) < 250)
 
 
+def test_a_cropped_camera_renders_the_region(renderer, mesh, cams):
+    """`Camera.crop` at the image's own resolution draws the same pixels as the full view."""
+    full = renderer.silhouette(mesh.vertices, mesh.faces, cams[0])
+    ys, xs = np.nonzero(full)
+    x0, y0 = int(xs.min()) - 3, int(ys.min()) - 2
+    w, h = int(xs.max()) - x0 + 5, int(ys.max()) - y0 + 4
+    crop = cams[0].crop(x0, y0, w, h)
+    with Renderer(w, h) as r:
+        part = r.silhouette(mesh.vertices, mesh.faces, crop)
+    region = full[y0 : y0 + h, x0 : x0 + w]
+    assert region.sum() > 100 and np.mean(part != region) < 1e-3
+
+
 def test_fast_paths_equal_render(renderer, mesh, cams):
     res = renderer.render(mesh.vertices, mesh.faces, cams)
     np.testing.assert_array_equal(renderer.silhouette(mesh.vertices, mesh.faces, cams), res.mask)
