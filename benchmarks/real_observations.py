@@ -20,6 +20,13 @@ Rows:
   angle error <= 60% of the rest pose's; root rotation error <= 5 deg. Beside them, the root
   fitted from MediaPipe's landmarks with the true posture given (only root and size free): how
   much of the root error the landmarks alone cause.
+- **mask** (MediaPipe's landmarks and a hand mask): each found frame fitted alone with a
+  silhouette too, ``root="estimate"``, ``shape="scale"``: the silhouette stages fit the root with
+  the angles. The mask is the render's own (a square crop about the landmarks, 128 px,
+  `Camera.crop`): the best a hand segmentation could give; beside it the same mask dilated and
+  eroded by 2 px (about 2 mm at the hand), a segmentation's typical misplaced edge. Angle, root
+  rotation (mean, median, frames within 5 deg) and wrist errors against the landmark-only fit
+  of the same frames above. Target as above: root rotation <= 5 deg.
 - **robust loss**: the exact projected joints with 3 of 21 landmarks per frame displaced by 30%
   of the palm length: the mean change of the fitted angles from the clean fit, for the plain
   (``"l2"``), Cauchy and Geman-McClure losses, with the noise level estimated and given.
@@ -91,13 +98,15 @@ from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # 
 from jaxhand.skeleton import WEBXR_JOINT_NAMES  # noqa: E402
 
 QUICK = "--quick" in sys.argv
-# ``--only fits,speed``: rerun only those row groups (of detection, fits, robust, bones, xr,
+# ``--only fits,speed``: rerun only those row groups (of detection, fits, mask, robust, bones, xr,
 # photos, speed, tracking; detection and the baselines always run) and merge them into the results file
 ONLY = set(sys.argv[sys.argv.index("--only") + 1].split(",")) if "--only" in sys.argv else None
 
 
 def _wanted(group: str) -> bool:
     return ONLY is None or group in ONLY
+
+
 N_POSTURES = 16 if QUICK else 48
 N_SPEED = 64 if QUICK else 256
 FRAMES_PER_FINGER = 12 if QUICK else 24
@@ -200,6 +209,8 @@ def main() -> None:
         rows.append({"row": "root from MediaPipe landmarks, true posture given", "frames": len(idx),
                      "root_rot_deg": e["root_rot_deg"], "wrist_mm": e["wrist_mm"], "joint_mm": e["joint_mm"]})
 
+    if _wanted("mask"):
+        rows += with_mask(hand, cam, data, idx)
     if _wanted("robust"):
         rows += robustness(hand, cam, exact)
     if _wanted("bones"):
@@ -228,6 +239,65 @@ def main() -> None:
     write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
                   notes=notes)
     print(notes)
+
+
+MASK_PX = 128
+MASK_MARGIN = 2  # px of the mask dilated / eroded in the degraded rows
+
+
+def with_mask(hand, cam, data, idx) -> list[dict]:
+    """Per frame: MediaPipe's landmarks and the rendered hand mask (exact, dilated, eroded),
+    fitted with the root estimated in the silhouette stages too."""
+    from scipy.ndimage import binary_dilation, binary_erosion
+
+    from jaxhand.render import Renderer
+
+    masks, crops = [], []
+    with Renderer(MASK_PX, MASK_PX) as r:
+        for j in idx:
+            px = data["landmarks"][j]
+            lo, hi = np.nanmin(px, 0), np.nanmax(px, 0)
+            half = 0.8 * float(np.max(hi - lo))
+            crop = cam.crop(*((lo + hi) / 2 - half), 2 * half, 2 * half, size=(MASK_PX, MASK_PX))
+            v = hand.posed_vertices(jnp.asarray(data["theta"][j]), jnp.asarray(data["root"][j]))
+            masks.append(np.asarray(r.silhouette(np.asarray(v), np.asarray(hand.faces), crop)))
+            crops.append(crop)
+    disk = np.hypot(*np.mgrid[-MASK_MARGIN : MASK_MARGIN + 1, -MASK_MARGIN : MASK_MARGIN + 1]) <= MASK_MARGIN + 0.01
+    variants = {
+        "exact mask": masks,
+        f"mask dilated {MASK_MARGIN} px": [binary_dilation(m, disk) for m in masks],
+        f"mask eroded {MASK_MARGIN} px": [binary_erosion(m, disk) for m in masks],
+    }
+    rows = []
+    for name, ms in variants.items() if not QUICK else list(variants.items())[:1]:
+        theta, root, kps, ok = [], [], [], []
+        start = time.perf_counter()
+        for k, j in enumerate(idx):
+            px, score = data["landmarks"][j], data["score"][j]
+            seen = np.all(np.isfinite(px), axis=-1)
+            kp = fitting.Keypoints2DObs(np.where(seen[:, None], px, 0.0), cam, visible=seen, convention="mediapipe21",
+                                        confidence=np.where(seen, score, 0.0))
+            obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(ms[k][None], crops[k]))
+            fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
+            theta.append(np.asarray(fit.theta))
+            root.append(np.asarray(fit.root))
+            kps.append(np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints))
+            ok.append(bool(fit.converged))
+        seconds = time.perf_counter() - start
+        fits = MaskFits(np.array(theta), np.array(root), np.array(kps))
+        e = errors(hand, fits, data["theta"][idx], data["root"][idx])
+        rot = rotation_error_deg(fits.root, data["root"][idx])
+        rows.append({"row": f"fit from MediaPipe landmarks + {name}", "frames": len(idx), **e,
+                     "root_rot_median_deg": float(np.median(rot)), "root_within_5_deg": int(np.sum(rot <= 5.0)),
+                     "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)})
+    return rows
+
+
+class MaskFits:
+    """theta (B, 25), root (B, 4, 4), keypoints (B, 25, 3) of frames fitted one by one."""
+
+    def __init__(self, theta, root, keypoints):
+        self.theta, self.root, self.keypoints = theta, root, keypoints
 
 
 def speed(hand, cam, data, idx) -> list[dict]:
@@ -465,6 +535,18 @@ def _photos_text(by) -> str:
             "fits of nearly equal cost, one less curled). ")
 
 
+def _mask_text(by) -> str:
+    rows = [r for name, r in by.items() if name.startswith("fit from MediaPipe landmarks + ")]
+    if not rows:
+        return ""
+    exact, others = rows[0], rows[1:]
+    text = (f"With a hand mask too (the render's own, 128 px), the silhouette stages fit the root with the angles: root "
+            f"{exact['root_rot_deg']:.2f} deg (median {exact['root_rot_median_deg']:.2f}, {exact['root_within_5_deg']} of "
+            f"{exact['frames']} frames within 5 deg), angles {exact['angle_deg']:.2f} deg")
+    text += "".join(f"; {r['row'].split(' + ')[1]}: root {r['root_rot_deg']:.2f} deg, angles {r['angle_deg']:.2f}" for r in others)
+    return text + ". "
+
+
 def notes_text(rows, rest_deg) -> str:
     by = {r["row"]: r for r in rows}
     mp = by["fit from MediaPipe landmarks"]
@@ -486,7 +568,8 @@ def notes_text(rows, rest_deg) -> str:
         f"(target <= 5; exact keypoints {exact['root_rot_deg']:.2f}, exact + 4% noise {noisy['root_rot_deg']:.2f}; with the "
         f"true posture given, the root from the same landmarks is still {given['root_rot_deg']:.2f} deg off: most of the "
         "error is the landmarks' own, mostly about the axis across the palm, which one view sees only by foreshortening). "
-        f"Bones up to 15% off from 3-D keypoints: shape='bones' {by[bones_row]['max_joint_mm']:.3f} mm max joint error "
+        + _mask_text(by)
+        + f"Bones up to 15% off from 3-D keypoints: shape='bones' {by[bones_row]['max_joint_mm']:.3f} mm max joint error "
         f"(target <= 1 mm; {bones_est['max_joint_mm']:.2f} mm with the noise level estimated). "
         f"Robust loss, 3 of 21 landmarks off by 30% palm (noise estimated): angles move {robust('cauchy'):.2f} deg (Cauchy), "
         f"{robust('geman-mcclure'):.2f} deg (Geman-McClure) vs {robust('l2'):.2f} deg (plain; target <= a third). "

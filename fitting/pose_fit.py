@@ -60,13 +60,20 @@ solver).
 - silhouette-only fits are posteriors too: the silhouette term below counts mismatched area in
   pixels of a 64 x 64 image, each with noise `SILHOUETTE_NOISE` (σ), so the prior's default
   weight is ``σ² / T`` (the objective times σ² is the negative log posterior under
-  ``exp(−E(θ)/T)``). Keypoint fits ("angles") weigh it ``1 / T``; other "inputs" fits 1e-3.
+  ``exp(−E(θ)/T)``). Keypoint fits ("angles") weigh it ``1 / T``, their silhouettes (if any)
+  divided by σ like the keypoints by theirs; other "inputs" fits 1e-3.
 - silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel (`soft_silhouette` against the
   target mask at the stage's resolution): the mismatched area in pixels of a 64 x 64 image;
   coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 1.0), (64, 0.5), (H, 0.25)``
   for H = 128 masks (the stages below H that divide it, then H with sigma 0.25, or 0.5 below 128).
+  With keypoints the default is one stage, ``(H, KEYPOINT_START_SIGMA)``: the keypoint fit starts
+  it within a few pixels of the answer, where coarse stages gain nothing.
 - With keypoints too, the keypoint fit runs first (it places the root and size and estimates the
-  noise levels and the robust weights), then the stages refine the angles with everything held.
+  noise levels and the robust weights), then the stages refine the angles, and with
+  ``root="estimate"`` the root with them (a rotation and a translation from the keypoint fit's,
+  `pose_residuals.root_from_free`), the size, noise levels and weights held. A hand mask then
+  corrects the root that one view of a detector's landmarks leaves tilted (figures in
+  ``benchmarks/results/real_observations.md``).
   Solver: ``LevenbergMarquardt`` with the p x p normal equations, Jacobians in forward mode; the
   ``"inputs"`` posture solve goes through `complete_posture`'s Cholesky factorisation, so the
   forward-mode Jacobian works (a test keeps it so).
@@ -114,9 +121,26 @@ from .keypoint_solver import (
     solve_keypoints,
 )
 from .observations import Observations
-from .pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_residuals, prior_temperature, residual_terms, theta_from_free
+from .pose_residuals import (
+    N_ROOT_VARIABLES,
+    SILHOUETTE_NOISE,
+    PoseSetup,
+    pose_residuals,
+    prior_temperature,
+    residual_terms,
+    root_from_free,
+    theta_from_free,
+)
 from .robust import DEFAULT_SCALE, check_loss, loss_index
-from .silhouette_solver import SilhouetteStage, StageLevenbergMarquardt, stage_cameras, stage_hand, stage_max_pairs, stage_solver
+from .silhouette_solver import (
+    STAGE_FTOL,
+    SilhouetteStage,
+    StageLevenbergMarquardt,
+    stage_cameras,
+    stage_hand,
+    stage_max_pairs,
+    stage_solver,
+)
 from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, model_silhouettes, pool_masks
 from .solvers import default_solver
 
@@ -131,6 +155,18 @@ KEYPOINT_3D_THRESHOLD = 10.0  # [mm]
 OUTLIER_WEIGHT = 0.2  # a landmark whose robust weight falls below this is counted as rejected
 INLIER_WEIGHT = 0.5
 MIN_START_POINTS = {"2d": 4, "3d": 3}
+
+KEYPOINT_START_SIGMA = 0.5
+"""[px²] The blur of the one silhouette stage that follows a keypoint fit (``schedule="auto"``).
+Chosen on the calibration split of ``benchmarks/observation_pairs.py`` (MediaPipe's landmarks
+and a 128 px hand mask, 24 frames): the root 6.99 deg off on average against 8.10 with the
+silhouette-only schedule ``(32, 1.0), (64, 0.5), (128, 0.25)``, angles 6.47 against 6.66 deg."""
+
+KEYPOINT_START_FTOL = 1e-4
+"""That stage ends at an accepted step that gains less than this fraction of the loss
+(`StageLevenbergMarquardt`'s ``final_ftol``; a silhouette-only fit's last stage runs on, 0). On
+the same 24 frames, 19 fits then converge against 2 with 0 (the others run to ``max_steps``
+still gaining a little), the root error unchanged (6.99 deg)."""
 
 RELAXED_INPUT = 0.2
 """[N·m] The keypoint fits' default start: the completion of the known angles under this input
@@ -299,7 +335,7 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
         if unknown:
             raise ValueError(f"input_dofs: unknown DOF names {unknown}; expected names from DOF_NAMES")
         free = tuple(sorted({DOF_NAMES.index(n) for n in input_dofs}))
-    stages = tuple(_resolve_schedule(schedule, obs)) if needs_stages else ()
+    stages = tuple(_resolve_schedule(schedule, obs, keypoints)) if needs_stages else ()
     if prior_v is not None:
         stage_prior = prior_v
     elif keypoints and parametrisation == "angles":
@@ -317,11 +353,13 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
     )
 
 
-def _resolve_schedule(schedule, obs: Observations):
+def _resolve_schedule(schedule, obs: Observations, keypoints: bool):
     if obs.silhouettes is None:
         return [(None, 1.0)]
     big_h, big_w = obs.silhouettes.cameras.height, obs.silhouettes.cameras.width
-    if schedule is None or schedule == "auto":
+    if (schedule is None or schedule == "auto") and keypoints:
+        schedule = [(big_h, KEYPOINT_START_SIGMA)]  # the keypoint fit's start is already close
+    elif schedule is None or schedule == "auto":
         coarse = [(h, sg) for h, sg in ((32, 1.0), (64, 0.5)) if h < big_h and big_h % h == 0 and (big_w * h) % big_h == 0]
         coarse = [(h, sg) for h, sg in coarse if big_w % (big_w * h // big_h) == 0]
         schedule = coarse + [(big_h, 0.25 if big_h >= 128 else 0.5)]
@@ -489,12 +527,13 @@ def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, option
     return sol.value, sol.result, sol.stats["num_steps"], losses
 
 
-def _stage_data(hand, theta, obs, size, sigma, max_pairs, cams_s, calibrate, dtype) -> SilhouetteStage:
-    """A stage's `SilhouetteStage` on the masks' canvas (`cams_s`: `stage_cameras`)."""
+def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrate, dtype) -> SilhouetteStage:
+    """A stage's `SilhouetteStage` on the masks' canvas (`cams_s`: `stage_cameras`), its targets
+    calibrated at the stage's start (`theta`, `root`)."""
     sil = obs.silhouettes
     big_h, big_w = sil.cameras.height, sil.cameras.width
     if calibrate:
-        v = hand.posed_vertices(theta, obs.root)
+        v = hand.posed_vertices(theta, root)
         small = calibrated_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
     else:
         small = pool_masks(sil.masks, size)
@@ -509,15 +548,15 @@ def _stage_data(hand, theta, obs, size, sigma, max_pairs, cams_s, calibrate, dty
     )
 
 
-def _all_stages_pairs(hand, obs, plan, theta) -> int:
-    """The largest pair capacity that the stages need at `theta`: one capacity (one program)
-    for every stage unless the fit moves the hand into needing more."""
+def _all_stages_pairs(hand, obs, plan, theta, root) -> int:
+    """The largest pair capacity that the stages need at `theta`, `root`: one capacity (one
+    program) for every stage unless the fit moves the hand into needing more."""
     cams = obs.silhouettes.cameras
     canvas = (cams.height, cams.width)
     out = 0
     for size, sigma in plan.stages:
-        hand_s = stage_hand(hand, cams, size, obs.root, pad=True)
-        out = max(out, stage_max_pairs(hand_s.posed_vertices(theta, obs.root), hand_s.faces, stage_cameras(cams, size), canvas, sigma))
+        hand_s = stage_hand(hand, cams, size, root, pad=True)
+        out = max(out, stage_max_pairs(hand_s.posed_vertices(theta, root), hand_s.faces, stage_cameras(cams, size), canvas, sigma))
     return out
 
 
@@ -530,6 +569,18 @@ def _final_theta(y, hand, obs, setup):
 @cacheable_jit
 def _theta_jit(y, hand, obs, setup):
     return theta_from_free(y, hand, obs, setup)
+
+
+def _stage_root(y, obs, plan: _Plan):
+    """The root at the stages' free variables `y` (``obs.root`` unless the stages fit it)."""
+    if plan.root != "estimate":
+        return obs.root
+    return _root_jit(y, obs, PoseSetup(plan.parametrisation, plan.free, None, 0.0, None, free_root=True))
+
+
+@cacheable_jit
+def _root_jit(y, obs, setup):
+    return root_from_free(y, obs, setup)
 
 
 def _visible_fraction(hand: Hand, theta, root, cams: Camera):
@@ -549,9 +600,13 @@ def _inside_fraction(v, cams: Camera):
 
 
 def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData, scale) -> Observations:
-    """The observations with the keypoint fit's root held, its noise levels filled in and its
-    robust weights folded into the confidences (the stages then weigh landmarks as it did)."""
-    k2, k3 = obs.keypoints_2d, obs.keypoints_3d
+    """The observations with the keypoint fit's root as the stages' start, its noise levels
+    filled in and its robust weights folded into the confidences (the stages then weigh
+    landmarks as it did), and the silhouettes in units of their noise too (`SILHOUETTE_NOISE`):
+    with the prior at ``1 / T``, every term is then the posterior's."""
+    k2, k3, sil = obs.keypoints_2d, obs.keypoints_3d, obs.silhouettes
+    if sil is not None:
+        sil = eqx.tree_at(lambda s: s.weight, sil, sil.weight / SILHOUETTE_NOISE**2)
     if k2 is not None:
         noise = data.noise2[0] * kp.noise2[0]
         conf = k2.confidence * kp.robust2[0]
@@ -563,7 +618,7 @@ def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData,
         conv = k3.convention.replace(offsets=k3.convention.offsets * scale)
         k3 = eqx.tree_at(lambda o: (o.noise, o.confidence, o.convention), k3, (noise, conf, conv), is_leaf=lambda x: x is None)
     return Observations(
-        known_mask=obs.known_mask, known_values=obs.known_values, silhouettes=obs.silhouettes,
+        known_mask=obs.known_mask, known_values=obs.known_values, silhouettes=sil,
         keypoints_2d=k2, keypoints_3d=k3, root=kp.root[0],
     )
 
@@ -571,8 +626,12 @@ def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData,
 def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max_pairs, calibrate, throw, dtype):
     """The optimistix stages from free variables `y`. Returns (y, result, steps, stage_steps,
     converged, solver issues, losses)."""
-    if solver is None:  # silhouette stages stop when they settle (`StageLevenbergMarquardt`)
-        solver = default_solver(rtol, atol) if obs.silhouettes is None else stage_solver(rtol, atol)
+    if solver is None and obs.silhouettes is None:
+        solver = default_solver(rtol, atol)
+    elif solver is None:  # silhouette stages stop when they settle (`StageLevenbergMarquardt`)
+        solver = stage_solver(rtol, atol)
+        if plan.keypoints:
+            solver = StageLevenbergMarquardt(rtol, atol, STAGE_FTOL, KEYPOINT_START_FTOL)
     options = {} if options is None else dict(options)
     max_steps = plan.max_steps or 64
     total, stage_steps, converged, issues = 0, [], True, []
@@ -586,22 +645,24 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
         # device; commit the first start alike, or JAX compiles the stage solver twice (once
         # per argument placement) and the stages no longer share one program
         y = jax.device_put(y, next(iter(y.devices())))
+    free_root = plan.root == "estimate"
     for k, (size, sigma) in enumerate(plan.stages):
         stage_solver_k = solver.final_stage() if isinstance(solver, StageLevenbergMarquardt) and k == len(plan.stages) - 1 else solver
-        setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs)
+        setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs, free_root=free_root)
         targets, hand_s = None, hand
         if obs.silhouettes is not None:
             # every stage on one canvas, with padded meshes and traced data: one program for all
             # stages (silhouette_solver), the stage's own mesh, and the one-pass Jacobian
             cams = obs.silhouettes.cameras
             canvas, cams_s = (cams.height, cams.width), stage_cameras(cams, size)
-            hand_s = stage_hand(hand, cams, size, obs.root, pad=True)
-            theta_now = _final_theta(y, hand, obs, setup)
+            theta_now, root_now = _final_theta(y, hand, obs, setup), _stage_root(y, obs, plan)
+            hand_s = stage_hand(hand, cams, size, root_now, pad=True)
             if max_pairs is None:  # the largest capacity so far: later stages mostly reuse the program
-                need = stage_max_pairs(hand_s.posed_vertices(theta_now, obs.root), hand_s.faces, cams_s, canvas, sigma)
-                pairs = max(pairs or _all_stages_pairs(hand, obs, plan, theta_now), need)
-            setup = PoseSetup(plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, options.get("jac", "fwd") == "fwd")
-            targets = _stage_data(hand_s, theta_now, obs, size, sigma, pairs, cams_s, calibrate, dtype)
+                need = stage_max_pairs(hand_s.posed_vertices(theta_now, root_now), hand_s.faces, cams_s, canvas, sigma)
+                pairs = max(pairs or _all_stages_pairs(hand, obs, plan, theta_now, root_now), need)
+            one_pass = options.get("jac", "fwd") == "fwd"
+            setup = PoseSetup(plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, one_pass, free_root=free_root)
+            targets = _stage_data(hand_s, theta_now, root_now, obs, size, sigma, pairs, cams_s, calibrate, dtype)
         y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, stage_solver_k, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)
@@ -807,7 +868,8 @@ def fit_pose(
     - `hand`: the `Hand` (skeleton, dynamics, limits, surface).
     - `observations`: an `Observations` (known angles, silhouettes, 2-D / 3-D keypoints, root);
       keypoint arrays may carry leading frame axes (keypoints only then).
-    - `root`: ``"known"`` (``observations.root``, default identity) or ``"estimate"``.
+    - `root`: ``"known"`` (``observations.root``, default identity) or ``"estimate"`` (by the
+      keypoint fit, then refined with the posture in the optimistix stages, if any).
     - `shape`: ``"known"``, ``"scale"`` (one size factor) or ``"bones"`` (per-bone factors).
     - `parametrisation`: ``"angles"`` or ``"inputs"`` (direct inputs τ̂ on `input_dofs` through
       `complete_posture`; optimistix stages).
@@ -960,7 +1022,7 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     setup = _setup(plan)
     if obs.silhouettes is not None:
         out.issues += _silhouette_precheck(stage_hand, stage_obs, _final_theta(y, stage_hand, stage_obs, setup))
-    if plan.free:
+    if plan.free or setup.free_root:
         y, result, steps, out.stage_steps, ok, s_issues, out.losses, pairs = _solve_stages(
             stage_hand, stage_obs, plan, y, dtype=dtype, **solve
         )
@@ -973,10 +1035,12 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     out.theta = _final_theta(y, stage_hand, stage_obs, setup)
     if plan.parametrisation == "inputs":
         idx = jnp.asarray(plan.free, jnp.int32)
-        out.tau = jnp.zeros(N_DOF, dtype).at[idx].set(y) if plan.free else jnp.zeros(N_DOF, dtype)
+        out.tau = jnp.zeros(N_DOF, dtype).at[idx].set(y[: len(plan.free)]) if plan.free else jnp.zeros(N_DOF, dtype)
     out.n_steps = out.n_steps + steps
     out.converged = out.converged & ok & out.supported
-    out.root = stage_obs.root
+    out.root = _stage_root(y, stage_obs, plan)
+    if out.root is not None:
+        stage_obs = eqx.tree_at(lambda o: o.root, stage_obs, out.root)
     if obs.silhouettes is not None:
         out.iou, sil_issues = _silhouette_report(stage_hand, out.theta, stage_obs, out.issues, plan, pairs)
         out.issues += sil_issues
@@ -991,18 +1055,22 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
 
 def _setup(plan: _Plan) -> PoseSetup:
     size, sigma = plan.stages[-1] if plan.stages else (None, 1.0)
-    return PoseSetup(plan.parametrisation, plan.free, size, sigma, None)
+    return PoseSetup(plan.parametrisation, plan.free, size, sigma, None, free_root=plan.root == "estimate")
 
 
 def _stage_start(hand, plan: _Plan, start, dtype):
-    """The stages' free variables at `start` (angles (25,) [rad] or inputs (25,) [N·m])."""
+    """The stages' free variables at `start` (angles (25,) [rad] or inputs (25,) [N·m]; then
+    the root's `N_ROOT_VARIABLES`, zero: the keypoint fit's root)."""
     idx = np.asarray(plan.free, int)
+    root = np.zeros(N_ROOT_VARIABLES if plan.root == "estimate" else 0)
     if not plan.free:
-        return jnp.zeros(0, dtype)
+        return on_device(root, dtype)
     if plan.parametrisation == "angles":
         lower, upper = joint_bounds(hand, dtype)
-        return unbounded_angles(jnp.asarray(start, dtype), lower, upper)[idx]
-    return jnp.asarray(start, dtype)[idx]
+        posture = unbounded_angles(jnp.asarray(start, dtype), lower, upper)[idx]
+    else:
+        posture = jnp.asarray(start, dtype)[idx]
+    return jnp.concatenate([posture, on_device(root, dtype)]) if root.size else posture
 
 
 def _stage_keypoint_check(hand, theta, obs):

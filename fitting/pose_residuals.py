@@ -1,13 +1,16 @@
 """The residuals of `fit_pose`'s optimistix stages: silhouettes, 2-D and 3-D keypoints and the
 prior, as one vector.
 
-The free variables ``y`` are either the bounded angles of the unknown DOF (``"angles"``) or the
-direct inputs on chosen DOF (``"inputs"``, through `complete_posture`); `theta_from_free` maps
-them to a posture. Each term's scale is documented in `jaxhand.fitting.pose_fit`. Keypoint
-residuals are in units of each landmark's noise level (``√(weight · confidence) / σ`` times the
-error), the landmarks those of the observation's `KeypointConvention`; the root is
-``obs.root`` (held). The keypoint-only fit with an unknown root and size has its own solver
-(`jaxhand.fitting.keypoint_solver`).
+The free variables ``y`` are the bounded angles of the unknown DOF (``"angles"``) or the direct
+inputs on chosen DOF (``"inputs"``, through `complete_posture`), then, where the stage fits the
+root too (``PoseSetup.free_root``), six rigid variables: a rotation vector ω [rad] and a
+translation in units of `ROOT_STEP`, applied to ``obs.root`` as ``R = exp([ω]×) R₀``,
+``t = t₀ + ROOT_STEP · δ`` (the hand turns about its own root, and every stage linearises at
+ω = 0). `theta_from_free` and `root_from_free` map them to a posture and a root. Each term's
+scale is documented in `jaxhand.fitting.pose_fit`. Keypoint residuals are in units of each
+landmark's noise level (``√(weight · confidence) / σ`` times the error), the landmarks those of
+the observation's `KeypointConvention`. The keypoint-only fit with an unknown root and size has
+its own solver (`jaxhand.fitting.keypoint_solver`).
 """
 
 from __future__ import annotations
@@ -27,12 +30,13 @@ from jaxhand.skeleton import N_DOF
 
 from .bounded_angles import bounded_angles, joint_bounds
 from .observations import Observations
+from .rigid import rigid_matrix, so3_exp
 from .silhouette_solver import SilhouetteStage, silhouette_residual
 from .silhouette_targets import REFERENCE_SIZE, pool_masks
 
 __all__ = [
     "PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss", "DEFAULT_TEMPERATURE", "prior_temperature",
-    "SILHOUETTE_NOISE",
+    "SILHOUETTE_NOISE", "ROOT_STEP", "N_ROOT_VARIABLES", "root_from_free",
 ]
 
 DEFAULT_TEMPERATURE = 0.2
@@ -73,6 +77,16 @@ class PoseSetup(eqx.Module):
     max_pairs: int | None = eqx.field(static=True)
     # the silhouette's JVP: one pass for all parameters (`silhouette_solver`), or plain autodiff
     one_pass_jacobian: bool = eqx.field(static=True, default=False)
+    # the last `N_ROOT_VARIABLES` free variables move the root (module docstring)
+    free_root: bool = eqx.field(static=True, default=False)
+
+
+ROOT_STEP = 0.1
+"""[m] The root's translation per unit of its free variables: a tenth of a metre, about the
+hand's width, so that a unit step of the translation moves the hand as far as a unit rotation
+(1 rad) moves its fingertips, and Levenberg-Marquardt's damping treats both alike."""
+
+N_ROOT_VARIABLES = 6
 
 
 _MM = 1e-3
@@ -87,6 +101,7 @@ def theta_from_free(y: Float[ArrayLike, " p"], hand: Hand, obs: Observations, se
     """The posture [rad] at free variables `y` (see the module docstring)."""
     idx = jnp.asarray(setup.free, dtype=jnp.int32)
     dtype = y.dtype
+    y = y[: len(setup.free)]
     if setup.parametrisation == "angles":
         lower, upper = joint_bounds(hand, dtype)
         theta = obs.known_values.astype(dtype)
@@ -99,9 +114,19 @@ def theta_from_free(y: Float[ArrayLike, " p"], hand: Hand, obs: Observations, se
     return complete_posture(hand.dynamics, obs.known_mask, obs.known_values.astype(dtype), tau, limits=hand.limits)
 
 
+def root_from_free(y: Float[ArrayLike, " p"], obs: Observations, setup: PoseSetup) -> Float[Array, "4 4"] | None:
+    """The root (4, 4) at free variables `y`: ``obs.root`` moved by the last `N_ROOT_VARIABLES`
+    of `y` where ``setup.free_root`` (module docstring), else ``obs.root`` itself."""
+    if not setup.free_root:
+        return obs.root
+    r = y[len(setup.free) :]
+    base = jnp.eye(4, dtype=y.dtype) if obs.root is None else obs.root.astype(y.dtype)
+    return rigid_matrix(so3_exp(r[:3]) @ base[:3, :3], base[:3, 3] + ROOT_STEP * r[3:6])
+
+
 def _posed_vertices(y, model):
     hand, obs, setup = model
-    return hand.posed_vertices(theta_from_free(y, hand, obs, setup), obs.root)
+    return hand.posed_vertices(theta_from_free(y, hand, obs, setup), root_from_free(y, obs, setup))
 
 
 def _prior_residual(y, theta, hand, setup, prior):
@@ -117,7 +142,7 @@ def _prior_residual(y, theta, hand, setup, prior):
 def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, targets=None) -> dict[str, Array]:
     theta = theta_from_free(y, hand, obs, setup)
     out: dict[str, Array] = {}
-    root = obs.root
+    root = root_from_free(y, obs, setup)
     if obs.silhouettes is not None:
         s = obs.silhouettes
         h, w = setup.size  # pyright: ignore[reportGeneralTypeIssues]  (stages with silhouettes always carry a size)

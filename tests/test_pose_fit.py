@@ -142,14 +142,22 @@ def test_loss_gradient_matches_finite_differences(hand, truth, cams, renderer):
         keypoints_2d=Keypoints2DObs(project(small[0], kp)[0][None], small),
     )
     free = tuple(int(i) for i in np.flatnonzero(~np.asarray(known)))
-    for mode, y in (("angles", jnp.array([0.3, -0.2, 0.1])), ("inputs", jnp.array([0.4, 0.3, 0.2]))):
-        setup = PoseSetup(mode, free, (32, 32), 2.0, None)
+    # the root's six variables at a rotation of 0 (where the stages start) and away from it
+    moved_root = jnp.array([0.02, -0.01, 0.03, 0.001, -0.002, 0.0005])
+    cases = (
+        ("angles", False, jnp.array([0.3, -0.2, 0.1])),
+        ("inputs", False, jnp.array([0.4, 0.3, 0.2])),
+        ("angles", True, jnp.concatenate([jnp.array([0.3, -0.2, 0.1]), jnp.zeros(6)])),
+        ("inputs", True, jnp.concatenate([jnp.array([0.4, 0.3, 0.2]), moved_root])),
+    )
+    for mode, free_root, y in cases:
+        setup = PoseSetup(mode, free, (32, 32), 2.0, None, free_root=free_root)
         args = (hand, obs, setup, jnp.asarray(1e-2), None)
         f = cacheable_jit(lambda y: pose_loss(y, args))
         g = cacheable_jit(jax.grad(lambda y: pose_loss(y, args)))(y)  # compiled: eager grad dispatches op by op
         eps = 1e-6
-        fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(3)])
-        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6)
+        fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(y.size)])
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6, err_msg=f"{mode}, free_root={free_root}")
 
 
 def test_inputs_prior_is_the_posture_energy(hand, truth):

@@ -82,6 +82,56 @@ def test_bones_recover_joint_positions_within_a_millimetre(hand, truth):
     assert 1e3 * np.linalg.norm(_fitted_keypoints(known) - points, axis=-1).max() > 2.0  # one size cannot
 
 
+def test_a_hand_mask_corrects_the_root_that_noisy_landmarks_tilt(hand, cam, truth):
+    """`root="estimate"` with a silhouette too: the stages fit the root with the angles, and a
+    mask (128 px, cropped about the hand) pulls it back toward the truth that one view of noisy
+    landmarks (4% of their spread) leaves tilted."""
+    from jaxhand.render import Renderer
+
+    theta, root = truth[0][0], truth[1][0]
+    px = _pixels(hand, cam, theta, root)
+    spread = np.sqrt(np.mean(np.sum((px - px.mean(0)) ** 2, -1)))
+    noisy = px + np.random.default_rng(5).normal(size=px.shape) * 0.04 * spread
+    n = 128
+    lo, hi = noisy.min(0), noisy.max(0)
+    half = 0.8 * (hi - lo).max()
+    crop = cam.crop(*((lo + hi) / 2 - half), 2 * half, 2 * half, size=(n, n))  # a square about the landmarks
+    with Renderer(n, n) as r:
+        mask = np.asarray(r.silhouette(np.asarray(hand.posed_vertices(theta, root)), np.asarray(hand.faces), crop)).reshape(1, n, n)
+    kp = fitting.Keypoints2DObs(noisy, cam, convention="joints21")
+    alone = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp), root="estimate")
+    both = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(mask, crop)), root="estimate")
+    assert bool(both.converged) and both.consistent, both.issues
+    assert len(both.stage_steps) == 1  # after a keypoint fit, "auto" is one stage at the masks' size
+    r = np.asarray(both.root)
+    np.testing.assert_allclose(r[:3, :3].T @ r[:3, :3], np.eye(3), atol=1e-6)  # a rigid root
+    np.testing.assert_allclose(r[3], [0, 0, 0, 1])
+    before, after = _rot_deg(alone.root, root), _rot_deg(both.root, root)
+    assert after < 0.75 * before, (before, after)
+    assert np.linalg.norm(r[:3, 3] - root[:3, 3]) < np.linalg.norm(np.asarray(alone.root)[:3, 3] - root[:3, 3]) + 1e-3
+    # the reported keypoint error is that of the fitted root (not the keypoint fit's)
+    lm = keypoint_convention("joints21").landmarks(hand.kinematics(both.theta, both.root), hand.skeleton)
+    rms = np.sqrt(np.mean(np.sum((np.asarray(jh.project(cam, lm)[0]) - noisy) ** 2, -1)))
+    np.testing.assert_allclose(float(both.keypoint_rms_px), rms, rtol=1e-4)
+
+
+def test_direct_inputs_refit_the_root_with_them(hand, truth):
+    """``parametrisation="inputs"`` with ``root="estimate"``: the optimistix stage moves the root
+    with the inputs from the keypoint fit's start (3-D keypoints of a posture within the limits
+    that the inputs reach: the root comes back)."""
+    theta, root = truth[0][0], truth[1][0]
+    points = np.asarray(hand.kinematics(theta, root).keypoints)
+    obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(points, noise=np.full(25, 1e-3)))
+    fit = fitting.fit_pose(hand, obs, root="estimate", parametrisation="inputs", max_steps=40)
+    r = np.asarray(fit.root)
+    np.testing.assert_allclose(r[:3, :3].T @ r[:3, :3], np.eye(3), atol=1e-6)
+    assert _rot_deg(fit.root, root) < 2.0
+    kp = np.asarray(hand.kinematics(fit.theta, fit.root).keypoints)
+    rms = np.sqrt(np.mean(np.sum((kp - points) ** 2, -1)))
+    assert rms < 5e-3
+    np.testing.assert_allclose(float(fit.keypoint_rms_mm), 1e3 * rms, rtol=1e-4)  # at the stage's root
+
+
 def _fitted_keypoints(fit):
     """(B, 25, 3) keypoints of a batched fit (its skeleton's leaves are batched too)."""
     return np.asarray(jax.vmap(lambda s, t, r: jh.forward_kinematics(s, t, r).keypoints)(fit.skeleton, fit.theta, fit.root))
