@@ -25,8 +25,9 @@ Rows:
   the angles. The mask is the render's own (a square crop about the landmarks, 128 px,
   `Camera.crop`): the best a hand segmentation could give; beside it the same mask dilated and
   eroded by 2 px (about 2 mm at the hand), a segmentation's typical misplaced edge. Angle, root
-  rotation (mean, median, frames within 5 deg) and wrist errors against the landmark-only fit
-  of the same frames above. Target as above: root rotation <= 5 deg.
+  rotation (mean, median, frames within 5 deg, mean over the frames whose fit reports itself
+  consistent: `PoseFit.consistent`, e.g. no view below the IoU threshold) and wrist errors
+  against the landmark-only fit of the same frames above. Target as above: root rotation <= 5 deg.
 - **robust loss**: the exact projected joints with 3 of 21 landmarks per frame displaced by 30%
   of the palm length: the mean change of the fitted angles from the clean fit, for the plain
   (``"l2"``), Cauchy and Geman-McClure losses, with the noise level estimated and given.
@@ -270,7 +271,7 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
     }
     rows = []
     for name, ms in variants.items() if not QUICK else list(variants.items())[:1]:
-        theta, root, kps, ok = [], [], [], []
+        theta, root, kps, ok, accepted = [], [], [], [], []
         start = time.perf_counter()
         for k, j in enumerate(idx):
             px, score = data["landmarks"][j], data["score"][j]
@@ -283,12 +284,15 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
             root.append(np.asarray(fit.root))
             kps.append(np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints))
             ok.append(bool(fit.converged))
+            accepted.append(bool(fit.consistent))
         seconds = time.perf_counter() - start
         fits = MaskFits(np.array(theta), np.array(root), np.array(kps))
         e = errors(hand, fits, data["theta"][idx], data["root"][idx])
         rot = rotation_error_deg(fits.root, data["root"][idx])
+        accepted = np.array(accepted)
         rows.append({"row": f"fit from MediaPipe landmarks + {name}", "frames": len(idx), **e,
                      "root_rot_median_deg": float(np.median(rot)), "root_within_5_deg": int(np.sum(rot <= 5.0)),
+                     "consistent_frames": int(accepted.sum()), "root_rot_consistent_deg": float(np.mean(rot[accepted])),
                      "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)})
     return rows
 
@@ -542,7 +546,8 @@ def _mask_text(by) -> str:
     exact, others = rows[0], rows[1:]
     text = (f"With a hand mask too (the render's own, 128 px), the silhouette stages fit the root with the angles: root "
             f"{exact['root_rot_deg']:.2f} deg (median {exact['root_rot_median_deg']:.2f}, {exact['root_within_5_deg']} of "
-            f"{exact['frames']} frames within 5 deg), angles {exact['angle_deg']:.2f} deg")
+            f"{exact['frames']} frames within 5 deg; {exact['root_rot_consistent_deg']:.2f} deg over the "
+            f"{exact['consistent_frames']} frames the fit reports consistent), angles {exact['angle_deg']:.2f} deg")
     text += "".join(f"; {r['row'].split(' + ')[1]}: root {r['root_rot_deg']:.2f} deg, angles {r['angle_deg']:.2f}" for r in others)
     return text + ". "
 
