@@ -127,6 +127,39 @@ def _predictions(theta: np.ndarray) -> dict:
     }
 
 
+def completion_ceiling_rows(dyn) -> list[dict]:
+    """Per unknown flexion of the paper's case, in closed form from the prior's moments: the
+    RMS error [deg] of its conditional mean (`complete_posture`; on the prior's own samples no
+    predictor has a smaller one) against that of copying the middle finger's flexion,
+    ``sqrt(Var(θ_i − θ_M) + (μ_i − μ_M)²)``, and their correlation."""
+    cov, mu = np.asarray(prior.posture_covariance(dyn)), np.asarray(prior.prior_mean(dyn))
+    known, unknown = np.flatnonzero(KNOWN), np.flatnonzero(~KNOWN)
+    cond = cov[np.ix_(unknown, unknown)] - cov[np.ix_(unknown, known)] @ np.linalg.solve(cov[np.ix_(known, known)], cov[np.ix_(known, unknown)])
+    rows = []
+    for j, i in enumerate(unknown):
+        name = DOF_NAMES[i]
+        if name[1:] not in ("2x", "3x", "4x"):
+            continue
+        m = DOF_NAMES.index("M" + name[1:])
+        copy = np.sqrt(cov[i, i] + cov[m, m] - 2 * cov[i, m] + (mu[i] - mu[m]) ** 2)
+        rows.append({"DOF": name, "complete_posture (the optimum), deg RMS": round(float(np.degrees(np.sqrt(cond[j, j]))), 1),
+                     "copy the middle finger, deg RMS": round(float(np.degrees(copy)), 1),
+                     "correlation with the middle finger": round(float(cov[i, m] / np.sqrt(cov[i, i] * cov[m, m])), 2)})
+    return rows
+
+
+def _ceiling_text(rows) -> str:
+    corr, opt, copy = "correlation with the middle finger", "complete_posture (the optimum), deg RMS", "copy the middle finger, deg RMS"
+    strong = [r for r in rows if r[corr] >= 0.6]
+    weak = [r for r in rows if r[corr] < 0.6]
+    gain = lambda rs: f"{min(r[copy] / r[opt] - 1 for r in rs):.0%}-{max(r[copy] / r[opt] - 1 for r in rs):.0%}"
+    return (f"\nWhere the calibrated prior correlates a flexion with the middle finger's at {min(r[corr] for r in strong):.2f}-"
+            f"{max(r[corr] for r in strong):.2f} ({', '.join(r['DOF'] for r in strong)}; the published correlations of daily use), "
+            f"copying it errs only {gain(strong)} more than the optimum; on the others ({', '.join(r['DOF'] for r in weak)}) "
+            f"{gain(weak)} more. So on the prior's own samples no completion can beat copying the middle finger by much more "
+            "than the vertex errors above show: the margin is set by the published correlations, not by the solver.\n")
+
+
 def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
     theta = np.atleast_2d(theta)
     preds = _predictions(theta)
@@ -249,6 +282,7 @@ def main() -> None:
     for name, rec in postures.items():
         completion += completion_rows(f"IWER {name} hand (fit {rec['fit_mm']} mm)", np.radians(np.array(rec["theta"])), hand)
 
+    ceiling = completion_ceiling_rows(dyn)
     tracked_rows, tracked_info = tracked_completion_rows(hand)
     completion += tracked_rows
 
@@ -283,6 +317,10 @@ def main() -> None:
     weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])  # noqa: E501
     notes = (
         "## Completion (thumb and middle finger known)\n\n" + _md(completion)
+        + "\nHow large a margin the prior's own samples allow, in closed form: on postures drawn from the prior, "
+        "`complete_posture` is the conditional mean, and no predictor has a smaller expected squared error. Per unknown "
+        "flexion, its RMS error against that of copying the middle finger:\n\n" + _md(ceiling)
+        + _ceiling_text(ceiling)
         + f"\nThe Quest-tracked poses (`benchmarks/tracked_poses.py`): 55 poses of each hand of one person (rest, flat, "
         "pinch, grab, each finger crooked alone, thumb up, the ASL alphabet and numbers), read as our angles by fit_pose "
         f"(3-D joints, the person's measured skeleton, root fitted: {tracked_info['fit_mm']:.2f} mm mean, right {tracked_info['fit_mm_right']:.2f}, "
@@ -307,7 +345,8 @@ def main() -> None:
         "in instructed movement, since both are read from the same H^-1.\n"
     )
     write_results("prior", figure_rows, title="Posture prior: published figures, completion, fit from postures", notes=notes,
-                  extra={"completion": completion, "tracked_poses": tracked_info, "fit": fit_rows, "ml_sampling_error": spread_rows,
+                  extra={"completion": completion, "completion_ceiling": ceiling, "tracked_poses": tracked_info, "fit": fit_rows,
+                         "ml_sampling_error": spread_rows,
                          "iwer_postures_deg": postures})
     print(_md(figure_rows))
     print(notes)
