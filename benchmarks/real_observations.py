@@ -79,6 +79,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 ROOT = Path(__file__).resolve().parents[1]
@@ -286,7 +287,7 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
             ok.append(bool(fit.converged))
             accepted.append(bool(fit.consistent))
         seconds = time.perf_counter() - start
-        fits = MaskFits(np.array(theta), np.array(root), np.array(kps))
+        fits = SimpleNamespace(theta=np.array(theta), root=np.array(root), keypoints=np.array(kps))  # as `BatchFit`
         e = errors(hand, fits, data["theta"][idx], data["root"][idx])
         rot = rotation_error_deg(fits.root, data["root"][idx])
         accepted = np.array(accepted)
@@ -295,13 +296,6 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
                      "consistent_frames": int(accepted.sum()), "root_rot_consistent_deg": float(np.mean(rot[accepted])),
                      "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)})
     return rows
-
-
-class MaskFits:
-    """theta (B, 25), root (B, 4, 4), keypoints (B, 25, 3) of frames fitted one by one."""
-
-    def __init__(self, theta, root, keypoints):
-        self.theta, self.root, self.keypoints = theta, root, keypoints
 
 
 def speed(hand, cam, data, idx) -> list[dict]:

@@ -133,13 +133,13 @@ from .pose_residuals import (
 )
 from .robust import DEFAULT_SCALE, check_loss, loss_index
 from .silhouette_solver import (
+    FINAL_STAGE_FTOL,
     STAGE_FTOL,
     SilhouetteStage,
     StageLevenbergMarquardt,
     stage_cameras,
     stage_hand,
     stage_max_pairs,
-    stage_solver,
 )
 from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, model_silhouettes, pool_masks
 from .solvers import default_solver
@@ -629,9 +629,7 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     if solver is None and obs.silhouettes is None:
         solver = default_solver(rtol, atol)
     elif solver is None:  # silhouette stages stop when they settle (`StageLevenbergMarquardt`)
-        solver = stage_solver(rtol, atol)
-        if plan.keypoints:
-            solver = StageLevenbergMarquardt(rtol, atol, STAGE_FTOL, KEYPOINT_START_FTOL)
+        solver = StageLevenbergMarquardt(rtol, atol, STAGE_FTOL, KEYPOINT_START_FTOL if plan.keypoints else FINAL_STAGE_FTOL)
     options = {} if options is None else dict(options)
     max_steps = plan.max_steps or 64
     total, stage_steps, converged, issues = 0, [], True, []

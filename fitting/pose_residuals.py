@@ -6,8 +6,9 @@ inputs on chosen DOF (``"inputs"``, through `complete_posture`), then, where the
 root too (``PoseSetup.free_root``), six rigid variables: a rotation vector ω [rad] and a
 translation in units of `ROOT_STEP`, applied to ``obs.root`` as ``R = exp([ω]×) R₀``,
 ``t = t₀ + ROOT_STEP · δ`` (the hand turns about its own root; the stages start at ω = 0, δ = 0,
-the keypoint fit's root, and carry ω from stage to stage: its corrections stay far below π). `theta_from_free` and `root_from_free` map them to a posture and a root. Each term's
-scale is documented in `jaxhand.fitting.pose_fit`. Keypoint residuals are in units of each
+the keypoint fit's root, and carry ω from stage to stage: its corrections stay far below π).
+`theta_from_free` and `root_from_free` map them to a posture and a root. Each term's scale is
+documented in `jaxhand.fitting.pose_fit`. Keypoint residuals are in units of each
 landmark's noise level (``√(weight · confidence) / σ`` times the error), the landmarks those of
 the observation's `KeypointConvention`. The keypoint-only fit with an unknown root and size has
 its own solver (`jaxhand.fitting.keypoint_solver`).
