@@ -42,6 +42,7 @@ __all__ = [
     "opengl_projection",
     "default_views",
     "stack_views",
+    "crop_image",
 ]
 
 
@@ -189,6 +190,55 @@ class Camera(eqx.Module):
             c0.near,
             c0.far,
         )
+
+
+def crop_image(
+    image: ArrayLike, x0: float, y0: float, width: float, height: float, *, size: tuple[int, int] | None = None, fill: float = 0.0
+) -> np.ndarray:
+    """The region ``x0 <= u < x0 + width``, ``y0 <= v < y0 + height`` [px] of `image`, resampled
+    to `size` (height, width): the image of `Camera.crop` with the same arguments, pixel for pixel.
+
+    Each output pixel is the mean of bilinear samples on a regular grid inside it, as many per
+    axis as input pixels it spans (at least one), so a reduction averages areas (a mask's result
+    is its coverage; threshold it at 0.5) and an enlargement interpolates. The region may reach
+    past the image's edges: samples there read `fill`.
+
+    **Arguments:** `image` (H, W) or (H, W, channels), any real dtype; the region [px]; `size`
+    (default: the region's own, rounded); `fill` the value outside the image.
+
+    **Returns:** float64 array (h, w) or (h, w, channels).
+
+    **Raises:** `ValueError` naming the argument for an image that is not 2-D or 3-D or not
+    finite, a region or size that is not positive and finite.
+    """
+    from scipy.ndimage import map_coordinates
+
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or min(img.shape[:2], default=0) < 1:
+        raise ValueError(f"image: expected an array (H, W) or (H, W, channels), got shape {img.shape}")
+    img = img.astype(np.float64)
+    if not np.all(np.isfinite(img)):
+        raise ValueError("image: expected finite values")
+    region = (x0, y0, width, height)
+    if not all(isinstance(x, (int, float, np.integer, np.floating)) and math.isfinite(x) for x in region):
+        raise ValueError(f"crop_image: expected finite numbers x0, y0, width, height [px], got {region!r}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"crop_image: width and height must be positive, got {width!r}, {height!r}")
+    out_h, out_w = (max(1, round(height)), max(1, round(width))) if size is None else size
+    if not all(isinstance(n, (int, np.integer)) and n >= 1 for n in (out_h, out_w)):
+        raise ValueError(f"size: expected two positive integers (height, width), got {size!r}")
+    step_u, step_v = width / out_w, height / out_h  # input pixels per output pixel
+    ku, kv = max(1, math.ceil(step_u - 1e-9)), max(1, math.ceil(step_v - 1e-9))
+    # sample centres [px]: output pixel j covers [x0 + j step, x0 + (j + 1) step); the array
+    # coordinate of pixel coordinate u is u - 0.5 (pixel centres at j + 0.5)
+    u = x0 + (np.arange(out_w)[:, None] + (np.arange(ku) + 0.5) / ku) * step_u - 0.5
+    v = y0 + (np.arange(out_h)[:, None] + (np.arange(kv) + 0.5) / kv) * step_v - 0.5
+    rows = np.broadcast_to(v.reshape(out_h, kv, 1, 1), (out_h, kv, out_w, ku))
+    cols = np.broadcast_to(u.reshape(1, 1, out_w, ku), (out_h, kv, out_w, ku))
+    channels = img.reshape(img.shape[:2] + (-1,))
+    out = np.stack([map_coordinates(channels[..., c], [rows, cols], order=1, mode="constant", cval=fill).mean(axis=(1, 3))
+                    for c in range(channels.shape[-1])], axis=-1)
+    return out[..., 0] if img.ndim == 2 else out
 
 
 def stack_views(cameras, name: str = "cameras") -> tuple[Camera, bool]:

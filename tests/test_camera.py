@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from jaxhand.camera import Camera, camera_from_world, default_views, look_at, opengl_projection, orbit, project
+from jaxhand.camera import Camera, camera_from_world, crop_image, default_views, look_at, opengl_projection, orbit, project
 
 
 def _camera(dtype=jnp.float64):
@@ -44,6 +44,35 @@ def test_crop_projects_into_the_region():
     for bad in ((0.0, 0.0, 0.0, 10.0), (0.0, 0.0, 10.0, -1.0), (float("nan"), 0.0, 10.0, 10.0)):
         with pytest.raises(ValueError, match="crop"):
             cam.crop(*bad)
+
+
+def test_crop_image_samples_the_crop_cameras_pixels():
+    """`crop_image` is `Camera.crop` for pixels: a linear ramp in (u, v) reads, at each output
+    pixel, the ramp at the pixel-coordinate centre that the cropped camera gives it (bilinear
+    samples and their means are exact on a linear function), enlarged or reduced."""
+    h, w = 60, 80
+    v, u = np.mgrid[0:h, 0:w] + 0.5  # pixel centres
+    ramp = np.stack([3.0 * u - 2.0 * v, u + v], axis=-1)
+    for region, size in (((10.0, 5.0, 40.0, 30.0), (120, 80)), ((12.5, 7.25, 42.0, 36.0), (9, 7)), ((20.0, 10.0, 30.0, 20.0), None)):
+        out = crop_image(ramp, *region, size=size)
+        oh, ow = size or (20, 30)
+        assert out.shape == (oh, ow, 2)
+        x0, y0, rw, rh = region
+        jj, ii = np.meshgrid(np.arange(ow) + 0.5, np.arange(oh) + 0.5)
+        uu, vv = x0 + jj * rw / ow, y0 + ii * rh / oh  # centre of each output pixel, in the input's pixels
+        np.testing.assert_allclose(out, np.stack([3.0 * uu - 2.0 * vv, uu + vv], -1), atol=1e-9)
+    # a reduction averages the area: a 4 x 4 block of a checkerboard is half covered
+    board = (np.add.outer(np.arange(h), np.arange(w)) % 2).astype(bool)
+    np.testing.assert_allclose(crop_image(board, 0.0, 0.0, 80.0, 60.0, size=(15, 20)), 0.5)
+    # past the edges: fill
+    assert np.all(crop_image(np.ones((h, w)), -40.0, 0.0, 20.0, 10.0, fill=0.25) == 0.25)
+    for args, match in ((((h, w, 2, 1),), "image"), ((np.full((4, 4), np.nan),), "image"), (((h, w), 0.0, 0.0, 0.0, 5.0), "crop_image"),
+                        (((h, w), 0.0, float("inf"), 5.0, 5.0), "crop_image")):
+        image = np.zeros(args[0]) if isinstance(args[0], tuple) else args[0]
+        with pytest.raises(ValueError, match=match):
+            crop_image(image, *(args[1:] or (0.0, 0.0, 5.0, 5.0)))
+    with pytest.raises(ValueError, match="size"):
+        crop_image(np.zeros((h, w)), 0.0, 0.0, 5.0, 5.0, size=(0, 3))
 
 
 def test_look_at_orientation():

@@ -111,6 +111,23 @@ def test_a_cropped_camera_renders_the_region(renderer, mesh, cams):
     assert region.sum() > 100 and np.mean(part != region) < 1e-3
 
 
+def test_a_cropped_image_is_the_cropped_cameras_render(renderer, mesh, cams):
+    """A full view's mask cut out and reduced by `crop_image` matches the cropped camera's own
+    render at that size (both sample the same region; the reduction's coverage thresholded)."""
+    from jaxhand.camera import crop_image
+
+    full = renderer.silhouette(mesh.vertices, mesh.faces, cams[0])
+    ys, xs = np.nonzero(full)
+    x0, y0 = float(xs.min()) - 3.3, float(ys.min()) - 2.6
+    side = float(max(xs.max() - xs.min(), ys.max() - ys.min())) + 7.0
+    crop = cams[0].crop(x0, y0, side, side, size=(32, 32))
+    with Renderer(32, 32) as r:
+        direct = r.silhouette(mesh.vertices, mesh.faces, crop)
+    cut = crop_image(full, x0, y0, side, side, size=(32, 32)) >= 0.5
+    iou = (cut & direct).sum() / (cut | direct).sum()
+    assert direct.sum() > 50 and iou > 0.93, iou
+
+
 def test_fast_paths_equal_render(renderer, mesh, cams):
     res = renderer.render(mesh.vertices, mesh.faces, cams)
     np.testing.assert_array_equal(renderer.silhouette(mesh.vertices, mesh.faces, cams), res.mask)
