@@ -245,28 +245,49 @@ def main() -> None:
 
 MASK_PX = 128
 MASK_MARGIN = 2  # px of the mask dilated / eroded in the degraded rows
+SEGMENT_PX = 256  # the selfie segmentation model's input size
+
+
+def segmentation_masks(images, boxes) -> list[np.ndarray]:
+    """A segmentation model's masks of the hand: MediaPipe's selfie segmentation (Apache-2.0, in
+    the `detect` extra's wheel) on each image's crop, drawn at its 256 px input and reduced to
+    `MASK_PX`. It segments people; on these renders (a hand on a white background) the hand."""
+    from mediapipe.python.solutions.selfie_segmentation import SelfieSegmentation
+
+    from jaxhand.camera import crop_image
+
+    out = []
+    with SelfieSegmentation(model_selection=0) as seg:
+        for image, box in zip(images, boxes):
+            crop = np.clip(np.rint(crop_image(image, *box, size=(SEGMENT_PX, SEGMENT_PX), fill=255.0)), 0, 255).astype(np.uint8)
+            prob = seg.process(crop).segmentation_mask
+            out.append(crop_image(prob, 0.0, 0.0, SEGMENT_PX, SEGMENT_PX, size=(MASK_PX, MASK_PX)) >= 0.5)
+    return out
 
 
 def with_mask(hand, cam, data, idx) -> list[dict]:
-    """Per frame: MediaPipe's landmarks and the rendered hand mask (exact, dilated, eroded),
-    fitted with the root estimated in the silhouette stages too."""
+    """Per frame: MediaPipe's landmarks and a hand mask (the render's own, dilated, eroded, and a
+    segmentation model's), fitted with the root estimated in the silhouette stages too."""
     from scipy.ndimage import binary_dilation, binary_erosion
 
     from jaxhand.render import Renderer
 
-    masks, crops = [], []
+    masks, crops, boxes = [], [], []
     with Renderer(MASK_PX, MASK_PX) as r:
         for j in idx:
             px = data["landmarks"][j]
             lo, hi = np.nanmin(px, 0), np.nanmax(px, 0)
             half = 0.8 * float(np.max(hi - lo))
-            crop = cam.crop(*((lo + hi) / 2 - half), 2 * half, 2 * half, size=(MASK_PX, MASK_PX))
+            box = (*((lo + hi) / 2 - half), 2 * half, 2 * half)
+            crop = cam.crop(*box, size=(MASK_PX, MASK_PX))
             v = hand.posed_vertices(jnp.asarray(data["theta"][j]), jnp.asarray(data["root"][j]))
             masks.append(np.asarray(r.silhouette(np.asarray(v), np.asarray(hand.faces), crop)))
             crops.append(crop)
+            boxes.append(tuple(float(b) for b in box))
     disk = np.hypot(*np.mgrid[-MASK_MARGIN : MASK_MARGIN + 1, -MASK_MARGIN : MASK_MARGIN + 1]) <= MASK_MARGIN + 0.01
     variants = {
         "exact mask": masks,
+        "MediaPipe's selfie segmentation": segmentation_masks(pairs.render_images(data, idx), boxes),
         f"mask dilated {MASK_MARGIN} px": [binary_dilation(m, disk) for m in masks],
         f"mask eroded {MASK_MARGIN} px": [binary_erosion(m, disk) for m in masks],
     }
@@ -291,7 +312,8 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
         e = errors(hand, fits, data["theta"][idx], data["root"][idx])
         rot = rotation_error_deg(fits.root, data["root"][idx])
         accepted = np.array(accepted)
-        rows.append({"row": f"fit from MediaPipe landmarks + {name}", "frames": len(idx), **e,
+        iou = [float((m & t).sum() / max((m | t).sum(), 1)) for m, t in zip(ms, masks)]
+        rows.append({"row": f"fit from MediaPipe landmarks + {name}", "frames": len(idx), **e, "mask_iou": float(np.mean(iou)),
                      "root_rot_median_deg": float(np.median(rot)), "root_within_5_deg": int(np.sum(rot <= 5.0)),
                      "consistent_frames": int(accepted.sum()), "root_rot_consistent_deg": float(np.mean(rot[accepted])),
                      "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)})
@@ -542,7 +564,9 @@ def _mask_text(by) -> str:
             f"{exact['root_rot_deg']:.2f} deg (median {exact['root_rot_median_deg']:.2f}, {exact['root_within_5_deg']} of "
             f"{exact['frames']} frames within 5 deg; {exact['root_rot_consistent_deg']:.2f} deg over the "
             f"{exact['consistent_frames']} frames the fit reports consistent), angles {exact['angle_deg']:.2f} deg")
-    text += "".join(f"; {r['row'].split(' + ')[1]}: root {r['root_rot_deg']:.2f} deg, angles {r['angle_deg']:.2f}" for r in others)
+    text += "".join(f"; {r['row'].split(' + ')[1]} (IoU {r.get('mask_iou', float('nan')):.3f} with the render's): root "
+                    f"{r['root_rot_deg']:.2f} deg ({r.get('root_rot_consistent_deg', float('nan')):.2f} over consistent frames), "
+                    f"angles {r['angle_deg']:.2f}" for r in others)
     return text + ". "
 
 
