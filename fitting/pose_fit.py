@@ -61,7 +61,8 @@ solver).
   pixels of a 64 x 64 image, each with noise `SILHOUETTE_NOISE` (σ), so the prior's default
   weight is ``σ² / T`` (the objective times σ² is the negative log posterior under
   ``exp(−E(θ)/T)``). Keypoint fits ("angles") weigh it ``1 / T``, their silhouettes (if any)
-  divided by σ like the keypoints by theirs; other "inputs" fits 1e-3.
+  divided by σ like the keypoints by theirs, and weighed up by `KEYPOINT_SILHOUETTE_GAIN`
+  (a detector's landmark errors are not independent); other "inputs" fits 1e-3.
 - silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel (`soft_silhouette` against the
   target mask at the stage's resolution): the mismatched area in pixels of a 64 x 64 image;
   coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 1.0), (64, 0.5), (H, 0.25)``
@@ -159,14 +160,34 @@ MIN_START_POINTS = {"2d": 4, "3d": 3}
 KEYPOINT_START_SIGMA = 0.5
 """[px²] The blur of the one silhouette stage that follows a keypoint fit (``schedule="auto"``).
 Chosen on the calibration split of ``benchmarks/observation_pairs.py`` (MediaPipe's landmarks
-and a 128 px hand mask, 24 frames): the root 6.99 deg off on average against 8.10 with the
-silhouette-only schedule ``(32, 1.0), (64, 0.5), (128, 0.25)``, angles 6.47 against 6.66 deg."""
+and a 128 px hand mask, 24 frames; before `KEYPOINT_SILHOUETTE_GAIN`): the root 6.99 deg off
+on average against 8.10 with the silhouette-only schedule ``(32, 1.0), (64, 0.5), (128, 0.25)``, angles 6.47 against 6.66 deg."""
 
 KEYPOINT_START_FTOL = 1e-4
 """That stage ends at an accepted step that gains less than this fraction of the loss
 (`StageLevenbergMarquardt`'s ``final_ftol``; a silhouette-only fit's last stage runs on, 0). On
 the same 24 frames, 19 fits then converge against 2 with 0 (the others run to ``max_steps``
 still gaining a little), the root error unchanged (6.99 deg)."""
+
+KEYPOINT_SILHOUETTE_GAIN = 16.0
+"""With keypoints too, the silhouettes weigh this many times their posterior share
+(``weight / SILHOUETTE_NOISE²``). The posterior counts a detector's 21 landmark errors as
+independent; they are not (MediaPipe's err together: one tilt, one offset for the whole hand),
+so it trusts them more than they deserve against the hand's outline. Chosen on the calibration
+split of ``benchmarks/observation_pairs.py`` (MediaPipe's landmarks, 24 frames) with the masks
+of a segmentation model (MediaPipe's selfie segmentation, 128 px): root rotation 7.13 deg off
+at gain 1, 5.79 at 4, 4.89 at 16, 5.00 at 32, angles 6.85, 6.55, 6.57, 7.20 deg (at 64 px:
+8.13 deg at 1, 6.39 at 16). A mask whose edge is off everywhere (dilated 2 px, IoU 0.89) loses
+a little: 10.66 against 10.10 deg; lower `SilhouetteObs.weight` for masks that poor."""
+
+STAGE_MAX_STEPS = 64
+"""Levenberg-Marquardt steps per silhouette stage (default)."""
+
+KEYPOINT_STAGE_MAX_STEPS = 128
+"""The same for the one stage that follows a keypoint fit: its silhouettes weigh more
+(`KEYPOINT_SILHOUETTE_GAIN`), the problem is stiffer and Levenberg-Marquardt slower. On the
+calibration frames above, 64 steps leave 8 of 24 fits short of `KEYPOINT_START_FTOL` (root
+4.89 deg), 128 steps 1 of 24 (root 4.47 deg, angles 6.51; 3.2 s a frame against 1.9)."""
 
 RELAXED_INPUT = 0.2
 """[N·m] The keypoint fits' default start: the completion of the known angles under this input
@@ -602,11 +623,12 @@ def _inside_fraction(v, cams: Camera):
 def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData, scale) -> Observations:
     """The observations with the keypoint fit's root as the stages' start, its noise levels
     filled in and its robust weights folded into the confidences (the stages then weigh
-    landmarks as it did), and the silhouettes in units of their noise too (`SILHOUETTE_NOISE`):
-    with the prior at ``1 / T``, every term is then the posterior's."""
+    landmarks as it did), and the silhouettes in units of their noise too (`SILHOUETTE_NOISE`,
+    times `KEYPOINT_SILHOUETTE_GAIN`): with the prior at ``1 / T``, every term is then the
+    posterior's."""
     k2, k3, sil = obs.keypoints_2d, obs.keypoints_3d, obs.silhouettes
     if sil is not None:
-        sil = eqx.tree_at(lambda s: s.weight, sil, sil.weight / SILHOUETTE_NOISE**2)
+        sil = eqx.tree_at(lambda s: s.weight, sil, sil.weight * KEYPOINT_SILHOUETTE_GAIN / SILHOUETTE_NOISE**2)
     if k2 is not None:
         noise = data.noise2[0] * kp.noise2[0]
         conf = k2.confidence * kp.robust2[0]
@@ -631,7 +653,7 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
     elif solver is None:  # silhouette stages stop when they settle (`StageLevenbergMarquardt`)
         solver = StageLevenbergMarquardt(rtol, atol, STAGE_FTOL, KEYPOINT_START_FTOL if plan.keypoints else FINAL_STAGE_FTOL)
     options = {} if options is None else dict(options)
-    max_steps = plan.max_steps or 64
+    max_steps = plan.max_steps or (KEYPOINT_STAGE_MAX_STEPS if plan.keypoints else STAGE_MAX_STEPS)
     total, stage_steps, converged, issues = 0, [], True, []
     result, losses = optx.RESULTS.successful, {}
     prior = jnp.asarray(plan.prior, dtype)
@@ -895,7 +917,8 @@ def fit_pose(
       with silhouettes `jaxhand.fitting.silhouette_solver.StageLevenbergMarquardt`, whose coarse
       stages end once a step gains less than `STAGE_FTOL` of the loss).
     - `schedule`: ``"auto"`` or ``(height_px, sigma_px²)`` silhouette stages.
-    - `max_steps`: solver steps per stage (default 64) or per keypoint round (default
+    - `max_steps`: solver steps per stage (default `STAGE_MAX_STEPS`, or
+      `KEYPOINT_STAGE_MAX_STEPS` after a keypoint fit) or per keypoint round (default
       `KEYPOINT_MAX_STEPS`); `rtol`, `atol`: the stages' default solver's tolerances.
     - `options`: passed to `optimistix.least_squares` (e.g. ``{"jac": "bwd"}``).
     - `max_pairs`: passed to `soft_silhouette`.
