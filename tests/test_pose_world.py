@@ -107,7 +107,7 @@ def test_a_hand_mask_corrects_the_root_that_noisy_landmarks_tilt(hand, cam, trut
     np.testing.assert_allclose(r[:3, :3].T @ r[:3, :3], np.eye(3), atol=1e-6)  # a rigid root
     np.testing.assert_allclose(r[3], [0, 0, 0, 1])
     before, after = _rot_deg(alone.root, root), _rot_deg(both.root, root)
-    assert after < 0.75 * before, (before, after)
+    assert after < 0.4 * before, (before, after)  # 5.9 -> 1.5 deg (2.9 before the silhouettes' gain)
     assert np.linalg.norm(r[:3, 3] - root[:3, 3]) < np.linalg.norm(np.asarray(alone.root)[:3, 3] - root[:3, 3]) + 1e-3
     # the reported keypoint error is that of the fitted root (not the keypoint fit's)
     lm = keypoint_convention("joints21").landmarks(hand.kinematics(both.theta, both.root), hand.skeleton)
