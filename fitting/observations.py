@@ -80,8 +80,9 @@ class SilhouetteObs(eqx.Module):
     - `masks`: (C, H, W) float in [0, 1] (bool accepted), row 0 at the top, C = 1 to 4 views.
     - `cameras`: a Camera batched over the C views (H x W images; a list is stacked).
     - `weight`: () weight of the term (finite, >= 0), relative to the default that `fit_pose`
-      gives it (with keypoints, `jaxhand.fitting.pose_fit.KEYPOINT_SILHOUETTE_GAIN` times its
-      posterior share; lower it for a mask whose edge is off everywhere).
+      gives it (with keypoints whose noise level is not given,
+      `jaxhand.fitting.pose_fit.KEYPOINT_SILHOUETTE_GAIN` times its posterior share; lower it
+      for a mask whose edge is off everywhere).
     """
 
     masks: Float[Array, "C H W"]

@@ -62,7 +62,8 @@ solver).
   weight is ``σ² / T`` (the objective times σ² is the negative log posterior under
   ``exp(−E(θ)/T)``). Keypoint fits ("angles") weigh it ``1 / T``, their silhouettes (if any)
   divided by σ like the keypoints by theirs, and weighed up by `KEYPOINT_SILHOUETTE_GAIN`
-  (a detector's landmark errors are not independent); other "inputs" fits 1e-3.
+  unless the landmarks' noise level is given (a detector's landmark errors are not
+  independent); other "inputs" fits 1e-3.
 - silhouettes: ``√weight · (S − T) · 64 / √(h w)`` per pixel (`soft_silhouette` against the
   target mask at the stage's resolution): the mismatched area in pixels of a 64 x 64 image;
   coarse-to-fine `schedule` ``(height_px, sigma_px²)``, default ``(32, 1.0), (64, 0.5), (H, 0.25)``
@@ -178,7 +179,11 @@ split of ``benchmarks/observation_pairs.py`` (MediaPipe's landmarks, 24 frames) 
 of a segmentation model (MediaPipe's selfie segmentation, 128 px): root rotation 7.13 deg off
 at gain 1, 5.79 at 4, 4.89 at 16, 5.00 at 32, angles 6.85, 6.55, 6.57, 7.20 deg (at 64 px:
 8.13 deg at 1, 6.39 at 16). A mask whose edge is off everywhere (dilated 2 px, IoU 0.89) loses
-a little: 10.66 against 10.10 deg; lower `SilhouetteObs.weight` for masks that poor."""
+a little: 10.66 against 10.10 deg; lower `SilhouetteObs.weight` for masks that poor.
+
+Where the user gives the landmarks' noise level (`Keypoints2DObs(noise=)`), the posterior stands
+as stated (gain 1): exact landmarks at 0.5 px with an exact 128 px mask fit to 0.30 deg so,
+1.10 deg at gain 16, which the silhouette's own resolution then limits."""
 
 STAGE_MAX_STEPS = 64
 """Levenberg-Marquardt steps per silhouette stage (default)."""
@@ -623,12 +628,14 @@ def _inside_fraction(v, cams: Camera):
 def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData, scale) -> Observations:
     """The observations with the keypoint fit's root as the stages' start, its noise levels
     filled in and its robust weights folded into the confidences (the stages then weigh
-    landmarks as it did), and the silhouettes in units of their noise too (`SILHOUETTE_NOISE`,
-    times `KEYPOINT_SILHOUETTE_GAIN`): with the prior at ``1 / T``, every term is then the
-    posterior's."""
+    landmarks as it did), and the silhouettes in units of their noise too (`SILHOUETTE_NOISE`;
+    times `KEYPOINT_SILHOUETTE_GAIN` unless the landmarks' noise level was given): with the
+    prior at ``1 / T``, every term is then the posterior's."""
     k2, k3, sil = obs.keypoints_2d, obs.keypoints_3d, obs.silhouettes
     if sil is not None:
-        sil = eqx.tree_at(lambda s: s.weight, sil, sil.weight * KEYPOINT_SILHOUETTE_GAIN / SILHOUETTE_NOISE**2)
+        given = any(k is not None and k.noise is not None for k in (k2, k3))  # the user's noise level stands as given
+        gain = 1.0 if given else KEYPOINT_SILHOUETTE_GAIN
+        sil = eqx.tree_at(lambda s: s.weight, sil, sil.weight * gain / SILHOUETTE_NOISE**2)
     if k2 is not None:
         noise = data.noise2[0] * kp.noise2[0]
         conf = k2.confidence * kp.robust2[0]
