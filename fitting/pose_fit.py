@@ -102,7 +102,7 @@ import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxhand.camera import Camera, project
-from jaxhand.compilation_cache import cacheable_jit, on_device
+from jaxhand.compilation_cache import cacheable_jit, committed, on_device
 from jaxhand.equilibrium import complete_posture
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rest_transforms, rigid_inverse
@@ -559,7 +559,7 @@ def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrat
     sil = obs.silhouettes
     big_h, big_w = sil.cameras.height, sil.cameras.width
     if calibrate:
-        v = hand.posed_vertices(theta, root)
+        v = hand.posed_vertices(*committed(theta, root))
         small = calibrated_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
     else:
         small = pool_masks(sil.masks, size)
@@ -582,7 +582,7 @@ def _all_stages_pairs(hand, obs, plan, theta, root) -> int:
     out = 0
     for size, sigma in plan.stages:
         hand_s = stage_hand(hand, cams, size, root, pad=True)
-        out = max(out, stage_max_pairs(hand_s.posed_vertices(theta, root), hand_s.faces, stage_cameras(cams, size), canvas, sigma))
+        out = max(out, stage_max_pairs(hand_s.posed_vertices(*committed(theta, root)), hand_s.faces, stage_cameras(cams, size), canvas, sigma))
     return out
 
 
@@ -611,7 +611,7 @@ def _root_jit(y, obs, setup):
 
 def _visible_fraction(hand: Hand, theta, root, cams: Camera):
     """Per view: the fraction of posed vertices that project inside the image, in front."""
-    return np.asarray(_inside_fraction(hand.posed_vertices(theta, root), cams))
+    return np.asarray(_inside_fraction(hand.posed_vertices(*committed(theta, root)), cams))
 
 
 @cacheable_jit
@@ -685,7 +685,7 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
             theta_now, root_now = _final_theta(y, hand, obs, setup), _stage_root(y, obs, plan)
             hand_s = stage_hand(hand, cams, size, root_now, pad=True)
             if max_pairs is None:  # the largest capacity so far: later stages mostly reuse the program
-                need = stage_max_pairs(hand_s.posed_vertices(theta_now, root_now), hand_s.faces, cams_s, canvas, sigma)
+                need = stage_max_pairs(hand_s.posed_vertices(*committed(theta_now, root_now)), hand_s.faces, cams_s, canvas, sigma)
                 pairs = max(pairs or _all_stages_pairs(hand, obs, plan, theta_now, root_now), need)
             one_pass = options.get("jac", "fwd") == "fwd"
             setup = PoseSetup(plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, one_pass, free_root=free_root)
@@ -791,7 +791,7 @@ def _iou(hand, theta, obs, sigma, pairs):
     nothing more to compile."""
     sil = obs.silhouettes
     size = (sil.cameras.height, sil.cameras.width)
-    v = hand.posed_vertices(theta, obs.root)
+    v = hand.posed_vertices(*committed(theta, obs.root))
     if pairs is None:
         return _iou_jit(v, hand.faces, sil.cameras, sil.masks, size)
     cams = stage_cameras(sil.cameras, size)

@@ -48,7 +48,7 @@ import numpy as np
 import optimistix as optx
 
 from jaxhand.camera import Camera
-from jaxhand.compilation_cache import on_device
+from jaxhand.compilation_cache import committed, on_device
 from jaxhand.hand import Hand
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
@@ -152,7 +152,7 @@ class SilhouetteStage(eqx.Module):
 
 def _pixel_size(hand: Hand, cameras: Camera, size: tuple[int, int], root) -> float:
     """[m] The smallest footprint of a stage pixel at the hand's mean depth over the views."""
-    v = np.asarray(hand.posed_vertices(jnp.zeros(25, hand.surface.vertices.dtype), root), np.float64)
+    v = np.asarray(hand.posed_vertices(*committed(jnp.zeros(25, hand.surface.vertices.dtype), root)), np.float64)
     w2c = np.asarray(cameras.world_to_camera, np.float64).reshape(-1, 4, 4)
     f = np.asarray(cameras.intrinsics, np.float64).reshape(-1, 4)[:, :2]
     depth = np.array([np.mean(v @ m[:3, :3].T[:, 2] + m[2, 3]) for m in w2c])

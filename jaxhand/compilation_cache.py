@@ -75,6 +75,7 @@ __all__ = [
     "checks_deferred",
     "error_if",
     "on_device",
+    "committed",
 ]
 
 ENV_VAR = "JAXHAND_COMPILATION_CACHE"
@@ -559,3 +560,18 @@ def cacheable_jit(fun=None, *, finite=None, **jit_options):
 
 
 _enable_at_import()
+
+
+def committed(*arrays):
+    """The arrays placed on the default device (None stays None), as a tuple.
+
+    A jitted function compiles once per pattern of committed and uncommitted arguments (a
+    solver's outputs are committed, ``jnp.zeros`` and host data are not), so a program that
+    is called with both kinds costs a fresh process one compilation each; callers that feed
+    one program from several places pass their arrays through this first.
+    """
+    import jax
+
+    device = jax.devices()[0]
+    return tuple(None if a is None else jax.device_put(a, device) for a in arrays)
+

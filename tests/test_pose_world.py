@@ -1,6 +1,8 @@
 """`fit_pose` on what the world observes: an unknown root and hand size, per-bone lengths,
 keypoint conventions and their calibration, robust losses, and bad keypoint input."""
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,7 +84,7 @@ def test_bones_recover_joint_positions_within_a_millimetre(hand, truth):
     assert 1e3 * np.linalg.norm(_fitted_keypoints(known) - points, axis=-1).max() > 2.0  # one size cannot
 
 
-def test_a_hand_mask_corrects_the_root_that_noisy_landmarks_tilt(hand, cam, truth):
+def test_a_hand_mask_corrects_the_root_that_noisy_landmarks_tilt(hand, cam, truth, caplog):
     """`root="estimate"` with a silhouette too: the stages fit the root with the angles, and a
     mask (128 px, cropped about the hand) pulls it back toward the truth that one view of noisy
     landmarks (4% of their spread) leaves tilted."""
@@ -100,7 +102,16 @@ def test_a_hand_mask_corrects_the_root_that_noisy_landmarks_tilt(hand, cam, trut
         mask = np.asarray(r.silhouette(np.asarray(hand.posed_vertices(theta, root)), np.asarray(hand.faces), crop)).reshape(1, n, n)
     kp = fitting.Keypoints2DObs(noisy, cam, convention="joints21")
     alone = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp), root="estimate")
-    both = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(mask, crop)), root="estimate")
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING, logger="jax"):
+            both = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(mask, crop)), root="estimate")
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    # the skinning that places the stage, sizes its pairs and reports: one program (postures and
+    # roots committed alike), not one per caller
+    skinning = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage() and "_posed_vertices" in r.getMessage()]
+    assert len(skinning) <= 1, [m[-300:] for m in skinning]
     assert bool(both.converged) and both.consistent, both.issues
     assert len(both.stage_steps) == 1  # after a keypoint fit, "auto" is one stage at the masks' size
     r = np.asarray(both.root)
