@@ -162,7 +162,8 @@ KEYPOINT_START_SIGMA = 0.5
 """[px²] The blur of the one silhouette stage that follows a keypoint fit (``schedule="auto"``).
 Chosen on the calibration split of ``benchmarks/observation_pairs.py`` (MediaPipe's landmarks
 and a 128 px hand mask, 24 frames; before `KEYPOINT_SILHOUETTE_GAIN`): the root 6.99 deg off
-on average against 8.10 with the silhouette-only schedule ``(32, 1.0), (64, 0.5), (128, 0.25)``, angles 6.47 against 6.66 deg."""
+on average against 8.10 with the silhouette-only schedule ``(32, 1.0), (64, 0.5), (128, 0.25)``,
+angles 6.47 against 6.66 deg."""
 
 KEYPOINT_START_FTOL = 1e-4
 """That stage ends at an accepted step that gains less than this fraction of the loss
@@ -182,8 +183,8 @@ at gain 1, 5.79 at 4, 4.89 at 16, 5.00 at 32, angles 6.85, 6.55, 6.57, 7.20 deg 
 a little: 10.66 against 10.10 deg; lower `SilhouetteObs.weight` for masks that poor.
 
 Where the user gives the landmarks' noise level (`Keypoints2DObs(noise=)`), the posterior stands
-as stated (gain 1): exact landmarks at 0.5 px with an exact 128 px mask fit to 0.30 deg so,
-1.10 deg at gain 16, which the silhouette's own resolution then limits."""
+as stated (gain 1). Exact landmarks given at 0.5 px with an exact 128 px mask (the README's
+example) then fit to 0.30 deg; at gain 16 the mask's own resolution would limit them to 1.10."""
 
 STAGE_MAX_STEPS = 64
 """Levenberg-Marquardt steps per silhouette stage (default)."""

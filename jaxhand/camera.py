@@ -224,9 +224,9 @@ def crop_image(
         raise ValueError(f"crop_image: expected finite numbers x0, y0, width, height [px], got {region!r}")
     if width <= 0 or height <= 0:
         raise ValueError(f"crop_image: width and height must be positive, got {width!r}, {height!r}")
-    out_h, out_w = (max(1, round(height)), max(1, round(width))) if size is None else size
-    if not all(isinstance(n, (int, np.integer)) and n >= 1 for n in (out_h, out_w)):
+    if size is not None and not (len(size) == 2 and all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in size)):
         raise ValueError(f"size: expected two positive integers (height, width), got {size!r}")
+    out_h, out_w = (max(1, round(height)), max(1, round(width))) if size is None else (int(size[0]), int(size[1]))
     step_u, step_v = width / out_w, height / out_h  # input pixels per output pixel
     ku, kv = max(1, math.ceil(step_u - 1e-9)), max(1, math.ceil(step_v - 1e-9))
     # sample centres [px]: output pixel j covers [x0 + j step, x0 + (j + 1) step); the array

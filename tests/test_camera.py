@@ -71,8 +71,9 @@ def test_crop_image_samples_the_crop_cameras_pixels():
         image = np.zeros(args[0]) if isinstance(args[0], tuple) else args[0]
         with pytest.raises(ValueError, match=match):
             crop_image(image, *(args[1:] or (0.0, 0.0, 5.0, 5.0)))
-    with pytest.raises(ValueError, match="size"):
-        crop_image(np.zeros((h, w)), 0.0, 0.0, 5.0, 5.0, size=(0, 3))
+    for size in ((0, 3), (4,), (2.5, 3), (4, 4, 1)):
+        with pytest.raises(ValueError, match="size"):
+            crop_image(np.zeros((h, w)), 0.0, 0.0, 5.0, 5.0, size=size)
 
 
 def test_look_at_orientation():
