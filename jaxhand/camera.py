@@ -161,12 +161,7 @@ class Camera(eqx.Module):
         its image. The region may reach past the image's edges.
 
         **Raises:** `ValueError` for a region or size that is not positive and finite."""
-        region = (x0, y0, width, height)
-        if not all(isinstance(x, (int, float, np.integer, np.floating)) and math.isfinite(x) for x in region):
-            raise ValueError(f"crop: expected finite numbers x0, y0, width, height [px], got {region!r}")
-        if width <= 0 or height <= 0:
-            raise ValueError(f"crop: width and height must be positive, got {width!r}, {height!r}")
-        out_h, out_w = (max(1, round(height)), max(1, round(width))) if size is None else size
+        out_h, out_w = _crop_size("crop", x0, y0, width, height, size)
         sx, sy = out_w / width, out_h / height
         scale = jnp.asarray([sx, sy, sx, sy], self.intrinsics.dtype)
         shift = jnp.asarray([0.0, 0.0, x0, y0], self.intrinsics.dtype)
@@ -190,6 +185,21 @@ class Camera(eqx.Module):
             c0.near,
             c0.far,
         )
+
+
+def _crop_size(name: str, x0, y0, width, height, size) -> tuple[int, int]:
+    """The checked output size (height, width) of a crop of the region ``(x0, y0, width, height)``
+    [px] (`Camera.crop`, `crop_image`): `size`, or the region's own, rounded."""
+    region = (x0, y0, width, height)
+    if not all(isinstance(x, (int, float, np.integer, np.floating)) and math.isfinite(x) for x in region):
+        raise ValueError(f"{name}: expected finite numbers x0, y0, width, height [px], got {region!r}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"{name}: width and height must be positive, got {width!r}, {height!r}")
+    if size is None:
+        return max(1, round(height)), max(1, round(width))
+    if not (len(size) == 2 and all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in size)):
+        raise ValueError(f"size: expected two positive integers (height, width), got {size!r}")
+    return int(size[0]), int(size[1])
 
 
 def crop_image(
@@ -219,14 +229,7 @@ def crop_image(
     img = img.astype(np.float64)
     if not np.all(np.isfinite(img)):
         raise ValueError("image: expected finite values")
-    region = (x0, y0, width, height)
-    if not all(isinstance(x, (int, float, np.integer, np.floating)) and math.isfinite(x) for x in region):
-        raise ValueError(f"crop_image: expected finite numbers x0, y0, width, height [px], got {region!r}")
-    if width <= 0 or height <= 0:
-        raise ValueError(f"crop_image: width and height must be positive, got {width!r}, {height!r}")
-    if size is not None and not (len(size) == 2 and all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in size)):
-        raise ValueError(f"size: expected two positive integers (height, width), got {size!r}")
-    out_h, out_w = (max(1, round(height)), max(1, round(width))) if size is None else (int(size[0]), int(size[1]))
+    out_h, out_w = _crop_size("crop_image", x0, y0, width, height, size)
     step_u, step_v = width / out_w, height / out_h  # input pixels per output pixel
     ku, kv = max(1, math.ceil(step_u - 1e-9)), max(1, math.ceil(step_v - 1e-9))
     # sample centres [px]: output pixel j covers [x0 + j step, x0 + (j + 1) step); the array

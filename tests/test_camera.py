@@ -44,6 +44,8 @@ def test_crop_projects_into_the_region():
     for bad in ((0.0, 0.0, 0.0, 10.0), (0.0, 0.0, 10.0, -1.0), (float("nan"), 0.0, 10.0, 10.0)):
         with pytest.raises(ValueError, match="crop"):
             cam.crop(*bad)
+    with pytest.raises(ValueError, match="size"):
+        cam.crop(0.0, 0.0, 10.0, 10.0, size=(0, 4))
 
 
 def test_crop_image_samples_the_crop_cameras_pixels():
