@@ -24,7 +24,10 @@ Rows:
   silhouette too, ``root="estimate"``, ``shape="scale"``: the silhouette stages fit the root with
   the angles. The mask is the render's own (a square crop about the landmarks, 128 px,
   `Camera.crop`): the best a hand segmentation could give; beside it the same mask dilated and
-  eroded by 2 px (about 2 mm at the hand), a segmentation's typical misplaced edge. Angle, root
+  eroded by 2 px (about 2 mm at the hand), a segmentation's typical misplaced edge, and the
+  masks of a segmentation model (MediaPipe's selfie segmentation); the degraded and the
+  segmentation model's masks again with an edge offset fitted per view
+  (``SilhouetteObs(edge_sigma=EDGE_SIGMA)``: its mean and spread are reported). Angle, root
   rotation (mean, median, frames within 5 deg, mean over the frames whose fit reports itself
   consistent: `PoseFit.consistent`, e.g. no view below the IoU threshold) and wrist errors
   against the landmark-only fit of the same frames above. Target as above: root rotation <= 5 deg.
@@ -245,6 +248,7 @@ def main() -> None:
 
 MASK_PX = 128
 MASK_MARGIN = 2  # px of the mask dilated / eroded in the degraded rows
+EDGE_SIGMA = 1.5  # [px] the edge offset's prior in the rows that fit it (`SilhouetteObs.edge_sigma`)
 SEGMENT_PX = 256  # the selfie segmentation model's input size
 
 
@@ -291,17 +295,20 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
         f"mask dilated {MASK_MARGIN} px": [binary_dilation(m, disk) for m in masks],
         f"mask eroded {MASK_MARGIN} px": [binary_erosion(m, disk) for m in masks],
     }
+    runs = [(name, ms, 0.0) for name, ms in variants.items()]
+    runs += [(name, variants[name], EDGE_SIGMA) for name in list(variants)[1:]]  # the edge offset fitted too
     rows = []
-    for name, ms in variants.items() if not QUICK else list(variants.items())[:1]:
-        theta, root, kps, ok, accepted = [], [], [], [], []
+    for name, ms, edge_sigma in runs if not QUICK else runs[:1]:
+        theta, root, kps, ok, accepted, offsets = [], [], [], [], [], []
         start = time.perf_counter()
         for k, j in enumerate(idx):
             px, score = data["landmarks"][j], data["score"][j]
             seen = np.all(np.isfinite(px), axis=-1)
             kp = fitting.Keypoints2DObs(np.where(seen[:, None], px, 0.0), cam, visible=seen, convention="mediapipe21",
                                         confidence=np.where(seen, score, 0.0))
-            obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(ms[k][None], crops[k]))
+            obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(ms[k][None], crops[k], edge_sigma=edge_sigma))
             fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
+            offsets += [] if fit.edge_offset is None else [float(fit.edge_offset[0])]
             theta.append(np.asarray(fit.theta))
             root.append(np.asarray(fit.root))
             kps.append(np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints))
@@ -313,7 +320,9 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
         rot = rotation_error_deg(fits.root, data["root"][idx])
         accepted = np.array(accepted)
         iou = [float((m & t).sum() / max((m | t).sum(), 1)) for m, t in zip(ms, masks)]
-        rows.append({"row": f"fit from MediaPipe landmarks + {name}", "frames": len(idx), **e, "mask_iou": float(np.mean(iou)),
+        label = name if not edge_sigma else f"{name}, edge offset fitted (edge_sigma {edge_sigma:g} px)"
+        edge = {"edge_offset_px": float(np.mean(offsets)), "edge_offset_sd_px": float(np.std(offsets))} if offsets else {}
+        rows.append({"row": f"fit from MediaPipe landmarks + {label}", "frames": len(idx), **e, "mask_iou": float(np.mean(iou)), **edge,
                      "root_rot_median_deg": float(np.median(rot)), "root_within_5_deg": int(np.sum(rot <= 5.0)),
                      "consistent_frames": int(accepted.sum()), "root_rot_consistent_deg": float(np.mean(rot[accepted])),
                      "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)})
@@ -566,7 +575,9 @@ def _mask_text(by) -> str:
             f"{exact['consistent_frames']} frames the fit reports consistent), angles {exact['angle_deg']:.2f} deg")
     text += "".join(f"; {r['row'].split(' + ')[1]} (IoU {r.get('mask_iou', float('nan')):.3f} with the render's): root "
                     f"{r['root_rot_deg']:.2f} deg ({r.get('root_rot_consistent_deg', float('nan')):.2f} over consistent frames), "
-                    f"angles {r['angle_deg']:.2f}" for r in others)
+                    f"angles {r['angle_deg']:.2f}"
+                    + (f", fitted edge offset {r['edge_offset_px']:+.2f} px (sd {r['edge_offset_sd_px']:.2f})" if "edge_offset_px" in r else "")
+                    for r in others)
     return text + ". "
 
 

@@ -83,13 +83,19 @@ class SilhouetteObs(eqx.Module):
       gives it (with keypoints whose noise level is not given,
       `jaxhand.fitting.pose_fit.KEYPOINT_SILHOUETTE_GAIN` times its posterior share; lower it
       for a mask whose edge is off everywhere).
+    - `edge_sigma`: [px of the masks] the prior's σ of a fitted **edge offset** per view: a
+      segmentation model's mask may lie outside (dilated) or inside (eroded) the hand's outline
+      by about the same distance everywhere, and `fit_pose` then fits that distance with the
+      posture (``PoseFit.edge_offset``), under a Gaussian prior of this width. 0 takes every
+      mask's edge as exact (no offset fitted).
     """
 
     masks: Float[Array, "C H W"]
     cameras: Camera
     weight: Float[Array, ""]
+    edge_sigma: float = eqx.field(static=True)
 
-    def __init__(self, masks: ArrayLike, cameras: Camera | Sequence[Camera], weight: float = 1.0):
+    def __init__(self, masks: ArrayLike, cameras: Camera | Sequence[Camera], weight: float = 1.0, edge_sigma: float = 0.0):
         cams, _ = stack_views(cameras, "SilhouetteObs.cameras")
         masks = jnp.asarray(masks)
         if masks.ndim == 2:
@@ -109,6 +115,13 @@ class SilhouetteObs(eqx.Module):
         self.masks = masks
         self.cameras = cams
         self.weight = _check_weight("SilhouetteObs.weight", weight, masks.dtype)
+        try:
+            sigma = float(edge_sigma)
+        except (TypeError, ValueError):
+            raise ValueError(f"SilhouetteObs.edge_sigma: expected a number of pixels (>= 0), got {edge_sigma!r}") from None
+        if not (math.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"SilhouetteObs.edge_sigma: expected a finite number of pixels >= 0, got {edge_sigma!r}")
+        self.edge_sigma = sigma
 
 
 class Keypoints2DObs(eqx.Module):

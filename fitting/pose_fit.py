@@ -127,6 +127,7 @@ from .pose_residuals import (
     N_ROOT_VARIABLES,
     SILHOUETTE_NOISE,
     PoseSetup,
+    edge_offsets_from_free,
     pose_residuals,
     prior_temperature,
     residual_terms,
@@ -143,7 +144,7 @@ from .silhouette_solver import (
     stage_hand,
     stage_max_pairs,
 )
-from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, calibrated_targets, model_silhouettes, pool_masks
+from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, edge_targets, model_silhouettes, pool_masks
 from .solvers import default_solver
 
 __all__ = ["PoseFit", "fit_pose", "RELAXED_INPUT"]
@@ -231,6 +232,9 @@ class PoseFit(eqx.Module):
       max_steps_reached); `converged`: (*batch,) bool.
     - `iou`: (C,) IoU of the fitted hard silhouette with each target (NaN when both are
       empty), or None.
+    - `edge_offset`: (C,) [px of the masks] each view's fitted edge offset (> 0: the mask lies
+      outside the fitted hand's outline, as a dilated mask does), where
+      `SilhouetteObs.edge_sigma` > 0; else None.
     - `keypoint_rms_px`: (*batch,) RMS 2-D error [px] over visible landmarks, or None;
       `keypoint_rms_mm`: (*batch,) RMS 3-D error [mm], or None.
     - `frame_consistent`: (*batch,) bool, no observation issue in that frame.
@@ -255,6 +259,7 @@ class PoseFit(eqx.Module):
     result: optx.RESULTS
     converged: Bool[Array, " *batch"]
     iou: Float[Array, " C"] | None
+    edge_offset: Float[Array, " C"] | None
     keypoint_rms_px: Float[Array, " *batch"] | None
     keypoint_rms_mm: Float[Array, " *batch"] | None
     frame_consistent: Bool[Array, " *batch"]
@@ -299,6 +304,7 @@ class _Plan(eqx.Module):
     size_sigma: float = eqx.field(static=True)
     bone_sigma: float = eqx.field(static=True)
     noise_rounds: int = eqx.field(static=True)
+    edge_views: int = eqx.field(static=True, default=0)  # edge offsets fitted (one per view), or 0
 
 
 def _positive(name: str, value, *, allow_zero: bool = False) -> float:
@@ -312,7 +318,7 @@ def _positive(name: str, value, *, allow_zero: bool = False) -> float:
 
 
 def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temperature, loss, robust_scale, size_sigma, bone_sigma,
-             noise_rounds, solver, schedule, max_steps) -> _Plan:
+             noise_rounds, solver, schedule, max_steps, calibrate) -> _Plan:
     if not isinstance(hand, Hand):
         raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
     if not isinstance(obs, Observations):
@@ -363,6 +369,10 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
             raise ValueError(f"input_dofs: unknown DOF names {unknown}; expected names from DOF_NAMES")
         free = tuple(sorted({DOF_NAMES.index(n) for n in input_dofs}))
     stages = tuple(_resolve_schedule(schedule, obs, keypoints)) if needs_stages else ()
+    sil = obs.silhouettes
+    edge_views = int(sil.masks.shape[0]) if sil is not None and sil.edge_sigma > 0 else 0
+    if edge_views and not calibrate:
+        raise ValueError("SilhouetteObs.edge_sigma: fitting the masks' edge offsets needs calibrate=True (the edge profile)")
     if prior_v is not None:
         stage_prior = prior_v
     elif keypoints and parametrisation == "angles":
@@ -376,7 +386,7 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
         needs_stages=needs_stages, batch=batch, loss=loss, max_steps=None if max_steps is None else int(max_steps),
         prior=stage_prior, kp_prior=prior_v if prior_v is not None else 1.0 / temp,
         robust_scale=_positive("robust_scale", robust_scale), size_sigma=_positive("size_sigma", size_sigma),
-        bone_sigma=_positive("bone_sigma", bone_sigma), noise_rounds=int(noise_rounds),
+        bone_sigma=_positive("bone_sigma", bone_sigma), noise_rounds=int(noise_rounds), edge_views=edge_views,
     )
 
 
@@ -554,25 +564,33 @@ def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, option
     return sol.value, sol.result, sol.stats["num_steps"], losses
 
 
-def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrate, dtype) -> SilhouetteStage:
+def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrate, dtype, edges=False) -> SilhouetteStage:
     """A stage's `SilhouetteStage` on the masks' canvas (`cams_s`: `stage_cameras`), its targets
-    calibrated at the stage's start (`theta`, `root`)."""
+    calibrated at the stage's start (`theta`, `root`); with `edges`, what moves them with each
+    view's edge offset too (`EdgeTargets`)."""
     sil = obs.silhouettes
     big_h, big_w = sil.cameras.height, sil.cameras.width
+    parts = None
     if calibrate:
         v = hand.posed_vertices(*committed(theta, root))
-        small = calibrated_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
+        parts = edge_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
+        small = parts.base
     else:
         small = pool_masks(sil.masks, size)
-    targets = np.zeros(small.shape[:-2] + (big_h, big_w))
-    targets[..., : size[0], : size[1]] = np.asarray(small)
+    host = lambda x: on_device(np.asarray(x), dtype)
+
+    def canvas(x):  # (C, h, w) in the top-left corner of (C, H, W) zeros
+        out = np.zeros(x.shape[:-2] + (big_h, big_w))
+        out[..., : size[0], : size[1]] = np.asarray(x)
+        return host(out)
+
     active = np.zeros((big_h, big_w))
     active[: size[0], : size[1]] = 1.0
-    host = lambda x: on_device(np.asarray(x), dtype)
-    return SilhouetteStage(
-        host(targets), host(active), host(cams_s.intrinsics), host(sigma),
-        host(REFERENCE_SIZE / math.sqrt(size[0] * size[1])),
-    )
+    extra = {}
+    if edges and parts is not None:
+        extra = dict(distance=canvas(parts.distance), edge=host(parts.edge), ratio=host(size[0] / big_h))
+    scale = REFERENCE_SIZE / math.sqrt(size[0] * size[1])
+    return SilhouetteStage(canvas(small), host(active), host(cams_s.intrinsics), host(sigma), host(scale), **extra)
 
 
 def _all_stages_pairs(hand, obs, plan, theta, root) -> int:
@@ -675,8 +693,8 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
         y = jax.device_put(y, next(iter(y.devices())))
     free_root = plan.root == "estimate"
     for k, (size, sigma) in enumerate(plan.stages):
-        stage_solver_k = solver.final_stage() if isinstance(solver, StageLevenbergMarquardt) and k == len(plan.stages) - 1 else solver
-        setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs, free_root=free_root)
+        stage_solver_k = solver.final_stage() if isinstance(solver, StageLevenbergMarquardt) and k == n_stages - 1 else solver
+        setup = PoseSetup(plan.parametrisation, plan.free, size, sigma, max_pairs, free_root=free_root, edge_views=plan.edge_views)
         targets, hand_s = None, hand
         if obs.silhouettes is not None:
             # every stage on one canvas, with padded meshes and traced data: one program for all
@@ -689,8 +707,10 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
                 need = stage_max_pairs(hand_s.posed_vertices(*committed(theta_now, root_now)), hand_s.faces, cams_s, canvas, sigma)
                 pairs = max(pairs or _all_stages_pairs(hand, obs, plan, theta_now, root_now), need)
             one_pass = options.get("jac", "fwd") == "fwd"
-            setup = PoseSetup(plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, one_pass, free_root=free_root)
-            targets = _stage_data(hand_s, theta_now, root_now, obs, size, sigma, pairs, cams_s, calibrate, dtype)
+            setup = PoseSetup(
+                plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, one_pass, free_root=free_root, edge_views=plan.edge_views
+            )
+            targets = _stage_data(hand_s, theta_now, root_now, obs, size, sigma, pairs, cams_s, calibrate, dtype, edges=bool(plan.edge_views))
         y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, stage_solver_k, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)
@@ -943,7 +963,7 @@ def fit_pose(
     plan = _prepare(
         hand, obs, parametrisation=parametrisation, root=root, shape=shape, input_dofs=input_dofs, prior=prior,
         temperature=temperature, loss=loss, robust_scale=robust_scale, size_sigma=size_sigma, bone_sigma=bone_sigma,
-        noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps,
+        noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps, calibrate=calibrate,
     )
     dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
     start = _initialise(hand, obs, plan, init, dtype)
@@ -987,6 +1007,7 @@ def fit_pose(
         result=out.result,
         converged=shaped(out.converged),
         iou=out.iou,
+        edge_offset=out.edge_offset,
         keypoint_rms_px=shaped(out.rms_px),
         keypoint_rms_mm=shaped(out.rms_mm),
         frame_consistent=shaped(out.frame_ok),
@@ -1006,7 +1027,7 @@ class _Outcome:
         self.supported = np.ones(n, bool)
         self.issues: list[str] = []
         self.solver_issues: list[str] = []
-        self.theta = self.root = self.tau = self.iou = self.rms_px = self.rms_mm = None
+        self.theta = self.root = self.tau = self.iou = self.rms_px = self.rms_mm = self.edge_offset = None
         self.losses: dict = {}
         self.n_steps = np.zeros(n, int)
         self.converged = np.ones(n, bool)
@@ -1051,7 +1072,7 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     setup = _setup(plan)
     if obs.silhouettes is not None:
         out.issues += _silhouette_precheck(stage_hand, stage_obs, _final_theta(y, stage_hand, stage_obs, setup))
-    if plan.free or setup.free_root:
+    if plan.free or setup.free_root or setup.edge_views:
         y, result, steps, out.stage_steps, ok, s_issues, out.losses, pairs = _solve_stages(
             stage_hand, stage_obs, plan, y, dtype=dtype, **solve
         )
@@ -1068,6 +1089,8 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     out.n_steps = out.n_steps + steps
     out.converged = out.converged & ok & out.supported
     out.root = _stage_root(y, stage_obs, plan)
+    if plan.edge_views:
+        out.edge_offset = on_device(np.asarray(edge_offsets_from_free(y, setup)))
     if out.root is not None:
         stage_obs = eqx.tree_at(lambda o: o.root, stage_obs, out.root)
     if obs.silhouettes is not None:
@@ -1084,14 +1107,15 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
 
 def _setup(plan: _Plan) -> PoseSetup:
     size, sigma = plan.stages[-1] if plan.stages else (None, 1.0)
-    return PoseSetup(plan.parametrisation, plan.free, size, sigma, None, free_root=plan.root == "estimate")
+    return PoseSetup(plan.parametrisation, plan.free, size, sigma, None, free_root=plan.root == "estimate", edge_views=plan.edge_views)
 
 
 def _stage_start(hand, plan: _Plan, start, dtype):
     """The stages' free variables at `start` (angles (25,) [rad] or inputs (25,) [N·m]; then
-    the root's `N_ROOT_VARIABLES`, zero: the keypoint fit's root)."""
+    the root's `N_ROOT_VARIABLES`, zero: the keypoint fit's root; then the views' edge offsets,
+    zero)."""
     idx = np.asarray(plan.free, int)
-    root = np.zeros(N_ROOT_VARIABLES if plan.root == "estimate" else 0)
+    root = np.zeros((N_ROOT_VARIABLES if plan.root == "estimate" else 0) + plan.edge_views)
     if not plan.free:
         return on_device(root, dtype)
     if plan.parametrisation == "angles":

@@ -6,8 +6,11 @@ inputs on chosen DOF (``"inputs"``, through `complete_posture`), then, where the
 root too (``PoseSetup.free_root``), six rigid variables: a rotation vector ω [rad] and a
 translation in units of `ROOT_STEP`, applied to ``obs.root`` as ``R = exp([ω]×) R₀``,
 ``t = t₀ + ROOT_STEP · δ`` (the hand turns about its own root; the stages start at ω = 0, δ = 0,
-the keypoint fit's root, and carry ω from stage to stage: its corrections stay far below π).
-`theta_from_free` and `root_from_free` map them to a posture and a root. Each term's scale is
+the keypoint fit's root, and carry ω from stage to stage: its corrections stay far below π),
+then, where the silhouettes' edges are fitted (`SilhouetteObs.edge_sigma`), one edge offset
+[px of the masks] per view with its Gaussian prior (``PoseSetup.edge_views``).
+`theta_from_free`, `root_from_free` and `edge_offsets_from_free` map them to a posture, a root
+and the offsets. Each term's scale is
 documented in `jaxhand.fitting.pose_fit`. Keypoint residuals are in units of each
 landmark's noise level (``√(weight · confidence) / σ`` times the error), the landmarks those of
 the observation's `KeypointConvention`. The keypoint-only fit with an unknown root and size has
@@ -37,7 +40,7 @@ from .silhouette_targets import REFERENCE_SIZE, pool_masks
 
 __all__ = [
     "PoseSetup", "theta_from_free", "residual_terms", "pose_residuals", "pose_loss", "DEFAULT_TEMPERATURE", "prior_temperature",
-    "SILHOUETTE_NOISE", "ROOT_STEP", "N_ROOT_VARIABLES", "root_from_free",
+    "SILHOUETTE_NOISE", "ROOT_STEP", "N_ROOT_VARIABLES", "root_from_free", "edge_offsets_from_free",
 ]
 
 DEFAULT_TEMPERATURE = 0.2
@@ -80,6 +83,8 @@ class PoseSetup(eqx.Module):
     one_pass_jacobian: bool = eqx.field(static=True, default=False)
     # the last `N_ROOT_VARIABLES` free variables move the root (module docstring)
     free_root: bool = eqx.field(static=True, default=False)
+    # then one edge offset [px of the masks] per view (`SilhouetteObs.edge_sigma`)
+    edge_views: int = eqx.field(static=True, default=0)
 
 
 ROOT_STEP = 0.1
@@ -125,6 +130,15 @@ def root_from_free(y: Float[ArrayLike, " p"], obs: Observations, setup: PoseSetu
     return rigid_matrix(so3_exp(r[:3]) @ base[:3, :3], base[:3, 3] + ROOT_STEP * r[3:6])
 
 
+def edge_offsets_from_free(y: Float[ArrayLike, " p"], setup: PoseSetup) -> Float[Array, " C"] | None:
+    """The per-view edge offsets [px of the masks] at free variables `y` (the last
+    ``setup.edge_views``), or None where the fit has none."""
+    if not setup.edge_views:
+        return None
+    start = len(setup.free) + (N_ROOT_VARIABLES if setup.free_root else 0)
+    return y[start : start + setup.edge_views]
+
+
 def _posed_vertices(y, model):
     hand, obs, setup = model
     return hand.posed_vertices(theta_from_free(y, hand, obs, setup), root_from_free(y, obs, setup))
@@ -158,7 +172,9 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
             pred = soft_silhouette(verts, hand.faces, cams, size=(h, w), sigma=sigma, max_pairs=setup.max_pairs)
         if isinstance(targets, SilhouetteStage):
             scale = jnp.sqrt(s.weight) * targets.scale * targets.active
-            out["silhouette"] = (scale * (pred - targets.targets.astype(pred.dtype))).reshape(-1)
+            offset = edge_offsets_from_free(y, setup)
+            target = targets.targets if offset is None else targets.edge_targets(offset)
+            out["silhouette"] = (scale * (pred - target.astype(pred.dtype))).reshape(-1)
         else:
             target = (pool_masks(s.masks, (h, w)) if targets is None else targets).astype(pred.dtype)
             out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (pred - target).reshape(-1)
@@ -177,6 +193,9 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
             out["keypoints_3d"] = (scale[..., None] * jnp.where(k3.visible[:, None], lm - k3.points, 0.0)).reshape(-1)
     if setup.free:
         out["prior"] = _prior_residual(y, theta, hand, setup, prior)
+    offset = edge_offsets_from_free(y, setup)
+    if offset is not None and obs.silhouettes is not None:
+        out["edge_offset"] = offset / obs.silhouettes.edge_sigma  # its Gaussian prior
     return out
 
 

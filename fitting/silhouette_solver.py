@@ -53,6 +53,7 @@ from jaxhand.hand import Hand
 from jaxhand.silhouette import silhouette_jacobian, silhouette_pairs_needed, soft_silhouette
 from jaxhand.surface import Surface
 
+from .silhouette_targets import EdgeTargets
 from .solvers import print_progress
 
 __all__ = [
@@ -141,6 +142,11 @@ class SilhouetteStage(eqx.Module):
     (H, W) 1 on the stage's (h, w) corner, else 0; `intrinsics` (C, 4) the stage's
     (`stage_cameras`); `sigma` () [px² of the stage]; `scale` () the residual's factor
     ``REFERENCE_SIZE / sqrt(h w)``.
+
+    Where the fit moves each target's edge (`SilhouetteObs.edge_sigma` > 0), the targets move
+    with it (`jaxhand.fitting.silhouette_targets.EdgeTargets`): `distance` (C, H, W) the
+    target's signed distance [px of the stage], `edge` (C, 2) its smooth edge, and `ratio` ()
+    the stage's pixels per pixel of the masks; else these are None.
     """
 
     targets: jax.Array
@@ -148,6 +154,15 @@ class SilhouetteStage(eqx.Module):
     intrinsics: jax.Array
     sigma: jax.Array
     scale: jax.Array
+    distance: jax.Array | None = None
+    edge: jax.Array | None = None
+    ratio: jax.Array | None = None
+
+    def edge_targets(self, offset) -> jax.Array:
+        """(C, H, W) the targets with each view's edge moved out by `offset` (C,) [px of the
+        masks] (`EdgeTargets.targets`)."""
+        assert self.distance is not None and self.edge is not None and self.ratio is not None
+        return EdgeTargets(self.targets, self.distance, self.edge).targets(offset * self.ratio) * self.active
 
 
 def _pixel_size(hand: Hand, cameras: Camera, size: tuple[int, int], root) -> float:

@@ -11,6 +11,9 @@ to a coarser stage.
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +22,10 @@ from jaxhand.camera import Camera
 from jaxhand.compilation_cache import cacheable_jit, on_device
 from jaxhand.silhouette import soft_silhouette
 
-__all__ = ["REFERENCE_SIZE", "HARD_SIGMA", "pool_masks", "model_silhouettes", "signed_distance", "edge_profile", "calibrated_targets"]
+__all__ = [
+    "REFERENCE_SIZE", "HARD_SIGMA", "PROFILE_CENTRES", "pool_masks", "model_silhouettes", "signed_distance", "edge_profile",
+    "calibrated_targets", "EdgeTargets", "edge_targets",
+]
 
 REFERENCE_SIZE = 64.0
 """Silhouette residuals are scaled to pixels of an image this many pixels on a side."""
@@ -63,6 +69,8 @@ def model_silhouettes(vertices, faces, cams: Camera, size, sigma, max_pairs, *, 
 
 
 _PROFILE_BINS = np.arange(-6.0, 6.0 + 1e-9, 0.25)  # signed distance bins [px]
+PROFILE_CENTRES = 0.5 * (_PROFILE_BINS[1:] + _PROFILE_BINS[:-1])
+"""[px] The signed distances at which `edge_profile` measures the soft silhouette."""
 
 
 def signed_distance(mask: np.ndarray) -> np.ndarray:
@@ -82,7 +90,7 @@ def edge_profile(soft: np.ndarray, hard: np.ndarray, sigma: float):
     """The mean soft silhouette as a function of the signed distance to the hard contour:
     ``(bin centres, means)``; bins with no pixel take a single edge's ``sigmoid(-x|x|/sigma)``."""
     sd = signed_distance(hard)
-    centres = 0.5 * (_PROFILE_BINS[1:] + _PROFILE_BINS[:-1])
+    centres = PROFILE_CENTRES
     means = 1.0 / (1.0 + np.exp(centres * np.abs(centres) / sigma))
     which = np.digitize(sd.ravel(), _PROFILE_BINS) - 1
     ok = (which >= 0) & (which < len(centres))
@@ -111,20 +119,75 @@ def calibrated_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pa
     (`jaxhand.fitting.silhouette_solver.stage_cameras`); the model is rendered there, with
     `sigma` traced (one program for every stage), and cropped to `size`.
     """
+    parts = edge_targets(vertices, faces, cams, masks, size, sigma, max_pairs, on_canvas=on_canvas)
+    return on_device(parts.base, vertices.dtype)
+
+
+class EdgeTargets(NamedTuple):
+    """`calibrated_targets` in parts, so that a fit can move each target's contour by an edge
+    offset ``d`` [px of the targets' (h, w)] per image (``d > 0``: the mask is read as drawn
+    ``d`` pixels outside the hand's true outline, as a dilated mask is).
+
+    At ``d = 0`` the target is `calibrated_targets`' own, ``base``. The offset moves it along a
+    smooth edge, a logistic ``L(x) = 1 / (1 + exp((x − centre) / width))`` fitted to the
+    model's edge profile: ``base + L(distance + d) − L(distance)``. The profile measured in
+    0.25 px bins is too rough for this (a digital mask's distances come in steps, so every edge
+    pixel crosses the same bins together, and the fit's loss in ``d`` turns saw-toothed).
+
+    **Fields:** `base` (..., C, h, w) the calibrated targets; `distance` (..., C, h, w) the
+    target mask's signed distance [px] (< 0 inside, clipped to ±`PROFILE_CENTRES`' reach);
+    `edge` (..., C, 2) the logistic's ``(centre, width)`` [px].
+    """
+
+    base: np.ndarray
+    distance: np.ndarray
+    edge: np.ndarray
+
+    def targets(self, offset):
+        """The soft targets at edge offsets `offset` (..., C) [px] (NumPy, or JAX: differentiable)."""
+        xp = jnp if isinstance(offset, jax.Array) else np
+        d = xp.asarray(offset)[..., None, None]
+        centre, width = (xp.asarray(self.edge)[..., k, None, None] for k in (0, 1))
+        logistic = lambda x: 0.5 - 0.5 * xp.tanh(0.5 * (x - centre) / width)
+        dist = xp.asarray(self.distance)
+        return xp.asarray(self.base) + logistic(dist + d) - logistic(dist)
+
+
+def _logistic_edge(profile: np.ndarray, sigma: float) -> tuple[float, float]:
+    """``(centre, width)`` [px] of the logistic closest to an edge profile (least squares on
+    `PROFILE_CENTRES`, Gauss-Newton from the single edge's 0.5 level and slope)."""
+    x = PROFILE_CENTRES
+    c, w = 0.0, max(math.sqrt(sigma) / 2, 0.05)
+    for _ in range(20):
+        z = np.clip((x - c) / w, -60, 60)
+        f = 1.0 / (1.0 + np.exp(z))
+        g = f * (1 - f)  # -dL/dz
+        jac = np.stack([g / w, g * z / w], axis=1)  # d/dc, d/dw
+        step, *_ = np.linalg.lstsq(jac, profile - f, rcond=None)
+        c, w = c + step[0], max(w + step[1], 0.05)
+        if np.max(np.abs(step)) < 1e-6:
+            break
+    return c, w
+
+
+def edge_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pairs, *, on_canvas: bool = False) -> EdgeTargets:
+    """`calibrated_targets`' parts (`EdgeTargets`; same arguments)."""
     soft, hard = model_silhouettes(vertices, faces, cams, size, sigma, max_pairs, on_canvas=on_canvas)
     big = np.asarray(masks)
     lead = big.shape[:-2]
     target = pool_masks(big.reshape((-1,) + big.shape[-2:]).astype(np.float64), size) >= 0.5
     soft = soft.reshape(target.shape)
     hard = hard.reshape(target.shape)
-    out = np.empty(target.shape)
+    base = np.empty(target.shape)
+    distance = np.empty(target.shape)
+    edge = np.empty((target.shape[0], 2))
     for k in range(target.shape[0]):
         centres, means = edge_profile(soft[k], hard[k], sigma)
-        sd_target = np.clip(signed_distance(target[k]), centres[0], centres[-1])
+        distance[k] = np.clip(signed_distance(target[k]), centres[0], centres[-1])
         sd_model = np.clip(signed_distance(hard[k]), centres[0], centres[-1])
         # the profile of the target's contour, plus the model's own departure from its profile
         # (a fixed pattern of the mesh that cancels to first order near the estimate)
-        out[k] = np.interp(sd_target, centres, means) + soft[k] - np.interp(sd_model, centres, means)
-    return on_device(out.reshape(lead + tuple(size)), soft.dtype)
-
-
+        base[k] = np.interp(distance[k], centres, means) + soft[k] - np.interp(sd_model, centres, means)
+        edge[k] = _logistic_edge(means, float(sigma))
+    shape = lead + tuple(size)
+    return EdgeTargets(base.reshape(shape), distance.reshape(shape), edge.reshape(lead + (2,)))

@@ -1,0 +1,113 @@
+"""A mask whose edge is off everywhere (a segmentation model's dilated or eroded outline):
+`SilhouetteObs.edge_sigma` fits one edge offset per view with the posture."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.ndimage import binary_dilation, binary_erosion
+
+import jaxhand as jh
+from jaxhand import fitting
+from jaxhand.fitting.silhouette_targets import calibrated_targets, edge_targets
+
+N = 64  # mask size [px]
+DISK = np.hypot(*np.mgrid[-2:3, -2:3]) <= 2.01  # dilating or eroding by it moves the edge 2 px
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return jh.default_hand()
+
+
+@pytest.fixture(scope="module")
+def scene(hand):
+    """A mild posture seen palm-on from 0.4 m, a 64 px crop about it, and its exact mask."""
+    from jaxhand.render import Renderer
+
+    theta = np.asarray(hand.dynamics.rest) + np.radians(np.random.default_rng(1).uniform(-10, 10, 25))
+    theta = np.clip(theta, np.asarray(hand.limits.lower), np.asarray(hand.limits.upper))
+    root = np.eye(4)
+    root[:3, :3] = [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]
+    centre = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints).mean(0)
+    root[:3, 3] = np.array([0.0, 0.0, 0.4]) - root[:3, :3] @ centre
+    f = 0.5 * 384 / np.tan(np.radians(25.0))
+    cam = jh.Camera(np.array([f, f, 192.0, 192.0]), np.eye(4), 384, 384, near=0.05, far=2.0)
+    px = np.asarray(jh.project(cam, hand.kinematics(theta, root).keypoints)[0])
+    lo, hi = px.min(0), px.max(0)
+    half = 0.75 * (hi - lo).max()
+    crop = cam.crop(*((lo + hi) / 2 - half), 2 * half, 2 * half, size=(N, N))
+    with Renderer(N, N) as r:
+        mask = np.asarray(r.silhouette(np.asarray(hand.posed_vertices(theta, root)), np.asarray(hand.faces), crop))
+    return theta, root, crop, mask
+
+
+def _parts(hand, scene, mask):
+    theta, root, crop, _ = scene
+    obs = fitting.SilhouetteObs(mask[None], crop)
+    v = hand.posed_vertices(jnp.asarray(theta), jnp.asarray(root))
+    return edge_targets(v, hand.faces, obs.cameras, mask[None], (N, N), 0.5, None), v, obs.cameras
+
+
+def test_edge_targets_move_the_calibrated_targets_smoothly(hand, scene):
+    _, _, _, mask = scene
+    parts, v, cams = _parts(hand, scene, mask)
+    # at zero offset: the calibrated targets themselves, in NumPy and in JAX
+    np.testing.assert_allclose(parts.targets(np.zeros(1)), np.asarray(calibrated_targets(v, hand.faces, cams, mask[None], (N, N), 0.5, None)), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(parts.targets(jnp.zeros(1))), parts.targets(np.zeros(1)), atol=1e-12)
+    # moving the edge out shrinks the target (the hand lies inside a dilated mask), in [0, 1]
+    out, back = parts.targets(np.array([1.5])), parts.targets(np.array([-1.5]))
+    assert out.sum() < parts.base.sum() < back.sum()
+    # a smooth edge: the derivative in the offset is finite differences' (float64), also past a pixel
+    for d in (0.0, 0.3, 1.7, -2.2):
+        grad = jax.jvp(lambda o: parts.targets(o), (jnp.array([d]),), (jnp.ones(1),))[1]
+        fd = (parts.targets(np.array([d + 1e-5])) - parts.targets(np.array([d - 1e-5]))) / 2e-5
+        np.testing.assert_allclose(np.asarray(grad), fd, atol=1e-6)
+    centre, width = parts.edge[0]
+    assert abs(centre) < 1.0 and 0.05 < width < 1.5, parts.edge
+
+
+@pytest.mark.parametrize(("kind", "lo", "hi"), [("exact", -0.5, 0.5), ("dilated", 1.0, 2.5), ("eroded", -2.5, -1.0)])
+def test_the_fitted_edge_offset_reads_a_mask_off_everywhere(hand, scene, kind, lo, hi):
+    """The posture and root known, the offset alone is fitted: a mask dilated (eroded) by 2 px
+    is read as lying 1-2.5 px outside (inside) the hand; the render's own mask as exact."""
+    theta, root, crop, mask = scene
+    masks = {"exact": mask, "dilated": binary_dilation(mask, DISK), "eroded": binary_erosion(mask, DISK)}
+    obs = fitting.Observations(
+        known_mask=np.ones(25, bool), known_values=theta, root=root,
+        silhouettes=fitting.SilhouetteObs(masks[kind][None], crop, edge_sigma=3.0),
+    )
+    fit = fitting.fit_pose(hand, obs, schedule=[(N, 0.5)])
+    assert fit.edge_offset is not None and fit.edge_offset.shape == (1,)
+    assert lo < float(fit.edge_offset[0]) < hi, float(fit.edge_offset[0])
+    assert "edge_offset" in fit.losses
+    plain = fitting.fit_pose(hand, eqx.tree_at(lambda o: o.silhouettes, obs, fitting.SilhouetteObs(masks[kind][None], crop)), schedule=[(N, 0.5)])
+    assert plain.edge_offset is None and "edge_offset" not in plain.losses
+
+
+def test_a_dilated_mask_no_longer_bends_the_fingers(hand, scene):
+    """Angles fitted to a mask dilated 2 px, one view, the root known: with the edge offset
+    fitted, the fingers no longer spread and bend as far to fill the mask."""
+    theta, root, crop, mask = scene
+    wide = binary_dilation(mask, DISK)[None]
+    obs = lambda **kw: fitting.Observations(root=root, silhouettes=fitting.SilhouetteObs(wide, crop, **kw))
+    err = lambda fit: float(np.degrees(np.abs(np.asarray(fit.theta) - theta)).mean())
+    plain = fitting.fit_pose(hand, obs(), schedule=[(N, 0.5)])
+    edges = fitting.fit_pose(hand, obs(edge_sigma=2.0), schedule=[(N, 0.5)])
+    assert err(edges) < 0.85 * err(plain), (err(plain), err(edges))  # 5.0 -> 3.8 deg
+    assert float(edges.edge_offset[0]) > 1.0
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), "wide"])
+def test_bad_edge_sigma(scene, bad):
+    _, _, crop, mask = scene
+    with pytest.raises(ValueError, match="edge_sigma"):
+        fitting.SilhouetteObs(mask[None], crop, edge_sigma=bad)
+
+
+def test_edge_offsets_need_the_calibrated_targets(hand, scene):
+    theta, root, crop, mask = scene
+    obs = fitting.Observations(root=root, silhouettes=fitting.SilhouetteObs(mask[None], crop, edge_sigma=1.0))
+    with pytest.raises(ValueError, match="edge_sigma.*calibrate=True"):
+        fitting.fit_pose(hand, obs, calibrate=False)
