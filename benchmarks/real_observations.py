@@ -248,7 +248,11 @@ def main() -> None:
 
 MASK_PX = 128
 MASK_MARGIN = 2  # px of the mask dilated / eroded in the degraded rows
-EDGE_SIGMA = 1.5  # [px] the edge offset's prior in the rows that fit it (`SilhouetteObs.edge_sigma`)
+EDGE_SIGMA = 0.5
+"""[px] The edge offset's prior in the rows that fit it (`SilhouetteObs.edge_sigma`). Chosen on the
+calibration split (24 frames; root / angles, deg): dilated 2 px 7.70 / 7.94 at 0.5, 7.56 / 8.06
+at 0.75, 7.58 / 7.97 at 1.5 (10.50 / 9.10 without); eroded 6.84 / 7.16, 6.89 / 7.21, 6.87 / 7.25
+(7.80 / 9.80); the render's own mask 4.06 / 6.10, 4.60 / 6.33, 5.28 / 6.37 (3.94 / 6.04)."""
 SEGMENT_PX = 256  # the selfie segmentation model's input size
 
 

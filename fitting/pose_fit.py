@@ -76,6 +76,18 @@ solver).
   `pose_residuals.root_from_free`), the size, noise levels and weights held. A hand mask then
   corrects the root that one view of a detector's landmarks leaves tilted (figures in
   ``benchmarks/results/real_observations.md``).
+- **Edge offsets.** A segmentation model's mask may lie outside or inside the hand's outline by
+  about the same distance everywhere (its edge is off, not its shape). With
+  ``SilhouetteObs(edge_sigma=σ_e)`` [px of the masks] every stage fits one offset per view with
+  the posture, under a Gaussian prior ½ (d / σ_e)²: each target's contour moves out by d along a
+  smooth edge (`jaxhand.fitting.silhouette_targets.EdgeTargets`), reported as
+  ``PoseFit.edge_offset``; the consistency report's IoU then compares the fit with the outline
+  it read (the mask's edge moved in by d). It pays for masks whose edge is off by pixels
+  (MediaPipe's landmarks with a 128 px mask dilated or eroded 2 px, ``edge_sigma=1.5``, 60
+  frames: the angles 9.3-9.5 deg off without, 7.7 and 6.8 with it; the root 8.9 and 6.3
+  against 8.2 and 5.0), but on a good mask the offset soaks up some of the posture's own
+  misfit (a segmentation model's mask, IoU 0.98: the root 4.0 deg off without, 5.3 with), so
+  it is off by default (``edge_sigma=0``).
   Solver: ``LevenbergMarquardt`` with the p x p normal equations, Jacobians in forward mode; the
   ``"inputs"`` posture solve goes through `complete_posture`'s Cholesky factorisation, so the
   forward-mode Jacobian works (a test keeps it so).
@@ -144,7 +156,7 @@ from .silhouette_solver import (
     stage_hand,
     stage_max_pairs,
 )
-from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, edge_targets, model_silhouettes, pool_masks
+from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, edge_targets, model_silhouettes, pool_masks, signed_distance
 from .solvers import default_solver
 
 __all__ = ["PoseFit", "fit_pose", "RELAXED_INPUT"]
@@ -230,8 +242,8 @@ class PoseFit(eqx.Module):
     - `n_steps`: (*batch,) solver steps; `stage_steps`: static tuple per optimistix stage.
     - `result`: the optimistix `RESULTS` of the last stage (keypoint fits: successful or
       max_steps_reached); `converged`: (*batch,) bool.
-    - `iou`: (C,) IoU of the fitted hard silhouette with each target (NaN when both are
-      empty), or None.
+    - `iou`: (C,) IoU of the fitted hard silhouette with each target (its edge moved by
+      `edge_offset` where that is fitted; NaN when both are empty), or None.
     - `edge_offset`: (C,) [px of the masks] each view's fitted edge offset (> 0: the mask lies
       outside the fitted hand's outline, as a dilated mask does), where
       `SilhouetteObs.edge_sigma` > 0; else None.
@@ -806,19 +818,22 @@ def _keypoint_report(obs: Observations, plan: _Plan, kp: KeypointSolution, data:
     return ok, supported, msgs, rms_px, rms_mm
 
 
-def _iou(hand, theta, obs, sigma, pairs):
-    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask, through the program
+def _iou(hand, theta, obs, sigma, pairs, offset=None):
+    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask (its edge moved in
+    by the fitted `offset` (C,) [px], if any: the outline the fit read), through the program
     of the stages' calibrated targets (the last stage's `sigma` and pair capacity `pairs`):
     nothing more to compile."""
     sil = obs.silhouettes
     size = (sil.cameras.height, sil.cameras.width)
     v = hand.posed_vertices(*committed(theta, obs.root))
+    target = np.asarray(sil.masks) >= 0.5
+    if offset is not None:
+        target = np.stack([signed_distance(m) + d < 0 for m, d in zip(target, np.asarray(offset))])
     if pairs is None:
-        return _iou_jit(v, hand.faces, sil.cameras, sil.masks, size)
+        return _iou_jit(v, hand.faces, sil.cameras, on_device(target.astype(np.float64), v.dtype), size)
     cams = stage_cameras(sil.cameras, size)
     pairs = max(pairs, stage_max_pairs(v, hand.faces, cams, size, sigma))  # the last stage's mesh may be coarser
     _, pred = model_silhouettes(v, hand.faces, cams, size, sigma, pairs, on_canvas=True)
-    target = np.asarray(sil.masks) >= 0.5
     inter, union = np.sum(pred & target, axis=(-2, -1)), np.sum(pred | target, axis=(-2, -1))
     return jnp.asarray(np.where(union > 0, inter / np.maximum(union, 1), np.nan), v.dtype)
 
@@ -834,8 +849,8 @@ def _iou_jit(vertices, faces, cams, masks, size):
     return jnp.where(union > 0, inter / jnp.maximum(union, 1), jnp.nan)
 
 
-def _silhouette_report(hand, theta, obs, issues_pre, plan, pairs):
-    iou = _iou(hand, theta, obs, plan.stages[-1][1], pairs)
+def _silhouette_report(hand, theta, obs, issues_pre, plan, pairs, offset=None):
+    iou = _iou(hand, theta, obs, plan.stages[-1][1], pairs, offset)
     out = []
     for k, value in enumerate(np.asarray(iou)):
         if np.isfinite(value) and value < IOU_THRESHOLD and not any(m.startswith(f"silhouette view {k}:") for m in issues_pre):
@@ -1094,7 +1109,7 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     if out.root is not None:
         stage_obs = eqx.tree_at(lambda o: o.root, stage_obs, out.root)
     if obs.silhouettes is not None:
-        out.iou, sil_issues = _silhouette_report(stage_hand, out.theta, stage_obs, out.issues, plan, pairs)
+        out.iou, sil_issues = _silhouette_report(stage_hand, out.theta, stage_obs, out.issues, plan, pairs, out.edge_offset)
         out.issues += sil_issues
     if plan.keypoints:
         rms_px, rms_mm, msgs = _stage_keypoint_check(stage_hand, out.theta, stage_obs)

@@ -136,7 +136,7 @@ def edge_offsets_from_free(y: Float[ArrayLike, " p"], setup: PoseSetup) -> Float
     if not setup.edge_views:
         return None
     start = len(setup.free) + (N_ROOT_VARIABLES if setup.free_root else 0)
-    return y[start : start + setup.edge_views]
+    return jnp.asarray(y)[start : start + setup.edge_views]
 
 
 def _posed_vertices(y, model):

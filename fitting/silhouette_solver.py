@@ -162,7 +162,7 @@ class SilhouetteStage(eqx.Module):
         """(C, H, W) the targets with each view's edge moved out by `offset` (C,) [px of the
         masks] (`EdgeTargets.targets`)."""
         assert self.distance is not None and self.edge is not None and self.ratio is not None
-        return EdgeTargets(self.targets, self.distance, self.edge).targets(offset * self.ratio) * self.active
+        return jnp.asarray(EdgeTargets(self.targets, self.distance, self.edge).targets(offset * self.ratio)) * self.active
 
 
 def _pixel_size(hand: Hand, cameras: Camera, size: tuple[int, int], root) -> float:

@@ -37,7 +37,8 @@ def scene(hand):
     px = np.asarray(jh.project(cam, hand.kinematics(theta, root).keypoints)[0])
     lo, hi = px.min(0), px.max(0)
     half = 0.75 * (hi - lo).max()
-    crop = cam.crop(*((lo + hi) / 2 - half), 2 * half, 2 * half, size=(N, N))
+    x0, y0 = (lo + hi) / 2 - half
+    crop = cam.crop(float(x0), float(y0), 2 * half, 2 * half, size=(N, N))
     with Renderer(N, N) as r:
         mask = np.asarray(r.silhouette(np.asarray(hand.posed_vertices(theta, root)), np.asarray(hand.faces), crop))
     return theta, root, crop, mask
@@ -54,7 +55,8 @@ def test_edge_targets_move_the_calibrated_targets_smoothly(hand, scene):
     _, _, _, mask = scene
     parts, v, cams = _parts(hand, scene, mask)
     # at zero offset: the calibrated targets themselves, in NumPy and in JAX
-    np.testing.assert_allclose(parts.targets(np.zeros(1)), np.asarray(calibrated_targets(v, hand.faces, cams, mask[None], (N, N), 0.5, None)), atol=1e-12)
+    calibrated = np.asarray(calibrated_targets(v, hand.faces, cams, mask[None], (N, N), 0.5, None))
+    np.testing.assert_allclose(parts.targets(np.zeros(1)), calibrated, atol=1e-12)
     np.testing.assert_allclose(np.asarray(parts.targets(jnp.zeros(1))), parts.targets(np.zeros(1)), atol=1e-12)
     # moving the edge out shrinks the target (the hand lies inside a dilated mask), in [0, 1]
     out, back = parts.targets(np.array([1.5])), parts.targets(np.array([-1.5]))
@@ -84,6 +86,10 @@ def test_the_fitted_edge_offset_reads_a_mask_off_everywhere(hand, scene, kind, l
     assert "edge_offset" in fit.losses
     plain = fitting.fit_pose(hand, eqx.tree_at(lambda o: o.silhouettes, obs, fitting.SilhouetteObs(masks[kind][None], crop)), schedule=[(N, 0.5)])
     assert plain.edge_offset is None and "edge_offset" not in plain.losses
+    # the consistency report compares the fit with the outline it read (the mask's edge moved)
+    assert float(fit.iou[0]) > 0.9 and fit.consistent, (float(fit.iou[0]), fit.issues)
+    if kind != "exact":
+        assert float(plain.iou[0]) < float(fit.iou[0]) - 0.1  # 0.81 against 0.98 (dilated), 0.75 against 0.96
 
 
 def test_a_dilated_mask_no_longer_bends_the_fingers(hand, scene):
