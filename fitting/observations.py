@@ -86,8 +86,9 @@ class SilhouetteObs(eqx.Module):
     - `edge_sigma`: [px of the masks] the prior's σ of a fitted **edge offset** per view: a
       segmentation model's mask may lie outside (dilated) or inside (eroded) the hand's outline
       by about the same distance everywhere, and `fit_pose` then fits that distance with the
-      posture (``PoseFit.edge_offset``), under a Gaussian prior of this width. 0 takes every
-      mask's edge as exact (no offset fitted).
+      posture (``PoseFit.edge_offset``), under a Gaussian prior of this width. 0 (the
+      default) takes every mask's edge as exact. Worth it for masks off by a pixel or more;
+      on a good mask it costs a little of the root's accuracy (`jaxhand.fitting.pose_fit`).
     """
 
     masks: Float[Array, "C H W"]

@@ -83,11 +83,12 @@ solver).
   smooth edge (`jaxhand.fitting.silhouette_targets.EdgeTargets`), reported as
   ``PoseFit.edge_offset``; the consistency report's IoU then compares the fit with the outline
   it read (the mask's edge moved in by d). It pays for masks whose edge is off by pixels
-  (MediaPipe's landmarks with a 128 px mask dilated or eroded 2 px, ``edge_sigma=1.5``, 60
-  frames: the angles 9.3-9.5 deg off without, 7.7 and 6.8 with it; the root 8.9 and 6.3
-  against 8.2 and 5.0), but on a good mask the offset soaks up some of the posture's own
-  misfit (a segmentation model's mask, IoU 0.98: the root 4.0 deg off without, 5.3 with), so
-  it is off by default (``edge_sigma=0``).
+  (MediaPipe's landmarks with a 128 px mask dilated or eroded 2 px, ``edge_sigma=0.5``, 60
+  frames: the angles 9.3 and 9.5 deg off without, 7.7 and 6.7 with it; the root 8.9 and 6.3
+  against 8.4 and 4.8). On a good mask it costs: the palm's tilt, which one view sees only as
+  a change of the outline's width well below a pixel, trades against the offset (a
+  segmentation model's mask, IoU 0.98: the root 4.0 deg off without, 5.2 with), so it is off
+  by default (``edge_sigma=0``).
   Solver: ``LevenbergMarquardt`` with the p x p normal equations, Jacobians in forward mode; the
   ``"inputs"`` posture solve goes through `complete_posture`'s Cholesky factorisation, so the
   forward-mode Jacobian works (a test keeps it so).
