@@ -10,11 +10,10 @@ the keypoint fit's root, and carry ω from stage to stage: its corrections stay 
 then, where the silhouettes' edges are fitted (`SilhouetteObs.edge_sigma`), one edge offset
 [px of the masks] per view with its Gaussian prior (``PoseSetup.edge_views``).
 `theta_from_free`, `root_from_free` and `edge_offsets_from_free` map them to a posture, a root
-and the offsets. Each term's scale is
-documented in `jaxhand.fitting.pose_fit`. Keypoint residuals are in units of each
-landmark's noise level (``√(weight · confidence) / σ`` times the error), the landmarks those of
-the observation's `KeypointConvention`. The keypoint-only fit with an unknown root and size has
-its own solver (`jaxhand.fitting.keypoint_solver`).
+and the offsets. Each term's scale is documented in `jaxhand.fitting.pose_fit`. Keypoint
+residuals are in units of each landmark's noise level (``√(weight · confidence) / σ`` times
+the error), the landmarks those of the observation's `KeypointConvention`. The keypoint-only
+fit with an unknown root and size has its own solver (`jaxhand.fitting.keypoint_solver`).
 """
 
 from __future__ import annotations
