@@ -58,7 +58,7 @@ def test_edge_targets_move_the_calibrated_targets_smoothly(hand, scene):
     calibrated = np.asarray(calibrated_targets(v, hand.faces, cams, mask[None], (N, N), 0.5, None))
     np.testing.assert_allclose(parts.targets(np.zeros(1)), calibrated, atol=1e-12)
     np.testing.assert_allclose(np.asarray(parts.targets(jnp.zeros(1))), parts.targets(np.zeros(1)), atol=1e-12)
-    # moving the edge out shrinks the target (the hand lies inside a dilated mask), in [0, 1]
+    # moving the edge out shrinks the target (the hand lies inside a dilated mask)
     out, back = parts.targets(np.array([1.5])), parts.targets(np.array([-1.5]))
     assert out.sum() < parts.base.sum() < back.sum()
     # a smooth edge: the derivative in the offset is finite differences' (float64), also past a pixel
@@ -90,6 +90,19 @@ def test_the_fitted_edge_offset_reads_a_mask_off_everywhere(hand, scene, kind, l
     assert float(fit.iou[0]) > 0.9 and fit.consistent, (float(fit.iou[0]), fit.issues)
     if kind != "exact":
         assert float(plain.iou[0]) < float(fit.iou[0]) - 0.1  # 0.81 against 0.98 (dilated), 0.75 against 0.96
+
+
+def test_each_view_has_its_own_edge_offset(hand, scene):
+    """Two views, one mask exact and one dilated 2 px: each view's offset reads its own."""
+    theta, root, crop, mask = scene
+    masks = np.stack([mask, binary_dilation(mask, DISK)])
+    obs = fitting.Observations(
+        known_mask=np.ones(25, bool), known_values=theta, root=root,
+        silhouettes=fitting.SilhouetteObs(masks, [crop, crop], edge_sigma=3.0),
+    )
+    fit = fitting.fit_pose(hand, obs, schedule=[(N, 0.5)])
+    assert fit.edge_offset.shape == (2,) and fit.iou.shape == (2,)
+    assert abs(float(fit.edge_offset[0])) < 0.5 and 1.0 < float(fit.edge_offset[1]) < 2.5, fit.edge_offset
 
 
 def test_a_dilated_mask_no_longer_bends_the_fingers(hand, scene):
