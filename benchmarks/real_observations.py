@@ -27,7 +27,9 @@ Rows:
   eroded by 2 px (about 2 mm at the hand), a segmentation's typical misplaced edge, and the
   masks of a segmentation model (MediaPipe's selfie segmentation); the degraded and the
   segmentation model's masks again with an edge offset fitted per view
-  (``SilhouetteObs(edge_sigma=EDGE_SIGMA)``: its mean and spread are reported). Angle, root
+  (``SilhouetteObs(edge_sigma=EDGE_SIGMA)``: its mean and spread are reported), and (row group
+  ``mask_given``) with the median of the first frames' fitted offsets given to every frame, as a
+  video whose segmentation errs alike in every frame would be fitted. Angle, root
   rotation (mean, median, frames within 5 deg, mean over the frames whose fit reports itself
   consistent: `PoseFit.consistent`, e.g. no view below the IoU threshold) and wrist errors
   against the landmark-only fit of the same frames above. Target as above: root rotation <= 5 deg.
@@ -103,7 +105,7 @@ from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # 
 from jaxhand.skeleton import WEBXR_JOINT_NAMES  # noqa: E402
 
 QUICK = "--quick" in sys.argv
-# ``--only fits,speed``: rerun only those row groups (of detection, fits, mask, robust, bones, xr,
+# ``--only fits,speed``: rerun only those row groups (of detection, fits, mask, mask_given, robust, bones, xr,
 # photos, speed, tracking; detection and the baselines always run) and merge them into the results file
 ONLY = set(sys.argv[sys.argv.index("--only") + 1].split(",")) if "--only" in sys.argv else None
 
@@ -216,6 +218,8 @@ def main() -> None:
 
     if _wanted("mask"):
         rows += with_mask(hand, cam, data, idx)
+    if _wanted("mask_given"):
+        rows += with_given_offset(hand, cam, data, idx)
     if _wanted("robust"):
         rows += robustness(hand, cam, exact)
     if _wanted("bones"):
@@ -273,9 +277,8 @@ def segmentation_masks(images, boxes) -> list[np.ndarray]:
     return out
 
 
-def with_mask(hand, cam, data, idx) -> list[dict]:
-    """Per frame: MediaPipe's landmarks and a hand mask (the render's own, dilated, eroded, and a
-    segmentation model's), fitted with the root estimated in the silhouette stages too."""
+def _mask_variants(hand, cam, data, idx):
+    """Per frame: the crop's camera and the masks of each variant (the render's own first)."""
     from scipy.ndimage import binary_dilation, binary_erosion
 
     from jaxhand.render import Renderer
@@ -299,37 +302,79 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
         f"mask dilated {MASK_MARGIN} px": [binary_dilation(m, disk) for m in masks],
         f"mask eroded {MASK_MARGIN} px": [binary_erosion(m, disk) for m in masks],
     }
-    runs = [(name, ms, 0.0) for name, ms in variants.items()]
-    runs += [(name, variants[name], EDGE_SIGMA) for name in list(variants)[1:]]  # the edge offset fitted too
+    return crops, variants
+
+
+def _mask_fits(hand, cam, data, idx, crops, ms, **edges):
+    """Each frame fitted alone with its mask (`SilhouetteObs` keyword arguments `edges`): the
+    fits as a `BatchFit`-like namespace, converged and consistent flags, fitted offsets, seconds."""
+    theta, root, kps, ok, accepted, offsets = [], [], [], [], [], []
+    start = time.perf_counter()
+    for k, j in enumerate(idx):
+        px, score = data["landmarks"][j], data["score"][j]
+        seen = np.all(np.isfinite(px), axis=-1)
+        kp = fitting.Keypoints2DObs(np.where(seen[:, None], px, 0.0), cam, visible=seen, convention="mediapipe21",
+                                    confidence=np.where(seen, score, 0.0))
+        obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(ms[k][None], crops[k], **edges))
+        fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
+        offsets += [] if fit.edge_offset is None or not edges.get("edge_sigma") else [float(fit.edge_offset[0])]
+        theta.append(np.asarray(fit.theta))
+        root.append(np.asarray(fit.root))
+        kps.append(np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints))
+        ok.append(bool(fit.converged))
+        accepted.append(bool(fit.consistent))
+    fits = SimpleNamespace(theta=np.array(theta), root=np.array(root), keypoints=np.array(kps))  # as `BatchFit`
+    return fits, np.array(ok), np.array(accepted), offsets, time.perf_counter() - start
+
+
+def _mask_row(hand, data, idx, label, fits, ok, accepted, iou, seconds, **extra) -> dict:
+    e = errors(hand, fits, data["theta"][idx], data["root"][idx])
+    rot = rotation_error_deg(fits.root, data["root"][idx])
+    return {"row": f"fit from MediaPipe landmarks + {label}", "frames": len(idx), **e, "mask_iou": float(np.mean(iou)), **extra,
+            "root_rot_median_deg": float(np.median(rot)), "root_within_5_deg": int(np.sum(rot <= 5.0)),
+            "consistent_frames": int(accepted.sum()), "root_rot_consistent_deg": float(np.mean(rot[accepted])),
+            "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)}
+
+
+def with_mask(hand, cam, data, idx) -> list[dict]:
+    """Per frame: MediaPipe's landmarks and a hand mask (the render's own, dilated, eroded, and a
+    segmentation model's), fitted with the root estimated in the silhouette stages too; the
+    degraded and the segmentation model's masks again with the edge offset fitted."""
+    crops, variants = _mask_variants(hand, cam, data, idx)
+    exact = variants["exact mask"]
+    runs = [(name, 0.0) for name in variants] + [(name, EDGE_SIGMA) for name in list(variants)[1:]]
     rows = []
-    for name, ms, edge_sigma in runs if not QUICK else runs[:1]:
-        theta, root, kps, ok, accepted, offsets = [], [], [], [], [], []
-        start = time.perf_counter()
-        for k, j in enumerate(idx):
-            px, score = data["landmarks"][j], data["score"][j]
-            seen = np.all(np.isfinite(px), axis=-1)
-            kp = fitting.Keypoints2DObs(np.where(seen[:, None], px, 0.0), cam, visible=seen, convention="mediapipe21",
-                                        confidence=np.where(seen, score, 0.0))
-            obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(ms[k][None], crops[k], edge_sigma=edge_sigma))
-            fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
-            offsets += [] if fit.edge_offset is None else [float(fit.edge_offset[0])]
-            theta.append(np.asarray(fit.theta))
-            root.append(np.asarray(fit.root))
-            kps.append(np.asarray(jh.forward_kinematics(fit.skeleton, fit.theta, fit.root).keypoints))
-            ok.append(bool(fit.converged))
-            accepted.append(bool(fit.consistent))
-        seconds = time.perf_counter() - start
-        fits = SimpleNamespace(theta=np.array(theta), root=np.array(root), keypoints=np.array(kps))  # as `BatchFit`
-        e = errors(hand, fits, data["theta"][idx], data["root"][idx])
-        rot = rotation_error_deg(fits.root, data["root"][idx])
-        accepted = np.array(accepted)
-        iou = [float((m & t).sum() / max((m | t).sum(), 1)) for m, t in zip(ms, masks)]
+    for name, edge_sigma in runs if not QUICK else runs[:1]:
+        ms = variants[name]
+        fits, ok, accepted, offsets, seconds = _mask_fits(hand, cam, data, idx, crops, ms, edge_sigma=edge_sigma)
+        iou = [float((m & t).sum() / max((m | t).sum(), 1)) for m, t in zip(ms, exact)]
         label = name if not edge_sigma else f"{name}, edge offset fitted (edge_sigma {edge_sigma:g} px)"
         edge = {"edge_offset_px": float(np.mean(offsets)), "edge_offset_sd_px": float(np.std(offsets))} if offsets else {}
-        rows.append({"row": f"fit from MediaPipe landmarks + {label}", "frames": len(idx), **e, "mask_iou": float(np.mean(iou)), **edge,
-                     "root_rot_median_deg": float(np.median(rot)), "root_within_5_deg": int(np.sum(rot <= 5.0)),
-                     "consistent_frames": int(accepted.sum()), "root_rot_consistent_deg": float(np.mean(rot[accepted])),
-                     "converged": float(np.mean(ok)), "s_per_frame": seconds / len(idx)})
+        rows.append(_mask_row(hand, data, idx, label, fits, ok, accepted, iou, seconds, **edge))
+    return rows
+
+
+N_OFFSET_FRAMES = 10
+"""Frames whose fitted edge offsets give the median that `with_given_offset` fits every frame with."""
+
+
+def with_given_offset(hand, cam, data, idx) -> list[dict]:
+    """A video's workflow for a segmentation whose edge is off about as far in every frame: the
+    edge offset fitted on the first `N_OFFSET_FRAMES` frames (``edge_sigma=EDGE_SIGMA``), their
+    median given to every frame (``SilhouetteObs(edge_offset=)``), nothing more fitted."""
+    crops, variants = _mask_variants(hand, cam, data, idx)
+    exact = variants["exact mask"]
+    rows = []
+    for name in list(variants)[1:] if not QUICK else list(variants)[1:2]:
+        ms = variants[name]
+        first = idx[:N_OFFSET_FRAMES]
+        _, _, _, offsets, seconds0 = _mask_fits(hand, cam, data, first, crops[: len(first)], ms[: len(first)], edge_sigma=EDGE_SIGMA)
+        median = float(np.median(offsets))
+        fits, ok, accepted, _, seconds = _mask_fits(hand, cam, data, idx, crops, ms, edge_offset=median)
+        iou = [float((m & t).sum() / max((m | t).sum(), 1)) for m, t in zip(ms, exact)]
+        label = f"{name}, edge offset given (the median of {len(first)} frames' fitted offsets)"
+        rows.append(_mask_row(hand, data, idx, label, fits, ok, accepted, iou, seconds, edge_offset_px=median,
+                              offset_estimate_s=seconds0))
     return rows
 
 
@@ -580,7 +625,8 @@ def _mask_text(by) -> str:
     text += "".join(f"; {r['row'].split(' + ')[1]} (IoU {r.get('mask_iou', float('nan')):.3f} with the render's): root "
                     f"{r['root_rot_deg']:.2f} deg ({r.get('root_rot_consistent_deg', float('nan')):.2f} over consistent frames), "
                     f"angles {r['angle_deg']:.2f}"
-                    + (f", fitted edge offset {r['edge_offset_px']:+.2f} px (sd {r['edge_offset_sd_px']:.2f})" if "edge_offset_px" in r else "")
+                    + (f", fitted edge offset {r['edge_offset_px']:+.2f} px (sd {r['edge_offset_sd_px']:.2f})" if "edge_offset_sd_px" in r
+                       else f", given edge offset {r['edge_offset_px']:+.2f} px" if "edge_offset_px" in r else "")
                     for r in others)
     return text + ". "
 

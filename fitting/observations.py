@@ -89,14 +89,22 @@ class SilhouetteObs(eqx.Module):
       posture (``PoseFit.edge_offset``), under a Gaussian prior of this width. 0 (the
       default) takes every mask's edge as exact. Worth it for masks off by a pixel or more;
       on a good mask it costs a little of the root's accuracy (`jaxhand.fitting.pose_fit`).
+    - `edge_offset`: (C,) [px of the masks] each view's known edge offset (a scalar is
+      broadcast; default 0), or with `edge_sigma` > 0 the prior's mean: a segmentation model
+      whose masks lie about as far off in every frame (a video) is read best by fitting the
+      offset on some frames, taking their median and fitting every frame with it given.
     """
 
     masks: Float[Array, "C H W"]
     cameras: Camera
     weight: Float[Array, ""]
     edge_sigma: float = eqx.field(static=True)
+    edge_offset: Float[Array, " C"]
 
-    def __init__(self, masks: ArrayLike, cameras: Camera | Sequence[Camera], weight: float = 1.0, edge_sigma: float = 0.0):
+    def __init__(
+        self, masks: ArrayLike, cameras: Camera | Sequence[Camera], weight: float = 1.0, edge_sigma: float = 0.0,
+        edge_offset: ArrayLike = 0.0,
+    ):
         cams, _ = stack_views(cameras, "SilhouetteObs.cameras")
         masks = jnp.asarray(masks)
         if masks.ndim == 2:
@@ -123,6 +131,13 @@ class SilhouetteObs(eqx.Module):
         if not (math.isfinite(sigma) and sigma >= 0):
             raise ValueError(f"SilhouetteObs.edge_sigma: expected a finite number of pixels >= 0, got {edge_sigma!r}")
         self.edge_sigma = sigma
+        try:
+            offset = np.broadcast_to(np.asarray(edge_offset, np.float64), (n,))
+        except (TypeError, ValueError):
+            raise ValueError(f"SilhouetteObs.edge_offset: expected a number of pixels or one per view ({n}), got {edge_offset!r}") from None
+        if not np.all(np.isfinite(offset)):
+            raise ValueError(f"SilhouetteObs.edge_offset: expected finite offsets [px], got {edge_offset!r}")
+        self.edge_offset = jnp.asarray(offset, masks.dtype)
 
 
 class Keypoints2DObs(eqx.Module):

@@ -247,7 +247,8 @@ class PoseFit(eqx.Module):
       `edge_offset` where that is fitted; NaN when both are empty), or None.
     - `edge_offset`: (C,) [px of the masks] each view's fitted edge offset (> 0: the mask lies
       outside the fitted hand's outline, as a dilated mask does), where
-      `SilhouetteObs.edge_sigma` > 0; else None.
+      `SilhouetteObs.edge_sigma` > 0; the given `SilhouetteObs.edge_offset` where it is
+      nonzero and not fitted; else None.
     - `keypoint_rms_px`: (*batch,) RMS 2-D error [px] over visible landmarks, or None;
       `keypoint_rms_mm`: (*batch,) RMS 3-D error [mm], or None.
     - `frame_consistent`: (*batch,) bool, no observation issue in that frame.
@@ -386,6 +387,8 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
     edge_views = int(sil.masks.shape[0]) if sil is not None and sil.edge_sigma > 0 else 0
     if edge_views and not calibrate:
         raise ValueError("SilhouetteObs.edge_sigma: fitting the masks' edge offsets needs calibrate=True (the edge profile)")
+    if sil is not None and not calibrate and np.any(np.asarray(sil.edge_offset) != 0):
+        raise ValueError("SilhouetteObs.edge_offset: moving the masks' edges needs calibrate=True (the edge profile)")
     if prior_v is not None:
         stage_prior = prior_v
     elif keypoints and parametrisation == "angles":
@@ -587,7 +590,8 @@ def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrat
     if calibrate:
         v = hand.posed_vertices(*committed(theta, root))
         parts = edge_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
-        small = parts.base
+        # fitted offsets move the targets from their own d = 0; a known one moves them here
+        small = parts.base if edges else parts.targets(np.asarray(sil.edge_offset, np.float64) * (size[0] / big_h))
     else:
         small = pool_masks(sil.masks, size)
     host = lambda x: on_device(np.asarray(x), dtype)
@@ -1084,7 +1088,7 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
         # the inputs whose natural posture (without limits) is the keypoint fit's posture
         dyn = hand.dynamics
         angles0 = jnp.where(obs.known_mask, 0.0, dyn.hessian() @ kp.theta[0] - dyn.rhs(jnp.zeros(N_DOF, dtype)))
-    y = _stage_start(stage_hand, plan, angles0, dtype)
+    y = _stage_start(stage_hand, plan, angles0, dtype, obs)
     setup = _setup(plan)
     if obs.silhouettes is not None:
         out.issues += _silhouette_precheck(stage_hand, stage_obs, _final_theta(y, stage_hand, stage_obs, setup))
@@ -1107,6 +1111,8 @@ def _run_stages(out: _Outcome, hand, obs, plan: _Plan, start, kp, data, skeleton
     out.root = _stage_root(y, stage_obs, plan)
     if plan.edge_views:
         out.edge_offset = on_device(np.asarray(edge_offsets_from_free(y, setup)))
+    elif obs.silhouettes is not None and np.any(np.asarray(obs.silhouettes.edge_offset) != 0):
+        out.edge_offset = obs.silhouettes.edge_offset  # given
     if out.root is not None:
         stage_obs = eqx.tree_at(lambda o: o.root, stage_obs, out.root)
     if obs.silhouettes is not None:
@@ -1126,12 +1132,14 @@ def _setup(plan: _Plan) -> PoseSetup:
     return PoseSetup(plan.parametrisation, plan.free, size, sigma, None, free_root=plan.root == "estimate", edge_views=plan.edge_views)
 
 
-def _stage_start(hand, plan: _Plan, start, dtype):
+def _stage_start(hand, plan: _Plan, start, dtype, obs: Observations):
     """The stages' free variables at `start` (angles (25,) [rad] or inputs (25,) [N·m]; then
-    the root's `N_ROOT_VARIABLES`, zero: the keypoint fit's root; then the views' edge offsets,
-    zero)."""
+    the root's `N_ROOT_VARIABLES`, zero: the keypoint fit's root; then the views' edge offsets
+    at their prior's mean)."""
     idx = np.asarray(plan.free, int)
-    root = np.zeros((N_ROOT_VARIABLES if plan.root == "estimate" else 0) + plan.edge_views)
+    root = np.zeros(N_ROOT_VARIABLES if plan.root == "estimate" else 0)
+    if plan.edge_views:
+        root = np.concatenate([root, np.asarray(obs.silhouettes.edge_offset, np.float64)])
     if not plan.free:
         return on_device(root, dtype)
     if plan.parametrisation == "angles":

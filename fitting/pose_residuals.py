@@ -194,7 +194,8 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
         out["prior"] = _prior_residual(y, theta, hand, setup, prior)
     offset = edge_offsets_from_free(y, setup)
     if offset is not None and obs.silhouettes is not None:
-        out["edge_offset"] = offset / obs.silhouettes.edge_sigma  # its Gaussian prior
+        s = obs.silhouettes
+        out["edge_offset"] = (offset - s.edge_offset.astype(offset.dtype)) / s.edge_sigma  # its Gaussian prior
     return out
 
 

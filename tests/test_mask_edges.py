@@ -107,7 +107,8 @@ def test_each_view_has_its_own_edge_offset(hand, scene):
 
 def test_a_dilated_mask_no_longer_bends_the_fingers(hand, scene):
     """Angles fitted to a mask dilated 2 px, one view, the root known: with the edge offset
-    fitted, the fingers no longer spread and bend as far to fill the mask."""
+    fitted, the fingers no longer spread and bend as far to fill the mask; with it given, they
+    fit as well as to the exact mask."""
     theta, root, crop, mask = scene
     wide = binary_dilation(mask, DISK)[None]
     obs = lambda **kw: fitting.Observations(root=root, silhouettes=fitting.SilhouetteObs(wide, crop, **kw))
@@ -116,6 +117,24 @@ def test_a_dilated_mask_no_longer_bends_the_fingers(hand, scene):
     edges = fitting.fit_pose(hand, obs(edge_sigma=2.0), schedule=[(N, 0.5)])
     assert err(edges) < 0.85 * err(plain), (err(plain), err(edges))  # 5.0 -> 3.8 deg
     assert float(edges.edge_offset[0]) > 1.0
+    # the offset given (as a video's median would give it; a 2 px dilation of a digital mask moves
+    # its pixel centres' contour by about 1.5 px): the targets move, nothing more is fitted, and
+    # the dilated mask fits as well as the exact one
+    given = fitting.fit_pose(hand, obs(edge_offset=1.5), schedule=[(N, 0.5)])
+    exact = fitting.fit_pose(hand, fitting.Observations(root=root, silhouettes=fitting.SilhouetteObs(mask[None], crop)), schedule=[(N, 0.5)])
+    assert err(given) < err(exact) + 0.5 < err(plain) - 1.0, (err(exact), err(given), err(plain))  # 3.5, 3.6, 5.0 deg
+    np.testing.assert_allclose(np.asarray(given.edge_offset), [1.5])
+    assert "edge_offset" not in given.losses and given.consistent, given.issues
+
+
+def test_the_given_edge_offset_is_the_prior_mean(hand, scene):
+    theta, root, crop, mask = scene
+    obs = fitting.Observations(
+        known_mask=np.ones(25, bool), known_values=theta, root=root,
+        silhouettes=fitting.SilhouetteObs(mask[None], crop, edge_sigma=1e-3, edge_offset=1.5),
+    )
+    fit = fitting.fit_pose(hand, obs, schedule=[(N, 0.5)])
+    np.testing.assert_allclose(np.asarray(fit.edge_offset), [1.5], atol=1e-3)  # a sharp prior holds it there
 
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), "wide"])
@@ -125,8 +144,16 @@ def test_bad_edge_sigma(scene, bad):
         fitting.SilhouetteObs(mask[None], crop, edge_sigma=bad)
 
 
-def test_edge_offsets_need_the_calibrated_targets(hand, scene):
+@pytest.mark.parametrize("bad", [[1.0, 2.0], float("nan"), "wide"])
+def test_bad_edge_offset(scene, bad):
+    _, _, crop, mask = scene
+    with pytest.raises(ValueError, match="edge_offset"):
+        fitting.SilhouetteObs(mask[None], crop, edge_offset=bad)
+
+
+@pytest.mark.parametrize(("kw", "name"), [({"edge_sigma": 1.0}, "edge_sigma"), ({"edge_offset": 1.0}, "edge_offset")])
+def test_edge_offsets_need_the_calibrated_targets(hand, scene, kw, name):
     theta, root, crop, mask = scene
-    obs = fitting.Observations(root=root, silhouettes=fitting.SilhouetteObs(mask[None], crop, edge_sigma=1.0))
-    with pytest.raises(ValueError, match="edge_sigma.*calibrate=True"):
+    obs = fitting.Observations(root=root, silhouettes=fitting.SilhouetteObs(mask[None], crop, **kw))
+    with pytest.raises(ValueError, match=f"{name}.*calibrate=True"):
         fitting.fit_pose(hand, obs, calibrate=False)
