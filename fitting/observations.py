@@ -92,7 +92,8 @@ class SilhouetteObs(eqx.Module):
     - `edge_offset`: (C,) [px of the masks] each view's known edge offset (a scalar is
       broadcast; default 0), or with `edge_sigma` > 0 the prior's mean: a segmentation model
       whose masks lie about as far off in every frame (a video) is read best by fitting the
-      offset on some frames, taking their median and fitting every frame with it given.
+      offset on some frames, taking their median and fitting every frame with it given (an
+      offset of a fraction of a pixel is better left at 0).
     """
 
     masks: Float[Array, "C H W"]

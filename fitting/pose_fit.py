@@ -88,7 +88,14 @@ solver).
   against 8.4 and 4.8). On a good mask it costs: the palm's tilt, which one view sees only as
   a change of the outline's width well below a pixel, trades against the offset (a
   segmentation model's mask, IoU 0.98: the root 4.0 deg off without, 5.2 with), so it is off
-  by default (``edge_sigma=0``).
+  by default (``edge_sigma=0``). Where one segmentation errs alike in every frame (a video),
+  fit the offset on a few frames and give their median to every frame
+  (``SilhouetteObs(edge_offset=)``, the targets moved, nothing more fitted; with `edge_sigma` it
+  is the prior's mean): one number for all frames no longer trades against each frame's tilt
+  (the median of 10 frames' offsets given to all 60: eroded masks 4.3 deg root, 6.5 deg angles,
+  against 3.5 and 5.7 with the render's own; dilated 7.3 and 7.8). An offset of a fraction of
+  a pixel is better left at 0: the segmentation model's median, -0.2 px, given to every frame,
+  costs 1.3 deg of root (5.3 against 4.0).
   Solver: ``LevenbergMarquardt`` with the p x p normal equations, Jacobians in forward mode; the
   ``"inputs"`` posture solve goes through `complete_posture`'s Cholesky factorisation, so the
   forward-mode Jacobian works (a test keeps it so).
