@@ -598,7 +598,8 @@ def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrat
         v = hand.posed_vertices(*committed(theta, root))
         parts = edge_targets(v, hand.faces, cams_s, sil.masks, size, sigma, max_pairs, on_canvas=True)
         # fitted offsets move the targets from their own d = 0; a known one moves them here
-        small = parts.base if edges else parts.targets(np.asarray(sil.edge_offset, np.float64) * (size[0] / big_h))
+        known = np.asarray(sil.edge_offset, np.float64)
+        small = parts.targets(known * (size[0] / big_h)) if known.any() and not edges else parts.base
     else:
         small = pool_masks(sil.masks, size)
     host = lambda x: on_device(np.asarray(x), dtype)
