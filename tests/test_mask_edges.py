@@ -105,6 +105,7 @@ def test_each_view_has_its_own_edge_offset(hand, scene):
     assert abs(float(fit.edge_offset[0])) < 0.5 and 1.0 < float(fit.edge_offset[1]) < 2.5, fit.edge_offset
 
 
+@pytest.mark.slow  # three silhouette fits of the angles, 19 s
 def test_a_dilated_mask_no_longer_bends_the_fingers(hand, scene):
     """Angles fitted to a mask dilated 2 px, one view, the root known: with the edge offset
     fitted, the fingers no longer spread and bend as far to fill the mask; with it given, they
