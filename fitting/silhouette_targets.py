@@ -155,19 +155,13 @@ class EdgeTargets(NamedTuple):
 
 def _logistic_edge(profile: np.ndarray, sigma: float) -> tuple[float, float]:
     """``(centre, width)`` [px] of the logistic closest to an edge profile (least squares on
-    `PROFILE_CENTRES`, Gauss-Newton from the single edge's 0.5 level and slope)."""
-    x = PROFILE_CENTRES
-    c, w = 0.0, max(math.sqrt(sigma) / 2, 0.05)
-    for _ in range(20):
-        z = np.clip((x - c) / w, -60, 60)
-        f = 1.0 / (1.0 + np.exp(z))
-        g = f * (1 - f)  # -dL/dz
-        jac = np.stack([g / w, g * z / w], axis=1)  # d/dc, d/dw
-        step, *_ = np.linalg.lstsq(jac, profile - f, rcond=None)
-        c, w = c + step[0], max(w + step[1], 0.05)
-        if np.max(np.abs(step)) < 1e-6:
-            break
-    return c, w
+    `PROFILE_CENTRES`, from the single edge's 0.5 level and slope; width >= 0.05 px)."""
+    from scipy.optimize import curve_fit
+
+    logistic = lambda x, c, w: 0.5 - 0.5 * np.tanh(0.5 * (x - c) / w)
+    start = (0.0, max(math.sqrt(sigma) / 2, 0.05))
+    (c, w), _ = curve_fit(logistic, PROFILE_CENTRES, profile, p0=start, bounds=([-np.inf, 0.05], [np.inf, np.inf]))
+    return float(c), float(w)
 
 
 def edge_targets(vertices, faces, cams: Camera, masks, size, sigma, max_pairs, *, on_canvas: bool = False) -> EdgeTargets:
