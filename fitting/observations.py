@@ -94,6 +94,10 @@ class SilhouetteObs(eqx.Module):
       whose masks lie about as far off in every frame (a video) is read best by fitting the
       offset on some frames, taking their median and fitting every frame with it given (an
       offset of a fraction of a pixel is better left at 0).
+    - `valid`: (C, H, W) bool, the pixels the mask speaks for, or None (every pixel). The fit
+      and its IoU report ignore the others, in the target and in the model alike: a forearm
+      that the segmentation keeps and the model lacks (`forearm_cut` draws the half-plane past
+      the wrist from the landmarks), an occluding object, a sleeve.
     """
 
     masks: Float[Array, "C H W"]
@@ -101,10 +105,11 @@ class SilhouetteObs(eqx.Module):
     weight: Float[Array, ""]
     edge_sigma: float = eqx.field(static=True)
     edge_offset: Float[Array, " C"]
+    valid: Float[Array, "C H W"] | None
 
     def __init__(
         self, masks: ArrayLike, cameras: Camera | Sequence[Camera], weight: float = 1.0, edge_sigma: float = 0.0,
-        edge_offset: ArrayLike = 0.0,
+        edge_offset: ArrayLike = 0.0, valid: ArrayLike | None = None,
     ):
         cams, _ = stack_views(cameras, "SilhouetteObs.cameras")
         masks = jnp.asarray(masks)
@@ -139,6 +144,24 @@ class SilhouetteObs(eqx.Module):
         if not np.all(np.isfinite(offset)):
             raise ValueError(f"SilhouetteObs.edge_offset: expected finite offsets [px], got {edge_offset!r}")
         self.edge_offset = jnp.asarray(offset, masks.dtype)
+        self.valid = None if valid is None else _check_valid(valid, masks)
+
+
+def _check_valid(valid, masks) -> Array:
+    """`SilhouetteObs.valid` as a float 0/1 array like `masks`, or a clear error."""
+    v = np.asarray(valid)
+    if v.ndim == 2:
+        v = v[None]
+    if v.shape != masks.shape:
+        raise ValueError(f"SilhouetteObs.valid: expected one bool image per mask, shape {tuple(masks.shape)}, got {np.shape(valid)}")
+    if v.dtype != bool:
+        if not (np.issubdtype(v.dtype, np.number) and np.all(np.isin(v, (0, 1)))):
+            raise ValueError("SilhouetteObs.valid: expected bool pixels (True where the mask speaks for the hand)")
+        v = v.astype(bool)
+    empty = [k for k in range(v.shape[0]) if not v[k].any()]
+    if empty:
+        raise ValueError(f"SilhouetteObs.valid: view(s) {empty} have no valid pixel; leave such a view out")
+    return jnp.asarray(v, masks.dtype)
 
 
 class Keypoints2DObs(eqx.Module):

@@ -99,6 +99,12 @@ solver).
   Solver: ``LevenbergMarquardt`` with the p x p normal equations, Jacobians in forward mode; the
   ``"inputs"`` posture solve goes through `complete_posture`'s Cholesky factorisation, so the
   forward-mode Jacobian works (a test keeps it so).
+- **Pixels a mask does not speak for.** A segmentation model's mask of a hand goes on up the
+  forearm, which the model lacks; an object may hide part of the hand. ``SilhouetteObs(valid=)``
+  marks the pixels to compare; the others count neither in the target nor in the model (the
+  stage's residual weight is the share of valid mask pixels in each of its pixels), nor in the
+  IoU report. `jaxhand.fitting.forearm_cut` draws the pixels on the fingers' side of the wrist
+  from the landmarks.
 
 **Consistency.** After the fit every observation is compared with the fitted posture (the IoU of
 the hard fitted silhouette with each target, keypoint errors, the depth of the fitted landmarks
@@ -609,8 +615,10 @@ def _stage_data(hand, theta, root, obs, size, sigma, max_pairs, cams_s, calibrat
         out[..., : size[0], : size[1]] = np.asarray(x)
         return host(out)
 
-    active = np.zeros((big_h, big_w))
-    active[: size[0], : size[1]] = 1.0
+    # the pixels each view's residual counts: the stage's corner, weighed by the share of the
+    # mask's pixels there that speak for the hand (`SilhouetteObs.valid`)
+    active = np.zeros((sil.masks.shape[0], big_h, big_w))
+    active[:, : size[0], : size[1]] = 1.0 if sil.valid is None else pool_masks(np.asarray(sil.valid, np.float64), size)
     extra = {}
     if edges and parts is not None:
         extra = dict(distance=canvas(parts.distance), edge=host(parts.edge), ratio=host(size[0] / big_h))
@@ -842,23 +850,24 @@ def _iou(hand, theta, obs, sigma, pairs, offset=None):
     target = np.asarray(sil.masks) >= 0.5
     if offset is not None:
         target = np.stack([signed_distance(m) + d < 0 for m, d in zip(target, np.asarray(offset))])
+    valid = np.ones(target.shape, bool) if sil.valid is None else np.asarray(sil.valid) >= 0.5
     if pairs is None:
-        return _iou_jit(v, hand.faces, sil.cameras, on_device(target.astype(np.float64), v.dtype), size)
+        return _iou_jit(v, hand.faces, sil.cameras, on_device(target.astype(np.float64), v.dtype), on_device(valid, bool), size)
     cams = stage_cameras(sil.cameras, size)
     pairs = max(pairs, stage_max_pairs(v, hand.faces, cams, size, sigma))  # the last stage's mesh may be coarser
     _, pred = model_silhouettes(v, hand.faces, cams, size, sigma, pairs, on_canvas=True)
-    inter, union = np.sum(pred & target, axis=(-2, -1)), np.sum(pred | target, axis=(-2, -1))
+    inter, union = np.sum(pred & target & valid, axis=(-2, -1)), np.sum((pred | target) & valid, axis=(-2, -1))
     return jnp.asarray(np.where(union > 0, inter / np.maximum(union, 1), np.nan), v.dtype)
 
 
 @eqx.filter_jit
-def _iou_jit(vertices, faces, cams, masks, size):
-    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask: one compilation
-    per image size, whatever the fit's schedule."""
+def _iou_jit(vertices, faces, cams, masks, valid, size):
+    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask over its `valid`
+    pixels: one compilation per image size, whatever the fit's schedule."""
     pred = soft_silhouette(vertices, faces, cams, size=size, sigma=HARD_SIGMA) >= 0.5
     target = masks >= 0.5
-    inter = jnp.sum(pred & target, axis=(-2, -1))
-    union = jnp.sum(pred | target, axis=(-2, -1))
+    inter = jnp.sum(pred & target & valid, axis=(-2, -1))
+    union = jnp.sum((pred | target) & valid, axis=(-2, -1))
     return jnp.where(union > 0, inter / jnp.maximum(union, 1), jnp.nan)
 
 
@@ -877,7 +886,7 @@ def _silhouette_report(hand, theta, obs, issues_pre, plan, pairs, offset=None):
 def _silhouette_precheck(hand, obs, theta0):
     sil = obs.silhouettes
     frac = _visible_fraction(hand, theta0, obs.root, sil.cameras)
-    area = np.sum(np.asarray(sil.masks), axis=(-2, -1))
+    area = np.sum(np.asarray(sil.masks) * (1.0 if sil.valid is None else np.asarray(sil.valid)), axis=(-2, -1))
     issues = []
     for k in range(len(frac)):
         if frac[k] == 0:
@@ -885,7 +894,7 @@ def _silhouette_precheck(hand, obs, theta0):
         elif frac[k] < 0.5:
             issues.append(f"silhouette view {k}: the camera sees only {100 * frac[k]:.0f}% of the hand's vertices")
         if area[k] == 0:
-            issues.append(f"silhouette view {k}: the target mask is empty")
+            issues.append(f"silhouette view {k}: the target mask is empty" + ("" if sil.valid is None else " where it is valid"))
     return issues
 
 

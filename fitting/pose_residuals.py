@@ -176,7 +176,8 @@ def residual_terms(y, hand: Hand, obs: Observations, setup: PoseSetup, prior, ta
             out["silhouette"] = (scale * (pred - target.astype(pred.dtype))).reshape(-1)
         else:
             target = (pool_masks(s.masks, (h, w)) if targets is None else targets).astype(pred.dtype)
-            out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (pred - target).reshape(-1)
+            counted = 1.0 if s.valid is None else pool_masks(s.valid, (h, w)).astype(pred.dtype)
+            out["silhouette"] = (jnp.sqrt(s.weight) * REFERENCE_SIZE / math.sqrt(h * w)) * (counted * (pred - target)).reshape(-1)
     if obs.keypoints_2d is not None or obs.keypoints_3d is not None:
         kin = hand.kinematics(theta, root)
         if obs.keypoints_2d is not None:

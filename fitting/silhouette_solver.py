@@ -139,7 +139,8 @@ class SilhouetteStage(eqx.Module):
     """The traced data of one silhouette stage on a canvas of the masks' size (C views, H x W).
 
     **Fields:** `targets` (C, H, W) in [0, 1] (zero outside the stage's corner); `active`
-    (H, W) 1 on the stage's (h, w) corner, else 0; `intrinsics` (C, 4) the stage's
+    (C, H, W) each residual's weight: 0 outside the stage's (h, w) corner, inside it the share
+    of the mask's pixels that speak for the hand (`SilhouetteObs.valid`; 1 by default); `intrinsics` (C, 4) the stage's
     (`stage_cameras`); `sigma` () [px² of the stage]; `scale` () the residual's factor
     ``REFERENCE_SIZE / sqrt(h w)``.
 
@@ -162,7 +163,8 @@ class SilhouetteStage(eqx.Module):
         """(C, H, W) the targets with each view's edge moved out by `offset` (C,) [px of the
         masks] (`EdgeTargets.targets`)."""
         assert self.distance is not None and self.edge is not None and self.ratio is not None
-        return jnp.asarray(EdgeTargets(self.targets, self.distance, self.edge).targets(offset * self.ratio)) * self.active
+        moved = jnp.asarray(EdgeTargets(self.targets, self.distance, self.edge).targets(offset * self.ratio))
+        return jnp.where(self.active > 0, moved, 0.0)
 
 
 def _pixel_size(hand: Hand, cameras: Camera, size: tuple[int, int], root) -> float:
