@@ -29,7 +29,12 @@ Rows:
   segmentation model's masks again with an edge offset fitted per view
   (``SilhouetteObs(edge_sigma=EDGE_SIGMA)``: its mean and spread are reported), and (row group
   ``mask_given``) with the median of the first frames' fitted offsets given to every frame, as a
-  video whose segmentation errs alike in every frame would be fitted. Angle, root
+  video whose segmentation errs alike in every frame would be fitted; (row group ``forearm``)
+  the render's own mask with a forearm as well (`fitting.forearm_mesh`, drawn into the masks
+  only, so the landmarks are unchanged), as a segmentation model keeps the arm, fitted as it is
+  and with the pixels past the wrist left out (`fitting.forearm_cut` from the landmarks,
+  `SilhouetteObs(valid=)`), and the forearm-free mask cut the same way (what the cut costs).
+  Angle, root
   rotation (mean, median, frames within 5 deg, mean over the frames whose fit reports itself
   consistent: `PoseFit.consistent`, e.g. no view below the IoU threshold) and wrist errors
   against the landmark-only fit of the same frames above. Target as above: root rotation <= 5 deg.
@@ -83,6 +88,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -105,7 +111,7 @@ from jaxhand.fitting.landmark_detection import MP_TO_WEBXR, LandmarkDetector  # 
 from jaxhand.skeleton import WEBXR_JOINT_NAMES  # noqa: E402
 
 QUICK = "--quick" in sys.argv
-# ``--only fits,speed``: rerun only those row groups (of detection, fits, mask, mask_given, robust, bones, xr,
+# ``--only fits,speed``: rerun only those row groups (of detection, fits, mask, mask_given, forearm, robust, bones, xr,
 # photos, speed, tracking; detection and the baselines always run) and merge them into the results file
 ONLY = set(sys.argv[sys.argv.index("--only") + 1].split(",")) if "--only" in sys.argv else None
 
@@ -220,6 +226,8 @@ def main() -> None:
         rows += with_mask(hand, cam, data, idx)
     if _wanted("mask_given"):
         rows += with_given_offset(hand, cam, data, idx)
+    if _wanted("forearm"):
+        rows += with_forearm(hand, cam, data, idx)
     if _wanted("robust"):
         rows += robustness(hand, cam, exact)
     if _wanted("bones"):
@@ -257,24 +265,6 @@ EDGE_SIGMA = 0.5
 calibration split (24 frames; root / angles, deg): dilated 2 px 7.70 / 7.94 at 0.5, 7.56 / 8.06
 at 0.75, 7.58 / 7.97 at 1.5 (10.50 / 9.10 without); eroded 6.84 / 7.16, 6.89 / 7.21, 6.87 / 7.25
 (7.80 / 9.80); the render's own mask 4.06 / 6.10, 4.60 / 6.33, 5.28 / 6.37 (3.94 / 6.04)."""
-SEGMENT_PX = 256  # the selfie segmentation model's input size
-
-
-def segmentation_masks(images, boxes) -> list[np.ndarray]:
-    """A segmentation model's masks of the hand: MediaPipe's selfie segmentation (Apache-2.0, in
-    the `detect` extra's wheel) on each image's crop, drawn at its 256 px input and reduced to
-    `MASK_PX`. It segments people; on these renders (a hand on a white background) the hand."""
-    from mediapipe.python.solutions.selfie_segmentation import SelfieSegmentation
-
-    from jaxhand.camera import crop_image
-
-    out = []
-    with SelfieSegmentation(model_selection=0) as seg:
-        for image, box in zip(images, boxes):
-            crop = np.clip(np.rint(crop_image(image, *box, size=(SEGMENT_PX, SEGMENT_PX), fill=255.0)), 0, 255).astype(np.uint8)
-            prob = seg.process(crop).segmentation_mask
-            out.append(crop_image(prob, 0.0, 0.0, SEGMENT_PX, SEGMENT_PX, size=(MASK_PX, MASK_PX)) >= 0.5)
-    return out
 
 
 def _mask_variants(hand, cam, data, idx):
@@ -283,31 +273,30 @@ def _mask_variants(hand, cam, data, idx):
 
     from jaxhand.render import Renderer
 
-    masks, crops, boxes = [], [], []
+    masks, crops = [], []
     with Renderer(MASK_PX, MASK_PX) as r:
         for j in idx:
-            px = data["landmarks"][j]
-            lo, hi = np.nanmin(px, 0), np.nanmax(px, 0)
-            half = 0.8 * float(np.max(hi - lo))
-            box = (*((lo + hi) / 2 - half), 2 * half, 2 * half)
-            crop = cam.crop(*box, size=(MASK_PX, MASK_PX))
+            crop = cam.crop(*fitting.hand_box(data["landmarks"][j]), size=(MASK_PX, MASK_PX))
             v = hand.posed_vertices(jnp.asarray(data["theta"][j]), jnp.asarray(data["root"][j]))
             masks.append(np.asarray(r.silhouette(np.asarray(v), np.asarray(hand.faces), crop)))
             crops.append(crop)
-            boxes.append(tuple(float(b) for b in box))
+    # a segmentation model's masks of the same crops (`fitting.segment_hands`: MediaPipe's selfie
+    # segmentation; it segments people, on these renders on white the hand)
+    segmented = fitting.segment_hands(pairs.render_images(data, idx), data["landmarks"][idx], fill=255.0)
     disk = np.hypot(*np.mgrid[-MASK_MARGIN : MASK_MARGIN + 1, -MASK_MARGIN : MASK_MARGIN + 1]) <= MASK_MARGIN + 0.01
     variants = {
         "exact mask": masks,
-        "MediaPipe's selfie segmentation": segmentation_masks(pairs.render_images(data, idx), boxes),
+        "MediaPipe's selfie segmentation": list(segmented.masks),
         f"mask dilated {MASK_MARGIN} px": [binary_dilation(m, disk) for m in masks],
         f"mask eroded {MASK_MARGIN} px": [binary_erosion(m, disk) for m in masks],
     }
     return crops, variants
 
 
-def _mask_fits(hand, cam, data, idx, crops, ms, **edges):
-    """Each frame fitted alone with its mask (`SilhouetteObs` keyword arguments `edges`): the
-    fits as a `BatchFit`-like namespace, converged and consistent flags, fitted offsets, seconds."""
+def _mask_fits(hand, cam, data, idx, crops, ms, cut=False, **edges):
+    """Each frame fitted alone with its mask (`SilhouetteObs` keyword arguments `edges`; with
+    `cut`, its pixels past the wrist left out: `forearm_cut` from the landmarks): the fits as a
+    `BatchFit`-like namespace, converged and consistent flags, fitted offsets, seconds."""
     theta, root, kps, ok, accepted, offsets = [], [], [], [], [], []
     start = time.perf_counter()
     for k, j in enumerate(idx):
@@ -315,7 +304,9 @@ def _mask_fits(hand, cam, data, idx, crops, ms, **edges):
         seen = np.all(np.isfinite(px), axis=-1)
         kp = fitting.Keypoints2DObs(np.where(seen[:, None], px, 0.0), cam, visible=seen, convention="mediapipe21",
                                     confidence=np.where(seen, score, 0.0))
-        obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(ms[k][None], crops[k], **edges))
+        valid = fitting.forearm_cut(np.where(seen[:, None], px, np.nan), cam, crops[k]) if cut else None
+        sil = fitting.SilhouetteObs(ms[k][None], crops[k], valid=valid, **edges)
+        obs = fitting.Observations(keypoints_2d=kp, silhouettes=sil)
         fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
         offsets += [] if fit.edge_offset is None or not edges.get("edge_sigma") else [float(fit.edge_offset[0])]
         theta.append(np.asarray(fit.theta))
@@ -351,6 +342,31 @@ def with_mask(hand, cam, data, idx) -> list[dict]:
         label = name if not edge_sigma else f"{name}, edge offset fitted (edge_sigma {edge_sigma:g} px)"
         edge = {"edge_offset_px": float(np.mean(offsets)), "edge_offset_sd_px": float(np.std(offsets))} if offsets else {}
         rows.append(_mask_row(hand, data, idx, label, fits, ok, accepted, iou, seconds, **edge))
+    return rows
+
+
+def with_forearm(hand, cam, data, idx) -> list[dict]:
+    """The render's own mask with a forearm too (`forearm_mesh`, drawn into the mask only: the
+    landmarks are those of the images without it), as a segmentation model keeps the arm: fitted
+    as it is and cut at the wrist (`forearm_cut`); beside them the forearm-free mask cut."""
+    from jaxhand.render import Renderer
+    from jaxhand.render.rasterizer import EmptyViewWarning
+
+    crops, variants = _mask_variants(hand, cam, data, idx)
+    exact = variants["exact mask"]
+    arm = []
+    with Renderer(MASK_PX, MASK_PX) as r, warnings.catch_warnings():
+        warnings.simplefilter("ignore", EmptyViewWarning)  # a crop may end before the arm begins
+        for k, j in enumerate(idx):
+            verts, faces = fitting.forearm_mesh(hand, data["root"][j])
+            arm.append(exact[k] | np.asarray(r.silhouette(verts.astype(np.float32), faces, crops[k])))
+    extra = float(np.mean([a.sum() / m.sum() - 1 for a, m in zip(arm, exact)]))
+    rows = []
+    for label, ms, cut in (("mask with a forearm", arm, False), ("mask with a forearm, cut at the wrist", arm, True),
+                           ("exact mask, cut at the wrist", exact, True)):
+        fits, ok, accepted, _, seconds = _mask_fits(hand, cam, data, idx, crops, ms, cut=cut)
+        iou = [float((m & t).sum() / max((m | t).sum(), 1)) for m, t in zip(ms, exact)]
+        rows.append(_mask_row(hand, data, idx, label, fits, ok, accepted, iou, seconds, forearm_area=extra if ms is arm else 0.0))
     return rows
 
 
@@ -551,34 +567,42 @@ def gesture_photos(hand) -> list[dict]:
 
 
 def tracking(hand, single_frame_deg: float) -> list[dict]:
-    """The rendered flexion video through `jaxhand track`, then K and W from its angles."""
+    """The rendered flexion video through `jaxhand track` (and ``--segment``: each frame fitted
+    again with its mask), then K and W from its angles."""
     from jaxhand.render.animation import write_mp4
     from jaxhand.render.cli import main as cli
 
     frames, theta, root, cam, subject = pairs.flexion_video(frames_per_finger=FRAMES_PER_FINGER)
-    rows = []
+    rows, runs = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         video = write_mp4(Path(tmp) / "flexion.mp4", frames, fps=24)
         fov = float(np.degrees(2 * np.arctan(0.5 * frames.shape[1] / float(cam.intrinsics[1]))))
-        start = time.perf_counter()
-        code = cli(["track", str(video), "--out", str(Path(tmp) / "out"), "--fov", f"{fov:.6f}", "--side", "right"])
-        track_s = time.perf_counter() - start
-        if code != 0:
-            raise RuntimeError(f"jaxhand track failed with exit code {code}")
-        out = np.load(Path(tmp) / "out" / "angles.npz")
-        tracked, per_frame, filled = out["theta"], out["frame_theta"], out["filled"]
-    err = np.degrees(np.abs(tracked - theta))
-    err_frame = np.degrees(np.nanmean(np.abs(per_frame - theta), axis=1))
-    rows.append({"row": "tracking (jaxhand track)", "frames": len(theta), "filled": int(filled.sum()),
-                 "angle_deg": float(err.mean()), "per_frame_fit_deg": float(np.nanmean(err_frame)),
-                 "single_frame_benchmark_deg": single_frame_deg, "rest_deg": float(np.degrees(np.mean(np.abs(theta)))),
-                 "wall_s": track_s})
+        for label, flags in (("tracking (jaxhand track)", []), ("tracking with masks (jaxhand track --segment)", ["--segment"])):
+            out_dir = Path(tmp) / f"out{len(runs)}"
+            start = time.perf_counter()
+            code = cli(["track", str(video), "--out", str(out_dir), "--fov", f"{fov:.6f}", "--side", "right", *flags])
+            track_s = time.perf_counter() - start
+            if code != 0:
+                raise RuntimeError(f"jaxhand track {' '.join(flags)} failed with exit code {code}")
+            out = np.load(out_dir / "angles.npz")
+            tracked, per_frame, filled = out["theta"], out["frame_theta"], out["filled"]
+            runs[label] = (tracked, filled)
+            err = np.degrees(np.abs(tracked - theta))
+            err_frame = np.degrees(np.nanmean(np.abs(per_frame - theta), axis=1))
+            rows.append({"row": label, "frames": len(theta), "filled": int(filled.sum()),
+                         "masked": int(out["masked"].sum()) if flags else 0,
+                         "angle_deg": float(err.mean()), "per_frame_fit_deg": float(np.nanmean(err_frame)),
+                         "single_frame_benchmark_deg": single_frame_deg, "rest_deg": float(np.degrees(np.mean(np.abs(theta)))),
+                         "wall_s": track_s})
     dyn0 = hand.dynamics
     # how accurate tracked angles would have to be: the true angles with Gaussian noise added
     rng = np.random.default_rng(0)
-    noisy = [(f"K/W from the true angles + {s} deg noise", theta + np.radians(s) * rng.normal(size=theta.shape)) for s in (1, 2, 3)]
-    for name, angles in (("K/W from the tracked angles", tracked), ("K/W from the true angles", theta), *noisy):
-        res = fitting.fit_track_dynamics(angles, dyn0, valid=~filled if angles is tracked else None)
+    noisy = [(f"K/W from the true angles + {s} deg noise", theta + np.radians(s) * rng.normal(size=theta.shape), None) for s in (1, 2, 3)]
+    (plain, plain_filled), (masked, masked_filled) = runs.values()
+    for name, angles, valid in (("K/W from the tracked angles", plain, ~plain_filled),
+                                ("K/W from the angles tracked with masks", masked, ~masked_filled),
+                                ("K/W from the true angles", theta, None), *noisy):
+        res = fitting.fit_track_dynamics(angles, dyn0, valid=valid)
         diff = res.identifiable_difference(subject)
         det = res.determined
         within = np.abs(np.expm1(diff[det])) <= 0.10
@@ -627,6 +651,7 @@ def _mask_text(by) -> str:
                     f"angles {r['angle_deg']:.2f}"
                     + (f", fitted edge offset {r['edge_offset_px']:+.2f} px (sd {r['edge_offset_sd_px']:.2f})" if "edge_offset_sd_px" in r
                        else f", given edge offset {r['edge_offset_px']:+.2f} px" if "edge_offset_px" in r else "")
+                    + (f", the forearm adding {100 * r['forearm_area']:.1f}% to the mask's area" if r.get("forearm_area") else "")
                     for r in others)
     return text + ". "
 
@@ -644,6 +669,7 @@ def notes_text(rows, rest_deg) -> str:
     given = by["root from MediaPipe landmarks, true posture given"]
     kw = by["K/W from the tracked angles"]
     kw_true = by["K/W from the true angles"]
+    trm, kwm = by.get("tracking with masks (jaxhand track --segment)"), by.get("K/W from the angles tracked with masks")
     git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
     return (
         f"MediaPipe found the hand in {by['detection']['detection_rate']:.0%} of the frames. Its landmarks fit to "
@@ -660,7 +686,10 @@ def notes_text(rows, rest_deg) -> str:
         f"{sp['row']}: MediaPipe {sp['mediapipe_s']:.2f} s, the batched fit {sp['fit_s']:.3f} s ({sp['speedup']:.1f}x; "
         f"target >= 10x), first call {sp['first_call_s']:.1f} s (target <= 10 s). "
         f"Tracking the flexion video: {tr['angle_deg']:.2f} deg (per-frame fits {tr['per_frame_fit_deg']:.2f} deg, single-frame "
-        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg). K/W from the tracked angles: the motion determines {kw['determined']} of "
+        f"benchmark {tr['single_frame_benchmark_deg']:.2f} deg)"
+        + (f"; with masks (--segment: {trm['masked']} frames fitted with their masks) {trm['angle_deg']:.2f} deg (per-frame fits "
+           f"{trm['per_frame_fit_deg']:.2f} deg; K/W from them: {kwm['determined']} of {kwm['of']} determined)" if trm else "")
+        + f". K/W from the tracked angles: the motion determines {kw['determined']} of "
         f"{kw['of']} parameters ({kw['within_10pct']} within 10%; from the true angles: {kw_true['determined']}, "
         f"{kw_true['within_10pct']} within 10%; with 1/2/3 deg of noise on the true angles: "
         + "/".join(str(by.get(f"K/W from the true angles + {s} deg noise", {}).get("determined", "-")) for s in (1, 2, 3))

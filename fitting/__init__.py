@@ -21,6 +21,11 @@ from .coupling import plot_coupling as plot_coupling
 from .fit import FitResult as FitResult
 from .fit import fit_dynamics as fit_dynamics
 from .fit import fit_dynamics_batch as fit_dynamics_batch
+from .forearm import forearm_cut as forearm_cut
+from .forearm import forearm_mesh as forearm_mesh
+from .hand_segmentation import HandMasks as HandMasks
+from .hand_segmentation import hand_box as hand_box
+from .hand_segmentation import segment_hands as segment_hands
 from .identifiability import Identifiability as Identifiability
 from .keypoint_conventions import KeypointConvention as KeypointConvention
 from .keypoint_conventions import convention_names as convention_names

@@ -41,7 +41,7 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["Landmarks", "LandmarkDetector", "detect_landmarks", "MP_TO_WEBXR", "MEDIAPIPE_NAMES", "N_LANDMARKS"]
+__all__ = ["Landmarks", "LandmarkDetector", "detect_landmarks", "MP_TO_WEBXR", "MEDIAPIPE_NAMES", "N_LANDMARKS", "as_rgb_image"]
 
 N_LANDMARKS = 21
 
@@ -112,7 +112,9 @@ class Landmarks:
         return out
 
 
-def _as_image(image, index: int) -> np.ndarray:
+def as_rgb_image(image, index: int) -> np.ndarray:
+    """`image` as a contiguous uint8 RGB array (H, W, 3) (an RGBA image's alpha dropped, floats
+    in [0, 1] scaled), or a `ValueError` naming ``images[index]``."""
     a = np.asarray(image)
     where = f"images[{index}]"
     if a.ndim != 3 or a.shape[-1] not in (3, 4):
@@ -200,7 +202,7 @@ class LandmarkDetector:
         arrays, 0 and ``""`` when no hand is found. `index` only names the image in errors."""
         if self._hands is None:
             raise ValueError("LandmarkDetector: the detector is closed")
-        rgb = _as_image(image, index)
+        rgb = as_rgb_image(image, index)
         h, w = rgb.shape[:2]
         res = self._hands.process(rgb)
         if not res.multi_hand_landmarks:

@@ -23,6 +23,13 @@
    0: the smoother fills them from their neighbours (linearly inside a gap, held at the ends)
    and `Track.filled` flags them.
 
+With hand masks as well (`masks=`, a `HandMasks` from `segment_hands`), each frame is then fitted
+again alone, its landmarks and its mask together (`fit_pose` with a silhouette stage, the root
+estimated, the shared size held), the mask's pixels past the wrist left out (`forearm_cut`) and
+every frame's edge moved by one `edge_offset`; the frames whose mask fit converges and reports
+itself consistent take its angles and root (`Track.masked`), the others keep the batched fit's.
+A mask fit costs seconds a frame where the batched fit costs milliseconds.
+
 Pixels follow `jaxhand.camera`; the camera's frame is the world frame of the roots when its
 pose is the identity (`video_camera`).
 """
@@ -30,7 +37,7 @@ pose is the identity (`video_camera`).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import jax.numpy as jnp
@@ -39,6 +46,7 @@ import numpy as np
 from jaxhand.camera import Camera
 from jaxhand.hand import Hand
 
+from .hand_segmentation import HandMasks, segment_hands
 from .landmark_detection import Landmarks, detect_landmarks
 from .observations import Keypoints2DObs, Observations
 from .pose_fit import fit_pose
@@ -85,6 +93,7 @@ class Track:
     - `side`: ``"right"`` or ``"left"``.
     - `hand`: the tracked `Hand` (mirrored for a left hand, scaled by `scale`).
     - `landmarks`: the `Landmarks` the fit used.
+    - `masked`: (T,) bool, the frame's angles come from a fit with its mask (see `masks`).
     """
 
     theta: np.ndarray
@@ -98,6 +107,7 @@ class Track:
     side: str
     hand: Hand
     landmarks: Landmarks
+    masked: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.theta.shape[0])
@@ -117,6 +127,8 @@ def track_landmarks(
     side: str | None = None,
     motion_deg: float | None = 5.0,
     convention: str = "mediapipe21",
+    masks: HandMasks | None = None,
+    edge_offset: float = 0.0,
     progress: bool = False,
     **fit_options,
 ) -> Track:
@@ -133,6 +145,10 @@ def track_landmarks(
       consecutive frames [deg] (smaller smooths more); None: no temporal term (the frames
       without a hand are still filled from their neighbours).
     - `convention`: the landmarks' keypoint convention (default ``"mediapipe21"``).
+    - `masks`: a `HandMasks` of the same frames (`segment_hands`), or None: each frame with a
+      mask is then fitted again with it (module docstring).
+    - `edge_offset`: [px of the masks] every mask's edge offset (`SilhouetteObs.edge_offset`),
+      e.g. the median that some frames fitted with ``edge_sigma`` read; 0 takes the edges as exact.
     - `progress`: print what each stage does.
     - `fit_options`: passed to `fit_pose` (e.g. ``temperature``, ``loss``, ``max_steps``).
 
@@ -147,6 +163,9 @@ def track_landmarks(
         raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
     if not isinstance(camera, Camera) or camera.batch_shape:
         raise ValueError("camera: expected one unbatched jaxhand.Camera (the video's)")
+    if masks is not None and (not isinstance(masks, HandMasks) or len(masks) != len(landmarks)):
+        raise ValueError(f"masks: expected a HandMasks of the {len(landmarks)} frames (segment_hands), got "
+                         f"{type(masks).__name__}{'' if not isinstance(masks, HandMasks) else f' of {len(masks)}'}")
     if motion_deg is not None and not (math.isfinite(motion_deg) and motion_deg > 0):
         raise ValueError(f"motion_deg: expected a positive angle per frame [deg] or None, got {motion_deg!r}")
     n = len(landmarks)
@@ -184,6 +203,17 @@ def track_landmarks(
     if not ok.any():
         raise ValueError(f"the fit explains the landmarks in none of the {len(idx)} frames with a hand (RMS errors "
                          f"{np.round(fits['rms_px'], 1).tolist()[:8]} px ...)")
+    masked = np.zeros(n, bool)
+    if masks is not None:
+        with_mask = ok & np.asarray(masks.found, bool)[idx]
+        if progress:
+            print(f"  fitting {int(with_mask.sum())} frames again with their masks, one by one")
+        fits["theta"], fits["root"] = fits["theta"].copy(), fits["root"].copy()
+        for i in np.flatnonzero(with_mask):
+            got = _fit_with_mask(tracked, camera, pixels[i], conf[i], masks, int(idx[i]), convention, edge_offset, fit_options)
+            if got is not None:
+                fits["theta"][i], fits["root"][i] = got
+                masked[idx[i]] = True
     frame_theta = np.full((n, 25), np.nan)
     frame_root = np.full((n, 4, 4), np.nan)
     residual = np.full(n, np.nan)
@@ -216,6 +246,7 @@ def track_landmarks(
         side=side,
         hand=tracked,
         landmarks=landmarks,
+        masked=masked,
     )
 
 
@@ -226,24 +257,32 @@ def track(
     *,
     mirrored: bool = False,
     video: bool = False,
+    segment: bool = False,
     progress: bool = False,
     **kwargs,
 ) -> Track:
-    """Track a hand through video frames: `detect_landmarks` then `track_landmarks`.
+    """Track a hand through video frames: `detect_landmarks` (and with `segment`,
+    `segment_hands`) then `track_landmarks`.
 
     **Arguments:**
 
     - `frames`: RGB frames, an array (T, H, W, 3) or an iterable of (H, W, 3) arrays (a
-      generator works: frames are not kept).
+      generator works without `segment`: frames are not kept).
     - `hand`, `camera`: as in `track_landmarks` (`video_camera` makes one from the frame size).
     - `mirrored`: the frames are mirrored (selfie camera).
     - `video`: let MediaPipe track the hand from frame to frame (its ``static_image_mode=False``).
+    - `segment`: segment the hand in every frame too and fit the masks (`track_landmarks`'
+      `masks`); the frames are read twice, so they must be an array or a sequence.
     - `progress`: progress bar and stage messages.
-    - `kwargs`: passed to `track_landmarks` (side, motion_deg, convention, fit options).
+    - `kwargs`: passed to `track_landmarks` (side, motion_deg, convention, edge_offset, fit options).
 
     **Returns:** a `Track`.
     """
+    if segment and not isinstance(frames, (np.ndarray, Sequence)):
+        raise ValueError("frames: with segment=True, an array or a sequence of frames (they are read twice), not a one-shot iterator")
     landmarks = detect_landmarks(frames, mirrored=mirrored, video=video, progress=progress)
+    if segment:
+        kwargs["masks"] = segment_hands(frames, landmarks.pixels, progress=progress)
     return track_landmarks(landmarks, hand, camera, progress=progress, **kwargs)
 
 
@@ -270,6 +309,19 @@ def _fit_frames(hand, camera, pixels, conf, convention, options) -> dict:
         "ok": np.asarray(fit.frame_consistent) & np.all(np.isfinite(theta), axis=1),
     }
     return {k: v[:n] for k, v in out.items()}
+
+
+def _fit_with_mask(hand, camera, pixels, conf, masks, k, convention, edge_offset, options):
+    """Frame `k` fitted alone with its landmarks and mask (root estimated, `hand`'s size held):
+    ``(theta, root)``, or None where the fit does not converge or is not consistent."""
+    seen = np.all(np.isfinite(pixels), axis=-1) & (conf > 0)
+    kp = Keypoints2DObs(np.where(seen[:, None], pixels, 0.0), camera, visible=seen, convention=convention,
+                        confidence=np.where(seen, conf, 0.0))
+    sil = masks.observation(k, camera, np.where(seen[:, None], pixels, np.nan), convention=convention, edge_offset=edge_offset)
+    fit = fit_pose(hand, Observations(keypoints_2d=kp, silhouettes=sil), root="estimate", **options)
+    if not (bool(fit.converged) and fit.consistent):
+        return None
+    return np.asarray(fit.theta, np.float64), np.asarray(fit.root, np.float64)
 
 
 def _share_size(hand: Hand, camera: Camera, root: np.ndarray, scale: np.ndarray, shared: float) -> np.ndarray:

@@ -142,6 +142,11 @@ def _parser() -> argparse.ArgumentParser:
     track.add_argument("--motion", type=float, default=5.0, metavar="DEG",
                        help="the temporal term: typical change of an angle between frames [deg] (default 5; smaller smooths more; 0: off)")
     track.add_argument("--max-frames", type=int, default=None, help="read at most this many frames")
+    track.add_argument("--segment", action="store_true",
+                       help="also segment the hand in every frame (MediaPipe's selfie segmentation) and fit each frame with its mask "
+                            "(seconds a frame)")
+    track.add_argument("--edge-offset", type=float, default=0.0, metavar="PX",
+                       help="with --segment: every mask's edge offset in pixels of its 128 px crop (default 0)")
     track.add_argument("--fit-dynamics", action="store_true", help="also fit the springs K and gains W to the tracked angles")
     track.add_argument("--no-video", action="store_true", help="skip the overlay MP4")
     return parser

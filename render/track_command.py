@@ -7,13 +7,18 @@ a hand filled from their neighbours and flagged. Writes to DIR:
 
 - ``angles.csv``: per frame its time, whether a hand was found, whether the angles were filled
   in, and the 25 angles [deg];
-- ``angles.npz``: the same in radians, with the roots (4, 4), the landmarks [px], the camera;
+- ``angles.npz``: the same in radians, with the roots (4, 4), the landmarks [px], the camera,
+  and which frames were fitted with their masks (``--segment``);
 - ``overlay.mp4``: the video with MediaPipe's landmarks (green) and the fitted skeleton (the 25
   joints and tips projected, blue; orange in filled frames) drawn over every frame;
 - ``angles.png``: the flexion angles of each finger over time;
 - with ``--fit-dynamics``: ``dynamics.json``, the springs K and inner-force gains W fitted to
   the tracked angles (`jaxhand.fitting.fit_track_dynamics`: each frame's most flexed finger is
   taken as the one driven, its angles held, the rest predicted by `complete_posture`).
+
+With ``--segment`` MediaPipe's selfie segmentation cuts a mask of the hand in every frame
+(`jaxhand.fitting.segment_hands`), and each frame is fitted again with its landmarks and its mask,
+the forearm cut at the wrist (seconds a frame; ``--edge-offset`` moves every mask's edge).
 
 The camera is a pinhole at the video's centre with ``--fov`` (vertical, degrees) or ``--focal``
 (pixels); its pose is the world frame (the roots are camera-frame hand placements).
@@ -173,6 +178,8 @@ def run_track(args) -> int:
         raise ValueError(f"--focal: expected a positive focal length in pixels, got {args.focal}")
     if not (0 < args.fov < 180):
         raise ValueError(f"--fov: expected a field of view in (0, 180) degrees, got {args.fov}")
+    if not math.isfinite(args.edge_offset) or (args.edge_offset and not args.segment):
+        raise ValueError(f"--edge-offset: expected a finite number of pixels, with --segment; got {args.edge_offset}")
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames: expected a positive count, got {args.max_frames}")
     from .animation import check_output_folder
@@ -205,11 +212,16 @@ def run_track(args) -> int:
         raise ValueError(f"no hand found in any of the {n} frames of {args.video!r}; nothing to track")
     camera = fitting.video_camera(width, height, fov_deg=args.fov, focal=args.focal)
     side = None if args.side == "auto" else args.side
+    masks = None
+    if args.segment:
+        masks = fitting.segment_hands(_frames(args.video, n), landmarks.pixels, progress=True)
     track = fitting.track_landmarks(landmarks, jh.default_hand(), camera, side=side, motion_deg=args.motion or None,
-                                    progress=True)
+                                    masks=masks, edge_offset=args.edge_offset, progress=True)
     fitted = track.residual_px[np.isfinite(track.residual_px)]
     error = f"median reprojection error {np.median(fitted):.2f} px" if fitted.size else "no frame fitted"
-    print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in; {error}")
+    masked = np.zeros(len(track), bool) if track.masked is None else np.asarray(track.masked, bool)
+    note = f"; {int(masked.sum())} frames fitted with their masks" if args.segment else ""
+    print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in{note}; {error}")
 
     paths = {}
     with atomic_path(out / "angles.csv", ".csv") as tmp:
@@ -218,7 +230,7 @@ def run_track(args) -> int:
     with atomic_path(out / "angles.npz", ".npz") as tmp:
         np.savez_compressed(
             tmp, theta=track.theta, root=track.root, found=track.found, filled=track.filled, frame_theta=track.frame_theta,
-            landmarks=landmarks.pixels, score=landmarks.score, scale=track.scale, fps=fps,
+            landmarks=landmarks.pixels, score=landmarks.score, scale=track.scale, fps=fps, masked=masked,
             intrinsics=np.asarray(camera.intrinsics), size=np.array([width, height]), side=track.side,
         )
     paths["npz"] = out / "angles.npz"
