@@ -22,7 +22,9 @@ fits in `jaxhand.fitting` use) factorises H once and applies ``H⁻¹`` to the b
 pass; its custom JVP ``dθ = H⁻¹(db − dH θ)`` uses the rank-1 structure of K and W in H, so
 a forward-mode Jacobian with many tangents costs matrix products only (no triangular solves,
 which XLA's CPU backend runs slowly). `complete_posture` solves one masked system per
-posture (`spd_solve`: the inverse formed once, the same derivative rule).
+posture (`spd_solve`: the inverse formed once, the same derivative rule), factorised in plain
+XLA operations rather than by LAPACK (whose batched kernel can hang on two cores: `_cholesky`;
+a batch of 1000 factors in 15 ms against LAPACK's 4 ms on two cores).
 
 Masks are data, not static arguments: one compilation serves every mask, under jit and vmap.
 """
@@ -44,16 +46,62 @@ from .skeleton import N_DOF, dof_index
 _MAX_ACTIVE_SET_STEPS = 3 * N_DOF
 
 
-def _spd_solve_impl(h, b):
-    chol = jnp.linalg.cholesky(h)
+def _cholesky(h):
+    """The lower Cholesky factor of SPD matrices h (..., n, n), column by column in plain XLA
+    operations (NaN where h is not positive definite, as LAPACK's).
+
+    Not `jnp.linalg.cholesky`: on CPU that is jaxlib's LAPACK kernel, which in jaxlib 0.10
+    splits a batch over XLA's intra-op thread pool and waits for the parts. XLA may start two
+    independent batched kernels at once (a residual and its Jacobian, a primal and its
+    tangent); with two cores both pool workers then wait on work that no worker is left to
+    run, and the program never finishes (`fit_track_dynamics` on 50 tracked frames hung every
+    time; jaxlib 0.11.1 runs the batch inline). The systems here are 25 x 25: a loop of 25
+    vectorised steps costs no more."""
+    h = jnp.asarray(h)
+    n = h.shape[-1]
+    below = jnp.arange(n)
+
+    def column(j, low):
+        row = low[..., j, :]  # the factor's row j: columns < j are done, the rest still 0
+        d = jnp.sqrt(h[..., j, j] - jnp.sum(row * row, axis=-1))
+        col = (h[..., :, j] - jnp.einsum("...ik,...k->...i", low, row)) / d[..., None]
+        col = jnp.where(below > j, col, jnp.where(below == j, d[..., None], 0.0))
+        return low.at[..., :, j].set(col)
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(h))
+
+
+def _cho_solve(low, b):
+    """``(L Lᵀ)⁻¹ b`` for a lower factor L (n, n) and b (n,) or (n, k): forward then back
+    substitution in plain XLA operations (see `_cholesky`)."""
+    low, b = jnp.asarray(low), jnp.asarray(b)
+    n = low.shape[-1]
+    vec = b.ndim == 1
+    x = b[:, None] if vec else b
+
+    def forward(i, y):
+        return y.at[i].set((x[i] - low[i] @ y) / low[i, i])  # rows >= i of y are still 0
+
+    def back(k, z):
+        i = n - 1 - k
+        return z.at[i].set((y[i] - low[:, i] @ z) / low[i, i])  # rows <= i of z are still 0
+
+    y = jax.lax.fori_loop(0, n, forward, jnp.zeros_like(x))
+    z = jax.lax.fori_loop(0, n, back, jnp.zeros_like(x))
+    return z[:, 0] if vec else z
+
+
+def _spd_solve_impl(h, b, chol=None):
+    chol = _cholesky(h) if chol is None else chol
     if b.ndim == 2 and b.shape[1] > h.shape[0]:
-        return jsl.cho_solve((chol, True), jnp.eye(h.shape[0], dtype=h.dtype)) @ b
-    return jsl.cho_solve((chol, True), b)
+        return _cho_solve(chol, jnp.eye(h.shape[0], dtype=h.dtype)) @ b
+    return _cho_solve(chol, b)
 
 
 @jax.custom_jvp
 def spd_solve(h: Float[ArrayLike, "n n"], b: Float[ArrayLike, " n *k"]) -> Float[Array, " n *k"]:
-    """``H⁻¹ b`` for a symmetric positive definite H, by Cholesky.
+    """``H⁻¹ b`` for a symmetric positive definite H, by Cholesky (in plain XLA operations:
+    `_cholesky` says why).
 
     With many right-hand sides (more columns than rows) the inverse is formed once and applied
     as one matrix product, which beats many triangular solves on CPU. The derivative is
@@ -68,11 +116,12 @@ def spd_solve(h: Float[ArrayLike, "n n"], b: Float[ArrayLike, " n *k"]) -> Float
 def _spd_solve_jvp(primals, tangents):
     h, b = primals
     dh, db = tangents
-    h_inv = jsl.cho_solve((jnp.linalg.cholesky(h), True), jnp.eye(h.shape[0], dtype=h.dtype))
+    chol = _cholesky(h)  # one factorisation for the primal and the inverse
+    h_inv = _cho_solve(chol, jnp.eye(h.shape[0], dtype=h.dtype))
     # The primal by the primal's own operations, not as ``h_inv @ b``: under vmap inside jit,
     # jax 0.10 gives the tangent the batch axis of the rule's primal output, and a product
     # with h_inv on the left moves that axis (tangents came out transposed).
-    x = _spd_solve_impl(h, b)
+    x = _spd_solve_impl(h, b, chol)
     return x, h_inv @ (db - dh @ x)
 
 

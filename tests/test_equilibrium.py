@@ -323,3 +323,31 @@ def test_completion_with_nothing_known_is_the_natural_posture():
         for lim in (None, limits):
             want = np.asarray(jh.natural_posture(dyn, t, limits=lim))
             np.testing.assert_allclose(np.asarray(jh.complete_posture(dyn, nothing, values, t, limits=lim)), want, atol=1e-12)
+
+
+def test_batched_completion_runs_no_lapack_kernel(dyn):
+    """`complete_posture` under vmap, with its forward-mode Jacobian, compiles to plain XLA
+    operations: jaxlib 0.10's batched LAPACK Cholesky waits on XLA's intra-op thread pool, and
+    two such kernels at once never finished on a two-core machine (`fit_track_dynamics` hung)."""
+    import re
+
+    from jaxhand.equilibrium import _cholesky, spd_solve
+
+    rng = np.random.default_rng(0)
+    mask = jnp.asarray(rng.uniform(size=(50, 25)) < 0.3)
+    values = jnp.asarray(rng.uniform(0.0, 0.5, size=(50, 25)))
+
+    def both(k):
+        d = eqx.tree_at(lambda d: d.stiffness, dyn, k)
+        f = jax.vmap(lambda m, v: jh.complete_posture(d, m, v))
+        return f(mask, values)
+
+    program = jax.jit(lambda k: (both(k), jax.jacfwd(both)(k))).lower(dyn.stiffness).compile().as_text()
+    assert not re.findall(r'custom_call_target="(lapack_[^"]+)"', program)
+    # and the factor and solves are LAPACK's to rounding
+    a = rng.normal(size=(4, 25, 25))
+    h = a @ np.swapaxes(a, 1, 2) + 25 * np.eye(25)
+    np.testing.assert_allclose(_cholesky(jnp.asarray(h)), np.linalg.cholesky(h), atol=1e-12)
+    b = rng.normal(size=(4, 25, 3))
+    np.testing.assert_allclose(jax.vmap(spd_solve)(jnp.asarray(h), jnp.asarray(b)), np.linalg.solve(h, b), atol=1e-12)
+    assert np.all(np.isnan(np.asarray(spd_solve(jnp.asarray(-h[0]), jnp.asarray(b[0])))))  # not positive definite
