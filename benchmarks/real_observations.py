@@ -144,6 +144,16 @@ class BatchFit:
         self.converged = np.asarray(fit.converged)
 
 
+def _previous(row: str, key: str) -> float:
+    """A figure of the last full run's results file (for row groups rerun with ``--only``)."""
+    import json
+
+    path = ROOT / "benchmarks" / "results" / "real_observations.json"
+    rows = {r["row"]: r for r in json.loads(path.read_text())["rows"]} if path.exists() else {}
+    value = rows.get(row, {}).get(key)
+    return float("nan") if value is None else float(value)
+
+
 def fit_batch(hand, camera, pixels, confidence, convention, known=None):
     """One batched `fit_pose` (root and size estimated) of (B, 21, 2) pixels in one view; with
     `known` (B, 25) every angle is given and only the root and size are fitted."""
@@ -239,7 +249,7 @@ def main() -> None:
     if _wanted("speed"):
         rows += speed(hand, cam, data, idx)
     if _wanted("tracking"):
-        rows += tracking(hand, single["MediaPipe landmarks"]["angle_deg"] if single else float("nan"))
+        rows += tracking(hand, single["MediaPipe landmarks"]["angle_deg"] if single else _previous("fit from MediaPipe landmarks", "angle_deg"))
     if ONLY is not None:  # merge into the last full run's rows
         import json
 
