@@ -277,10 +277,8 @@ at 0.75, 7.58 / 7.97 at 1.5 (10.50 / 9.10 without); eroded 6.84 / 7.16, 6.89 / 7
 (7.80 / 9.80); the render's own mask 4.06 / 6.10, 4.60 / 6.33, 5.28 / 6.37 (3.94 / 6.04)."""
 
 
-def _mask_variants(hand, cam, data, idx):
-    """Per frame: the crop's camera and the masks of each variant (the render's own first)."""
-    from scipy.ndimage import binary_dilation, binary_erosion
-
+def _exact_masks(hand, cam, data, idx):
+    """Per frame: the crop's camera about the landmarks and the render's own mask there."""
     from jaxhand.render import Renderer
 
     masks, crops = [], []
@@ -290,6 +288,14 @@ def _mask_variants(hand, cam, data, idx):
             v = hand.posed_vertices(jnp.asarray(data["theta"][j]), jnp.asarray(data["root"][j]))
             masks.append(np.asarray(r.silhouette(np.asarray(v), np.asarray(hand.faces), crop)))
             crops.append(crop)
+    return crops, masks
+
+
+def _mask_variants(hand, cam, data, idx):
+    """Per frame: the crop's camera and the masks of each variant (the render's own first)."""
+    from scipy.ndimage import binary_dilation, binary_erosion
+
+    crops, masks = _exact_masks(hand, cam, data, idx)
     # a segmentation model's masks of the same crops (`fitting.segment_hands`: MediaPipe's selfie
     # segmentation; it segments people, on these renders on white the hand)
     segmented = fitting.segment_hands(pairs.render_images(data, idx), data["landmarks"][idx], fill=255.0)
@@ -362,8 +368,7 @@ def with_forearm(hand, cam, data, idx) -> list[dict]:
     from jaxhand.render import Renderer
     from jaxhand.render.rasterizer import EmptyViewWarning
 
-    crops, variants = _mask_variants(hand, cam, data, idx)
-    exact = variants["exact mask"]
+    crops, exact = _exact_masks(hand, cam, data, idx)
     arm = []
     with Renderer(MASK_PX, MASK_PX) as r, warnings.catch_warnings():
         warnings.simplefilter("ignore", EmptyViewWarning)  # a crop may end before the arm begins

@@ -21,8 +21,7 @@ def hand():
 
 @pytest.fixture(scope="module")
 def cam():
-    f = 0.5 * 384 / np.tan(np.radians(25.0))
-    return jh.Camera(np.array([f, f, 192.0, 192.0]), np.eye(4), 384, 384, near=0.05, far=2.0)
+    return fitting.video_camera(384, 384, fov_deg=50.0)  # at the origin, looking along +z
 
 
 def _landmarks(n=21, wrist=(60.0, 100.0), knuckle=(60.0, 50.0)):
@@ -94,7 +93,7 @@ def test_forearm_cut_rejects_bad_input(cam):
         fitting.forearm_cut(px, "camera")
     with pytest.raises(ValueError, match="margin"):
         fitting.forearm_cut(px, cam, margin=float("nan"))
-    moved = jh.Camera(cam.intrinsics, np.diag([1.0, -1.0, -1.0, 1.0]), 384, 384)
+    moved = jh.Camera(cam.intrinsics, np.diag([1.0, -1.0, -1.0, 1.0]), 384, 384)  # another pose
     with pytest.raises(ValueError, match="mask_camera"):
         fitting.forearm_cut(px, cam, moved)
 
