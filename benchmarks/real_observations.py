@@ -19,7 +19,11 @@ Rows:
   rest pose (θ = 0), and beside it the prior's natural posture. Targets: the MediaPipe fit's
   angle error <= 60% of the rest pose's; root rotation error <= 5 deg. Beside them, the root
   fitted from MediaPipe's landmarks with the true posture given (only root and size free): how
-  much of the root error the landmarks alone cause.
+  much of the root error the landmarks alone cause. And the spread each fit reports
+  (`PoseFit.root_rotation_cov`, `theta_sd`) against its errors: the median reported root
+  standard deviation about the least determined axis, the share of frames whose root error lies
+  inside the reported 95% region, the covariance's inflation that would hold 95%, and the
+  share of angles within 1.96 reported standard deviations (0.95 when calibrated).
 - **mask** (MediaPipe's landmarks and a hand mask): each found frame fitted alone with a
   silhouette too, ``root="estimate"``, ``shape="scale"``: the silhouette stages fit the root with
   the angles. The mask is the render's own (a square crop about the landmarks, 128 px,
@@ -142,6 +146,8 @@ class BatchFit:
             jax.vmap(lambda skel, t, r: jh.forward_kinematics(skel, t, r).keypoints)(fit.skeleton, fit.theta, fit.root)
         )
         self.converged = np.asarray(fit.converged)
+        self.theta_sd = None if fit.theta_sd is None else np.asarray(fit.theta_sd)
+        self.root_cov = None if fit.root_rotation_cov is None else np.asarray(fit.root_rotation_cov)
 
 
 def _previous(row: str, key: str) -> float:
@@ -165,7 +171,8 @@ def fit_batch(hand, camera, pixels, confidence, convention, known=None):
 
 
 def errors(hand, fit, theta_true, root_true) -> dict:
-    """Angle, joint, root rotation and wrist errors of a batched fit against the truth."""
+    """Angle, joint, root rotation and wrist errors of a batched fit against the truth, and how
+    well the spread the fit reports covers them (`spread_coverage`)."""
     theta, kp = np.asarray(fit.theta), np.asarray(fit.keypoints)
     true_kp = np.asarray(hand.kinematics(jnp.asarray(theta_true), jnp.asarray(root_true)).keypoints)
     return {
@@ -173,6 +180,33 @@ def errors(hand, fit, theta_true, root_true) -> dict:
         "joint_mm": float(1e3 * np.mean(np.linalg.norm(kp - true_kp, axis=-1))),
         "root_rot_deg": float(np.mean(rotation_error_deg(fit.root, root_true))),
         "wrist_mm": float(1e3 * np.mean(np.linalg.norm(kp[:, 0] - true_kp[:, 0], axis=-1))),
+        **spread_coverage(fit, theta_true, root_true),
+    }
+
+
+def spread_coverage(fit, theta_true, root_true) -> dict:
+    """The posterior spread a keypoint fit reports against its errors: the median predicted
+    standard deviation of the root rotation about its least determined axis, the share of
+    frames whose root error lies inside the reported 95% region (chi-square, 3 DOF), the
+    inflation of the covariance that would put 95% of them inside, and the share of unknown
+    angles within 1.96 reported standard deviations of the truth (0.95 when calibrated)."""
+    if fit.root_cov is None or fit.theta_sd is None:
+        return {}
+    from scipy.spatial.transform import Rotation
+
+    r = np.asarray(fit.root)[:, :3, :3] @ np.swapaxes(np.asarray(root_true)[:, :3, :3], -1, -2)
+    e = Rotation.from_matrix(r).as_rotvec()
+    d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(fit.root_cov), e)
+    worst = np.degrees(np.sqrt(np.linalg.eigvalsh(fit.root_cov)[:, -1]))
+    sd = fit.theta_sd
+    free = sd > 0
+    z = np.abs(fit.theta - theta_true)[free] / sd[free]
+    chi2_95 = 7.815
+    return {
+        "root_sd_deg": float(np.median(worst)),
+        "root_in_95pct": float(np.mean(d2 < chi2_95)),
+        "root_cov_inflation": float(np.quantile(d2, 0.95) / chi2_95),
+        "angles_in_2sd": float(np.mean(z < 1.96)),
     }
 
 
@@ -671,6 +705,20 @@ def _mask_text(by) -> str:
     return text + ". "
 
 
+def _spread_text(by) -> str:
+    """The spread the keypoint fits report (`PoseFit.theta_sd`, `root_rotation_cov`) against
+    their errors."""
+    parts = []
+    for name in ("MediaPipe landmarks", "exact joints + 4% palm noise", "exact projected joints"):
+        r = by.get(f"fit from {name}", {})
+        if "root_in_95pct" in r:
+            parts.append(f"{name}: reported root sd {r['root_sd_deg']:.1f} deg about the least determined axis, "
+                         f"{r['root_in_95pct']:.0%} of the root errors inside the reported 95% region "
+                         f"(its covariance x{r['root_cov_inflation']:.1f} would hold 95%), {r['angles_in_2sd']:.0%} of the "
+                         "angles within 1.96 sd")
+    return ("The spread each fit reports (posterior, Laplace): " + "; ".join(parts) + ". ") if parts else ""
+
+
 def notes_text(rows, rest_deg) -> str:
     by = {r["row"]: r for r in rows}
     mp = by["fit from MediaPipe landmarks"]
@@ -693,6 +741,7 @@ def notes_text(rows, rest_deg) -> str:
         f"(target <= 5; exact keypoints {exact['root_rot_deg']:.2f}, exact + 4% noise {noisy['root_rot_deg']:.2f}; with the "
         f"true posture given, the root from the same landmarks is still {given['root_rot_deg']:.2f} deg off: most of the "
         "error is the landmarks' own, mostly about the axis across the palm, which one view sees only by foreshortening). "
+        + _spread_text(by)
         + _mask_text(by)
         + f"Bones up to 15% off from 3-D keypoints: shape='bones' {by[bones_row]['max_joint_mm']:.3f} mm max joint error "
         f"(target <= 1 mm; {bones_est['max_joint_mm']:.2f} mm with the noise level estimated). "

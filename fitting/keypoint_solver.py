@@ -58,6 +58,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxhand.camera import Camera
 from jaxhand.dynamics import total_energy
+from jaxhand.equilibrium import spd_solve
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rigid_inverse
 from jaxhand.skeleton import BONE_NAMES, DOF_AXIS, DOF_JOINT, DOF_NAMES, KEYPOINT_NAMES, N_BONES, N_DOF, N_JOINTS, PARENTS, TIP_PARENTS
@@ -263,6 +264,9 @@ class KeypointSolution(eqx.Module):
     converged: Bool[Array, " B"]
     init_rms: Float[Array, "B 2"]
     n_start_points: Float[Array, " B"]
+    theta_sd: Float[Array, "B 25"]
+    root_cov: Float[Array, "B 3 3"] | None
+    log_scale_sd: Float[Array, " B"] | None
 
 
 # ------------------------------------------------------------------------------------------
@@ -881,7 +885,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     slots = min(b, cfg.loop_frames)
 
     def run_round(carry, wide):
-        state, ev, s2, s3, steps, _ = carry
+        state, ev, s2, s3, steps, _, _, _ = carry
         # a frame's first iteration evaluates `state` itself and accepts it (cost = inf)
         ev = eqx.tree_at(lambda e: e.cost, ev, jnp.full(b, jnp.inf, dtype))
         zero = jnp.zeros(b, dtype)
@@ -912,18 +916,22 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
             var = (ev.ss3 + NOISE_PRIOR_COUNT * sig3_0**2) / (jnp.maximum(ev.n3 - peff, 0.0) + NOISE_PRIOR_COUNT)
             s3 = jnp.maximum(jnp.sqrt(jnp.where(jnp.isfinite(var), var, sig3_0**2)), 1e-3 * sig3_0)
         s2, s3 = jnp.where(wide, s2_in, s2), jnp.where(wide, s3_in, s3)
-        return state, ev, s2, s3, steps, done & jnp.isfinite(ev.cost)
+        return state, ev, s2, s3, steps, done & jnp.isfinite(ev.cost), s2_in, s3_in
 
     ev0 = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(evaluate, frames0, state0, sig2_0, sig3_0))
-    carry = (state0, ev0, sig2_0, sig3_0, jnp.zeros(b, dtype), jnp.zeros(b, bool))
+    carry = (state0, ev0, sig2_0, sig3_0, jnp.zeros(b, dtype), jnp.zeros(b, bool), sig2_0, sig3_0)
     rounds = prm.rounds if (cfg.estimate_noise2 or cfg.estimate_noise3) else 1
     # a first round with a wide loss (graduated non-convexity): from the relaxed start a whole
     # finger may lie many noise levels off, and the robust loss would reject it as an outlier
     # (the prior then holds it at its mean); the wide round brings it in. The last round solves
     # at the final noise levels; the levels it re-estimates are reported.
-    state, ev, s2, s3, steps, conv = jax.lax.fori_loop(0, rounds + 1, lambda i, c: run_round(c, i == 0), carry)
+    state, ev, s2, s3, steps, conv, s2_used, s3_used = jax.lax.fori_loop(0, rounds + 1, lambda i, c: run_round(c, i == 0), carry)
     theta = jnp.where(known, kv, state.theta)
     log_bones = state.log_b[:, _BONES_FROM_INTERNAL]
+    # the last evaluation's data parts were weighed at the noise levels the round solved at: move
+    # them to the re-estimated ones reported
+    h_post = ev.h2 * ((s2_used / s2) ** 2)[:, None, None] + ev.h3 * ((s3_used / s3) ** 2)[:, None, None] + ev.hp
+    theta_sd, root_cov, log_scale_sd = _laplace(h_post, cfg, known, eye_p)
     return KeypointSolution(
         theta=theta,
         root=rigid_matrix(state.rot, state.trans),
@@ -943,4 +951,23 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         converged=conv,
         init_rms=init_rms,
         n_start_points=n_start,
+        theta_sd=theta_sd,
+        root_cov=root_cov,
+        log_scale_sd=log_scale_sd,
     )
+
+
+def _laplace(h, cfg, known, eye_p):
+    """The Laplace approximation of the posterior about the fit: the inverse of the
+    Gauss-Newton matrix `h` (B, P, P) (data, robust weights and noise levels as fitted, plus the
+    prior) gives each angle's standard deviation [rad] (0 for known angles), the root rotation's
+    covariance (B, 3, 3) [rad²] about the world axes, and the log size's standard deviation."""
+    floor = 1e-12 * jnp.mean(jnp.diagonal(h, axis1=-2, axis2=-1), -1)[:, None, None]
+    cov = jax.vmap(spd_solve, in_axes=(0, None))(h + floor * eye_p, eye_p)
+    var = jnp.diagonal(cov, axis1=-2, axis2=-1)
+    theta_sd = jnp.where(known, 0.0, jnp.sqrt(jnp.maximum(var[:, :N_DOF], 0.0)))
+    k = N_DOF + (N_BONES if cfg.shape == "bones" else 0)
+    root_cov = cov[:, k : k + 3, k : k + 3] if cfg.root == "estimate" else None
+    k += 6 if cfg.root == "estimate" else 0
+    log_scale_sd = jnp.sqrt(jnp.maximum(var[:, k], 0.0)) if cfg.shape in ("scale", "bones") else None
+    return theta_sd, root_cov, log_scale_sd

@@ -29,6 +29,17 @@ confidence. The minimiser is the maximum a posteriori posture. Its solver is
 `jaxhand.fitting.keypoint_solver` (a box-constrained Levenberg-Marquardt over the angles
 within the joint limits, the root and the shape, with analytic Jacobians).
 
+**How sure the fit is.** A keypoint fit also returns the Laplace approximation of that
+posterior about its optimum, the inverse of its Gauss-Newton matrix: each angle's standard
+deviation (`PoseFit.theta_sd`), the root rotation's covariance (`root_rotation_cov`, with
+`root_rotation_sd_deg` its least determined axis) and the size factor's (`scale_sd`). Under
+independent landmark noise it is calibrated: fits repeated over fresh noise spread as it says
+(tests/test_pose_uncertainty.py), and on exact projected joints with 4% noise 97% of the root
+errors lie inside its 95% region. A detector's errors are not independent (one bias moves
+several landmarks): on MediaPipe's landmarks 58% do, and the covariance would need widening
+about 4.6 times (`benchmarks/results/real_observations.md`). Angles held at a joint limit are
+reported as if the limit were not there. Fits with silhouette or input stages report None.
+
 **Root and shape.**
 
 - ``root="known"``: ``observations.root`` (default identity) is the hand's rigid transform.
@@ -264,6 +275,13 @@ class PoseFit(eqx.Module):
       nonzero and not fitted; else None.
     - `keypoint_rms_px`: (*batch,) RMS 2-D error [px] over visible landmarks, or None;
       `keypoint_rms_mm`: (*batch,) RMS 3-D error [mm], or None.
+    - `theta_sd`: (*batch, 25) [rad] each angle's posterior standard deviation (0 for known
+      angles), `root_rotation_cov`: (*batch, 3, 3) [rad²] the root rotation's posterior
+      covariance about the world axes (``root="estimate"``), `scale_sd`: (*batch,) the size
+      factor's (``shape="scale"`` or ``"bones"``): the Laplace approximation about the fit (the
+      inverse Gauss-Newton matrix of its data, robust weights, noise levels and prior), for
+      keypoint fits; None otherwise (a fit with silhouette or input stages) or where not
+      estimated. `root_rotation_sd_deg` reads the worst axis off the covariance.
     - `frame_consistent`: (*batch,) bool, no observation issue in that frame.
     - `consistent`: bool, every frame consistent; `issues`: static tuple of messages (observation
       issues, then solver stages that stopped without converging, which alone leave
@@ -290,9 +308,20 @@ class PoseFit(eqx.Module):
     keypoint_rms_px: Float[Array, " *batch"] | None
     keypoint_rms_mm: Float[Array, " *batch"] | None
     frame_consistent: Bool[Array, " *batch"]
-    stage_steps: tuple[int, ...] = eqx.field(static=True)
-    consistent: bool = eqx.field(static=True)
-    issues: tuple[str, ...] = eqx.field(static=True)
+    theta_sd: Float[Array, "*batch 25"] | None = None
+    root_rotation_cov: Float[Array, "*batch 3 3"] | None = None
+    scale_sd: Float[Array, " *batch"] | None = None
+    stage_steps: tuple[int, ...] = eqx.field(static=True, default=())
+    consistent: bool = eqx.field(static=True, default=True)
+    issues: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def root_rotation_sd_deg(self) -> np.ndarray | None:
+        """(*batch,) [deg] the root rotation's posterior standard deviation about its least
+        determined axis (the square root of `root_rotation_cov`'s largest eigenvalue), or None."""
+        if self.root_rotation_cov is None:
+            return None
+        return np.degrees(np.sqrt(np.maximum(np.linalg.eigvalsh(np.asarray(self.root_rotation_cov))[..., -1], 0.0)))
 
     def fitted_hand(self, hand: Hand) -> Hand:
         """`hand` with the fitted skeleton, its rest surface carried along by its joint frames
@@ -1026,6 +1055,7 @@ def fit_pose(
         noise_px = shaped(kp.noise2 * jnp.mean(data.noise2, axis=(1, 2)))
     if kp is not None and kp.robust3 is not None:
         noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
+    posterior = kp if kp is not None and not plan.needs_stages else None  # stages move the answer off the keypoint fit
     root_out = out.root if out.root is not None else (on_device(np.eye(4), dtype) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
         theta=out.theta,
@@ -1048,6 +1078,10 @@ def fit_pose(
         keypoint_rms_px=shaped(out.rms_px),
         keypoint_rms_mm=shaped(out.rms_mm),
         frame_consistent=shaped(out.frame_ok),
+        theta_sd=None if posterior is None else flat(posterior.theta_sd),
+        root_rotation_cov=None if posterior is None or posterior.root_cov is None else flat(posterior.root_cov),
+        scale_sd=None if posterior is None or posterior.log_scale_sd is None else shaped(
+            np.asarray(posterior.log_scale_sd) * np.exp(np.asarray(posterior.log_scale))),
         stage_steps=out.stage_steps,
         consistent=not out.issues,
         issues=tuple(out.issues + out.solver_issues),

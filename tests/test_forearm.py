@@ -197,6 +197,8 @@ def test_a_mask_with_a_forearm_fits_like_the_hands_own_once_cut_at_the_wrist(han
     assert angle(cut) < angle(reference) + 1.0 < angle(dragged), (angle(reference), angle(dragged), angle(cut))
     # the IoU report counts the valid pixels only: the forearm's are not held against the fit
     assert bool(cut.consistent) and float(cut.iou[0]) > 0.97
+    # the silhouette stages moved the answer off the keypoint fit: no keypoint spread reported
+    assert cut.theta_sd is None and cut.root_rotation_cov is None and cut.root_rotation_sd_deg is None
     # every pixel valid is no cut at all
     same = fit(own, np.ones((1, 128, 128), bool))
     np.testing.assert_allclose(np.asarray(same.theta), np.asarray(reference.theta), atol=1e-9)

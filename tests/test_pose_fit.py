@@ -109,6 +109,7 @@ def test_keypoints_3d_and_2d(hand, truth, cams):
     assert float(fit2.keypoint_rms_px) < 0.05
     assert np.rad2deg(np.abs(np.asarray(fit2.theta - truth))).mean() < 1.0
     assert fit2.tau_hat is not None and fit2.tau_hat.shape == (25,)
+    assert fit2.theta_sd is None and fit3.theta_sd is not None  # the stages' answer has no keypoint spread
 
 
 def test_known_angles_are_held(hand, truth):

@@ -85,7 +85,6 @@ _RECEIVED_FROM = {
     "FitResult": "fit_dynamics",
     "FlexionSession": "flexion_cycles",
     "Identifiability": "fit_dynamics",  # its .report
-    "PoseFit": "fit_pose",
     "PriorFit": "fit_prior",
     "SilhouetteDynamicsFit": "fit_dynamics_silhouettes",
     "TrackDynamics": "fit_track_dynamics",
