@@ -8,6 +8,11 @@ disjoint from the ``"evaluation"`` split that `benchmarks/real_observations.py` 
 and its blend toward its partner joint (a robust loss, weak priors toward zero offset), from the
 frames where MediaPipe found the hand and named the right side.
 
+Then `jaxhand.fitting.calibrate_spread` fits the same frames as a user would (root and size
+estimated) and measures by how much their errors overrun the spread `fit_pose` reports (the
+convention's `spread` factors: root, angles, size); their coverage is checked on the
+evaluation split.
+
 Writes the calibrated convention into ``fitting/data/keypoint_conventions.json`` (the other
 conventions untouched) and prints each landmark's RMS error before and after, on the
 calibration split and on the evaluation split (held out).
@@ -67,7 +72,7 @@ def main(argv: list[str]) -> None:
         f"calibrate_convention on {len(idx)} renders of the default hand (benchmarks/observation_pairs.py, "
         f"calibration split: {N_CALIBRATION} postures, palm and back views, 384 px, MediaPipe Hands "
         "0.10.21 full model, static images), from the joint centres; robust (Cauchy) loss, offset prior 3 cm; "
-        "benchmarks/calibrate_mediapipe.py"
+        "spread factors by calibrate_spread on the same frames (95% coverage); benchmarks/calibrate_mediapipe.py"
     )
     res = fitting.calibrate_convention(hand, start, cal["theta"][idx], roots=cal["root"][idx], pixels=cal["landmarks"][idx],
                                        cameras=pairs.camera(), calibration=text)
@@ -83,6 +88,15 @@ def main(argv: list[str]) -> None:
     print(f"noise level: {conv.noise:.4f} of the landmarks' spread")
     print(f"median: calibration {float(res.median_before):.2f} -> {float(res.median_after):.2f} px; "
           f"evaluation RMS mean {before_ev.mean():.2f} -> {after_ev.mean():.2f} px")
+    spread = fitting.calibrate_spread(hand, conv, cal["theta"][idx], cal["root"][idx], pixels=cal["landmarks"][idx],
+                                      camera=pairs.camera(), confidence=cal["score"][idx, None] * np.ones(len(conv)))
+    conv = spread.convention
+    held = fitting.calibrate_spread(hand, conv, ev["theta"][jdx], ev["root"][jdx], pixels=ev["landmarks"][jdx],
+                                    camera=pairs.camera(), confidence=ev["score"][jdx, None] * np.ones(len(conv)))
+    factors = np.asarray(conv.spread)
+    print(f"spread factors (root, angles, size) from {spread.n_frames} calibration frames: {np.round(factors, 2)}; "
+          f"95% coverage before: calibration {np.round(spread.coverage_before, 2)}, evaluation {np.round(held.coverage_before, 2)}; "
+          f"evaluation after: {np.round(held.covered(factors), 2)}")
     if "--dry-run" in argv:
         return
     files = json.loads(DATA.read_text())

@@ -148,6 +148,7 @@ class BatchFit:
         self.converged = np.asarray(fit.converged)
         self.theta_sd = None if fit.theta_sd is None else np.asarray(fit.theta_sd)
         self.root_cov = None if fit.root_rotation_cov is None else np.asarray(fit.root_rotation_cov)
+        self.convention = None  # the keypoint convention (its spread factors), where the caller sets it
 
 
 def _previous(row: str, key: str) -> float:
@@ -189,9 +190,11 @@ def spread_coverage(fit, theta_true, root_true) -> dict:
     standard deviation of the root rotation about its least determined axis, the share of
     frames whose root error lies inside the reported 95% region (chi-square, 3 DOF), the
     inflation of the covariance that would put 95% of them inside, and the share of unknown
-    angles within 1.96 reported standard deviations of the truth (0.95 when calibrated)."""
+    angles within 1.96 reported standard deviations of the truth (0.95 when calibrated); where
+    the convention widens the spread (`KeypointConvention.spread`), the same shares before it."""
     if fit.root_cov is None or fit.theta_sd is None:
         return {}
+    spread = None if fit.convention is None else fit.convention.spread
     from scipy.spatial.transform import Rotation
 
     r = np.asarray(fit.root)[:, :3, :3] @ np.swapaxes(np.asarray(root_true)[:, :3, :3], -1, -2)
@@ -202,12 +205,16 @@ def spread_coverage(fit, theta_true, root_true) -> dict:
     free = sd > 0
     z = np.abs(fit.theta - theta_true)[free] / sd[free]
     chi2_95 = 7.815
-    return {
+    out = {
         "root_sd_deg": float(np.median(worst)),
         "root_in_95pct": float(np.mean(d2 < chi2_95)),
         "root_cov_inflation": float(np.quantile(d2, 0.95) / chi2_95),
         "angles_in_2sd": float(np.mean(z < 1.96)),
     }
+    if spread is not None:
+        out.update(root_in_95pct_unwidened=float(np.mean(d2 * spread[0] ** 2 < chi2_95)),
+                   angles_in_2sd_unwidened=float(np.mean(z * spread[1] < 1.96)))
+    return out
 
 
 def main() -> None:
@@ -251,6 +258,7 @@ def main() -> None:
     for name, px, conf, conv in sources if _wanted("fits") else ():
         start = time.perf_counter()
         fit = BatchFit(jax.block_until_ready(fit_batch(hand, cam, px, conf, conv)))
+        fit.convention = fitting.keypoint_convention(conv)
         first = time.perf_counter() - start
         e = errors(hand, fit, theta_true, root_true)
         single[name] = e
@@ -712,10 +720,13 @@ def _spread_text(by) -> str:
     for name in ("MediaPipe landmarks", "exact joints + 4% palm noise", "exact projected joints"):
         r = by.get(f"fit from {name}", {})
         if "root_in_95pct" in r:
+            widened = ("" if "root_in_95pct_unwidened" not in r else
+                       f" (widened by the convention's calibrated factors; before: {r['root_in_95pct_unwidened']:.0%} "
+                       f"and {r['angles_in_2sd_unwidened']:.0%})")
             parts.append(f"{name}: reported root sd {r['root_sd_deg']:.1f} deg about the least determined axis, "
                          f"{r['root_in_95pct']:.0%} of the root errors inside the reported 95% region "
                          f"(its covariance x{r['root_cov_inflation']:.1f} would hold 95%), {r['angles_in_2sd']:.0%} of the "
-                         "angles within 1.96 sd")
+                         f"angles within 1.96 sd{widened}")
     return ("The spread each fit reports (posterior, Laplace): " + "; ".join(parts) + ". ") if parts else ""
 
 

@@ -8,6 +8,7 @@
   of a named convention (MediaPipe, OpenPose, MANO, WebXR), or 1-4 silhouettes; many frames in
   one call;
 - `keypoint_convention`, `calibrate_convention`: where a detector's landmarks sit on the model;
+  `calibrate_spread`: how far beyond a fit's reported spread its errors run;
 - `fit_dynamics_silhouettes`: K and W from silhouettes of driven motions;
 - `flexion_cycles`, `sample_dynamics`, `sample_postures`: synthetic data with known truth.
 
@@ -54,6 +55,8 @@ from .prior_fit import fit_prior as fit_prior
 from .silhouette_dynamics import SilhouetteDynamicsFit as SilhouetteDynamicsFit
 from .silhouette_dynamics import SilhouetteMotions as SilhouetteMotions
 from .silhouette_dynamics import fit_dynamics_silhouettes as fit_dynamics_silhouettes
+from .spread_calibration import SpreadCalibration as SpreadCalibration
+from .spread_calibration import calibrate_spread as calibrate_spread
 from .synthetic import FlexionSession as FlexionSession
 from .synthetic import flexion_cycles as flexion_cycles
 from .synthetic import sample_dynamics as sample_dynamics

@@ -73,6 +73,8 @@ KEYPOINT_JOINT: tuple[int, ...] = tuple(
 )
 """For each of the 25 keypoints, the joint (index into `JOINT_NAMES`) whose frame it uses."""
 
+# the parts of a fit's reported spread that a convention's `spread` factors widen, in order
+SPREAD_PARTS: tuple[str, ...] = ("root", "angles", "size")
 PALM_ANCHORS: tuple[str, ...] = ("W", "T1", "I1", "I2", "M1", "M2", "R1", "R2", "L1", "L2")
 """Keypoints that move little with the fingers' angles: the root's closed-form start uses the
 landmarks anchored at them."""
@@ -95,6 +97,12 @@ class KeypointConvention(eqx.Module):
       uses ``noise · spread`` of each frame as the noise level where none is given, instead of
       estimating one from the residuals (which a fit with about as many parameters as
       landmarks underestimates).
+    - `spread`: factors ``(root, angles, size)`` by which `fit_pose` widens the posterior
+      standard deviations it reports (`PoseFit.root_rotation_cov`, `theta_sd`, `scale_sd`) for
+      this detector, or None (static). The fit's spread assumes independent landmark errors; a
+      detector's are not (one misjudged tilt moves many landmarks), and `calibrate_spread`
+      measures by how much wider the errors run on paired data (the factor that brings 95% of
+      them inside the 95% region).
     """
 
     name: str = eqx.field(static=True)
@@ -105,6 +113,7 @@ class KeypointConvention(eqx.Module):
     blend: Float[Array, " L"]
     calibration: str = eqx.field(static=True, default="")
     noise: float | None = eqx.field(static=True, default=None)
+    spread: tuple[float, float, float] | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         n = len(self.names)
@@ -122,6 +131,11 @@ class KeypointConvention(eqx.Module):
             raise ValueError(f"KeypointConvention {self.name!r}: blend must have shape ({n},), got {jnp.shape(self.blend)}")
         if self.noise is not None and not (isinstance(self.noise, float) and np.isfinite(self.noise) and self.noise > 0):
             raise ValueError(f"KeypointConvention {self.name!r}: noise must be a positive finite float or None, got {self.noise!r}")
+        if self.spread is not None and not (
+            isinstance(self.spread, tuple) and len(self.spread) == 3 and all(isinstance(f, float) and np.isfinite(f) and f > 0 for f in self.spread)
+        ):
+            raise ValueError(f"KeypointConvention {self.name!r}: spread must be None or three positive finite floats "
+                             f"(root, angles, size), got {self.spread!r}")
 
     def __len__(self) -> int:
         return len(self.names)
@@ -173,8 +187,9 @@ class KeypointConvention(eqx.Module):
         return (1.0 - beta) * q1 + beta * q2
 
     def replace(self, *, name: str | None = None, offsets=None, blend=None, calibration: str | None = None,
-                noise: float | None | str = "keep") -> KeypointConvention:
-        """A copy with new offsets, blends, name, calibration text or noise fraction (None drops it)."""
+                noise: float | None | str = "keep", spread=("keep",)) -> KeypointConvention:
+        """A copy with new offsets, blends, name, calibration text, noise fraction or spread
+        factors (None drops either)."""
         return KeypointConvention(
             name=self.name if name is None else name,
             names=self.names,
@@ -184,6 +199,7 @@ class KeypointConvention(eqx.Module):
             blend=self.blend if blend is None else jnp.asarray(blend),
             calibration=self.calibration if calibration is None else calibration,
             noise=self.noise if isinstance(noise, str) and noise == "keep" else (None if noise is None else float(noise)),
+            spread=self.spread if spread == ("keep",) else (None if spread is None else tuple(float(f) for f in spread)),
         )
 
     def to_dict(self) -> dict:
@@ -202,6 +218,8 @@ class KeypointConvention(eqx.Module):
         out = {"calibration": self.calibration, "landmarks": landmarks}
         if self.noise is not None:
             out["noise_fraction"] = round(float(self.noise), 5)
+        if self.spread is not None:
+            out["spread"] = dict(zip(SPREAD_PARTS, (round(float(f), 3) for f in self.spread)))
         return out
 
     @classmethod
@@ -227,9 +245,15 @@ class KeypointConvention(eqx.Module):
             noise = None if noise is None else float(noise)
         except (TypeError, ValueError):
             raise ValueError(f"keypoint convention {name!r}: noise_fraction must be a number, got {noise!r}") from None
+        spread = data.get("spread")
+        if spread is not None:
+            try:
+                spread = tuple(float(spread[k]) for k in SPREAD_PARTS)
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"keypoint convention {name!r}: spread must map {', '.join(SPREAD_PARTS)} to numbers, got {spread!r}") from None
         dtype = dtype or jnp.result_type(float)
         return cls(name, names, anchors, partners, jnp.asarray(offsets, dtype), jnp.asarray(blend, dtype), str(data.get("calibration", "")),
-                   noise)
+                   noise, spread)
 
 
 def rest_keypoint_frames(skeleton: Skeleton) -> tuple[Float[ArrayLike, "25 3 3"], Float[ArrayLike, "25 3"]]:

@@ -36,9 +36,12 @@ deviation (`PoseFit.theta_sd`), the root rotation's covariance (`root_rotation_c
 independent landmark noise it is calibrated: fits repeated over fresh noise spread as it says
 (tests/test_pose_uncertainty.py), and on exact projected joints with 4% noise 97% of the root
 errors lie inside its 95% region. A detector's errors are not independent (one bias moves
-several landmarks): on MediaPipe's landmarks 58% do, and the covariance would need widening
-about 4.6 times (`benchmarks/results/real_observations.md`). Angles held at a joint limit are
-reported as if the limit were not there. Fits with silhouette or input stages report None.
+several landmarks): on MediaPipe's landmarks 58% do. A convention calibrated for a detector
+therefore carries factors that widen the spread to what its errors showed on paired data
+(`KeypointConvention.spread`, measured by `calibrate_spread`; ``"mediapipe21"``: root x2.9,
+angles x1.7, after which 95% of held-out root errors lie inside,
+`benchmarks/results/real_observations.md`). Angles held at a joint limit are reported as if
+the limit were not there. Fits with silhouette or input stages report None.
 
 **Root and shape.**
 
@@ -1056,6 +1059,7 @@ def fit_pose(
     if kp is not None and kp.robust3 is not None:
         noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
     posterior = kp if kp is not None and not plan.needs_stages else None  # stages move the answer off the keypoint fit
+    widen = _spread_factors(obs)
     root_out = out.root if out.root is not None else (on_device(np.eye(4), dtype) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
         theta=out.theta,
@@ -1078,14 +1082,24 @@ def fit_pose(
         keypoint_rms_px=shaped(out.rms_px),
         keypoint_rms_mm=shaped(out.rms_mm),
         frame_consistent=shaped(out.frame_ok),
-        theta_sd=None if posterior is None else flat(posterior.theta_sd),
-        root_rotation_cov=None if posterior is None or posterior.root_cov is None else flat(posterior.root_cov),
+        theta_sd=None if posterior is None else flat(widen[1] * np.asarray(posterior.theta_sd)),
+        root_rotation_cov=None if posterior is None or posterior.root_cov is None else flat(widen[0] ** 2 * np.asarray(posterior.root_cov)),
         scale_sd=None if posterior is None or posterior.log_scale_sd is None else shaped(
-            np.asarray(posterior.log_scale_sd) * np.exp(np.asarray(posterior.log_scale))),
+            widen[2] * np.asarray(posterior.log_scale_sd) * np.exp(np.asarray(posterior.log_scale))),
         stage_steps=out.stage_steps,
         consistent=not out.issues,
         issues=tuple(out.issues + out.solver_issues),
     )
+
+
+def _spread_factors(obs: Observations) -> np.ndarray:
+    """(root, angles, size) factors widening the reported spread: the keypoint conventions'
+    calibrated `KeypointConvention.spread` (the larger of two), else 1."""
+    out = np.ones(3)
+    for k in (obs.keypoints_2d, obs.keypoints_3d):
+        if k is not None and k.convention.spread is not None:
+            out = np.maximum(out, k.convention.spread)
+    return out
 
 
 class _Outcome:

@@ -112,3 +112,69 @@ def test_where_the_spread_is_not_defined(hand):
     assert fit.scale_sd is None and fit.root_rotation_cov.shape == (3, 3)
     fixed = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=obs.keypoints_2d, root=np.eye(4)), root="known")
     assert fixed.root_rotation_cov is None and fixed.root_rotation_sd_deg is None and fixed.theta_sd is not None
+
+
+def test_a_detectors_spread_factors_widen_the_report(hand):
+    """`KeypointConvention.spread` multiplies the reported standard deviations; it survives
+    the JSON round trip; bad factors are refused."""
+    cam = front_camera(hand)
+    _, px = natural_frames(hand, cam, 1, seed=6, noise_px=1.0)
+    shipped = fitting.keypoint_convention("mediapipe21")
+    assert shipped.spread is not None and shipped.spread[0] > 1.5  # calibrated on MediaPipe's landmarks
+    plain = shipped.replace(spread=None)
+
+    def fit(conv):
+        return fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention=conv)),
+                                root="estimate", shape="scale")
+
+    wide, raw = fit(shipped), fit(plain)
+    np.testing.assert_allclose(np.asarray(wide.theta), np.asarray(raw.theta))  # the fit itself is the same
+    f_root, f_angles, f_size = shipped.spread
+    np.testing.assert_allclose(np.asarray(wide.theta_sd), f_angles * np.asarray(raw.theta_sd))
+    np.testing.assert_allclose(np.asarray(wide.root_rotation_cov), f_root**2 * np.asarray(raw.root_rotation_cov))
+    np.testing.assert_allclose(np.asarray(wide.scale_sd), f_size * np.asarray(raw.scale_sd))
+    back = fitting.KeypointConvention.from_dict("mediapipe21", shipped.to_dict())
+    assert back.spread == tuple(round(f, 3) for f in shipped.spread)
+    with pytest.raises(ValueError, match="spread"):
+        shipped.replace(spread=(1.0, -1.0, 1.0))
+    with pytest.raises(ValueError, match="spread"):
+        fitting.KeypointConvention.from_dict("x", {**shipped.to_dict(), "spread": {"root": 2.0}})
+
+
+def test_calibrate_spread_measures_correlated_errors(hand):
+    """A detector whose landmarks all lean with a misjudged tilt errs beyond the spread a fit
+    reports: `calibrate_spread` widens the root's to cover 95% of such frames. Independent
+    noise alone needs no widening."""
+    cam = front_camera(hand)
+    n = 32
+    theta, px = natural_frames(hand, cam, n, seed=8)
+    rng = np.random.default_rng(2)
+    conv = fitting.keypoint_convention("joints21")
+    roots = np.broadcast_to(np.eye(4), (n, 4, 4))
+    # each frame's landmarks drawn from the hand turned by a random 6-degree tilt: one error
+    # shared by every landmark
+    tilted = np.stack([np.eye(4)] * n)
+    centre = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints).mean(0)
+    for k in range(n):
+        r = Rotation.from_rotvec(np.radians(6.0) * rng.normal(size=3) / np.sqrt(3)).as_matrix()
+        tilted[k, :3, :3] = r
+        tilted[k, :3, 3] = centre - r @ centre
+    lean = np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(jnp.asarray(theta), jnp.asarray(tilted)), hand.skeleton))[0])
+    noise = rng.normal(0.0, 1.0, px.shape)
+    plain = fitting.calibrate_spread(hand, conv, theta, roots, pixels=px + noise, camera=cam)
+    leaning = fitting.calibrate_spread(hand, conv, theta, roots, pixels=lean + noise, camera=cam)
+    assert plain.n_frames >= 28 and leaning.n_frames >= 28
+    assert plain.convention.spread[0] < 1.3 and plain.coverage_before[0] >= 0.85
+    assert leaning.convention.spread[0] > 1.5 and leaning.coverage_before[0] < 0.85
+    assert np.all(np.asarray(leaning.convention.spread) >= 1.0)
+    np.testing.assert_allclose(leaning.covered(leaning.convention.spread)[0], 0.95, atol=1.5 / n)
+    with pytest.raises(ValueError, match="coverage"):
+        fitting.calibrate_spread(hand, conv, theta, roots, pixels=px, camera=cam, coverage=1.0)
+    with pytest.raises(ValueError, match="exactly one"):
+        fitting.calibrate_spread(hand, conv, theta, roots)
+    with pytest.raises(ValueError, match="camera"):
+        fitting.calibrate_spread(hand, conv, theta, roots, pixels=px)
+    with pytest.raises(ValueError, match="pixels"):
+        fitting.calibrate_spread(hand, conv, theta, roots, pixels=px[:, :20], camera=cam)
+    with pytest.raises(ValueError, match="thetas"):
+        fitting.calibrate_spread(hand, conv, theta[:5], roots, pixels=px, camera=cam)

@@ -86,6 +86,7 @@ _RECEIVED_FROM = {
     "FlexionSession": "flexion_cycles",
     "Identifiability": "fit_dynamics",  # its .report
     "PriorFit": "fit_prior",
+    "SpreadCalibration": "calibrate_spread",
     "SilhouetteDynamicsFit": "fit_dynamics_silhouettes",
     "TrackDynamics": "fit_track_dynamics",
     "LandmarkDetector": "detect_landmarks",  # the detector detect_landmarks opens (MediaPipe)
