@@ -87,6 +87,9 @@ class Track:
     - `filled`: (T,) bool, the angles come from the neighbouring frames (no hand found, or a
       fit that does not explain the landmarks).
     - `frame_theta`: (T, 25) the per-frame fits before smoothing (NaN where none).
+    - `frame_theta_sd`: (T, 25) [rad] each per-frame fit's posterior standard deviation
+      (`PoseFit.theta_sd`, widened by the convention's calibrated `spread`; 0 for a known angle;
+      NaN where no fit, or where a mask fit gave the frame's angles).
     - `residual_px`: (T,) RMS distance of the fitted landmarks from MediaPipe's [px] (NaN where
       none).
     - `scale`: the hand's size factor, shared by all frames (1 = the default hand).
@@ -108,6 +111,7 @@ class Track:
     hand: Hand
     landmarks: Landmarks
     masked: np.ndarray | None = None
+    frame_theta_sd: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.theta.shape[0])
@@ -219,6 +223,9 @@ def track_landmarks(
     residual = np.full(n, np.nan)
     weight = np.zeros(n)
     frame_theta[idx] = fits["theta"]
+    frame_sd = np.full((n, 25), np.nan)
+    frame_sd[idx] = fits["theta_sd"]
+    frame_sd[masked] = np.nan  # a mask fit's angles: no keypoint spread
     frame_root[idx] = fits["root"]
     residual[idx] = fits["rms_px"]
     # Inverse variance of each frame's angles [rad^-2] (module docstring).
@@ -247,6 +254,7 @@ def track_landmarks(
         hand=tracked,
         landmarks=landmarks,
         masked=masked,
+        frame_theta_sd=frame_sd,
     )
 
 
@@ -307,6 +315,7 @@ def _fit_frames(hand, camera, pixels, conf, convention, options) -> dict:
         "rms_px": np.asarray(fit.keypoint_rms_px, np.float64),
         "noise_px": np.asarray(fit.noise_px, np.float64),
         "ok": np.asarray(fit.frame_consistent) & np.all(np.isfinite(theta), axis=1),
+        "theta_sd": np.asarray(fit.theta_sd, np.float64),
     }
     return {k: v[:n] for k, v in out.items()}
 

@@ -8,7 +8,8 @@ a hand filled from their neighbours and flagged. Writes to DIR:
 - ``angles.csv``: per frame its time, whether a hand was found, whether the angles were filled
   in, and the 25 angles [deg];
 - ``angles.npz``: the same in radians, with the roots (4, 4), the landmarks [px], the camera,
-  and which frames were fitted with their masks (``--segment``);
+  which frames were fitted with their masks (``--segment``), and each per-frame fit's angles
+  with their posterior standard deviations (``frame_theta``, ``frame_theta_sd``);
 - ``overlay.mp4``: the video with MediaPipe's landmarks (green) and the fitted skeleton (the 25
   joints and tips projected, blue; orange in filled frames) drawn over every frame;
 - ``angles.png``: the flexion angles of each finger over time;
@@ -230,6 +231,7 @@ def run_track(args) -> int:
     with atomic_path(out / "angles.npz", ".npz") as tmp:
         np.savez_compressed(
             tmp, theta=track.theta, root=track.root, found=track.found, filled=track.filled, frame_theta=track.frame_theta,
+            frame_theta_sd=np.full_like(track.frame_theta, np.nan) if track.frame_theta_sd is None else track.frame_theta_sd,
             landmarks=landmarks.pixels, score=landmarks.score, scale=track.scale, fps=fps, masked=masked,
             intrinsics=np.asarray(camera.intrinsics), size=np.array([width, height]), side=track.side,
         )

@@ -53,6 +53,10 @@ def test_track_recovers_the_angles_and_fills_the_dropped_frames(tracked):
     assert tr.side == "right" and abs(tr.scale - 1.0) < 0.02
     np.testing.assert_array_equal(tr.filled, ~lm.found)
     assert np.all(np.isnan(tr.frame_theta[DROPPED]))
+    # each frame's spread: where it has a fit, of the size of its errors (landmarks exact here)
+    sd = tr.frame_theta_sd
+    assert sd.shape == (20, 25) and np.all(np.isnan(sd[DROPPED])) and np.all(sd[lm.found] > 0)
+    assert np.mean(np.abs(tr.frame_theta - theta)[lm.found] < 3 * sd[lm.found]) > 0.9
     per_frame = np.degrees(np.abs(tr.frame_theta - theta))[lm.found]
     assert per_frame.mean() < 1.0
     assert np.degrees(np.abs(tr.theta - theta))[lm.found].mean() < 1.5

@@ -117,7 +117,7 @@ def _check_outputs(out, n):
     assert rows[0][:4] == ["frame", "time_s", "found", "filled"] and len(rows) == n + 1 and len(rows[1]) == 29
     npz = np.load(out / "angles.npz")
     assert npz["theta"].shape == (n, 25) and npz["root"].shape == (n, 4, 4) and npz["landmarks"].shape == (n, 21, 2)
-    assert np.all(np.isfinite(npz["theta"]))
+    assert np.all(np.isfinite(npz["theta"])) and npz["frame_theta_sd"].shape == (n, 25)
     reader = iio2.get_reader(str(out / "overlay.mp4"))
     assert sum(1 for _ in reader) == n
     reader.close()
