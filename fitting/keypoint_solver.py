@@ -241,6 +241,7 @@ class KeypointFitParams(eqx.Module):
     loss: Int[Array, ""] = 1  # index into robust.LOSSES (traced: one program for every loss); default Cauchy
     max_steps: Int[Array, ""] = 30  # steps per round (traced: one program for every count)
     rounds: Int[Array, ""] = 2  # noise-estimation rounds (with an unknown noise level)
+    prior_dof: Float[Array, ""] = np.inf  # the posture prior's Student-t degrees of freedom (inf: Gaussian)
 
 
 class KeypointSolution(eqx.Module):
@@ -586,8 +587,26 @@ def _loss(cfg, prm):
     return prm.loss if cfg.loss is None else loss_index(cfg.loss)
 
 
+def _prior_cost(energy, e_min, temp, nu, d):
+    """The posture prior's cost per frame and its weight on the Gaussian's gradient and
+    Gauss-Newton block: ``E(θ)/T`` for ``ν = ∞``, else the multivariate Student-t with ν degrees
+    of freedom and the Gaussian's mean and scale matrix over the `d` unknown angles,
+    ``(ν + d)/2 · log(1 + m²/ν) + E_min/T`` with ``m² = 2 (E(θ) − E_min)/T``. Its weight
+    ``(ν + d)/(ν + m²)`` (iteratively reweighted, as the robust loss) exceeds 1 in the prior's
+    bulk (m² < d: the t is more peaked) and fades for postures far from it. Both share the
+    reference ``E_min/T`` (the cost at the prior's mean)."""
+    gauss = energy / temp
+    finite = jnp.isfinite(nu)
+    nu_ = jnp.where(finite, nu, 1.0)
+    m2 = jnp.maximum(2.0 * (energy - e_min) / temp, 0.0)
+    student = 0.5 * (nu_ + d) * jnp.log1p(m2 / nu_) + e_min / temp
+    cost = jnp.where(finite & jnp.isfinite(temp), student, gauss)
+    weight = jnp.where(finite, (nu_ + d) / (nu_ + m2), 1.0)
+    return cost, weight
+
+
 def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, consts, sigma2, sigma3, want_jac=True) -> _Eval:
-    lower, upper, known, kv, hprior, bprior = consts
+    lower, upper, known, kv, hprior, bprior, e_min = consts
     dtype = state.theta.dtype
     theta = jnp.where(known, kv, state.theta)
     gprime = jnp.where(known, 0.0, 1.0).astype(dtype)  # known angles' columns vanish
@@ -646,11 +665,13 @@ def _evaluate(state: _State, hand, data: KeypointData, pd: _Prepared, cfg, prm, 
         out.update(robust3=rw.T[:, lay.inverse], q3=jnp.transpose(q, (2, 0, 1))[:, lay.inverse])
     # the prior: E(θ)/T, and the size and bone priors
     temp = prm.temperature
-    prior_cost = total_energy(hand.dynamics, theta) / temp
+    energy = total_energy(hand.dynamics, theta)
+    prior_cost, wprior = _prior_cost(energy, e_min, temp, prm.prior_dof, jnp.sum(gprime, -1))
     hp = jnp.zeros((b, p, p), dtype)
     if want_jac:
-        grad_theta = (theta @ hprior - bprior) / temp
-        block = gprime[:, :, None] * hprior[None] * gprime[:, None, :] / temp + jnp.eye(N_DOF, dtype=dtype) * known[:, None, :]
+        grad_theta = wprior[:, None] * (theta @ hprior - bprior) / temp
+        block = wprior[:, None, None] * gprime[:, :, None] * hprior[None] * gprime[:, None, :] / temp
+        block = block + jnp.eye(N_DOF, dtype=dtype) * known[:, None, :]
         hp = jnp.pad(block, ((0, 0), (0, p - N_DOF), (0, p - N_DOF)))
         g = g + jnp.pad(gprime * grad_theta, ((0, 0), (0, p - N_DOF)))
     diag, grad = [jnp.zeros((b, N_DOF), dtype)], [jnp.zeros((b, N_DOF), dtype)]
@@ -800,6 +821,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     dyn = hand.dynamics
     hprior = dyn.hessian().astype(dtype)
     bprior = dyn.rhs(jnp.zeros(N_DOF, dtype)).astype(dtype)
+    e_min = total_energy(dyn, spd_solve(hprior, bprior))  # the energy at the prior's mean
     pd = _prepare(hand, data)
     theta0 = jnp.where(known, kv, data.init.astype(dtype))
     u0 = jnp.clip(theta0, lower, upper)
@@ -834,7 +856,7 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     def evaluate(frames, state, s2, s3, wide=False):
         fdata, fpd, fknown, fkv = frames
         scaled = eqx.tree_at(lambda q: q.robust_scale, prm, prm.robust_scale * jnp.where(wide, WIDE_SCALE, 1.0).astype(dtype))
-        return _evaluate(state, hand, fdata, fpd, cfg, scaled, (lower, upper, fknown, fkv, hprior, bprior), s2, s3)
+        return _evaluate(state, hand, fdata, fpd, cfg, scaled, (lower, upper, fknown, fkv, hprior, bprior, e_min), s2, s3)
 
     def newton_step(ev, lam, theta):
         """The damped Gauss-Newton step with the angles on a limit whose gradient points out

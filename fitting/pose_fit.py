@@ -25,7 +25,11 @@ is the negative log posterior of the posture under the Gaussian prior ``exp(−E
 `jaxhand.dynamics.total_energy` at τ̂ = 0, T the prior's temperature) and landmark noise that is Gaussian
 for ``ρ(s) = s`` and heavier-tailed for the robust losses (`jaxhand.fitting.robust`; default
 Cauchy, so that a few wrong landmarks cannot bend the hand), ``c_l`` the landmark's
-confidence. The minimiser is the maximum a posteriori posture. Its solver is
+confidence. The minimiser is the maximum a posteriori posture. By default the prior's tails are
+widened: ``E(θ)/T`` becomes the cost of a multivariate Student-t with the Gaussian's mean and
+scale, ``(ν + d)/2 · log(1 + 2 (E(θ) − E_min) / (ν T))`` over the d unknown angles (``ν`` =
+`PRIOR_DOF`, `fit_pose`'s ``prior_dof``), so that a posture far from daily use is not bent back
+toward it (``prior_dof=np.inf`` keeps the Gaussian). Its solver is
 `jaxhand.fitting.keypoint_solver` (a box-constrained Levenberg-Marquardt over the angles
 within the joint limits, the root and the shape, with analytic Jacobians).
 
@@ -227,6 +231,22 @@ Where the user gives the landmarks' noise level (`Keypoints2DObs(noise=)`), the 
 as stated (gain 1). Exact landmarks given at 0.5 px with an exact 128 px mask (the README's
 example) then fit to 0.30 deg; at gain 16 the mask's own resolution would limit them to 1.10."""
 
+PRIOR_DOF = 25.0
+"""The keypoint fits' posture prior is a multivariate Student-t with this many degrees of
+freedom (``prior_dof``; `np.inf`: the Gaussian ``exp(−E(θ)/T)`` itself), with the Gaussian's
+mean and scale. The calibrated energy is a prior of daily-use postures, whose fingers move
+together; a posture far from them (a sign of sign language, a finger crooked alone) costs the
+Gaussian quadratically, so under a robust data loss it pays to give up a landmark instead: on
+110 Quest-tracked poses of another person's hand (1 mm rounding) the Gaussian left a fingertip
+up to 83 mm off. The Student-t's cost grows only logarithmically out there. Chosen on the
+calibration split of ``benchmarks/observation_pairs.py`` (70 frames, one view, root and size
+estimated), mean angle / root error in deg, ν = ∞, 25, 10, 5, 3: MediaPipe's landmarks
+7.63 / 11.48, 7.38 / 11.48, 7.26 / 11.62, 7.22 / 11.88, 7.22 / 12.35; exact joints with 4% noise
+5.50 / 6.11, 5.25 / 6.19, 5.14 / 6.31, 5.08 / 6.59, 5.15 / 6.78; and 64 postures drawn from the
+prior itself (where the Gaussian is exact; 1.5 px noise) 4.44, 4.47, 4.59, 4.69, 4.79 deg. ν = 25
+(as many as the angles) gains on the detector and the noisy joints without losing the root or
+the prior's own postures. Silhouette and input stages keep the Gaussian."""
+
 STAGE_MAX_STEPS = 64
 """Levenberg-Marquardt steps per silhouette stage (default)."""
 
@@ -364,6 +384,7 @@ class _Plan(eqx.Module):
     bone_sigma: float = eqx.field(static=True)
     noise_rounds: int = eqx.field(static=True)
     edge_views: int = eqx.field(static=True, default=0)  # edge offsets fitted (one per view), or 0
+    prior_dof: float = eqx.field(static=True, default=PRIOR_DOF)
 
 
 def _positive(name: str, value, *, allow_zero: bool = False) -> float:
@@ -377,7 +398,7 @@ def _positive(name: str, value, *, allow_zero: bool = False) -> float:
 
 
 def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temperature, loss, robust_scale, size_sigma, bone_sigma,
-             noise_rounds, solver, schedule, max_steps, calibrate) -> _Plan:
+             noise_rounds, solver, schedule, max_steps, calibrate, prior_dof=PRIOR_DOF) -> _Plan:
     if not isinstance(hand, Hand):
         raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
     if not isinstance(obs, Observations):
@@ -393,6 +414,12 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
     if isinstance(noise_rounds, bool) or not isinstance(noise_rounds, (int, np.integer)) or noise_rounds < 1:
         raise ValueError(f"noise_rounds: expected a positive integer, got {noise_rounds!r}")
+    try:
+        dof = float(prior_dof)
+    except (TypeError, ValueError):
+        raise ValueError(f"prior_dof: expected a positive number or inf, got {prior_dof!r}") from None
+    if not dof > 0:  # NaN fails too
+        raise ValueError(f"prior_dof: expected a positive number or inf, got {prior_dof!r}")
     if solver is not None and not isinstance(solver, optx.AbstractLeastSquaresSolver):
         raise ValueError(f"solver: expected an optimistix least-squares solver, got {type(solver).__name__}")
     if prior is not None and temperature is not None:
@@ -447,7 +474,7 @@ def _prepare(hand, obs, *, parametrisation, root, shape, input_dofs, prior, temp
         needs_stages=needs_stages, batch=batch, loss=loss, max_steps=None if max_steps is None else int(max_steps),
         prior=stage_prior, kp_prior=prior_v if prior_v is not None else 1.0 / temp,
         robust_scale=_positive("robust_scale", robust_scale), size_sigma=_positive("size_sigma", size_sigma),
-        bone_sigma=_positive("bone_sigma", bone_sigma), noise_rounds=int(noise_rounds), edge_views=edge_views,
+        bone_sigma=_positive("bone_sigma", bone_sigma), noise_rounds=int(noise_rounds), edge_views=edge_views, prior_dof=dof,
     )
 
 
@@ -594,6 +621,7 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
         robust_scale=a(plan.robust_scale),
         size_sigma=a(plan.size_sigma), bone_sigma=a(plan.bone_sigma), rtol=a(1e-6), xtol=a(1e-6), atol=a(1e-3),
         max_steps=jnp.asarray(plan.max_steps or KEYPOINT_MAX_STEPS, jnp.int32), rounds=jnp.asarray(plan.noise_rounds, jnp.int32),
+        prior_dof=a(plan.prior_dof),
     )
     solve = _solve_keypoints_small if data.init.shape[0] <= SMALL_BATCH else _solve_keypoints_jit
     return solve(hand, data, cfg, prm), data
@@ -967,6 +995,7 @@ def fit_pose(
     size_sigma: float = 0.08,
     bone_sigma: float = 0.1,
     noise_rounds: int = 2,
+    prior_dof: float = PRIOR_DOF,
     solver: optx.AbstractLeastSquaresSolver | None = None,
     schedule: Sequence[tuple[int, float]] | str | None = "auto",
     max_steps: int | None = None,
@@ -1010,6 +1039,9 @@ def fit_pose(
     - `size_sigma`, `bone_sigma`: the log-normal priors' widths of the size and bone factors.
     - `noise_rounds`: solves with the noise levels re-estimated in between (keypoints without
       given noise levels).
+    - `prior_dof`: the keypoint fits' posture prior is a Student-t with this many degrees of
+      freedom and the Gaussian's scale (default `PRIOR_DOF`, which says why; `np.inf`: the
+      Gaussian ``E(θ)/T``).
     - `solver`: an optimistix least-squares solver for the stages (default Levenberg-Marquardt;
       with silhouettes `jaxhand.fitting.silhouette_solver.StageLevenbergMarquardt`, whose coarse
       stages end once a step gains less than `STAGE_FTOL` of the loss).
@@ -1032,7 +1064,7 @@ def fit_pose(
     plan = _prepare(
         hand, obs, parametrisation=parametrisation, root=root, shape=shape, input_dofs=input_dofs, prior=prior,
         temperature=temperature, loss=loss, robust_scale=robust_scale, size_sigma=size_sigma, bone_sigma=bone_sigma,
-        noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps, calibrate=calibrate,
+        noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps, calibrate=calibrate, prior_dof=prior_dof,
     )
     dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
     start = _initialise(hand, obs, plan, init, dtype)

@@ -178,3 +178,4 @@ def test_calibrate_spread_measures_correlated_errors(hand):
         fitting.calibrate_spread(hand, conv, theta, roots, pixels=px[:, :20], camera=cam)
     with pytest.raises(ValueError, match="thetas"):
         fitting.calibrate_spread(hand, conv, theta[:5], roots, pixels=px, camera=cam)
+

@@ -1,5 +1,6 @@
 """`fit_pose` on what the world observes: an unknown root and hand size, per-bone lengths,
-keypoint conventions and their calibration, robust losses, and bad keypoint input."""
+keypoint conventions and their calibration, robust losses, the Student-t posture prior on
+another person's tracked hand, and bad keypoint input."""
 
 import logging
 
@@ -61,9 +62,16 @@ def test_root_and_size_from_one_view_of_exact_landmarks(hand, cam, truth):
     fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
     assert fit.theta.shape == (B, 25) and fit.root.shape == (B, 4, 4) and fit.scale.shape == (B,)
     assert bool(np.all(fit.converged))
-    assert _rot_deg(fit.root, root).max() < 2.0
-    assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).mean() < 2.0
+    assert _rot_deg(fit.root, root).max() < 2.0  # 1.30 deg
+    # the default Student-t prior is more peaked than the Gaussian in its bulk: these two
+    # near-mean postures fit to 2.14 deg with it, 1.47 with the Gaussian (prior_dof=inf; the
+    # benchmark's 60 exact frames: 1.05 against 1.20, fitting.pose_fit.PRIOR_DOF)
+    assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).mean() < 2.5
     assert float(np.max(fit.keypoint_rms_px)) < 0.5
+    gauss = fitting.fit_pose(hand, obs, root="estimate", shape="scale", prior_dof=np.inf)
+    assert _rot_deg(gauss.root, root).max() < 2.0 and np.degrees(np.abs(np.asarray(gauss.theta) - theta)).mean() < 2.0
+    with pytest.raises(ValueError, match="prior_dof"):
+        fitting.fit_pose(hand, obs, root="estimate", prior_dof=0.0)
 
 
 @pytest.mark.slow
@@ -245,3 +253,29 @@ def test_the_shipped_mediapipe_convention_carries_its_calibration(tmp_path):
     assert keypoint_convention("joints21").noise is None
     with pytest.raises(ValueError, match="noise must be a positive finite float"):
         conv.replace(noise=-1.0)
+
+
+def test_the_student_t_prior_keeps_an_unusual_posture_on_its_landmarks(hand):
+    """Another person's tracked hand (tests/data/handy_poses.json: sign-language letters and
+    fingers crooked alone, far from the daily-use postures the calibrated prior describes): under
+    the Gaussian prior and the robust loss a fit gives up a fingertip rather than pay the prior
+    (up to 83 mm off in benchmarks/results/real_observations.md); the default Student-t prior
+    (fitting.pose_fit.PRIOR_DOF) keeps every joint on its landmark."""
+    import equinox as eqx
+    from test_tracked_poses import _joints
+
+    from jaxhand.webxr import measured_skeleton
+
+    points, _ = _joints()
+    subject = eqx.tree_at(lambda h: h.skeleton, hand, measured_skeleton(points, "right", skeleton=hand.skeleton))
+    obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(points, noise=0.001))
+
+    def worst_mm(**kw):
+        fit = fitting.fit_pose(subject, obs, root="estimate", **kw)
+        kp = jax.vmap(lambda t, r: jh.forward_kinematics(subject.skeleton, t, r).keypoints)(fit.theta, fit.root)
+        return 1e3 * np.linalg.norm(np.asarray(kp) - points, axis=-1).max(axis=1)
+
+    student, gauss = worst_mm(), worst_mm(prior_dof=np.inf)
+    assert gauss.max() > 40.0  # 82.9 mm
+    assert student.max() < 25.0  # 16.1 mm
+    assert np.sum(student > 10.0) <= np.sum(gauss > 10.0)
