@@ -323,7 +323,8 @@ def main() -> None:
         + _ceiling_text(ceiling)
         + f"\nThe Quest-tracked poses (`benchmarks/tracked_poses.py`): 55 poses of each hand of one person (rest, flat, "
         "pinch, grab, each finger crooked alone, thumb up, the ASL alphabet and numbers), read as our angles by fit_pose "
-        f"(3-D joints, the person's measured skeleton, root fitted: {tracked_info['fit_mm']:.2f} mm mean, right {tracked_info['fit_mm_right']:.2f}, "
+        f"(3-D joints, the person's measured skeleton, root fitted, least squares without the energy prior, which the 'learned' "
+        f"rows would otherwise learn back: {tracked_info['fit_mm']:.2f} mm mean, right {tracked_info['fit_mm_right']:.2f}, "
         f"left mirrored {tracked_info['fit_mm_left_mirrored']:.2f}; the source rounds to 1 mm). tracked_joint_mm: the "
         "predicted index, ring and little finger joints against the tracked ones. The 'learned' rows leave out both hands' "
         "versions of the pose predicted (55 folds); fit_prior on 108 poses held these springs at its floor in some fold: "

@@ -81,8 +81,9 @@ Rows:
   3 deg of Gaussian noise added: how accurate tracked angles must be for this motion to
   determine anything.
 
-Run: ``python benchmarks/real_observations.py [--quick]`` (writes
-benchmarks/results/real_observations.json, .md).
+Run: ``python benchmarks/real_observations.py [--only GROUPS]`` (writes
+benchmarks/results/real_observations.json, .md); ``--quick`` is a smoke run on fewer frames that
+prints its figures and writes nothing.
 """
 
 from __future__ import annotations
@@ -161,14 +162,15 @@ def _previous(row: str, key: str) -> float:
     return float("nan") if value is None else float(value)
 
 
-def fit_batch(hand, camera, pixels, confidence, convention, known=None):
+def fit_batch(hand, camera, pixels, confidence, convention, known=None, **options):
     """One batched `fit_pose` (root and size estimated) of (B, 21, 2) pixels in one view; with
-    `known` (B, 25) every angle is given and only the root and size are fitted."""
+    `known` (B, 25) every angle is given and only the root and size are fitted; `options` go to
+    `fit_pose`."""
     seen = np.all(np.isfinite(pixels), axis=-1) & (confidence > 0)
     kp = fitting.Keypoints2DObs(np.where(seen[..., None], pixels, 0.0)[:, None], camera, visible=seen[:, None],
                                 convention=convention, confidence=np.where(seen, confidence, 0.0)[:, None])
     given = {} if known is None else {"known_mask": np.ones(np.shape(known), bool), "known_values": known}
-    return fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp, **given), root="estimate", shape="scale")
+    return fitting.fit_pose(hand, fitting.Observations(keypoints_2d=kp, **given), root="estimate", shape="scale", **options)
 
 
 def errors(hand, fit, theta_true, root_true) -> dict:
@@ -192,8 +194,8 @@ def spread_coverage(fit, theta_true, root_true) -> dict:
     inflation of the covariance that would put 95% of them inside, and the share of unknown
     angles within 1.96 reported standard deviations of the truth (0.95 when calibrated); where
     the convention widens the spread (`KeypointConvention.spread`), the same shares before it."""
-    if fit.root_cov is None or fit.theta_sd is None:
-        return {}
+    if getattr(fit, "root_cov", None) is None or getattr(fit, "theta_sd", None) is None:
+        return {}  # a fit with stages reports no spread
     spread = None if fit.convention is None else fit.convention.spread
     from scipy.spatial.transform import Rotation
 
@@ -266,6 +268,12 @@ def main() -> None:
                      "first_call_s": first})
 
     if _wanted("fits"):
+        # the same MediaPipe fit under the Gaussian prior (fit_pose's prior_dof=inf): the
+        # default Student-t prior's baseline
+        fit = BatchFit(fit_batch(hand, cam, *sources[0][1:], prior_dof=np.inf))
+        e = errors(hand, fit, theta_true, root_true)
+        rows.append({"row": "fit from MediaPipe landmarks, Gaussian prior (prior_dof=inf)", "frames": len(idx), **e,
+                     "vs_rest": e["angle_deg"] / rest_deg})
         # How much of the root error is the landmarks' own: the same fit with the true posture
         # given (every angle known, only the root and size fitted).
         px, conf, conv = sources[0][1:]
@@ -305,6 +313,9 @@ def main() -> None:
     where = "the default compilation cache" if not cache else "JAXHAND_COMPILATION_CACHE=off" if cache == "off" else "its own compilation cache"
     notes += (f" first_call_s with {where} (an empty cache compiles; entries of an earlier run load instead)."
               f" Load average at the end: {tuple(round(x, 2) for x in os.getloadavg())}.")
+    if QUICK:  # a smoke run on fewer frames: its figures are not the benchmark's
+        print(notes + "\n(--quick: the results file is left as it was)")
+        return
     write_results("real_observations", rows, title="Fits from real observations: MediaPipe, video tracking, K/W from a video",
                   notes=notes)
     print(notes)
@@ -549,6 +560,8 @@ def tracked_joints(hand) -> list[dict]:
         ("shape='bones', bone_sigma=0.3", hand, dict(shape="bones", bone_sigma=0.3), {}),
         ("measured skeleton, shape='known' (robust loss, the default)", subject, dict(shape="known"), {}),
         ("measured skeleton, shape='known', loss='l2' (tracked_poses' reading)", subject, dict(shape="known", loss="l2"), {}),
+        ("measured skeleton, shape='known', Gaussian prior (prior_dof=inf)", subject, dict(shape="known", prior_dof=np.inf), {}),
+        ("shape='bones', Gaussian prior (prior_dof=inf)", hand, dict(shape="bones", prior_dof=np.inf), {}),
     ]
     rows = []
     for label, who, opts, given in runs:
@@ -690,8 +703,9 @@ def _photos_text(by) -> str:
             f"(rest pose {rest['fingers_right']}, natural posture {prior['fingers_right']}, MediaPipe's world landmarks "
             f"{peer['fingers_right']}); a rotated photo's angles differ by "
             + "/".join(f"{r['thumb_up_rotation_deg']:.1f}" for r in fits) + " deg (thumb up) and "
-            + "/".join(f"{r['pointing_up_rotation_deg']:.1f}" for r in fits) + " deg (pointing up: its curled fingers have two "
-            "fits of nearly equal cost, one less curled). ")
+            + "/".join(f"{r['pointing_up_rotation_deg']:.1f}" for r in fits) + " deg (pointing up"
+            + (": its curled fingers have two fits of nearly equal cost, one less curled" if max(r["pointing_up_rotation_deg"] for r in fits) > 5
+               else "") + "). ")
 
 
 def _mask_text(by) -> str:
@@ -745,10 +759,13 @@ def notes_text(rows, rest_deg) -> str:
     kw_true = by["K/W from the true angles"]
     trm, kwm = by.get("tracking with masks (jaxhand track --segment)"), by.get("K/W from the angles tracked with masks")
     git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+    gauss = by.get("fit from MediaPipe landmarks, Gaussian prior (prior_dof=inf)")
+    gauss_text = "" if gauss is None else (f"; under the Gaussian prior instead of the default Student-t: {gauss['angle_deg']:.2f} deg, "
+                                           f"root {gauss['root_rot_deg']:.2f} deg")
     return (
         f"MediaPipe found the hand in {by['detection']['detection_rate']:.0%} of the frames. Its landmarks fit to "
         f"{mp['angle_deg']:.2f} deg mean angle error, {mp['vs_rest']:.0%} of the rest pose's {rest_deg:.2f} deg (target <= 60%; "
-        f"the prior's natural posture: {prior['angle_deg']:.2f} deg); root rotation error {mp['root_rot_deg']:.2f} deg "
+        f"the prior's natural posture: {prior['angle_deg']:.2f} deg{gauss_text}); root rotation error {mp['root_rot_deg']:.2f} deg "
         f"(target <= 5; exact keypoints {exact['root_rot_deg']:.2f}, exact + 4% noise {noisy['root_rot_deg']:.2f}; with the "
         f"true posture given, the root from the same landmarks is still {given['root_rot_deg']:.2f} deg off: most of the "
         "error is the landmarks' own, mostly about the axis across the palm, which one view sees only by foreshortening). "

@@ -321,8 +321,8 @@ def worker_silhouettes_autodiff(out):
     from jaxhand.fitting.pose_residuals import PoseSetup
 
     pose_fit.stage_hand = lambda hand, *args, **kwargs: hand
-    pose_fit.PoseSetup = lambda parametrisation, free, size, sigma, max_pairs, one_pass=False, free_root=False: PoseSetup(
-        parametrisation, free, size, sigma, max_pairs, False, free_root=free_root
+    pose_fit.PoseSetup = lambda parametrisation, free, size, sigma, max_pairs, one_pass=False, **kwargs: PoseSetup(
+        parametrisation, free, size, sigma, max_pairs, False, **kwargs
     )
     worker_silhouettes(out)
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "handy_poses.json"
-FIT_OPTIONS = dict(root="estimate", shape="known", prior=None, loss="l2")
+FIT_OPTIONS = dict(root="estimate", shape="known", prior=0.0, loss="l2")  # prior=0: no energy prior (None is the default one)
 
 
 def joints() -> tuple[np.ndarray, list[str]]:

@@ -265,9 +265,7 @@ class KeypointSolution(eqx.Module):
     converged: Bool[Array, " B"]
     init_rms: Float[Array, "B 2"]
     n_start_points: Float[Array, " B"]
-    theta_sd: Float[Array, "B 25"]
-    root_cov: Float[Array, "B 3 3"] | None
-    log_scale_sd: Float[Array, " B"] | None
+    posterior_h: Float[Array, "B P P"]  # the Gauss-Newton matrix at the fit (see `posterior_spread`)
 
 
 # ------------------------------------------------------------------------------------------
@@ -953,7 +951,6 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
     # the last evaluation's data parts were weighed at the noise levels the round solved at: move
     # them to the re-estimated ones reported
     h_post = ev.h2 * ((s2_used / s2) ** 2)[:, None, None] + ev.h3 * ((s3_used / s3) ** 2)[:, None, None] + ev.hp
-    theta_sd, root_cov, log_scale_sd = _laplace(h_post, cfg, known, eye_p)
     return KeypointSolution(
         theta=theta,
         root=rigid_matrix(state.rot, state.trans),
@@ -973,23 +970,25 @@ def solve_keypoints(hand: Hand, data: KeypointData, cfg: KeypointFitConfig, prm:
         converged=conv,
         init_rms=init_rms,
         n_start_points=n_start,
-        theta_sd=theta_sd,
-        root_cov=root_cov,
-        log_scale_sd=log_scale_sd,
+        posterior_h=h_post,
     )
 
 
-def _laplace(h, cfg, known, eye_p):
-    """The Laplace approximation of the posterior about the fit: the inverse of the
-    Gauss-Newton matrix `h` (B, P, P) (data, robust weights and noise levels as fitted, plus the
-    prior) gives each angle's standard deviation [rad] (0 for known angles), the root rotation's
-    covariance (B, 3, 3) [rad²] about the world axes, and the log size's standard deviation."""
-    floor = 1e-12 * jnp.mean(jnp.diagonal(h, axis1=-2, axis2=-1), -1)[:, None, None]
-    cov = jax.vmap(spd_solve, in_axes=(0, None))(h + floor * eye_p, eye_p)
-    var = jnp.diagonal(cov, axis1=-2, axis2=-1)
-    theta_sd = jnp.where(known, 0.0, jnp.sqrt(jnp.maximum(var[:, :N_DOF], 0.0)))
-    k = N_DOF + (N_BONES if cfg.shape == "bones" else 0)
-    root_cov = cov[:, k : k + 3, k : k + 3] if cfg.root == "estimate" else None
-    k += 6 if cfg.root == "estimate" else 0
-    log_scale_sd = jnp.sqrt(jnp.maximum(var[:, k], 0.0)) if cfg.shape in ("scale", "bones") else None
+def posterior_spread(h, known, *, root: str, shape: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The Laplace approximation of the posterior about a fit, on the host: the inverse of its
+    Gauss-Newton matrix `h` (B, P, P) (`KeypointSolution.posterior_h`: data, robust weights and
+    noise levels as fitted, plus the prior) gives each angle's standard deviation (B, 25) [rad]
+    (0 for the `known` (B, 25) angles), the root rotation's covariance (B, 3, 3) [rad²] about the
+    world axes, and the log size's standard deviation (B,); None where not estimated (`root`,
+    `shape`: the fit's `KeypointFitConfig` choices). (NumPy's
+    batched inverse: a few milliseconds for a thousand frames, outside the compiled solve.)"""
+    h = np.asarray(h, np.float64)
+    floor = 1e-12 * np.mean(np.diagonal(h, axis1=-2, axis2=-1), -1)[:, None, None]
+    cov = np.linalg.inv(h + floor * np.eye(h.shape[-1]))
+    var = np.diagonal(cov, axis1=-2, axis2=-1)
+    theta_sd = np.where(np.asarray(known, bool), 0.0, np.sqrt(np.maximum(var[:, :N_DOF], 0.0)))
+    k = N_DOF + (N_BONES if shape == "bones" else 0)
+    root_cov = cov[:, k : k + 3, k : k + 3] if root == "estimate" else None
+    k += 6 if root == "estimate" else 0
+    log_scale_sd = np.sqrt(np.maximum(var[:, k], 0.0)) if shape in ("scale", "bones") else None
     return theta_sd, root_cov, log_scale_sd

@@ -38,14 +38,15 @@ posterior about its optimum, the inverse of its Gauss-Newton matrix: each angle'
 deviation (`PoseFit.theta_sd`), the root rotation's covariance (`root_rotation_cov`, with
 `root_rotation_sd_deg` its least determined axis) and the size factor's (`scale_sd`). Under
 independent landmark noise it is calibrated: fits repeated over fresh noise spread as it says
-(tests/test_pose_uncertainty.py), and on exact projected joints with 4% noise 97% of the root
+(tests/test_pose_uncertainty.py), and on exact projected joints with 4% noise 92% of the root
 errors lie inside its 95% region. A detector's errors are not independent (one bias moves
-several landmarks): on MediaPipe's landmarks 58% do. A convention calibrated for a detector
+several landmarks): on MediaPipe's landmarks 55% do. A convention calibrated for a detector
 therefore carries factors that widen the spread to what its errors showed on paired data
-(`KeypointConvention.spread`, measured by `calibrate_spread`; ``"mediapipe21"``: root x2.9,
-angles x1.7, after which 95% of held-out root errors lie inside,
-`benchmarks/results/real_observations.md`). Angles held at a joint limit are reported as if
-the limit were not there. Fits with silhouette or input stages report None.
+(`KeypointConvention.spread`, measured by `calibrate_spread`; ``"mediapipe21"``: root x2.6,
+angles x1.8, after which 95% of held-out root errors lie inside,
+`benchmarks/results/real_observations.md`). The Student-t prior enters with its reweighted
+curvature (the Gaussian's times ``(ν + d)/(ν + m²)``), angles held at a joint limit as if the
+limit were not there. Fits with silhouette or input stages report None.
 
 **Root and shape.**
 
@@ -1034,8 +1035,9 @@ def fit_pose(
       what the model cannot explain as outliers: for keypoints without outliers whose hand our
       joints fit only within several noise levels (a tracker's joints, whose skeleton is not
       ours), use ``"l2"``. On 110 Quest-tracked poses at their 1 mm rounding, the Cauchy loss
-      left a whole finger off by more than 10 mm in 19, least squares in 4
-      (benchmarks/real_observations.py).
+      leaves a joint more than 10 mm off in 17 (the worst 16 mm), least squares in 4 (12 mm);
+      under the Gaussian prior (``prior_dof=np.inf``) the Cauchy loss gave up a fingertip
+      instead (83 mm) (benchmarks/real_observations.py).
     - `size_sigma`, `bone_sigma`: the log-normal priors' widths of the size and bone factors.
     - `noise_rounds`: solves with the noise levels re-estimated in between (keypoints without
       given noise levels).
@@ -1090,7 +1092,10 @@ def fit_pose(
         noise_px = shaped(kp.noise2 * jnp.mean(data.noise2, axis=(1, 2)))
     if kp is not None and kp.robust3 is not None:
         noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
-    posterior = kp if kp is not None and not plan.needs_stages else None  # stages move the answer off the keypoint fit
+    theta_sd = root_cov = log_scale_sd = None
+    if kp is not None and data is not None and not plan.needs_stages:  # stages move the answer off the keypoint fit
+        theta_sd, root_cov, log_scale_sd = keypoint_solver.posterior_spread(kp.posterior_h, np.asarray(data.known_mask), root=plan.root,
+                                                                            shape=plan.shape)
     widen = _spread_factors(obs)
     root_out = out.root if out.root is not None else (on_device(np.eye(4), dtype) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
@@ -1114,10 +1119,9 @@ def fit_pose(
         keypoint_rms_px=shaped(out.rms_px),
         keypoint_rms_mm=shaped(out.rms_mm),
         frame_consistent=shaped(out.frame_ok),
-        theta_sd=None if posterior is None else flat(widen[1] * np.asarray(posterior.theta_sd)),
-        root_rotation_cov=None if posterior is None or posterior.root_cov is None else flat(widen[0] ** 2 * np.asarray(posterior.root_cov)),
-        scale_sd=None if posterior is None or posterior.log_scale_sd is None else shaped(
-            widen[2] * np.asarray(posterior.log_scale_sd) * np.exp(np.asarray(posterior.log_scale))),
+        theta_sd=None if theta_sd is None else flat(widen[1] * theta_sd),
+        root_rotation_cov=None if root_cov is None else flat(widen[0] ** 2 * root_cov),
+        scale_sd=None if log_scale_sd is None or kp is None else shaped(widen[2] * log_scale_sd * np.exp(np.asarray(kp.log_scale))),
         stage_steps=out.stage_steps,
         consistent=not out.issues,
         issues=tuple(out.issues + out.solver_issues),

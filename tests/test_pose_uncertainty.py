@@ -84,15 +84,15 @@ def test_noisy_landmarks_fall_within_the_reported_spread(hand):
     fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
     sd = np.asarray(fit.theta_sd)
     z = np.abs(np.asarray(fit.theta) - theta) / sd
-    assert 0.9 < np.mean(z < 1.96) <= 1.0  # 0.98
-    assert 0.3 < np.median(z) < 1.0  # 0.49; 0.67 for a calibrated Gaussian
+    assert 0.9 < np.mean(z < 1.96) <= 1.0  # 0.97
+    assert 0.3 < np.median(z) < 1.0  # 0.51; 0.67 for a calibrated Gaussian
     e = _rotation_errors(fit.root, np.broadcast_to(np.eye(4), (64, 4, 4)))
     d2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(np.asarray(fit.root_rotation_cov)), e)
     assert np.mean(d2 < 7.815) >= 0.85  # 0.97
     # one view sees a tilt worse than a turn in the image plane: the least determined axis
     # lies across the line of sight, and it is wider than the best by a clear factor
     w, v = np.linalg.eigh(np.asarray(fit.root_rotation_cov))
-    assert np.median(np.sqrt(w[:, -1] / w[:, 0])) > 2.0  # 3.7
+    assert np.median(np.sqrt(w[:, -1] / w[:, 0])) > 2.0  # 3.5
     sight = np.asarray(cam.world_to_camera)[2, :3]
     assert np.median(np.abs(v[:, :, -1] @ sight)) < 0.3
 

@@ -46,7 +46,7 @@ def test_fit_and_prior_on_the_tracked_poses():
     hand = jh.default_hand()
     subject = eqx.tree_at(lambda h: h.skeleton, hand, jh.webxr.measured_skeleton(x))
     obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(x, noise=0.001))
-    fit = fitting.fit_pose(subject, obs, root="estimate", shape="known", prior=None, loss="l2")
+    fit = fitting.fit_pose(subject, obs, root="estimate", shape="known", prior=0.0, loss="l2")  # no energy prior
     kp = np.asarray(jax.vmap(lambda t, r: jh.forward_kinematics(subject.skeleton, t, r).keypoints)(fit.theta, fit.root))
     err = np.linalg.norm(kp - x, axis=-1)
     assert np.all(np.asarray(fit.converged))
