@@ -10,7 +10,10 @@ with ``e_l`` each landmark's 2-D error [px] in each view or 3-D error [m], ``c_l
 (`jaxhand.fitting.robust`), ``E`` the hand's energy at τ̂ = 0 and ``T`` the prior temperature,
 ``s`` the size factor and ``b_b`` the per-bone factors. It is the negative log posterior of the
 posture (and root, size) under Gaussian (or heavier-tailed) landmark noise and the Gaussian
-posture prior ``exp(−E(θ)/T)``.
+posture prior ``exp(−E(θ)/T)``; with ``KeypointFitParams.prior_dof`` finite, ``E(θ)/T`` is
+replaced by the cost of a Student-t with that Gaussian's mean and scale (`_prior_cost`),
+reweighted like the robust loss. The final Gauss-Newton matrix (`KeypointSolution.posterior_h`)
+gives the posterior's spread (`posterior_spread`).
 
 **Parameters:** the bounded angles ``u`` (`bounded_angles`; known angles are held: their
 columns are zero and their diagonal one, so the program is the same for every mask), and with
@@ -980,11 +983,19 @@ def posterior_spread(h, known, *, root: str, shape: str) -> tuple[np.ndarray, np
     noise levels as fitted, plus the prior) gives each angle's standard deviation (B, 25) [rad]
     (0 for the `known` (B, 25) angles), the root rotation's covariance (B, 3, 3) [rad²] about the
     world axes, and the log size's standard deviation (B,); None where not estimated (`root`,
-    `shape`: the fit's `KeypointFitConfig` choices). (NumPy's
-    batched inverse: a few milliseconds for a thousand frames, outside the compiled solve.)"""
+    `shape`: the fit's `KeypointFitConfig` choices). A frame whose matrix is not finite or
+    cannot be inverted gets NaN. (NumPy's batched inverse: about 25 ms for a thousand frames,
+    outside the compiled solve.)"""
     h = np.asarray(h, np.float64)
-    floor = 1e-12 * np.mean(np.diagonal(h, axis1=-2, axis2=-1), -1)[:, None, None]
-    cov = np.linalg.inv(h + floor * np.eye(h.shape[-1]))
+    floor = 1e-12 * np.mean(np.abs(np.diagonal(h, axis1=-2, axis2=-1)), -1)[:, None, None]
+    a = h + floor * np.eye(h.shape[-1])
+    ok = np.all(np.isfinite(a), axis=(-2, -1))
+    a = np.where(ok[:, None, None], a, np.eye(h.shape[-1]))
+    try:
+        cov = np.linalg.inv(a)
+    except np.linalg.LinAlgError:  # one singular frame: invert them one by one
+        cov = np.stack([_inverse_or_nan(x) for x in a])
+    cov = np.where(ok[:, None, None], cov, np.nan)
     var = np.diagonal(cov, axis1=-2, axis2=-1)
     theta_sd = np.where(np.asarray(known, bool), 0.0, np.sqrt(np.maximum(var[:, :N_DOF], 0.0)))
     k = N_DOF + (N_BONES if shape == "bones" else 0)
@@ -992,3 +1003,10 @@ def posterior_spread(h, known, *, root: str, shape: str) -> tuple[np.ndarray, np
     k += 6 if root == "estimate" else 0
     log_scale_sd = np.sqrt(np.maximum(var[:, k], 0.0)) if shape in ("scale", "bones") else None
     return theta_sd, root_cov, log_scale_sd
+
+
+def _inverse_or_nan(a: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.inv(a)
+    except np.linalg.LinAlgError:
+        return np.full_like(a, np.nan)

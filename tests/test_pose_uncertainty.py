@@ -179,3 +179,20 @@ def test_calibrate_spread_measures_correlated_errors(hand):
     with pytest.raises(ValueError, match="thetas"):
         fitting.calibrate_spread(hand, conv, theta[:5], roots, pixels=px, camera=cam)
 
+
+
+def test_a_frame_without_a_usable_matrix_gets_nan():
+    """`posterior_spread` on a batch with a non-finite and a singular Gauss-Newton matrix: those
+    frames get NaN, the others their inverse."""
+    from jaxhand.fitting.keypoint_solver import posterior_spread
+
+    p = 25 + 6 + 1
+    good = np.diag(np.arange(1.0, p + 1))
+    h = np.stack([good, np.full((p, p), np.nan), np.zeros((p, p))])
+    known = np.zeros((3, 25), bool)
+    known[0, 3] = True
+    sd, cov, log_s = posterior_spread(h, known, root="estimate", shape="scale")
+    np.testing.assert_allclose(sd[0], np.where(known[0], 0.0, 1.0 / np.sqrt(np.arange(1.0, 26))))
+    np.testing.assert_allclose(cov[0], np.diag(1.0 / np.arange(26.0, 29.0)))
+    np.testing.assert_allclose(log_s[0], 1.0 / np.sqrt(p))
+    assert np.all(np.isnan(sd[1:])) and np.all(np.isnan(cov[1:])) and np.all(np.isnan(log_s[1:]))
