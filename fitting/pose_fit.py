@@ -266,6 +266,32 @@ KEYPOINT_MAX_STEPS = 30
 """Levenberg-Marquardt steps per noise-estimation round of the keypoint fit (default)."""
 
 
+class Posterior(eqx.Module):
+    """A keypoint fit's posterior about its optimum, kept until its spread is read (`PoseFit`'s
+    `theta_sd`, `root_rotation_cov`, `scale_sd`): the solver's final Gauss-Newton matrices,
+    which angles were known, the size factors and the convention's widening factors."""
+
+    hessian: np.ndarray  # (B, P, P), `keypoint_solver.KeypointSolution.posterior_h`
+    known: np.ndarray  # (B, 25) bool
+    scale: np.ndarray  # (B,) the fitted size factors
+    widen: np.ndarray  # (3,) root, angles, size (`KeypointConvention.spread`)
+    batch: tuple[int, ...] = eqx.field(static=True)
+    root: str = eqx.field(static=True)
+    shape: str = eqx.field(static=True)
+
+    def spread(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """``(theta_sd (*batch, 25), root_rotation_cov (*batch, 3, 3) or None, scale_sd (*batch,)
+        or None)``, widened."""
+        sd, cov, log_s = keypoint_solver.posterior_spread(self.hessian, self.known, root=self.root, shape=self.shape)
+        b = tuple(self.batch)
+        f_root, f_angles, f_size = (float(x) for x in self.widen)
+        return (
+            (f_angles * sd).reshape(b + (N_DOF,)),
+            None if cov is None else (f_root**2 * cov).reshape(b + (3, 3)),
+            None if log_s is None else (f_size * log_s * self.scale).reshape(b),
+        )
+
+
 class PoseFit(eqx.Module):
     """The outcome of `fit_pose`. Array fields have the observations' batch shape (*batch)
     in front, () for one posture.
@@ -305,7 +331,8 @@ class PoseFit(eqx.Module):
       factor's (``shape="scale"`` or ``"bones"``): the Laplace approximation about the fit (the
       inverse Gauss-Newton matrix of its data, robust weights, noise levels and prior), for
       keypoint fits; None otherwise (a fit with silhouette or input stages) or where not
-      estimated. `root_rotation_sd_deg` reads the worst axis off the covariance.
+      estimated. `root_rotation_sd_deg` reads the worst axis off the covariance. NumPy arrays,
+      computed when read (a batched inverse: about 25 ms for 1,024 frames), from `posterior`.
     - `frame_consistent`: (*batch,) bool, no observation issue in that frame.
     - `consistent`: bool, every frame consistent; `issues`: static tuple of messages (observation
       issues, then solver stages that stopped without converging, which alone leave
@@ -332,12 +359,22 @@ class PoseFit(eqx.Module):
     keypoint_rms_px: Float[Array, " *batch"] | None
     keypoint_rms_mm: Float[Array, " *batch"] | None
     frame_consistent: Bool[Array, " *batch"]
-    theta_sd: Float[Array, "*batch 25"] | None = None
-    root_rotation_cov: Float[Array, "*batch 3 3"] | None = None
-    scale_sd: Float[Array, " *batch"] | None = None
+    posterior: Posterior | None = None
     stage_steps: tuple[int, ...] = eqx.field(static=True, default=())
     consistent: bool = eqx.field(static=True, default=True)
     issues: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def theta_sd(self) -> np.ndarray | None:
+        return None if self.posterior is None else self.posterior.spread()[0]
+
+    @property
+    def root_rotation_cov(self) -> np.ndarray | None:
+        return None if self.posterior is None else self.posterior.spread()[1]
+
+    @property
+    def scale_sd(self) -> np.ndarray | None:
+        return None if self.posterior is None else self.posterior.spread()[2]
 
     @property
     def root_rotation_sd_deg(self) -> np.ndarray | None:
@@ -1092,11 +1129,11 @@ def fit_pose(
         noise_px = shaped(kp.noise2 * jnp.mean(data.noise2, axis=(1, 2)))
     if kp is not None and kp.robust3 is not None:
         noise_mm = shaped(kp.noise3 * jnp.mean(data.noise3, axis=1) / _MM)
-    theta_sd = root_cov = log_scale_sd = None
+    posterior = None
     if kp is not None and data is not None and not plan.needs_stages:  # stages move the answer off the keypoint fit
-        theta_sd, root_cov, log_scale_sd = keypoint_solver.posterior_spread(kp.posterior_h, np.asarray(data.known_mask), root=plan.root,
-                                                                            shape=plan.shape)
-    widen = _spread_factors(obs)
+        posterior = Posterior(hessian=np.asarray(kp.posterior_h), known=np.asarray(data.known_mask, bool),
+                              scale=np.exp(np.asarray(kp.log_scale, np.float64)), widen=_spread_factors(obs), batch=tuple(batch),
+                              root=plan.root, shape=plan.shape)
     root_out = out.root if out.root is not None else (on_device(np.eye(4), dtype) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
         theta=out.theta,
@@ -1119,9 +1156,7 @@ def fit_pose(
         keypoint_rms_px=shaped(out.rms_px),
         keypoint_rms_mm=shaped(out.rms_mm),
         frame_consistent=shaped(out.frame_ok),
-        theta_sd=None if theta_sd is None else flat(widen[1] * theta_sd),
-        root_rotation_cov=None if root_cov is None else flat(widen[0] ** 2 * root_cov),
-        scale_sd=None if log_scale_sd is None or kp is None else shaped(widen[2] * log_scale_sd * np.exp(np.asarray(kp.log_scale))),
+        posterior=posterior,
         stage_steps=out.stage_steps,
         consistent=not out.issues,
         issues=tuple(out.issues + out.solver_issues),
