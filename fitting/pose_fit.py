@@ -135,6 +135,7 @@ they never raise. A frame with no data that can support its answer is never ``co
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Literal
@@ -279,9 +280,10 @@ class Posterior(eqx.Module):
     root: str = eqx.field(static=True)
     shape: str = eqx.field(static=True)
 
+    @functools.cached_property
     def spread(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """``(theta_sd (*batch, 25), root_rotation_cov (*batch, 3, 3) or None, scale_sd (*batch,)
-        or None)``, widened."""
+        or None)``, widened; computed once, on first reading."""
         sd, cov, log_s = keypoint_solver.posterior_spread(self.hessian, self.known, root=self.root, shape=self.shape)
         b = tuple(self.batch)
         f_root, f_angles, f_size = (float(x) for x in self.widen)
@@ -332,7 +334,7 @@ class PoseFit(eqx.Module):
       inverse Gauss-Newton matrix of its data, robust weights, noise levels and prior), for
       keypoint fits; None otherwise (a fit with silhouette or input stages) or where not
       estimated. `root_rotation_sd_deg` reads the worst axis off the covariance. NumPy arrays,
-      computed when read (a batched inverse: about 25 ms for 1,024 frames), from `posterior`.
+      computed once, when first read (a batched inverse: about 25 ms for 1,024 frames), from `posterior`.
     - `frame_consistent`: (*batch,) bool, no observation issue in that frame.
     - `consistent`: bool, every frame consistent; `issues`: static tuple of messages (observation
       issues, then solver stages that stopped without converging, which alone leave
@@ -366,15 +368,15 @@ class PoseFit(eqx.Module):
 
     @property
     def theta_sd(self) -> np.ndarray | None:
-        return None if self.posterior is None else self.posterior.spread()[0]
+        return None if self.posterior is None else self.posterior.spread[0]
 
     @property
     def root_rotation_cov(self) -> np.ndarray | None:
-        return None if self.posterior is None else self.posterior.spread()[1]
+        return None if self.posterior is None else self.posterior.spread[1]
 
     @property
     def scale_sd(self) -> np.ndarray | None:
-        return None if self.posterior is None else self.posterior.spread()[2]
+        return None if self.posterior is None else self.posterior.spread[2]
 
     @property
     def root_rotation_sd_deg(self) -> np.ndarray | None:

@@ -5,7 +5,7 @@
 landmark's error independent of the others'. Under such noise it is calibrated. A detector's
 errors are not independent: a network that misjudges how far the palm is tilted moves every
 landmark of the palm together, so its fits err several times further than the spread says
-(MediaPipe Hands on renders of the default hand: 58% of the root errors inside the reported 95%
+(MediaPipe Hands on renders of the default hand: 55% of the root errors inside the reported 95%
 region, `benchmarks/results/real_observations.md`).
 
 `calibrate_spread` takes paired data, as `calibrate_convention` does (a detector's landmarks of

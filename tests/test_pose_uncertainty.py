@@ -110,6 +110,7 @@ def test_where_the_spread_is_not_defined(hand):
     sd = np.asarray(fit.theta_sd)
     assert sd.shape == (25,) and sd[jh.dof_index("M2x")] == 0.0 and np.all(np.delete(sd, jh.dof_index("M2x")) > 0)
     assert fit.scale_sd is None and fit.root_rotation_cov.shape == (3, 3)
+    assert fit.theta_sd is fit.theta_sd  # one inverse, kept
     fixed = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=obs.keypoints_2d, root=np.eye(4)), root="known")
     assert fixed.root_rotation_cov is None and fixed.root_rotation_sd_deg is None and fixed.theta_sd is not None
 
