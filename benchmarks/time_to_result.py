@@ -31,7 +31,9 @@ Cases:
   the same with the stages' Jacobian by JAX's forward mode through `soft_silhouette` on the
   full mesh (what `fit_pose` did before `jaxhand.fitting.silhouette_solver`).
 - ``batched``: `fit_pose` over 1,024 frames of 21 landmarks at once, root estimated: frames/s
-  (best of 3), against the single-frame `fit_pose` called frame by frame (the naive loop) and
+  (best of 3), against the same solver under XLA's default CPU options (YNNPACK fusions on;
+  `jaxhand.fitting.pose_fit.BATCH_COMPILER_OPTIONS` turns them off), both timed alternately in
+  one process (best of 4 each), the single-frame `fit_pose` called frame by frame (the naive loop) and
   MediaPipe's own detection time per frame (`jaxhand.fitting.detect_landmarks`) where
   ``mediapipe`` imports (the ``detect`` extra).
 - ``cli``: ``jaxhand --help`` and each subcommand's ``--help`` (a fresh process each).
@@ -362,6 +364,29 @@ def worker_batched(out):
     out["angle_error_deg"] = float(np.degrees(np.mean(np.abs(np.asarray(fit.theta) - thetas))))
     out["converged_fraction"] = float(np.mean(np.asarray(fit.converged)))
 
+    # the baseline: the same solver program under XLA's default CPU options (YNNPACK fusions on),
+    # compiled here and timed alternately with the shipped one (the machine's drift hits both)
+    import equinox as eqx
+
+    from jaxhand.fitting import pose_fit
+
+    shipped = pose_fit._solve_keypoints_jit
+    default = eqx.filter_jit(pose_fit._solve_keypoints_impl)
+    ours, theirs = [], []
+    try:
+        pose_fit._solve_keypoints_jit = default
+        run()  # compiles
+        for _ in range(4):
+            pose_fit._solve_keypoints_jit = shipped
+            ours.append(best_time(run, repeat=1))
+            pose_fit._solve_keypoints_jit = default
+            theirs.append(best_time(run, repeat=1))
+    finally:
+        pose_fit._solve_keypoints_jit = shipped
+    out["frames_per_s_alternating"] = N_BATCH / min(ours)
+    out["default_xla_frames_per_s"] = N_BATCH / min(theirs)
+    out["speedup_vs_default_xla"] = min(theirs) / min(ours)
+
     # the naive loop: the single-frame fit, frame by frame (compiled once, warm)
     n_loop = 32
     single = [fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(pixels[i], cam, convention="joints21")) for i in range(n_loop)]
@@ -529,7 +554,7 @@ def main() -> None:
 ORDER = (
     "case", "first_call_s", "warm_call_s", "target", "met", "ready_s", "process_s", "import_s", "setup_s", "cache_hits",
     "cache_misses", "angle_error_deg", "vertex_error_mm", "joint_error_mm", "steps_warm", "warm_s_per_step", "frames",
-    "frames_per_s", "fit_ms_per_frame", "loop_frames_per_s", "mediapipe_ms_per_frame",
+    "frames_per_s", "default_xla_frames_per_s", "speedup_vs_default_xla", "fit_ms_per_frame", "loop_frames_per_s", "mediapipe_ms_per_frame",
 )
 
 

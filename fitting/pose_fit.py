@@ -576,9 +576,20 @@ def _initialise(hand: Hand, obs: Observations, plan: _Plan, init, dtype):
 # Step 3a: the keypoint fit (root, shape, angles, noise levels, robust weights), all frames
 
 
-@eqx.filter_jit
-def _solve_keypoints_jit(hand, data, cfg, prm):
+BATCH_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+"""XLA options of keypoint fits of more than `SMALL_BATCH` frames: XLA's CPU backend hands
+reductions to YNNPACK by default, whose kernels are slow on the solver's small per-frame
+reductions over a minor frame axis (3x3 weights, 32 parameters): without them a 1,024-frame fit
+runs about 1.3x as fast (benchmarks/results/time_to_result.md, the ``batched`` rows). Skinning
+and the single-frame fit keep the default, which is faster there."""
+
+
+def _solve_keypoints_impl(hand, data, cfg, prm):
     return solve_keypoints(hand, data, cfg, prm)
+
+
+# equinox passes **jitkwargs on to jax.jit; its type overloads do not list them
+_solve_keypoints_jit = eqx.filter_jit(_solve_keypoints_impl, compiler_options=BATCH_COMPILER_OPTIONS)  # pyright: ignore[reportCallIssue]
 
 
 SMALL_BATCH = 16

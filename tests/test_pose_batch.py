@@ -2,6 +2,7 @@
 convergence flags are honest (a frame that did not converge, or had nothing to fit, is never
 reported converged)."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -85,3 +86,23 @@ def test_a_frame_without_landmarks_is_not_converged(hand, cam, frames):
     assert np.all(conv[np.arange(B) != 3])
     assert any("no visible keypoint" in m for m in fit.issues)
     assert np.all(np.isfinite(np.asarray(fit.theta)))
+
+
+def test_batched_program_compiles_without_ynnpack_fusions(hand, cam, frames, monkeypatch):
+    """`BATCH_COMPILER_OPTIONS` reach the batched solver's program: XLA's CPU backend would
+    otherwise hand its small per-frame reductions to YNNPACK (slow there)."""
+    from jaxhand.fitting import pose_fit
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("an XLA CPU option")
+    shipped, texts = pose_fit._solve_keypoints_jit, []
+
+    def spy(*args):
+        texts.append(shipped.lower(*args).lowered.compile().as_text())
+        return shipped(*args)
+
+    monkeypatch.setattr(pose_fit, "_solve_keypoints_jit", spy)
+    fit = _fit(hand, cam, frames[1])
+    assert len(texts) == 1 and "fusion" in texts[0]
+    assert "__ynn_fusion" not in texts[0]
+    assert np.all(np.asarray(fit.converged))
