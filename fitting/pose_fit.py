@@ -577,7 +577,7 @@ def _initialise(hand: Hand, obs: Observations, plan: _Plan, init, dtype):
 
 
 BATCH_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-"""XLA options of keypoint fits of more than `SMALL_BATCH` frames: XLA's CPU backend hands
+"""XLA options of keypoint fits of more than `SMALL_BATCH` frames on the CPU: its backend hands
 reductions to YNNPACK by default, whose kernels are slow on the solver's small per-frame
 reductions over a minor frame axis (3x3 weights, 32 parameters): without them a 1,024-frame fit
 runs about 1.3x as fast (benchmarks/results/time_to_result.md, the ``batched`` rows). Skinning
@@ -590,6 +590,7 @@ def _solve_keypoints_impl(hand, data, cfg, prm):
 
 # equinox passes **jitkwargs on to jax.jit; its type overloads do not list them
 _solve_keypoints_jit = eqx.filter_jit(_solve_keypoints_impl, compiler_options=BATCH_COMPILER_OPTIONS)  # pyright: ignore[reportCallIssue]
+_solve_keypoints_other = eqx.filter_jit(_solve_keypoints_impl)  # backends other than CPU: XLA's defaults
 
 
 SMALL_BATCH = 16
@@ -674,7 +675,10 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
         max_steps=jnp.asarray(plan.max_steps or KEYPOINT_MAX_STEPS, jnp.int32), rounds=jnp.asarray(plan.noise_rounds, jnp.int32),
         prior_dof=a(plan.prior_dof),
     )
-    solve = _solve_keypoints_small if data.init.shape[0] <= SMALL_BATCH else _solve_keypoints_jit
+    if data.init.shape[0] <= SMALL_BATCH:
+        solve = _solve_keypoints_small
+    else:
+        solve = _solve_keypoints_jit if jax.default_backend() == "cpu" else _solve_keypoints_other
     return solve(hand, data, cfg, prm), data
 
 
