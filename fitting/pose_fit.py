@@ -580,8 +580,9 @@ BATCH_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 """XLA options of keypoint fits of more than `SMALL_BATCH` frames on the CPU: its backend hands
 reductions to YNNPACK by default, whose kernels are slow on the solver's small per-frame
 reductions over a minor frame axis (3x3 weights, 32 parameters): without them a 1,024-frame fit
-runs about 1.3x as fast (benchmarks/results/time_to_result.md, the ``batched`` rows). Skinning
-and the single-frame fit keep the default, which is faster there."""
+runs about 1.3x as fast in float32 (benchmarks/results/time_to_result.md, the ``batched`` rows;
+float64 programs run alike either way). Skinning and the single-frame fit keep the default,
+which is faster there."""
 
 
 def _solve_keypoints_impl(hand, data, cfg, prm):
