@@ -366,12 +366,10 @@ def worker_batched(out):
 
     # the baseline: the same solver program under XLA's default CPU options (YNNPACK fusions on),
     # compiled here and timed alternately with the shipped one (the machine's drift hits both)
-    import equinox as eqx
-
     from jaxhand.fitting import pose_fit
 
     shipped = pose_fit._solve_keypoints_jit
-    default = eqx.filter_jit(pose_fit._solve_keypoints_impl)
+    default = pose_fit._solve_keypoints_other  # what other backends compile: XLA's default options
     ours, theirs = [], []
     try:
         pose_fit._solve_keypoints_jit = default
