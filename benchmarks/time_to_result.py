@@ -31,8 +31,8 @@ Cases:
   the same with the stages' Jacobian by JAX's forward mode through `soft_silhouette` on the
   full mesh (what `fit_pose` did before `jaxhand.fitting.silhouette_solver`).
 - ``batched``: `fit_pose` over 1,024 frames of 21 landmarks at once, root estimated: frames/s
-  (best of 3), against the same solver under XLA's default CPU options (YNNPACK fusions on;
-  `jaxhand.fitting.pose_fit.BATCH_COMPILER_OPTIONS` turns them off), both timed alternately in
+  (best of 3), against the same solver under XLA's default CPU options (YNNPACK fusions and
+  MLIR fusion emitters on; `jaxhand.fitting.pose_fit.BATCH_COMPILER_OPTIONS` turns both off), both timed alternately in
   one process (best of 4 each), the single-frame `fit_pose` called frame by frame (the naive loop) and
   MediaPipe's own detection time per frame (`jaxhand.fitting.detect_landmarks`) where
   ``mediapipe`` imports (the ``detect`` extra).

@@ -32,7 +32,9 @@ landmark's pixel rows in every view fold into one 3x3 weight ``Σ_c w Pᵀ P`` (
 derivative), and each finger's landmarks fill only its own and the global parameters' blocks.
 `max_steps` and the number of rounds are traced (one program for every count); fits of a few
 frames are compiled with XLA's backend optimisation off (`jaxhand.fitting.pose_fit.SMALL_BATCH`),
-larger batches on the CPU without XLA's YNNPACK fusions (`pose_fit.BATCH_COMPILER_OPTIONS`).
+larger batches on the CPU without XLA's YNNPACK fusions, and both on the CPU with XLA's older
+loop emitter, which compiles the solver's many small kernels faster
+(`pose_fit.BATCH_COMPILER_OPTIONS`, `pose_fit.SMALL_BATCH_COMPILER_OPTIONS`).
 All frames run in one program with the frame as a leading
 axis (no ``vmap`` of a solver loop); each stops updating when its own step converges. A round
 over more than `LOOP_FRAMES` frames runs that many at a time, each iteration on the first

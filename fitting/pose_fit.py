@@ -576,13 +576,29 @@ def _initialise(hand: Hand, obs: Observations, plan: _Plan, init, dtype):
 # Step 3a: the keypoint fit (root, shape, angles, noise levels, robust weights), all frames
 
 
-BATCH_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-"""XLA options of keypoint fits of more than `SMALL_BATCH` frames on the CPU: its backend hands
-reductions to YNNPACK by default, whose kernels are slow on the solver's small per-frame
-reductions over a minor frame axis (3x3 weights, 32 parameters): without them a 1,024-frame fit
-runs about 1.3x as fast in float32 (benchmarks/results/time_to_result.md, the ``batched`` rows;
-float64 programs run alike either way). Skinning and the single-frame fit keep the default,
-which is faster there."""
+BATCH_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False}
+"""XLA options of keypoint fits of more than `SMALL_BATCH` frames on the CPU.
+
+- No YNNPACK fusions: by default XLA's CPU backend hands reductions to YNNPACK, whose kernels
+  are slow on the solver's small per-frame reductions over a minor frame axis (3x3 weights, 32
+  parameters): without them a 1,024-frame fit runs about 1.3x as fast in float32 (float64
+  programs run alike either way).
+- XLA's older loop emitter instead of its MLIR fusion emitters: the solver's program is some
+  370 small kernels, and the emitters' MLIR pipeline is a quarter of their compile. Without
+  them a fresh process compiles the batched solver in 7.7 s instead of 12.2 s (float64, 256
+  frames, on a 2-core machine), and it runs as fast (float32, 1,024 frames: 1,801 against
+  1,568 frames/s, timed alternately in one process).
+
+Both are measured in ``benchmarks/time_to_result.py`` (the ``batched`` rows, against XLA's
+defaults) and ``benchmarks/real_observations.py`` (the first call). Skinning, the natural
+posture and the single-frame programs elsewhere keep XLA's defaults, which are faster there."""
+
+SMALL_BATCH_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+"""XLA options of keypoint fits of at most `SMALL_BATCH` frames on the CPU: backend optimisation
+off and the older loop emitter (see `BATCH_COMPILER_OPTIONS`). A single frame's first call then
+compiles in 2.1-2.5 s instead of 5.3 s with optimisation off alone (its run, about 4 ms, barely
+changes; fully optimised it compiles in 3.8 s and runs in 2 ms: the wait that counts here is the
+compile). Other backends compile with optimisation off alone."""
 
 
 def _solve_keypoints_impl(hand, data, cfg, prm):
@@ -595,9 +611,10 @@ _solve_keypoints_other = eqx.filter_jit(_solve_keypoints_impl)  # backends other
 
 
 SMALL_BATCH = 16
-"""Keypoint fits of at most this many frames compile with XLA's backend optimisation off:
-that halves the compile of their first call (seconds), and their run, a millisecond or two,
-barely changes (larger batches compile optimised: there the run time is what counts)."""
+"""Keypoint fits of at most this many frames compile with XLA's backend optimisation off
+(`SMALL_BATCH_COMPILER_OPTIONS`): that halves the compile of their first call (seconds), and
+their run, a millisecond or two, barely changes (larger batches compile optimised: there the
+run time is what counts)."""
 
 
 def _solve_keypoints_small_impl(hand, data, cfg, prm):
@@ -606,8 +623,11 @@ def _solve_keypoints_small_impl(hand, data, cfg, prm):
 
 # equinox passes **jitkwargs on to jax.jit; its type overloads do not list them
 _solve_keypoints_small = eqx.filter_jit(  # pyright: ignore[reportCallIssue]
-    _solve_keypoints_small_impl, compiler_options={"xla_backend_optimization_level": 0}
+    _solve_keypoints_small_impl, compiler_options=SMALL_BATCH_COMPILER_OPTIONS
 )
+_solve_keypoints_small_other = eqx.filter_jit(  # pyright: ignore[reportCallIssue]
+    _solve_keypoints_small_impl, compiler_options={"xla_backend_optimization_level": 0}
+)  # backends other than CPU
 
 
 def _flat(x, batch, trailing: int, dtype=None):
@@ -676,10 +696,11 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
         max_steps=jnp.asarray(plan.max_steps or KEYPOINT_MAX_STEPS, jnp.int32), rounds=jnp.asarray(plan.noise_rounds, jnp.int32),
         prior_dof=a(plan.prior_dof),
     )
+    cpu = jax.default_backend() == "cpu"  # the options are XLA CPU's
     if data.init.shape[0] <= SMALL_BATCH:
-        solve = _solve_keypoints_small
+        solve = _solve_keypoints_small if cpu else _solve_keypoints_small_other
     else:
-        solve = _solve_keypoints_jit if jax.default_backend() == "cpu" else _solve_keypoints_other
+        solve = _solve_keypoints_jit if cpu else _solve_keypoints_other
     return solve(hand, data, cfg, prm), data
 
 
