@@ -841,6 +841,15 @@ def _held_keypoints(obs: Observations, kp: KeypointSolution, data: KeypointData,
     )
 
 
+def _stage_obs(obs: Observations, targets) -> Observations:
+    """The observations a stage's program takes: without `SilhouetteObs.valid`, whose pixels its
+    targets' weights carry already (`_stage_data`), so that a fit with a valid region and one
+    without share one compiled stage (the pytree's structure is part of the program)."""
+    if isinstance(targets, SilhouetteStage) and obs.silhouettes is not None and obs.silhouettes.valid is not None:
+        return eqx.tree_at(lambda o: o.silhouettes.valid, obs, None)
+    return obs
+
+
 def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max_pairs, calibrate, throw, dtype):
     """The optimistix stages from free variables `y`. Returns (y, result, steps, stage_steps,
     converged, solver issues, losses)."""
@@ -881,7 +890,8 @@ def _solve_stages(hand, obs, plan: _Plan, y, *, solver, rtol, atol, options, max
                 plan.parametrisation, plan.free, canvas, plan.stages[-1][1], pairs, one_pass, free_root=free_root, edge_views=plan.edge_views
             )
             targets = _stage_data(hand_s, theta_now, root_now, obs, size, sigma, pairs, cams_s, calibrate, dtype, edges=bool(plan.edge_views))
-        y, result, steps, losses = _solve_stage(y, hand_s, obs, setup, prior, targets, stage_solver_k, int(max_steps), options, throw)
+        stage_obs = _stage_obs(obs, targets)
+        y, result, steps, losses = _solve_stage(y, hand_s, stage_obs, setup, prior, targets, stage_solver_k, int(max_steps), options, throw)
         stage_steps.append(int(steps))
         total += int(steps)
         ok = bool(result == optx.RESULTS.successful)
