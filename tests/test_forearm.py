@@ -155,7 +155,7 @@ def _rot_deg(a, b):
     return np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
 
 
-def test_a_mask_with_a_forearm_fits_like_the_hands_own_once_cut_at_the_wrist(hand, cam):
+def test_a_mask_with_a_forearm_fits_like_the_hands_own_once_cut_at_the_wrist(hand, cam, monkeypatch):
     """One view of noisy landmarks (4% of their spread) and a 128 px mask about them that goes
     on up the forearm (10% more area, as a segmentation model's would): fitted as it is, the
     mask drags the hand down the arm; cut at the wrist (`forearm_cut`), it fits as the hand's
@@ -185,6 +185,16 @@ def test_a_mask_with_a_forearm_fits_like_the_hands_own_once_cut_at_the_wrist(han
     valid = fitting.forearm_cut(noisy, cam, crop, convention="joints21")
     assert valid[0][arm & ~own].mean() < 0.2  # the cut leaves out most of the forearm
 
+    from jaxhand.fitting import pose_fit
+
+    stage, stage_valid = pose_fit._solve_stage, []
+
+    def spy(y, hand_s, obs, *args):
+        stage_valid.append(obs.silhouettes.valid)
+        return stage(y, hand_s, obs, *args)
+
+    monkeypatch.setattr(pose_fit, "_solve_stage", spy)
+
     def fit(mask, valid=None):
         obs = fitting.Observations(keypoints_2d=kp, silhouettes=fitting.SilhouetteObs(mask[None], crop, valid=valid))
         return fitting.fit_pose(hand, obs, root="estimate")
@@ -203,3 +213,6 @@ def test_a_mask_with_a_forearm_fits_like_the_hands_own_once_cut_at_the_wrist(han
     same = fit(own, np.ones((1, 128, 128), bool))
     np.testing.assert_allclose(np.asarray(same.theta), np.asarray(reference.theta), atol=1e-9)
     np.testing.assert_allclose(np.asarray(same.root), np.asarray(reference.root), atol=1e-9)
+    # the valid pixels reach the stages through their target weights only: the stages with and
+    # without a valid region run one compiled program (its observations' structure is the same)
+    assert len(stage_valid) == 4 and all(v is None for v in stage_valid)
