@@ -154,8 +154,11 @@ def test_loss_gradient_matches_finite_differences(hand, truth, cams, renderer):
     for mode, free_root, y in cases:
         setup = PoseSetup(mode, free, (32, 32), 2.0, None, free_root=free_root)
         args = (hand, obs, setup, jnp.asarray(1e-2), None)
-        f = cacheable_jit(lambda y: pose_loss(y, args))
-        g = cacheable_jit(jax.grad(lambda y: pose_loss(y, args)))(y)  # compiled: eager grad dispatches op by op
+        # one compiled program gives the gradient and the finite differences' losses (eager grad
+        # would dispatch op by op; a second program for the loss alone would double the compile)
+        value_and_grad = cacheable_jit(jax.value_and_grad(lambda y: pose_loss(y, args)))
+        g = value_and_grad(y)[1]
+        f = lambda y: value_and_grad(y)[0]
         eps = 1e-6
         fd = np.array([(f(y.at[i].add(eps)) - f(y.at[i].add(-eps))) / (2 * eps) for i in range(y.size)])
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6, err_msg=f"{mode}, free_root={free_root}")
