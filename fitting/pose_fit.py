@@ -708,7 +708,15 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 # Step 3b: the optimistix stages (silhouettes, direct inputs, a solver of the caller's)
 
 
-@cacheable_jit  # no host callback: the persistent compilation cache keeps it
+STAGE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+"""XLA options of the optimistix stages (silhouettes, direct inputs) on the CPU: LLVM's
+optimisation at level 1 instead of 2. A silhouette stage (keypoints and a 128 px mask, the
+program of some 630 kernels) compiles in 23.8-25.2 s instead of 27.6-30.5 s on a 2-core machine
+and runs as fast or faster (17 steps in 0.78-0.89 s against 0.94-1.07 s; the same answer),
+each pair compiled in one process."""
+
+
+@cacheable_jit(cpu_compiler_options=STAGE_COMPILER_OPTIONS)  # no host callback: the persistent compilation cache keeps it
 def _solve_stage(y0, hand, obs, setup, prior, targets, solver, max_steps, options, throw):
     args = (hand, obs, setup, prior, targets)
     sol = optx.least_squares(pose_residuals, solver, y0, args=args, options=options, max_steps=max_steps, throw=throw)

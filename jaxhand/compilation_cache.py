@@ -501,7 +501,7 @@ def _all_finite(tree):
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.asarray(True)
 
 
-def cacheable_jit(fun=None, *, finite=None, **jit_options):
+def cacheable_jit(fun=None, *, finite=None, cpu_compiler_options=None, **jit_options):
     """``equinox.filter_jit`` whose program the persistent compilation cache can store.
 
     Called with concrete arrays, ``fun`` runs compiled with jaxhand's runtime checks deferred
@@ -519,6 +519,9 @@ def cacheable_jit(fun=None, *, finite=None, **jit_options):
       error of an undetermined parameter, say), a function of the outputs giving the part
       that is finite whenever every check passed (the fitted values, say): only that part is
       tested for the re-run. Default: every floating output.
+    - ``cpu_compiler_options``: XLA options (``jax.jit``'s ``compiler_options``) to compile
+      with where JAX's default backend is the CPU (other backends compile with XLA's
+      defaults); unlike ``jit_options``, they leave the program stored.
     - ``jit_options``: passed on to ``jax.jit`` (e.g. ``compiler_options``).
 
     **Returns:** the wrapped function (same signature and outputs). For jaxhand's own
@@ -526,7 +529,7 @@ def cacheable_jit(fun=None, *, finite=None, **jit_options):
     loads it instead of tracing ``fun``.
     """
     if fun is None:
-        return functools.partial(cacheable_jit, finite=finite, **jit_options)
+        return functools.partial(cacheable_jit, finite=finite, cpu_compiler_options=cpu_compiler_options, **jit_options)
     import equinox as eqx
     import jax
 
@@ -540,10 +543,19 @@ def cacheable_jit(fun=None, *, finite=None, **jit_options):
     # the program is named after `fun` (in JAX's logs and profiles)
     run.__name__ = getattr(fun, "__name__", "cacheable_jit")
     run.__qualname__ = getattr(fun, "__qualname__", run.__name__)
-    compiled = eqx.filter_jit(run, **jit_options)
+    if cpu_compiler_options and "compiler_options" in jit_options:
+        raise ValueError("cacheable_jit: give compiler_options or cpu_compiler_options, not both")
+    default = eqx.filter_jit(run, **jit_options)
+    on_cpu = default if not cpu_compiler_options else eqx.filter_jit(run, compiler_options=dict(cpu_compiler_options), **jit_options)
+    cpu_options = lambda: dict(cpu_compiler_options) if cpu_compiler_options and jax.default_backend() == "cpu" else None
+
+    def compiled(*a):
+        return (on_cpu if jax.default_backend() == "cpu" else default)(*a)
+
     # traced once per machine (jaxhand.program_store); jit options other than the defaults
     # would not reach the stored program, so such functions are always traced
-    stored = StoredPrograms(fun, lambda args, kwargs: run(True, True, args, kwargs), _program_store) if not jit_options else None
+    body = lambda args, kwargs: run(True, True, args, kwargs)
+    stored = StoredPrograms(fun, body, _program_store, cpu_options) if not jit_options else None
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):

@@ -217,31 +217,36 @@ def _export(flat, avals):
     raise _Unstorable("too many custom calls")
 
 
-def _caller(exported, name: str):
-    """A jitted call of a deserialised program, named after the function (JAX's logs and cache)."""
+def _caller(exported, name: str, compiler_options: dict | None = None):
+    """A jitted call of a deserialised program, named after the function (JAX's logs and cache),
+    compiled with `compiler_options` (XLA's; the trace does not depend on them)."""
     import jax
 
     def call(*leaves):
         return exported.call(*leaves)
 
     call.__name__ = call.__qualname__ = name
-    return jax.jit(call)
+    return jax.jit(call, compiler_options=compiler_options) if compiler_options else jax.jit(call)
 
 
 class StoredPrograms:
     """The stored programs of one `cacheable_jit` function.
 
-    ``StoredPrograms(fun, body, store)``: ``body(args, kwargs)`` traces the function (with the
-    checks deferred, returning ``(outputs, all_finite)``); ``store()`` gives the compilation
-    cache's store (``get(key)``, ``put(key, bytes)``) or None when the cache is off. Calling
+    ``StoredPrograms(fun, body, store, compiler_options=None)``: ``body(args, kwargs)`` traces
+    the function (with the checks deferred, returning ``(outputs, all_finite)``); ``store()``
+    gives the compilation cache's store (``get(key)``, ``put(key, bytes)``) or None when the
+    cache is off; ``compiler_options()`` gives the XLA options a loaded program compiles with
+    (asked at each new program: they may depend on the backend; JAX's compilation cache keys
+    its executables by them). Calling
     the instance with concrete arguments returns ``body``'s result through a stored (or newly
     stored) program, or None when this call cannot use the store (then trace as usual).
     """
 
-    def __init__(self, fun: Callable, body: Callable, store: Callable):
+    def __init__(self, fun: Callable, body: Callable, store: Callable, compiler_options: Callable | None = None):
         self.fun = fun
         self.body = body
         self.store = store
+        self.compiler_options = compiler_options or (lambda: None)
         self.name = re.sub(r"\W", "_", getattr(fun, "__name__", "program"))
         self.storable = _storable_function(fun)
         self._programs: dict = {}  # in-process: (structure, statics, avals) -> (caller, skeleton) or None
@@ -309,7 +314,7 @@ class StoredPrograms:
             try:
                 exported_bytes, skeleton = pickle.loads(blob)
                 exported = jax.export.deserialize(bytearray(exported_bytes))
-                return _caller(exported, self.name), skeleton
+                return _caller(exported, self.name, self.compiler_options()), skeleton
             except Exception:
                 pass  # an entry of another format: export again (and replace it)
         try:
@@ -321,7 +326,7 @@ class StoredPrograms:
             store.put(key, pickle.dumps((bytes(exported_bytes), skeleton), protocol=5))
         except Exception:
             pass  # unpicklable outputs: not stored, still used in this process
-        return _caller(exported, self.name), skeleton
+        return _caller(exported, self.name, self.compiler_options()), skeleton
 
     def _export(self, treedef, leaves, arrays, avals):
         import jax

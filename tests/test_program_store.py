@@ -59,6 +59,28 @@ def test_a_stored_program_loads_untraced_and_answers_the_same(monkeypatch):
         FUN(skel, jnp.asarray(theta), None)
 
 
+def test_a_stored_program_compiles_with_its_compiler_options(monkeypatch):
+    """`cacheable_jit(cpu_compiler_options=)`: the options reach the loaded program's compile (they
+    shape no trace: the stored entry is the same), on the CPU only; with jit's own, an error."""
+    from jaxhand.compilation_cache import cacheable_jit
+
+    seen, real = [], program_store._caller
+    monkeypatch.setattr(program_store, "_caller", lambda exported, name, options=None: seen.append(options) or real(exported, name, options))
+    store, skel, theta = DictStore(), default_skeleton(), np.linspace(-0.4, 0.7, 25)
+    body = kinematics._forward_kinematics.stored_programs.body
+    options = {"xla_backend_optimization_level": 1}
+    out, _ = StoredPrograms(FUN, body, lambda: store, lambda: options)((skel, theta, None), {})  # exported, then compiled
+    again, _ = StoredPrograms(FUN, body, lambda: store, lambda: options)((skel, theta, None), {})  # loaded
+    assert seen == [options, options] and len(store.entries) == 1
+    np.testing.assert_allclose(again.tips, kinematics.forward_kinematics(skel, theta).tips, rtol=1e-6, atol=1e-7)
+    # the decorator hands the options over where the default backend is the CPU
+    fk = cacheable_jit(FUN, cpu_compiler_options=options)
+    expect = options if jax.default_backend() == "cpu" else None
+    assert fk.stored_programs.compiler_options() == expect
+    with pytest.raises(ValueError, match="not both"):
+        cacheable_jit(FUN, cpu_compiler_options=options, compiler_options=options)
+
+
 def test_new_shapes_and_static_arguments_get_their_own_programs(monkeypatch):
     store, skel = DictStore(), default_skeleton()
     programs = _programs(store)
