@@ -589,9 +589,10 @@ BATCH_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_u
   frames, on a 2-core machine), and it runs as fast (float32, 1,024 frames: 1,801 against
   1,568 frames/s, timed alternately in one process).
 
-Both are measured in ``benchmarks/time_to_result.py`` (the ``batched`` rows, against XLA's
-defaults) and ``benchmarks/real_observations.py`` (the first call). Skinning, the natural
-posture and the single-frame programs elsewhere keep XLA's defaults, which are faster there."""
+``benchmarks/time_to_result.py`` times the batched fit against XLA's defaults (the ``batched``
+rows), ``benchmarks/real_observations.py`` the first call's compile. Skinning and the natural
+posture keep XLA's defaults, which are faster there (the natural posture of 256 inputs: 5.8 ms
+against 8.5 ms with the older emitter)."""
 
 SMALL_BATCH_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 """XLA options of keypoint fits of at most `SMALL_BATCH` frames on the CPU: backend optimisation
@@ -710,10 +711,12 @@ def _fit_keypoints(hand: Hand, obs: Observations, plan: _Plan, theta0, dtype) ->
 
 STAGE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 """XLA options of the optimistix stages (silhouettes, direct inputs) on the CPU: LLVM's
-optimisation at level 1 instead of 2. A silhouette stage (keypoints and a 128 px mask, the
-program of some 630 kernels) compiles in 23.8-25.2 s instead of 27.6-30.5 s on a 2-core machine
-and runs as fast or faster (17 steps in 0.78-0.89 s against 0.94-1.07 s; the same answer),
-each pair compiled in one process."""
+optimisation at level 1 instead of 2. Measured on a silhouette stage (keypoints and a 128 px
+mask, a program of some 630 kernels): it compiles in 23.8-25.2 s instead of 27.6-30.5 s on a
+2-core machine and runs as fast or faster (17 steps in 0.78-0.89 s against 0.94-1.07 s; the
+same answer), each pair compiled in one process. The older loop emitter, which the keypoint
+solver uses (`BATCH_COMPILER_OPTIONS`), compiles it barely faster (24.0 s) and runs it slower
+(1.58 s)."""
 
 
 @cacheable_jit(cpu_compiler_options=STAGE_COMPILER_OPTIONS)  # no host callback: the persistent compilation cache keeps it
