@@ -546,7 +546,8 @@ def cacheable_jit(fun=None, *, finite=None, cpu_compiler_options=None, **jit_opt
     if cpu_compiler_options and "compiler_options" in jit_options:
         raise ValueError("cacheable_jit: give compiler_options or cpu_compiler_options, not both")
     default = eqx.filter_jit(run, **jit_options)
-    on_cpu = default if not cpu_compiler_options else eqx.filter_jit(run, compiler_options=dict(cpu_compiler_options), **jit_options)
+    # equinox passes **jitkwargs on to jax.jit; its type overloads do not list them
+    on_cpu = default if not cpu_compiler_options else eqx.filter_jit(run, compiler_options=dict(cpu_compiler_options), **jit_options)  # pyright: ignore[reportCallIssue]
     cpu_options = lambda: dict(cpu_compiler_options) if cpu_compiler_options and jax.default_backend() == "cpu" else None
 
     def compiled(*a):
