@@ -547,15 +547,16 @@ def cacheable_jit(fun=None, *, finite=None, cpu_compiler_options=None, **jit_opt
         raise ValueError("cacheable_jit: give compiler_options or cpu_compiler_options, not both")
     default = eqx.filter_jit(run, **jit_options)
     # equinox passes **jitkwargs on to jax.jit; its type overloads do not list them
-    on_cpu = default if not cpu_compiler_options else eqx.filter_jit(run, compiler_options=dict(cpu_compiler_options), **jit_options)  # pyright: ignore[reportCallIssue]
-    cpu_options = lambda: dict(cpu_compiler_options) if cpu_compiler_options and jax.default_backend() == "cpu" else None
+    on_cpu = default if not cpu_compiler_options else eqx.filter_jit(run, compiler_options=dict(cpu_compiler_options or {}), **jit_options)  # pyright: ignore[reportCallIssue]
+    with_cpu_options = lambda: bool(cpu_compiler_options) and jax.default_backend() == "cpu"
 
     def compiled(*a):
-        return (on_cpu if jax.default_backend() == "cpu" else default)(*a)
+        return (on_cpu if with_cpu_options() else default)(*a)
 
     # traced once per machine (jaxhand.program_store); jit options other than the defaults
     # would not reach the stored program, so such functions are always traced
     body = lambda args, kwargs: run(True, True, args, kwargs)
+    cpu_options = lambda: dict(cpu_compiler_options or {}) if with_cpu_options() else None
     stored = StoredPrograms(fun, body, _program_store, cpu_options) if not jit_options else None
 
     @functools.wraps(fun)
