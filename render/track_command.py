@@ -11,7 +11,8 @@ a hand filled from their neighbours and flagged. Writes to DIR:
   which frames were fitted with their masks (``--segment``), and each per-frame fit's angles
   with their posterior standard deviations (``frame_theta``, ``frame_theta_sd``);
 - ``overlay.mp4``: the video with MediaPipe's landmarks (green) and the fitted skeleton (the 25
-  joints and tips projected, blue; orange in filled frames) drawn over every frame;
+  joints and tips projected, blue; orange in filled frames) drawn over every frame, at the
+  video's frame rate brought into an MP4's range (`jaxhand.render.animation.MP4_FPS`);
 - ``angles.png``: the flexion angles of each finger over time;
 - with ``--fit-dynamics``: ``dynamics.json``, the springs K and inner-force gains W fitted to
   the tracked angles (`jaxhand.fitting.fit_track_dynamics`: each frame's most flexed finger is
@@ -67,9 +68,7 @@ def _open_video(path: str):
     except Exception as err:  # imageio raises several kinds for a file ffmpeg cannot decode
         raise ValueError(f"cannot read video {path!r}: {type(err).__name__}: {_ffmpeg_message(err)}") from None
     fps = float(meta.get("fps") or 0.0)
-    if not (fps > 0 and math.isfinite(fps)):
-        fps = 30.0
-    return reader, fps
+    return reader, (fps if fps > 0 and math.isfinite(fps) else None)  # None: ffmpeg gave none it could parse
 
 
 def _frames(path: str, max_frames: int | None):
@@ -183,11 +182,18 @@ def run_track(args) -> int:
         raise ValueError(f"--edge-offset: expected a finite number of pixels, with --segment; got {args.edge_offset}")
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames: expected a positive count, got {args.max_frames}")
-    from .animation import check_output_folder
+    from .animation import MP4_FPS, check_output_folder
 
     check_output_folder(args.out, "--out")
     reader, fps = _open_video(args.video)
     reader.close()
+    rate_note = ""
+    if fps is None:  # e.g. imageio cannot parse ffmpeg's "1k fps"
+        fps, rate_note = 30.0, "; its frame rate is unknown: 30 assumed for the times"
+    # the overlay is for looking at: beyond what an MP4 carries it plays at the nearest rate that is
+    overlay_fps = min(max(fps, MP4_FPS[0]), MP4_FPS[1])
+    if overlay_fps != fps and not args.no_video:
+        rate_note += f"; overlay.mp4 plays at {overlay_fps:g} frames/s (an MP4's range is {MP4_FPS[0]:g}..{MP4_FPS[1]:g})"
     import jax.numpy as jnp
 
     import jaxhand as jh
@@ -199,7 +205,7 @@ def run_track(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    print(f"jaxhand track: {args.video} ({fps:g} frames/s)")
+    print(f"jaxhand track: {args.video} ({fps:g} frames/s{rate_note})")
     try:
         landmarks = fitting.detect_landmarks(_frames(args.video, args.max_frames), mirrored=args.mirrored, progress=True)
     except ValueError as err:
@@ -247,7 +253,7 @@ def run_track(args) -> int:
                 lm = landmarks.pixels[t] if landmarks.found[t] else None
                 yield draw_overlay(frame, lm, uv[t], bool(track.filled[t]))
 
-        paths["mp4"] = write_mp4(out / "overlay.mp4", overlay(), fps=fps, progress=True)
+        paths["mp4"] = write_mp4(out / "overlay.mp4", overlay(), fps=overlay_fps, progress=True)
     if args.fit_dynamics:
         fit = fitting.fit_track_dynamics(track, jh.default_hand().dynamics)
         with atomic_path(out / "dynamics.json", ".json") as tmp:

@@ -125,27 +125,30 @@ def _check_outputs(out, n):
     return npz
 
 
+def _rest_pose_track(landmarks, hand, camera, **kwargs):
+    """`track_landmarks` replaced by the rest pose 0.35 m in front of the camera."""
+    import jax.numpy as jnp
+
+    from jaxhand.fitting.track import Track
+
+    n = len(landmarks)
+    root = np.tile(np.eye(4), (n, 1, 1))
+    root[:, 2, 3] = 0.35
+    kp = np.asarray(hand.kinematics(jnp.zeros((n, 25)), jnp.asarray(root)).keypoints)
+    return Track(theta=np.zeros((n, 25)), root=root, keypoints=kp, found=landmarks.found, filled=~landmarks.found,
+                 frame_theta=np.full((n, 25), np.nan), residual_px=np.full(n, np.nan), scale=1.0, side="right",
+                 hand=hand, landmarks=landmarks)
+
+
 def test_track_writes_every_output(tmp_path, capsys, monkeypatch):
     """The command's plumbing (video in, MediaPipe, CSV, NPZ, overlay MP4, plot, dynamics) with
     the batched fit replaced by the rest pose: no solver to compile here (the fit itself:
     tests/test_track.py; the whole command: the slow case below)."""
     pytest.importorskip("mediapipe")
     pytest.importorskip("moderngl")
-    import jax.numpy as jnp
-
     from jaxhand import fitting
-    from jaxhand.fitting.track import Track
 
-    def rest_pose_track(landmarks, hand, camera, **kwargs):
-        n = len(landmarks)
-        root = np.tile(np.eye(4), (n, 1, 1))
-        root[:, 2, 3] = 0.35
-        kp = np.asarray(hand.kinematics(jnp.zeros((n, 25)), jnp.asarray(root)).keypoints)
-        return Track(theta=np.zeros((n, 25)), root=root, keypoints=kp, found=landmarks.found, filled=~landmarks.found,
-                     frame_theta=np.full((n, 25), np.nan), residual_px=np.full(n, np.nan), scale=1.0, side="right",
-                     hand=hand, landmarks=landmarks)
-
-    monkeypatch.setattr(fitting, "track_landmarks", rest_pose_track)
+    monkeypatch.setattr(fitting, "track_landmarks", _rest_pose_track)
     video = _flexing_index_video(tmp_path)
     out = tmp_path / "out"
     assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0
@@ -156,6 +159,44 @@ def test_track_writes_every_output(tmp_path, capsys, monkeypatch):
     # --fit-dynamics on angles that cannot support it (no finger flexed): a clear message, exit status 2
     assert main(["track", str(video), "--out", str(out), "--fit-dynamics", "--no-video"]) == 2
     assert "no usable frames" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called")  # ffmpeg's subprocess (fork + exec at once)
+def test_frame_rates_an_mp4_cannot_carry(tmp_path, capsys, monkeypatch):
+    """A slow-motion video (600 frames/s) or a time lapse (one frame in 200 s) was tracked, then
+    its overlay refused by the MP4 writer (rates 0.01..500) after all the work, exit status 2;
+    at 1000 frames/s (ffmpeg's "1k fps", which imageio cannot parse) 30 was assumed silently.
+    The overlay now plays at the nearest rate an MP4 carries, and each is said."""
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("moderngl")
+    import imageio.v2 as iio2
+    import imageio_ffmpeg
+
+    from jaxhand import fitting
+
+    monkeypatch.setattr(fitting, "track_landmarks", _rest_pose_track)
+    reader = iio2.get_reader(str(_flexing_index_video(tmp_path)), format="FFMPEG")
+    frames = [np.asarray(f) for f in reader.iter_data()]
+    reader.close()
+    for rate, times, overlay, note in [
+        (600.0, 600.0, 500.0, "overlay.mp4 plays at 500 frames/s"),
+        (0.005, 0.005, 0.01, "overlay.mp4 plays at 0.01 frames/s"),
+        (1000.0, 30.0, 30.0, "its frame rate is unknown: 30 assumed"),
+    ]:
+        video = tmp_path / f"at_{rate:g}.mp4"
+        writer = imageio_ffmpeg.write_frames(str(video), (256, 256), fps=rate, macro_block_size=1)
+        writer.send(None)
+        for f in frames:
+            writer.send(np.ascontiguousarray(f))
+        writer.close()
+        out = tmp_path / f"out_{rate:g}"
+        assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0, capsys.readouterr().err
+        assert note in capsys.readouterr().out
+        npz = _check_outputs(out, len(frames))
+        assert npz["fps"] == pytest.approx(times)
+        reader = iio2.get_reader(str(out / "overlay.mp4"), format="FFMPEG")
+        assert reader.get_meta_data()["fps"] == pytest.approx(overlay)
+        reader.close()
 
 
 @pytest.mark.slow
