@@ -45,7 +45,8 @@ def smooth_trajectory(values, weights, smoothness: float = 1.0) -> np.ndarray:
     - `weights`: (T,) or (T, D) non-negative weights (inverse variances, in units of the
       values⁻²; 0 = no estimate).
     - `smoothness`: time scale of the smoother [frames] at unit weights (λ = smoothness²);
-      0 keeps the estimates as they are and only fills the gaps.
+      0 keeps the estimates as they are and only fills the gaps; a huge one gives each column's
+      weighted mean (λ is held at 1e8 times the column's total weight).
 
     **Returns:** (T, D) float64.
 
@@ -70,16 +71,19 @@ def smooth_trajectory(values, weights, smoothness: float = 1.0) -> np.ndarray:
     out = np.empty_like(y)
     # A tiny first-difference term even at smoothness 0 fills the gaps (and only the gaps:
     # weighted frames then keep their values to ~1e-9 relative).
-    lam = max(float(smoothness) ** 2, 1e-9 * float(np.max(w)))
+    lam = max(float(smoothness) * float(smoothness), 1e-9 * float(np.max(w)))  # (inf, not OverflowError, past 1e154)
     for j in range(d):
         if t == 1:
             out[0, j] = y[0, j]
             continue
+        # Past 1e8 times the column's total weight the answer is its weighted mean (to ~1e-7 of
+        # the values' spread) and the matrix too near singular for Cholesky: held there.
+        lam_j = min(lam, 1e8 * float(np.sum(w[:, j])))
         diag = w[:, j].copy()
-        diag[:-1] += lam
-        diag[1:] += lam
+        diag[:-1] += lam_j
+        diag[1:] += lam_j
         banded = np.zeros((2, t))
-        banded[0, 1:] = -lam  # the superdiagonal, upper form
+        banded[0, 1:] = -lam_j  # the superdiagonal, upper form
         banded[1] = diag
         out[:, j] = solveh_banded(banded, w[:, j] * y[:, j])
     return out

@@ -39,6 +39,25 @@ def test_gaps_are_interpolated_and_ends_held():
         smooth_trajectory(np.zeros((3, 1)), np.ones(3), smoothness=-1)
 
 
+def test_a_huge_smoothness_gives_the_weighted_mean():
+    """A smoothness of 1e10 frames failed in Cholesky (LinAlgError: 'leading minor not positive
+    definite', the matrix too near singular), one of 1e160 with OverflowError (`jaxhand track
+    --motion 1e-9` after the whole fit); it is the weighted mean, the limit of ever smoother."""
+    rng = np.random.default_rng(1)
+    y = rng.normal(size=(40, 2))
+    w = rng.uniform(0.2, 2.0, size=(40, 2))
+    w[::3] = 0.0
+    mean = (w * y).sum(0) / w.sum(0)
+    for smoothness in (1e10, 1e160, 1e300):
+        x = smooth_trajectory(np.where(w > 0, y, np.nan), w, smoothness)
+        np.testing.assert_allclose(x, np.broadcast_to(mean, x.shape), atol=1e-6)
+    roots = np.tile(np.eye(4), (40, 1, 1))
+    roots[:, :3, :3] = Rotation.from_rotvec(0.2 * rng.normal(size=(40, 3))).as_matrix()
+    roots[:, :3, 3] = y[:, :1]
+    out = smooth_roots(roots, w[:, 0], 1e10)
+    assert np.all(np.isfinite(out)) and np.ptp(out, axis=0).max() < 1e-6  # one rigid transform for all frames
+
+
 def test_roots_are_smoothed_as_rigid_transforms():
     t = np.linspace(0, 1, 20)
     rot = Rotation.from_rotvec(np.outer(t, [0.3, -1.0, 0.5]))
