@@ -175,10 +175,10 @@ def capture_session(
         check_finger(f, "fingers")
     if len(set(fingers)) != len(fingers):
         raise ValueError(f"fingers: each finger at most once, got {fingers}")
-    if not marker_diameter > 0:
+    if not (marker_diameter > 0 and np.isfinite(marker_diameter)):
         raise ValueError(f"marker_diameter: expected a positive size [m], got {marker_diameter}")
-    if blur_px < 0 or noise < 0:
-        raise ValueError(f"blur_px and noise must be non-negative, got {blur_px} and {noise}")
+    if not (blur_px >= 0 and noise >= 0 and np.isfinite(blur_px) and np.isfinite(noise)):  # NaN noise: black frames
+        raise ValueError(f"blur_px and noise must be non-negative, finite numbers, got {blur_px} and {noise}")
     k_motion, k_noise = jax.random.split(key)
     motion = flexion_cycles(
         subject.dynamics, n_cycles, frames_per_cycle, k_motion, fingers=fingers, scatter=scatter, amplitude=amplitude, noise_deg=0.0

@@ -298,6 +298,12 @@ def test_capture_bad_input(subject):
         capture_session(subject, key, fingers="I", marker_diameter=0.0)
     with pytest.raises(ValueError, match="blur_px and noise must be non-negative"):
         capture_session(subject, key, fingers="I", noise=-1.0)
+    # NaN noise made every frame black (NaN cast to uint8), a NaN blur none; inf markers filled the view
+    for kwargs in (dict(noise=np.nan), dict(blur_px=np.nan), dict(noise=np.inf)):
+        with pytest.raises(ValueError, match="blur_px and noise must be non-negative, finite numbers"):
+            capture_session(subject, key, fingers="I", **kwargs)
+    with pytest.raises(ValueError, match="marker_diameter: expected a positive size"):
+        capture_session(subject, key, fingers="I", marker_diameter=np.inf)
 
 
 # ------------------------------------------------------------------------------------ chain
