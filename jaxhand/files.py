@@ -2,7 +2,7 @@
 
 `atomic_path` hands out a temporary name beside the target; the caller writes it, and only
 when that succeeds is it renamed onto the target (an atomic replace on POSIX), with the
-permissions an ordinary ``open()`` would have given. On any failure the temporary file is
+permissions an ordinary ``open()`` would have given (a replaced file keeps its own). On any failure the temporary file is
 removed and the target is left as it was.
 
 The temporary file is created with ``os.open(..., O_CREAT | O_EXCL, 0o666)``, so the kernel
@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -46,7 +47,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
       their format from the file name.
 
     **Returns** (as the context value): the temporary file's name; the file exists and is empty,
-    with the permissions ``open(path, "w")`` would give (0o666 less the umask).
+    with the permissions ``open(path, "w")`` would give (0o666 less the umask; an existing
+    file's own, which it keeps when replaced).
 
     **Raises:** `PermissionError` naming `path` when the folder cannot be written; whatever the
     block raises (the temporary file is removed first).
@@ -59,6 +61,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         raise PermissionError(f"cannot write {str(path)!r}: {err}") from err
     try:
         yield tmp
+        with contextlib.suppress(FileNotFoundError):  # a file replaced keeps its mode, as open() keeps it
+            os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

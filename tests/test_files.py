@@ -28,6 +28,24 @@ def test_permissions_follow_the_umask(tmp_path, mask):
     assert got == 0o666 & ~mask == stat.S_IMODE(os.stat(tmp_path / "plain.bin").st_mode)
 
 
+def test_a_replaced_file_keeps_its_permissions(tmp_path):
+    """A private file (0o600) came back 0o644 when overwritten (the new file took the umask's
+    mode; an ordinary open() keeps the existing file's)."""
+    old = os.umask(0o022)
+    try:
+        for name in ("out.bin", "plain.bin"):
+            (tmp_path / name).write_bytes(b"old")
+            os.chmod(tmp_path / name, 0o600)
+        _write(tmp_path / "out.bin", b"new")
+        with open(tmp_path / "plain.bin", "wb") as fh:
+            fh.write(b"new")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out.bin").read_bytes() == b"new"
+    got = stat.S_IMODE(os.stat(tmp_path / "out.bin").st_mode)
+    assert got == 0o600 == stat.S_IMODE(os.stat(tmp_path / "plain.bin").st_mode)
+
+
 def test_the_umask_is_never_changed(tmp_path, monkeypatch):
     calls = []
     real = os.umask
