@@ -180,6 +180,27 @@ def test_pack_round_trip():
     np.testing.assert_array_equal(np.frombuffer(payload, np.float32), a)
 
 
+def test_an_export_camera_at_the_pages_orbit_limit():
+    """The page's OrbitControls stop 1e-6 rad from its up axis (a view along the fingers);
+    `look_at` refused about half such cameras as parallel to up, so the export failed. The
+    camera is the page's: looking at the target, the up axis's perpendicular part up."""
+    from jaxhand.render.gui.exports import camera_from_dict
+    from jaxhand.render.gui.fields import check_camera
+
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        up, side = np.linalg.qr(rng.normal(size=(3, 2)))[0].T
+        target = 0.05 * rng.normal(size=3)
+        for phi in (1e-6, math.pi - 1e-6):
+            position = target + 0.4 * (math.cos(phi) * up + math.sin(phi) * side)
+            cam = check_camera({"position": position.tolist(), "target": target.tolist(), "up": up.tolist(), "fov": 40.0})
+            rot = np.asarray(camera_from_dict(cam, 32, 32).world_to_camera)[:3, :3]
+            forward = (target - position) / np.linalg.norm(target - position)
+            upright = up - (up @ forward) * forward
+            np.testing.assert_allclose(rot[2], forward, atol=1e-12)
+            np.testing.assert_allclose(-rot[1], upright / np.linalg.norm(upright), atol=1e-8)  # image rows run down
+
+
 # ------------------------------------------------------------------------------ editing
 
 

@@ -552,6 +552,7 @@ SESSION = '"session": {"format": "jaxhand-gui-session", "version": 1'
         ('{"type": "camera", "camera": {"position": [BIG, 0, 0], "target": [0, 0, 0], "up": [0, 1, 0]}}', "camera.position must be a list of 3"),
         ('{"type": "camera", "camera": {"position": [1, 0, 0], "target": [0, 0, 0], "up": [0, 1, 0], "fov": NaN}}', "'fov' must be a finite"),
         ('{"type": "camera", "camera": {"position": [1e300, 0, 0], "target": [0, 0, 0], "up": [0, 1, 0]}}', r"finite numbers in \[-1e6, 1e6\]"),
+        ('{"type": "camera", "camera": {"position": [0, 0, 1], "target": [0, 0, 0], "up": [0, 0, 3]}}', "camera.up must not be parallel"),
         ('{"type": "scrub", "time": NaN}', "'time' must be a finite number"),
         ('{"type": "set", "name": "I2x", "value": 0.1, "gesture": BIG}', "gesture must be a string or an integer"),
         ('{"type": "hello", "seq": NaN}', r"seq must be an integer in \[0, 2\*\*53\], got nan"),

@@ -154,10 +154,16 @@ def camera_from_dict(cam: dict[str, Any], width: int, height: int):
     """A `jaxhand.Camera` matching the page's three.js perspective camera."""
     from jaxhand.camera import look_at
 
+    position, target, up = (np.asarray(cam[k], np.float64) for k in ("position", "target", "up"))
+    # `up` made perpendicular to the view: the same camera (only that part of it turns the
+    # image), and `look_at`'s check passes at the page's orbit limit, 1e-6 rad from `up`
+    # (OrbitControls' pole), which it refused about half the time
+    forward = (target - position) / np.linalg.norm(target - position)
+    up = up - (up @ forward) * forward
     return look_at(
-        np.asarray(cam["position"]),
-        np.asarray(cam["target"]),
-        np.asarray(cam["up"]),
+        position,
+        target,
+        up / np.linalg.norm(up),
         width=width,
         height=height,
         fov_y=math.radians(cam["fov"]),

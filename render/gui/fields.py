@@ -118,6 +118,10 @@ def check_camera(cam: Any) -> dict[str, Any]:
         raise ProtocolError("camera.position and camera.target must differ")
     if np.linalg.norm(out["up"]) < 1e-9:
         raise ProtocolError("camera.up must be a non-zero vector")
+    view = np.subtract(out["target"], out["position"])
+    view = view / np.linalg.norm(view)
+    if np.linalg.norm(np.cross(view, np.divide(out["up"], np.linalg.norm(out["up"])))) < 1e-9:  # the page's orbit stops at 1e-6
+        raise ProtocolError("camera.up must not be parallel to the view (camera.target - camera.position)")
     return out
 
 
