@@ -291,6 +291,10 @@ def test_an_unknown_host_or_a_busy_port_is_one_line_before_compiling(monkeypatch
     monkeypatch.setattr(server_module, "EditorModel", lambda *a, **k: pytest.fail("compiled anyway"))
     assert main(["--host", "no-such-host.invalid", "--port", "0"]) == 2
     assert "cannot listen on --host 'no-such-host.invalid'" in capsys.readouterr().err
+    for host in ("bad..host", "a" * 300):  # names IDNA cannot encode: a UnicodeError's traceback before
+        assert main(["--host", host, "--port", "0"]) == 2
+        last = capsys.readouterr().err.splitlines()[-1]  # after the exposure warning
+        assert last.startswith(f"jaxhand gui: cannot listen on --host {host!r}: not a known address"), last
     assert main(["--host", "127.0.0.1", "--port", str(server.server.port)]) == 2
     assert f"cannot listen on 127.0.0.1:{server.server.port}" in capsys.readouterr().err
 

@@ -583,8 +583,9 @@ def check_listen_address(host: str, port: int) -> None:
     """
     try:
         infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    except socket.gaierror as err:
-        raise OSError(f"cannot listen on --host {host!r}: not a known address of this machine ({err.strerror})") from None
+    except (socket.gaierror, UnicodeError) as err:  # UnicodeError: a name IDNA cannot encode (an empty or long label)
+        reason = getattr(err, "strerror", None) or err
+        raise OSError(f"cannot listen on --host {host!r}: not a known address of this machine ({reason})") from None
     if port == 0:
         return
     for family, kind, proto, _, address in infos[:1]:
