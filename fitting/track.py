@@ -117,6 +117,25 @@ class Track:
         return int(self.theta.shape[0])
 
 
+def _check_options(hand, camera, side, motion_deg, edge_offset) -> None:
+    """`track_landmarks`' options that need no frames (`track` checks them before detecting)."""
+    if not isinstance(hand, Hand):
+        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise ValueError("camera: expected one unbatched jaxhand.Camera (the video's)")
+    if side not in (None, "right", "left"):
+        raise ValueError(f"side: expected 'right', 'left' or None, got {side!r}")
+    number = isinstance(motion_deg, (int, float, np.integer, np.floating)) and not isinstance(motion_deg, bool)
+    if motion_deg is not None and not (number and math.isfinite(motion_deg) and motion_deg > 0):
+        raise ValueError(f"motion_deg: expected a positive angle per frame [deg] or None, got {motion_deg!r}")
+    try:
+        finite = not isinstance(edge_offset, (bool, str, bytes)) and np.ndim(edge_offset) == 0 and math.isfinite(float(edge_offset))
+    except (TypeError, ValueError):
+        finite = False
+    if not finite:
+        raise ValueError(f"edge_offset: expected a finite number of pixels, got {edge_offset!r}")
+
+
 def _vote_side(landmarks: Landmarks) -> str:
     sides = landmarks.side[landmarks.found]
     n_right, n_left = int(np.sum(sides == "right")), int(np.sum(sides == "left"))
@@ -163,15 +182,10 @@ def track_landmarks(
     """
     if not isinstance(landmarks, Landmarks):
         raise ValueError(f"landmarks: expected a jaxhand.fitting.Landmarks, got {type(landmarks).__name__}")
-    if not isinstance(hand, Hand):
-        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
-    if not isinstance(camera, Camera) or camera.batch_shape:
-        raise ValueError("camera: expected one unbatched jaxhand.Camera (the video's)")
+    _check_options(hand, camera, side, motion_deg, edge_offset)
     if masks is not None and (not isinstance(masks, HandMasks) or len(masks) != len(landmarks)):
         raise ValueError(f"masks: expected a HandMasks of the {len(landmarks)} frames (segment_hands), got "
                          f"{type(masks).__name__}{'' if not isinstance(masks, HandMasks) else f' of {len(masks)}'}")
-    if motion_deg is not None and not (math.isfinite(motion_deg) and motion_deg > 0):
-        raise ValueError(f"motion_deg: expected a positive angle per frame [deg] or None, got {motion_deg!r}")
     n = len(landmarks)
     found = np.asarray(landmarks.found, bool)
     if not found.any():
@@ -184,8 +198,6 @@ def track_landmarks(
         )
     if side is None:
         side = _vote_side(landmarks)
-    if side not in ("right", "left"):
-        raise ValueError(f"side: expected 'right', 'left' or None, got {side!r}")
     if side != hand.skeleton.side:
         hand = hand.mirrored()
 
@@ -293,6 +305,8 @@ def track(
     ``jaxhand track VIDEO``), and as `detect_landmarks` and `track_landmarks` do.
     """
     check_not_a_path(frames, "frames")
+    # the options that need no frames, before MediaPipe reads them all (seconds a hundred frames)
+    _check_options(hand, camera, kwargs.get("side"), kwargs.get("motion_deg", 5.0), kwargs.get("edge_offset", 0.0))
     if segment and not isinstance(frames, (np.ndarray, Sequence)):
         raise ValueError("frames: with segment=True, an array or a sequence of frames (they are read twice), not a one-shot iterator")
     landmarks = detect_landmarks(frames, mirrored=mirrored, video=video, progress=progress)

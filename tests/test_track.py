@@ -100,3 +100,31 @@ def test_bad_input_is_named(tracked):
     with pytest.raises(ValueError, match="at least one image"):
         pytest.importorskip("mediapipe")
         fitting.track([], hand, cam)
+
+
+def test_track_checks_its_options_before_reading_the_frames():
+    """A wrong hand, camera, side, motion_deg or edge_offset was found only after MediaPipe had
+    read every frame (minutes for a long video); a NaN edge_offset was never refused without
+    masks and failed inside the mask fits with them."""
+    hand = jh.default_hand()
+    cam = fitting.video_camera(SIZE, SIZE, fov_deg=50)
+
+    def frames():
+        raise AssertionError("the frames were read")
+        yield
+
+    for kwargs, match in [
+        (dict(hand=hand.dynamics), "hand: expected a jaxhand Hand"),
+        (dict(camera=jh.Camera.stack([cam, cam])), "camera: expected one unbatched"),
+        (dict(side="both"), "side: expected 'right', 'left' or None"),
+        (dict(motion_deg=float("nan")), "motion_deg: expected a positive angle"),
+        (dict(motion_deg="5"), "motion_deg: expected a positive angle"),  # a TypeError from math.isfinite before
+        (dict(edge_offset=float("nan")), "edge_offset: expected a finite number of pixels"),
+        (dict(edge_offset="2"), "edge_offset: expected a finite number of pixels"),
+    ]:
+        args = {"hand": hand, "camera": cam, **kwargs}
+        with pytest.raises(ValueError, match=match):
+            fitting.track(frames(), **args)
+    _, _, _, _, lm = _sequence()
+    with pytest.raises(ValueError, match="edge_offset: expected a finite number"):
+        fitting.track_landmarks(lm, hand, cam, edge_offset=np.inf)
