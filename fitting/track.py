@@ -36,6 +36,7 @@ pose is the identity (`video_camera`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -136,6 +137,26 @@ def _check_options(hand, camera, side, motion_deg, edge_offset) -> None:
         raise ValueError(f"edge_offset: expected a finite number of pixels, got {edge_offset!r}")
 
 
+def _checked_landmarks(landmarks) -> Landmarks:
+    """`landmarks` with its fields as arrays, each of the shape of N frames (a `Landmarks` built
+    from another detector's points failed with NumPy's IndexError or broadcasting error)."""
+    if not isinstance(landmarks, Landmarks):
+        raise ValueError(f"landmarks: expected a jaxhand.fitting.Landmarks, got {type(landmarks).__name__}")
+    fields = {f.name: np.asarray(getattr(landmarks, f.name)) for f in dataclasses.fields(landmarks)}
+    n = fields["found"].shape[0] if fields["found"].ndim == 1 else None
+    for name, shape in (("found", ()), ("pixels", (21, 2)), ("confidence", (21,)), ("score", ()), ("side", ()), ("image_size", (2,))):
+        if n is None or fields[name].shape != (n, *shape):
+            want = "(" + ", ".join(["N" if n is None else str(n), *map(str, shape)]) + ("," if not shape else "") + ")"
+            raise ValueError(f"landmarks.{name}: expected shape {want} for the frames of landmarks.found, got {fields[name].shape}")
+    if fields["found"].dtype != bool and not np.isin(fields["found"], (0, 1)).all():
+        raise ValueError("landmarks.found: expected booleans, one per frame")
+    score = fields["score"].astype(np.float64)
+    if not np.all(np.isfinite(score) & (score >= 0)):
+        raise ValueError("landmarks.score: expected finite, non-negative scores (0 where no hand was found)")
+    fields["found"] = fields["found"].astype(bool)
+    return Landmarks(**fields)
+
+
 def _vote_side(landmarks: Landmarks) -> str:
     sides = landmarks.side[landmarks.found]
     n_right, n_left = int(np.sum(sides == "right")), int(np.sum(sides == "left"))
@@ -180,8 +201,7 @@ def track_landmarks(
     **Raises:** `ValueError` when no frame has a hand, for images of another size than the
     camera's, a batched camera, or a bad option.
     """
-    if not isinstance(landmarks, Landmarks):
-        raise ValueError(f"landmarks: expected a jaxhand.fitting.Landmarks, got {type(landmarks).__name__}")
+    landmarks = _checked_landmarks(landmarks)
     _check_options(hand, camera, side, motion_deg, edge_offset)
     if masks is not None and (not isinstance(masks, HandMasks) or len(masks) != len(landmarks)):
         raise ValueError(f"masks: expected a HandMasks of the {len(landmarks)} frames (segment_hands), got "

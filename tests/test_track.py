@@ -128,3 +128,26 @@ def test_track_checks_its_options_before_reading_the_frames():
     _, _, _, _, lm = _sequence()
     with pytest.raises(ValueError, match="edge_offset: expected a finite number"):
         fitting.track_landmarks(lm, hand, cam, edge_offset=np.inf)
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("pixels", np.zeros((20, 21, 3)), r"landmarks.pixels: expected shape \(20, 21, 2\)"),
+        ("pixels", np.zeros((20, 25, 2)), r"landmarks.pixels: expected shape \(20, 21, 2\)"),
+        ("image_size", np.array([256, 256]), r"landmarks.image_size: expected shape \(20, 2\)"),
+        ("found", np.ones(10, bool), r"landmarks.pixels: expected shape \(10, 21, 2\) for the frames of landmarks.found"),
+        ("score", np.ones(10), r"landmarks.score: expected shape \(20,\)"),
+        ("score", np.full(20, np.nan), "landmarks.score: expected finite, non-negative"),
+        ("confidence", np.ones(20), r"landmarks.confidence: expected shape \(20, 21\)"),
+        ("found", np.full(20, 2), "landmarks.found: expected booleans"),
+    ],
+)
+def test_landmarks_built_by_hand_are_checked(field, value, match):
+    """Landmarks of another detector with a field of the wrong shape failed with NumPy's
+    IndexError or broadcasting error (or AttributeError for a list), before any fit."""
+    import dataclasses
+
+    hand, cam, _, _, lm = _sequence()
+    with pytest.raises(ValueError, match=match):
+        fitting.track_landmarks(dataclasses.replace(lm, **{field: value}), hand, cam, convention="joints21")
