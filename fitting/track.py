@@ -65,6 +65,13 @@ def video_camera(width: int, height: int, *, fov_deg: float = 45.0, focal: float
     """A pinhole camera for a video of `width` x `height` px: principal point at the centre,
     focal length `focal` [px] or from the vertical field of view `fov_deg`, at the world origin
     looking along +z (world = camera frame)."""
+    for name, size in (("width", width), ("height", height)):
+        # (640.5 was cut to 640 px with its principal point at 320.25; 0 was named as a focal length)
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+            raise ValueError(f"{name}: expected a positive whole number of pixels, got {size!r}")
+    for name, x in (("fov_deg", fov_deg), ("focal", focal)):
+        if x is not None and (isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating))):
+            raise ValueError(f"{name}: expected a number, got {x!r}")
     if focal is None:
         if not 0 < fov_deg < 180:
             raise ValueError(f"fov_deg: expected a field of view in (0, 180) degrees, got {fov_deg}")

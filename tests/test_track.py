@@ -97,6 +97,16 @@ def test_bad_input_is_named(tracked):
         fitting.track_landmarks(lm.pixels, hand, cam)
     with pytest.raises(ValueError, match="fov_deg"):
         fitting.video_camera(64, 64, fov_deg=180)
+    # 640.5 px was cut to 640 with the principal point at 320.25; 0 was named a focal length; NaN
+    # and '640' failed in int() and in a division
+    for width, match in [(640.5, "width: expected a positive whole number of pixels, got 640.5"),
+                         (0, "width: expected a positive whole number"), (float("nan"), "width"), ("640", "width")]:
+        with pytest.raises(ValueError, match=match):
+            fitting.video_camera(width, 480)
+    with pytest.raises(ValueError, match="height: expected a positive whole number"):
+        fitting.video_camera(640, -480)
+    with pytest.raises(ValueError, match="focal: expected a number, got '500'"):
+        fitting.video_camera(640, 480, focal="500")
     with pytest.raises(ValueError, match="at least one image"):
         pytest.importorskip("mediapipe")
         fitting.track([], hand, cam)
