@@ -203,8 +203,6 @@ def run_track(args) -> int:
     from .animation import write_mp4
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-
     print(f"jaxhand track: {args.video} ({fps:g} frames/s{rate_note})")
     try:
         landmarks = fitting.detect_landmarks(_frames(args.video, args.max_frames), mirrored=args.mirrored, progress=True)
@@ -231,6 +229,7 @@ def run_track(args) -> int:
     print(f"  {track.side} hand, size factor {track.scale:.3f}; {int(track.filled.sum())} frames filled in{note}; {error}")
 
     paths = {}
+    out.mkdir(parents=True, exist_ok=True)  # once there is something to write (checked at the start)
     with atomic_path(out / "angles.csv", ".csv") as tmp:
         _write_csv(tmp, track, fps)
     paths["csv"] = out / "angles.csv"

@@ -64,8 +64,9 @@ def test_a_video_without_a_hand(tmp_path, capsys):
     from jaxhand.render.animation import write_mp4
 
     video = write_mp4(tmp_path / "white.mp4", np.full((3, 64, 64, 3), 255, np.uint8), fps=10)
-    assert main(["track", str(video), "--out", str(tmp_path / "o")]) == 2
+    assert main(["track", str(video), "--out", str(tmp_path / "o" / "p")]) == 2
     assert "no hand found in any of the 3 frames" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # the output folder was made before the detection
 
 
 def test_overlay_draws_landmarks_and_skeleton_inside_the_frame():
