@@ -134,9 +134,12 @@ def run_demo(
       `natural_posture`); `samples`: MSAA samples of the images; `echo`: progress lines.
 
     **Returns:** a dict of the main output paths. Every argument is checked first
-    (`check_demo_arguments`).
+    (`check_demo_arguments`), then the GL context is made (`EGLUnavailableError` before any work).
     """
     out = check_demo_arguments(out, n_frames=n_frames, size=size, fps=fps, mode=mode)
+    from .context import gl_context
+
+    gl_context()  # no EGL: said now, not after the hand, the postures and the meshes
     import jax
     import jax.numpy as jnp
 
@@ -271,6 +274,9 @@ def pose_image(
     **Returns:** (the image path, theta (25,) [rad]).
     """
     path, angles, taus = check_pose_arguments(path, angles_deg=angles_deg, inputs=inputs, size=size, views=views)
+    from .context import gl_context
+
+    gl_context()  # no EGL: said now, not after loading the hand
     import jaxhand as jh
 
     from .rasterizer import Renderer

@@ -153,6 +153,20 @@ def test_demo_errors_are_one_line_before_any_work(tmp_path, capsys, no_long_work
     assert existing.read_text() == "keep me" and not (tmp_path / "out").exists()
 
 
+def test_no_egl_is_said_before_any_work(tmp_path, capsys, no_long_work, monkeypatch):
+    """Without EGL, pose loaded the hand and demo also computed the postures and wrote the
+    meshes (into a folder it had made) before the renderer failed."""
+    from jaxhand.render import context
+
+    def no_egl():
+        raise context.EGLUnavailableError("Could not create a headless OpenGL 3.3 context with EGL (here: none)")
+
+    monkeypatch.setattr(context, "gl_context", no_egl)
+    for args in (["pose", "--out", str(tmp_path / "a.png")], ["demo", "--out", str(tmp_path / "out")]):
+        _one_line_error(capsys, main(args), 1, "Could not create a headless OpenGL 3.3 context with EGL")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_no_command_is_a_one_line_error(capsys):
     with pytest.raises(SystemExit) as info:
         main([])
