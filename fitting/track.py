@@ -37,6 +37,7 @@ pose is the identity (`video_camera`).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -125,8 +126,13 @@ class Track:
         return int(self.theta.shape[0])
 
 
-def _check_options(hand, camera, side, motion_deg, edge_offset) -> None:
+def _check_options(hand, camera, side, motion_deg, edge_offset, fit_options) -> None:
     """`track_landmarks`' options that need no frames (`track` checks them before detecting)."""
+    for name in fit_options:
+        if name in ("root", "shape"):  # the mask fits took a shape option too, and did not hold the shared size
+            raise ValueError(f"{name}: the tracking fits set it themselves (the root estimated, one size shared); not an option here")
+        if name not in _FIT_OPTIONS:
+            raise TypeError(f"unknown option {name!r}: neither track_landmarks' nor fit_pose's ({', '.join(sorted(_FIT_OPTIONS))})")
     if not isinstance(hand, Hand):
         raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
     if not isinstance(camera, Camera) or camera.batch_shape:
@@ -162,6 +168,10 @@ def _checked_landmarks(landmarks) -> Landmarks:
         raise ValueError("landmarks.score: expected finite, non-negative scores (0 where no hand was found)")
     fields["found"] = fields["found"].astype(bool)
     return Landmarks(**fields)
+
+
+_FIT_OPTIONS = frozenset(inspect.signature(fit_pose).parameters) - {"hand", "observations", "root", "shape"}
+"""`fit_pose`'s options that `track_landmarks` passes on."""
 
 
 def _vote_side(landmarks: Landmarks) -> str:
@@ -201,7 +211,8 @@ def track_landmarks(
     - `edge_offset`: [px of the masks] every mask's edge offset (`SilhouetteObs.edge_offset`),
       e.g. the median that some frames fitted with ``edge_sigma`` read; 0 takes the edges as exact.
     - `progress`: print what each stage does.
-    - `fit_options`: passed to `fit_pose` (e.g. ``temperature``, ``loss``, ``max_steps``).
+    - `fit_options`: passed to `fit_pose` (e.g. ``temperature``, ``loss``, ``max_steps``; not
+      ``root`` or ``shape``, which the fits set).
 
     **Returns:** a `Track`.
 
@@ -209,7 +220,7 @@ def track_landmarks(
     camera's, a batched camera, or a bad option.
     """
     landmarks = _checked_landmarks(landmarks)
-    _check_options(hand, camera, side, motion_deg, edge_offset)
+    _check_options(hand, camera, side, motion_deg, edge_offset, fit_options)
     if masks is not None and (not isinstance(masks, HandMasks) or len(masks) != len(landmarks)):
         raise ValueError(f"masks: expected a HandMasks of the {len(landmarks)} frames (segment_hands), got "
                          f"{type(masks).__name__}{'' if not isinstance(masks, HandMasks) else f' of {len(masks)}'}")
@@ -333,7 +344,8 @@ def track(
     """
     check_not_a_path(frames, "frames")
     # the options that need no frames, before MediaPipe reads them all (seconds a hundred frames)
-    _check_options(hand, camera, kwargs.get("side"), kwargs.get("motion_deg", 5.0), kwargs.get("edge_offset", 0.0))
+    fit_options = {k: v for k, v in kwargs.items() if k not in inspect.signature(track_landmarks).parameters}
+    _check_options(hand, camera, kwargs.get("side"), kwargs.get("motion_deg", 5.0), kwargs.get("edge_offset", 0.0), fit_options)
     if segment and not isinstance(frames, (np.ndarray, Sequence)):
         raise ValueError("frames: with segment=True, an array or a sequence of frames (they are read twice), not a one-shot iterator")
     landmarks = detect_landmarks(frames, mirrored=mirrored, video=video, progress=progress)

@@ -131,9 +131,14 @@ def test_track_checks_its_options_before_reading_the_frames():
         (dict(motion_deg="5"), "motion_deg: expected a positive angle"),  # a TypeError from math.isfinite before
         (dict(edge_offset=float("nan")), "edge_offset: expected a finite number of pixels"),
         (dict(edge_offset="2"), "edge_offset: expected a finite number of pixels"),
+        # "fit_pose() got multiple values for keyword argument 'root'" after the detection; a
+        # shape option went to the mask fits, which then did not hold the shared size
+        (dict(root="known"), "root: the tracking fits set it themselves"),
+        (dict(shape="bones"), "shape: the tracking fits set it themselves"),
+        (dict(max_step=10), "unknown option 'max_step': neither track_landmarks' nor fit_pose's"),
     ]:
         args = {"hand": hand, "camera": cam, **kwargs}
-        with pytest.raises(ValueError, match=match):
+        with pytest.raises((ValueError, TypeError), match=match):
             fitting.track(frames(), **args)
     _, _, _, _, lm = _sequence()
     with pytest.raises(ValueError, match="edge_offset: expected a finite number"):
