@@ -254,7 +254,11 @@ def run_track(args) -> int:
 
         paths["mp4"] = write_mp4(out / "overlay.mp4", overlay(), fps=overlay_fps, progress=True)
     if args.fit_dynamics:
-        fit = fitting.fit_track_dynamics(track, jh.default_hand().dynamics)
+        try:
+            fit = fitting.fit_track_dynamics(track, jh.default_hand().dynamics)
+        except ValueError as err:  # the other outputs are written: say so
+            raise ValueError(f"--fit-dynamics: {err}; no dynamics.json (the rest is in {str(out)!r}: "
+                             f"{', '.join(p.name for p in paths.values())})") from None
         with atomic_path(out / "dynamics.json", ".json") as tmp:
             Path(tmp).write_text(json.dumps(fit.to_json(), indent=2) + "\n")
         paths["dynamics"] = out / "dynamics.json"

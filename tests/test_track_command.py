@@ -159,7 +159,8 @@ def test_track_writes_every_output(tmp_path, capsys, monkeypatch):
     assert npz["found"].sum() >= 4
     # --fit-dynamics on angles that cannot support it (no finger flexed): a clear message, exit status 2
     assert main(["track", str(video), "--out", str(out), "--fit-dynamics", "--no-video"]) == 2
-    assert "no usable frames" in capsys.readouterr().err
+    err = capsys.readouterr().err  # which outputs were written all the same (nothing said so)
+    assert "--fit-dynamics: no usable frames" in err and "angles.csv, angles.npz, angles.png)" in err, err
 
 
 @pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called")  # ffmpeg's subprocess (fork + exec at once)
