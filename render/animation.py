@@ -236,7 +236,8 @@ def write_mp4(
 ) -> Path:
     """Write frames as an H.264 MP4 (imageio-ffmpeg), atomically.
 
-    Frame sizes are padded by ffmpeg to multiples of 16 where needed (``macro_block_size``).
+    Frames keep their size and pixels (never rescaled to a multiple of 16, imageio's default): an
+    odd width or height gets one black column or row, as H.264 in yuv420p needs even sizes.
 
     **Arguments:**
 
@@ -261,7 +262,8 @@ def write_mp4(
         n = 0
         shape = None
         writer = iio2.get_writer(
-            tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=quality, pixelformat="yuv420p"
+            tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=quality, pixelformat="yuv420p",
+            macro_block_size=1, output_params=["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"],
         )
         with _closing(writer):
             for i, im in enumerate(_progress(frames, progress, f"MP4 {path.name}", total)):

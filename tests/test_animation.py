@@ -48,6 +48,17 @@ def test_gif_and_mp4(tmp_path):
     assert not _leftovers(tmp_path)
 
 
+def test_mp4_frames_keep_their_size_and_pixels(tmp_path):
+    """A frame size that is not a multiple of 16 was rescaled to one (75 x 101 to 80 x 112; a
+    1080-row video to 1088 rows), moving every pixel; now an odd side gets one black row or column."""
+    frames = _frames(3, h=75, w=101)
+    video = iio.imread(write_mp4(tmp_path / "odd.mp4", frames, fps=10), index=None)
+    assert video.shape == (3, 76, 102, 3)
+    assert np.abs(video[:, :75, :101].astype(int) - frames).mean() < 8
+    video = iio.imread(write_mp4(tmp_path / "even.mp4", _frames(2, h=90, w=120), fps=10), index=None)
+    assert video.shape == (2, 90, 120, 3)
+
+
 def test_failure_leaves_no_file(tmp_path):
     frames = list(_frames(3))
     frames[2] = frames[2][:16]  # a frame of another size fails half way
