@@ -116,14 +116,20 @@ def _level_parents() -> list[np.ndarray]:
 
 
 _LEVEL_PARENTS = _level_parents()
+_SKELETON_TRAILING = {"offsets": (N_JOINTS, 3), "rest_rotations": (N_JOINTS, 3, 3), "tip_offsets": (len(TIP_PARENTS), 3)}
 _LEVEL_ORDER = np.concatenate(_LEVELS)
 _JOINT_FROM_LEVEL_ORDER = np.argsort(_LEVEL_ORDER)
 _TIP_IN_LEVEL_ORDER = np.array([int(np.flatnonzero(_LEVEL_ORDER == p)[0]) for p in TIP_PARENTS])
 
 
 def _fk_kernel(skeleton: Skeleton, theta: Float[ArrayLike, "25 B"], root: Float[ArrayLike, "4 4 B"] | None):
-    """Forward kinematics of B hands with the batch as the minor axis (see `_mm`)."""
+    """Forward kinematics of B hands with the batch as the minor axis (see `_mm`). The skeleton's
+    leaves are one hand's, or B hands' with the batch minor too (offsets (20, 3, B),
+    rest_rotations (20, 3, 3, B), tip_offsets (5, 3, B))."""
     n_batch = jnp.shape(theta)[-1]
+    offsets, rest, tip = skeleton.offsets, skeleton.rest_rotations, skeleton.tip_offsets
+    if offsets.ndim == 2:  # one hand: a batch axis of 1 broadcasts
+        offsets, rest, tip = offsets[..., None], rest[..., None], tip[..., None]
     # cos and sin of the 25 angles only (then gathered per joint, 1 and 0 for joints without
     # that DOF): transcendentals are the costly part of this kernel on CPU.
     one, zero_row = jnp.ones((1, n_batch), theta.dtype), jnp.zeros((1, n_batch), theta.dtype)
@@ -137,8 +143,8 @@ def _fk_kernel(skeleton: Skeleton, theta: Float[ArrayLike, "25 B"], root: Float[
     dof_r = jnp.stack(
         [jnp.stack(row, axis=1) for row in ([cz, -sz * cx, sz * sx], [sz, cz * cx, -cz * sx], [zero, sx, cx])], axis=1
     )  # (20, 3, 3, B)
-    local_r = _mm(skeleton.rest_rotations[..., None], dof_r)
-    offsets = jnp.broadcast_to(skeleton.offsets[:, :, None], (N_JOINTS, 3, n_batch))
+    local_r = _mm(rest, dof_r)
+    offsets = jnp.broadcast_to(offsets, (N_JOINTS, 3, n_batch))
     r0, t0 = local_r[:1], offsets[:1]
     if root is not None:
         r0, t0 = _mm(root[None, :3, :3], r0), _mv(root[None, :3, :3], t0) + root[None, :3, 3]
@@ -149,7 +155,7 @@ def _fk_kernel(skeleton: Skeleton, theta: Float[ArrayLike, "25 B"], root: Float[
         ts.append(_mv(pr, offsets[level]) + pt)
     world_r = jnp.concatenate(rs, axis=0)  # level order
     world_t = jnp.concatenate(ts, axis=0)
-    tip_offsets = jnp.broadcast_to(skeleton.tip_offsets[:, :, None], (len(TIP_PARENTS), 3, n_batch))
+    tip_offsets = jnp.broadcast_to(tip, (len(TIP_PARENTS), 3, n_batch))
     tips = _mv(world_r[_TIP_IN_LEVEL_ORDER], tip_offsets) + world_t[_TIP_IN_LEVEL_ORDER]
     world_r, world_t = world_r[_JOINT_FROM_LEVEL_ORDER], world_t[_JOINT_FROM_LEVEL_ORDER]
     bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], theta.dtype)[None, None, :, None], (N_JOINTS, 1, 4, n_batch))
@@ -166,10 +172,14 @@ def forward_kinematics(
 
     **Arguments:**
 
-    - `skeleton`: the hand's `Skeleton`.
+    - `skeleton`: the hand's `Skeleton`, or a batch of them (leaves with leading batch axes, as
+      `Skeleton.with_bone_scales` of (*batch, 24) factors gives).
     - `theta`: (*batch, 25) joint angles [rad] in `DOF_NAMES` order; any leading batch shape.
     - `root`: optional (*batch, 4, 4) rigid world transform applied to the whole hand (about the
       world origin), for instance the hand's pose in a camera rig.
+
+    The batch axes of `theta`, `root` and the skeleton broadcast together (one posture under
+    several roots, one root for many postures).
 
     **Returns:** a `Kinematics` with `transforms` (*batch, 20, 4, 4) and `tips` (*batch, 5, 3).
 
@@ -194,13 +204,34 @@ def _forward_kinematics(skeleton: Skeleton, theta, root) -> Kinematics:
         tuple(check_finite(f"skeleton.{n}", getattr(skeleton, n)) for n in ("offsets", "rest_rotations", "tip_offsets")),
     )
     theta = theta.astype(jnp.result_type(theta.dtype, skeleton.offsets.dtype, float))
-    batch = theta.shape[:-1]
-    flat = theta.reshape(-1, N_DOF).T
     if root is not None:
         root = jnp.asarray(root, theta.dtype)
         check_trailing_shape("root", root, (4, 4))
         root = check_finite("root", root)
+    # A batch of skeletons (leaves with leading axes: `Skeleton.with_bone_scales` of (*batch, 24)
+    # factors, a batched fit's `PoseFit.skeleton`) broadcasts against theta's and root's batch.
+    for name, trailing in _SKELETON_TRAILING.items():
+        check_trailing_shape(f"skeleton.{name}", getattr(skeleton, name), trailing)
+    skeleton_batch = {n: getattr(skeleton, n).shape[: -len(t)] for n, t in _SKELETON_TRAILING.items()}
+    shapes = {"theta": theta.shape[:-1], **({} if root is None else {"root": root.shape[:-2]})}
+    shapes.update({f"skeleton.{n}": b for n, b in skeleton_batch.items()})
+    try:
+        batch = np.broadcast_shapes(*shapes.values())
+    except ValueError:
+        given = ", ".join(f"{n} {b}" for n, b in shapes.items())
+        raise ValueError(f"forward_kinematics: the batch axes of theta, root and the skeleton's leaves must broadcast, got {given}") from None
+    flat = jnp.broadcast_to(theta, batch + (N_DOF,)).reshape(-1, N_DOF).T
+    if root is not None:
         root = jnp.moveaxis(jnp.broadcast_to(root, batch + (4, 4)).reshape(-1, 4, 4), 0, -1)
+    if any(skeleton_batch.values()):  # batch-minor leaves, as the kernel takes them
+        skeleton = eqx.tree_at(
+            lambda s: (s.offsets, s.rest_rotations, s.tip_offsets),
+            skeleton,
+            tuple(
+                jnp.moveaxis(jnp.broadcast_to(getattr(skeleton, n), batch + t).reshape((-1,) + t), 0, -1)
+                for n, t in _SKELETON_TRAILING.items()
+            ),
+        )
     transforms, tips = _fk_kernel(skeleton, flat, root)
     return Kinematics(transforms.reshape(batch + (N_JOINTS, 4, 4)), tips.reshape(batch + (5, 3)))
 

@@ -67,6 +67,40 @@ def test_batch_shapes_and_root(skel):
     np.testing.assert_allclose(np.asarray(moved.transforms), root @ np.asarray(base.transforms), atol=1e-14)
 
 
+def test_batches_of_skeletons_roots_and_postures_broadcast(skel):
+    """A batch of skeletons (`with_bone_scales` of (2, 3, 24) factors, like a batched fit's
+    `PoseFit.skeleton`) and one posture under several roots, against one hand at a time; batch
+    axes that do not broadcast are named (both raised JAX's broadcasting error before)."""
+    from jaxhand.kinematics import skinning_transforms
+    from jaxhand.skeleton import N_BONES
+
+    rng = np.random.default_rng(5)
+    factors = rng.uniform(0.85, 1.15, (2, 3, N_BONES))
+    thetas = rng.uniform(-0.6, 0.6, (2, 3, 25))
+    roots = np.broadcast_to(np.eye(4), (3, 4, 4)).copy()
+    roots[:, :3, 3] = rng.normal(size=(3, 3))
+    batch = skel.with_bone_scales(factors)
+    for theta, root in ((thetas, None), (thetas[0, 0], None), (thetas, roots), (thetas[0, 0], roots)):
+        fk = jh.forward_kinematics(batch, jnp.asarray(theta), None if root is None else jnp.asarray(root))
+        assert fk.keypoints.shape == (2, 3, 25, 3)
+        for i, j in np.ndindex(2, 3):
+            one = jh.forward_kinematics(
+                skel.with_bone_scales(factors[i, j]), jnp.asarray(theta if theta.ndim == 1 else theta[i, j]),
+                None if root is None else jnp.asarray(root[j]),
+            )
+            np.testing.assert_allclose(np.asarray(fk.transforms[i, j]), np.asarray(one.transforms), atol=1e-14)
+            np.testing.assert_allclose(np.asarray(fk.tips[i, j]), np.asarray(one.tips), atol=1e-14)
+    several = jh.forward_kinematics(skel, jnp.asarray(thetas[0, 0]), jnp.asarray(roots))
+    assert several.tips.shape == (3, 5, 3)
+    last = jh.forward_kinematics(skel, jnp.asarray(thetas[0, 0]), jnp.asarray(roots[2]))
+    np.testing.assert_allclose(np.asarray(several.tips[2]), np.asarray(last.tips), atol=1e-14)
+    assert skinning_transforms(batch, jnp.zeros(25)).shape == (2, 3, 20, 4, 4)
+    with pytest.raises(ValueError, match=r"batch axes of theta, root and the skeleton's leaves must broadcast, got theta \(2,\), root \(3,\)"):
+        jh.forward_kinematics(skel, jnp.zeros((2, 25)), jnp.asarray(roots))
+    with pytest.raises(ValueError, match=r"skeleton.offsets \(2, 3\)"):
+        jh.forward_kinematics(batch, jnp.zeros((4, 25)))
+
+
 def test_skinning_transforms_are_identity_at_rest(skel):
     t = jh.kinematics.skinning_transforms(skel, jnp.zeros(25))
     np.testing.assert_allclose(np.asarray(t), np.broadcast_to(np.eye(4), (20, 4, 4)), atol=1e-14)
