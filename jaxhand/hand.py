@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._checks import array_module, check_concrete_root
+from ._checks import array_module, check_concrete_root, is_concrete
 from .compilation_cache import cacheable_jit, on_device
 from .dynamics import Dynamics
 from .equilibrium import complete_posture, natural_posture
@@ -148,11 +148,12 @@ class Hand(eqx.Module):
         return export_mesh(path, vertices, self.surface.faces, normals)
 
     def scaled(self, factor: float) -> Hand:
-        """The same hand scaled by `factor` about its wrist (skeleton and surface together)."""
-        if not (np.isfinite(factor) and factor > 0):
+        """The same hand scaled by `factor` about its wrist (skeleton and surface together);
+        differentiable in `factor` (traced, it is checked by `Skeleton.scaled` under jit)."""
+        if is_concrete(factor) and not (np.isfinite(factor) and factor > 0):
             raise ValueError(f"scaled: factor must be positive and finite, got {factor}")
         verts, offsets = self.surface.vertices, self.skeleton.offsets
-        xp = array_module(verts, offsets)  # NumPy for concrete arrays: no eager op compiles
+        xp = array_module(verts, offsets, factor)  # NumPy for concrete arrays: no eager op compiles
         wrist = xp.asarray(offsets)[0]
         v = on_device(wrist + factor * (xp.asarray(verts) - wrist), verts.dtype)
         return eqx.tree_at(

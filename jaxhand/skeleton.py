@@ -193,37 +193,42 @@ class Skeleton(eqx.Module):
         return 1.0 if self.side == "right" else -1.0
 
     def length(self) -> Array:
-        """Hand length at rest [m]: wrist to middle fingertip."""
+        """Hand length at rest [m]: wrist to middle fingertip; (*batch,) for a batch of
+        skeletons (leaves with leading axes, see `with_bone_scales`)."""
         # The rest chain W, M1..M4, M_tip composed here (theta = 0 turns no joint), so that the
         # skeleton does not depend on the kinematics module (which depends on it).
         tip = FINGERS.index("M")
         chain = [TIP_PARENTS[tip]]
         while PARENTS[chain[-1]] > 0:
             chain.append(PARENTS[chain[-1]])
-        rot, pos = self.rest_rotations[0], self.offsets[0]
+        rot, pos = self.rest_rotations[..., 0, :, :], self.offsets[..., 0, :]
         for j in reversed(chain):
-            pos = pos + rot @ self.offsets[j]
-            rot = rot @ self.rest_rotations[j]
-        return jnp.linalg.norm(rot @ self.tip_offsets[tip] + pos - self.offsets[0])
+            pos = pos + (rot @ self.offsets[..., j, :, None])[..., 0]
+            rot = rot @ self.rest_rotations[..., j, :, :]
+        return jnp.linalg.norm((rot @ self.tip_offsets[..., tip, :, None])[..., 0] + pos - self.offsets[..., 0, :], axis=-1)
 
     def scaled(self, factor: float | None = None, *, length: float | None = None) -> Skeleton:
         """The same hand scaled about its wrist, by `factor` or to a hand `length` [m]
-        (wrist to middle fingertip). Angles keep their meaning."""
+        (wrist to middle fingertip). Angles keep their meaning. Differentiable in `factor`
+        (traced, it is checked under jit, `eqx.error_if`); a batch of skeletons (see
+        `with_bone_scales`) is scaled hand by hand, to one `length` each."""
+        from ._checks import array_module, check_positive, is_concrete
+
         if (factor is None) == (length is None):
             raise ValueError("scaled: give exactly one of factor= or length=")
         if length is not None:
             if not (np.isfinite(length) and length > 0):
                 raise ValueError(f"scaled: length must be positive and finite [m], got {length}")
             factor = length / self.length()
+        elif not is_concrete(factor):
+            factor = check_positive("scaled: factor", factor)
         elif factor is None or not (np.isfinite(factor) and factor > 0):  # None is ruled out above
             raise ValueError(f"scaled: factor must be positive and finite, got {factor}")
-        from ._checks import array_module
-
-        xp = array_module(self.offsets, self.tip_offsets)  # NumPy for concrete arrays: no eager op compiles
-        rows = np.full((self.offsets.shape[0], 1), factor, dtype=self.offsets.dtype)
-        rows[0] = 1.0  # the wrist stays where it is
+        xp = array_module(self.offsets, self.tip_offsets, factor)  # NumPy for concrete arrays: no eager op compiles
+        f = xp.asarray(factor, self.offsets.dtype)[..., None, None]  # (*batch, 1, 1)
+        rows = xp.where(np.arange(N_JOINTS)[:, None] == 0, xp.ones((), f.dtype), f)  # the wrist stays where it is
         offsets = on_device(xp.asarray(self.offsets) * rows, self.offsets.dtype)
-        tips = on_device(xp.asarray(self.tip_offsets) * rows.dtype.type(factor), self.tip_offsets.dtype)
+        tips = on_device(xp.asarray(self.tip_offsets) * f, self.tip_offsets.dtype)
         return eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), self, (offsets, tips))
 
     def with_bone_scales(self, scales: Float[ArrayLike, "*batch 24"]) -> Skeleton:
@@ -265,7 +270,13 @@ class Skeleton(eqx.Module):
 
         Frames stay right-handed (their x axis is negated after the reflection) and the
         abduction sign flips with `side`, so the same ``theta`` gives the mirror-image posture.
+        A batch of skeletons (see `with_bone_scales`) is mirrored hand by hand.
         """
+        batch = jnp.shape(self.offsets)[:-2]
+        if batch:  # one hand at a time (a Skeleton holds one hand's shapes)
+            flat = jax.tree_util.tree_map(lambda x: jnp.reshape(x, (-1,) + jnp.shape(x)[len(batch):]), self)
+            out = jax.vmap(Skeleton.mirrored)(flat)
+            return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
         s = jnp.asarray(_MIRROR, self.offsets.dtype)
         offsets = jnp.concatenate([(s @ self.offsets[0])[None], self.offsets[1:] @ s], axis=0)
         rest = jnp.concatenate([(s @ self.rest_rotations[0] @ s)[None], s @ self.rest_rotations[1:] @ s], axis=0)

@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -121,3 +122,42 @@ def test_with_bone_scales_takes_a_batch_as_vmap_would_and_checks_it():
         skel.with_bone_scales(np.where(np.arange(N_BONES) == 3, -1.0, factors))
     with pytest.raises(ValueError, match=r"scales must have shape \(\*batch, 24\)"):
         skel.with_bone_scales(np.ones((2, 23)))
+
+
+def test_a_batch_of_skeletons_has_lengths_mirror_images_and_scales_hand_by_hand():
+    """`length`, `mirrored` and `scaled` of a batch of skeletons (`with_bone_scales` of (2, 3, 24)
+    factors, like a batched fit's `PoseFit.skeleton`) against one hand at a time (all three
+    raised JAX's or NumPy's shape errors before)."""
+    from jaxhand.skeleton import N_BONES
+
+    skel = jh.default_skeleton()
+    factors = np.random.default_rng(1).uniform(0.85, 1.15, (2, 3, N_BONES))
+    batch = skel.with_bone_scales(factors)
+    lengths = batch.length()
+    assert lengths.shape == (2, 3)
+    mirrored, bigger, to_length = batch.mirrored(), batch.scaled(1.1), batch.scaled(length=0.2)
+    assert mirrored.side == "left" and mirrored.offsets.shape == (2, 3, 20, 3)
+    np.testing.assert_allclose(np.asarray(to_length.length()), 0.2, rtol=1e-12)
+    for i, j in np.ndindex(2, 3):
+        one = skel.with_bone_scales(factors[i, j])
+        np.testing.assert_allclose(float(lengths[i, j]), float(one.length()), rtol=1e-14)
+        for got, want in ((mirrored, one.mirrored()), (bigger, one.scaled(1.1)), (to_length, one.scaled(length=0.2))):
+            for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+                np.testing.assert_allclose(np.asarray(a[i, j]), np.asarray(b), rtol=1e-13, atol=1e-16)
+
+
+def test_scaled_is_differentiable_in_its_factor():
+    """`Skeleton.scaled` and `Hand.scaled` of a traced factor (a TracerArrayConversionError
+    before): the length's derivative is the rest length, a hand's vertices' against central
+    differences; a factor that is not positive raises under jit too."""
+    from jaxhand.hand import load_gltf_hand
+
+    skel = jh.default_skeleton()
+    np.testing.assert_allclose(float(jax.grad(lambda s: skel.scaled(s).length())(1.1)), float(skel.length()), rtol=1e-12)
+    hand = load_gltf_hand(default_data_path("right.glb"))
+    w = jnp.asarray(np.random.default_rng(2).normal(size=hand.surface.vertices.shape))
+    f = lambda s: jnp.sum(w * hand.scaled(s).surface.vertices)
+    fd = (f(1.1 + 1e-6) - f(1.1 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(float(jax.jit(jax.grad(f))(1.1)), float(fd), rtol=1e-7)
+    with pytest.raises(Exception, match="scaled: factor must be positive"):
+        jax.jit(lambda s: skel.scaled(s).offsets)(-1.0)
