@@ -258,9 +258,14 @@ class Skeleton(eqx.Module):
             raise ValueError("with_bone_scales: scales must be positive and finite")
         if xp is jnp:
             scales = check_positive("with_bone_scales: scales", scales)
-        batch = scales.shape[:-1]
-        skel = jax.tree_util.tree_map(lambda x: xp.broadcast_to(xp.asarray(x), batch + x.shape), self) if batch else self
-        joints = xp.concatenate([xp.ones(batch + (1,), scales.dtype), scales[..., : N_JOINTS - 1]], axis=-1)
+        own = jnp.shape(self.offsets)[:-2]  # a batch of skeletons already (its leaves' leading axes)
+        try:
+            batch = np.broadcast_shapes(scales.shape[:-1], own)
+        except ValueError:
+            raise ValueError(f"with_bone_scales: scales of batch shape {scales.shape[:-1]} for a batch of {own} skeletons") from None
+        grow = lambda x: xp.broadcast_to(xp.asarray(x), batch + jnp.shape(x)[len(own) :])  # noqa: E731
+        skel = jax.tree_util.tree_map(grow, self) if batch != own else self
+        joints = xp.concatenate([xp.ones(scales.shape[:-1] + (1,), scales.dtype), scales[..., : N_JOINTS - 1]], axis=-1)
         parts = (xp.asarray(skel.offsets) * joints[..., None], xp.asarray(skel.tip_offsets) * scales[..., N_JOINTS - 1 :, None])
         skel = eqx.tree_at(lambda s: (s.offsets, s.tip_offsets), skel, parts)
         return jax.tree_util.tree_map(on_device, skel) if xp is np else skel

@@ -144,6 +144,13 @@ def test_a_batch_of_skeletons_has_lengths_mirror_images_and_scales_hand_by_hand(
         for got, want in ((mirrored, one.mirrored()), (bigger, one.scaled(1.1)), (to_length, one.scaled(length=0.2))):
             for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
                 np.testing.assert_allclose(np.asarray(a[i, j]), np.asarray(b), rtol=1e-13, atol=1e-16)
+    # bone scales of a batch: one factor per bone and hand (the batch was taken twice, (2, 3, 2, 3))
+    again = batch.with_bone_scales(factors[::-1])
+    for a, b in zip(jax.tree_util.tree_leaves(again), jax.tree_util.tree_leaves(skel.with_bone_scales(factors * factors[::-1]))):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-16)
+    with pytest.raises(ValueError, match=r"scales of batch shape \(4,\) for a batch of \(2, 3\) skeletons"):
+        batch.with_bone_scales(np.ones((4, N_BONES)))
 
 
 def test_scaled_is_differentiable_in_its_factor():
