@@ -31,7 +31,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import compilation_cache  # noqa: F401  (jaxhand's first JAX module turns the persistent cache on)
-from ._checks import array_module, is_concrete
+from ._checks import array_module, error_if, is_concrete
 from .compilation_cache import on_device
 
 __all__ = [
@@ -107,6 +107,8 @@ class Camera(eqx.Module):
                 raise ValueError("intrinsics must be finite")
             if np.any(focal <= 0):
                 raise ValueError(f"focal lengths (fx, fy) must be positive, got {focal.tolist()}")
+        if is_concrete(world_to_camera) and not np.all(np.isfinite(np.asarray(world_to_camera))):
+            raise ValueError("world_to_camera must be finite")
         self.intrinsics = intrinsics
         self.world_to_camera = world_to_camera
         self.width = int(width)
@@ -393,8 +395,8 @@ def look_at(
     - ``principal_point``: ``(cx, cy)`` [px], default the image centre ``(width / 2, height / 2)``.
     - ``near``, ``far``: clipping depths [m].
 
-    **Returns:** a :class:`Camera`. Differentiable in ``eye``, ``target`` and ``up`` (the input
-    checks are skipped for traced values).
+    **Returns:** a :class:`Camera`. Differentiable in ``eye``, ``target`` and ``up`` (traced,
+    they are checked under jit, ``eqx.error_if``: eye and target differ, up not parallel).
     """
     _check_size(width, height)
     fx, fy = _focal_from(width, height, fov_y, focal)
@@ -419,6 +421,13 @@ def look_at(
             raise ValueError("up must be a non-zero vector")
         if np.linalg.norm(np.cross(forward / n, up / upn)) < 1e-6:
             raise ValueError("up must not be parallel to the viewing direction target - eye")
+    else:  # traced: the same conditions, checked under jit (NaN axes, and a NaN camera, before)
+        n, upn = jnp.linalg.norm(forward), jnp.linalg.norm(up)
+        side = jnp.linalg.norm(jnp.cross(forward, up))
+        bad = ~(n > 1e-12) | ~(upn > 1e-12) | ~(side >= 1e-6 * n * upn)
+        forward = error_if(
+            forward, bad, "look_at: eye and target must differ, and up must be non-zero and not parallel to target - eye (all finite)"
+        )
     z_axis = forward / xp.linalg.norm(forward)
     x_axis = xp.cross(z_axis, up)
     x_axis = x_axis / xp.linalg.norm(x_axis)

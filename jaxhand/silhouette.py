@@ -61,6 +61,7 @@ import functools
 import math
 from collections.abc import Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,6 +145,14 @@ def _check_mesh(vertices, faces):
     if faces_np.size and (faces_np.min() < 0 or faces_np.max() >= n_vertices):
         raise ValueError(f"faces index vertices out of range [0, {n_vertices}): min {faces_np.min()}, max {faces_np.max()}")
     return vertices, on_device(faces_np.astype(np.int32))
+
+
+def _checked_views(camera) -> tuple[Camera, bool]:
+    """`stack_views` of `camera`, its leaves checked to be finite (under jit too: a NaN camera, say
+    from a step of a camera fit, gave a silhouette partly NaN and partly empty)."""
+    cams, single = stack_views(camera, "camera")
+    leaves = (check_finite("camera.intrinsics", cams.intrinsics), check_finite("camera.world_to_camera", cams.world_to_camera))
+    return eqx.tree_at(lambda c: (c.intrinsics, c.world_to_camera), cams, leaves), single
 
 
 def _scaled_intrinsics(camera: Camera, height: int, width: int) -> Array:
@@ -526,7 +535,7 @@ def _tiling(faces, camera, size, sigma, tile_size, max_pairs):
     """The checked cameras, image size, tile size and pair capacity of a tiled silhouette."""
     if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
         raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
-    cams, single = stack_views(camera, "camera")
+    cams, single = _checked_views(camera)
     height, width = _image_size(cams, size)
     tile_size = int(min(tile_size, max(height, width)))
     if max_pairs is None:
@@ -613,7 +622,7 @@ def dense_soft_silhouette(
     """
     vertices, faces = _check_mesh(vertices, faces)
     sigma = _check_sigma(sigma)
-    cams, single = stack_views(camera, "camera")
+    cams, single = _checked_views(camera)
     height, width = _image_size(cams, size)
     out = _dense(vertices, faces, cams, single, height, width, sigma)
     return out.astype(vertices.dtype) if faces.shape[0] == 0 else out
@@ -727,7 +736,7 @@ def silhouette_pairs_needed(
     """
     vertices, faces = _check_mesh(vertices, faces)
     sigma = _check_sigma(sigma)
-    cams, single = stack_views(camera, "camera")
+    cams, single = _checked_views(camera)
     height, width = _image_size(cams, size)
     tile_size = int(min(tile_size, max(height, width)))
     if faces.shape[0] == 0:

@@ -170,6 +170,24 @@ def test_look_at_gradient():
     check_grads(f, (jnp.array([0.4, -0.3, 0.2]), jnp.array([0.0, 0.01, 0.0])), order=1, modes=["rev"], atol=1e-5, rtol=1e-5)
 
 
+def test_look_at_checks_traced_inputs_under_jit():
+    """eye == target, up parallel to the view or NaN, traced: raised under jit (NaN camera axes,
+    silently, before); a well-posed traced call and its gradient are unchanged."""
+    fun = jax.jit(lambda eye, up: look_at(eye, jnp.zeros(3), up, width=16, height=16).world_to_camera)
+    for eye, up in (((0.0, 0.0, 0.0), (0.0, 0.0, 1.0)), ((0.0, 0.0, 0.3), (0.0, 0.0, 1.0)), ((0.3, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                    ((np.nan, 0.0, 0.3), (0.0, 0.0, 1.0))):
+        with pytest.raises(Exception, match="look_at: eye and target must differ, and up must be non-zero and not parallel"):
+            fun(jnp.asarray(eye), jnp.asarray(up)).block_until_ready()
+    eye, up = jnp.asarray([0.3, -0.2, 0.25]), jnp.asarray([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(fun(eye, up), look_at(np.asarray(eye), np.zeros(3), np.asarray(up), width=16, height=16).world_to_camera, atol=1e-15)
+
+
+def test_camera_refuses_a_world_to_camera_that_is_not_finite():
+    cam = _camera()
+    with pytest.raises(ValueError, match="world_to_camera must be finite"):
+        Camera(cam.intrinsics, cam.world_to_camera.at[0, 3].set(jnp.nan), 80, 60)
+
+
 def test_project_at_camera_plane_is_finite():
     cam = look_at((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=16, height=16)
     on_plane = jnp.array([0.3, 0.1, 1.0])  # z_camera == 0

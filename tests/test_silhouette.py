@@ -278,6 +278,19 @@ def test_bad_input():
     assert float(jnp.abs(soft_silhouette(v, np.zeros((0, 3), np.int32), cam)).max()) == 0.0
 
 
+def test_a_camera_that_is_not_finite_raises_under_jit():
+    """A traced NaN camera (a camera fit's step, say) gave a silhouette partly NaN, partly
+    empty; now each of the silhouettes names it."""
+    v, f = _small_mesh()
+    cam = _cams(n=1)[0]
+    for name, leaves in (("world_to_camera", (cam.intrinsics, cam.world_to_camera.at[1, 3].set(jnp.nan))),
+                         ("intrinsics", (cam.intrinsics.at[2].set(jnp.inf), cam.world_to_camera))):
+        for render in (soft_silhouette, dense_soft_silhouette):
+            fun = jax.jit(lambda i, w: render(v, f, eqx.tree_at(lambda c: (c.intrinsics, c.world_to_camera), cam, (i, w))))
+            with pytest.raises(Exception, match=f"camera.{name} contains NaN or inf"):
+                fun(*leaves).block_until_ready()
+
+
 def test_jit_and_traced_sigma():
     v, f = _small_mesh()
     cam = _cams(n=1)[0]
