@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._checks import check_concrete_root
 from .compilation_cache import cacheable_jit
 from .kinematics import forward_kinematics
 from .skeleton import (
@@ -108,7 +109,6 @@ class WebXRFit(eqx.Module):
         return jnp.sqrt(jnp.mean(self.residual_mm**2, axis=-1))
 
 
-@cacheable_jit
 def to_webxr_joints(
     skeleton: Skeleton,
     theta: Float[ArrayLike, "*batch 25"],
@@ -125,7 +125,18 @@ def to_webxr_joints(
 
     **Returns:** (*batch, 25, 4, 4) rigid transforms, WebXR joint order and axes [m]; a tip has
     its distal joint's orientation. Pure JAX (jit, vmap, grad).
+
+    **Raises:** `ValueError` for a `skeleton` that is not a `Skeleton`, wrong shapes, and as
+    `forward_kinematics` for NaN or inf and a concrete `root` that is not rigid.
     """
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton: expected a jaxhand Skeleton, got {type(skeleton).__name__}")
+    check_concrete_root(root)  # (inside the compiled program below the root is traced: unchecked)
+    return _to_webxr_joints(skeleton, theta, root)
+
+
+@cacheable_jit
+def _to_webxr_joints(skeleton: Skeleton, theta, root) -> Array:
     fk = forward_kinematics(skeleton, theta, root)
     rot = fk.transforms[..., :3, :3] @ jnp.asarray(WEBXR_FROM_OURS.T, fk.transforms.dtype)
     rot = rot[..., _FRAME_JOINT, :, :]

@@ -180,6 +180,8 @@ def test_bad_input_is_named():
         jh.from_webxr_joints(poses, skeleton=jh.default_skeleton("left"))
     with pytest.raises(ValueError, match="theta: expected shape"):
         jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros(24))
+    with pytest.raises(ValueError, match="skeleton: expected a jaxhand Skeleton, got Hand"):
+        jh.to_webxr_joints(jh.default_hand(), jnp.zeros(25))  # (an AttributeError before)
 
 
 def test_tracked_poses_of_another_hand_fit_better_with_per_bone_lengths():
