@@ -342,11 +342,17 @@ def measured_skeleton(
     if not np.all(np.isfinite(p)):
         raise ValueError("points: contains NaN or inf")
     p = p.reshape(-1, N_KEYPOINTS, 3)
-    lengths = _bone_lengths(p)
-    if np.any(lengths.mean(axis=0) <= 0):
-        bad = [WEBXR_JOINT_NAMES[k + 1] for k in np.flatnonzero(lengths.mean(axis=0) <= 0)]
-        raise ValueError(f"points: zero-length bones (coincident joints) ending at {', '.join(bad)}")
+    _check_bones("points", p)
     return _with_bone_factors(skeleton, _bone_factors(skeleton, p, shape))
+
+
+def _check_bones(name: str, points: np.ndarray) -> None:
+    """Refuse (n, 25, 3) joint positions with a bone of no length in every frame (coincident
+    joints: nothing to measure a skeleton from)."""
+    mean = _bone_lengths(points).mean(axis=0)
+    if np.any(mean <= 0):
+        bad = [WEBXR_JOINT_NAMES[k + 1] for k in np.flatnonzero(mean <= 0)]
+        raise ValueError(f"{name}: zero-length bones (coincident joints) ending at {', '.join(bad)}")
 
 
 def _check_side(rot, pos, side: str) -> None:
@@ -394,7 +400,8 @@ def from_webxr_joints(
     converged).
 
     **Raises:** `ValueError` for a wrong shape (OpenXR's 26 joints included), NaN or inf, poses
-    that are not rigid transforms (or stored transposed), a wrong `side`, a bad option.
+    that are not rigid transforms (or stored transposed), joints that coincide in every frame
+    (a zero-length bone, unless ``shape="known"``), a wrong `side`, a bad option.
     """
     if side not in ("right", "left"):
         raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
@@ -402,6 +409,9 @@ def from_webxr_joints(
         raise ValueError(f"shape: expected 'bones', 'scale' or 'known', got {shape!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.integer, np.floating)) or not (np.isfinite(tol) and tol >= 0):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {tol!r}")
     skeleton = _base_skeleton(side, skeleton)
     m = _check_matrices(matrices)
     batch = m.shape[:-3]
@@ -420,6 +430,8 @@ def from_webxr_joints(
         skeleton = skeleton.mirrored()
 
     dtype = skeleton.offsets.dtype
+    if shape != "known":
+        _check_bones("matrices", pos_np)
     factors = _bone_factors(skeleton, pos_np, shape)
     fitted = _with_bone_factors(skeleton, factors) if shape != "known" else skeleton
 

@@ -178,6 +178,17 @@ def test_bad_input_is_named():
         jh.from_webxr_joints(poses, shape="mano")
     with pytest.raises(ValueError, match="skeleton: a left hand"):
         jh.from_webxr_joints(poses, skeleton=jh.default_skeleton("left"))
+    # Joints that coincide (a runtime's placeholder for an untracked hand) measured a skeleton
+    # of zero-length bones, fitted with converged=True and a residual of 0.
+    with pytest.raises(ValueError, match="matrices: zero-length bones.*ending at thumb-metacarpal, "):
+        jh.from_webxr_joints(np.broadcast_to(np.eye(4), poses.shape), refine=False)
+    one = poses.copy()
+    one[:, 6, :3, 3] = one[:, 5, :3, 3]
+    with pytest.raises(ValueError, match="matrices: zero-length bones.*ending at index-finger-phalanx-proximal$"):
+        jh.from_webxr_joints(one, shape="scale", refine=False)
+    for name, bad in (("rtol", float("nan")), ("atol", -1.0), ("rtol", "1e-6")):
+        with pytest.raises(ValueError, match=f"{name}: expected a finite number >= 0"):
+            jh.from_webxr_joints(poses, **{name: bad})
     with pytest.raises(ValueError, match="theta: expected shape"):
         jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros(24))
     with pytest.raises(ValueError, match="skeleton: expected a jaxhand Skeleton, got Hand"):
