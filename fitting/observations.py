@@ -53,13 +53,20 @@ def _check_weight(name: str, weight, dtype) -> Array:
     return on_device(w)
 
 
-def _float(x):
+def _float(x, name: str):
     """`x` as a floating array (jax.numpy's default float for integers and bools), on the host
-    where it is concrete."""
+    where it is concrete; a `ValueError` naming `name` for anything but real numbers."""
     if not is_concrete(x):
         x = jnp.asarray(x)
+        if jnp.issubdtype(x.dtype, jnp.complexfloating):
+            raise ValueError(f"{name}: expected real numbers, got dtype {x.dtype}")
         return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
-    x = np.asarray(x)
+    try:
+        x = np.asarray(x)
+    except ValueError:  # ragged nested lists
+        raise ValueError(f"{name}: expected an array of real numbers (nested lists of one length per axis)") from None
+    if not (x.dtype == np.bool_ or np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)):
+        raise ValueError(f"{name}: expected real numbers, got dtype {x.dtype}")
     dtype = jax.dtypes.canonicalize_dtype(x.dtype) if np.issubdtype(x.dtype, np.floating) else jnp.result_type(float)
     return x.astype(dtype, copy=False)
 
@@ -128,7 +135,7 @@ class SilhouetteObs(eqx.Module):
         edge_offset: ArrayLike = 0.0, valid: ArrayLike | None = None,
     ):
         cams, _ = stack_views(cameras, "SilhouetteObs.cameras")
-        masks = _float(masks)
+        masks = _float(masks, "SilhouetteObs.masks")
         if masks.ndim == 2:
             masks = masks[None]
         n = cams.batch_shape[0]
@@ -225,7 +232,7 @@ class Keypoints2DObs(eqx.Module):
         landmarks' noise level [px] (a scalar or broadcastable to (*batch, C, L); None: estimate)."""
         cams, _ = stack_views(cameras, "Keypoints2DObs.cameras")
         conv = keypoint_convention(convention)
-        pixels = _float(pixels)
+        pixels = _float(pixels, "Keypoints2DObs.pixels")
         n, lm = cams.batch_shape[0], len(conv)
         if pixels.shape[-3:] != (n, lm, 2):
             if n == 1 and pixels.ndim >= 2 and pixels.shape[-2:] == (lm, 2):
@@ -302,7 +309,7 @@ class Keypoints3DObs(eqx.Module):
         """**Arguments:** `points` (*batch, L, 3) [m]; `visible` (*batch, L) bool; `weight`;
         `convention`; `confidence` (*batch, L) in [0, 1]; `noise` [m] (None: estimate)."""
         conv = keypoint_convention(convention)
-        points = _float(points)
+        points = _float(points, "Keypoints3DObs.points")
         lm = len(conv)
         if points.ndim < 2 or points.shape[-2:] != (lm, 3):
             raise ValueError(f"Keypoints3DObs.points: expected shape (*batch, L={lm}, 3) for convention {conv.name!r}, got {points.shape}")
@@ -331,7 +338,7 @@ class Keypoints3DObs(eqx.Module):
 
 
 def _check_root(root) -> Array:
-    root = _float(root)
+    root = _float(root, "Observations.root")
     if root.ndim < 2 or root.shape[-2:] != (4, 4):
         raise ValueError(f"Observations.root: expected shape (*batch, 4, 4), got {root.shape}")
     if is_concrete(root):
@@ -386,11 +393,17 @@ class Observations(eqx.Module):
             known_values = np.zeros(N_DOF)
         xp = array_module(known_mask, known_values)
         known_mask = xp.asarray(known_mask)
-        known_values = _float(known_values)
+        known_values = _float(known_values, "Observations.known_values")
         if known_mask.ndim < 1 or known_mask.shape[-1] != N_DOF or known_mask.dtype != np.bool_:
             raise ValueError(f"Observations.known_mask: expected a bool array of shape (*batch, {N_DOF}), got {known_mask.shape} {known_mask.dtype}")
         if known_values.ndim < 1 or known_values.shape[-1] != N_DOF:
             raise ValueError(f"Observations.known_values: expected shape (*batch, {N_DOF}), got {known_values.shape}")
+        try:
+            np.broadcast_shapes(known_mask.shape, known_values.shape)
+        except ValueError:
+            raise ValueError(
+                f"Observations.known_values: shape {known_values.shape} does not broadcast with known_mask's {known_mask.shape}"
+            ) from None
         known_values = xp.where(known_mask, known_values, 0.0).astype(known_values.dtype)
         if xp is np and not np.all(np.isfinite(known_values)):
             raise ValueError("Observations.known_values: NaN or inf where known_mask is True")

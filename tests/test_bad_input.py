@@ -364,3 +364,21 @@ def test_observations_name_confidences_that_do_not_fit_and_masks_outside_0_1():
     assert fitting.SilhouetteObs(np.ones((1, 32, 32), bool), [cam]).masks.shape == (1, 32, 32)
     rounded = fitting.SilhouetteObs(np.full((1, 32, 32), 1.0 + 1e-12), [cam])  # an interpolation's rounding
     assert float(np.max(np.asarray(rounded.masks))) == 1.0
+
+
+def test_observations_name_landmarks_that_are_not_real_numbers_and_known_shapes_that_do_not_fit():
+    """Complex landmarks lost their imaginary part silently (a ComplexWarning); strings and ragged
+    lists failed in NumPy without a name; known angles of another batch than their mask failed in
+    NumPy's broadcasting."""
+    from jaxhand import fitting
+
+    cam = look_at((0.4, 0.0, 0.0), (0.0, 0.0, 0.0), width=32, height=32)
+    for dim, cls, name in ((3, fitting.Keypoints3DObs, "points"), (2, lambda x: fitting.Keypoints2DObs(x, cam), "pixels")):
+        for bad, match in ((np.zeros((25, dim), complex), "got dtype complex128"), (np.full((25, dim), "1"), "got dtype <U1"),
+                           ([[0.0] * dim] * 24 + [[0.0]], "nested lists of one length")):
+            with pytest.raises(ValueError, match=rf"^Keypoints{dim}DObs.{name}: expected .*real numbers.*{match}"):
+                cls(bad)
+    assert fitting.Keypoints3DObs(np.zeros((25, 3), int)).points.dtype == jnp.result_type(float)  # integers are numbers
+    with pytest.raises(ValueError, match=r"^Observations.known_values: shape \(2, 25\) does not broadcast with known_mask's \(3, 25\)"):
+        fitting.Observations(known_mask=np.zeros((3, 25), bool), known_values=np.zeros((2, 25)))
+    assert fitting.Observations(known_mask=np.zeros((3, 25), bool), known_values=np.zeros(25)).known_values.shape == (3, 25)
