@@ -17,6 +17,9 @@ that way, see ``fitting/data/keypoint_conventions.json``).
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,6 +28,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
+from jaxhand._checks import check_rigid
 from jaxhand.camera import Camera, stack_views
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.hand import Hand
@@ -33,7 +37,7 @@ from jaxhand.skeleton import N_DOF
 
 from .bounded_angles import bounded_angles, unbounded_angles
 from .keypoint_conventions import KeypointConvention, keypoint_convention, keypoint_frames, landmark_spread, rest_keypoint_frames
-from .robust import robust_weight
+from .robust import check_loss, robust_weight
 
 __all__ = ["ConventionCalibration", "calibrate_convention"]
 
@@ -162,17 +166,32 @@ def calibrate_convention(
 
     **Returns:** a `ConventionCalibration`.
 
-    **Raises:** `ValueError` for inconsistent shapes, both or neither of `pixels` and `points`,
-    or a landmark with no observation at all.
+    **Raises:** `ValueError` for inconsistent shapes, NaN in `thetas`, `roots` that are not
+    rigid, both or neither of `pixels` and `points`, a landmark with no observation at all, or a
+    bad option (`loss`, `offset_sigma`, `rounds`, `max_steps`).
     """
+    if not isinstance(hand, Hand):
+        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
     conv = keypoint_convention(convention)
+    check_loss(loss)
+    if isinstance(offset_sigma, bool) or not isinstance(offset_sigma, numbers.Real) or not (math.isfinite(offset_sigma) and offset_sigma > 0):
+        raise ValueError(f"offset_sigma: expected a finite width > 0 [m], got {offset_sigma!r}")
+    for name, v in (("rounds", rounds), ("max_steps", max_steps)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+            raise ValueError(f"{name}: expected a positive integer, got {v!r}")
     dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
     thetas = jnp.asarray(thetas, dtype)
     if thetas.ndim != 2 or thetas.shape[1] != N_DOF:
         raise ValueError(f"thetas: expected shape (N, {N_DOF}), got {thetas.shape}")
+    if not np.all(np.isfinite(np.asarray(thetas))):
+        raise ValueError("thetas: contains NaN or inf")
     n, lm = thetas.shape[0], len(conv)
     if (pixels is None) == (points is None):
         raise ValueError("calibrate_convention: give exactly one of pixels= (with cameras=) and points=")
+    if roots is not None:
+        if np.shape(roots) not in ((4, 4), (n, 4, 4)):
+            raise ValueError(f"roots: expected shape (N={n}, 4, 4) or (4, 4), got {np.shape(roots)}")
+        check_rigid("roots", roots)
     roots = jnp.broadcast_to(jnp.eye(4, dtype=dtype) if roots is None else jnp.asarray(roots, dtype), (n, 4, 4))
     if pixels is not None:
         if cameras is None:

@@ -205,6 +205,33 @@ def test_wrong_convention_length_is_named(cam):
         fitting.Keypoints2DObs(np.zeros((21, 2)), cam, convention="openpose99")
 
 
+def test_calibrate_convention_names_bad_input_before_it_solves(hand, truth):
+    """An unknown loss ran as Geman-McClure, offset_sigma <= 0, rounds=0 and max_steps=0 were
+    taken silently (the last returned the start as calibrated); a scaled root was used as
+    given; roots of a wrong shape failed in JAX's broadcasting, NaN angles inside the compiled
+    kinematics, a Skeleton for the hand with an AttributeError."""
+    theta, root = truth
+    conv = keypoint_convention("mediapipe21")
+    points = np.asarray(conv.landmarks(hand.kinematics(theta, root), hand.skeleton))
+    call = lambda **kw: fitting.calibrate_convention(kw.pop("hand", hand), conv, kw.pop("thetas", theta), points=points, **kw)
+    scaled = root.copy()
+    scaled[:, :3, :3] *= 1.1
+    for kw, match in (
+        ({"loss": "huber"}, "loss: expected one of"),
+        ({"offset_sigma": 0.0}, r"offset_sigma: expected a finite width > 0 \[m\], got 0.0"),
+        ({"offset_sigma": -0.01}, "offset_sigma: expected a finite width"),
+        ({"rounds": 0}, "rounds: expected a positive integer, got 0"),
+        ({"max_steps": 0}, "max_steps: expected a positive integer, got 0"),
+        ({"roots": scaled}, "roots: expected rigid 4x4 transforms"),
+        ({"roots": root[:1]}, r"roots: expected shape \(N=2, 4, 4\) or \(4, 4\), got \(1, 4, 4\)"),
+        ({"roots": np.eye(3)}, r"roots: expected shape .* got \(3, 3\)"),
+        ({"thetas": np.where(np.arange(25) == 4, np.nan, theta)}, "thetas: contains NaN or inf"),
+        ({"hand": hand.skeleton}, "hand: expected a jaxhand Hand, got Skeleton"),
+    ):
+        with pytest.raises(ValueError, match=f"^{match}"):
+            call(**kw)
+
+
 def test_all_nan_and_empty_frames_are_reported_not_fitted(hand, cam, truth):
     theta, root = truth
     px = _pixels(hand, cam, theta, root).copy()
