@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from jaxhand._checks import array_module
+from jaxhand._checks import array_module, is_concrete
 from jaxhand.compilation_cache import on_device
 from jaxhand.kinematics import Kinematics
 from jaxhand.skeleton import JOINT_NAMES, KEYPOINT_NAMES, N_JOINTS, PARENTS, TIP_PARENTS, Skeleton
@@ -130,6 +130,10 @@ class KeypointConvention(eqx.Module):
             raise ValueError(f"KeypointConvention {self.name!r}: offsets must have shape ({n}, 3), got {jnp.shape(self.offsets)}")
         if jnp.shape(self.blend) != (n,):
             raise ValueError(f"KeypointConvention {self.name!r}: blend must have shape ({n},), got {jnp.shape(self.blend)}")
+        if is_concrete(self.offsets) and is_concrete(self.blend):  # (traced ones: the caller's to keep)
+            offsets, blend = np.asarray(self.offsets), np.asarray(self.blend)
+            if not (np.all(np.isfinite(offsets)) and np.all((blend >= 0) & (blend <= 1))):
+                raise ValueError(f"KeypointConvention {self.name!r}: offsets must be finite and blends in [0, 1]")
         if self.noise is not None and not (isinstance(self.noise, float) and np.isfinite(self.noise) and self.noise > 0):
             raise ValueError(f"KeypointConvention {self.name!r}: noise must be a positive finite float or None, got {self.noise!r}")
         if self.spread is not None and not (

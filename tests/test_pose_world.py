@@ -309,6 +309,10 @@ def test_the_shipped_mediapipe_convention_carries_its_calibration(tmp_path):
     assert keypoint_convention("joints21").noise is None
     with pytest.raises(ValueError, match="noise must be a positive finite float"):
         conv.replace(noise=-1.0)
+    # (offsets and blends were checked when read from a file only: NaN offsets made NaN landmarks)
+    for bad in ({"blend": np.full(21, 1.5)}, {"blend": np.full(21, -0.1)}, {"offsets": np.full((21, 3), np.nan)}):
+        with pytest.raises(ValueError, match=r"'mediapipe21': offsets must be finite and blends in \[0, 1\]"):
+            conv.replace(**bad)
 
 
 def test_the_student_t_prior_keeps_an_unusual_posture_on_its_landmarks(hand):
