@@ -400,8 +400,8 @@ def from_webxr_joints(
     converged).
 
     **Raises:** `ValueError` for a wrong shape (OpenXR's 26 joints included), NaN or inf, poses
-    that are not rigid transforms (or stored transposed), joints that coincide in every frame
-    (a zero-length bone, unless ``shape="known"``), a wrong `side`, a bad option.
+    that are not rigid transforms (or stored transposed), a frame whose joints coincide (a bone
+    of no length), a wrong `side`, a bad option.
     """
     if side not in ("right", "left"):
         raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
@@ -430,8 +430,15 @@ def from_webxr_joints(
         skeleton = skeleton.mirrored()
 
     dtype = skeleton.offsets.dtype
-    if shape != "known":
-        _check_bones("matrices", pos_np)
+    collapsed = np.any(_bone_lengths(pos_np) <= 0, axis=-1)
+    if collapsed.any():
+        f = int(np.argmax(collapsed))
+        ends = [WEBXR_JOINT_NAMES[k + 1] for k in np.flatnonzero(_bone_lengths(pos_np[f]) <= 0)]
+        raise ValueError(
+            f"matrices: {int(collapsed.sum())} of {len(collapsed)} frames have coincident joints, a bone of no length (first: "
+            f"frame {f} of the flattened batch, bones ending at {', '.join(ends)}); a runtime's placeholder for a hand "
+            "it lost? drop those frames"
+        )
     factors = _bone_factors(skeleton, pos_np, shape)
     fitted = _with_bone_factors(skeleton, factors) if shape != "known" else skeleton
 

@@ -179,13 +179,14 @@ def test_bad_input_is_named():
     with pytest.raises(ValueError, match="skeleton: a left hand"):
         jh.from_webxr_joints(poses, skeleton=jh.default_skeleton("left"))
     # Joints that coincide (a runtime's placeholder for an untracked hand) measured a skeleton
-    # of zero-length bones, fitted with converged=True and a residual of 0.
-    with pytest.raises(ValueError, match="matrices: zero-length bones.*ending at thumb-metacarpal, "):
+    # of zero-length bones, fitted with converged=True and a residual of 0; one such frame among
+    # tracked ones shortened every bone silently.
+    with pytest.raises(ValueError, match=r"matrices: 2 of 2 frames have coincident joints.*frame 0 .*ending at thumb-metacarpal, "):
         jh.from_webxr_joints(np.broadcast_to(np.eye(4), poses.shape), refine=False)
     one = poses.copy()
-    one[:, 6, :3, 3] = one[:, 5, :3, 3]
-    with pytest.raises(ValueError, match="matrices: zero-length bones.*ending at index-finger-phalanx-proximal$"):
-        jh.from_webxr_joints(one, shape="scale", refine=False)
+    one[1, 6, :3, 3] = one[1, 5, :3, 3]
+    with pytest.raises(ValueError, match=r"matrices: 1 of 2 frames .*frame 1 .*ending at index-finger-phalanx-proximal\); .*drop those"):
+        jh.from_webxr_joints(one, shape="known", refine=False)
     for name, bad in (("rtol", float("nan")), ("atol", -1.0), ("rtol", "1e-6")):
         with pytest.raises(ValueError, match=f"{name}: expected a finite number >= 0"):
             jh.from_webxr_joints(poses, **{name: bad})
