@@ -45,7 +45,7 @@ def _check_weight(name: str, weight, dtype) -> Array:
         if w.ndim != 0:
             raise ValueError(f"{name}: expected a scalar weight, got shape {w.shape}")
         return error_if(w, ~(jnp.isfinite(w) & (w >= 0)), f"{name}: expected a finite, non-negative weight")
-    w = np.asarray(weight, dtype)
+    w = _numbers(name, weight, dtype)
     if w.ndim != 0:
         raise ValueError(f"{name}: expected a scalar weight, got shape {w.shape}")
     if not (math.isfinite(float(w)) and float(w) >= 0):
@@ -71,9 +71,19 @@ def _float(x, name: str):
     return x.astype(dtype, copy=False)
 
 
+def _numbers(name: str, value, dtype):
+    """Concrete `value` as a NumPy array of `dtype`, or a `ValueError` naming `name` (strings,
+    ragged lists, None)."""
+    try:
+        return np.asarray(value, dtype)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected numbers, got {value!r:.80}") from None
+
+
 def _broadcast(name: str, value, shape: tuple[int, ...], dtype):
     """`value` as an array of `dtype` broadcast to `shape`, or a `ValueError` naming `name`."""
     xp = array_module(value)
+    value = _numbers(name, value, dtype) if xp is np else value
     try:
         return xp.broadcast_to(xp.asarray(value, dtype), shape)
     except ValueError:
@@ -256,7 +266,8 @@ class Keypoints2DObs(eqx.Module):
             if vis.shape != shape:
                 raise ValueError(f"Keypoints2DObs.visible: expected shape {shape}, got {vis.shape}")
             vis = vis & finite
-        conf = xp.ones(shape, pixels.dtype) if confidence is None else xp.asarray(confidence, pixels.dtype)
+        conf = (xp.ones(shape, pixels.dtype) if confidence is None
+                else _broadcast("Keypoints2DObs.confidence", confidence, np.shape(confidence), pixels.dtype))
         if confidence is not None and n == 1 and conf.shape == shape[:-2] + (lm,):
             conf = conf[..., None, :]
         conf = _broadcast("Keypoints2DObs.confidence", conf, shape, pixels.dtype)  # named before the mask meets it

@@ -382,3 +382,16 @@ def test_observations_name_landmarks_that_are_not_real_numbers_and_known_shapes_
     with pytest.raises(ValueError, match=r"^Observations.known_values: shape \(2, 25\) does not broadcast with known_mask's \(3, 25\)"):
         fitting.Observations(known_mask=np.zeros((3, 25), bool), known_values=np.zeros((2, 25)))
     assert fitting.Observations(known_mask=np.zeros((3, 25), bool), known_values=np.zeros(25)).known_values.shape == (3, 25)
+
+
+def test_observations_name_confidences_noise_and_weights_that_are_not_numbers():
+    """A string confidence or weight failed in NumPy's float() without a name (or was reported as
+    'got shape ()')."""
+    from jaxhand import fitting
+
+    cam = look_at((0.4, 0.0, 0.0), (0.0, 0.0, 0.0), width=32, height=32)
+    for cls, kw in ((fitting.Keypoints3DObs, {}), (fitting.Keypoints2DObs, {"cameras": cam})):
+        data = np.zeros((25, 3 if cls is fitting.Keypoints3DObs else 2))
+        for arg in ("confidence", "noise", "weight"):
+            with pytest.raises(ValueError, match=rf"^{cls.__name__}.{arg}: expected numbers, got 'high'"):
+                cls(data, **kw, **{arg: "high"})
