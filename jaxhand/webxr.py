@@ -447,14 +447,21 @@ def from_webxr_joints(
     if refine:
         # Fixed-size chunks (the last padded with copies of its last frame): one compilation
         # of the solver serves every batch size.
+        # Solved in JAX's widest float: under jax_enable_x64, optimistix's Levenberg-Marquardt
+        # damps a float32 problem with a float64 parameter, which its linear solve refuses.
+        wide = jax.dtypes.canonicalize_dtype(np.float64)
+        fitted_w, pos_w, theta0_w, root_r0_w, root_t0_w = jax.tree.map(
+            lambda a: a.astype(wide) if eqx.is_array(a) else a, (fitted, pos, theta0, root_r0, root_t0)
+        )
         n = pos.shape[0]
         pad = -n % _CHUNK
         take = np.concatenate([np.arange(n), np.full(pad, n - 1)])
         parts = [
-            _refine(fitted, pos[c], theta0[c], root_r0[c], root_t0[c], int(max_steps), float(rtol), float(atol))
+            _refine(fitted_w, pos_w[c], theta0_w[c], root_r0_w[c], root_t0_w[c], int(max_steps), float(rtol), float(atol))
             for c in np.split(take, len(take) // _CHUNK)
         ]
         theta, root, err, ok = (jnp.concatenate(x)[:n] for x in zip(*parts))
+        theta, root, err = (x.astype(dtype) for x in (theta, root, err))
     else:
         theta, root, err = _closed_form_residual(fitted, pos, theta0, root_r0, root_t0)
         ok = jnp.ones(err.shape[0], bool)

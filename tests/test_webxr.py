@@ -119,6 +119,24 @@ def test_left_hand_round_trip_float32_and_the_mirror_convention():
         jh.from_webxr_joints(poses, side="right", refine=False)
 
 
+def test_refined_round_trip_float32_at_the_joint_limits_both_sides():
+    """float32 skeletons (jax_enable_x64 on, as in these tests) and postures at the joint limits:
+    the refinement failed in optimistix (a float64 damping against the float32 problem)."""
+    limits = jh.default_limits()
+    lo, hi = np.asarray(limits.lower), np.asarray(limits.upper)
+    theta = np.where(np.random.default_rng(15).uniform(size=(N, 25)) < 0.5, lo, hi)
+    theta[0], theta[1] = lo, hi
+    root = _roots(16)
+    for side in ("right", "left"):
+        skel = jax.tree.map(lambda x: x.astype(jnp.float32) if eqx.is_array(x) else x, jh.default_skeleton(side))
+        poses = jh.to_webxr_joints(skel, theta.astype(np.float32), root.astype(np.float32))
+        fit = jh.from_webxr_joints(poses, side=side, skeleton=skel)
+        assert fit.theta.dtype == fit.root.dtype == fit.residual_mm.dtype == jnp.float32 and bool(jnp.all(fit.converged))
+        assert np.degrees(np.abs(np.asarray(fit.theta) - theta)).max() < 0.1
+        assert np.abs(np.asarray(fit.root)[..., :3, 3] - root[..., :3, 3]).max() < 1e-4 and _angle_deg(fit.root, root).max() < 0.1
+        assert float(fit.rms_mm.max()) < 0.1
+
+
 def test_to_webxr_joints_frames_and_gradient():
     skel = jh.default_skeleton()
     poses = np.asarray(jh.to_webxr_joints(skel, jnp.zeros(25)))
