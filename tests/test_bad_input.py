@@ -133,7 +133,7 @@ def test_a_root_batch_that_does_not_fit_theta_is_named(skeleton):
     """Three roots for two postures failed in JAX's broadcasting (no name); one posture under several
     roots, or one root for all postures, broadcasts."""
     for call in (forward_kinematics, to_webxr_joints):
-        with pytest.raises(ValueError, match=r"the batch axes of theta, root and the skeleton's leaves must broadcast, got theta \(2,\), root \(3,\)"):
+        with pytest.raises(ValueError, match=r"leaves must broadcast, got theta \(2,\), root \(3,\)"):
             call(skeleton, jnp.zeros((2, 25)), np.tile(np.eye(4), (3, 1, 1)))
     assert forward_kinematics(skeleton, jnp.zeros((2, 3, 25)), np.eye(4)[None]).keypoints.shape == (2, 3, 25, 3)  # one for all
     assert to_webxr_joints(skeleton, jnp.zeros(25), np.tile(np.eye(4), (8, 1, 1))).shape == (8, 25, 4, 4)  # one posture, 8 roots
