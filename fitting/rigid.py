@@ -94,6 +94,13 @@ def kabsch(
 
 def rotation_angle(a: Float[ArrayLike, "*batch 3 3"], b: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, " *batch"]:
     """The angle [rad] of the rotation ``a bᵀ`` (the geodesic distance between two rotations),
-    computed from the chord ``|a − b|`` so it is accurate near 0."""
-    chord = jnp.sqrt(jnp.sum((a - b) ** 2, axis=(-2, -1)))  # = 2√2 sin(θ/2)
-    return 2.0 * jnp.arcsin(jnp.clip(chord / (2.0 * jnp.sqrt(2.0)), 0.0, 1.0))
+    computed from the chord ``|a − b|`` so it is accurate near 0.
+
+    Its derivative is finite everywhere: where the distance has no derivative (equal rotations,
+    and rotations π apart) it is 0, a subgradient, instead of the NaN of ``√0`` and of
+    ``arcsin``'s slope at 1."""
+    sq = jnp.sum((a - b) ** 2, axis=(-2, -1))  # chord² = 8 sin²(θ/2)
+    half = jnp.sqrt(jnp.where(sq > 0, sq, 1.0)) / (2.0 * jnp.sqrt(2.0))  # sin(θ/2) where sq > 0
+    inside = (sq > 0) & (half < 1.0)
+    angle = 2.0 * jnp.arcsin(jnp.where(inside, half, 0.0))
+    return jnp.where(inside, angle, jnp.where(sq > 0, jnp.pi, 0.0).astype(angle.dtype))
