@@ -331,7 +331,8 @@ def measured_skeleton(
     and rest frames are kept (default `default_skeleton(side)`).
 
     **Returns:** the `Skeleton`. **Raises:** `ValueError` for a wrong shape, NaN or inf, a
-    zero-length bone, a bad `shape` or `skeleton`.
+    zero-length bone, bones outside `HAND_SIZE_RANGE` times the base skeleton's (positions not
+    in metres), a bad `shape` or `skeleton`.
     """
     if shape not in ("bones", "scale"):
         raise ValueError(f"shape: expected 'bones' or 'scale', got {shape!r}")
@@ -343,7 +344,26 @@ def measured_skeleton(
         raise ValueError("points: contains NaN or inf")
     p = p.reshape(-1, N_KEYPOINTS, 3)
     _check_bones("points", p)
+    _check_size("points", skeleton, p)
     return _with_bone_factors(skeleton, _bone_factors(skeleton, p, shape))
+
+
+HAND_SIZE_RANGE = (0.25, 4.0)
+"""The overall size, relative to the base skeleton's, that joint positions may measure: a child's
+hand or a giant's; outside it the positions are in other units (millimetres read as metres
+measure about 1000) or of something else."""
+
+
+def _check_size(name: str, skeleton: Skeleton, points: np.ndarray) -> None:
+    """Refuse (n, 25, 3) joint positions whose bones measure outside `HAND_SIZE_RANGE` times the
+    skeleton's (one least-squares factor)."""
+    size = float(_bone_factors(skeleton, points, "scale")[0])
+    lo, hi = HAND_SIZE_RANGE
+    if not lo <= size <= hi:
+        raise ValueError(
+            f"{name}: the bones measure {size:.3g} times the base skeleton's (expected {lo} to {hi}): positions are "
+            "expected in metres (millimetres read as metres measure about 1000)"
+        )
 
 
 def _check_bones(name: str, points: np.ndarray) -> None:
@@ -401,7 +421,8 @@ def from_webxr_joints(
 
     **Raises:** `ValueError` for a wrong shape (OpenXR's 26 joints included), NaN or inf, poses
     that are not rigid transforms (or stored transposed), a frame whose joints coincide (a bone
-    of no length), a wrong `side`, a bad option.
+    of no length), a hand whose bones measure outside `HAND_SIZE_RANGE` times the base
+    skeleton's (positions not in metres), a wrong `side`, a bad option.
     """
     if side not in ("right", "left"):
         raise ValueError(f"side: expected 'right' or 'left', got {side!r}")
@@ -439,6 +460,7 @@ def from_webxr_joints(
             f"frame {f} of the flattened batch, bones ending at {', '.join(ends)}); a runtime's placeholder for a hand "
             "it lost? drop those frames"
         )
+    _check_size("matrices", skeleton, pos_np)
     factors = _bone_factors(skeleton, pos_np, shape)
     fitted = _with_bone_factors(skeleton, factors) if shape != "known" else skeleton
 

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 import jaxhand as jh
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.skeleton import KEYPOINT_NAMES, WEBXR_JOINT_NAMES
+from jaxhand.webxr import measured_skeleton
 
 N = 8  # every refined fit below has 8 frames: the solver compiles once
 
@@ -269,3 +270,23 @@ def test_measured_skeleton_from_positions_alone():
         jh.webxr.measured_skeleton(points, side="both")
     with pytest.raises(ValueError, match="skeleton: a left hand"):
         jh.webxr.measured_skeleton(points, "right", skeleton=jh.default_skeleton("left"))
+
+
+@pytest.mark.parametrize("shape", ["bones", "scale", "known"])
+def test_positions_in_other_units_are_named(shape):
+    """Poses in millimetres gave bone factors of 1000 with converged=True (and `measured_skeleton` a
+    hand a metre and a half long); a hand 0.8 or 1.25 times the default's is measured as such."""
+    poses = np.asarray(jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros((2, 25))))
+    mm = poses.copy()
+    mm[..., :3, 3] *= 1000.0
+    with pytest.raises(ValueError, match=r"matrices: the bones measure 1e\+03 times the base skeleton's .*metres"):
+        jh.from_webxr_joints(mm, shape=shape, refine=False)
+    for size in (0.8, 1.25):
+        sized = poses.copy()
+        sized[..., :3, 3] *= size
+        fit = jh.from_webxr_joints(sized, shape=shape, refine=False)
+        if shape != "known":
+            np.testing.assert_allclose(np.median(np.asarray(fit.bone_factors)), size, rtol=1e-6)
+    if shape != "known":
+        with pytest.raises(ValueError, match=r"points: the bones measure 1e\+03 times"):
+            measured_skeleton(mm[..., :3, 3], shape=shape)
