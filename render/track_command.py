@@ -18,6 +18,10 @@ a hand filled from their neighbours and flagged. Writes to DIR:
   the tracked angles (`jaxhand.fitting.fit_track_dynamics`: each frame's most flexed finger is
   taken as the one driven, its angles held, the rest predicted by `complete_posture`).
 
+DIR then holds this run's outputs only: an ``overlay.mp4`` or ``dynamics.json`` that an earlier
+run left and this one does not write (``--no-video``, no ``--fit-dynamics``, a dynamics fit
+that fails) is removed, and the command says so.
+
 With ``--segment`` MediaPipe's selfie segmentation cuts a mask of the hand in every frame
 (`jaxhand.fitting.segment_hands`), and each frame is fitted again with its landmarks and its mask,
 the forearm cut at the wrist (seconds a frame; ``--edge-offset`` moves every mask's edge).
@@ -167,6 +171,14 @@ def _plot(path: Path, track, fps: float) -> None:
     plt.close(fig)
 
 
+def _remove_stale(out: Path, names: list[str]) -> None:
+    """Remove the outputs `names` that an earlier run left in `out`, and say so."""
+    for name in names:
+        if (out / name).is_file():
+            (out / name).unlink()
+            print(f"  removed {name} of an earlier run (not written by this one)")
+
+
 def run_track(args) -> int:
     """Run ``jaxhand track`` with the parsed arguments; returns the exit code. Arguments and the
     video are checked before anything slow is loaded."""
@@ -230,6 +242,10 @@ def run_track(args) -> int:
 
     paths = {}
     out.mkdir(parents=True, exist_ok=True)  # once there is something to write (checked at the start)
+    # The folder holds this run's outputs only: an earlier run's overlay or dynamics that this run
+    # does not write would be read as this video's.
+    stale = ([] if not args.no_video else ["overlay.mp4"]) + ([] if args.fit_dynamics else ["dynamics.json"])
+    _remove_stale(out, stale)
     with atomic_path(out / "angles.csv", ".csv") as tmp:
         _write_csv(tmp, track, fps)
     paths["csv"] = out / "angles.csv"
@@ -257,6 +273,7 @@ def run_track(args) -> int:
         try:
             fit = fitting.fit_track_dynamics(track, jh.default_hand().dynamics)
         except ValueError as err:  # the other outputs are written: say so
+            _remove_stale(out, ["dynamics.json"])
             raise ValueError(f"--fit-dynamics: {err}; no dynamics.json (the rest is in {str(out)!r}: "
                              f"{', '.join(p.name for p in paths.values())})") from None
         with atomic_path(out / "dynamics.json", ".json") as tmp:

@@ -152,15 +152,22 @@ def test_track_writes_every_output(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(fitting, "track_landmarks", _rest_pose_track)
     video = _flexing_index_video(tmp_path)
     out = tmp_path / "out"
+    out.mkdir()
+    (out / "dynamics.json").write_text("{}")  # an earlier run's, of another video
     assert main(["track", str(video), "--out", str(out), "--fov", "50"]) == 0
     printed = capsys.readouterr().out
     assert "MediaPipe found a hand in" in printed and "right hand" in printed
+    assert "removed dynamics.json of an earlier run" in printed and not (out / "dynamics.json").exists()
     npz = _check_outputs(out, 6)
     assert npz["found"].sum() >= 4
     # --fit-dynamics on angles that cannot support it (no finger flexed): a clear message, exit status 2
+    (out / "dynamics.json").write_text("{}")
     assert main(["track", str(video), "--out", str(out), "--fit-dynamics", "--no-video"]) == 2
-    err = capsys.readouterr().err  # which outputs were written all the same (nothing said so)
-    assert "--fit-dynamics: no usable frames" in err and "angles.csv, angles.npz, angles.png)" in err, err
+    captured = capsys.readouterr()  # which outputs were written all the same (nothing said so)
+    assert "--fit-dynamics: no usable frames" in captured.err and "angles.csv, angles.npz, angles.png)" in captured.err, captured.err
+    # the earlier run's overlay and dynamics are not left to be read as this run's
+    assert "removed overlay.mp4 of an earlier run" in captured.out and "removed dynamics.json" in captured.out
+    assert not (out / "overlay.mp4").exists() and not (out / "dynamics.json").exists()
 
 
 @pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called")  # ffmpeg's subprocess (fork + exec at once)
