@@ -135,8 +135,9 @@ def _parser() -> argparse.ArgumentParser:
     track = sub.add_parser("track", help="joint angles of a hand in a video: MediaPipe landmarks, then one fit (needs the 'detect' extra)")
     track.add_argument("video", help="a video file ffmpeg can read (MP4, MOV, AVI, ...)")
     track.add_argument("--out", default="jaxhand-track", help="output folder (default ./jaxhand-track; created if missing)")
-    track.add_argument("--fov", type=float, default=45.0, help="the camera's vertical field of view [deg] (default 45)")
-    track.add_argument("--focal", type=float, default=None, help="the camera's focal length [px] (instead of --fov)")
+    lens = track.add_mutually_exclusive_group()
+    lens.add_argument("--fov", type=float, default=45.0, help="the camera's vertical field of view [deg] (default 45)")
+    lens.add_argument("--focal", type=float, default=None, help="the camera's focal length [px] (instead of --fov)")
     track.add_argument("--side", choices=("auto", "right", "left"), default="auto", help="the hand (default: MediaPipe's vote)")
     track.add_argument("--mirrored", action="store_true", help="the video is mirrored (a selfie camera)")
     track.add_argument("--motion", type=float, default=5.0, metavar="DEG",

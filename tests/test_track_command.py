@@ -59,6 +59,13 @@ def test_errors_are_one_short_line_and_the_output_folder_is_checked_first(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.mp4", "file"]
 
 
+def test_fov_and_focal_together_are_refused(capsys):
+    """--fov was ignored silently beside --focal."""
+    with pytest.raises(SystemExit) as stop:
+        main(["track", "video.mp4", "--fov", "40", "--focal", "500"])
+    assert stop.value.code == 2 and "argument --focal: not allowed with argument --fov" in capsys.readouterr().err
+
+
 def test_a_video_without_a_hand(tmp_path, capsys):
     pytest.importorskip("mediapipe")
     from jaxhand.render.animation import write_mp4
