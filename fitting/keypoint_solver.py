@@ -582,7 +582,7 @@ def _prepare(hand: Hand, data: KeypointData) -> _Prepared:
             pixels=jnp.transpose(data.pixels[:, :, lay.order], (1, 2, 3, 0)),
             conf2=jnp.transpose(data.conf2[:, :, lay.order], (1, 2, 0)),
             noise2=jnp.transpose(data.noise2[:, :, lay.order], (1, 2, 0)),
-            off2=(o1[lay.order], o2[lay.order], data.conv2.blend[lay.order]),
+            off2=(o1[lay.order], o2[lay.order], jnp.asarray(data.conv2.blend, o1.dtype)[lay.order]),
             lay2=lay,
         )
     if data.points is not None:
@@ -592,7 +592,7 @@ def _prepare(hand: Hand, data: KeypointData) -> _Prepared:
             points=jnp.transpose(data.points[:, lay.order], (1, 2, 0)),
             conf3=data.conf3[:, lay.order].T,
             noise3=data.noise3[:, lay.order].T,
-            off3=(o1[lay.order], o2[lay.order], data.conv3.blend[lay.order]),
+            off3=(o1[lay.order], o2[lay.order], jnp.asarray(data.conv3.blend, o1.dtype)[lay.order]),
             lay3=lay,
         )
     return _Prepared(**out)

@@ -149,6 +149,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -411,6 +412,13 @@ def fit_pose(
         noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps, calibrate=calibrate, prior_dof=prior_dof,
     )
     dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
+    if plan.needs_stages and dtype != jax.dtypes.canonicalize_dtype(np.float64):
+        # optimistix's Levenberg-Marquardt damps in JAX's widest float, which its linear solve
+        # then refuses beside float32 variables
+        raise ValueError(
+            f"hand: a {np.dtype(dtype).name} hand with jax_enable_x64 on cannot run the silhouette stages; use a float64 hand "
+            "(default_hand(dtype=jnp.float64)) or leave x64 off (keypoint fits run in float32 either way)"
+        )
     start = initial_start(hand, obs, plan, init, dtype)
     out = _Outcome(plan.batch)
     kp = data = None

@@ -74,6 +74,22 @@ def test_root_and_size_from_one_view_of_exact_landmarks(hand, cam, truth):
         fitting.fit_pose(hand, obs, root="estimate", prior_dof=0.0)
 
 
+def test_a_float32_hand_fits_with_x64_on(hand, cam, truth):
+    """With jax_enable_x64 on (as here), a float32 hand's keypoint fit failed in its solver loop
+    (the convention's float64 blends promoted the carry), and its silhouette stages inside
+    optimistix's linear solve; the first now runs in float32, the second is refused by name."""
+    theta, root = truth
+    h32 = jh.default_hand(dtype=jnp.float32)
+    px = _pixels(hand, cam, theta, root)
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21"))
+    fit = fitting.fit_pose(h32, obs, root="estimate", shape="scale")
+    assert fit.theta.dtype == jnp.float32 and bool(np.all(fit.converged))
+    assert _rot_deg(fit.root, root).max() < 2.0 and np.degrees(np.abs(np.asarray(fit.theta) - theta)).mean() < 2.5
+    masks = np.zeros((1, 384, 384))
+    with pytest.raises(ValueError, match="hand: a float32 hand with jax_enable_x64 on cannot run the silhouette stages"):
+        fitting.fit_pose(h32, fitting.Observations(silhouettes=fitting.SilhouetteObs(masks, cam), root=root[0]))
+
+
 @pytest.mark.slow
 def test_bones_recover_joint_positions_within_a_millimetre(hand, truth):
     """3-D keypoints of a skeleton with bones up to 15% off the default: shape='bones' (the
