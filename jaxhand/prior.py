@@ -266,7 +266,7 @@ def log_prior(
     dtype = jnp.result_type(theta.dtype, dyn.stiffness.dtype, float)
     mean = prior_mean(dyn).astype(dtype)
     cov = posture_covariance(dyn, temperature).astype(dtype)
-    theta = error_if(theta.astype(dtype), jnp.any(jnp.isinf(theta)), "theta contains inf")
+    theta = theta.astype(dtype)
 
     def one(x):
         obs = ~jnp.isnan(x)
@@ -281,7 +281,10 @@ def log_prior(
         return -0.5 * (z @ z + logdet + jnp.sum(o) * math.log(2.0 * math.pi))
 
     flat = theta.reshape(-1, N_DOF)
-    return jax.vmap(one)(flat).reshape(theta.shape[:-1])
+    out = jax.vmap(one)(flat).reshape(theta.shape[:-1])
+    # the check sits on the output: on theta, a deferred check (cacheable_jit: NaN instead of
+    # raising) read as every angle missing, and a posture with an inf gave 0
+    return error_if(out, jnp.any(jnp.isinf(theta)), "theta contains inf")
 
 
 

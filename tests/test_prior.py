@@ -158,6 +158,23 @@ def test_bad_input(dyn):
         fit_prior(np.random.default_rng(0).normal(size=(600, 25)), candidates="all")
 
 
+def test_log_prior_refuses_inf_instead_of_reading_it_as_missing(dyn):
+    """An inf angle gave a log-density of 0 for every posture of the batch (the deferred check
+    on theta made it NaN, which reads as every angle missing), eagerly; it raised only under
+    the user's jit."""
+    x = np.tile(np.asarray(prior.prior_mean(dyn)), (3, 1))
+    x[1, 4] = np.inf
+    x[2, 0] = np.nan  # a missing angle beside it is no excuse
+    for bad in (x, x[1], np.where(np.arange(25) == 7, -np.inf, x[0])):
+        with pytest.raises(Exception, match="theta contains inf"):
+            jax.block_until_ready(jh.log_prior(dyn, jnp.asarray(bad)))
+        with pytest.raises(Exception, match="theta contains inf"):
+            jax.block_until_ready(jax.jit(lambda t: jh.log_prior(dyn, t))(jnp.asarray(bad)))
+    with pytest.raises(Exception, match="theta contains inf"):
+        jax.block_until_ready(jax.vmap(lambda t: jh.log_prior(dyn, t))(jnp.asarray(x)))
+    assert np.all(np.isfinite(np.asarray(jh.log_prior(dyn, jnp.asarray(x[[0, 2]])))))
+
+
 def _relative(fit, truth):
     return (np.abs(np.asarray(fit.dynamics.stiffness) / np.asarray(truth.stiffness) - 1),
             np.abs(np.asarray(fit.dynamics.gains) / np.asarray(truth.gains) - 1))
