@@ -294,8 +294,8 @@ def fit_prior(
 
     x = _check_postures(postures)
     t = PRIOR_TEMPERATURE if temperature is None else float(temperature)
-    if not t > 0:
-        raise ValueError(f"temperature: expected a positive value, got {temperature}")
+    if not (t > 0 and np.isfinite(t)):
+        raise ValueError(f"temperature: expected a positive finite value, got {temperature}")
     if not sparsity >= 0:
         raise ValueError(f"sparsity: expected a non-negative value, got {sparsity}")
     if isinstance(candidates, str):
@@ -454,8 +454,8 @@ def calibrate_dynamics(
     if not figures:
         raise ValueError("figures: none has fitted=True")
     t = PRIOR_TEMPERATURE if temperature is None else float(temperature)
-    if not t > 0:
-        raise ValueError(f"temperature: expected a positive value, got {temperature}")
+    if not (t > 0 and np.isfinite(t)):
+        raise ValueError(f"temperature: expected a positive finite value, got {temperature}")
     k_idx = np.array([DOF_NAMES.index(d) for d in free_stiffness], int)
     pair_pos = {tuple(p): i for i, p in enumerate(template.pair_names)}
     tied_gains = TIED_GAIN_PAIRS if tied_gains is None else tied_gains

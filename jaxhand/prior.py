@@ -53,12 +53,13 @@ from .skeleton import DOF_NAMES, N_DOF
 
 def _temperature(temperature, dtype):
     t = PRIOR_TEMPERATURE if temperature is None else temperature
-    if isinstance(t, (int, float)) and not t > 0:
-        raise ValueError(f"temperature: expected a positive value, got {t}")
+    if isinstance(t, bool) or isinstance(t, (int, float)) and not (t > 0 and math.isfinite(t)):
+        raise ValueError(f"temperature: expected a positive finite value, got {t!r}")
     t = jnp.asarray(t, dtype)
     if jnp.ndim(t) != 0:
         raise ValueError(f"temperature: expected a scalar, got shape {jnp.shape(t)}")
-    return error_if(t, ~(t > 0), "temperature must be positive")
+    # an infinite T gave an infinite covariance (NaN off its diagonal) and a log-density of -inf
+    return error_if(t, ~((t > 0) & jnp.isfinite(t)), "temperature must be positive and finite")
 
 
 def _precheck(dyn: Dynamics) -> None:

@@ -128,7 +128,7 @@ def test_log_prior_gradients_match_finite_differences(dyn, samples):
 
 
 def test_bad_input(dyn):
-    with pytest.raises(ValueError, match="temperature: expected a positive value, got 0"):
+    with pytest.raises(ValueError, match="temperature: expected a positive finite value, got 0"):
         jh.posture_covariance(dyn, 0.0)
     with pytest.raises(Exception, match="temperature must be positive"):
         jax.jit(lambda t: jh.posture_covariance(dyn, t))(-1.0)
@@ -173,6 +173,32 @@ def test_log_prior_refuses_inf_instead_of_reading_it_as_missing(dyn):
     with pytest.raises(Exception, match="theta contains inf"):
         jax.block_until_ready(jax.vmap(lambda t: jh.log_prior(dyn, t))(jnp.asarray(x)))
     assert np.all(np.isfinite(np.asarray(jh.log_prior(dyn, jnp.asarray(x[[0, 2]])))))
+
+
+@pytest.mark.parametrize("temperature", [float("inf"), -float("inf"), True])
+def test_temperature_must_be_finite(dyn, temperature):
+    """T = inf was accepted: an infinite covariance with NaN off its diagonal, a log-density of
+    -inf, NaN conditional covariances, infinite samples."""
+    calls = (
+        lambda t: jh.posture_covariance(dyn, t),
+        lambda t: jh.log_prior(dyn, jnp.zeros(25), temperature=t),
+        lambda t: prior.conditional_posture(dyn, jnp.zeros(25, bool), jnp.zeros(25), temperature=t)[1],
+        lambda t: jh.sample_prior(jax.random.key(0), dyn, 3, temperature=t),
+    )
+    for call in calls:
+        with pytest.raises(ValueError, match="temperature: expected a positive finite value, got"):
+            call(temperature)
+        if temperature is not True:
+            with pytest.raises(Exception, match="temperature must be positive and finite"):
+                jax.block_until_ready(jax.jit(call)(jnp.asarray(temperature)))
+    if temperature is not True:
+        with pytest.raises(Exception, match="temperature must be positive and finite"):
+            jax.block_until_ready(jax.vmap(calls[0])(jnp.asarray([0.1, temperature])))
+        samples = np.random.default_rng(0).normal(size=(80, 25))
+        with pytest.raises(ValueError, match="temperature: expected a positive finite value, got"):
+            fit_prior(samples, temperature=temperature)  # it returned an energy of infinite springs
+        with pytest.raises(ValueError, match="temperature: expected a positive finite value, got"):
+            calibrate_dynamics(temperature=temperature)
 
 
 def _relative(fit, truth):
