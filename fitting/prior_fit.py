@@ -218,7 +218,8 @@ class PriorFit:
     - `converged`: whether every M-step's optimiser succeeded and EM settled (change of the
       log-likelihood below `em_tol`) within `em_steps`.
     - `em_steps`: EM iterations run (1 without missing angles).
-    - `n_postures`, `n_missing`: postures used and missing angles filled.
+    - `n_postures`, `n_missing`: postures used (those with some angle observed) and missing
+      angles filled.
     - `floored`: the DOF whose spring the postures do not need (their precision is all in their
       couplings: maximum likelihood runs the spring toward 0), held at `STIFFNESS_FLOOR` of the
       data's own precision of that DOF.
@@ -246,6 +247,9 @@ def _check_postures(postures) -> np.ndarray:
         raise ValueError(f"postures: expected shape (n, {N_DOF}), got {x.shape}")
     if np.isinf(x).any():
         raise ValueError("postures: contains inf (mark missing angles with NaN)")
+    # a posture with no angle observed carries no information (its marginal likelihood is 1):
+    # dropped, so that it does not count toward the postures the parameters need
+    x = x[~np.isnan(x).all(axis=1)]
     empty = np.isnan(x).all(axis=0)
     if empty.any():
         raise ValueError(f"postures: no posture observes {', '.join(DOF_NAMES[i] for i in np.flatnonzero(empty))}")
@@ -273,7 +277,8 @@ def fit_prior(
 
     **Arguments:**
 
-    - `postures`: (n, 25) observed angles [rad]; NaN where an angle was not observed.
+    - `postures`: (n, 25) observed angles [rad]; NaN where an angle was not observed (a
+      posture with none observed is left out).
     - `template`: the coupling graph (rows of A and offsets c) to fit; default
       `jaxhand.default_dynamics()`'s. Ignored when `candidates` is given.
     - `candidates`: ``"wide"`` for `candidate_pairs()`, or a sequence of ``(dof_a, dof_b)``

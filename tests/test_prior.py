@@ -253,6 +253,21 @@ def test_fit_prior_with_missing_angles_by_em(dyn, samples):
     assert np.median(np.concatenate([rk, rw])) < 0.15
 
 
+def test_fit_prior_counts_only_postures_that_observe_an_angle(dyn, samples):
+    """Postures with every angle NaN counted toward the 71 postures the parameters need: 30
+    observed postures among 100 were fitted and reported converged."""
+    x = samples[:100].copy()
+    x[30:] = np.nan
+    with pytest.raises(ValueError, match="30 postures cannot determine 71 parameters"):
+        fit_prior(x, dyn)
+    x = samples[:120].copy()
+    x[100:] = np.nan
+    x[:100:7, 3] = np.nan
+    fit, ref = fit_prior(x, dyn, em_steps=3), fit_prior(x[:100], dyn, em_steps=3)
+    assert fit.n_postures == 100 and fit.n_missing == ref.n_missing == 15
+    np.testing.assert_allclose(fit.log_likelihood, ref.log_likelihood, rtol=1e-10)
+
+
 def test_fit_prior_holds_a_spring_the_postures_do_not_need_at_the_floor(dyn, samples):
     """Maximum likelihood runs a spring the couplings make redundant toward K = 0 (on real
     tracked poses to exactly 0, which no Dynamics accepts): here I4x on its line with I3x."""
