@@ -259,6 +259,25 @@ def _check_postures(postures) -> np.ndarray:
     return x
 
 
+SINGULAR_TOL = 1e-10
+"""`fit_prior` refuses postures whose correlation matrix has an eigenvalue below this: their
+angles are linearly dependent (one computed from others, say) and no Gaussian fits them."""
+
+
+def _check_positive_definite(cov: np.ndarray) -> None:
+    """Raise unless the postures' covariance is positive definite (to `SINGULAR_TOL`, on the
+    scale of correlations), naming the angles of its null direction."""
+    sd = np.sqrt(np.diag(cov))
+    ev, vec = np.linalg.eigh(cov / np.outer(sd, sd))
+    if ev[0] < SINGULAR_TOL:
+        null = vec[:, 0]
+        dep = [DOF_NAMES[i] for i in np.flatnonzero(np.abs(null) > 0.1)]
+        raise ValueError(
+            f"postures: their covariance is not positive definite (smallest eigenvalue of their correlation matrix {ev[0]:.2g}): "
+            f"the angles {', '.join(dep)} are linearly dependent (one computed from the others?); no Gaussian fits them"
+        )
+
+
 def fit_prior(
     postures: Float[ArrayLike, "n 25"],
     template: Dynamics | None = None,
@@ -292,7 +311,8 @@ def fit_prior(
     - `rtol`, `atol`, `max_steps`: the BFGS tolerances and step limit of each M-step.
 
     **Returns:** a `PriorFit`. **Raises:** `ValueError` for postures of the wrong shape, with
-    inf, with an angle observed in no posture, or fewer postures than parameters (25 + 25 + m),
+    inf, with an angle observed in no posture, fewer postures than parameters (25 + 25 + m) or
+    linearly dependent angles (a covariance that is not positive definite),
     a bad temperature, sparsity or candidate, and a mean posture (θ₀) outside the joint limits.
     """
     from jaxhand.dynamics import default_dynamics
@@ -312,13 +332,18 @@ def fit_prior(
     missing = np.isnan(x)
     mean = np.nanmean(x, axis=0)
     filled = np.where(missing, mean, x)
-    # the data's precision diagonal: it scales the candidates' lines and the L1 weights
-    d = np.diag(np.linalg.inv(np.cov(filled.T, bias=True)))
     rows, names, offset = _graph(template, candidates)
     n, m = x.shape[0], rows.shape[0]
     n_params = 2 * N_DOF + m
     if n < n_params:
         raise ValueError(f"postures: {n} postures cannot determine {n_params} parameters (25 stiffnesses, 25 means, {m} gains); give at least {n_params}")  # noqa: E501
+    cov = np.cov(filled.T, bias=True)
+    _check_positive_definite(cov)
+    complete = x[~missing.any(axis=1)]
+    if missing.any() and len(complete) > N_DOF:  # filling with the mean hides a dependence
+        _check_positive_definite(np.cov(complete.T, bias=True))
+    # the data's precision diagonal: it scales the candidates' lines and the L1 weights
+    d = np.diag(np.linalg.inv(cov))
     var = np.maximum(np.var(filled, axis=0), 1e-8)
     free_slopes = candidates is not None
     if free_slopes:

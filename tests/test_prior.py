@@ -268,6 +268,22 @@ def test_fit_prior_counts_only_postures_that_observe_an_angle(dyn, samples):
     np.testing.assert_allclose(fit.log_likelihood, ref.log_likelihood, rtol=1e-10)
 
 
+@pytest.mark.parametrize("dependent", ["copy", "multiple", "sum"])
+def test_fit_prior_refuses_postures_whose_covariance_is_singular(dyn, samples, dependent):
+    """An angle copied from another raised NumPy's LinAlgError (no name); one a multiple of
+    another (rounding keeps the covariance invertible) gave springs of 1e9, a log-likelihood of
+    -5.6e11, and converged=True."""
+    x = samples.copy()
+    i3, i4, t1 = (DOF_NAMES.index(n) for n in ("I3x", "I4x", "T1x"))
+    x[:, i4] = {"copy": x[:, t1], "multiple": 0.7 * x[:, i3], "sum": x[:, i3] - 0.5 * x[:, t1]}[dependent]
+    want = {"copy": "T1x, I4x", "multiple": "I3x, I4x", "sum": "T1x, I3x, I4x"}[dependent]
+    with pytest.raises(ValueError, match=rf"postures: their covariance is not positive definite .*: the angles {want} are linearly"):
+        fit_prior(x, dyn)
+    x[::5, i4] = np.nan  # missing angles filled with the mean do not hide it (EM had converged)
+    with pytest.raises(ValueError, match=rf"postures: their covariance is not positive definite .*: the angles {want} are"):
+        fit_prior(x, dyn)
+
+
 def test_fit_prior_holds_a_spring_the_postures_do_not_need_at_the_floor(dyn, samples):
     """Maximum likelihood runs a spring the couplings make redundant toward K = 0 (on real
     tracked poses to exactly 0, which no Dynamics accepts): here I4x on its line with I3x."""
