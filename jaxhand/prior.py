@@ -43,7 +43,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
-from ._checks import check_trailing_shape, error_if
+from ._checks import check_trailing_shape, error_if, has_nan_or_inf
 from .compilation_cache import cacheable_jit
 from .dynamics import PRIOR_TEMPERATURE, Dynamics, PublishedFigure
 from .equilibrium import natural_posture
@@ -308,7 +308,8 @@ def conditional_posture(
     - `known_values`: (*batch, 25) the known angles [rad]; ignored (may be NaN) where the mask
       is False.
     - `temperature`: T [N·m] > 0 (default `PRIOR_TEMPERATURE`).
-    - `tau_hat`: optional (25,) direct inputs [N·m] acting at the same time.
+    - `tau_hat`: optional (*batch, 25) direct inputs [N·m] acting at the same time
+      (broadcast with the mask's batch).
 
     **Returns:** ``(mean, covariance)``: (*batch, 25) the conditional mean [rad], equal to
     `complete_posture` (the known angles as given), and (*batch, 25, 25) the conditional
@@ -329,11 +330,12 @@ def conditional_posture(
     t = _temperature(temperature, dtype)
     tau = jnp.zeros(N_DOF, dtype) if tau_hat is None else jnp.asarray(tau_hat, dtype)
     check_trailing_shape("tau_hat", tau, (N_DOF,))
+    batch = _broadcast_batch(known_mask, tau)
     b = dyn.rhs(tau).astype(dtype)
     values = jnp.where(known_mask, known_values, 0.0).astype(dtype)
     values = error_if(values, ~jnp.all(jnp.isfinite(values)), "known_values contains NaN or inf")
 
-    def one(mask, v):
+    def one(mask, v, b):
         free = (~mask).astype(dtype)
         fixed = jnp.where(mask, v, 0.0)
         h_masked = h * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
@@ -342,9 +344,19 @@ def conditional_posture(
         mean = inv @ (free * (b - h @ fixed) + fixed)
         return mean, t * inv * free[:, None] * free[None, :]
 
-    batch = known_mask.shape[:-1]
-    m, c = jax.vmap(one)(known_mask.reshape(-1, N_DOF), values.reshape(-1, N_DOF))
+    rows = [jnp.broadcast_to(a, batch + (N_DOF,)).reshape(-1, N_DOF) for a in (known_mask, values, b)]
+    m, c = jax.vmap(one)(*rows)
+    # tau_hat's check sits on the mean: with every angle known the mean does not depend on
+    # tau_hat, and a deferred check on it (cacheable_jit: NaN instead of raising) was lost
+    m = error_if(m, has_nan_or_inf(tau), "tau_hat contains NaN or inf")
     return m.reshape(batch + (N_DOF,)), c.reshape(batch + (N_DOF, N_DOF))
+
+
+def _broadcast_batch(known_mask, tau) -> tuple[int, ...]:
+    try:
+        return np.broadcast_shapes(known_mask.shape[:-1], tau.shape[:-1])
+    except ValueError:
+        raise ValueError(f"tau_hat: expected a batch that broadcasts with known_mask's {known_mask.shape}, got shape {tau.shape}") from None
 
 
 def implied_figure(

@@ -99,6 +99,26 @@ def test_conditional_posture_one_compilation_batches_and_float32(dyn):
     np.testing.assert_allclose(np.asarray(c32), np.asarray(cov), atol=1e-4)
 
 
+def test_conditional_posture_with_inputs_checks_and_batches_them(dyn):
+    """A NaN tau_hat gave a NaN mean silently (or, with every angle known, passed unseen), and a
+    batch of inputs failed in JAX's dot_general; now it batches as in complete_posture."""
+    rng = np.random.default_rng(4)
+    mask = jnp.asarray(rng.random(25) < 0.4)
+    values = jnp.asarray(rng.uniform(0.0, 0.5, 25))
+    tau = jnp.asarray(rng.normal(size=(2, 25)))
+    mean, cov = prior.conditional_posture(dyn, mask, values, tau_hat=tau, temperature=0.2)
+    assert mean.shape == (2, 25) and cov.shape == (2, 25, 25)
+    np.testing.assert_allclose(np.asarray(mean), np.asarray(jh.complete_posture(dyn, mask, values, tau)), atol=1e-12)
+    one, one_cov = prior.conditional_posture(dyn, mask, values, tau_hat=tau[1], temperature=0.2)
+    np.testing.assert_allclose(np.asarray(mean[1]), np.asarray(one), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(cov[1]), np.asarray(one_cov), atol=1e-12)
+    with pytest.raises(ValueError, match=r"tau_hat: expected a batch that broadcasts with known_mask's \(3, 25\), got shape \(2, 25\)"):
+        prior.conditional_posture(dyn, jnp.zeros((3, 25), bool), jnp.zeros((3, 25)), tau_hat=tau)
+    for known in (mask, jnp.ones(25, bool)):
+        with pytest.raises(Exception, match="tau_hat contains NaN or inf"):
+            jax.block_until_ready(prior.conditional_posture(dyn, known, values, tau_hat=tau[0].at[3].set(jnp.nan)))
+
+
 def test_log_prior_is_the_gaussian_and_its_marginal_for_missing_angles(dyn, samples):
     mu = np.asarray(prior.prior_mean(dyn))
     cov = np.asarray(jh.posture_covariance(dyn))
