@@ -218,6 +218,11 @@ def make_dynamics(stiffness, couplings, dtype=None, *, rest=None) -> Dynamics:
         for name, value in rest.items():
             rest_arr[dof_index(name)] = value
         rest = rest_arr
+    for k, c in enumerate(couplings):
+        if isinstance(c, str) or len(c) < 4:
+            raise ValueError(f"make_dynamics: coupling {k}: expected (dof_a, dof_b, slope, gain), got {c!r}")
+        if dof_index(c[0]) == dof_index(c[1]):
+            raise ValueError(f"make_dynamics: coupling {k} pairs {c[0]} with itself; a coupling needs two different DOF")
     rows = np.stack([coupling_row(a, b, s) for a, b, s, *_ in couplings]) if couplings else np.zeros((0, N_DOF))
     gains = np.array([c[3] for c in couplings], float)
     dtype = dtype or jnp.result_type(float)

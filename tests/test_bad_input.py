@@ -252,6 +252,17 @@ def test_make_dynamics_names_missing_and_unknown_dofs():
         make_dynamics({**_HANDSET_STIFFNESS, "wrist": 1.0}, _HANDSET_COUPLINGS)
 
 
+def test_make_dynamics_refuses_a_joint_coupled_with_itself_and_malformed_couplings():
+    """("M2x", "M2x", 1, 1) silently became a second spring on M2x (its row's two entries wrote
+    the same place); a coupling without its gain raised a bare IndexError."""
+    k = {n: 1.0 for n in jh.DOF_NAMES}
+    with pytest.raises(ValueError, match=r"^make_dynamics: coupling 1 pairs M2x with itself"):
+        make_dynamics(k, [("I2x", "M2x", 1.0, 1.0), ("M2x", "M2x", 1.0, 1.0)])
+    for bad in (("M2x", "M3x", 1.0), "M2x"):
+        with pytest.raises(ValueError, match=r"^make_dynamics: coupling 0: expected \(dof_a, dof_b, slope, gain\)"):
+            make_dynamics(k, [bad])
+
+
 @pytest.mark.parametrize("bad", [None, "default", 3.0])
 def test_dynamics_must_be_a_dynamics(bad):
     """natural_posture(None, ...) once raised AttributeError."""
