@@ -431,6 +431,10 @@ def with_mean(dyn: Dynamics, mean) -> Dynamics:
     """`dyn` with every coupling line moved through `mean` (25,) [rad] (offsets ``c = A·mean``)
     and the springs resting there (``θ₀ = mean``): then the natural posture under no input is
     `mean`, whatever K and W, and K, W (the covariance of the posture prior) are unchanged."""
+    if not isinstance(dyn, Dynamics):
+        raise ValueError(f"dyn: expected a jaxhand Dynamics, got {type(dyn).__name__}")
+    if jnp.shape(mean) != (N_DOF,):
+        raise ValueError(f"mean: expected shape ({N_DOF},), got {jnp.shape(mean)}")
     dtype = dyn.stiffness.dtype
     if array_module(mean, dyn.coupling) is np:  # on the host: an eager product compiles a program
         m = np.asarray(mean, np.float64)

@@ -2,6 +2,8 @@
 NaN never passes construction, kinematics or skinning silently; bounds, scales and options that
 cannot mean anything are refused with a message naming them."""
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -261,6 +263,22 @@ def test_make_dynamics_refuses_a_joint_coupled_with_itself_and_malformed_couplin
     for bad in (("M2x", "M3x", 1.0), "M2x"):
         with pytest.raises(ValueError, match=r"^make_dynamics: coupling 0: expected \(dof_a, dof_b, slope, gain\)"):
             make_dynamics(k, [bad])
+
+
+def test_with_mean_names_a_mean_of_the_wrong_shape_and_a_dyn_that_is_not_one():
+    """A (24,) or (2, 25) mean failed in NumPy's matmul (JAX's dot_general under jit), a dyn
+    that is not a Dynamics with an AttributeError."""
+    from jaxhand.dynamics import with_mean
+
+    dyn = jh.default_dynamics()
+    for mean in (np.zeros(24), np.zeros((2, 25)), 0.1):
+        with pytest.raises(ValueError, match=rf"^mean: expected shape \(25,\), got {re.escape(str(np.shape(mean)))}"):
+            with_mean(dyn, mean)
+    with pytest.raises(ValueError, match=r"^mean: expected shape \(25,\), got \(24,\)"):
+        jax.jit(lambda m: with_mean(dyn, m).rest)(jnp.zeros(24))
+    with pytest.raises(ValueError, match=r"^dyn: expected a jaxhand Dynamics, got str"):
+        with_mean("dyn", np.zeros(25))
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda m: with_mean(dyn, m).rest)(jnp.full(25, 0.1))), 0.1)
 
 
 @pytest.mark.parametrize("bad", [None, "default", 3.0])
