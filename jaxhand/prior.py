@@ -70,7 +70,8 @@ def _precheck(dyn: Dynamics) -> None:
     if isinstance(dyn.rest, jax.core.Tracer):
         return
     with jax.ensure_compile_time_eval():
-        limits = default_limits()
+        # in θ₀'s precision, as `_checked` compares: float32 limits round outward of float64's
+        limits = default_limits(jnp.result_type(dyn.rest, float))
         rest, lower, upper = (np.asarray(x) for x in (dyn.rest, limits.lower, limits.upper))
     bad = [DOF_NAMES[i] for i in np.flatnonzero((rest < lower) | (rest > upper))]
     if bad:

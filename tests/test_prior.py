@@ -221,6 +221,20 @@ def test_temperature_must_be_finite(dyn, temperature):
             calibrate_dynamics(temperature=temperature)
 
 
+def test_rest_on_the_limits_in_float32_is_within_them():
+    """A float32 θ₀ on its joint limits (float32 limits, which round outward of float64's) was
+    refused as outside them when called eagerly and accepted under jit."""
+    d32 = jh.default_dynamics(jnp.float32)
+    limits = jh.default_limits(jnp.float32)
+    for bound in (limits.lower, limits.upper):
+        on = eqx.tree_at(lambda d: d.rest, d32, bound)
+        eager = np.asarray(jh.posture_covariance(on))
+        np.testing.assert_array_equal(eager, np.asarray(jax.jit(jh.posture_covariance)(on)))
+    beyond = eqx.tree_at(lambda d: d.rest, d32, limits.upper.at[3].add(1e-3))
+    with pytest.raises(ValueError, match="rest posture lies outside the joint limits .* at T2z$"):
+        jh.posture_covariance(beyond)
+
+
 def _relative(fit, truth):
     return (np.abs(np.asarray(fit.dynamics.stiffness) / np.asarray(truth.stiffness) - 1),
             np.abs(np.asarray(fit.dynamics.gains) / np.asarray(truth.gains) - 1))
