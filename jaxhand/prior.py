@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 
 import equinox as eqx
 import jax
@@ -200,7 +201,6 @@ def _sample_within(key, mean, cov, n, lower, upper):
                     f"{n * MAX_REJECTION_ROUNDS} draws fell inside); widen them or raise the temperature")
 
 
-@_public(1)
 def sample_prior(
     key: PRNGKeyArray,
     dyn: Dynamics,
@@ -228,12 +228,19 @@ def sample_prior(
 
     **Returns:** (n, 25) angles [rad].
     """
-    if not isinstance(n, int) or n < 1:
+    # before tracing: a NumPy integer n would be traced (an array), and n must be static
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
         raise ValueError(f"n: expected a positive number of postures, got {n!r}")
+    if tau_hat is not None and jnp.shape(tau_hat) != (N_DOF,):
+        raise ValueError(f"tau_hat: expected shape ({N_DOF},), got {jnp.shape(tau_hat)}")
+    return _sample_prior(key, dyn, int(n), temperature=temperature, tau_hat=tau_hat, limits=limits)
+
+
+@_public(1)
+def _sample_prior(key, dyn, n, *, temperature, tau_hat, limits):
     dyn = _checked(dyn)
     dtype = dyn.stiffness.dtype
     tau = jnp.zeros(N_DOF, dtype) if tau_hat is None else jnp.asarray(tau_hat, dtype)
-    check_trailing_shape("tau_hat", tau, (N_DOF,))
     mean = natural_posture(dyn, tau)
     if limits is None:
         return _sample(key, mean, posture_covariance(dyn, temperature), n)

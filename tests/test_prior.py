@@ -235,6 +235,20 @@ def test_rest_on_the_limits_in_float32_is_within_them():
         jh.posture_covariance(beyond)
 
 
+def test_sample_prior_takes_a_numpy_integer_and_names_inputs_of_the_wrong_shape(dyn):
+    """n = np.int64(3) was traced and refused as 'got JitTracer(int64[])'; a (2, 25) tau_hat
+    broadcast into two means when n = 2 and failed in JAX's broadcasting otherwise."""
+    a = jh.sample_prior(jax.random.key(0), dyn, np.int64(3))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(jh.sample_prior(jax.random.key(0), dyn, 3)))
+    for bad in (True, 2.0, np.int64(0)):
+        with pytest.raises(ValueError, match=r"^n: expected a positive number of postures, got"):
+            jh.sample_prior(jax.random.key(0), dyn, bad)
+    for n in (2, 3):
+        with pytest.raises(ValueError, match=r"^tau_hat: expected shape \(25,\), got \(2, 25\)"):
+            jh.sample_prior(jax.random.key(0), dyn, n, tau_hat=jnp.zeros((2, 25)))
+    assert jax.jit(lambda k: jh.sample_prior(k, dyn, 2, tau_hat=jnp.ones(25)))(jax.random.key(1)).shape == (2, 25)
+
+
 def _relative(fit, truth):
     return (np.abs(np.asarray(fit.dynamics.stiffness) / np.asarray(truth.stiffness) - 1),
             np.abs(np.asarray(fit.dynamics.gains) / np.asarray(truth.gains) - 1))
