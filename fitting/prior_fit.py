@@ -53,6 +53,7 @@ This is how `default_dynamics()` was made.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -111,9 +112,13 @@ def _graph(template: Dynamics | None, pairs, scale=None) -> tuple[np.ndarray, tu
     default) or the template."""
     if pairs is not None:
         pairs = tuple(tuple(p) for p in pairs)
+        seen = set()
         for p in pairs:
             if len(p) != 2 or p[0] not in DOF_NAMES or p[1] not in DOF_NAMES or p[0] == p[1]:
                 raise ValueError(f"candidates: expected pairs of two different DOF names, got {p!r}")
+            if frozenset(p) in seen:
+                raise ValueError(f"candidates: the pair {p!r} is given twice (in either order)")
+            seen.add(frozenset(p))
         s = np.ones(N_DOF) if scale is None else scale
         rows = np.stack([coupling_row(a, b, s[DOF_NAMES.index(b)] / s[DOF_NAMES.index(a)]) for a, b in pairs]) if pairs else np.zeros((0, N_DOF))
         return rows, pairs, np.zeros(len(pairs))
@@ -321,8 +326,12 @@ def fit_prior(
     t = PRIOR_TEMPERATURE if temperature is None else float(temperature)
     if not (t > 0 and np.isfinite(t)):
         raise ValueError(f"temperature: expected a positive finite value, got {temperature}")
-    if not sparsity >= 0:
-        raise ValueError(f"sparsity: expected a non-negative value, got {sparsity}")
+    if not (sparsity >= 0 and np.isfinite(sparsity)):
+        raise ValueError(f"sparsity: expected a finite non-negative value, got {sparsity}")
+    if not np.isfinite(keep):
+        raise ValueError(f"keep: expected a finite partial correlation, got {keep}")
+    if isinstance(em_steps, bool) or not isinstance(em_steps, numbers.Integral) or em_steps < 1:
+        raise ValueError(f"em_steps: expected a positive integer, got {em_steps!r}")
     if isinstance(candidates, str):
         if candidates != "wide":
             raise ValueError(f"candidates: expected 'wide' or a sequence of DOF pairs, got {candidates!r}")

@@ -176,6 +176,15 @@ def test_bad_input(dyn):
         fit_prior(np.where(np.arange(25) == 5, 0.0, np.random.default_rng(0).normal(size=(600, 25))))
     with pytest.raises(ValueError, match="candidates: expected 'wide'"):
         fit_prior(np.random.default_rng(0).normal(size=(600, 25)), candidates="all")
+    # accepted before: no M-step at all (converged=False), an infinite penalty, every candidate
+    # dropped by keep=NaN, a pair twice (its gain split anyhow between two lines)
+    x = np.random.default_rng(0).normal(size=(600, 25))
+    for option, match in (({"em_steps": 0}, "em_steps: expected a positive integer, got 0"),
+                          ({"sparsity": np.inf}, "sparsity: expected a finite non-negative value, got inf"),
+                          ({"keep": np.nan}, "keep: expected a finite partial correlation, got nan"),
+                          ({"candidates": [("I3x", "I4x"), ("I4x", "I3x")]}, r"candidates: the pair \('I4x', 'I3x'\) is given twice")):
+        with pytest.raises(ValueError, match=match):
+            fit_prior(x, **option)
 
 
 def test_log_prior_refuses_inf_instead_of_reading_it_as_missing(dyn):
