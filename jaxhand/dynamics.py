@@ -85,7 +85,14 @@ class Dynamics(eqx.Module):
         return int(jnp.shape(self.coupling)[0])
 
     def checked(self) -> Dynamics:
-        """Self, with value checks that raise under jit too: stiffness > 0, gains >= 0, finite."""
+        """Self, with value checks that raise under jit too: stiffness > 0, gains >= 0, finite.
+        Shapes are checked again (`jax.tree.map` builds a Dynamics without its checks)."""
+        if jnp.ndim(self.stiffness) > 1:
+            raise ValueError(
+                f"Dynamics.stiffness: expected shape ({N_DOF},), got {jnp.shape(self.stiffness)}: several hands' Dynamics "
+                "stacked (as fit_dynamics_batch returns); jax.vmap over them"
+            )
+        self.__check_init__()
         return eqx.tree_at(
             lambda d: (d.stiffness, d.coupling, d.gains, d.offset, d.rest),
             self,

@@ -68,8 +68,8 @@ def _precheck(dyn: Dynamics) -> None:
     error then names the DOF)."""
     if not isinstance(dyn, Dynamics):
         raise ValueError(f"dyn: expected a jaxhand Dynamics, got {type(dyn).__name__}")
-    if isinstance(dyn.rest, jax.core.Tracer):
-        return
+    if isinstance(dyn.rest, jax.core.Tracer) or jnp.shape(dyn.rest) != (N_DOF,):
+        return  # (a stack of hands' Dynamics is named by `Dynamics.checked`, inside)
     with jax.ensure_compile_time_eval():
         # in θ₀'s precision, as `_checked` compares: float32 limits round outward of float64's
         limits = default_limits(jnp.result_type(dyn.rest, float))

@@ -281,6 +281,22 @@ def test_with_mean_names_a_mean_of_the_wrong_shape_and_a_dyn_that_is_not_one():
     np.testing.assert_allclose(np.asarray(jax.jit(lambda m: with_mean(dyn, m).rest)(jnp.full(25, 0.1))), 0.1)
 
 
+def test_a_stack_of_dynamics_is_named_not_broadcast():
+    """fit_dynamics_batch returns the subjects' Dynamics stacked, (s, 25) stiffnesses; passed to
+    natural_posture it failed in JAX's broadcasting ('mul got incompatible shapes'), and the
+    prior's check of θ₀ indexed the DOF names past their end."""
+    dyn = jh.default_dynamics()
+    stacked = jax.tree.map(lambda a: jnp.stack([a, a]), dyn)
+    far = eqx.tree_at(lambda d: d.rest, stacked, stacked.rest.at[1, 3].set(3.0))
+    calls = (lambda d: natural_posture(d, jnp.zeros(25)), lambda d: complete_posture(d, jnp.zeros(25, bool), jnp.zeros(25)),
+             jh.posture_covariance, lambda d: jh.log_prior(d, jnp.zeros(25)))
+    for call in calls:
+        for d in (stacked, far):
+            with pytest.raises(ValueError, match=r"^Dynamics.stiffness: expected shape \(25,\), got \(2, 25\): several hands' Dynamics"):
+                call(d)
+        assert jax.vmap(call)(stacked).shape[0] == 2
+
+
 @pytest.mark.parametrize("bad", [None, "default", 3.0])
 def test_dynamics_must_be_a_dynamics(bad):
     """natural_posture(None, ...) once raised AttributeError."""
