@@ -398,7 +398,10 @@ def complete_posture(
         tau_hat = jnp.asarray(tau_hat)
         check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
         tau_hat = tau_hat.astype(dtype)  # checked on the output (below)
-        batch = jnp.broadcast_shapes(batch, tau_hat.shape[:-1])
+        try:
+            batch = np.broadcast_shapes(batch, tau_hat.shape[:-1])
+        except ValueError:
+            raise ValueError(f"tau_hat: expected a batch that broadcasts with known_mask's {known_mask.shape}, got shape {tau_hat.shape}") from None
     h = dyn.hessian().astype(dtype)
     b = dyn.rhs(tau_hat)
     lower, upper = _prepare_limits(limits, dtype)

@@ -281,6 +281,14 @@ def test_with_mean_names_a_mean_of_the_wrong_shape_and_a_dyn_that_is_not_one():
     np.testing.assert_allclose(np.asarray(jax.jit(lambda m: with_mean(dyn, m).rest)(jnp.full(25, 0.1))), 0.1)
 
 
+def test_complete_posture_names_inputs_whose_batch_does_not_fit_the_mask():
+    """It raised JAX's 'Incompatible shapes for broadcasting: shapes=[(2,), (3,)]', naming nothing."""
+    dyn = jh.default_dynamics()
+    with pytest.raises(ValueError, match=r"^tau_hat: expected a batch that broadcasts with known_mask's \(2, 25\), got shape \(3, 25\)"):
+        complete_posture(dyn, jnp.zeros((2, 25), bool), jnp.zeros((2, 25)), jnp.zeros((3, 25)))
+    assert complete_posture(dyn, jnp.zeros((2, 1, 25), bool), jnp.zeros((2, 1, 25)), jnp.zeros((3, 25))).shape == (2, 3, 25)
+
+
 def test_a_stack_of_dynamics_is_named_not_broadcast():
     """fit_dynamics_batch returns the subjects' Dynamics stacked, (s, 25) stiffnesses; passed to
     natural_posture it failed in JAX's broadcasting ('mul got incompatible shapes'), and the
