@@ -485,20 +485,33 @@ def calibrate_dynamics(
     - `start`: optional `Dynamics` on the template's graph to start from (default the template).
     - `rtol`, `max_steps`: Levenberg-Marquardt tolerance and step limit.
 
-    **Returns:** a `Calibration`. **Raises:** `ValueError` for an unknown DOF or pair, or no
-    fitted figure.
+    **Returns:** a `Calibration`. **Raises:** `ValueError` for an unknown DOF or pair, one given
+    twice, a template or start that is not a `Dynamics`, a bad temperature or regularisation,
+    or no fitted figure.
     """
     template = calibration_template() if template is None else template
+    for name, dyn in (("template", template), ("start", start)):
+        if dyn is not None and not isinstance(dyn, Dynamics):
+            raise ValueError(f"{name}: expected a jaxhand Dynamics, got {type(dyn).__name__}")
     figures = tuple(f for f in (PUBLISHED_FIGURES if figures is None else figures) if f.fitted)
     if not figures:
         raise ValueError("figures: none has fitted=True")
     t = PRIOR_TEMPERATURE if temperature is None else float(temperature)
     if not (t > 0 and np.isfinite(t)):
         raise ValueError(f"temperature: expected a positive finite value, got {temperature}")
+    if not (regularisation >= 0 and np.isfinite(regularisation)):
+        raise ValueError(f"regularisation: expected a finite non-negative weight, got {regularisation}")
+    free_stiffness = tuple(free_stiffness)
+    unknown = [d for d in free_stiffness if d not in DOF_NAMES]
+    twice = sorted({d for d in free_stiffness if free_stiffness.count(d) > 1})
+    if unknown or twice:
+        raise ValueError(f"free_stiffness: expected distinct DOF names; unknown {unknown}, given twice {twice}")
     k_idx = np.array([DOF_NAMES.index(d) for d in free_stiffness], int)
     pair_pos = {tuple(p): i for i, p in enumerate(template.pair_names)}
     tied_gains = TIED_GAIN_PAIRS if tied_gains is None else tied_gains
     free_gains = [tuple(p) for p in free_gains]
+    if len(set(free_gains)) < len(free_gains):
+        raise ValueError(f"free_gains: pairs given twice: {sorted({p for p in free_gains if free_gains.count(p) > 1})}")
     unknown = [p for p in [*free_gains, *tied_gains] if tuple(p) not in pair_pos]
     unknown += [p for p in tied_gains.values() if tuple(p) not in free_gains]
     if unknown:

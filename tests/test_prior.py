@@ -375,6 +375,22 @@ def test_default_dynamics_has_the_published_figures(dyn):
     assert np.mean(np.abs(old - np.array([f.value for f in fitted])) / np.array([f.tolerance for f in fitted]) < 1.0) < 0.5
 
 
+@pytest.mark.parametrize("option, match", [
+    ({"free_stiffness": ("I9x",)}, r"free_stiffness: expected distinct DOF names; unknown \['I9x'\], given twice \[\]"),
+    ({"free_stiffness": ("I2x", "M2x", "I2x")}, r"free_stiffness: expected distinct DOF names; unknown \[\], given twice \['I2x'\]"),
+    ({"free_gains": (("I3x", "I4x"), ("I3x", "I4x"))}, r"free_gains: pairs given twice: \[\('I3x', 'I4x'\)\]"),
+    ({"template": "default"}, "template: expected a jaxhand Dynamics, got str"),
+    ({"start": 1.0}, "start: expected a jaxhand Dynamics, got float"),
+    ({"regularisation": np.nan}, "regularisation: expected a finite non-negative weight, got nan"),
+])
+def test_calibrate_dynamics_refuses_options_it_cannot_fit(option, match):
+    """An unknown DOF raised 'tuple.index(x): x not in tuple', a template or start that is not a
+    Dynamics an AttributeError; a DOF or pair given twice was fitted as two parameters writing
+    one value, and a NaN regularisation ran the solver to a failure."""
+    with pytest.raises(ValueError, match=match):
+        calibrate_dynamics(**option, max_steps=1)
+
+
 @pytest.mark.slow
 def test_calibration_reproduces_the_stored_default(dyn):
     cal = calibrate_dynamics()
