@@ -162,6 +162,10 @@ def fit_track_dynamics(
         raise ValueError(f"theta: expected shape (T, {N_DOF}), got {theta.shape}")
     if driven not in ("base", "finger"):
         raise ValueError(f"driven: expected 'base' or 'finger', got {driven!r}")
+    if not isinstance(initial, Dynamics):
+        raise ValueError(f"initial: expected a jaxhand Dynamics, got {type(initial).__name__}")
+    if not np.isfinite(min_flexion_deg):
+        raise ValueError(f"min_flexion_deg: expected a finite angle [deg], got {min_flexion_deg}")
     valid = np.ones(len(theta), bool) if valid is None else np.asarray(valid, bool)
     if valid.shape != (len(theta),):
         raise ValueError(f"valid: expected shape ({len(theta)},), got {valid.shape}")

@@ -93,6 +93,11 @@ def test_dynamics_needs_flexed_frames():
         fit_track_dynamics(np.zeros((5, 25)), dyn0, driven="all")
     with pytest.raises(ValueError, match="valid"):
         fit_track_dynamics(np.zeros((5, 25)), dyn0, valid=np.ones(4, bool))
+    # an AttributeError, and 'no usable frames: ... flexed by more than nan deg', before
+    with pytest.raises(ValueError, match="^initial: expected a jaxhand Dynamics, got str"):
+        fit_track_dynamics(np.zeros((5, 25)), "default")
+    with pytest.raises(ValueError, match=r"^min_flexion_deg: expected a finite angle \[deg\], got nan"):
+        fit_track_dynamics(np.zeros((5, 25)), dyn0, min_flexion_deg=np.nan)
 
 
 @pytest.mark.slow
