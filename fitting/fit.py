@@ -205,6 +205,11 @@ def _settings(
 ):
     _check_settings(rtol, atol, max_steps, noise_std, threshold)
     _check_initial(initial)
+    if not batched and np.ndim(initial.stiffness) != 1:
+        raise ValueError(
+            f"initial: expected one hand's Dynamics (stiffness (25,)), got stiffness of shape {np.shape(initial.stiffness)}; "
+            "several subjects: fit_dynamics_batch"
+        )
     if not isinstance(data, PostureData):
         raise ValueError(
             f"data: expected a PostureData, got {type(data).__name__} (silhouettes: use jaxhand.fitting.fit_dynamics_silhouettes)"

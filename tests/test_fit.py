@@ -427,6 +427,9 @@ def test_bad_inputs(ref, truth):
         fit_dynamics_batch([ref, ref], data)
     with pytest.raises(ValueError, match="data: expected a PostureData, got str .*fit_dynamics_silhouettes"):
         fit_dynamics(ref, "silhouettes")
+    # several subjects' Dynamics stacked: NumPy's concatenate error ("(25, 25), (2, 18)") before
+    with pytest.raises(ValueError, match=r"initial: expected one hand's Dynamics \(stiffness \(25,\)\), got stiffness of shape \(2, 25\)"):
+        fit_dynamics(jax.tree.map(lambda a: jnp.stack([a, a]), ref), data)
 
 
 @pytest.mark.parametrize(
