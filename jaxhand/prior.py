@@ -135,7 +135,7 @@ def posture_precision(dyn: Dynamics, temperature: float | None = None) -> Float[
     """``H/T``: the prior's precision matrix [rad⁻²] (see `posture_covariance`)."""
     dyn = _checked(dyn)
     h = dyn.hessian()
-    _cholesky(h)
+    h = error_if(h, ~jnp.all(jnp.isfinite(_cholesky(h))), "the energy's Hessian H = K + AᵀWA is not positive definite")
     return h / _temperature(temperature, h.dtype)
 
 
@@ -334,7 +334,8 @@ def conditional_posture(
     dyn = _checked(dyn)
     dtype = jnp.result_type(known_values.dtype, dyn.stiffness.dtype, float)
     h = dyn.hessian().astype(dtype)
-    _cholesky(h)
+    # the check on H itself: a check on a factor nothing uses was dropped with it by jit
+    h = error_if(h, ~jnp.all(jnp.isfinite(_cholesky(h))), "the energy's Hessian H = K + AᵀWA is not positive definite")
     t = _temperature(temperature, dtype)
     tau = jnp.zeros(N_DOF, dtype) if tau_hat is None else jnp.asarray(tau_hat, dtype)
     check_trailing_shape("tau_hat", tau, (N_DOF,))

@@ -258,6 +258,22 @@ def test_sample_prior_takes_a_numpy_integer_and_names_inputs_of_the_wrong_shape(
     assert jax.jit(lambda k: jh.sample_prior(k, dyn, 2, tau_hat=jnp.ones(25)))(jax.random.key(1)).shape == (2, 25)
 
 
+def test_a_hessian_that_is_not_positive_definite_is_named_by_each_function():
+    """In float32, gains 1e8 times the default's make H = K + AᵀWA numerically indefinite:
+    posture_covariance said so, but conditional_posture and posture_precision computed the
+    factor's check and dropped it (nothing used the factor, so jit removed it): a NaN
+    conditional mean and covariance, silently."""
+    d32 = jh.default_dynamics(jnp.float32)
+    stiff = eqx.tree_at(lambda d: d.gains, d32, d32.gains * 1e8)
+    mask = jnp.zeros(25, bool).at[8].set(True)
+    calls = (jh.posture_covariance, prior.posture_precision, lambda d: prior.conditional_posture(d, mask, d.rest),
+             lambda d: jh.log_prior(d, d.rest))
+    for call in calls:
+        with pytest.raises(Exception, match="the energy's Hessian H = K \\+ AᵀWA is not positive definite"):
+            jax.block_until_ready(call(stiff))
+        jax.block_until_ready(call(d32))
+
+
 def _relative(fit, truth):
     return (np.abs(np.asarray(fit.dynamics.stiffness) / np.asarray(truth.stiffness) - 1),
             np.abs(np.asarray(fit.dynamics.gains) / np.asarray(truth.gains) - 1))
