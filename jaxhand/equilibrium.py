@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
@@ -352,8 +353,19 @@ def _prepare_inputs(dyn, tau_hat):
     if not isinstance(dyn, Dynamics):
         raise ValueError(f"dyn: expected a jaxhand Dynamics, got {type(dyn).__name__}")
     dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
-    dyn = jax.tree.map(lambda x: x.astype(dtype), dyn.checked())
+    dyn = _positive_definite(jax.tree.map(lambda x: x.astype(dtype), dyn.checked()), dtype)
     return tau_hat.astype(dtype), dyn, dtype
+
+
+def _positive_definite(dyn: Dynamics, dtype) -> Dynamics:
+    """`dyn`, raising (under jit too) if H = K + AᵀWA is not positive definite in `dtype`: K > 0
+    and W >= 0 make it so in exact arithmetic, not K and W far apart in float32 (gains 1e8
+    times the default's), where the solve gave NaN silently. The check sits on K, which every
+    result depends on (a deferred check then reaches the output; one on the batch of results
+    would cost a pass over it), with the factor in plain XLA operations (`_cholesky`)."""
+    indefinite = has_nan_or_inf(_cholesky(dyn.hessian().astype(dtype)))
+    k = error_if(dyn.stiffness, indefinite, "the energy's Hessian H = K + AᵀWA is not positive definite")
+    return eqx.tree_at(lambda d: d.stiffness, dyn, k)
 
 
 @cacheable_jit
@@ -390,6 +402,7 @@ def complete_posture(
         raise ValueError(f"known_mask: expected a boolean array, got dtype {known_mask.dtype}")
     dyn = check_dynamics(dyn)
     dtype = jnp.result_type(known_values.dtype, dyn.stiffness.dtype, float)
+    dyn = _positive_definite(dyn, dtype)
     known_values = check_finite("known_values", jnp.where(known_mask, known_values, 0.0)).astype(dtype)
     batch = known_mask.shape[:-1]
     if tau_hat is None:

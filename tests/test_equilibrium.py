@@ -286,6 +286,24 @@ def test_bad_input():
     assert DOF_NAMES[0] == "T1x"
 
 
+def test_a_hessian_that_is_not_positive_definite_raises_instead_of_nan():
+    """K > 0 and W >= 0 make H positive definite in exact arithmetic, not in float32 with gains
+    1e8 times the default's: natural_posture, weighted_natural_posture and complete_posture
+    gave NaN silently (a NaN no check explained came back as it was)."""
+    d32 = jh.default_dynamics(jnp.float32)
+    stiff = eqx.tree_at(lambda d: d.gains, d32, d32.gains * 1e8)
+    mask, values = jh.known_angles({"M2x": 0.6}, jnp.float32)
+    tau = jnp.zeros((2, 25), jnp.float32)
+    calls = (lambda d: jh.natural_posture(d, tau), lambda d: jh.natural_posture(d, tau, limits=jh.default_limits(jnp.float32)),
+             lambda d: jh.equilibrium.weighted_natural_posture(d, tau, 1.0), lambda d: jh.complete_posture(d, mask, values, tau))
+    for call in calls:
+        with pytest.raises(Exception, match="the energy's Hessian H = K \\+ AᵀWA is not positive definite"):
+            jax.block_until_ready(call(stiff))
+        with pytest.raises(Exception, match="the energy's Hessian H = K \\+ AᵀWA is not positive definite"):
+            jax.block_until_ready(jax.jit(call)(stiff))
+        assert np.all(np.isfinite(np.asarray(call(d32))))
+
+
 def test_rest_posture_of_the_springs():
     """θ₀ moves the springs' zero: zero reproduces the paper; the natural posture under no input
     is θ₀ itself when θ₀ satisfies every coupling line, and always the energy's minimum."""
