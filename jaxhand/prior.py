@@ -356,7 +356,8 @@ def conditional_posture(
     rows = [jnp.broadcast_to(a, batch + (N_DOF,)).reshape(-1, N_DOF) for a in (known_mask, values, b)]
     m, c = jax.vmap(one)(*rows)
     # tau_hat's check sits on the mean: with every angle known the mean does not depend on
-    # tau_hat, and a deferred check on it (cacheable_jit: NaN instead of raising) was lost
+    # tau_hat, and a deferred check on tau_hat itself (cacheable_jit: NaN instead of raising)
+    # would not reach the result
     m = error_if(m, has_nan_or_inf(tau), "tau_hat contains NaN or inf")
     return m.reshape(batch + (N_DOF,)), c.reshape(batch + (N_DOF, N_DOF))
 
