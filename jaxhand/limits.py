@@ -10,6 +10,8 @@ little fingers flex up to about 20 and 30 deg when the palm cups.
 
 from __future__ import annotations
 
+import numbers
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -90,8 +92,10 @@ class JointLimits(eqx.Module):
 
     def contains(self, theta: Float[ArrayLike, "*batch 25"], tol: float = 0.0) -> Array:
         """(*batch,) whether every angle of `theta` (*batch, 25) [rad] lies within the limits
-        (widened by `tol` [rad])."""
+        (widened by `tol`, a number >= 0 [rad])."""
         check_trailing_shape("theta", theta, (N_DOF,))
+        if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not (tol >= 0 and np.isfinite(tol)):
+            raise ValueError(f"tol: expected a finite angle >= 0 [rad], got {tol!r}")
         return jnp.all((theta >= self.lower - tol) & (theta <= self.upper + tol), axis=-1)
 
     @classmethod

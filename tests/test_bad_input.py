@@ -396,6 +396,11 @@ def test_limits_name_a_posture_of_the_wrong_length():
         with pytest.raises(ValueError, match=r"^theta: expected shape \(\*batch, 25\)"):
             limits.contains(theta)
     assert np.asarray(limits.contains(np.zeros((3, 25)))).shape == (3,)
+    # a NaN tol said no posture lies within, an inf one every posture
+    for tol in (np.nan, np.inf, -1e-3, "0.1", None):
+        with pytest.raises(ValueError, match=r"^tol: expected a finite angle >= 0 \[rad\], got"):
+            limits.contains(np.zeros(25), tol=tol)
+    assert bool(limits.contains(np.asarray(limits.lower) - 1e-4, tol=np.float32(2e-4)))
 
 
 def test_observations_name_confidences_that_do_not_fit_and_masks_outside_0_1():
