@@ -3,6 +3,7 @@
 import math
 import warnings
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -310,10 +311,13 @@ def test_bad_inputs(renderer, mesh, cams):
         renderer.render(v, f, cams[0], joints=np.array([[0.0, 0.0, 1e39]]))
     with pytest.raises(ValueError, match="joints contain NaN or inf"):
         renderer.render(v, f, cams[0], joints=np.array([[0.0, np.inf, 0.0]]))
-    # a NaN camera pose renders nothing: refused, naming the view
+    # a NaN camera pose renders nothing: refused by Camera, and by the renderer, naming the view,
+    # for a camera made without Camera's checks (tree_at)
     w2c = np.asarray(cams[1].world_to_camera).copy()
     w2c[0, 3] = np.nan
-    nan_cam = Camera(cams[1].intrinsics, w2c, W, H, cams[1].near, cams[1].far)
+    with pytest.raises(ValueError, match="world_to_camera must be finite"):
+        Camera(cams[1].intrinsics, w2c, W, H, cams[1].near, cams[1].far)
+    nan_cam = eqx.tree_at(lambda c: c.world_to_camera, cams[1], jnp.asarray(w2c))
     with pytest.raises(ValueError, match="the camera: world_to_camera contains NaN or inf"):
         renderer.render(v, f, nan_cam)
     with pytest.raises(ValueError, match="camera 1: world_to_camera contains NaN"):
