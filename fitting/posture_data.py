@@ -23,7 +23,7 @@ from jaxhand.equilibrium import complete_posture, natural_posture, weighted_natu
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 
-def _require_finite(name: str, x, where=None):
+def _require_finite(name: str, x, where=None, where_txt=None):
     """`x`, raising if it holds NaN or inf (where `where`): a `ValueError` naming the first bad
     entry for concrete arrays, an `eqx.error_if` under jit."""
     bad = ~jnp.isfinite(x) if where is None else where & ~jnp.isfinite(x)
@@ -33,7 +33,8 @@ def _require_finite(name: str, x, where=None):
     if bad.any():
         idx = [int(i) for i in np.argwhere(bad)[0]]
         at = str(idx[0]) if len(idx) == 2 else str(tuple(idx[:-1]))
-        where_txt = "" if where is None else f" where {'observed_mask' if name == 'theta' else 'known_mask'} is True"
+        if where_txt is None:
+            where_txt = "" if where is None else f" where {'observed_mask' if name == 'theta' else 'known_mask'} is True"
         raise ValueError(
             f"PostureData.{name} contains NaN or inf{where_txt} ({int(bad.sum())} entries; the first at posture {at}, {DOF_NAMES[idx[-1]]})"
         )
@@ -55,7 +56,8 @@ class PostureData(eqx.Module):
     - `theta`: (..., n, 25) observed angles [rad]; entries not observed may be NaN (they are
       replaced by 0 and never used).
     - `observed_mask`: (..., n, 25) bool, True where `theta` was observed. Default:
-      ``isfinite(theta)``; where given, `theta` must be finite where it is True.
+      ``~isnan(theta)`` (an inf is refused: a corrupt value, not a missing one); where given,
+      `theta` must be finite where it is True.
     - `known_mask`: optional (..., n, 25) bool, True where the angle was driven (known, held
       exactly by `complete_posture`); these entries are not residuals.
     - `known_values`: (..., n, 25) the driven angles [rad] (with `known_mask`; finite where
@@ -89,8 +91,9 @@ class PostureData(eqx.Module):
                 raise ValueError(f"PostureData.{name}: expected a boolean array, got dtype {x.dtype}")
             return x
 
-        if observed_mask is None:
-            observed_mask = jnp.isfinite(theta)
+        if observed_mask is None:  # NaN marks an angle not observed; an inf is a corrupt value
+            observed_mask = ~jnp.isnan(theta)
+            theta = _require_finite("theta", theta, observed_mask, " (inf; NaN marks an angle not observed)")
         else:
             observed_mask = same("observed_mask", observed_mask, True)
             theta = _require_finite("theta", theta, observed_mask)

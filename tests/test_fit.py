@@ -472,6 +472,10 @@ def test_nan_inputs_or_driven_angles_raise_instead_of_a_nan_loss(ref):
     assert float(ok.known_values[2, 5]) == 0.0
     with pytest.raises(ValueError, match="PostureData.theta contains NaN or inf where observed_mask is True"):
         PostureData(tau, theta.at[0, 0].set(jnp.nan), jnp.ones((10, 25), bool))
+    # an inf is a corrupt angle, not a missing one (it was read as missing, and fitted around)
+    with pytest.raises(ValueError, match=r"theta contains NaN or inf \(inf; NaN marks an angle not observed\) \(1 entries; the first at posture 0"):
+        PostureData(tau, theta.at[0, 0].set(jnp.inf))
+    assert not bool(PostureData(tau, theta.at[0, 0].set(jnp.nan)).observed_mask[0, 0])
 
     @eqx.filter_jit
     def build(t):
