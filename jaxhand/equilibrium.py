@@ -216,6 +216,11 @@ def _inverse_and_rows(k, w, a, c, rest, tau, q):
     # Symmetrise: exact in exact arithmetic, and it hands the batch loop a row-major array
     # (the triangular solve's column-major output made that loop about 5x slower on CPU).
     h_inv = 0.5 * (h_inv + h_inv.T)
+    # K > 0 and W >= 0 make H positive definite in exact arithmetic, not with K and W far apart
+    # in float32 (gains 1e8 times the default's): the factor is then NaN, and so is every row.
+    # Checked on the (25, 25) inverse, which every row depends on: no second factorisation to
+    # compile, and no pass over the batch.
+    h_inv = error_if(h_inv, has_nan_or_inf(h_inv), _NOT_POSITIVE_DEFINITE)
     bias = a.T @ (w * c) + k * rest
     return h_inv, bias, _rows_times(tau, h_inv, q[..., None] * (h_inv @ bias))
 
@@ -311,6 +316,7 @@ def natural_posture(
         theta = _unconstrained(dyn, tau_hat, jnp.ones((), dtype))
         return error_if(theta, has_nan_or_inf(tau_hat), "tau_hat contains NaN or inf")
     tau_hat = check_finite("tau_hat", tau_hat)
+    dyn = _positive_definite(dyn, dtype)
     h = dyn.hessian().astype(dtype)
     b = dyn.rhs(tau_hat)
     none = jnp.zeros(N_DOF, bool)
@@ -347,13 +353,16 @@ def weighted_natural_posture(
     return _unconstrained(dyn, tau_hat, jnp.broadcast_to(check_finite("bias_weight", q), batch))
 
 
+_NOT_POSITIVE_DEFINITE = "the energy's Hessian H = K + AᵀWA is not positive definite"
+
+
 def _prepare_inputs(dyn, tau_hat):
     tau_hat = jnp.asarray(tau_hat)
     check_trailing_shape("tau_hat", tau_hat, (N_DOF,))
     if not isinstance(dyn, Dynamics):
         raise ValueError(f"dyn: expected a jaxhand Dynamics, got {type(dyn).__name__}")
     dtype = jnp.result_type(tau_hat.dtype, dyn.stiffness.dtype, float)
-    dyn = _positive_definite(jax.tree.map(lambda x: x.astype(dtype), dyn.checked()), dtype)
+    dyn = jax.tree.map(lambda x: x.astype(dtype), dyn.checked())  # H's definiteness: `_inverse_and_rows`
     return tau_hat.astype(dtype), dyn, dtype
 
 
@@ -364,7 +373,7 @@ def _positive_definite(dyn: Dynamics, dtype) -> Dynamics:
     result depends on (a deferred check then reaches the output; one on the batch of results
     would cost a pass over it), with the factor in plain XLA operations (`_cholesky`)."""
     indefinite = has_nan_or_inf(_cholesky(dyn.hessian().astype(dtype)))
-    k = error_if(dyn.stiffness, indefinite, "the energy's Hessian H = K + AᵀWA is not positive definite")
+    k = error_if(dyn.stiffness, indefinite, _NOT_POSITIVE_DEFINITE)
     return eqx.tree_at(lambda d: d.stiffness, dyn, k)
 
 
