@@ -189,6 +189,8 @@ def forward_kinematics(
     det +1, last row 0 0 0 1). A traced root is only checked to be finite: inside your own jit,
     keep it rigid yourself (e.g. build it from a rotation parametrisation).
     """
+    if not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton: expected a jaxhand Skeleton, got {type(skeleton).__name__}")
     check_concrete_root(root)
     return _forward_kinematics(skeleton, theta, root)
 

@@ -213,6 +213,8 @@ def test_bad_input_is_named():
         jh.to_webxr_joints(jh.default_skeleton(), jnp.zeros(24))
     with pytest.raises(ValueError, match="skeleton: expected a jaxhand Skeleton, got Hand"):
         jh.to_webxr_joints(jh.default_hand(), jnp.zeros(25))  # (an AttributeError before)
+    with pytest.raises(ValueError, match="skeleton: expected a jaxhand Skeleton, got Hand"):
+        jh.forward_kinematics(jh.default_hand(), jnp.zeros(25))  # (an AttributeError before)
 
 
 def test_tracked_poses_of_another_hand_fit_better_with_per_bone_lengths():
