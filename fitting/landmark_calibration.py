@@ -214,8 +214,8 @@ def calibrate_convention(
     finite = jnp.all(jnp.isfinite(target), -1)
     if visible is not None:
         vis = jnp.asarray(visible, bool)
-        if vis.shape != finite.shape and vis.shape == (n, lm):
-            vis = vis[:, None]
+        if vis.shape != finite.shape and vis.shape == (n, lm):  # the same in every view
+            vis = jnp.broadcast_to(vis[:, None], finite.shape)
         if vis.shape != finite.shape:
             raise ValueError(f"visible: expected shape {finite.shape[:1] + finite.shape[2:] if cams is None else finite.shape}, got {vis.shape}")
         finite = finite & vis

@@ -248,6 +248,16 @@ def test_calibrate_convention_names_bad_input_before_it_solves(hand, truth):
             call(**kw)
 
 
+def test_calibrate_convention_takes_one_visibility_for_every_view(hand, cam, truth):
+    """visible (N, L), documented for any number of views, was refused beside two cameras (as
+    'expected shape (N, C, L)'); it now holds in every view (here none: nothing to calibrate)."""
+    theta, root = truth
+    conv = keypoint_convention("mediapipe21")
+    px = np.stack([_pixels(hand, cam, theta, root, "mediapipe21")] * 2, axis=1)  # (N, 2 views, L, 2)
+    with pytest.raises(ValueError, match="^calibrate_convention: no observation of landmarks"):
+        fitting.calibrate_convention(hand, conv, theta, roots=root, pixels=px, cameras=[cam, cam], visible=np.zeros((B, len(conv)), bool))
+
+
 def test_all_nan_and_empty_frames_are_reported_not_fitted(hand, cam, truth):
     theta, root = truth
     px = _pixels(hand, cam, theta, root).copy()
