@@ -267,7 +267,9 @@ def log_prior(
     - `temperature`: T [N·m] > 0 (default `PRIOR_TEMPERATURE`).
 
     **Returns:** (*batch,) ``log N(θ_o; μ_o, Σ_oo)`` over each posture's observed angles o
-    (0 for a posture with none observed), in nats per rad^|o|.
+    (0 for a posture with none observed), in nats per rad^|o|. This is the Gaussian without
+    the joint limits: `sample_prior` with ``limits`` draws from it truncated to the limits,
+    whose log-density inside them is this one minus the log of the mass inside.
     """
     theta = jnp.asarray(theta)
     check_trailing_shape("theta", theta, (N_DOF,))
