@@ -105,11 +105,14 @@ def check_destination(path, suffix: str | None = None, what: str = "file") -> Pa
     return path
 
 
-def check_output_folder(out, name: str = "out") -> Path:
-    """Check, before any work, that the folder `out` exists and can be written, or can be created.
+def check_output_folder(out, name: str = "out", *, files: tuple[str, ...] = (), folders: tuple[str, ...] = ()) -> Path:
+    """Check, before any work, that the folder `out` exists and can be written, or can be created,
+    and that the `files` and `folders` a command will write inside it are not in the way (a
+    folder where a file goes, a file where a folder goes).
 
     **Returns:** `out` as a Path. **Raises:** `NotADirectoryError` when `out` (or a folder above
-    it) is a file; `PermissionError` when the nearest existing folder refuses new files
+    it), or one of `folders`, is a file; `IsADirectoryError` when one of `files` is a folder;
+    `PermissionError` when the nearest existing folder refuses new files
     (`folder_write_problem`). Messages start with `name`.
     """
     out = Path(out)
@@ -122,6 +125,12 @@ def check_output_folder(out, name: str = "out") -> Path:
     problem = folder_write_problem(existing)
     if problem is not None:
         raise PermissionError(f"{name}: {str(out)!r} cannot be written: {str(existing)!r} is not writable ({problem})")
+    for f in files:
+        if (out / f).is_dir():
+            raise IsADirectoryError(f"{name}: {str(out)!r} holds a folder {f!r} where a file is written")
+    for d in folders:
+        if (out / d).exists() and not (out / d).is_dir():
+            raise NotADirectoryError(f"{name}: {str(out)!r} holds a file {d!r} where a folder is written")
     return out
 
 

@@ -110,7 +110,9 @@ def check_demo_arguments(out, *, n_frames: int, size: int, fps: float, mode: str
         raise ValueError(f"fps: expected a number in [{lo:g}, {hi:g}] frames per second (GIF and MP4), got {fps!r}")
     if mode not in ("angles", "inputs"):
         raise ValueError(f"mode: expected 'angles' or 'inputs', got {mode!r}")
-    return check_output_folder(out)
+    files = ("posed.png", "rest_pose.png", "wireframe.png", "animation.gif", "animation.mp4")
+    files += tuple(f"skeleton_{f}" for f in ("angles.json", "postures.npz", "sticks.png"))  # save_experiment's
+    return check_output_folder(out, files=files, folders=("meshes", "frames"))
 
 
 def run_demo(

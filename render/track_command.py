@@ -171,6 +171,10 @@ def _plot(path: Path, track, fps: float) -> None:
     plt.close(fig)
 
 
+OUTPUTS = ("angles.csv", "angles.npz", "angles.png", "overlay.mp4", "dynamics.json")
+"""The files `jaxhand track` writes in its output folder (module docstring)."""
+
+
 def _remove_stale(out: Path, names: list[str]) -> None:
     """Remove the outputs `names` that an earlier run left in `out`, and say so."""
     for name in names:
@@ -196,7 +200,7 @@ def run_track(args) -> int:
         raise ValueError(f"--max-frames: expected a positive count, got {args.max_frames}")
     from .animation import MP4_FPS, check_output_folder
 
-    check_output_folder(args.out, "--out")
+    check_output_folder(args.out, "--out", files=OUTPUTS)
     reader, fps = _open_video(args.video)
     reader.close()
     rate_note = ""

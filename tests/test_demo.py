@@ -63,6 +63,15 @@ def test_demo_checks_its_arguments_before_any_work(tmp_path, monkeypatch):
         run_demo(blocker / "out", n_frames=2, size=32, **quiet)
     with pytest.raises(NotADirectoryError, match="exists and is not a folder"):
         run_demo(blocker, n_frames=2, size=32, **quiet)
+    # what the demo writes inside its folder, in the way: found only after the work before
+    in_the_way = tmp_path / "in_the_way"
+    (in_the_way / "d").mkdir(parents=True)
+    (in_the_way / "d" / "frames").write_text("a file where the frames' folder goes")
+    with pytest.raises(NotADirectoryError, match=r"^out: '.*/d' holds a file 'frames' where a folder is written"):
+        run_demo(in_the_way / "d", n_frames=2, size=32, **quiet)
+    (in_the_way / "e" / "animation.gif").mkdir(parents=True)
+    with pytest.raises(IsADirectoryError, match=r"^out: '.*/e' holds a folder 'animation.gif' where a file is written"):
+        run_demo(in_the_way / "e", n_frames=2, size=32, **quiet)
     for kwargs, match in (
         (dict(fps=0), r"fps: expected a number in \[0.01, 100\]"),
         (dict(fps=float("nan")), "fps: expected a number"),
@@ -74,7 +83,8 @@ def test_demo_checks_its_arguments_before_any_work(tmp_path, monkeypatch):
     ):
         with pytest.raises(ValueError, match=match):
             run_demo(tmp_path / "out", **{"n_frames": 2, "size": 32, **kwargs}, **quiet)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "in_the_way"]  # nothing written
+    assert sorted(str(p.relative_to(in_the_way)) for p in in_the_way.rglob("*")) == ["d", "d/frames", "e", "e/animation.gif"]
 
 
 def _segment_distance(points, a, b):

@@ -52,11 +52,13 @@ def test_errors_are_one_short_line_and_the_output_folder_is_checked_first(tmp_pa
     cases = [(tmp_path / "file" / "o", "cannot be created: '" + str(tmp_path / "file") + "' is a file")]
     if os.path.isdir("/proc/self"):  # refuses new files whatever the user
         cases.append(("/proc/jaxhand-track", "'/proc' is not writable ("))
+    (tmp_path / "o2" / "angles.csv").mkdir(parents=True)  # a folder where an output file goes: found after the work before
+    cases.append((tmp_path / "o2", "holds a folder 'angles.csv' where a file is written"))
     for out, match in cases:
         assert main(["track", str(bad), "--out", str(out)]) == 1
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"jaxhand track: --out: '{out}'" in err and match in err, err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.mp4", "file"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty.mp4", "file", "o2"]
 
 
 def test_fov_and_focal_together_are_refused(capsys):
