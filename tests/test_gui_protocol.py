@@ -571,6 +571,9 @@ def test_session_errors_leave_the_state_unchanged():
         s.apply({"type": "key_move", "index": "0", "time": 1})
     with pytest.raises(ProtocolError, match="gesture must be a string or an integer"):
         s.apply({"type": "set", "name": "I2x", "value": 0.1, "gesture": [1]})
+    twice = {**before, "keyframes": [{"time": 1.0, "angles": {"I2x": 0.1}}, {"time": 1.0, "angles": {"I2x": 0.3}}]}
+    with pytest.raises(ProtocolError, match=r"two keyframes at t = 1 s \(keyframes\[1\]\)"):  # key_add refuses it
+        s.apply({"type": "load_session", "session": twice})
     assert s.to_json() == before and len(s.undo_stack) == 1
 
 

@@ -283,6 +283,8 @@ class Session:
             if not isinstance(k, dict):
                 raise ProtocolError("each keyframe must be an object with 'time' and 'angles'")
             t = finite_number(k.get("time"), f"keyframes[{n}].time", 0.0, MAX_TIME)
+            if any(abs(other.time - t) < 1e-9 for other in st.keys):  # as key_add refuses it
+                raise ProtocolError(f"session 'keyframes': two keyframes at t = {t:g} s (keyframes[{n}])")
             mask, values = np.zeros(N_DOF, bool), np.zeros(N_DOF)
             for name, v in _dict(k, "angles").items():
                 i = check_dof(name)
