@@ -316,7 +316,8 @@ def fit_prior(
     - `rtol`, `atol`, `max_steps`: the BFGS tolerances and step limit of each M-step.
 
     **Returns:** a `PriorFit`. **Raises:** `ValueError` for postures of the wrong shape, with
-    inf, with an angle observed in no posture, fewer postures than parameters (25 + 25 + m) or
+    inf, with an angle observed in no posture, fewer postures' worth of observed angles (the
+    observed angles over 25) than parameters (25 + 25 + m) or
     linearly dependent angles (a covariance that is not positive definite),
     a bad temperature, sparsity or candidate, and a mean posture (θ₀) outside the joint limits.
     """
@@ -344,8 +345,14 @@ def fit_prior(
     rows, names, offset = _graph(template, candidates)
     n, m = x.shape[0], rows.shape[0]
     n_params = 2 * N_DOF + m
-    if n < n_params:
-        raise ValueError(f"postures: {n} postures cannot determine {n_params} parameters (25 stiffnesses, 25 means, {m} gains); give at least {n_params}")  # noqa: E501
+    # postures' worth of observed angles: a posture with one angle observed is not a posture
+    n_eff = float((~missing).sum()) / N_DOF
+    if n_eff < n_params:
+        worth = "" if n_eff == n else f" with {n_eff:.1f} postures' worth of observed angles"
+        raise ValueError(
+            f"postures: {n} postures{worth} cannot determine {n_params} parameters (25 stiffnesses, 25 means, {m} gains); "
+            f"give at least {n_params} postures' worth"
+        )
     cov = np.cov(filled.T, bias=True)
     _check_positive_definite(cov)
     complete = x[~missing.any(axis=1)]

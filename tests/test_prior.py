@@ -338,6 +338,11 @@ def test_fit_prior_counts_only_postures_that_observe_an_angle(dyn, samples):
     x[:100:7, 3] = np.nan
     fit, ref = fit_prior(x, dyn, em_steps=3), fit_prior(x[:100], dyn, em_steps=3)
     assert fit.n_postures == 100 and fit.n_missing == ref.n_missing == 15
+    # 100 postures with 80% of their angles missing are 20 postures' worth (it was fitted)
+    sparse = samples[:100].copy()
+    sparse[np.random.default_rng(1).random(sparse.shape) < 0.8] = np.nan
+    with pytest.raises(ValueError, match=r"100 postures with 2\d\.\d postures' worth of observed angles cannot determine 71"):
+        fit_prior(sparse, dyn)
     np.testing.assert_allclose(fit.log_likelihood, ref.log_likelihood, rtol=1e-10)
 
 
