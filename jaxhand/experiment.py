@@ -114,6 +114,11 @@ def _atomic(path: Path, write) -> None:
         write(tmp)
 
 
+def experiment_files(stem: str = "skeleton") -> dict[str, str]:
+    """The names of the files `save_experiment` writes, by kind (``json``, ``npz``, ``plot``)."""
+    return {"json": f"{stem}_angles.json", "npz": f"{stem}_postures.npz", "plot": f"{stem}_sticks.png"}
+
+
 def save_experiment(exp: Experiment, out_dir: str | os.PathLike, stem: str = "skeleton") -> dict[str, Path]:
     """Write ``<stem>_angles.json`` (degrees, by DOF name, per frame), ``<stem>_postures.npz``
     (theta [rad], keypoints [m]) and ``<stem>_sticks.png`` (a stick figure of a few frames)."""
@@ -131,7 +136,7 @@ def save_experiment(exp: Experiment, out_dir: str | os.PathLike, stem: str = "sk
             for t, k in zip(theta, keypoints)
         ],
     }
-    paths = {"json": out / f"{stem}_angles.json", "npz": out / f"{stem}_postures.npz", "plot": out / f"{stem}_sticks.png"}
+    paths = {kind: out / name for kind, name in experiment_files(stem).items()}
 
     def write_json(tmp):
         with open(tmp, "w") as f:

@@ -96,6 +96,10 @@ def _integer(x, name: str, lo: int, hi: int) -> int:
     return int(x)
 
 
+_FILES = {"still": "posed.png", "rest": "rest_pose.png", "wireframe": "wireframe.png", "gif": "animation.gif", "mp4": "animation.mp4"}
+_MESHES, _FRAMES = "meshes", "frames"  # the demo's folders of OBJ meshes and PNG frames
+
+
 def check_demo_arguments(out, *, n_frames: int, size: int, fps: float, mode: str) -> Path:
     """Check `run_demo`'s arguments without doing any work.
 
@@ -110,9 +114,10 @@ def check_demo_arguments(out, *, n_frames: int, size: int, fps: float, mode: str
         raise ValueError(f"fps: expected a number in [{lo:g}, {hi:g}] frames per second (GIF and MP4), got {fps!r}")
     if mode not in ("angles", "inputs"):
         raise ValueError(f"mode: expected 'angles' or 'inputs', got {mode!r}")
-    files = ("posed.png", "rest_pose.png", "wireframe.png", "animation.gif", "animation.mp4")
-    files += tuple(f"skeleton_{f}" for f in ("angles.json", "postures.npz", "sticks.png"))  # save_experiment's
-    return check_output_folder(out, files=files, folders=("meshes", "frames"))
+    from jaxhand.experiment import experiment_files
+
+    files = tuple(_FILES.values()) + tuple(experiment_files().values())
+    return check_output_folder(out, files=files, folders=(_MESHES, _FRAMES))
 
 
 def run_demo(
@@ -167,7 +172,7 @@ def run_demo(
     faces = np.asarray(hand.faces)
     rest_keypoints = np.asarray(hand.kinematics(jnp.zeros(25)).keypoints)
     with stage("posed meshes (OBJ)"):
-        mesh_dir = out / "meshes"
+        mesh_dir = out / _MESHES
         mesh_dir.mkdir(parents=True, exist_ok=True)
         for i, v in enumerate(vertices):
             jh.export_mesh(mesh_dir / f"frame_{i:03d}.obj", v, faces)
@@ -175,7 +180,7 @@ def run_demo(
     cameras = demo_views(vertices, 2, size)
     mid = int(np.argmax(np.asarray(exp.theta)[:, jh.dof_index("M2x")]))
     with stage(f"rendering {n_frames} frames x 2 views"), Renderer(size, size, samples=samples) as renderer:
-        frame_dir = out / "frames"
+        frame_dir = out / _FRAMES
         frame_dir.mkdir(parents=True, exist_ok=True)
         frame_paths = []
         res = None
@@ -184,17 +189,17 @@ def run_demo(
             frame = _side_by_side(res.rgb)
             frame_paths.append(write_png(frame_dir / f"frame_{i:03d}.png", frame))
             if i == mid:
-                paths["still"] = write_png(out / "posed.png", frame)
+                paths["still"] = write_png(out / _FILES["still"], frame)
         paths["frames"] = frame_dir
         rest_cams = demo_views(rest_vertices, 2, size)
         rest = renderer.render(rest_vertices, faces, rest_cams, outputs=("rgb",), **skeleton_overlay(rest_keypoints))
-        paths["rest"] = write_png(out / "rest_pose.png", _side_by_side(rest.rgb))
+        paths["rest"] = write_png(out / _FILES["rest"], _side_by_side(rest.rgb))
         wire = renderer.render(rest_vertices, faces, rest_cams, outputs=("rgb",), shading=False, wireframe=True)
-        paths["wireframe"] = write_png(out / "wireframe.png", _side_by_side(wire.rgb))
+        paths["wireframe"] = write_png(out / _FILES["wireframe"], _side_by_side(wire.rgb))
     with stage("animation (GIF, MP4)"):
         frames = _PngFrames(frame_paths)
-        paths["gif"] = write_gif(out / "animation.gif", frames, fps=fps, progress=True)
-        paths["mp4"] = write_mp4(out / "animation.mp4", frames, fps=fps, progress=True)
+        paths["gif"] = write_gif(out / _FILES["gif"], frames, fps=fps, progress=True)
+        paths["mp4"] = write_mp4(out / _FILES["mp4"], frames, fps=fps, progress=True)
     echo(f"  {'total':<34s} {sum(stage.times.values()):7.2f} s")
     echo(f"wrote to {out.resolve()}:")
     for name, p in paths.items():
