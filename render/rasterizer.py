@@ -43,6 +43,7 @@ from __future__ import annotations
 import ctypes
 import math
 import warnings
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +62,18 @@ __all__ = ["Renderer", "RenderResult", "EmptyViewWarning", "SKIN", "MARKER_PALET
 SKIN = (0.89, 0.68, 0.56)
 
 _F32_MAX = float(np.finfo(np.float32).max)
+
+# The GL objects of Renderers garbage-collected without `close()`: a finalizer may run on any
+# thread at any time, where the shared context cannot be made current, so it only queues them
+# here and the next Renderer call, with the context current, releases them.
+_UNCLOSED: list[list[Any]] = []
+
+
+def _release_unclosed() -> None:
+    while _UNCLOSED:
+        for obj in reversed(_UNCLOSED.pop()):
+            if hasattr(obj, "release"):
+                obj.release()
 
 
 def _check_float32_range(x: np.ndarray, name: str) -> None:
@@ -217,10 +230,13 @@ class Renderer:
         self._closed = True
         self._objects: list[Any] = []
         with ctx:  # make our context current (another GL library may have switched it)
+            _release_unclosed()
             if max(self.width, self.height) > ctx.info.get("GL_MAX_RENDERBUFFER_SIZE", 16384):
                 raise ValueError(f"image size {width}x{height} exceeds GL_MAX_RENDERBUFFER_SIZE")
             if samples > ctx.max_samples:
                 raise ValueError(f"samples={samples} exceeds this driver's maximum of {ctx.max_samples}")
+            # a Renderer dropped without close() gives its GL memory back at the next call
+            self._finalizer = weakref.finalize(self, _UNCLOSED.append, self._objects)
             self._create_objects()
         self._closed = False
 
@@ -316,10 +332,13 @@ class Renderer:
     # ---------------------------------------------------------------------------- lifecycle
 
     def close(self) -> None:
-        """Release this Renderer's GL objects (the shared context stays alive)."""
+        """Release this Renderer's GL objects (the shared context stays alive). A Renderer
+        garbage-collected without it gives them back at the next call of any Renderer."""
         if self._closed:
             return
+        self._finalizer.detach()
         with self.ctx:
+            _release_unclosed()
             for obj in reversed(self._objects):
                 if hasattr(obj, "release"):
                     obj.release()
@@ -584,6 +603,7 @@ class Renderer:
         """
         self._check_open()
         with self.ctx:  # current for this call, the previous context restored afterwards
+            _release_unclosed()
             return self._render(
                 vertices, faces, cameras, outputs=outputs, shading=shading, wireframe=wireframe,
                 edge_color=edge_color, joints=joints, joint_colors=joint_colors, marker_size=marker_size,

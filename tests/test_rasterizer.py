@@ -344,6 +344,21 @@ def test_bad_inputs(renderer, mesh, cams):
         closed.silhouette(v, f, look_at((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), width=8, height=8))
 
 
+def test_a_renderer_dropped_without_close_gives_its_gl_objects_back(mesh, cams):
+    """A Renderer garbage-collected without close() kept its framebuffers, programs and buffers
+    for the life of the process (200 Renderers of 256 x 256 px dropped in a loop: +530 MB)."""
+    import gc
+
+    r = Renderer(W, H)
+    r.silhouette(mesh.vertices, mesh.faces, cams[0])
+    objects = list(r._objects)
+    del r
+    gc.collect()
+    with Renderer(8, 8):  # the next call releases them, with the context current
+        pass
+    assert objects and all(type(o.mglo).__name__ == "InvalidObject" for o in objects)
+
+
 def test_egl_failure_is_explained(monkeypatch):
     """The message names the missing part of the EGL stack and installs only that part; with
     everything installed it gives no install advice."""
