@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import sys
 import warnings
 import weakref
 from collections.abc import Sequence
@@ -91,6 +92,15 @@ def _check_float32_range(x: np.ndarray, name: str) -> None:
 
 class EmptyViewWarning(UserWarning):
     """A view in which no part of the mesh is visible (the camera looks away from it)."""
+
+
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` for a warning issued by this function's caller that names the first
+    frame outside this module: the user's call, whichever public method it went through."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_code.co_filename == __file__:
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _colors(colors, n: int, name: str) -> np.ndarray:
@@ -740,7 +750,7 @@ class Renderer:
                 f"{n} of {empty.size} views see no part of the mesh (empty mask): the camera looks away from it "
                 "or the mesh lies outside [near, far]",
                 EmptyViewWarning,
-                stacklevel=3,
+                stacklevel=_caller_stacklevel(),
             )
 
         def shape(x):

@@ -274,6 +274,12 @@ def test_empty_view_is_reported(renderer, mesh):
     assert bool(res.empty) and not res.mask.any() and np.all(np.isinf(res.depth))
     with pytest.warns(EmptyViewWarning):
         assert not renderer.silhouette(mesh.vertices, mesh.faces, away).any()
+    # the warning names the caller's line, whichever method it went through (it named a line
+    # inside the renderer, the same for every call)
+    for method in (renderer.render, renderer.silhouette, renderer.depth, renderer.rgb):
+        with pytest.warns(EmptyViewWarning) as record:
+            method(mesh.vertices, mesh.faces, away)
+        assert [w.filename for w in record] == [__file__], method
     with pytest.warns(EmptyViewWarning):  # rgb only: reported by an occlusion query
         only = renderer.render(mesh.vertices, mesh.faces, [away, default_views(mesh.vertices, 1, W, H)[0]],
                                outputs=("rgb",))
