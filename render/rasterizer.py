@@ -90,6 +90,14 @@ def _check_float32_range(x: np.ndarray, name: str) -> None:
         )
 
 
+def _positive_number(x) -> bool:
+    """Whether ``x`` is one finite number > 0 (a bool, a string, None or an array is not)."""
+    if isinstance(x, (bool, np.bool_)):
+        return False
+    a = np.asarray(x)
+    return a.ndim == 0 and a.dtype.kind in "iuf" and bool(a > 0) and math.isfinite(float(a))
+
+
 class EmptyViewWarning(UserWarning):
     """A view in which no part of the mesh is visible (the camera looks away from it)."""
 
@@ -633,10 +641,10 @@ class Renderer:
             raise ValueError("outputs must name at least one of 'rgb', 'depth', 'mask'")
         if marker_units not in ("px", "m"):
             raise ValueError(f"marker_units must be 'px' or 'm', got {marker_units!r}")
-        if not (marker_size > 0 and math.isfinite(marker_size)):
-            raise ValueError(f"marker_size must be positive, got {marker_size}")
-        if not (bone_width > 0 and math.isfinite(bone_width)):
-            raise ValueError(f"bone_width must be positive [px], got {bone_width}")
+        if not _positive_number(marker_size):
+            raise ValueError(f"marker_size must be a positive number, got {marker_size!r}")
+        if not _positive_number(bone_width):
+            raise ValueError(f"bone_width must be a positive number [px], got {bone_width!r}")
         v, batched = self._vertices(vertices)
         uniforms, has_views = self._views(cameras)
         self._set_faces(faces, v.shape[1])

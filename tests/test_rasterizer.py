@@ -340,6 +340,13 @@ def test_bad_inputs(renderer, mesh, cams):
         renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), bones=np.array([[0, 3]]))
     with pytest.raises(ValueError, match="joint_colors must have shape"):
         renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), joint_colors=np.zeros((2, 3)))
+    # not numbers: a raw TypeError from a comparison ("'>' not supported"); True drew 1 px markers
+    for bad in ("8", None, True, np.ones(2), float("nan"), 0):
+        with pytest.raises(ValueError, match=r"marker_size must be a positive number, got"):
+            renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), marker_size=bad)
+        with pytest.raises(ValueError, match=r"bone_width must be a positive number \[px\], got"):
+            renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), bones=np.array([[0, 1]]), bone_width=bad)
+    renderer.render(v, f, cams[0], outputs=("mask",), marker_size=np.float32(3.0), bone_width=np.int64(2))
     with pytest.raises(ValueError, match="marker_units"):
         renderer.render(v, f, cams[0], joints=np.zeros((3, 3)), marker_units="in")
     with pytest.raises(ValueError, match="cameras must be"):
