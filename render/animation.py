@@ -45,7 +45,12 @@ def _as_frame(image, name: str = "image") -> np.ndarray:
     if np.issubdtype(a.dtype, np.floating):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} contains NaN or inf")
-        return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        lo, hi = float(a.min()), float(a.max())
+        if lo < 0.0 or hi > 1.0:  # clipped, a 0..255 float image became white
+            raise ValueError(
+                f"{name}: float images must lie in [0, 1], got values in [{lo:.4g}, {hi:.4g}] (use uint8 for 0..255)"
+            )
+        return (a * 255.0 + 0.5).astype(np.uint8)
     raise ValueError(f"{name} must be uint8, bool or float in [0, 1], got dtype {a.dtype}")
 
 

@@ -139,6 +139,11 @@ def test_bad_inputs(tmp_path):
         write_png(tmp_path / "a.png", np.zeros((4, 4, 2)))
     with pytest.raises(ValueError, match="NaN"):
         write_png(tmp_path / "a.png", np.full((4, 4), np.nan))
+    # a float image of 0..255 (an rgb frame cast to float) was clipped to [0, 1]: a white file
+    with pytest.raises(ValueError, match=r"image: float images must lie in \[0, 1\], got values in \[0, 188\] \(use uint8"):
+        write_png(tmp_path / "a.png", _frames(1)[0].astype(float))
+    with pytest.raises(ValueError, match=r"frames\[1\]: float images must lie in \[0, 1\], got values in \[-0.5, 1\]"):
+        write_gif(tmp_path / "a.gif", [np.zeros((4, 4)), np.linspace(-0.5, 1.0, 16).reshape(4, 4)])
     with pytest.raises(ValueError, match="image must be non-empty"):
         write_png(tmp_path / "a.png", np.zeros((0, 4, 3), np.uint8))
     assert not list(tmp_path.iterdir())
