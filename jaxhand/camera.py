@@ -107,8 +107,18 @@ class Camera(eqx.Module):
                 raise ValueError("intrinsics must be finite")
             if np.any(focal <= 0):
                 raise ValueError(f"focal lengths (fx, fy) must be positive, got {focal.tolist()}")
-        if is_concrete(world_to_camera) and not np.all(np.isfinite(np.asarray(world_to_camera))):
-            raise ValueError("world_to_camera must be finite")
+        if is_concrete(world_to_camera):
+            w2c = np.asarray(world_to_camera)
+            if not np.all(np.isfinite(w2c)):
+                raise ValueError("world_to_camera must be finite")
+            # project() reads only the top three rows; the rasterizer uploads all four, and a (3, 4)
+            # extrinsic padded with a zero row clipped every point away (an empty image)
+            if not np.allclose(w2c[..., 3, :], (0.0, 0.0, 0.0, 1.0), rtol=0.0, atol=1e-3):
+                bad = w2c[..., 3, :].reshape(-1, 4)
+                bad = bad[np.argmax(np.abs(bad - (0.0, 0.0, 0.0, 1.0)).max(axis=1))]
+                raise ValueError(
+                    f"world_to_camera must be a rigid transform, its last row (0, 0, 0, 1), got {bad.tolist()}"
+                )
         self.intrinsics = intrinsics
         self.world_to_camera = world_to_camera
         self.width = int(width)

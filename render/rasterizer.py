@@ -517,7 +517,8 @@ class Renderer:
     def _camera_uniforms(self, cams: list[Camera]) -> list[tuple[bytes, bytes, float, tuple[float, float], bool]]:
         out = []
         for k, c in enumerate(cams):
-            w2c = np.asarray(c.world_to_camera, dtype=np.float64)
+            w2c = np.asarray(c.world_to_camera, dtype=np.float64).copy()
+            w2c[3] = (0.0, 0.0, 0.0, 1.0)  # the rigid part, as project() reads it (Camera checks the row)
             if not np.isfinite(w2c).all():
                 which = "the camera" if len(cams) == 1 else f"camera {k}"
                 raise ValueError(f"{which}: world_to_camera contains NaN or inf (it must be a finite rigid transform)")

@@ -188,6 +188,19 @@ def test_camera_refuses_a_world_to_camera_that_is_not_finite():
         Camera(cam.intrinsics, cam.world_to_camera.at[0, 3].set(jnp.nan), 80, 60)
 
 
+def test_camera_refuses_a_world_to_camera_whose_last_row_is_not_0001():
+    """A (3, 4) extrinsic padded with a zero row: project() ignored the row and the rasterizer
+    clipped every point away (an empty image, 'the camera looks away from it')."""
+    cam = _camera()
+    padded = jnp.concatenate([cam.world_to_camera[:3], jnp.zeros((1, 4))])
+    with pytest.raises(ValueError, match=r"world_to_camera must be a rigid transform, its last row \(0, 0, 0, 1\), got \[0.0, 0.0, 0.0, 0.0\]"):
+        Camera(cam.intrinsics, padded, 80, 60)
+    stacked = jnp.stack([cam.world_to_camera, cam.world_to_camera.at[3, 0].set(0.5)])
+    with pytest.raises(ValueError, match=r"last row \(0, 0, 0, 1\), got \[0.5, 0.0, 0.0, 1.0\]"):
+        Camera(jnp.stack([cam.intrinsics] * 2), stacked, 80, 60)
+    Camera(cam.intrinsics, cam.world_to_camera.at[3, 3].add(1e-4), 80, 60)  # rounding, or a finite-difference step, is no reason
+
+
 def test_project_at_camera_plane_is_finite():
     cam = look_at((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=16, height=16)
     on_plane = jnp.array([0.3, 0.1, 1.0])  # z_camera == 0

@@ -328,6 +328,10 @@ def test_bad_inputs(renderer, mesh, cams):
         renderer.render(v, f, nan_cam)
     with pytest.raises(ValueError, match="camera 1: world_to_camera contains NaN"):
         renderer.silhouette(v, f, [cams[0], nan_cam])
+    # the rasterizer reads the rigid part of world_to_camera, as project() does, also for a
+    # camera made without Camera's check of its last row (a zero row clipped everything away)
+    padded = eqx.tree_at(lambda c: c.world_to_camera, cams[1], cams[1].world_to_camera.at[3].set(0.0))
+    np.testing.assert_array_equal(renderer.silhouette(v, f, padded), renderer.silhouette(v, f, cams[1]))
     with pytest.raises(ValueError, match="zero-size image"):
         Renderer(0, 16)
     with pytest.raises(ValueError, match="does not match the Renderer"):
