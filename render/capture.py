@@ -179,6 +179,15 @@ def capture_session(
         raise ValueError(f"marker_diameter: expected a positive size [m], got {marker_diameter}")
     if not (blur_px >= 0 and noise >= 0 and np.isfinite(blur_px) and np.isfinite(noise)):  # NaN noise: black frames
         raise ValueError(f"blur_px and noise must be non-negative, finite numbers, got {blur_px} and {noise}")
+    if isinstance(min_area, bool) or not isinstance(min_area, (int, np.integer)) or min_area < 1:
+        # min_area = 0 counted every marker visible, hidden ones included
+        raise ValueError(f"min_area: expected a count of pixels >= 1, got {min_area!r}")
+    if tilt is not None and not isinstance(tilt, dict):
+        raise ValueError(f"tilt: expected a dict {{finger: tilt [rad]}}, got {type(tilt).__name__}")
+    for f, angle in (tilt or {}).items():
+        check_finger(f, "tilt")  # a key such as 'i' or 'index' was ignored silently
+        if isinstance(angle, bool) or not isinstance(angle, (int, float, np.integer, np.floating)) or not np.isfinite(angle):
+            raise ValueError(f"tilt: the tilt of finger {f!r} must be a finite number [rad], got {angle!r}")
     k_motion, k_noise = jax.random.split(key)
     motion = flexion_cycles(
         subject.dynamics, n_cycles, frames_per_cycle, k_motion, fingers=fingers, scatter=scatter, amplitude=amplitude, noise_deg=0.0

@@ -304,6 +304,17 @@ def test_capture_bad_input(subject):
             capture_session(subject, key, fingers="I", **kwargs)
     with pytest.raises(ValueError, match="marker_diameter: expected a positive size"):
         capture_session(subject, key, fingers="I", marker_diameter=np.inf)
+    # a tilt for 'i' was ignored (the default view recorded); min_area = 0 counted hidden markers visible
+    with pytest.raises(ValueError, match="tilt: unknown finger 'i'"):
+        capture_session(subject, key, fingers="I", tilt={"i": 0.5})
+    for angle in (np.nan, "0.5", None):
+        with pytest.raises(ValueError, match="tilt: the tilt of finger 'I' must be a finite number"):
+            capture_session(subject, key, fingers="I", tilt={"I": angle})
+    with pytest.raises(ValueError, match=r"tilt: expected a dict \{finger: tilt \[rad\]\}, got list"):
+        capture_session(subject, key, fingers="I", tilt=[0.5])
+    for area in (0, -1, 2.5, "4", True):
+        with pytest.raises(ValueError, match="min_area: expected a count of pixels >= 1"):
+            capture_session(subject, key, fingers="I", min_area=area)
 
 
 # ------------------------------------------------------------------------------------ chain
