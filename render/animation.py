@@ -220,6 +220,9 @@ def write_gif(
     import imageio.v2 as iio2
 
     _check_fps(fps, GIF_FPS, "GIF")
+    if isinstance(loop, bool) or not isinstance(loop, (int, np.integer)) or not 0 <= loop <= 65535:
+        # the GIF's loop count is 16 bits; Pillow failed only when closing the file, after the work
+        raise ValueError(f"loop must be an integer in [0, 65535] (0: forever), got {loop!r}")
     frames, total = _frames_list(frames)
     path = check_destination(path, ".gif", "GIF")
     with atomic_path(path, ".gif") as tmp:
@@ -266,8 +269,8 @@ def write_mp4(
     import imageio.v2 as iio2
 
     _check_fps(fps, MP4_FPS, "MP4")
-    if not (0 <= quality <= 10):
-        raise ValueError(f"quality must be in [0, 10], got {quality}")
+    if isinstance(quality, bool) or not isinstance(quality, (int, float, np.integer, np.floating)) or not 0 <= quality <= 10:
+        raise ValueError(f"quality must be a number in [0, 10], got {quality!r}")
     frames, total = _frames_list(frames)
     path = check_destination(path, ".mp4", "MP4")
     with atomic_path(path, ".mp4") as tmp, warnings.catch_warnings():

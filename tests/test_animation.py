@@ -157,6 +157,14 @@ def test_frame_rates_out_of_range_are_refused(tmp_path):
     for fps in (1e9, 1e3, -1.0, float("nan"), float("inf"), True, "10"):
         with pytest.raises(ValueError, match=r"fps must be a number in \[0.01, 500\] frames per second for MP4"):
             write_mp4(tmp_path / "a.mp4", _frames(2), fps=fps)
+    # Pillow raised OverflowError or AttributeError ('str' object has no attribute 'to_bytes')
+    # when closing the GIF, after every frame was encoded; a string quality failed in a comparison
+    for loop in (-1, 65536, 2.5, "2", True):
+        with pytest.raises(ValueError, match=r"loop must be an integer in \[0, 65535\] \(0: forever\), got"):
+            write_gif(tmp_path / "a.gif", _frames(2), loop=loop)
+    for quality in ("8", None, True, np.nan, 11):
+        with pytest.raises(ValueError, match=r"quality must be a number in \[0, 10\], got"):
+            write_mp4(tmp_path / "a.mp4", _frames(2), quality=quality)
     with pytest.raises(ValueError, match=r"\[0.01, 100\] frames per second for GIF, got 120"):
         write_gif(tmp_path / "a.gif", _frames(2), fps=120)
     assert not list(tmp_path.iterdir())
