@@ -28,6 +28,23 @@ _CSR_MATVECS = None
 _NORMALS_KERNEL: Any = False  # False: not imported yet; None: numba unavailable
 
 
+def _checked_faces(faces, n_vertices: int) -> np.ndarray:
+    """``faces`` as an (F, 3) int64 array of indices into ``n_vertices`` vertices, else a
+    `ValueError` naming what is wrong (NumPy's indexing raised an IndexError, or truncated
+    float indices silently)."""
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {f.shape}")
+    if f.size and f.dtype.kind not in "iu":
+        raise ValueError(f"faces must be integer vertex indices, got dtype {f.dtype}")
+    f = f.astype(np.int64, copy=False)
+    if f.size and (f.min() < 0 or f.max() >= n_vertices):
+        raise ValueError(
+            f"faces index out of range: indices span [{f.min()}, {f.max()}] but there are {n_vertices} vertices"
+        )
+    return f
+
+
 def area_weighted_normals(vertices: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
     """Area-weighted vertex normals of a triangle mesh, **not normalised** (zero for isolated
     vertices): what the renderer uploads and its shader normalises.
@@ -41,7 +58,9 @@ def area_weighted_normals(vertices: np.ndarray, faces: np.ndarray, incidence=Non
     ``(v1 - v0) x (v2 - v0)`` (twice the face area long); the direction follows the winding.
     """
     v = np.asarray(vertices, dtype=np.float32)
-    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    f = _checked_faces(faces, v.shape[0])
     v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     fn = np.cross(v1 - v0, v2 - v0)
     if incidence is None:
@@ -53,7 +72,7 @@ def vertex_face_incidence(faces: np.ndarray, n_vertices: int):
     """The (V, F) sparse CSR float32 matrix with a 1 where vertex v is a corner of face f."""
     import scipy.sparse as sp
 
-    f = np.asarray(faces, dtype=np.int64)
+    f = _checked_faces(faces, n_vertices)
     rows = f.reshape(-1)
     cols = np.repeat(np.arange(f.shape[0]), 3)
     data = np.ones(rows.shape[0], dtype=np.float32)
@@ -64,7 +83,7 @@ def is_closed(faces: np.ndarray, n_vertices: int) -> bool:
     """Whether a triangle mesh is closed and consistently oriented: each directed edge occurs
     once and its reverse occurs too (every edge shared by two faces that traverse it in
     opposite directions)."""
-    f = np.asarray(faces, dtype=np.int64)
+    f = _checked_faces(faces, n_vertices)
     i, j = f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)
     forward, reverse = np.sort(i * n_vertices + j), np.sort(j * n_vertices + i)
     return bool(np.all(forward[1:] != forward[:-1]) and np.array_equal(forward, reverse))
@@ -74,6 +93,14 @@ def bones_from_parents(parents: Sequence[int]) -> np.ndarray:
     """(E, 2) int64 bone index pairs ``(parent, child)`` from a parent list (-1 marks a root),
     for the renderer's ``bones=``. The hand's keypoint bones are
     :func:`jaxhand.skeleton.keypoint_bones`."""
+    p = np.asarray(parents)
+    if p.ndim != 1 or (p.size and p.dtype.kind not in "iu"):
+        raise ValueError(f"parents must be a sequence of integer node indices, got shape {p.shape} {p.dtype}")
+    n = p.shape[0]
+    bad = ((p != -1) & ((p < 0) | (p >= n))) | (p == np.arange(n))  # out of range, or a node its own parent
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"parents[{i}] must be -1 (a root) or the index of another of the {n} nodes, got {int(p[i])}")
     return np.asarray([(p, i) for i, p in enumerate(parents) if p >= 0], dtype=np.int64).reshape(-1, 2)
 
 

@@ -448,6 +448,33 @@ def test_closed_mesh_check():
     assert not rmesh.is_closed(doubled, len(s.vertices))  # each edge used four times
 
 
+def test_mesh_helpers_name_bad_faces_and_parents():
+    """The public helpers of jaxhand.render.mesh raised NumPy's IndexError for faces out of
+    range, or truncated float indices silently (is_closed said True for faces + 0.5); a
+    parent list with a node out of range or its own parent gave a bone the renderer refused later."""
+    s = trimesh.creation.icosphere(subdivisions=1)
+    v, f, n = s.vertices, s.faces, len(s.vertices)
+    for helper in (lambda faces: rmesh.area_weighted_normals(v, faces), lambda faces: rmesh.is_closed(faces, n),
+                   lambda faces: rmesh.vertex_face_incidence(faces, n)):
+        with pytest.raises(ValueError, match=rf"faces index out of range: indices span \[0, {n + 5}\] but there are {n} vertices"):
+            helper(np.r_[f, [[0, 1, n + 5]]])
+        with pytest.raises(ValueError, match=r"faces index out of range: indices span \[-1, "):
+            helper(np.r_[f, [[0, 1, -1]]])
+        with pytest.raises(ValueError, match="faces must be integer vertex indices, got dtype float64"):
+            helper(f + 0.5)
+        with pytest.raises(ValueError, match=r"faces must have shape \(F, 3\), got \(80, 2\)"):
+            helper(f[:, :2])
+    with pytest.raises(ValueError, match=r"vertices must have shape \(V, 3\)"):
+        rmesh.area_weighted_normals(v[:, :2], f)
+    for parents, i in (([-1, 0, 5], 2), ([0], 0), ([-1, -2], 1)):
+        with pytest.raises(ValueError, match=rf"parents\[{i}\] must be -1 \(a root\) or the index of another"):
+            bones_from_parents(parents)
+    with pytest.raises(ValueError, match="parents must be a sequence of integer node indices"):
+        bones_from_parents([-1.0, 0.5])
+    np.testing.assert_array_equal(bones_from_parents(jnp.asarray([-1, 0, 0])), [[0, 1], [0, 2]])
+    assert bones_from_parents([]).shape == (0, 2)
+
+
 @pytest.fixture(scope="module")
 def torus():
     """A closed, concave mesh (it hides part of itself from an oblique camera)."""
