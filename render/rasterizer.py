@@ -422,6 +422,8 @@ class Renderer:
             raise ValueError(f"vertices must have shape (V, 3) or (B, V, 3), got {v.shape}")
         if v.shape[-2] == 0 or (v.ndim == 3 and v.shape[0] == 0):
             raise ValueError(f"vertices must be non-empty, got shape {v.shape}")
+        if v.dtype.kind not in "fiu":  # bools, complex numbers or strings were cast (b'0.1' read as 0.1)
+            raise ValueError(f"vertices must be real numbers [m], got dtype {v.dtype}")
         if v.dtype.kind != "f":
             v = v.astype(np.float32)
         _check_float32_range(v, "vertices")
@@ -785,6 +787,8 @@ class Renderer:
             raise ValueError(f"joints must have shape (J, 3) or (B, J, 3), got {j.shape}")
         if j.ndim == 3 and j.shape[0] != B:
             raise ValueError(f"joints batch size {j.shape[0]} does not match the vertices batch size {B}")
+        if j.dtype.kind not in "fiu":
+            raise ValueError(f"joints must be real numbers [m], got dtype {j.dtype}")
         _check_float32_range(j, "joints")
         J = j.shape[-2]
         jts = np.ascontiguousarray(np.broadcast_to(j, (B, J, 3)), dtype=np.float32)

@@ -306,6 +306,13 @@ def test_bad_inputs(renderer, mesh, cams):
         renderer.render(bad, f, cams[0])
     with pytest.raises(ValueError, match="vertices must have shape"):
         renderer.render(v[:, :2], f, cams[0])
+    # cast before: True/False drew a unit triangle, complex lost its imaginary part, strings were parsed
+    for bad_dtype in (v > 0, v + 1j, v.astype(str), v.astype(object)):
+        with pytest.raises(ValueError, match=rf"vertices must be real numbers \[m\], got dtype {bad_dtype.dtype}"):
+            renderer.render(bad_dtype, f, cams[0])
+    with pytest.raises(ValueError, match=r"joints must be real numbers \[m\], got dtype bool"):
+        renderer.render(v, f, cams[0], joints=np.ones((3, 3), bool))
+    renderer.silhouette(v.astype(np.float16), f, cams[0])  # half precision is a real type
     # float64 beyond float32's range would upload as inf and render a blank image
     huge = v.astype(np.float64).copy()
     huge[3, 0] = 1e39
