@@ -23,6 +23,7 @@ mapping, so the rasterizer and :func:`project` agree to floating-point precision
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -410,7 +411,13 @@ def look_at(
     """
     _check_size(width, height)
     fx, fy = _focal_from(width, height, fov_y, focal)
-    cx, cy = (0.5 * width, 0.5 * height) if principal_point is None else map(float, principal_point)
+    if principal_point is None:
+        cx, cy = 0.5 * width, 0.5 * height
+    else:
+        pp = np.asarray(principal_point, dtype=object)
+        if pp.shape != (2,) or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) for v in pp):
+            raise ValueError(f"principal_point must be two finite numbers (cx, cy) [px], got {principal_point!r}")
+        cx, cy = float(pp[0]), float(pp[1])
     xp = array_module(eye, target, up)  # NumPy for concrete inputs: no eager op compiles
     eye, target, up = xp.asarray(eye), xp.asarray(target), xp.asarray(up)
     for name, x in (("eye", eye), ("target", target), ("up", up)):

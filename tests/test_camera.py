@@ -280,3 +280,14 @@ def test_bad_inputs():
         default_views(np.zeros((2, 3)) + [[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]], n=0)
     with pytest.raises(ValueError, match=r"^margin must be >= 1, got 0.5"):
         default_views(np.array([[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]]), margin=0.5)
+
+
+def test_look_at_names_a_principal_point_that_is_not_two_finite_numbers():
+    """(1, 2, 3) failed in Python's 'too many values to unpack', a NaN centre made a NaN camera
+    later; numbers of any real kind, and a NumPy pair, still pass."""
+    for bad in ((1.0, 2.0, 3.0), (1.0,), (np.nan, 2.0), ("1", 2.0), (True, 2.0), 5.0):
+        with pytest.raises(ValueError, match="principal_point must be two finite numbers"):
+            look_at((0.0, 0.5, 0.0), (0.0, 0.0, 0.0), width=16, height=16, principal_point=bad)
+    for good in ((7, 9.5), np.array([7.0, 9.5]), (np.float32(7.0), np.int64(9))):
+        cam = look_at((0.0, 0.5, 0.0), (0.0, 0.0, 0.0), width=16, height=16, principal_point=good)
+        np.testing.assert_allclose(np.asarray(cam.intrinsics)[2:], [7.0, float(good[1])])
