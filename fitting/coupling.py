@@ -120,7 +120,10 @@ def _fit_line(points: np.ndarray, through_origin: bool):
     if direction[0] < 0 or (direction[0] == 0 and direction[1] < 0):
         direction = -direction
     dispersion = max(float(evals[0]), 0.0)  # = Σ l_i² / n
-    spread = float(np.sqrt(max(evals[1], 0.0)))  # RMS extent along the line
+    # RMS extent along the line about the samples' mean: how far the pair moved (about the
+    # origin, a pair held still away from θ = 0 would look as if it had moved)
+    along = points @ direction
+    spread = float(np.sqrt(np.mean((along - along.mean()) ** 2)))
     return normal, direction, centroid, dispersion, spread
 
 
@@ -161,8 +164,9 @@ def estimate_coupling(
       set by the angles; `fit_dynamics` can fit it).
     - `min_frames`: fewest frames with both angles valid that a pair needs (at least 3: two
       points always lie on a line).
-    - `min_spread`: smallest RMS extent of a pair's samples along its line [rad]; below it the
-      pair never moved and its line is undetermined.
+    - `min_spread`: smallest RMS extent of a pair's samples along its line, about their mean
+      [rad]; below it the pair never moved and its line is undetermined (also with
+      `through_origin`: a line through θ = 0 and one posture held still has no dispersion).
     - `min_dispersion`: floor on ``d_k`` [rad²] for the inverse-variance weights (noise-free
       data lie exactly on their lines).
 

@@ -176,3 +176,19 @@ def test_sample_dynamics_keeps_unit_rows():
     np.testing.assert_allclose(np.linalg.norm(np.asarray(sub.coupling), axis=1), 1.0, atol=1e-12)
     assert np.all(np.asarray(sub.stiffness) > 0) and sub.pair_names == ref.pair_names
     assert np.all((np.asarray(sub.coupling) != 0) == (np.asarray(ref.coupling) != 0))
+
+
+
+def test_a_pair_held_still_never_moves_through_the_origin_too():
+    # A pair held still away from θ = 0: through the origin its "line" passed through the one
+    # posture, with dispersion 0 (so gain 0 by eq. 8, the largest by inverse variance): the
+    # spread was measured about the origin, not about the samples.
+    theta = _line_data(np.random.default_rng(6), [0.67, 0.4, 1.2], [0, 0, 0], 1.0, n=30)
+    theta[:, dof_index("I3x")], theta[:, dof_index("I4x")] = 0.5, 0.3
+    for through_origin in (False, True):
+        with pytest.raises(ValueError, match=r"pair \(I3x, I4x\) never moves"):
+            estimate_coupling(theta, PAIRS, through_origin=through_origin)
+    # a pair that moves along a line through the origin is still fitted there
+    theta[:, dof_index("I3x")] = np.linspace(0.1, 1.0, 30)
+    theta[:, dof_index("I4x")] = 0.6 * theta[:, dof_index("I3x")]
+    np.testing.assert_allclose(float(estimate_coupling(theta, PAIRS, through_origin=True).slopes[0]), 0.6, rtol=1e-12)
