@@ -17,6 +17,8 @@ not differentiated. Refine the result end to end with `jaxhand.fitting.fit.fit_d
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from collections.abc import Sequence
 from typing import Literal
@@ -75,6 +77,7 @@ class CouplingEstimate(eqx.Module):
 
         **Returns:** `Dynamics(stiffness, coupling, gain_scale * gains, offset, pair_names)`.
         """
+        _check_number("gain_scale", gain_scale, ">= 0")
         if isinstance(stiffness, dict):
             missing = [n for n in DOF_NAMES if n not in stiffness]
             if missing:
@@ -104,6 +107,13 @@ def _pair_indices(pairs) -> tuple[tuple[tuple[str, str], ...], np.ndarray]:
     if not names:
         raise ValueError("pairs: expected at least one (dof_a, dof_b) pair")
     return tuple(names), np.array(idx, int)
+
+
+def _check_number(name: str, value, bound: str) -> None:
+    """A finite real `value` ``> 0`` or ``>= 0`` (`bound`), else a `ValueError` naming it."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (value <= 0 if bound == "> 0" else value < 0):
+        raise ValueError(f"{name}: expected a finite number {bound}, got {value!r}")
 
 
 def _fit_line(points: np.ndarray, through_origin: bool):
@@ -144,7 +154,8 @@ def estimate_coupling(
     **Arguments:**
 
     - `angles`: (n_frames, 25) joint angles [rad], the output of marker tracking
-      (`angles_from_markers`) or of `jaxhand.fitting.synthetic`; NaN marks a missing angle.
+      (`angles_from_markers`) or of `jaxhand.fitting.synthetic`; NaN marks a missing angle (an
+      inf is refused: a corrupt value, not a missing one).
     - `pairs`: the related joint pairs, as ``(dof_a, dof_b)`` DOF names (for example
       `default_dynamics().pair_names`), or a `Dynamics` whose `pair_names` are used.
     - `weighting`: how W follows from the dispersions ``d_k = Σ l_i² / n`` [rad²]:
@@ -174,13 +185,17 @@ def estimate_coupling(
     `CouplingEstimate.to_dynamics(stiffness)` assembles a `Dynamics`.
 
     Raises `ValueError` for unknown DOF names, an unknown weighting, `mask` and `angles` of
-    different shapes, all angles missing, a pair with fewer than `min_frames` valid frames, or a
-    pair that never moves.
+    different shapes, an infinite angle (where `mask` is True), all angles missing, a pair with
+    fewer than `min_frames` valid frames, a pair that never moves, or a setting that is not a
+    finite number in its range.
     """
     if weighting not in _WEIGHTINGS:
         raise ValueError(f"weighting: expected one of {_WEIGHTINGS}, got {weighting!r}")
-    if min_frames < 3:
-        raise ValueError(f"min_frames: expected at least 3, got {min_frames}")
+    if isinstance(min_frames, bool) or not isinstance(min_frames, numbers.Integral) or min_frames < 3:
+        raise ValueError(f"min_frames: expected an integer of at least 3, got {min_frames!r}")
+    _check_number("gain_scale", gain_scale, ">= 0")
+    _check_number("min_spread", min_spread, ">= 0")
+    _check_number("min_dispersion", min_dispersion, "> 0")
     names, idx = _pair_indices(pairs)
     angles = np.asarray(angles, float)
     if angles.ndim != 2 or angles.shape[1] != N_DOF:
@@ -195,6 +210,13 @@ def estimate_coupling(
         if mask.dtype != bool:
             raise ValueError(f"mask: expected a boolean array, got dtype {mask.dtype}")
         valid &= mask
+    # NaN marks a missing angle; an inf is a corrupt value, not a missing one
+    corrupt = np.isinf(angles) if mask is None else np.isinf(angles) & mask
+    if corrupt.any():
+        i, j = np.argwhere(corrupt)[0]
+        raise ValueError(
+            f"angles: contains inf ({int(corrupt.sum())} entries; the first at frame {i}, {DOF_NAMES[j]}); NaN marks a missing angle"
+        )
     if not valid.any():
         raise ValueError("angles: all angles are missing (NaN or masked out)")
 

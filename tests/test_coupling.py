@@ -192,3 +192,28 @@ def test_a_pair_held_still_never_moves_through_the_origin_too():
     theta[:, dof_index("I3x")] = np.linspace(0.1, 1.0, 30)
     theta[:, dof_index("I4x")] = 0.6 * theta[:, dof_index("I3x")]
     np.testing.assert_allclose(float(estimate_coupling(theta, PAIRS, through_origin=True).slopes[0]), 0.6, rtol=1e-12)
+
+
+def test_inf_angles_and_settings_out_of_range_are_refused():
+    theta = _line_data(np.random.default_rng(7), [0.67, 0.4, 1.2], [0, 0, 0], 1.0, n=30)
+    # an inf is a corrupt angle, not a missing one (it was dropped as missing: 29 frames fitted)
+    bad = theta.copy()
+    bad[4, dof_index("I4x")] = np.inf
+    with pytest.raises(ValueError, match=r"angles: contains inf \(1 entries; the first at frame 4, I4x\); NaN marks a missing angle"):
+        estimate_coupling(bad, PAIRS)
+    mask = np.ones(theta.shape, bool)
+    mask[4, dof_index("I4x")] = False
+    assert estimate_coupling(bad, PAIRS, mask=mask).n_samples.tolist() == [29, 30, 30]  # masked out: not used
+    # settings that gave NaN or negative gains, or switched a check off (NaN compares False)
+    for kwargs, message in (
+        ({"gain_scale": float("nan")}, "gain_scale: expected a finite number >= 0"),
+        ({"gain_scale": -1.0}, "gain_scale: expected a finite number >= 0"),
+        ({"min_spread": float("nan")}, "min_spread: expected a finite number >= 0"),
+        ({"min_dispersion": 0.0}, "min_dispersion: expected a finite number > 0"),
+        ({"min_frames": float("nan")}, "min_frames: expected an integer of at least 3"),
+        ({"min_frames": 3.5}, "min_frames: expected an integer of at least 3"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            estimate_coupling(theta, PAIRS, **kwargs)
+    with pytest.raises(ValueError, match="gain_scale: expected a finite number >= 0"):
+        estimate_coupling(theta, PAIRS).to_dynamics(np.ones(25), gain_scale=float("nan"))
