@@ -422,7 +422,8 @@ def test_skeleton_fit_is_one_solve_and_matches_scipy(session, subject):
         args = (jnp.asarray(np.where(use[:, None], uv[i], 0.0)), jnp.asarray(use, float), cam, subject.skeleton, fdof, markers, jnp.asarray(0.5))
         sol = least_squares(lambda q: np.asarray(fun(jnp.asarray(q), args)), np.zeros(5), jac=lambda q: np.asarray(jac(jnp.asarray(q), args)),
                             method="lm", xtol=1e-10, ftol=1e-12)
-        cost = float(np.sum(np.asarray(fun(jnp.asarray(got[i]), args)) ** 2))
+        # a DOF past the chain is NaN (it moves no used marker: the prior alone held it at 0)
+        cost = float(np.sum(np.asarray(fun(jnp.asarray(np.nan_to_num(got[i])), args)) ** 2))
         assert cost <= 2 * sol.cost * (1 + 1e-6) + 1e-9, (i, cost, 2 * sol.cost)
         if use[1:].sum() >= 3:  # the flexions are determined (the abduction of a side view is not)
             err_new.append(got[i][flexion] - truth[i][flexion])
@@ -437,6 +438,35 @@ def test_skeleton_fit_is_one_solve_and_matches_scipy(session, subject):
     assert np.all(np.isnan(fit_finger_angles(uv, none, cam, subject.skeleton, f)))
     with pytest.raises(ValueError, match=r"uv, found: expected shapes \(n, 5, 2\) and \(n, 5\) for finger I"):
         fit_finger_angles(uv[:, :4], found[:, :4], cam, subject.skeleton, f)
+
+
+def test_skeleton_fit_reports_no_angle_for_a_joint_past_the_found_markers(subject):
+    """Markers projected from known postures (no rendering): with the DIP and tip markers
+    hidden, the PIP and DIP flexions move no found marker; fit_finger_angles returned the
+    prior's 0 for them (a guess, where the truth is 0.8 and 0.5 rad): NaN now, and the MCP's
+    flexion, which the chain does reach, is still measured."""
+    from jaxhand.camera import project
+    from jaxhand.fitting.mocap import finger_dofs, fit_finger_angles, marker_positions
+    from jaxhand.kinematics import forward_kinematics
+
+    f, skeleton = "I", subject.skeleton
+    cam = finger_camera(skeleton, f)
+    theta = np.zeros((3, 25))
+    theta[:, DOF_NAMES.index("I2x")] = [0.3, 0.5, 0.7]
+    theta[:, DOF_NAMES.index("I3x")], theta[:, DOF_NAMES.index("I4x")] = 0.8, 0.5
+    fk = forward_kinematics(skeleton, jnp.asarray(theta))
+    uv = np.asarray(project(cam, jnp.asarray(marker_positions(fk.positions, fk.tips, f)))[0])
+    names = [DOF_NAMES[i] for i in finger_dofs(f)]
+    col = {n: names.index(n) for n in ("I2x", "I3x", "I4x")}
+    found = np.ones(uv.shape[:2], bool)
+    found[:, 3:] = False  # DIP and tip markers hidden: the chain is MCP, PIP
+    q = fit_finger_angles(uv, found, cam, skeleton, f)
+    np.testing.assert_allclose(q[:, col["I2x"]], [0.3, 0.5, 0.7], atol=1e-3)
+    assert np.all(np.isnan(q[:, [col["I3x"], col["I4x"]]]))
+    found[:, 3] = True  # the tip alone hidden: only the DIP flexion is past the chain
+    q = fit_finger_angles(uv, found, cam, skeleton, f)
+    np.testing.assert_allclose(q[:, [col["I2x"], col["I3x"]]], [[0.3, 0.8], [0.5, 0.8], [0.7, 0.8]], atol=1e-2)
+    assert np.all(np.isnan(q[:, col["I4x"]]))
 
 
 def test_session_angles_needs_a_recording(subject):

@@ -13,7 +13,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from jaxhand.camera import project
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.kinematics import forward_kinematics
-from jaxhand.skeleton import JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, Skeleton
+from jaxhand.skeleton import DOF_NAMES, JOINT_NAMES, N_DOF, N_JOINTS, TIP_NAMES, Skeleton
 
 from .layout import MARKERS, check_finger, finger_dofs, tip_markers
 
@@ -100,7 +100,8 @@ def fit_finger_angles(
     Only the unbroken chain of found markers from the MCP marker (index 1) on is used: past a
     missing marker the chain is undetermined and a later marker would pull the fit onto a wrong
     branch. A frame with fewer than two such markers, or whose solve does not converge, is NaN
-    (never a guess).
+    (never a guess), and so is a DOF whose joint moves none of the frame's chain (the DIP's
+    flexion when the tip marker is missing: only the prior would set it).
 
     **Arguments:**
 
@@ -144,4 +145,9 @@ def fit_finger_angles(
     q, ok = np.asarray(q, float)[:n], np.asarray(ok)[:n]
     keep = valid & ok
     out[keep] = (q[keep] + np.pi) % (2 * np.pi) - np.pi
+    # A joint moves only the markers after it: its DOF are measured when the chain (markers
+    # 1 .. chain) reaches past it; beyond, the fit returned the prior's 0, not a measurement.
+    joint = np.array([MARKERS[finger].index(DOF_NAMES[i][:2]) for i in fdof])
+    chain = use[:, 1:].sum(axis=1)
+    out[joint[None, :] >= chain[:, None]] = np.nan
     return out
