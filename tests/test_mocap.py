@@ -125,6 +125,16 @@ def test_detect_markers_bad_input():
         detect_markers(img, MARKER_COLORS, expected_area=-1.0)
     with pytest.raises(ValueError, match="min_fraction: expected a value in"):
         detect_markers(img, MARKER_COLORS, min_fraction=0.0)
+    # NaN thresholds compared False: every marker missing (saturation, value), or any region
+    # at all accepted (area), silently
+    for kwargs, message in (
+        ({"min_saturation": float("nan")}, r"min_saturation: expected a value in \[0, 1\), got nan"),
+        ({"min_value": float("nan")}, r"min_value: expected a value in \[0, 1\), got nan"),
+        ({"min_value": 1.0}, r"min_value: expected a value in \[0, 1\), got 1.0"),
+        ({"min_area": float("nan")}, "min_area: expected at least 1 pixel, got nan"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            detect_markers(img, MARKER_COLORS[:1], **kwargs)
     with pytest.raises(ValueError, match="frames: expected shape"):
         track_markers(img, "I")
 

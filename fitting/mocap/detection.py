@@ -92,8 +92,11 @@ def detect_markers(
     cols = _as_colors(colors)
     if not 0 < hue_tol < 90:
         raise ValueError(f"hue_tol: expected degrees in (0, 90), got {hue_tol}")
-    if min_area < 1:
+    if not min_area >= 1:  # NaN too (it compared False: every region was accepted)
         raise ValueError(f"min_area: expected at least 1 pixel, got {min_area}")
+    for name, v in (("min_saturation", min_saturation), ("min_value", min_value)):
+        if not 0 <= v < 1:  # NaN too (no pixel passed: every marker missing, silently)
+            raise ValueError(f"{name}: expected a value in [0, 1), got {v}")
     if not 0 < ambiguity <= 1:
         raise ValueError(f"ambiguity: expected a value in (0, 1], got {ambiguity}")
     if not 0 < min_fraction <= 1:
