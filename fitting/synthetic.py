@@ -13,6 +13,8 @@ All draw from a `jax.random` key and return NumPy-free JAX arrays (float of the 
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -52,6 +54,8 @@ def sample_dynamics(
 
     **Returns:** a `Dynamics` with the same pairs, rows of A still unit normals.
     """
+    _check_dynamics(dyn)
+    _check_settings(spread=spread, slope_spread=slope_spread)
     k1, k2, k3 = jax.random.split(key, 3)
     m = dyn.n_couplings
     dtype = dyn.stiffness.dtype
@@ -70,6 +74,13 @@ def sample_dynamics(
 def _check_dynamics(dyn) -> None:
     if not isinstance(dyn, Dynamics):
         raise ValueError(f"dyn: expected a jaxhand Dynamics, got {type(dyn).__name__}")
+
+
+def _check_settings(**values: float) -> None:
+    """Each setting a finite number >= 0 (a NaN one made every angle NaN, silently)."""
+    for name, v in values.items():
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
+            raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
 
 
 def sample_postures(
@@ -107,8 +118,7 @@ def sample_postures(
         raise ValueError(f"n: expected a positive number of postures, got {n}")
     if not 0.0 < density <= 1.0:
         raise ValueError(f"density: expected a value in (0, 1], got {density}")
-    if noise_deg < 0:
-        raise ValueError(f"noise_deg: expected a non-negative value, got {noise_deg}")
+    _check_settings(tau_scale=tau_scale, noise_deg=noise_deg)
     dtype = dyn.stiffness.dtype
     k_u, k_on, k_noise = jax.random.split(key, 3)
     is_x = jnp.asarray([ax == "x" for ax in DOF_AXIS])
@@ -191,6 +201,7 @@ def flexion_cycles(
     for f in fingers:
         if f not in FINGERS:
             raise ValueError(f"fingers: unknown finger {f!r}; expected letters of {FINGERS}")
+    _check_settings(amplitude=amplitude, scatter=scatter, noise_deg=noise_deg)
     dtype = dyn.stiffness.dtype
     rng = np.random.default_rng(np.asarray(jax.random.randint(key, (), 0, 2**31 - 1)).item())
     stiffness = np.asarray(dyn.stiffness)

@@ -217,3 +217,23 @@ def test_inf_angles_and_settings_out_of_range_are_refused():
             estimate_coupling(theta, PAIRS, **kwargs)
     with pytest.raises(ValueError, match="gain_scale: expected a finite number >= 0"):
         estimate_coupling(theta, PAIRS).to_dynamics(np.ones(25), gain_scale=float("nan"))
+
+
+def test_synthetic_settings_that_are_not_finite_are_refused():
+    # a NaN setting made every angle (or spring) NaN, silently
+    dyn, key = default_dynamics(), jax.random.key(0)
+    cases = (
+        (lambda: sample_postures(dyn, 4, key, noise_deg=float("nan")), "noise_deg"),
+        (lambda: sample_postures(dyn, 4, key, tau_scale=float("nan")), "tau_scale"),
+        (lambda: sample_postures(dyn, 4, key, noise_deg=-1.0), "noise_deg"),
+        (lambda: flexion_cycles(dyn, 1, 12, key, amplitude=float("nan")), "amplitude"),
+        (lambda: flexion_cycles(dyn, 1, 12, key, scatter=float("inf")), "scatter"),
+        (lambda: flexion_cycles(dyn, 1, 12, key, noise_deg=float("nan")), "noise_deg"),
+        (lambda: sample_dynamics(dyn, key, spread=float("nan")), "spread"),
+        (lambda: sample_dynamics(dyn, key, slope_spread=float("nan")), "slope_spread"),
+    )
+    for make, name in cases:
+        with pytest.raises(ValueError, match=f"^{name}: expected a finite number >= 0"):
+            make()
+    with pytest.raises(ValueError, match="dyn: expected a jaxhand Dynamics"):
+        sample_dynamics("default", key)
