@@ -55,7 +55,12 @@ def unbounded_angles(
     """The inverse of `bounded_angles` (``u`` in [0, π]); angles on or outside a bound are first
     moved `margin` (a fraction of the range, or radians for one-sided bounds) inside it, where
     the map's derivative is not zero (a fit started exactly on a bound would not move it).
-    Concrete inputs are computed on the host (no eager op compiles)."""
+    Concrete inputs are computed on the host (no eager op compiles).
+
+    Raises `ValueError` for a `margin` outside (0, 0.5) (NaN or 0.5 and above clipped every
+    angle to one value or NaN, 0 left it on the bound)."""
+    if not 0 < margin < 0.5:
+        raise ValueError(f"margin: expected a fraction in (0, 0.5), got {margin!r}")
     xp = array_module(theta, lower, upper)
     theta, lower, upper = xp.asarray(theta), xp.asarray(lower), xp.asarray(upper)
     both = xp.isfinite(lower) & xp.isfinite(upper)

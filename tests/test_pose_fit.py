@@ -70,6 +70,10 @@ def test_bounded_angles_roundtrip_and_limits(hand):
     np.testing.assert_allclose(bounded_angles(theta, -inf, inf), theta)  # unbounded: identity
     one_sided = bounded_angles(unbounded_angles(theta, lo - 1.0, inf), lo - 1.0, inf)
     np.testing.assert_allclose(one_sided, theta, atol=1e-9)
+    # a margin of NaN gave NaN, of 0.5 or more one value for every angle, silently
+    for margin in (float("nan"), 0.0, 0.5, 0.7, -0.1):
+        with pytest.raises(ValueError, match=r"^margin: expected a fraction in \(0, 0.5\)"):
+            unbounded_angles(theta, lo, hi, margin=margin)
 
 
 def test_silhouettes_perturbed_start_converges(hand, truth, cams, renderer):
