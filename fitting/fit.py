@@ -302,6 +302,21 @@ def _stack(items, name):
     if isinstance(items, (list, tuple)):
         if not items:
             raise ValueError(f"{name}: expected at least one subject")
+        # named here: NumPy's and JAX's own errors ('all input arrays must have the same shape',
+        # 'pytree structure error') say neither which argument nor which subject
+        leaves0, tree0 = jax.tree.flatten(items[0])
+        for k, item in enumerate(items[1:], 1):
+            leaves, tree = jax.tree.flatten(item)
+            if tree != tree0:
+                raise ValueError(
+                    f"{name}[{k}]: expected the structure of {name}[0] ({type(items[0]).__name__} with the same coupling pairs "
+                    f"and the same optional fields given), got a different {type(item).__name__}"
+                )
+            for a, b in zip(leaves0, leaves):
+                if np.shape(a) != np.shape(b):
+                    raise ValueError(
+                        f"{name}[{k}]: expected arrays of shape {np.shape(a)} like {name}[0] (every subject the same size), got {np.shape(b)}"
+                    )
         return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)  # on the host: no compile per shape
     return items
 

@@ -425,6 +425,15 @@ def test_bad_inputs(ref, truth):
         fit_dynamics(ref, data, solver="lm")
     with pytest.raises(ValueError, match=r"datas: expected a PostureData with arrays \(s=2, n, 25\)"):
         fit_dynamics_batch([ref, ref], data)
+    # lists of subjects that do not stack: NumPy's 'all input arrays must have the same shape'
+    # and JAX's 'pytree structure error' before, naming neither argument nor subject
+    with pytest.raises(ValueError, match=r"^datas\[1\]: expected arrays of shape \(10, 25\) like datas\[0\] .*got \(9, 25\)"):
+        fit_dynamics_batch([ref, ref], [data, PostureData(tau[:9], theta[:9])])
+    driven = PostureData(None, theta, known_mask=jnp.zeros((10, 25), bool).at[:, 0].set(True), known_values=theta)
+    with pytest.raises(ValueError, match=r"^datas\[1\]: expected the structure of datas\[0\] \(PostureData"):
+        fit_dynamics_batch([ref, ref], [data, driven])
+    with pytest.raises(ValueError, match=r"^initials\[1\]: expected the structure of initials\[0\] \(Dynamics with the same coupling pairs"):
+        fit_dynamics_batch([ref, default_dynamics()], [data, data])
     with pytest.raises(ValueError, match="data: expected a PostureData, got str .*fit_dynamics_silhouettes"):
         fit_dynamics(ref, "silhouettes")
     # several subjects' Dynamics stacked: NumPy's concatenate error ("(25, 25), (2, 18)") before
