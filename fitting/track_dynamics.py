@@ -151,7 +151,8 @@ def fit_track_dynamics(
 
     **Returns:** a `TrackDynamics`.
 
-    **Raises:** `ValueError` for a wrong shape, an unknown `driven`, or no usable frame.
+    **Raises:** `ValueError` for a wrong shape, an unknown `driven`, a `min_flexion_deg` or
+    `threshold` out of range, or no usable frame.
     """
     if hasattr(theta, "theta") and hasattr(theta, "filled"):
         if valid is None:
@@ -166,6 +167,8 @@ def fit_track_dynamics(
         raise ValueError(f"initial: expected a jaxhand Dynamics, got {type(initial).__name__}")
     if not np.isfinite(min_flexion_deg):
         raise ValueError(f"min_flexion_deg: expected a finite angle [deg], got {min_flexion_deg}")
+    if not (np.isfinite(threshold) and threshold > 0):  # NaN: no parameter was ever 'determined'
+        raise ValueError(f"threshold: expected a finite number > 0, got {threshold}")
     valid = np.ones(len(theta), bool) if valid is None else np.asarray(valid, bool)
     if valid.shape != (len(theta),):
         raise ValueError(f"valid: expected shape ({len(theta)},), got {valid.shape}")

@@ -98,6 +98,10 @@ def test_dynamics_needs_flexed_frames():
         fit_track_dynamics(np.zeros((5, 25)), "default")
     with pytest.raises(ValueError, match=r"^min_flexion_deg: expected a finite angle \[deg\], got nan"):
         fit_track_dynamics(np.zeros((5, 25)), dyn0, min_flexion_deg=np.nan)
+    # a NaN threshold reported no parameter as determined by any motion (checked before the fit)
+    for threshold in (np.nan, 0.0, -0.1):
+        with pytest.raises(ValueError, match=r"^threshold: expected a finite number > 0"):
+            fit_track_dynamics(np.zeros((5, 25)), dyn0, threshold=threshold)
 
 
 @pytest.mark.slow
