@@ -97,6 +97,9 @@ class Identifiability(eqx.Module):
         error (NaN counts as largest)."""
         se = np.nan_to_num(np.asarray(self.std_error, float), nan=np.inf)
         idx = [i for i, n in enumerate(self.names) if n.startswith(prefix)]
+        if not idx:  # Python's 'max() arg is an empty sequence' before
+            kinds = sorted({n.split("[")[0] + "[" for n in self.names})
+            raise ValueError(f"prefix: no parameter name starts with {prefix!r}; the names start with one of {kinds}")
         i = max(idx, key=lambda j: se[j])
         return self.names[i], float(np.asarray(self.std_error)[i])
 

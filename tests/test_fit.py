@@ -187,6 +187,9 @@ def test_noisy_fit_accuracy_worst_dof_and_report(ref, truth):
     names = out.report.names
     assert {names[i] for i in np.flatnonzero(err_all > 0.1)} <= flagged
     assert out.report.worst()[0] in flagged
+    assert out.report.worst("W[")[0].startswith("W[")
+    with pytest.raises(ValueError, match=r"^prefix: no parameter name starts with 'slope\['; the names start with one of \['K\[', 'W\['\]"):
+        out.report.worst("slope[")  # fit_coupling=False: Python's 'max() arg is an empty sequence' before
     assert 1.8 < np.rad2deg(float(out.report.noise_std)) < 2.2
     assert "flagged" in out.report.summary()
 
