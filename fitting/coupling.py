@@ -80,8 +80,9 @@ class CouplingEstimate(eqx.Module):
         _check_number("gain_scale", gain_scale, ">= 0")
         if isinstance(stiffness, dict):
             missing = [n for n in DOF_NAMES if n not in stiffness]
-            if missing:
-                raise ValueError(f"stiffness: missing DOF {missing}")
+            unknown = [n for n in stiffness if n not in DOF_NAMES]  # a misspelt name was ignored
+            if missing or unknown:
+                raise ValueError(f"stiffness: expected exactly the 25 DOF names; missing {missing}, unknown {unknown}")
             stiffness = np.array([stiffness[n] for n in DOF_NAMES], float)
         stiffness = jnp.asarray(stiffness, self.coupling.dtype)
         if stiffness.shape != (N_DOF,):

@@ -95,6 +95,12 @@ def test_to_dynamics_and_default_pairs():
     assert np.all(np.isfinite(np.asarray(theta)))
     with pytest.raises(ValueError, match="stiffness: expected shape"):
         est.to_dynamics(jnp.ones(24))
+    named = dict(zip(DOF_NAMES, np.asarray(dyn.stiffness).tolist()))
+    np.testing.assert_array_equal(np.asarray(est.to_dynamics(named).stiffness), np.asarray(dyn.stiffness))
+    with pytest.raises(ValueError, match=r"stiffness: expected exactly the 25 DOF names; missing \['T1x'\], unknown \[\]"):
+        est.to_dynamics({n: 1.0 for n in DOF_NAMES[1:]})
+    with pytest.raises(ValueError, match=r"stiffness: expected exactly the 25 DOF names; missing \[\], unknown \['I9x'\]"):
+        est.to_dynamics({**named, "I9x": 1.0})  # ignored before
 
 
 def test_bad_inputs():
