@@ -290,6 +290,18 @@ def test_angles_bad_input(session, subject):
         MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="X")
     with pytest.raises(ValueError, match="finger: unknown finger 'Q'"):
         finger_camera(subject.skeleton, "Q")
+    # a negative diameter gave the area of its opposite; a finger behind the camera an area
+    # too (a ZeroDivisionError at depth 0)
+    assert expected_marker_area(cam, subject.skeleton, "I", 0.01) > 0
+    with pytest.raises(ValueError, match=r"^marker_diameter: expected a positive size \[m\], got -0.01"):
+        expected_marker_area(cam, subject.skeleton, "I", -0.01)
+    from jaxhand.camera import look_at
+    from jaxhand.fitting.mocap import flexion_plane
+
+    point, normal, e1, _ = flexion_plane(subject.skeleton, "I")
+    away = look_at(point + 0.5 * normal, point + 1.0 * normal, up=-e1, width=64, height=64, focal=100.0, near=0.05, far=2.0)
+    with pytest.raises(ValueError, match=r"^camera: the finger's MCP lies at depth -0.5 m, not in front of the camera"):
+        expected_marker_area(away, subject.skeleton, "I", 0.01)
     with pytest.raises(ValueError, match="finger: unknown finger 'Q'"):
         session.frames_of("Q")
 

@@ -151,8 +151,12 @@ def finger_camera(
 def expected_marker_area(camera, skeleton: Skeleton, finger: str, marker_diameter: float) -> float:
     """Image area [px] of a fully visible marker of `finger`: ``π/4 (f d / z)²`` with z the
     depth of the finger's MCP at rest (the calibration)."""
+    if not (math.isfinite(marker_diameter) and marker_diameter > 0):  # a negative one gave the area of its opposite
+        raise ValueError(f"marker_diameter: expected a positive size [m], got {marker_diameter}")
     point, _, _, _ = flexion_plane(skeleton, finger)
     w2c = np.asarray(camera.world_to_camera, float)
     z = float(w2c[2, :3] @ point + w2c[2, 3])
+    if not z > 0:  # a ZeroDivisionError at 0, an area for a finger behind the camera below
+        raise ValueError(f"camera: the finger's MCP lies at depth {z:.3g} m, not in front of the camera")
     f = float(np.sqrt(np.prod(np.asarray(camera.intrinsics, float)[:2])))
     return math.pi / 4 * (f * marker_diameter / z) ** 2
