@@ -48,7 +48,8 @@ class CouplingEstimate(eqx.Module):
     - `intercepts`: (m,) θ_b at θ_a = 0 [rad] (0 with ``through_origin=True``).
     - `dispersions`: (m,) ``Σ l_i² / n`` [rad²], the mean squared point-to-line distance.
     - `n_samples`: (m,) number of frames used for each pair (both angles valid).
-    - `centroids`: (m, 2) mean (θ_a, θ_b) of the samples [rad].
+    - `centroids`: (m, 2) mean (θ_a, θ_b) of the samples [rad]; the origin with
+      ``through_origin=True`` (the point the line is fitted through).
     - `directions`: (m, 2) unit direction of each line in the (θ_a, θ_b) plane.
     - `pair_names`: static tuple of m ``(dof_a, dof_b)``.
     - `weighting`: static, ``"paper"`` or ``"inverse_variance"``.
