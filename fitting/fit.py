@@ -86,7 +86,13 @@ class FitResult(eqx.Module):
 
     def worst_dof(self, truth: Dynamics, what: Literal["stiffness", "gains"] = "stiffness") -> tuple[str, float]:
         """Against a known truth (synthetic data): the parameter with the largest relative error."""
+        if what not in ("stiffness", "gains"):
+            raise ValueError(f"what: expected 'stiffness' or 'gains', got {what!r}")
+        if not isinstance(truth, Dynamics):
+            raise ValueError(f"truth: expected a jaxhand Dynamics, got {type(truth).__name__}")
         fit, ref = np.asarray(getattr(self.dynamics, what)), np.asarray(getattr(truth, what))
+        if fit.shape != ref.shape:  # a raw NumPy broadcasting error, or a silent broadcast, before
+            raise ValueError(f"truth.{what}: expected shape {fit.shape} like the fit's (the same couplings), got {ref.shape}")
         err = np.abs(fit / ref - 1.0)
         i = int(np.argmax(err))
         names = DOF_NAMES if what == "stiffness" else [f"{a}-{b}" for a, b in self.dynamics.pair_names] or [str(k) for k in range(len(err))]

@@ -180,6 +180,10 @@ def test_noisy_fit_accuracy_worst_dof_and_report(ref, truth):
     assert name in DOF_NAMES and err == pytest.approx(k_err.max())
     pair, werr = out.worst_dof(truth, "gains")
     assert pair == "-".join(truth.pair_names[int(np.argmax(w_err))]) and werr == pytest.approx(w_err.max())
+    with pytest.raises(ValueError, match=r"^truth.gains: expected shape \(18,\) like the fit's \(the same couplings\), got \(21,\)"):
+        out.worst_dof(default_dynamics(), "gains")  # NumPy's 'operands could not be broadcast' before
+    with pytest.raises(ValueError, match="^what: expected 'stiffness' or 'gains', got 'offset'"):
+        out.worst_dof(truth, "offset")  # pyright: ignore[reportArgumentType]
     se = np.asarray(out.report.std_error)
     err_all = np.concatenate([k_err, w_err])
     assert np.all(err_all < 4 * se + 1e-3)
