@@ -19,6 +19,7 @@ from jaxhand.fitting.mocap import (
     detect_markers,
     expected_marker_area,
     finger_camera,
+    fit_finger_angles,
     session_angles,
     track_markers,
 )
@@ -286,6 +287,10 @@ def test_angles_bad_input(session, subject):
         MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="T")
     with pytest.raises(ValueError, match="MarkerTracks.found: expected shape"):
         MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((3, 5), bool), finger="I")
+    with pytest.raises(ValueError, match="MarkerTracks.found: expected a boolean array, got dtype float"):
+        MarkerTracks(jnp.zeros((2, 5, 2)), jnp.full((2, 5), 0.5), finger="I")  # read as True before
+    with pytest.raises(ValueError, match="^found: expected a boolean array, got dtype float64"):
+        fit_finger_angles(np.zeros((2, 5, 2)), np.full((2, 5), 0.5), cam, subject.skeleton, "I")
     with pytest.raises(ValueError, match="MarkerTracks.finger: unknown finger 'X'"):
         MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="X")
     with pytest.raises(ValueError, match="finger: unknown finger 'Q'"):

@@ -169,6 +169,8 @@ class MarkerTracks(eqx.Module):
             raise ValueError(f"MarkerTracks.uv: expected shape (n_frames, {m}, 2) for finger {self.finger}, got {jnp.shape(self.uv)}")
         if jnp.shape(self.found) != jnp.shape(self.uv)[:2]:
             raise ValueError(f"MarkerTracks.found: expected shape {jnp.shape(self.uv)[:2]}, got {jnp.shape(self.found)}")
+        if jnp.result_type(self.found) != jnp.bool_:  # read as bool: a 0.5 (or NaN) counted as found
+            raise ValueError(f"MarkerTracks.found: expected a boolean array, got dtype {jnp.result_type(self.found)}")
 
 
 def track_markers(frames: np.ndarray, finger: str, **kwargs) -> MarkerTracks:

@@ -117,7 +117,9 @@ def fit_finger_angles(
     """
     check_finger(finger)
     uv = np.asarray(uv, float)
-    found = np.asarray(found, bool)
+    if np.asarray(found).dtype != bool:  # read as bool: a 0.5 (or NaN) counted as found
+        raise ValueError(f"found: expected a boolean array, got dtype {np.asarray(found).dtype}")
+    found = np.asarray(found)
     m = len(MARKERS[finger])
     if uv.ndim != 3 or uv.shape[1:] != (m, 2) or found.shape != uv.shape[:2]:
         raise ValueError(f"uv, found: expected shapes (n, {m}, 2) and (n, {m}) for finger {finger}, got {uv.shape} and {found.shape}")
