@@ -308,9 +308,11 @@ def plot_coupling(
         raise ValueError(f"angles: expected shape (n_frames, {N_DOF}), got {angles.shape}")
     valid = np.isfinite(angles)
     if mask is not None:
-        mask = np.asarray(mask, bool)
+        mask = np.asarray(mask)
         if mask.shape != angles.shape:
             raise ValueError(f"mask: expected the shape of angles {angles.shape}, got {mask.shape}")
+        if mask.dtype != bool:  # as estimate_coupling: read as bool, a 0.5 (or NaN) counted as valid
+            raise ValueError(f"mask: expected a boolean array, got dtype {mask.dtype}")
         valid &= mask
     m = len(result.pair_names)
     ncols = max(1, min(ncols, m))

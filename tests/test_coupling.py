@@ -138,6 +138,8 @@ def test_plot_coupling_writes_atomically(tmp_path):
     assert path.stat().st_size > 1000
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.png"]  # no temporary left behind
     assert fig.axes[0].get_xlabel() == "I3x [deg]"
+    with pytest.raises(ValueError, match="mask: expected a boolean array, got dtype float64"):
+        plot_coupling(est, theta, mask=np.full(theta.shape, 0.5))  # read as True before
 
 
 def test_sample_postures_dense_sparse_and_noise():
