@@ -139,7 +139,7 @@ def fit_track_dynamics(
     **Arguments:**
 
     - `theta`: (T, 25) tracked angles [rad], or a `Track` (its angles, and its frames that
-      were not filled in as `valid`).
+      were not filled in as `valid`); a frame with a NaN angle is left out, an inf is refused.
     - `initial`: the starting `Dynamics` (e.g. `jaxhand.default_dynamics()`).
     - `valid`: (T,) bool, the frames to use (default: all; a `Track`'s unfilled frames).
     - `driven`: ``"base"`` (hold the driven finger's base joint) or ``"finger"`` (all its
@@ -169,9 +169,15 @@ def fit_track_dynamics(
         raise ValueError(f"min_flexion_deg: expected a finite angle [deg], got {min_flexion_deg}")
     if not (np.isfinite(threshold) and threshold > 0):  # NaN: no parameter was ever 'determined'
         raise ValueError(f"threshold: expected a finite number > 0, got {threshold}")
-    valid = np.ones(len(theta), bool) if valid is None else np.asarray(valid, bool)
+    valid = np.ones(len(theta), bool) if valid is None else np.asarray(valid)
     if valid.shape != (len(theta),):
         raise ValueError(f"valid: expected shape ({len(theta)},), got {valid.shape}")
+    if valid.dtype != bool:  # read as bool: a 0.5 (or NaN) counted as valid
+        raise ValueError(f"valid: expected a boolean array, got dtype {valid.dtype}")
+    corrupt = np.isinf(theta) & valid[:, None]  # NaN marks an angle not tracked; an inf is corrupt
+    if corrupt.any():
+        t, j = np.argwhere(corrupt)[0]
+        raise ValueError(f"theta: contains inf ({int(corrupt.sum())} entries; the first at frame {t}, {DOF_NAMES[j]}); NaN marks a missing angle")
     valid = valid & np.all(np.isfinite(theta), axis=1)
     relaxed = np.asarray(natural_posture(initial, jnp.zeros(N_DOF, initial.stiffness.dtype)), np.float64)
     finger, used, known = _driven_frames(theta, valid, driven, float(min_flexion_deg), relaxed)

@@ -98,6 +98,13 @@ def test_dynamics_needs_flexed_frames():
         fit_track_dynamics(np.zeros((5, 25)), "default")
     with pytest.raises(ValueError, match=r"^min_flexion_deg: expected a finite angle \[deg\], got nan"):
         fit_track_dynamics(np.zeros((5, 25)), dyn0, min_flexion_deg=np.nan)
+    # an inf angle was read as a missing one (its frame dropped), a valid of 0.5 as True
+    bad = np.zeros((5, 25))
+    bad[2, 7] = np.inf
+    with pytest.raises(ValueError, match=r"^theta: contains inf \(1 entries; the first at frame 2, I2z\); NaN marks a missing angle"):
+        fit_track_dynamics(bad, dyn0)
+    with pytest.raises(ValueError, match="^valid: expected a boolean array, got dtype float64"):
+        fit_track_dynamics(np.zeros((5, 25)), dyn0, valid=np.full(5, 0.5))
     # a NaN threshold reported no parameter as determined by any motion (checked before the fit)
     for threshold in (np.nan, 0.0, -0.1):
         with pytest.raises(ValueError, match=r"^threshold: expected a finite number > 0"):
