@@ -88,13 +88,22 @@ class Identifiability(eqx.Module):
     names: tuple[str, ...] = eqx.field(static=True)
     residual_unit: str = eqx.field(static=True, default="rad")
 
+    def _one_subject(self, what: str) -> None:
+        if np.ndim(self.rank) != 0:  # NumPy's 'truth value of an array' or 'only length-1 arrays' before
+            raise ValueError(
+                f"Identifiability.{what}: expected the report of one subject, got a batch of shape {np.shape(self.rank)} "
+                "(from fit_dynamics_batch); take one, e.g. jax.tree.map(lambda x: x[i], report)"
+            )
+
     def flagged(self) -> list[str]:
         """Names of the poorly determined parameters (one subject)."""
+        self._one_subject("flagged")
         return [n for n, bad in zip(self.names, np.asarray(self.poorly_determined)) if bad]
 
     def worst(self, prefix: str = "") -> tuple[str, float]:
         """The parameter (optionally of one kind, e.g. ``"K["``) with the largest standard
         error (NaN counts as largest)."""
+        self._one_subject("worst")
         se = np.nan_to_num(np.asarray(self.std_error, float), nan=np.inf)
         idx = [i for i, n in enumerate(self.names) if n.startswith(prefix)]
         if not idx:  # Python's 'max() arg is an empty sequence' before
@@ -105,6 +114,7 @@ class Identifiability(eqx.Module):
 
     def summary(self) -> str:
         """A few lines for one subject: the verdict, σ, and every flagged parameter."""
+        self._one_subject("summary")
         se, corr, partner = (np.asarray(x) for x in (self.std_error, self.max_correlation, self.correlated_with))
         undet = np.asarray(self.undetermined)
         n_res, p, rank = int(self.n_residuals), int(self.n_params), int(self.rank)

@@ -194,6 +194,13 @@ def test_noisy_fit_accuracy_worst_dof_and_report(ref, truth):
     assert out.report.worst("W[")[0].startswith("W[")
     with pytest.raises(ValueError, match=r"^prefix: no parameter name starts with 'slope\['; the names start with one of \['K\[', 'W\['\]"):
         out.report.worst("slope[")  # fit_coupling=False: Python's 'max() arg is an empty sequence' before
+    # a batch's report (fit_dynamics_batch): NumPy's 'truth value of an array with more than one
+    # element is ambiguous' and 'only length-1 arrays can be converted' before
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), out.report)
+    for what in ("flagged", "worst", "summary"):
+        with pytest.raises(ValueError, match=rf"^Identifiability.{what}: expected the report of one subject, got a batch of shape \(2,\)"):
+            getattr(batch, what)()
+    assert jax.tree.map(lambda x: x[1], batch).flagged() == out.report.flagged()
     assert 1.8 < np.rad2deg(float(out.report.noise_std)) < 2.2
     assert "flagged" in out.report.summary()
 
