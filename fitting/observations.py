@@ -35,7 +35,7 @@ from jaxhand.skeleton import N_DOF
 
 from .keypoint_conventions import KeypointConvention, keypoint_convention
 
-__all__ = ["SilhouetteObs", "Keypoints2DObs", "Keypoints3DObs", "Observations"]
+__all__ = ["SilhouetteObs", "Keypoints2DObs", "Keypoints3DObs", "Observations", "checked_masks"]
 
 
 def _check_weight(name: str, weight, dtype) -> Array:
@@ -145,7 +145,7 @@ class SilhouetteObs(eqx.Module):
         edge_offset: ArrayLike = 0.0, valid: ArrayLike | None = None,
     ):
         cams, _ = stack_views(cameras, "SilhouetteObs.cameras")
-        masks = _float(masks, "SilhouetteObs.masks")
+        masks = checked_masks("SilhouetteObs.masks", masks)
         if masks.ndim == 2:
             masks = masks[None]
         n = cams.batch_shape[0]
@@ -158,14 +158,6 @@ class SilhouetteObs(eqx.Module):
                 f"SilhouetteObs.masks: masks of the wrong size {masks.shape[1:]} (H, W); the cameras' images are "
                 f"({cams.height}, {cams.width})"
             )
-        if is_concrete(masks):
-            host = np.asarray(masks)
-            if host.size and not np.all((host >= -1e-6) & (host <= 1 + 1e-6)):  # NaN fails too
-                raise ValueError(
-                    f"SilhouetteObs.masks: expected values in [0, 1] (or bool), got min {np.nanmin(host):g}, max "
-                    f"{np.nanmax(host):g}{' and NaN' if np.isnan(host).any() else ''}"
-                )
-            masks = np.clip(host, 0.0, 1.0)  # an interpolated mask may overshoot by rounding
         self.masks = masks = on_device(masks)
         self.cameras = cams
         self.weight = _check_weight("SilhouetteObs.weight", weight, masks.dtype)
@@ -184,6 +176,23 @@ class SilhouetteObs(eqx.Module):
             raise ValueError(f"SilhouetteObs.edge_offset: expected finite offsets [px], got {edge_offset!r}")
         self.edge_offset = on_device(offset, masks.dtype)
         self.valid = None if valid is None else _check_valid(valid, masks)
+
+
+def checked_masks(name: str, masks):
+    """`masks` as a floating array of values in [0, 1] (bool and integers accepted), on the host
+    where concrete: anything but real numbers, NaN or a value outside [0, 1] is refused with a
+    `ValueError` naming `name`; values within 1e-6 of the range are clipped (an interpolated
+    mask may overshoot by rounding). Traced masks are not checked."""
+    masks = _float(masks, name)
+    if not is_concrete(masks):
+        return masks
+    host = np.asarray(masks)
+    if host.size and not np.all((host >= -1e-6) & (host <= 1 + 1e-6)):  # NaN fails too
+        raise ValueError(
+            f"{name}: expected values in [0, 1] (or bool), got min {np.nanmin(host):g}, max "
+            f"{np.nanmax(host):g}{' and NaN' if np.isnan(host).any() else ''}"
+        )
+    return np.clip(host, 0.0, 1.0)
 
 
 def _check_valid(valid, masks) -> Array:

@@ -38,6 +38,7 @@ from jaxhand.silhouette import soft_silhouette
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 from .identifiability import Identifiability, identifiability
+from .observations import checked_masks
 from .silhouette_targets import REFERENCE_SIZE, calibrated_targets, pool_masks
 
 __all__ = ["SilhouetteMotions", "SilhouetteDynamicsFit", "fit_dynamics_silhouettes", "motion_postures"]
@@ -64,7 +65,7 @@ class SilhouetteMotions(eqx.Module):
 
     def __init__(self, masks, cameras, *, tau_hat=None, known_mask=None, known_values=None, root=None):
         cams, _ = stack_views(cameras, "SilhouetteMotions.cameras")
-        masks = jnp.asarray(masks)
+        masks = jnp.asarray(checked_masks("SilhouetteMotions.masks", masks))
         c = cams.batch_shape[0]
         if masks.ndim != 4 or masks.shape[1] != c:
             raise ValueError(f"SilhouetteMotions.masks: expected shape (n, C={c}, H, W), got {masks.shape}")
@@ -73,8 +74,6 @@ class SilhouetteMotions(eqx.Module):
                 f"SilhouetteMotions.masks: masks of the wrong size {masks.shape[2:]} (H, W); the cameras' images are "
                 f"({cams.height}, {cams.width})"
             )
-        if not jnp.issubdtype(masks.dtype, jnp.floating):
-            masks = masks.astype(jnp.result_type(float))
         n = masks.shape[0]
         if tau_hat is None and known_mask is None:
             raise ValueError("SilhouetteMotions: needs tau_hat (known inputs) or known_mask/known_values (driven angles)")

@@ -261,6 +261,17 @@ def test_silhouette_motions_bad_input(hand):
         SilhouetteMotions(masks, cams)
     with pytest.raises(ValueError, match=r"expected shape \(n, C=2"):
         SilhouetteMotions(masks[:, :1], cams, tau_hat=tau)
+    # refused as SilhouetteObs refuses them: a NaN pixel was read as empty (NaN >= 0.5 is False),
+    # a mask of 2.0 as a silhouette, a complex one lost its imaginary part, strings failed in JAX
+    for value, match in ((np.nan, r"got min 0, max 0 and NaN$"), (2.0, r"got min 0, max 2$")):
+        bad = np.zeros(masks.shape)
+        bad[0, 1, 4, 4] = value
+        with pytest.raises(ValueError, match=r"^SilhouetteMotions.masks: expected values in \[0, 1\] \(or bool\), " + match):
+            SilhouetteMotions(bad, cams, tau_hat=tau)
+    for bad in (masks.astype(complex), np.full(masks.shape, "1")):
+        with pytest.raises(ValueError, match=r"^SilhouetteMotions.masks: expected real numbers"):
+            SilhouetteMotions(bad, cams, tau_hat=tau)
+    assert float(SilhouetteMotions(np.full(masks.shape, 1.0 + 1e-12), cams, tau_hat=tau).masks.max()) == 1.0
 
 
 @pytest.mark.slow
