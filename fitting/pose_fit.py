@@ -537,7 +537,10 @@ def _run_stages(out: _Outcome, hand, obs, plan: PosePlan, start, kp, data, skele
     y = stage_start(stage_hand, plan, angles0, dtype, obs)
     setup = stage_setup(plan)
     if obs.silhouettes is not None:
-        out.issues += silhouette_precheck(stage_hand, stage_obs, final_theta(y, stage_hand, stage_obs, setup))
+        issues, seen = silhouette_precheck(stage_hand, stage_obs, final_theta(y, stage_hand, stage_obs, setup))
+        out.issues += issues
+        if not seen and kp is None and (plan.free or setup.edge_views):
+            out.supported[:] = False  # no view has a mask to fit: the answer is the prior's
     if plan.free or setup.free_root or setup.edge_views:
         y, result, steps, out.stage_steps, ok, s_issues, out.losses, pairs = solve_stages(
             stage_hand, stage_obs, plan, y, dtype=dtype, **solve

@@ -374,6 +374,9 @@ def silhouette_report(hand, theta, obs, issues_pre, plan, pairs, offset=None):
 
 
 def silhouette_precheck(hand, obs, theta0):
+    """The silhouettes' issues before the fit (a camera that does not see the hand, or sees
+    little of it; an empty mask), and whether any view can support an answer: its camera sees
+    the hand and its mask is not empty (where valid)."""
     sil = obs.silhouettes
     frac = _visible_fraction(hand, theta0, obs.root, sil.cameras)
     area = np.sum(np.asarray(sil.masks) * (1.0 if sil.valid is None else np.asarray(sil.valid)), axis=(-2, -1))
@@ -385,7 +388,7 @@ def silhouette_precheck(hand, obs, theta0):
             issues.append(f"silhouette view {k}: the camera sees only {100 * frac[k]:.0f}% of the hand's vertices")
         if area[k] == 0:
             issues.append(f"silhouette view {k}: the target mask is empty" + ("" if sil.valid is None else " where it is valid"))
-    return issues
+    return issues, bool(np.any((frac > 0) & (area > 0)))
 
 
 def stage_keypoint_check(hand, theta, obs):

@@ -19,6 +19,7 @@ from jaxhand.fitting.observations import Keypoints2DObs, Keypoints3DObs, Observa
 from jaxhand.fitting.pose_fit import fit_pose
 from jaxhand.fitting.pose_residuals import SILHOUETTE_NOISE, PoseSetup, pose_loss, prior_temperature, residual_terms, theta_from_free
 from jaxhand.fitting.silhouette_dynamics import SilhouetteMotions, fit_dynamics_silhouettes
+from jaxhand.fitting.silhouette_solver import StageLevenbergMarquardt
 from jaxhand.hand import default_hand
 from jaxhand.skeleton import DOF_NAMES
 
@@ -92,6 +93,22 @@ def test_silhouettes_perturbed_start_converges(hand, truth, cams, renderer):
     # silhouette-only: the default prior weight is the posterior's, SILHOUETTE_NOISE² / T
     weight = SILHOUETTE_NOISE**2 / prior_temperature()
     np.testing.assert_allclose(fit.losses["prior"], weight * total_energy(hand.dynamics, fit.theta), rtol=1e-8)
+
+
+def test_masks_that_cannot_support_a_fit_are_never_converged(hand, truth, cams, renderer):
+    """Empty masks in every view leave nothing but the prior to fit: such a fit was reported
+    converged when its solver stopped. The fit above (its compiled program), its stages ending at
+    their first accepted step (ftol 1), so that the solver itself reports success."""
+    known = _known_except(["I2x", "M2x"])
+    init = truth + jnp.where(known, 0.0, 0.15)
+    solver = StageLevenbergMarquardt(1e-5, 1e-5, ftol=1.0, final_ftol=1.0)
+    masks = _masks(renderer, hand, truth, cams)
+    for seen in (0, 1):  # no view with a mask; one
+        target = np.concatenate([np.zeros_like(masks[:2]), masks[2:] * seen])
+        obs = Observations(known_mask=known, known_values=truth, silhouettes=SilhouetteObs(target, cams))
+        fit = fit_pose(hand, obs, init=init, schedule=[(S, 0.5), (S, 0.5)], max_steps=6, solver=solver)
+        assert bool(fit.converged) == bool(seen) and fit.stage_steps[-1] < 6, (fit.converged, fit.issues)
+        assert not fit.consistent and any("view 0: the target mask is empty" in m for m in fit.issues), fit.issues
 
 
 def test_keypoints_3d_and_2d(hand, truth, cams):
