@@ -67,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._checks import check_finite, error_if
+from ._checks import array_module, check_finite, error_if
 from .camera import Camera, stack_views
 from .compilation_cache import cacheable_jit, on_device
 
@@ -746,6 +746,27 @@ def silhouette_pairs_needed(
     return int(np.max(np.asarray(totals)))
 
 
+def _check_target(target):
+    """``target`` (a JAX array) checked to hold real values in [0, 1] (to 1e-6: an interpolated
+    mask's rounding): a ``ValueError`` for host data, checked with NumPy, ``eqx.error_if`` under
+    jit (and on an accelerator). A 0..255 mask, or one with NaN, gave a loss of another scale,
+    or NaN, silently."""
+    if target.dtype != jnp.bool_ and not (jnp.issubdtype(target.dtype, jnp.integer) or jnp.issubdtype(target.dtype, jnp.floating)):
+        raise ValueError(f"target: expected bool or real masks, got dtype {target.dtype}")
+    if array_module(target) is np:
+        host = np.asarray(target)
+        if host.size and not np.all((host >= -1e-6) & (host <= 1 + 1e-6)):  # NaN fails too
+            raise ValueError(
+                f"target: expected mask values in [0, 1] (or bool), got min {np.nanmin(host):g}, max {np.nanmax(host):g}"
+                f"{' and NaN' if np.isnan(host).any() else ''}"
+            )
+        return target
+    if target.dtype == jnp.bool_:
+        return target
+    outside = ~jnp.all((target >= -1e-6) & (target <= 1 + 1e-6))  # NaN too
+    return error_if(target, outside, "target: expected mask values in [0, 1] (or bool), got NaN or a value outside")
+
+
 def silhouette_loss(
     pred: Float[ArrayLike, "*batch H W"],
     target: Float[ArrayLike, "*batch H W"],
@@ -757,8 +778,9 @@ def silhouette_loss(
     **Arguments:**
 
     - ``pred``: (*batch, H, W) predicted silhouettes in [0, 1] (e.g. :func:`soft_silhouette`).
-    - ``target``: (*batch, H, W) target masks (bool or float in [0, 1]); leading axes broadcast
-      against ``pred``'s, the image size must match.
+    - ``target``: (*batch, H, W) target masks (bool or float in [0, 1]; NaN or a value outside,
+      such as a 0..255 image, is refused: ``ValueError``, or at run time under ``jit``); leading
+      axes broadcast against ``pred``'s, the image size must match.
     - ``kind``: ``"mse"``: mean over pixels of ``(pred - target)^2``; ``"iou"``: the soft IoU
       loss ``1 - sum(p t) / sum(p + t - p t)`` (0 when both images are empty; NaN-safe).
 
@@ -776,7 +798,7 @@ def silhouette_loss(
         raise ValueError(f"pred {pred.shape} and target {target.shape} batch axes do not broadcast") from None
     if not jnp.issubdtype(pred.dtype, jnp.floating):
         pred = pred.astype(float)
-    target = target.astype(pred.dtype)
+    target = _check_target(target).astype(pred.dtype)
     if kind == "mse":
         return jnp.mean(jnp.square(pred - target), axis=(-2, -1))
     if kind == "iou":

@@ -274,6 +274,18 @@ def test_bad_input():
         silhouette_loss(jnp.zeros((4, 4)), jnp.zeros((4, 4)), kind="l1")
     with pytest.raises(ValueError, match="images"):
         silhouette_loss(jnp.zeros(4), jnp.zeros(4))
+    # a 0..255 mask gave a loss of another scale, a NaN pixel a NaN loss, a complex mask lost its
+    # imaginary part: refused, under jit too
+    for value, match in ((255, r"min 0, max 255$"), (np.nan, r"min 0, max 0 and NaN$"), (-0.5, r"min -0.5, max 0$")):
+        bad = np.zeros((4, 4), np.uint8 if value == 255 else float)
+        bad[1, 2] = value
+        with pytest.raises(ValueError, match=r"^target: expected mask values in \[0, 1\] \(or bool\), got " + match):
+            silhouette_loss(jnp.zeros((4, 4)), bad)
+        with pytest.raises(Exception, match=r"target: expected mask values in \[0, 1\]"):
+            jax.block_until_ready(jax.jit(silhouette_loss)(jnp.zeros((4, 4)), jnp.asarray(bad, float)))
+    with pytest.raises(ValueError, match="target: expected bool or real masks, got dtype complex"):
+        silhouette_loss(jnp.zeros((4, 4)), np.zeros((4, 4), complex))
+    assert float(silhouette_loss(jnp.zeros((4, 4)), np.full((4, 4), 1 + 1e-9))) == pytest.approx(1.0)
     # no faces at all: an empty silhouette
     assert float(jnp.abs(soft_silhouette(v, np.zeros((0, 3), np.int32), cam)).max()) == 0.0
 
