@@ -289,6 +289,8 @@ def fit_dynamics_silhouettes(
     ).astype(dtype)
     if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
         raise ValueError(f"rounds: expected a positive integer, got {rounds!r}")
+    if not np.any(np.asarray(data.masks) > 0):
+        raise ValueError("data.masks: every mask is empty (no silhouette to fit)")
     if solver is None:
         solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     y, total = y0, 0

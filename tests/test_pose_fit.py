@@ -272,6 +272,9 @@ def test_silhouette_motions_bad_input(hand):
         fit_dynamics(hand.dynamics, data)
     with pytest.raises(ValueError, match="size: must divide"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=(20, 20))
+    # nothing to fit: K[I2x] ran off to 2e-9 N·m/rad, reported identifiable
+    with pytest.raises(ValueError, match=r"^data.masks: every mask is empty"):
+        fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"])
     with pytest.raises(ValueError, match="wrong size"):
         SilhouetteMotions(masks[..., :20], cams, tau_hat=tau)
     with pytest.raises(ValueError, match="needs tau_hat"):
