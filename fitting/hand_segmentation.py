@@ -63,6 +63,8 @@ class HandMasks:
 
     def camera(self, k: int, camera: Camera) -> Camera:
         """The camera of image `k`'s mask: `camera` (the images') cropped to its box."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not -len(self) <= k < len(self):
+            raise ValueError(f"k: expected the index of one of the {len(self)} images, got {k!r}")
         if not self.found[k]:
             raise ValueError(f"k: image {k} has no mask (no landmarks there)")
         size = self.masks.shape[-2:]

@@ -61,6 +61,16 @@ def test_hand_box_is_the_square_about_the_landmarks():
         fitting.hand_box(np.ones((21, 2)))
 
 
+def test_hand_masks_name_an_image_index_out_of_range():
+    """An index past the images, or not an integer, raised NumPy's IndexError."""
+    cam = fitting.video_camera(SIZE, SIZE, fov_deg=50)
+    masks = fitting.HandMasks(np.zeros((2, MASK_SIZE, MASK_SIZE), bool), np.tile([10.0, 10.0, 100.0, 100.0], (2, 1)), np.ones(2, bool))
+    assert masks.camera(-1, cam).width == MASK_SIZE
+    for k in (2, -3, 1.0, "0"):
+        with pytest.raises(ValueError, match=rf"^k: expected the index of one of the 2 images, got {k!r}"):
+            masks.observation(k, cam)
+
+
 def test_hand_masks_give_each_frame_its_camera_and_observation(scene):
     hand, cam, theta, roots, px, images, own = scene
     masks = _own_masks(scene)
