@@ -289,6 +289,11 @@ def fit_dynamics_silhouettes(
     ).astype(dtype)
     if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
         raise ValueError(f"rounds: expected a positive integer, got {rounds!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+    for name, v in (("rtol", rtol), ("atol", atol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
     if not np.any(np.asarray(data.masks) > 0):
         raise ValueError("data.masks: every mask is empty (no silhouette to fit)")
     if solver is None:

@@ -272,6 +272,11 @@ def test_silhouette_motions_bad_input(hand):
         fit_dynamics(hand.dynamics, data)
     with pytest.raises(ValueError, match="size: must divide"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=(20, 20))
+    # options that cannot mean anything (2.5 steps ran 2, NaN and negative tolerances were taken)
+    for kw, match in (({"max_steps": 0}, "max_steps: expected a positive integer"), ({"max_steps": 2.5}, "max_steps"),
+                      ({"rtol": np.nan}, "rtol: expected a finite number >= 0"), ({"atol": -1e-5}, "atol")):
+        with pytest.raises(ValueError, match=rf"^{match}"):
+            fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], **kw)
     # nothing to fit: K[I2x] ran off to 2e-9 N·m/rad, reported identifiable
     with pytest.raises(ValueError, match=r"^data.masks: every mask is empty"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"])
