@@ -267,10 +267,13 @@ def fit_dynamics_silhouettes(
     big = (cams.height, cams.width)
     if size is None:
         size = big
-    elif isinstance(size, (int, np.integer)):
+    elif isinstance(size, (int, np.integer)) and not isinstance(size, bool):
         size = (int(size), int(size) * big[1] // big[0])
+    pixels = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0  # noqa: E731
+    if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(pixels(s) for s in size)):
+        raise ValueError(f"size: expected None, an int or (height, width) positive integers [px], got {size!r}")
     size = tuple(int(s) for s in size)
-    if len(size) != 2 or big[0] % size[0] or big[1] % size[1]:
+    if big[0] % size[0] or big[1] % size[1]:
         raise ValueError(f"size: must divide the masks' size {big}, got {size}")
     if not (float(sigma) > 0):
         raise ValueError(f"sigma must be positive [px^2], got {sigma}")

@@ -272,6 +272,10 @@ def test_silhouette_motions_bad_input(hand):
         fit_dynamics(hand.dynamics, data)
     with pytest.raises(ValueError, match="size: must divide"):
         fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=(20, 20))
+    # 0 raised a ZeroDivisionError, 16.5 was read as 16, True as 1, "16" as (1, 6)
+    for bad in (0, (0, 32), (-16, -16), "16", (16.5, 16), True):
+        with pytest.raises(ValueError, match=r"^size: expected None, an int or \(height, width\) positive integers"):
+            fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], size=bad)
     # options that cannot mean anything (2.5 steps ran 2, NaN and negative tolerances were taken)
     for kw, match in (({"max_steps": 0}, "max_steps: expected a positive integer"), ({"max_steps": 2.5}, "max_steps"),
                       ({"rtol": np.nan}, "rtol: expected a finite number >= 0"), ({"atol": -1e-5}, "atol")):
