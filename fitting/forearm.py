@@ -100,7 +100,10 @@ def forearm_cut(
     keeps every pixel.
     """
     conv = keypoint_convention(convention)
-    px = np.asarray(pixels, np.float64)
+    try:
+        px = np.asarray(pixels, np.float64)
+    except (TypeError, ValueError):  # strings, ragged lists
+        raise ValueError(f"pixels: expected (C, {len(conv)}, 2) landmarks of {conv.name!r} [px] (numbers)") from None
     if px.ndim == 2:
         px = px[None]
     if px.ndim != 3 or px.shape[1:] != (len(conv), 2):
@@ -114,8 +117,10 @@ def forearm_cut(
     for name, cam in (("camera", camera), ("mask_camera", mask_camera)):
         if cam.batch_shape not in ((), (views,)):
             raise ValueError(f"{name}: expected one camera or one per view ({views}), got batch shape {cam.batch_shape}")
-    if not (isinstance(margin, (int, float)) and math.isfinite(margin)):
+    if isinstance(margin, bool) or not (isinstance(margin, (int, float, np.integer, np.floating)) and math.isfinite(margin)):
         raise ValueError(f"margin: expected a finite number (wrist-to-knuckle lengths), got {margin!r}")
+    if skeleton is not None and not isinstance(skeleton, Skeleton):
+        raise ValueError(f"skeleton: expected a jaxhand Skeleton or None, got {type(skeleton).__name__}")
     px = _to_mask_pixels(px, camera, mask_camera)
     wrist, knuckle = _axis_landmarks(conv)
     shift = margin + _joint_behind_landmark(conv, default_skeleton() if skeleton is None else skeleton, wrist, knuckle)

@@ -93,6 +93,16 @@ def test_forearm_cut_rejects_bad_input(cam):
         fitting.forearm_cut(px, "camera")
     with pytest.raises(ValueError, match="margin"):
         fitting.forearm_cut(px, cam, margin=float("nan"))
+    # ragged or string landmarks failed in NumPy without a name, a Hand for its skeleton with an
+    # AttributeError; True was a margin of 1, a float32 margin was refused
+    for bad in ([[1.0, 2.0]] * 20 + [[1.0]], np.full(px.shape, "a")):
+        with pytest.raises(ValueError, match=r"^pixels: expected \(C, 21, 2\) landmarks of 'mediapipe21'"):
+            fitting.forearm_cut(bad, cam)
+    with pytest.raises(ValueError, match=r"^margin: expected a finite number"):
+        fitting.forearm_cut(px, cam, margin=True)
+    with pytest.raises(ValueError, match=r"^skeleton: expected a jaxhand Skeleton or None, got Hand"):
+        fitting.forearm_cut(px, cam, skeleton=jh.default_hand())
+    np.testing.assert_array_equal(fitting.forearm_cut(px, cam, margin=np.float32(0.25)), fitting.forearm_cut(px, cam, margin=0.25))
     moved = jh.Camera(cam.intrinsics, np.diag([1.0, -1.0, -1.0, 1.0]), 384, 384)  # another pose
     with pytest.raises(ValueError, match="mask_camera"):
         fitting.forearm_cut(px, cam, moved)
