@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from jaxhand._checks import check_rigid, check_trailing_shape
 from jaxhand.camera import Camera
 from jaxhand.hand import Hand
 from jaxhand.skeleton import KEYPOINT_NAMES, Skeleton, default_skeleton
@@ -152,12 +153,20 @@ def forearm_mesh(hand: Hand, root=None, *, length: float = 0.25, taper: float = 
     **Returns:** ``(vertices (V, 3) [m], faces (F, 3) int32)`` in the world frame of `root`
     ((4, 4), default identity), faces wound outward like the hand's.
     """
-    if not (math.isfinite(length) and length > 0 and math.isfinite(taper) and taper > 0):
+    if not isinstance(hand, Hand):
+        raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
+    number = lambda x: isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)  # noqa: E731
+    if not (number(length) and number(taper) and math.isfinite(length) and length > 0 and math.isfinite(taper) and taper > 0):
         raise ValueError(f"length, taper: expected positive numbers, got {length!r}, {taper!r}")
-    if int(segments) < 3:
-        raise ValueError(f"segments: expected at least 3, got {segments!r}")
+    if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 3:
+        raise ValueError(f"segments: expected an integer >= 3, got {segments!r}")
     import jax.numpy as jnp
 
+    if root is not None:
+        check_trailing_shape("root", root, (4, 4))
+        if np.ndim(root) != 2:
+            raise ValueError(f"root: expected one (4, 4) transform, got shape {np.shape(root)}")
+        check_rigid("root", root)  # a NaN root gave a NaN mesh, a scaled one a scaled forearm
     root = np.eye(4) if root is None else np.asarray(root, np.float64)
     kp = np.asarray(hand.kinematics(jnp.zeros(25), jnp.eye(4)).keypoints, np.float64)
     rest = np.asarray(hand.posed_vertices(jnp.zeros(25), jnp.eye(4)), np.float64)

@@ -157,6 +157,19 @@ def test_forearm_mesh_rejects_bad_input(hand):
         fitting.forearm_mesh(hand, length=-1.0)
     with pytest.raises(ValueError, match="segments"):
         fitting.forearm_mesh(hand, segments=2)
+    # a NaN root gave a NaN mesh and a scaled one a scaled forearm, silently; a (3, 3) root, a
+    # string segment count or length and a hand that is not a Hand failed without a name, 3.7
+    # segments were 3
+    for root, match in ((np.full((4, 4), np.nan), r"root contains NaN or inf"), (2 * np.eye(4), r"root: expected rigid"),
+                        (np.eye(3), r"root: expected shape \(\*batch, 4, 4\)"), (np.tile(np.eye(4), (2, 1, 1)), r"root: expected one")):
+        with pytest.raises(ValueError, match=rf"^{match}"):
+            fitting.forearm_mesh(hand, root)
+    for kw, match in (({"segments": "a"}, "segments: expected an integer >= 3"), ({"segments": 3.7}, "segments"),
+                      ({"length": "1"}, "length, taper: expected positive numbers")):
+        with pytest.raises(ValueError, match=rf"^{match}"):
+            fitting.forearm_mesh(hand, **kw)
+    with pytest.raises(ValueError, match=r"^hand: expected a jaxhand Hand, got Skeleton"):
+        fitting.forearm_mesh(hand.skeleton)
 
 
 
