@@ -11,6 +11,7 @@ gives each mask's camera (`Camera.crop` of the images'), `HandMasks.observation`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -34,6 +35,8 @@ CROP_MARGIN = 0.8
 def hand_box(pixels, margin: float = CROP_MARGIN) -> tuple[float, float, float, float]:
     """``(x0, y0, side, side)`` [px]: the square about the landmarks `pixels` (L, 2) (NaN where
     unseen), centred on their bounding box, of side ``2 · margin`` times its larger extent."""
+    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not (math.isfinite(margin) and margin > 0):
+        raise ValueError(f"margin: expected a finite number > 0 (the landmarks' extents), got {margin!r}")
     px = np.asarray(pixels, np.float64)
     seen = px[np.all(np.isfinite(px), axis=-1)] if px.ndim == 2 else px[:0]
     if px.ndim != 2 or px.shape[-1] != 2 or len(seen) < 2:
@@ -101,6 +104,10 @@ def segment_hands(images: Iterable | np.ndarray, pixels, *, fill: float | None =
     from .landmark_detection import as_rgb_image, check_not_a_path
 
     check_not_a_path(images)
+    if fill is not None and (
+        isinstance(fill, bool) or not isinstance(fill, (int, float, np.integer, np.floating)) or not 0 <= fill <= 255
+    ):
+        raise ValueError(f"fill: expected None or a value in [0, 255], got {fill!r}")  # NaN fails too
     try:
         from mediapipe.python.solutions.selfie_segmentation import SelfieSegmentation
     except ImportError as err:

@@ -59,6 +59,14 @@ def test_hand_box_is_the_square_about_the_landmarks():
         fitting.hand_box(np.full((21, 2), np.nan))
     with pytest.raises(ValueError, match="coincide"):
         fitting.hand_box(np.ones((21, 2)))
+    # a margin of NaN, 0 or less was reported as landmarks that coincide, a string failed in NumPy
+    for margin in (np.nan, 0.0, -0.8, "0.8", True):
+        with pytest.raises(ValueError, match=r"^margin: expected a finite number > 0"):
+            fitting.hand_box(px, margin)
+    # a NaN fill became whatever NaN casts to in uint8, 300 was clipped to 255, silently
+    for fill in (np.nan, 300.0, -1.0, "white"):
+        with pytest.raises(ValueError, match=r"^fill: expected None or a value in \[0, 255\]"):
+            fitting.segment_hands(np.zeros((1, 32, 32, 3), np.uint8), px[None, :2], fill=fill)
 
 
 def test_hand_masks_name_an_image_index_out_of_range():
