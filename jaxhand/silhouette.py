@@ -588,16 +588,19 @@ def soft_silhouette(
 
     **Example** (a fit against rasterized masks from three views)::
 
-        cams = render.default_views(v0, n=3, width=128, height=128)
+        from jaxhand import render
+        from jaxhand.silhouette import silhouette_loss, silhouette_pairs_needed
+
+        cams = jaxhand.default_views(v0, n=3, width=128, height=128)
         with render.Renderer(128, 128) as r:
             target = r.render(v_true, faces, cams, outputs=("mask",)).mask  # (3, 128, 128)
-        pairs = 2 * render.silhouette_pairs_needed(v0, faces, cams, sigma=4.0)
+        pairs = 2 * silhouette_pairs_needed(v0, faces, cams, sigma=4.0)
 
         @jax.jit
         def loss(theta, sigma):
             v = hand.posed_vertices(theta)
             pred = jaxhand.soft_silhouette(v, faces, cams, sigma=sigma, max_pairs=pairs)
-            return render.silhouette_loss(pred, target).sum()  # (3,) -> ()
+            return silhouette_loss(pred, target).sum()  # (3,) -> ()
 
         value, grad = jax.value_and_grad(loss)(theta, 4.0)  # then lower sigma toward 0.05
     """
