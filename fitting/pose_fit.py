@@ -145,6 +145,7 @@ what its answer says about the observations; this module runs them and gathers t
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -411,6 +412,9 @@ def fit_pose(
         temperature=temperature, loss=loss, robust_scale=robust_scale, size_sigma=size_sigma, bone_sigma=bone_sigma,
         noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps, calibrate=calibrate, prior_dof=prior_dof,
     )
+    for name, v in (("rtol", rtol), ("atol", atol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
     dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
     if plan.needs_stages and dtype != jax.dtypes.canonicalize_dtype(np.float64):
         # optimistix's Levenberg-Marquardt damps in JAX's widest float, which its linear solve

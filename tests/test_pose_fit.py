@@ -224,6 +224,11 @@ def test_bad_input(hand, truth, cams, renderer):
         fit_pose(hand, obs, parametrisation="inputs", input_dofs=["X9x"])
     with pytest.raises(ValueError, match="schedule"):
         fit_pose(hand, obs, schedule=[(50, 1.0)])
+    # the stages' tolerances went to optimistix unchecked (a NaN is never met; a string failed in its
+    # solver: "RuntimeError: Type of `other` not understood")
+    for name, bad in (("rtol", "1e-5"), ("rtol", np.nan), ("atol", -1e-5), ("atol", np.inf)):
+        with pytest.raises(ValueError, match=rf"^{name}: expected a finite number >= 0"):
+            fit_pose(hand, obs, **{name: bad})
 
 
 def test_reported_not_raised(hand, truth, cams, renderer):
