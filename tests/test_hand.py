@@ -117,9 +117,39 @@ class _VerticesOfRoot(eqx.Module):
 
 
 def test_pose_gradient_wrt_theta(small_hand):
-    """At θ = 0 and at a generic posture (vertices and normals)."""
-    for seed, theta in ((0, jnp.zeros(25)), (1, _theta(3))):
+    """At θ = 0, at a generic posture and on both joint limits (vertices and normals)."""
+    lower, upper = small_hand.limits.lower, small_hand.limits.upper
+    for seed, theta in ((0, jnp.zeros(25)), (1, _theta(3)), (5, lower), (6, upper)):
         _check_derivatives(_PoseOf(small_hand), theta, seed)
+
+
+class _SilhouetteLossOf(eqx.Module):
+    """The soft silhouette's losses (squared error and IoU) of the posed hand against a mask."""
+
+    hand: Hand
+    cameras: object
+    target: jax.Array
+
+    def __call__(self, theta):
+        from jaxhand.silhouette import silhouette_loss, soft_silhouette
+
+        pred = soft_silhouette(self.hand.posed_vertices(theta), self.hand.faces, self.cameras, sigma=1.0)
+        return jnp.stack([silhouette_loss(pred, self.target), silhouette_loss(pred, self.target, kind="iou")])
+
+
+def test_silhouette_loss_gradient_through_the_hand(small_hand):
+    """θ → posed vertices → soft silhouette → loss, in float64 against central differences: at
+    θ = 0 and on both joint limits (the mask is the hand's at mid-range)."""
+    from jaxhand.camera import default_views
+    from jaxhand.silhouette import soft_silhouette
+
+    lower, upper = small_hand.limits.lower, small_hand.limits.upper
+    cams = default_views(small_hand.posed_vertices(jnp.zeros(25)), n=2, width=20, height=20)
+    mid = 0.5 * (lower + upper)
+    target = (soft_silhouette(small_hand.posed_vertices(mid), small_hand.faces, cams, sigma=0.01) >= 0.5).astype(float)
+    f = _SilhouetteLossOf(small_hand, cams, target)
+    for seed, theta in ((0, jnp.zeros(25)), (1, lower), (2, upper)):
+        _check_derivatives(f, theta, seed)
 
 
 def test_pose_gradient_wrt_root(small_hand):
