@@ -38,7 +38,7 @@ from jaxhand.silhouette import soft_silhouette
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 from .identifiability import Identifiability, identifiability
-from .observations import checked_masks
+from .observations import _float, checked_masks
 from .silhouette_targets import REFERENCE_SIZE, calibrated_targets, pool_masks
 
 __all__ = ["SilhouetteMotions", "SilhouetteDynamicsFit", "fit_dynamics_silhouettes", "motion_postures"]
@@ -80,12 +80,12 @@ class SilhouetteMotions(eqx.Module):
         if (known_mask is None) != (known_values is None):
             raise ValueError("SilhouetteMotions: known_mask and known_values must be given together")
         if tau_hat is not None:
-            tau_hat = jnp.asarray(tau_hat, masks.dtype)
+            tau_hat = jnp.asarray(_float(tau_hat, "SilhouetteMotions.tau_hat"), masks.dtype)
             if tau_hat.shape != (n, N_DOF):
                 raise ValueError(f"SilhouetteMotions.tau_hat: expected shape ({n}, {N_DOF}), got {tau_hat.shape}")
         if known_mask is not None:
             known_mask = jnp.asarray(known_mask)
-            known_values = jnp.asarray(known_values, masks.dtype)
+            known_values = jnp.asarray(_float(known_values, "SilhouetteMotions.known_values"), masks.dtype)
             if known_mask.shape != (n, N_DOF) or known_mask.dtype != jnp.bool_:
                 raise ValueError(f"SilhouetteMotions.known_mask: expected a bool array of shape ({n}, {N_DOF})")
             if known_values.shape != (n, N_DOF):

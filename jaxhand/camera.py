@@ -236,7 +236,7 @@ def crop_image(
     **Returns:** float64 array (h, w) or (h, w, channels).
 
     **Raises:** `ValueError` naming the argument for an image that is not 2-D or 3-D or not
-    finite, a region or size that is not positive and finite.
+    finite, a region or size that is not positive and finite, a `fill` that is not a finite number.
     """
     from scipy.ndimage import map_coordinates
 
@@ -246,6 +246,8 @@ def crop_image(
     img = img.astype(np.float64)
     if not np.all(np.isfinite(img)):
         raise ValueError("image: expected finite values")
+    if isinstance(fill, bool) or not isinstance(fill, numbers.Real) or not math.isfinite(fill):
+        raise ValueError(f"fill: expected a finite number (the value outside the image), got {fill!r}")
     out_h, out_w = _crop_size("crop_image", x0, y0, width, height, size)
     step_u, step_v = width / out_w, height / out_h  # input pixels per output pixel
     ku, kv = max(1, math.ceil(step_u - 1e-9)), max(1, math.ceil(step_v - 1e-9))

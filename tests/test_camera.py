@@ -76,6 +76,10 @@ def test_crop_image_samples_the_crop_cameras_pixels():
     for size in ((0, 3), (4,), (2.5, 3), (4, 4, 1)):
         with pytest.raises(ValueError, match="size"):
             crop_image(np.zeros((h, w)), 0.0, 0.0, 5.0, 5.0, size=size)
+    for fill in (np.nan, np.inf, "0", None, True):  # NaN was passed on to the samples past the edges
+        with pytest.raises(ValueError, match="fill: expected a finite number"):
+            crop_image(np.zeros((h, w)), -4.0, 0.0, 5.0, 5.0, fill=fill)
+    assert crop_image(np.zeros((h, w)), -40.0, 0.0, 5.0, 5.0, fill=np.float32(0.5))[0, 0] == 0.5
 
 
 def test_look_at_orientation():

@@ -305,6 +305,12 @@ def test_silhouette_motions_bad_input(hand):
     for bad in (masks.astype(complex), np.full(masks.shape, "1")):
         with pytest.raises(ValueError, match=r"^SilhouetteMotions.masks: expected real numbers"):
             SilhouetteMotions(bad, cams, tau_hat=tau)
+    # inputs that are not real numbers: a complex tau_hat lost its imaginary part (a warning), a
+    # string one failed unnamed inside JAX
+    for kw, name in ((dict(tau_hat=np.asarray(tau).astype(complex)), "tau_hat"), (dict(tau_hat=np.full(np.shape(tau), "1")), "tau_hat"),
+                     (dict(known_mask=np.ones(np.shape(tau), bool), known_values=np.full(np.shape(tau), "1")), "known_values")):
+        with pytest.raises(ValueError, match=rf"^SilhouetteMotions.{name}: expected real numbers"):
+            SilhouetteMotions(masks, cams, **kw)
     assert float(SilhouetteMotions(np.full(masks.shape, 1.0 + 1e-12), cams, tau_hat=tau).masks.max()) == 1.0
 
 
