@@ -20,7 +20,6 @@ import optimistix as optx
 from jaxhand.camera import Camera, project
 from jaxhand.compilation_cache import cacheable_jit, committed, on_device
 from jaxhand.hand import Hand
-from jaxhand.silhouette import soft_silhouette
 
 from .bounded_angles import joint_bounds, unbounded_angles
 from .keypoint_solver import KeypointData, KeypointSolution
@@ -46,7 +45,7 @@ from .silhouette_solver import (
     stage_hand,
     stage_max_pairs,
 )
-from .silhouette_targets import HARD_SIGMA, REFERENCE_SIZE, edge_targets, model_silhouettes, pool_masks, signed_distance
+from .silhouette_targets import REFERENCE_SIZE, edge_targets, model_silhouettes, pool_masks, signed_distance, silhouette_iou
 from .solvers import default_solver
 
 KEYPOINT_START_FTOL = 1e-4
@@ -342,23 +341,12 @@ def _iou(hand, theta, obs, sigma, pairs, offset=None):
         target = np.stack([signed_distance(m) + d < 0 for m, d in zip(target, np.asarray(offset))])
     valid = np.ones(target.shape, bool) if sil.valid is None else np.asarray(sil.valid) >= 0.5
     if pairs is None:
-        return _iou_jit(v, hand.faces, sil.cameras, on_device(target.astype(np.float64), v.dtype), on_device(valid, bool), size)
+        return silhouette_iou(v, hand.faces, sil.cameras, on_device(target.astype(np.float64), v.dtype), on_device(valid, bool), size)
     cams = stage_cameras(sil.cameras, size)
     pairs = max(pairs, stage_max_pairs(v, hand.faces, cams, size, sigma))  # the last stage's mesh may be coarser
     _, pred = model_silhouettes(v, hand.faces, cams, size, sigma, pairs, on_canvas=True)
     inter, union = np.sum(pred & target & valid, axis=(-2, -1)), np.sum((pred | target) & valid, axis=(-2, -1))
     return on_device(np.where(union > 0, inter / np.maximum(union, 1), np.nan), v.dtype)
-
-
-@eqx.filter_jit
-def _iou_jit(vertices, faces, cams, masks, valid, size):
-    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask over its `valid`
-    pixels: one compilation per image size, whatever the fit's schedule."""
-    pred = soft_silhouette(vertices, faces, cams, size=size, sigma=HARD_SIGMA) >= 0.5
-    target = masks >= 0.5
-    inter = jnp.sum(pred & target & valid, axis=(-2, -1))
-    union = jnp.sum((pred | target) & valid, axis=(-2, -1))
-    return jnp.where(union > 0, inter / jnp.maximum(union, 1), jnp.nan)
 
 
 def silhouette_report(hand, theta, obs, issues_pre, plan, pairs, offset=None):

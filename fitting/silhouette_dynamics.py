@@ -39,7 +39,8 @@ from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 from .identifiability import Identifiability, identifiability
 from .observations import _float, checked_masks
-from .silhouette_targets import REFERENCE_SIZE, calibrated_targets, pool_masks
+from .pose_stages import IOU_THRESHOLD
+from .silhouette_targets import REFERENCE_SIZE, calibrated_targets, pool_masks, silhouette_iou
 
 __all__ = ["SilhouetteMotions", "SilhouetteDynamicsFit", "fit_dynamics_silhouettes", "motion_postures"]
 
@@ -174,8 +175,11 @@ class SilhouetteDynamicsFit(eqx.Module):
     - `stiffness_names`, `gain_names`: static names of the fitted entries.
     - `stiffness`: (k,) fitted K of those DOF [N·m/rad]; `gains`: (w,) fitted W.
     - `loss`: () final ``½ Σ r²``; `n_steps`: (); `result`: optimistix RESULTS;
-      `converged`: () bool, the solver succeeded **and** the silhouettes determine every fitted
-      parameter (`report.identifiable`).
+      `converged`: () bool, the solver succeeded, the silhouettes determine every fitted
+      parameter (`report.identifiable`) **and** the fitted motions match them (`consistent`).
+    - `iou`: (n, C) IoU of the fitted hand's hard silhouette with each mask (NaN where both are
+      empty); `consistent`: () bool, none below `fitting.pose_stages.IOU_THRESHOLD` (as
+      `fit_pose` reports a view): masks of another hand or another motion fit to no answer.
     - `report`: the `Identifiability` of ``log K`` and ``log W`` (relative standard errors,
       Gauss–Newton at the solution, the noise estimated from the residuals). Pixels of a
       silhouette are not independent observations, so these errors are a lower bound: a
@@ -191,15 +195,19 @@ class SilhouetteDynamicsFit(eqx.Module):
     result: optx.RESULTS
     converged: Bool[Array, ""]
     report: Identifiability
+    iou: Float[Array, "n C"]
+    consistent: Bool[Array, ""]
     stiffness_names: tuple[str, ...] = eqx.field(static=True)
     gain_names: tuple[str, ...] = eqx.field(static=True)
 
     @property
     def status(self) -> str:
-        """``"converged"``, ``"not identifiable"``, ``"max steps reached"`` or ``"solver failed"``
-        (as `FitResult.status`)."""
+        """``"converged"``, ``"not identifiable"``, ``"inconsistent with the masks"``, ``"max
+        steps reached"`` or ``"solver failed"`` (as `FitResult.status`)."""
         if not bool(self.report.identifiable):
             return "not identifiable"
+        if not bool(self.consistent):
+            return "inconsistent with the masks"
         code = self.result._value
         if code == optx.RESULTS.successful._value:
             return "converged"
@@ -315,6 +323,10 @@ def fit_dynamics_silhouettes(
     steps = jnp.asarray(total)
     dyn = layout.unpack(y, initial)
     report = _report(y, initial, hand, data, layout, targets, float(threshold))
+    verts = hand.posed_vertices(motion_postures(dyn, data), data.root)
+    masks = data.masks >= 0.5
+    iou = silhouette_iou(verts, hand.faces, cams, masks, jnp.ones_like(masks), big)
+    consistent = ~jnp.any(iou < IOU_THRESHOLD)
     return SilhouetteDynamicsFit(
         dynamics=dyn,
         stiffness=dyn.stiffness[jnp.asarray(k_idx, int)] if k_idx else jnp.zeros(0, dtype),
@@ -322,8 +334,10 @@ def fit_dynamics_silhouettes(
         loss=loss,
         n_steps=steps,
         result=result,
-        converged=(result == optx.RESULTS.successful) & report.identifiable,
+        converged=(result == optx.RESULTS.successful) & report.identifiable & consistent,
         report=report,
+        iou=iou,
+        consistent=consistent,
         stiffness_names=tuple(stiffness),
         gain_names=tuple(gains),
     )

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,6 +33,18 @@ REFERENCE_SIZE = 64.0
 
 HARD_SIGMA = 1e-3
 """[px²] A soft silhouette this sharp is the hard one to about 0.05 px."""
+
+@eqx.filter_jit
+def silhouette_iou(vertices, faces, cams, masks, valid, size):
+    """IoU of the hard (sigma = HARD_SIGMA) silhouette with each target mask over its `valid`
+    pixels (NaN where both are empty): one compilation per image size, whatever the fit's
+    schedule."""
+    pred = soft_silhouette(vertices, faces, cams, size=size, sigma=HARD_SIGMA) >= 0.5
+    target = masks >= 0.5
+    inter = jnp.sum(pred & target & valid, axis=(-2, -1))
+    union = jnp.sum((pred | target) & valid, axis=(-2, -1))
+    return jnp.where(union > 0, inter / jnp.maximum(union, 1), jnp.nan)
+
 
 def pool_masks(masks, size):
     """Area-average (C, H, W) masks to (C, h, w) (H, W multiples of h, w)."""

@@ -8,6 +8,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 from jaxhand.camera import default_views, look_at, project
@@ -333,6 +334,14 @@ def test_stiffness_from_silhouettes(hand):
     fit = fit_dynamics_silhouettes(hand.dynamics, hand, data, stiffness=["I2x"], max_steps=8)
     # started 23% off; 48 px and two views are coarse (the benchmark does 64 px, three views)
     assert abs(float(fit.stiffness[0]) / float(truth.stiffness[i]) - 1) < 0.15, fit.stiffness
+    assert fit.iou.shape == (2, 2) and float(fit.iou.min()) > 0.85 and bool(fit.consistent), fit.iou
+    # masks of another motion (the same ones mirrored left to right): whatever K the solver
+    # lands on explains none of them, and the fit says so (converged=True before)
+    other = fit_dynamics_silhouettes(hand.dynamics, hand, SilhouetteMotions(masks[..., ::-1], cams, tau_hat=tau),
+                                     stiffness=["I2x"], max_steps=64)
+    assert bool(other.result == optx.RESULTS.successful) and bool(other.report.identifiable)
+    assert not bool(other.consistent) and not bool(other.converged), other.iou
+    assert other.status == "inconsistent with the masks" and float(other.iou.max()) < 0.6, other.iou
 
 
 def test_keypoints_that_cannot_support_a_fit_are_never_consistent(hand, truth, cams):
