@@ -535,7 +535,11 @@ class GltfSkin:
     - `joint_weights`: (V, 4) non-negative weights (``WEIGHTS_0``, de-normalized if stored as
       integers); every row has a positive sum.
     - `inverse_bind`: (J, 4, 4) inverse bind matrix of each skin joint (identity if absent).
-    - `frames`: world 4x4 transform of each of the 25 WebXR joints (`webxr_joint_frames`).
+    - `frames`: world 4x4 transform of each of the 25 WebXR joints (`webxr_joint_frames`:
+      rigid, any scale dropped).
+    - `joint_world`: (J, 4, 4) world transform of each skin joint node as the file composes it
+      (scale included: an armature stored in centimetres under a 0.01 scale), which glTF
+      skinning multiplies by the inverse bind matrices.
     """
 
     positions: np.ndarray
@@ -546,15 +550,19 @@ class GltfSkin:
     joint_weights: np.ndarray
     inverse_bind: np.ndarray
     frames: dict[str, np.ndarray]
+    joint_world: np.ndarray
 
     def bind_transforms(self) -> np.ndarray:
         """(J, 4, 4) ``jointWorld_k @ inverseBind_k`` of each skin joint at the file's node pose
-        (identity where the bind pose is the node pose); joints outside the WebXR names get the
-        identity (they must carry no weight, see `jaxhand.hand.skin_frame_weights`)."""
+        (identity where the bind pose is the node pose), with the joints' world transforms as
+        the file composes them (`joint_world`, scale included, not the rigid `frames`: under a
+        scaled armature the inverse bind matrices undo that scale); joints outside the WebXR
+        names get the identity (they must carry no weight, see
+        `jaxhand.hand.skin_frame_weights`)."""
         out = np.tile(np.eye(4), (len(self.joint_names), 1, 1))
         for k, name in enumerate(self.joint_names):
             if name in self.frames:
-                out[k] = self.frames[name] @ self.inverse_bind[k]
+                out[k] = self.joint_world[k] @ self.inverse_bind[k]
         return out
 
 
@@ -677,5 +685,6 @@ def read_gltf_skin(path: str | os.PathLike) -> GltfSkin:
         joint_weights=np.concatenate(wts),
         inverse_bind=ibm,
         frames=frames,
+        joint_world=node_world_transforms(doc)[joint_nodes],
     )
 

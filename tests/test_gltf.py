@@ -72,6 +72,26 @@ def test_zero_angles_give_the_files_rest_mesh(path, side):
     assert np.all(np.isfinite(np.asarray(normals)))
 
 
+def test_a_scaled_armature_gives_the_files_own_skinning(tmp_path):
+    """An armature under a scale (a rig stored in centimetres under 0.01): glTF skinning
+    multiplies each joint's world transform, scale included, by its inverse bind matrix. The
+    reader once used the rigid joint frames there, which tore the mesh apart by 27 mm (at a
+    scale of 0.5) instead of halving it."""
+    import pygltflib
+
+    g = pygltflib.GLTF2().load(str(RIGHT))
+    arm = next(n for n in g.nodes if n.name == "Armature")
+    arm.scale = [0.5, 0.5, 0.5]
+    path = tmp_path / "scaled.glb"
+    g.save(str(path))
+    file_skinned, positions = _file_skinning_at_rest(path)
+    np.testing.assert_allclose(file_skinned, 0.5 * positions, atol=1e-7)  # the reference halves it
+    hand = load_gltf_hand(path)
+    np.testing.assert_allclose(np.asarray(hand.surface.vertices), file_skinned, atol=1e-7)
+    half = np.asarray(load_gltf_hand(RIGHT, tips="file").kinematics(jnp.zeros(25)).keypoints) * 0.5
+    np.testing.assert_allclose(np.asarray(load_gltf_hand(path, tips="file").kinematics(jnp.zeros(25)).keypoints), half, atol=1e-7)
+
+
 def test_reader_keeps_file_data():
     s = read_gltf_skin(RIGHT)
     assert s.positions.shape == (1360, 3) and s.faces.shape == (2314, 3) and s.faces.dtype == np.int32
