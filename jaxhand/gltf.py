@@ -3,7 +3,7 @@ names, trusting nothing in the file.
 
 `read_gltf` parses the container (GLB chunks or JSON) and its buffers; `webxr_joint_frames`
 composes the joint nodes' world transforms through the node hierarchy; `read_gltf_skin` reads
-the skinned mesh (vertex order kept), its ``JOINTS_0``/``WEIGHTS_0`` influences and inverse bind
+the skinned mesh (vertex order kept), its ``JOINTS_n``/``WEIGHTS_n`` influences and inverse bind
 matrices; `gltf_rest_vertices` evaluates the file's own glTF skinning at its node pose.
 `jaxhand.hand.load_gltf_hand` assembles a `Hand` from these parts.
 
@@ -531,8 +531,9 @@ class GltfSkin:
     - `normals`: (V, 3) the ``NORMAL`` attribute, or None.
     - `faces`: (F, 3) int32 triangles, in file order (primitives concatenated).
     - `joint_names`: names of the skin's joint nodes, in skin order ("" for an unnamed node).
-    - `joints`: (V, 4) int indices into `joint_names` (``JOINTS_0``).
-    - `joint_weights`: (V, 4) non-negative weights (``WEIGHTS_0``, de-normalized if stored as
+    - `joints`: (V, 4 n) int indices into `joint_names` (``JOINTS_0``, then ``JOINTS_1`` ...:
+      the file's n sets of four influences, side by side).
+    - `joint_weights`: (V, 4 n) non-negative weights (``WEIGHTS_0`` ..., de-normalized if stored as
       integers); every row has a positive sum.
     - `inverse_bind`: (J, 4, 4) inverse bind matrix of each skin joint (identity if absent).
     - `frames`: world 4x4 transform of each of the 25 WebXR joints (`webxr_joint_frames`:
@@ -568,7 +569,7 @@ class GltfSkin:
 
 def gltf_rest_vertices(skin: GltfSkin) -> np.ndarray:
     """(V, 3) the file's own glTF linear-blend skinning at its node pose [m, world frame]:
-    ``sum_k w_k (jointWorld_k @ IBM_k) v`` over the ``JOINTS_0``/``WEIGHTS_0`` influences.
+    ``sum_k w_k (jointWorld_k @ IBM_k) v`` over the ``JOINTS_n``/``WEIGHTS_n`` influences.
 
     **Raises:** `ValueError` if the result overflows (absurdly large values in the file).
     """
@@ -599,15 +600,28 @@ def _primitive(doc: GltfDocument, prim, k: int, n_joints: int):
     n = None
     if attrs.get("NORMAL") is not None:
         n = read_accessor(doc, attrs["NORMAL"], f"NORMAL of {where}", types=("VEC3",), components=_FLOAT)
-    j = read_accessor(doc, attrs["JOINTS_0"], f"JOINTS_0 of {where}", types=("VEC4",), components=(5121, 5123))
-    w = read_accessor(doc, attrs["WEIGHTS_0"], f"WEIGHTS_0 of {where}", types=("VEC4",), components=(5126, 5121, 5123), normalized_ok=True)
-    for name, arr in (("NORMAL", n), ("JOINTS_0", j), ("WEIGHTS_0", w)):
-        if arr is not None and len(arr) != len(p):
-            raise doc.error(f"{where}: {name} has {len(arr)} elements, POSITION has {len(p)}")
-    if j.max(initial=0) >= n_joints:
-        raise doc.error(f"{where}: JOINTS_0 indexes joint {int(j.max())}, past the skin's {n_joints} joints")
-    if w.min(initial=0.0) < 0:
-        raise doc.error(f"{where}: WEIGHTS_0 has negative weights")
+    if n is not None and len(n) != len(p):
+        raise doc.error(f"{where}: NORMAL has {len(n)} elements, POSITION has {len(p)}")
+    j_sets, w_sets = [], []
+    for k_set in range(len(attrs) + 1):  # JOINTS_0/WEIGHTS_0, then JOINTS_1/WEIGHTS_1, ... (four influences each)
+        jn, wn = f"JOINTS_{k_set}", f"WEIGHTS_{k_set}"
+        if attrs.get(jn) is None and attrs.get(wn) is None:
+            break
+        for have, lack in ((jn, wn), (wn, jn)):
+            if attrs.get(lack) is None:
+                raise doc.error(f"{where} has {have} but no {lack} attribute")
+        j = read_accessor(doc, attrs[jn], f"{jn} of {where}", types=("VEC4",), components=(5121, 5123))
+        w = read_accessor(doc, attrs[wn], f"{wn} of {where}", types=("VEC4",), components=(5126, 5121, 5123), normalized_ok=True)
+        for name, arr in ((jn, j), (wn, w)):
+            if len(arr) != len(p):
+                raise doc.error(f"{where}: {name} has {len(arr)} elements, POSITION has {len(p)}")
+        if j.max(initial=0) >= n_joints:
+            raise doc.error(f"{where}: {jn} indexes joint {int(j.max())}, past the skin's {n_joints} joints")
+        if w.min(initial=0.0) < 0:
+            raise doc.error(f"{where}: {wn} has negative weights")
+        j_sets.append(j)
+        w_sets.append(w)
+    j, w = np.concatenate(j_sets, axis=1), np.concatenate(w_sets, axis=1)
     empty = np.flatnonzero(w.sum(axis=1) <= 0)
     if len(empty):
         raise doc.error(f"{where}: {len(empty)} vertices have no skin weight (first: {empty[:5].tolist()})")
@@ -626,8 +640,8 @@ def read_gltf_skin(path: str | os.PathLike) -> GltfSkin:
     """Read the skinned mesh of a glTF/GLB file whose skin joints carry the WebXR names.
 
     The file must hold exactly one skinned mesh node (triangle primitives with ``POSITION``,
-    ``JOINTS_0`` and ``WEIGHTS_0``); its primitives are concatenated in order, so the vertex order
-    is the file's.
+    ``JOINTS_0`` and ``WEIGHTS_0``, and any further ``JOINTS_n``/``WEIGHTS_n`` pairs); its
+    primitives are concatenated in order, so the vertex order is the file's.
 
     **Returns:** a `GltfSkin`.
 
@@ -676,6 +690,9 @@ def read_gltf_skin(path: str | os.PathLike) -> GltfSkin:
     if n_vert >= 2**31:
         raise doc.error(f"{n_vert} vertices are too many")
     has_normals = all(n is not None for n in nrm)
+    width = max(j.shape[1] for j in jnt)  # primitives with fewer influence sets: zero weights
+    jnt = [np.pad(j, ((0, 0), (0, width - j.shape[1]))) for j in jnt]
+    wts = [np.pad(w, ((0, 0), (0, width - w.shape[1]))) for w in wts]
     return GltfSkin(
         positions=np.concatenate(pos),
         normals=np.concatenate(nrm) if has_normals else None,

@@ -462,6 +462,41 @@ def test_malformed_skins_and_accessors(tmp_path, edit, match):
     _assert_clear(write_glb(tmp_path / "bad.glb", doc, blob), match)
 
 
+def _with_a_second_influence_set(doc, blob):
+    """The file with each vertex's last two influences moved to JOINTS_1/WEIGHTS_1."""
+    attrs = doc["meshes"][0]["primitives"][0]["attributes"]
+
+    def data(name, dtype):
+        acc = doc["accessors"][attrs[name]]
+        off = doc["bufferViews"][acc["bufferView"]].get("byteOffset", 0) + acc.get("byteOffset", 0)
+        return np.frombuffer(blob, dtype, acc["count"] * 4, off).reshape(-1, 4).copy()
+
+    joints, weights = data("JOINTS_0", np.uint8), data("WEIGHTS_0", np.float32)
+    moved_j, moved_w = np.zeros_like(joints), np.zeros_like(weights)
+    moved_j[:, :2], moved_w[:, :2] = joints[:, 2:], weights[:, 2:]
+    weights[:, 2:] = 0.0
+    for name, arr, ctype in (("JOINTS_0", joints, 5121), ("WEIGHTS_0", weights, 5126), ("JOINTS_1", moved_j, 5121), ("WEIGHTS_1", moved_w, 5126)):
+        doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": arr.nbytes})
+        doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": ctype, "count": len(arr), "type": "VEC4"})
+        attrs[name] = len(doc["accessors"]) - 1
+        blob += arr.tobytes()
+    doc["buffers"][0]["byteLength"] = len(blob)
+    return doc, blob
+
+
+def test_a_second_set_of_influences_is_read(tmp_path):
+    """JOINTS_1/WEIGHTS_1 (influences five to eight of a vertex) were ignored: the mesh was
+    skinned by the first four alone, renormalised, without a word."""
+    doc, blob = _with_a_second_influence_set(*glb_parts())
+    s = read_gltf_skin(write_glb(tmp_path / "eight.glb", doc, blob))
+    assert s.joints.shape == s.joint_weights.shape == (1360, 8)
+    hand, want = load_gltf_hand(tmp_path / "eight.glb"), load_gltf_hand(RIGHT)
+    np.testing.assert_array_equal(np.asarray(hand.surface.weights), np.asarray(want.surface.weights))
+    np.testing.assert_allclose(np.asarray(hand.surface.vertices), np.asarray(want.surface.vertices), atol=1e-12)
+    doc["meshes"][0]["primitives"][0]["attributes"].pop("WEIGHTS_1")
+    _assert_clear(write_glb(tmp_path / "half.glb", doc, blob), r"primitive 0 has JOINTS_1 but no WEIGHTS_1 attribute")
+
+
 def test_out_of_range_indices_in_the_binary(tmp_path):
     doc, blob = glb_parts()
     acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["indices"]]
