@@ -136,6 +136,23 @@ def _long_axis(positions, tips):
     return v / np.linalg.norm(v)
 
 
+def _check_int(name, value, minimum):
+    """`value` as an int >= `minimum`, or a ValueError naming the argument."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"`{name}` must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"`{name}` must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _check_positive(name, value, unit=""):
+    """`value` as a finite float > 0, or a ValueError naming the argument."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not (ok and np.isfinite(value) and value > 0):
+        raise ValueError(f"`{name}` must be a finite number > 0{unit}, got {value!r}")
+    return float(value)
+
+
 def _segment_distances(points, starts, ends):
     """(N, L) distances from points to segments, and (N, L) parameters t in [0, 1]."""
     d = ends - starts  # (L, 3)
@@ -167,19 +184,36 @@ def link_weights(
     `max_influences` largest are kept (and none under 1e-6) and rows are normalised.
 
     **Returns:** (V, 20) float64, rows >= 0 summing to 1.
+
+    **Raises:** `ValueError` naming the argument: vertices not (V, 3) or not finite, faces not
+    (F, 3) integers in [0, V), `blend` not a finite length > 0, `max_influences` not an
+    integer in [1, 20], `smooth_iterations` not an integer >= 0.
     """
     starts, ends = skeleton_links(skeleton)
-    return _link_weights(
-        np.asarray(vertices, dtype=np.float64), starts, ends, blend, max_influences,
-        faces=faces, smooth_iterations=smooth_iterations,
-    )
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"`vertices` must have shape (V, 3), got {v.shape}")
+    if not np.isfinite(v).all():
+        raise ValueError("`vertices` contains NaN or infinite values")
+    if faces is not None:
+        f = np.asarray(faces)
+        if f.ndim != 2 or f.shape[1] != 3 or not (f.size == 0 or np.issubdtype(f.dtype, np.integer)):
+            raise ValueError(f"`faces` must be an (F, 3) integer array, got shape {f.shape} and dtype {f.dtype}")
+        if f.size and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(f"`faces` index vertices out of range [0, {len(v)}): min {int(f.min())}, max {int(f.max())}")
+    return _link_weights(v, starts, ends, blend, max_influences, faces=faces, smooth_iterations=smooth_iterations)
+
+
+def _check_weight_options(blend, max_influences, smooth, smooth_name):
+    blend = _check_positive("blend", blend, " [m]")  # a NaN blend once gave NaN weights
+    n = len(JOINT_NAMES)
+    if isinstance(max_influences, bool) or not isinstance(max_influences, (int, np.integer)) or not 1 <= max_influences <= n:
+        raise ValueError(f"`max_influences` must be an integer in [1, {n}], got {max_influences!r}")
+    return blend, int(max_influences), _check_int(smooth_name, smooth, 0)
 
 
 def _link_weights(vertices, starts, ends, blend, max_influences, faces=None, smooth_iterations=0):
-    if blend <= 0:
-        raise ValueError(f"`blend` must be > 0 [m], got {blend}")
-    if not 1 <= max_influences <= len(starts):
-        raise ValueError(f"`max_influences` must be in [1, {len(starts)}], got {max_influences}")
+    blend, max_influences, smooth_iterations = _check_weight_options(blend, max_influences, smooth_iterations, "smooth_iterations")
     d, _ = _segment_distances(vertices, starts, ends)
     w = np.exp(-(d - d.min(axis=1, keepdims=True)) / blend)
     w /= w.sum(axis=1, keepdims=True)
@@ -554,8 +588,8 @@ def build_surface(
     - `method`: `"implicit"` (default: watertight, the more accurate) or `"paper"` (Fig. 4).
     - `n_sections`, `n_angles`: the paper's 50 planes and 10 angles per link and plane.
     - `transform`: (4, 4) skeleton_from_cloud rigid transform; `None` = identity.
-    - `normals`: (N, 3) outward normals for an array cloud; `None` estimates them (PCA of 12
-      neighbours, oriented away from the nearest link).
+    - `normals`: (N, 3) outward normals for an array cloud (finite, non-zero; normalised here);
+      `None` estimates them (PCA of 12 neighbours, oriented away from the nearest link).
     - `target_triangles`: the implicit mesh's size (sets the voxel size; about ±15 %).
     - `voxel_size`: [m], overrides `target_triangles`.
     - `min_points`: fewest points for a section of one link (paper method); sparser ones are
@@ -583,14 +617,26 @@ def build_surface(
         raise ValueError("`cloud` contains NaN or infinite points")
     if method not in ("implicit", "paper"):
         raise ValueError(f"`method` must be 'implicit' or 'paper', got {method!r}")
-    if n_sections < 2:
-        raise ValueError(f"`n_sections` must be >= 2, got {n_sections}")
-    if n_angles < 3:
-        raise ValueError(f"`n_angles` must be >= 3, got {n_angles}")
+    _check_weight_options(blend, max_influences, smooth_weights, "smooth_weights")  # before the meshing, not after
+    n_sections = _check_int("n_sections", n_sections, 2)
+    n_angles = _check_int("n_angles", n_angles, 3)
+    if min_points is not None:
+        min_points = _check_int("min_points", min_points, 1)
+    if voxel_size is not None:
+        voxel_size = _check_positive("voxel_size", voxel_size, " [m]")
+    elif not (isinstance(target_triangles, (int, float, np.integer, np.floating)) and not isinstance(target_triangles, bool)
+              and np.isfinite(target_triangles) and target_triangles >= 100):
+        raise ValueError(f"`target_triangles` must be a finite number >= 100, got {target_triangles!r}")
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float64)
         if normals.shape != points.shape:
             raise ValueError(f"`normals` must have shape {points.shape}, got {normals.shape}")
+        if not np.isfinite(normals).all():
+            raise ValueError("`normals` contains NaN or infinite values")
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        if not (length > 0).all():
+            raise ValueError(f"`normals` has {int(np.sum(length == 0))} zero vectors; outward normals are needed")
+        normals = normals / length  # the field's tangent planes measure distance along unit normals
     if transform is not None:
         transform = np.asarray(transform, dtype=np.float64)
         if transform.shape != (4, 4):
@@ -615,14 +661,10 @@ def build_surface(
         spacing = _median_spacing(points)
         sigma = max(2.0 * spacing, 1e-4)
         if voxel_size is None:
-            if target_triangles < 100:
-                raise ValueError(f"`target_triangles` must be >= 100, got {target_triangles}")
             area = _estimate_area(points)
             h = float(np.sqrt(_TRIANGLES_PER_AREA_H2 * area / target_triangles))
         else:
-            if not voxel_size > 0:
-                raise ValueError(f"`voxel_size` must be > 0 [m], got {voxel_size}")
-            h = float(voxel_size)
+            h = voxel_size
         vertices, faces = _implicit_mesh(points, normals, h, 16, sigma, 3, 5)
         report["voxel_size"] = h
         report["field_sigma"] = sigma

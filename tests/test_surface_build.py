@@ -178,3 +178,36 @@ def test_bad_input(cloud, skeleton):
         build_surface(pts, "hand")
     with pytest.raises(ValueError, match="`n_angles` must be >= 3"):
         build_surface(pts, skeleton, method="paper", n_angles=2)
+
+
+def test_bad_options_and_normals_are_named_before_the_meshing(cloud, skeleton):
+    """A NaN `blend` gave NaN weights and a NaN normal or all-zero normals a mesh, silently;
+    a fractional count, an infinite voxel size, a NaN triangle budget or a negative
+    `min_points` failed inside NumPy without naming the argument."""
+    pts, nrm = cloud
+    bad_normals = nrm.copy()
+    bad_normals[5] = np.nan
+    cases = [
+        (dict(normals=bad_normals), r"`normals` contains NaN or infinite values"),
+        (dict(normals=np.zeros_like(nrm)), r"`normals` has \d+ zero vectors"),
+        (dict(blend=float("nan")), r"`blend` must be a finite number > 0 \[m\], got nan"),
+        (dict(blend=float("inf")), r"`blend` must be a finite number > 0 \[m\], got inf"),
+        (dict(max_influences=2.5), r"`max_influences` must be an integer in \[1, 20\], got 2.5"),
+        (dict(smooth_weights=-1), r"`smooth_weights` must be >= 0, got -1"),
+        (dict(voxel_size=float("inf")), r"`voxel_size` must be a finite number > 0 \[m\], got inf"),
+        (dict(target_triangles=float("nan")), r"`target_triangles` must be a finite number >= 100, got nan"),
+        (dict(method="paper", n_sections=10.5), r"`n_sections` must be an integer, got 10.5"),
+        (dict(method="paper", n_angles=10.5), r"`n_angles` must be an integer, got 10.5"),
+        (dict(method="paper", min_points=-1), r"`min_points` must be >= 1, got -1"),
+    ]
+    for kwargs, match in cases:
+        with pytest.raises(ValueError, match=match):
+            build_surface(pts, skeleton, **kwargs)
+    for kwargs, match in [
+        (dict(vertices=pts[:10, :2]), r"`vertices` must have shape \(V, 3\), got \(10, 2\)"),
+        (dict(vertices=np.full((3, 3), np.nan)), r"`vertices` contains NaN or infinite values"),
+        (dict(faces=np.array([[0, 1, 20]])), r"`faces` index vertices out of range \[0, 10\): min 0, max 20"),
+        (dict(blend=float("nan")), r"`blend` must be a finite number > 0 \[m\], got nan"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            link_weights(**{"vertices": pts[:10], "skeleton": skeleton, **kwargs})
