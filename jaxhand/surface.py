@@ -61,12 +61,11 @@ class Surface(eqx.Module):
         weights = on_device(weights)
         faces_np = None
         if is_concrete(faces):
-            faces_np = np.asarray(faces)
+            faces_np = np.asarray(faces)  # range-checked below as given, before the int32 cast wraps 2**32 to 0
             if faces_np.size and not np.issubdtype(faces_np.dtype, np.integer):
                 if not np.all(faces_np == np.round(faces_np)):
                     raise ValueError(f"faces must hold integer vertex indices, got dtype {faces_np.dtype}")
-            faces_np = faces_np.astype(np.int32)
-            faces = on_device(faces_np)
+            faces = on_device(faces_np.astype(np.int32))
         else:
             faces = faces.astype(jnp.int32)
         if not jnp.issubdtype(vertices.dtype, jnp.floating):
@@ -154,16 +153,28 @@ def vertex_normals(
     **Arguments:**
 
     - `vertices`: `(*batch, V, 3)` positions [m], any frame.
-    - `faces`: `(F, 3)` int vertex indices, counter-clockwise seen from outside.
+    - `faces`: `(F, 3)` int vertex indices in `[0, V)`, counter-clockwise seen from outside.
 
     **Returns:** `(*batch, V, 3)` unit normals (outward for counter-clockwise faces), same frame.
+
+    **Raises:** `ValueError` for a wrong shape, non-integer faces, or (when `faces` is concrete)
+    a face index outside `[0, V)`.
     """
     vertices = jnp.asarray(vertices)
+    faces_host = np.asarray(faces) if is_concrete(faces) else None
     faces = jnp.asarray(faces)
     if vertices.ndim < 2 or vertices.shape[-1] != 3:
         raise ValueError(f"vertices must have shape (*batch, V, 3), got {vertices.shape}")
     if faces.ndim != 2 or faces.shape[-1] != 3:
         raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
+    if not jnp.issubdtype(faces.dtype, jnp.integer):
+        raise ValueError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
+    if faces_host is not None and faces_host.size:
+        # JAX clamps an index past the end and wraps a negative one: such a face would be
+        # another triangle's normal, silently (a Surface's faces are checked when it is built)
+        n, lo, hi = vertices.shape[-2], int(faces_host.min()), int(faces_host.max())
+        if lo < 0 or hi >= n:
+            raise ValueError(f"faces index vertices out of range [0, {n}): min {lo}, max {hi}")
     batch = vertices.shape[:-2]
     flat = vertices.reshape((-1,) + vertices.shape[-2:])
     out = jax.vmap(_vertex_normals_single, in_axes=(0, None))(flat, faces)

@@ -194,3 +194,21 @@ def test_vertex_normals_bad_shape():
         vertex_normals(jnp.zeros((4, 2)), jnp.zeros((1, 3), int))
     with pytest.raises(ValueError, match=r"faces must have shape \(F, 3\)"):
         vertex_normals(jnp.zeros((4, 3)), jnp.zeros((3,), int))
+
+
+def test_face_indices_out_of_range_are_named_not_wrapped_or_clamped():
+    """Surface cast faces to int32 before checking them (an index of 2**32 became vertex 0),
+    and vertex_normals gathered past the last vertex (JAX clamps) or before the first (JAX
+    wraps a negative index), giving another triangle's normal without a word."""
+    args = dict(vertices=np.eye(4, 3), weights=np.eye(4, 20))
+    with pytest.raises(ValueError, match=r"faces index vertices out of range \[0, 4\): min 1, max 4294967296"):
+        Surface(faces=np.array([[1, 2, 2**32]], np.int64), **args)
+    v = jnp.asarray(np.eye(4, 3))
+    for bad, match in (([[0, 1, 4]], r"min 0, max 4$"), ([[0, 1, -1]], r"min -1, max 1$")):
+        with pytest.raises(ValueError, match=r"faces index vertices out of range \[0, 4\): " + match):
+            vertex_normals(v, jnp.asarray(bad))
+    with pytest.raises(ValueError, match=r"faces must hold integer vertex indices, got dtype float"):
+        vertex_normals(v, jnp.asarray([[0.0, 1.0, 2.0]]))
+    # traced faces are not checked (a Surface's are, when it is built)
+    out = jax.jit(vertex_normals)(v, jnp.asarray([[0, 1, 2]]))
+    np.testing.assert_allclose(np.asarray(out[:3]), np.asarray(vertex_normals(v, np.array([[0, 1, 2]])))[:3])
