@@ -584,7 +584,8 @@ def build_surface(
     - `cloud`: a `jaxhand.scan.MergedScan` (points and normals) or an (N, 3) array of points
       [m] in the cloud's frame.
     - `skeleton`: the `Skeleton` settled into the shape: at θ = 0 it must lie inside the hand
-      once `transform` is applied to the cloud.
+      once `transform` is applied to the cloud (checked roughly: the cloud within a factor 3 of
+      the skeleton's size, the joints within 3 cm of the cloud in the median).
     - `method`: `"implicit"` (default: watertight, the more accurate) or `"paper"` (Fig. 4).
     - `n_sections`, `n_angles`: the paper's 50 planes and 10 angles per link and plane.
     - `transform`: (4, 4) skeleton_from_cloud rigid transform; `None` = identity.
@@ -648,6 +649,7 @@ def build_surface(
         if normals is not None:
             normals = normals @ rot.T
     positions, tips = _rest_geometry(skeleton)
+    _check_skeleton_in_cloud(points, positions, tips)
     starts, ends = _links_from_positions(positions, tips)
     timings["setup"] = time.perf_counter() - t0
 
@@ -691,6 +693,33 @@ def build_surface(
         timings_s=timings,
     )
     return SurfaceBuild(vertices, faces.astype(np.int32), weights, report)
+
+
+def _check_skeleton_in_cloud(points, positions, tips):
+    """Refuse a cloud the skeleton does not sit in (a wrong `transform`, other units): the
+    weights would go to links centimetres away, and the mesh (normals oriented away from them)
+    would be nonsense, without a word."""
+    joints = np.concatenate([positions, tips])
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    ratio = np.linalg.norm(hi - lo) / max(float(np.linalg.norm(joints.max(axis=0) - joints.min(axis=0))), 1e-12)
+    if not 1 / 3 < ratio < 3:
+        raise ValueError(
+            f"`cloud` is {ratio:.3g} times the size of the skeleton: are both in metres (and `transform` skeleton_from_cloud)?"
+        )
+    from scipy.spatial import cKDTree
+
+    # A joint lies inside a finger, the palm or the wrist: within a couple of centimetres of the
+    # skin (the default hand's: 8 mm in the median, 20 mm at most).
+    far = float(np.median(cKDTree(points).query(positions)[0]))
+    if far > _MAX_JOINT_DEPTH:
+        raise ValueError(
+            f"`skeleton` does not lie in the cloud: its joints are {far * 1000:.0f} mm from the nearest cloud point "
+            f"(median; inside a hand, under {_MAX_JOINT_DEPTH * 1000:.0f}); `transform` must carry the cloud into the "
+            "skeleton's frame (skeleton_from_cloud)"
+        )
+
+
+_MAX_JOINT_DEPTH = 0.03  # [m] median distance from the joints to the cloud beyond which the skeleton is not in it
 
 
 # Marching cubes gives about this many triangles per (area / voxel_size^2) on a hand

@@ -211,3 +211,18 @@ def test_bad_options_and_normals_are_named_before_the_meshing(cloud, skeleton):
     ]:
         with pytest.raises(ValueError, match=match):
             link_weights(**{"vertices": pts[:10], "skeleton": skeleton, **kwargs})
+
+
+def test_a_cloud_the_skeleton_does_not_sit_in_is_refused(cloud, skeleton, scans):
+    """A cloud 10 cm off the skeleton (across the palm), in millimetres, or carried by the
+    inverse of the right transform was meshed and weighted against links far away, without a
+    word. (A shift along the fingers by one finger's length is not caught: the joints still lie
+    in the hand's cloud.)"""
+    pts, nrm = cloud
+    with pytest.raises(ValueError, match=r"`skeleton` does not lie in the cloud: its joints are \d+ mm from the nearest cloud point"):
+        build_surface(pts + np.array([0.1, 0.0, 0.0]), skeleton, normals=nrm)
+    with pytest.raises(ValueError, match=r"`cloud` is 1\.\d+e\+03 times the size of the skeleton: are both in metres"):
+        build_surface(pts * 1000.0, skeleton, normals=nrm)
+    palm, back = scans
+    with pytest.raises(ValueError, match=r"`skeleton` does not lie in the cloud"):
+        surface_from_scans(palm, back, skeleton, transform=palm.scanner_from_object)
