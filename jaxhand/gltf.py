@@ -74,6 +74,9 @@ _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "M
 _FLOAT = (5126,)
 _UNSIGNED = (5121, 5123, 5125)
 _MIN_SINGULAR = 1e-6  # smallest singular value of a node's world 3x3, relative to its largest
+# Required extensions that change only how the file looks (materials, textures, lights), never
+# its geometry or skin: a file that requires them loads; any other required one is refused.
+_APPEARANCE_EXTENSIONS = ("KHR_materials_", "KHR_texture_", "EXT_texture_", "KHR_lights_punctual")
 
 
 class GltfError(ValueError):
@@ -253,7 +256,9 @@ def read_gltf(path: str | os.PathLike) -> GltfDocument:
     **Returns:** a `GltfDocument`.
 
     **Raises:** `GltfError` for an unreadable, empty, truncated or malformed file, a buffer
-    shorter than its ``byteLength``, or a refused buffer URI (see the module docstring).
+    shorter than its ``byteLength``, a refused buffer URI (see the module docstring), or a
+    required extension other than materials, textures and lights (``extensionsRequired``:
+    Draco or meshopt compression, mesh quantization, ...).
     """
     path = Path(path)
     data = _read_file(path)
@@ -264,6 +269,12 @@ def read_gltf(path: str | os.PathLike) -> GltfDocument:
     else:
         obj, blob = _parse_json(path, data), None
     doc = GltfDocument(path, obj, ())
+    required = obj.get("extensionsRequired", [])
+    if not isinstance(required, list) or not all(isinstance(e, str) for e in required):
+        raise doc.error(f"extensionsRequired must be an array of names, got {required!r}"[:300])
+    unsupported = [e for e in required if not e.startswith(_APPEARANCE_EXTENSIONS)]
+    if unsupported:  # e.g. Draco or meshopt compression: the plain accessors hold no (or fallback) data
+        raise doc.error(f"requires the glTF extensions {unsupported[:10]}, which this reader does not support")
     buffers = []
     for k, buf in enumerate(doc.items("buffers")):
         where = f"buffers[{k}]"

@@ -462,6 +462,25 @@ def test_malformed_skins_and_accessors(tmp_path, edit, match):
     _assert_clear(write_glb(tmp_path / "bad.glb", doc, blob), match)
 
 
+def test_required_extensions_that_change_the_geometry_are_refused(tmp_path):
+    """A Draco-compressed hand (its accessors without buffer views, the data in the extension)
+    was read as all zeros and refused for having no skin weights."""
+    doc, blob = glb_parts()
+    doc["extensionsUsed"] = doc["extensionsRequired"] = ["KHR_draco_mesh_compression"]
+    prim = doc["meshes"][0]["primitives"][0]
+    for k in [*prim["attributes"].values(), prim["indices"]]:
+        doc["accessors"][k].pop("bufferView")
+    prim["extensions"] = {"KHR_draco_mesh_compression": {"bufferView": 0, "attributes": {"POSITION": 0}}}
+    draco = write_glb(tmp_path / "draco.glb", doc, blob)
+    _assert_clear(draco, r"requires the glTF extensions \['KHR_draco_mesh_compression'\], which this reader does not support")
+    doc, blob = glb_parts()
+    doc["extensionsUsed"] = doc["extensionsRequired"] = ["KHR_materials_unlit", "KHR_texture_transform"]  # appearance only
+    np.testing.assert_array_equal(np.asarray(load_gltf_hand(write_glb(tmp_path / "unlit.glb", doc, blob)).surface.vertices),
+                                  np.asarray(load_gltf_hand(RIGHT).surface.vertices))
+    doc["extensionsRequired"] = "KHR_materials_unlit"
+    _assert_clear(write_glb(tmp_path / "name.glb", doc, blob), r"extensionsRequired must be an array of names")
+
+
 def _with_a_second_influence_set(doc, blob):
     """The file with each vertex's last two influences moved to JOINTS_1/WEIGHTS_1."""
     attrs = doc["meshes"][0]["primitives"][0]["attributes"]
