@@ -144,6 +144,8 @@ class Hand(eqx.Module):
             theta = jnp.zeros(25, self.surface.vertices.dtype)
         if jnp.ndim(theta) != 1:
             raise ValueError(f"export: theta must have shape (25,) (one posture), got {jnp.shape(theta)}")
+        if root is not None and jnp.ndim(root) != 2:
+            raise ValueError(f"export: root must have shape (4, 4) (one posture), got {jnp.shape(root)}")
         vertices, normals = self.pose(theta, root)
         return export_mesh(path, vertices, self.surface.faces, normals)
 

@@ -214,6 +214,9 @@ def test_hand_export(small_hand, tmp_path):
     np.testing.assert_allclose(mesh.vertices, np.asarray(small_hand.surface.vertices), atol=1e-6)
     with pytest.raises(ValueError, match=r"theta must have shape \(25,\)"):
         small_hand.export(tmp_path / "x.obj", jnp.zeros((2, 25)))
+    # a batch of one root once failed as export_mesh's "vertices must have shape (V, 3)"
+    with pytest.raises(ValueError, match=r"export: root must have shape \(4, 4\) \(one posture\), got \(1, 4, 4\)"):
+        small_hand.export(tmp_path / "x.obj", None, jnp.eye(4)[None])
 
 
 def test_export_errors(glb_hand, tmp_path):
