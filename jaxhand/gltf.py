@@ -658,7 +658,8 @@ def read_gltf_skin(path: str | os.PathLike) -> GltfSkin:
 
     **Raises:** `GltfError` naming the file: for missing WebXR joints (see `webxr_joint_frames`),
     no (or more than one) skinned mesh, a primitive that is not triangles, a missing or
-    malformed attribute, or any of the problems listed in the module docstring.
+    malformed attribute, morph targets at non-zero default weights, or any of the problems
+    listed in the module docstring.
     """
     doc = read_gltf(path)
     frames = webxr_joint_frames(doc)
@@ -688,6 +689,14 @@ def read_gltf_skin(path: str | os.PathLike) -> GltfSkin:
     prims = mesh.get("primitives")
     if not isinstance(prims, list) or not prims:
         raise doc.error(f"meshes[{node['mesh']}].primitives must be a non-empty array")
+    # Morph targets at non-zero default weights move the rest mesh away from POSITION; only
+    # POSITION is read, so such a mesh is refused (at zero weights it is POSITION itself).
+    morph = node.get("weights", mesh.get("weights"))
+    if any(isinstance(p, dict) and p.get("targets") for p in prims) and morph is not None:
+        if not isinstance(morph, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in morph):
+            raise doc.error(f"the skinned mesh's morph target weights must be an array of numbers, got {morph!r}"[:300])
+        if any(x != 0 for x in morph):
+            raise doc.error("the skinned mesh has morph targets at non-zero default weights; not supported")
     pos, nrm, faces, jnt, wts = [], [], [], [], []
     n_vert = 0
     for k, prim in enumerate(prims):

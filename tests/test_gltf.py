@@ -481,6 +481,22 @@ def test_required_extensions_that_change_the_geometry_are_refused(tmp_path):
     _assert_clear(write_glb(tmp_path / "name.glb", doc, blob), r"extensionsRequired must be an array of names")
 
 
+def test_morph_targets_at_non_zero_weights_are_refused(tmp_path):
+    """A skinned mesh whose morph targets have non-zero default weights was read as its bare
+    POSITION data, not the shape the file shows."""
+    doc, blob = glb_parts()
+    prim = doc["meshes"][0]["primitives"][0]
+    prim["targets"] = [{"POSITION": prim["attributes"]["NORMAL"]}]  # any VEC3 float accessor
+    doc["meshes"][0]["weights"] = [0.0]  # at zero weight the rest mesh is POSITION: it loads
+    np.testing.assert_array_equal(np.asarray(load_gltf_hand(write_glb(tmp_path / "zero.glb", doc, blob)).surface.vertices),
+                                  np.asarray(load_gltf_hand(RIGHT).surface.vertices))
+    doc["meshes"][0]["weights"] = [0.5]
+    _assert_clear(write_glb(tmp_path / "half.glb", doc, blob), r"morph targets at non-zero default weights")
+    doc["meshes"][0]["weights"] = [0.0]
+    doc["nodes"][next(i for i, n in enumerate(doc["nodes"]) if "skin" in n)]["weights"] = [1.0]  # the node's weights win
+    _assert_clear(write_glb(tmp_path / "node.glb", doc, blob), r"morph targets at non-zero default weights")
+
+
 def _with_a_second_influence_set(doc, blob):
     """The file with each vertex's last two influences moved to JOINTS_1/WEIGHTS_1."""
     attrs = doc["meshes"][0]["primitives"][0]["attributes"]
