@@ -270,3 +270,38 @@ def test_any_mesh_scans_and_aligns():
     assert merged.report["markers_palm"] == 9
     t = _truth(palm, back)
     np.testing.assert_allclose(merged.back_to_palm.matrix, t, atol=1e-6)
+
+
+def test_simulator_and_processing_name_options_they_cannot_use(replica, scans):
+    """(9, 2) markers were reshaped into six made-up ones, NaN markers, a negative or NaN marker
+    radius, field of view (a negative one scans the mirror image), lift or incidence were
+    scanned as given; a NaN intensity threshold found no marker and a NaN collinear_tol let any
+    marker set through; a fractional n_markers and a hand mask of another shape failed inside
+    Python or NumPy."""
+    box = trimesh.creation.box((0.05, 0.03, 0.02))
+    for kwargs, match in [
+        (dict(markers=np.zeros((9, 2))), r"`markers` must have shape \(M, 3\), got \(9, 2\)"),
+        (dict(markers=np.full((3, 3), np.nan)), r"`markers` contains NaN or infinite values"),
+        (dict(marker_radius=-0.002), r"`marker_radius` must be a finite number > 0 \[m\], got -0.002"),
+        (dict(marker_radius=float("nan")), r"`marker_radius` must be a finite number > 0 \[m\], got nan"),
+        (dict(field_of_view=-0.3), r"`field_of_view` must be a finite number > 0 \[m\], got -0.3"),
+        (dict(lift=float("nan")), r"`lift` must be a finite number >= 0 \[m\], got nan"),
+        (dict(max_incidence=float("nan")), r"`max_incidence` must be a finite number > 0 \[rad\], got nan"),
+        (dict(max_yaw=float("inf")), r"`max_yaw` must be a finite number >= 0, got inf"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            simulate_scan(box, "back", resolution=16, **kwargs)
+    with pytest.raises(ValueError, match=r"`n_markers` must be an integer >= 1, got 2.5"):
+        place_markers(box, n_markers=2.5)
+    with pytest.raises(ValueError, match=r"`radius` must be a finite number > 0 \[m\], got nan"):
+        place_markers(box, radius=float("nan"))
+    assert simulate_scan(box, "palm", resolution=16, markers=np.empty(0)).mask.any()  # no markers
+    palm, back = scans
+    with pytest.raises(ValueError, match=r"`intensity_threshold` must be a finite number, got nan"):
+        find_markers(palm, intensity_threshold=float("nan"))
+    with pytest.raises(ValueError, match=r"`hand` must be a boolean mask of the scan's shape \(512, 512\)"):
+        find_markers(palm, hand=np.ones((3, 3), bool))
+    with pytest.raises(ValueError, match=r"`threshold` must be a finite number \[m\], got nan"):
+        merge_scans(palm, back, threshold=float("nan"))
+    with pytest.raises(ValueError, match=r"`collinear_tol` must be a number in \[0, 1\), got nan"):
+        rigid_align(np.eye(3), np.eye(3), collinear_tol=float("nan"))

@@ -68,6 +68,10 @@ class MergedScan(eqx.Module):
 # --------------------------------------------------------------------------------------------
 
 
+def _is_finite_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and bool(np.isfinite(x))
+
+
 def _check_scan(scan, name="scan"):
     if not isinstance(scan, RangeScan):
         raise ValueError(f"`{name}` must be a RangeScan, got {type(scan).__name__}")
@@ -92,6 +96,8 @@ def remove_platform(
     from skimage.measure import label
 
     _check_scan(scan, name)
+    if not _is_finite_number(threshold):
+        raise ValueError(f"`threshold` must be a finite number [m], got {threshold!r}")
     hand = scan.mask & (scan.points[..., 2] > threshold)
     if min_region > 1 and hand.any():
         labels = np.asarray(label(hand, connectivity=2))  # an array already: skimage's signature also allows (labels, n)
@@ -156,8 +162,15 @@ def find_markers(
     _check_scan(scan, name)
     if fit not in ("sphere", "centroid"):
         raise ValueError(f"`fit` must be 'sphere' or 'centroid', got {fit!r}")
+    if not _is_finite_number(intensity_threshold):  # a NaN threshold found no marker at all
+        raise ValueError(f"`intensity_threshold` must be a finite number, got {intensity_threshold!r}")
+    if marker_radius is not None and not (_is_finite_number(marker_radius) and marker_radius > 0):
+        raise ValueError(f"`marker_radius` must be a finite number > 0 [m] or None, got {marker_radius!r}")
     bright = scan.mask & (scan.intensity >= intensity_threshold)
     if hand is not None:
+        hand = np.asarray(hand)
+        if hand.shape != scan.shape or hand.dtype != bool:
+            raise ValueError(f"`hand` must be a boolean mask of the scan's shape {scan.shape}, got {hand.dtype} {hand.shape}")
         bright &= hand
     labels = label(bright, connectivity=2)
     out = []
@@ -237,6 +250,8 @@ def rigid_align(
         raise ValueError(f"need at least 3 markers for a rigid alignment, got {len(s)}")
     if not (np.isfinite(s).all() and np.isfinite(t).all()):
         raise ValueError("marker positions contain NaN or infinite values")
+    if not (_is_finite_number(collinear_tol) and 0 <= collinear_tol < 1):  # NaN passed every marker set
+        raise ValueError(f"`collinear_tol` must be a number in [0, 1), got {collinear_tol!r}")
     cs, ct = s.mean(0), t.mean(0)
     s0, t0 = s - cs, t - ct
     for arr, nm in ((s0, "source"), (t0, "target")):

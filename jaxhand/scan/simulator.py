@@ -28,6 +28,14 @@ _PLATFORM_ALBEDO = 0.35
 _MARKER_INTENSITY = 1.0
 
 
+def _check_number(name, value, minimum=0.0, *, above=False, unit=""):
+    """`value` as a finite float >= `minimum` (> with `above`), or a ValueError naming it."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
+    if not (ok and (value > minimum if above else value >= minimum)):
+        raise ValueError(f"`{name}` must be a finite number {'>' if above else '>='} {minimum:g}{unit}, got {value!r}")
+    return float(value)
+
+
 def _as_mesh(mesh):
     import trimesh
 
@@ -93,8 +101,9 @@ def place_markers(
     from scipy.spatial import ConvexHull
 
     mesh = _as_mesh(mesh)
-    if n_markers < 1:
-        raise ValueError(f"`n_markers` must be >= 1, got {n_markers}")
+    if isinstance(n_markers, bool) or not isinstance(n_markers, (int, np.integer)) or n_markers < 1:
+        raise ValueError(f"`n_markers` must be an integer >= 1, got {n_markers!r}")
+    radius = _check_number("radius", radius, above=True, unit=" [m]")
     frame = principal_frame(mesh, palm_normal)
     v = np.asarray(mesh.vertices, dtype=np.float64)
     local = v @ frame.T
@@ -220,11 +229,26 @@ def simulate_scan(
         raise ValueError(f"`resolution` must be an integer >= 2, got {resolution!r}")
     if not (isinstance(noise, (int, float, np.number)) and math.isfinite(noise) and noise >= 0):
         raise ValueError(f"`noise` must be a finite number >= 0 [m], got {noise!r}")
+    # Each of these was taken as it came: a NaN marker radius or lift scanned nothing or NaN
+    # points, a negative field of view the mirror image, (9, 2) markers six made-up ones.
+    marker_radius = _check_number("marker_radius", marker_radius, above=True, unit=" [m]")
+    lift = _check_number("lift", lift, unit=" [m]")
+    for name, value in (("max_yaw", max_yaw), ("max_tilt", max_tilt), ("max_shift", max_shift)):
+        _check_number(name, value)
+    max_incidence = _check_number("max_incidence", max_incidence, above=True, unit=" [rad]")
     if markers is None:
         markers = place_markers(mesh, radius=marker_radius, palm_normal=palm_normal)
-    markers = np.asarray(markers, dtype=np.float64).reshape(-1, 3)
+    markers = np.asarray(markers, dtype=np.float64)
+    if markers.size == 0:
+        markers = markers.reshape(0, 3)
+    if markers.ndim != 2 or markers.shape[1] != 3:
+        raise ValueError(f"`markers` must have shape (M, 3), got {markers.shape}")
+    if not np.isfinite(markers).all():
+        raise ValueError("`markers` contains NaN or infinite values")
     if field_of_view is None:
         field_of_view = _field_of_view(mesh, palm_normal, 0.01)
+    else:
+        field_of_view = _check_number("field_of_view", field_of_view, above=True, unit=" [m]")
 
     sfo = _placement(mesh, side, palm_normal, lift, seed, max_yaw, max_tilt, max_shift)
     placed = trimesh.Trimesh(
