@@ -70,6 +70,20 @@ def test_load_names_the_missing_field(scans, tmp_path):
         RangeScan.load(tmp_path / "bad.npz")
 
 
+def test_load_names_a_file_that_is_not_a_scan(tmp_path):
+    """A .npy file failed with "'numpy.ndarray' object does not support the context manager
+    protocol", text with NumPy's advice to unpickle it, an object array likewise."""
+    np.save(tmp_path / "one.npy", np.zeros(3))
+    (tmp_path / "text.npz").write_text("not a scan")
+    np.savez(tmp_path / "objects.npz", points=np.array([None]), mask=np.zeros(1), intensity=np.zeros(1))
+    for name, match in (("one.npy", "is a single array, not a scan"), ("text.npz", "is not a scan written by RangeScan.save"),
+                        ("objects.npz", "is not a scan written by RangeScan.save")):
+        with pytest.raises(ValueError, match=rf"^RangeScan.load: '.*{name}' {match}"):
+            RangeScan.load(tmp_path / name)
+    with pytest.raises(FileNotFoundError):
+        RangeScan.load(tmp_path / "absent.npz")
+
+
 def test_container_shapes_checked():
     with pytest.raises(ValueError, match=r"`points` must have shape \(H, W, 3\)"):
         RangeScan(np.zeros((4, 4)), np.ones((4, 4), bool), np.zeros((4, 4)))

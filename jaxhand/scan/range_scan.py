@@ -4,6 +4,7 @@ an intensity channel, with `.npz` save/load and PLY export (see `jaxhand.scan` f
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 
 import equinox as eqx
@@ -99,19 +100,32 @@ class RangeScan(eqx.Module):
     def load(cls, path: str | os.PathLike) -> RangeScan:
         """Read a scan written by `save`.
 
-        Raises `ValueError` naming the field when a required field (`points`, `mask`,
-        `intensity`) is missing; `scanner_from_object` and `side` are optional.
+        Raises `ValueError` naming the file when it is not an ``.npz`` archive of arrays (a
+        ``.npy`` file, pickled objects, anything else), or naming the field when a required field
+        (`points`, `mask`, `intensity`) is missing; `scanner_from_object` and `side` are optional.
         """
-        with np.load(path, allow_pickle=False) as data:
+        try:
+            data = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"RangeScan.load: {os.fspath(path)!r} is not a scan written by RangeScan.save ({err})") from err
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a .npy file: one bare array
+            raise ValueError(f"RangeScan.load: {os.fspath(path)!r} is a single array, not a scan written by RangeScan.save")
+        with data:
             missing = [k for k in _REQUIRED_FIELDS if k not in data.files]
             if missing:
                 raise ValueError(
                     f"RangeScan.load: {os.fspath(path)!r} lacks the field(s) {', '.join(missing)} "
                     f"(expected {', '.join(_REQUIRED_FIELDS)})"
                 )
-            sfo = data["scanner_from_object"] if "scanner_from_object" in data.files else None
-            side = str(data["side"]) if "side" in data.files else "unknown"
-            return cls(data["points"], data["mask"], data["intensity"], sfo, side)
+            try:
+                sfo = data["scanner_from_object"] if "scanner_from_object" in data.files else None
+                side = str(data["side"]) if "side" in data.files else "unknown"
+                fields = data["points"], data["mask"], data["intensity"]
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # an object array, a damaged member
+                raise ValueError(f"RangeScan.load: {os.fspath(path)!r} is not a scan written by RangeScan.save ({err})") from err
+            return cls(*fields, sfo, side)
 
     def to_ply(self, path: str | os.PathLike, *, only_valid: bool = True) -> Path:
         """Export the valid points as a PLY point cloud (through trimesh), grey levels from the
