@@ -1,8 +1,8 @@
 """Writing files safely: every output appears complete or not at all.
 
 `atomic_path` hands out a temporary name beside the target; the caller writes it, and only
-when that succeeds is it renamed onto the target (an atomic replace on POSIX), with the
-permissions an ordinary ``open()`` would have given (a replaced file keeps its own). On any failure the temporary file is
+when that succeeds is it flushed to disk (fsync) and renamed onto the target (an atomic replace
+on POSIX), with the permissions an ordinary ``open()`` would have given (a replaced file keeps its own). On any failure the temporary file is
 removed and the target is left as it was.
 
 The temporary file is created with ``os.open(..., O_CREAT | O_EXCL, 0o666)``, so the kernel
@@ -63,8 +63,19 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         yield tmp
         with contextlib.suppress(FileNotFoundError):  # a file replaced keeps its mode, as open() keeps it
             os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode))
+        _fsync(tmp)  # the data on disk before the name: else a crash can leave an empty file under it
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+    with contextlib.suppress(OSError):  # and the rename itself (a folder cannot be opened everywhere)
+        _fsync(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+
+
+def _fsync(name: str | os.PathLike, flags: int = os.O_RDONLY) -> None:
+    fd = os.open(name, flags | getattr(os, "O_CLOEXEC", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -109,3 +109,17 @@ def test_concurrent_writers(tmp_path):
     assert len(data) == 1000 and len(set(data)) == 1  # one writer's whole file, never a mix
     for k in range(8):
         assert (tmp_path / f"f{k}_39.bin").read_bytes() == bytes([k]) * 1000
+
+
+def test_the_data_reaches_the_disk_before_the_name(tmp_path, monkeypatch):
+    """The temporary file was renamed onto the target unsynced: after a crash the target could
+    be empty (the rename on disk, the data not yet), which is neither the old file nor the new."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: events.append(("fsync", os.fstat(fd).st_ino)) or real_fsync(fd))
+    monkeypatch.setattr(os, "replace", lambda a, b: events.append(("replace", os.stat(a).st_ino)) or real_replace(a, b))
+    _write(tmp_path / "out.bin", b"data")
+    (_, synced), (_, renamed) = events[:2]
+    assert events[0][0] == "fsync" and events[1][0] == "replace" and synced == renamed
+    assert events[2:] == [("fsync", os.stat(tmp_path).st_ino)]  # then the folder, which holds the new name
+    assert (tmp_path / "out.bin").read_bytes() == b"data"
