@@ -224,12 +224,13 @@ def export_mesh(
     - `path`: target file; its extension picks the format (``.obj``, ``.ply``, ``.glb``).
     - `vertices`: (V, 3) finite positions [m] (one mesh; index a batch first).
     - `faces`: (F, 3) integer triangles, each index in ``[0, V)``.
-    - `normals`: optional (V, 3) finite vertex normals to store.
+    - `normals`: optional (V, 3) finite vertex normals to store (for ``.glb`` non-zero: glTF
+      requires unit normals).
 
     **Returns:** the path written.
 
     **Raises:** `ValueError` for another extension, wrong shapes, NaN or infinite vertices or
-    normals, and fractional, negative or out-of-range face indices.
+    normals, zero normals in a ``.glb``, and fractional, negative or out-of-range face indices.
     """
     import trimesh
 
@@ -238,6 +239,13 @@ def export_mesh(
     if ext not in MESH_FORMATS:
         raise ValueError(f"export_mesh: unsupported file extension {path.suffix!r}; expected one of {MESH_FORMATS}")
     v, f, n = _check_mesh_for_export(vertices, faces, normals)
+    if n is not None and ext == ".glb":  # glTF requires unit normals (trimesh normalises the others)
+        zero = np.flatnonzero(~np.any(n != 0, axis=1))
+        if len(zero):
+            raise ValueError(
+                f"export_mesh: a .glb file needs unit normals, {len(zero)} are zero (first {zero[:5].tolist()}: vertices "
+                "on no triangle?); pass normals=None or write .obj or .ply"
+            )
     kwargs: dict[str, Any] = {} if n is None else {"vertex_normals": n}
     mesh = trimesh.Trimesh(vertices=v, faces=f, process=False, **kwargs)
     path.parent.mkdir(parents=True, exist_ok=True)

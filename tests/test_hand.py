@@ -263,6 +263,18 @@ def test_export_refuses_bad_meshes_and_keeps_the_good_file(glb_hand, tmp_path, e
     export_mesh(tmp_path / f"float{ext}", v, f.astype(float))
 
 
+def test_glb_refuses_zero_normals(glb_hand, tmp_path):
+    """glTF requires unit NORMAL vectors: a zero normal (a vertex on no triangle) was stored as
+    it was, in a file validators reject."""
+    v = np.asarray(glb_hand.surface.vertices)
+    n = np.array(glb_hand.surface.normals())
+    n[7] = 0.0
+    with pytest.raises(ValueError, match=r"a \.glb file needs unit normals, 1 are zero \(first \[7\]"):
+        export_mesh(tmp_path / "zero.glb", v, glb_hand.faces, n)
+    assert os.listdir(tmp_path) == []
+    export_mesh(tmp_path / "zero.ply", v, glb_hand.faces, n)  # PLY and OBJ store them as they are
+
+
 _GLB_SURFACE = hand_mod._glb_surface
 
 
