@@ -346,7 +346,8 @@ def load_gltf_hand(
     **Arguments:**
 
     - `path`: a ``.glb`` or ``.gltf`` file (trusted in nothing; see `jaxhand.gltf`).
-    - `side`: ``"right"``, ``"left"`` or None to detect it from the joint layout.
+    - `side`: ``"right"``, ``"left"`` or None to detect it from the joint layout (a side
+      the layout contradicts is refused).
     - `dynamics`: a `Dynamics` (default `default_dynamics()`).
     - `limits`: a `JointLimits`, None for none, or ``"default"`` (`default_limits()`).
     - `tips`: ``"skin"``: each fingertip at the end of its finger on the file's mesh
@@ -372,8 +373,15 @@ def load_gltf_hand(
     skin_data = read_gltf_skin(path)
     dtype = dtype or jnp.result_type(float)
     try:
-        if side is None:
-            side = _detect_side(skin_data.frames)
+        try:
+            detected = _detect_side(skin_data.frames)
+        except ValueError:
+            if side is None:
+                raise
+            detected = side  # the layout tells nothing: the caller's word stands
+        if side is not None and side != detected:  # the abduction angles would turn the wrong way
+            raise ValueError(f"side={side!r}, but its joints are laid out as a {detected} hand")
+        side = detected
         skeleton = skeleton_from_webxr_frames(skin_data.frames, side=side)
         rest_vertices = gltf_rest_vertices(skin_data)
         if tips == "skin":

@@ -166,6 +166,15 @@ def test_bad_side():
         load_gltf_hand(RIGHT, side="both")
 
 
+@pytest.mark.parametrize("path, side, layout", [(RIGHT, "left", "right"), (LEFT, "right", "left")])
+def test_a_side_the_joints_contradict_is_refused(path, side, layout):
+    """A right hand loaded with side='left' was a hand whose abduction angles turn the fingers
+    the wrong way, without a word."""
+    with pytest.raises(ValueError, match=rf"side='{side}', but its joints are laid out as a {layout} hand"):
+        load_gltf_hand(path, side=side)
+    assert load_gltf_hand(path, side=layout).skeleton.side == layout
+
+
 def test_posed_matches_gltf_skinning_of_the_posed_joints():
     """Pose our hand, put each WebXR joint node where our frame went (re-expressed in WebXR
     axes), and let glTF skinning (jointWorld @ IBM per influence) place the vertices."""
