@@ -311,6 +311,21 @@ def skin_frame_weights(skin_data: GltfSkin) -> np.ndarray:
     return w / sums
 
 
+def _model_dtype(where: str, dtype) -> Any:
+    """`dtype` (default: JAX's default float) if it is float32 or float64, else a ValueError: an
+    integer one made zero vertices and a complex one a complex skeleton, reported (if at all) as
+    weights in the file that do not sum to 1."""
+    if dtype is None:
+        return jnp.result_type(float)
+    try:
+        shown = np.dtype(dtype).name
+    except TypeError:
+        shown = repr(dtype)
+    if shown not in ("float32", "float64"):
+        raise ValueError(f"{where}: dtype must be float32 or float64, got {shown}")
+    return dtype
+
+
 def _detect_side(frames: dict[str, np.ndarray]) -> str:
     # In our wrist frame (x = y × z, y toward the fingers, z palmar) a right hand's thumb lies on
     # one side of the y-z plane and a mirrored (left) file's on the other (see Skeleton.mirrored).
@@ -353,7 +368,7 @@ def load_gltf_hand(
     - `tips`: ``"skin"``: each fingertip at the end of its finger on the file's mesh
       (`jaxhand.fingertips.fingertips_on_skin`), where hand trackers and keypoint data sets put
       it; ``"file"``: the file's ``*-tip`` nodes as they are.
-    - `dtype`: floating dtype of the arrays (default: JAX's default float).
+    - `dtype`: float32 or float64, of the arrays (default: JAX's default float).
 
     **Returns:** a `Hand`.
 
@@ -370,8 +385,8 @@ def load_gltf_hand(
         raise ValueError(f"limits must be a JointLimits, None or 'default', got {limits!r}")
     if tips not in ("skin", "file"):
         raise ValueError(f"tips must be 'skin' or 'file', got {tips!r}")
+    dtype = _model_dtype("load_gltf_hand", dtype)
     skin_data = read_gltf_skin(path)
-    dtype = dtype or jnp.result_type(float)
     try:
         try:
             detected = _detect_side(skin_data.frames)
@@ -526,7 +541,7 @@ def default_hand(
     - `source`: ``"scan"`` (the range-scan pipeline) or ``"gltf"`` (the file's own artist mesh
       and weights, as `load_gltf_hand`). If the scan pipeline is not available in this
       installation, ``"scan"`` falls back to ``"gltf"`` with a warning.
-    - `dtype`: floating dtype of the model's arrays (default: JAX's default float).
+    - `dtype`: float32 or float64, of the model's arrays (default: JAX's default float).
     - `settings`: further options of the scanner (``resolution``, ``noise``, ``seed``) and of the
       surface builder; they are part of the cache key.
 
@@ -545,6 +560,7 @@ def default_hand(
         source = "gltf"
     if source == "gltf" and (method is not None or settings):
         raise ValueError("default_hand: method and scan settings apply only to source='scan'")
+    dtype = _model_dtype("default_hand", dtype)
     key = _cache_key({"source": source, "method": method, **settings})
     file = cache_file("default_hand", key)
     loaded = load_surface(file, key) if cache else None
@@ -553,7 +569,6 @@ def default_hand(
         if cache:
             save_surface(file, *loaded[:3], key, loaded[3])
     v, f, w, _ = loaded
-    dtype = dtype or jnp.result_type(float)
     surface = Surface(on_device(v, dtype), f, on_device(w, dtype))  # on_device: no eager op compiles
     skel = default_skeleton()
     skel = Skeleton(on_device(skel.offsets, dtype), on_device(skel.rest_rotations, dtype), on_device(skel.tip_offsets, dtype), side=skel.side)

@@ -463,6 +463,15 @@ def test_float32_pose():
     np.testing.assert_allclose(np.asarray(n32), np.asarray(n64), atol=1e-3)
 
 
+@pytest.mark.parametrize("dtype, shown", [(jnp.int32, "int32"), ("float16", "float16"), (np.complex64, "complex64"), ("bogus", "'bogus'")])
+def test_model_dtype_must_be_float32_or_float64(dtype, shown):
+    """An integer dtype was reported as the file's weights not summing to 1 (its vertices all
+    zero), a complex one loaded a complex skeleton over a float64 surface."""
+    for make in (lambda: load_gltf_hand(default_data_path("right.glb"), dtype=dtype), lambda: default_hand(source="gltf", cache=False, dtype=dtype)):
+        with pytest.raises(ValueError, match=rf"(load_gltf_hand|default_hand): dtype must be float32 or float64, got {shown}$"):
+            make()
+
+
 def test_grad_reaches_model_parameters(small_hand):
     import equinox as eqx
 
