@@ -478,7 +478,7 @@ def _paper_mesh(points, positions, tips, n_sections, n_angles, min_points):
             stacklevel=3,
         )
 
-    verts, faces = [], []
+    verts, faces, blocks = [], [], []  # blocks: one id per strip or fan appended to faces
     base, ring_pts = {}, {}
     nv = 0
     for g in _GROUPS:
@@ -504,6 +504,7 @@ def _paper_mesh(points, positions, tips, n_sections, n_angles, min_points):
             m = n_angles if wrap else n_angles - 1
             faces.append(np.stack([a0 + i[:m], a0 + j[:m], a1 + j[:m]], -1))
             faces.append(np.stack([a0 + i[:m], a1 + j[:m], a1 + i[:m]], -1))
+            blocks += [len(set(blocks))] * 2  # one strip: both halves together
         if not ks:
             continue
         # Close a finger's tip and the palm's wrist end by a fan around an apex on the axis.
@@ -526,11 +527,15 @@ def _paper_mesh(points, positions, tips, n_sections, n_angles, min_points):
             apex = centre + (float(along[beyond].max()) if beyond.any() else 0.0) * d
         verts.append(apex[None])
         faces.append(np.stack([np.full(n_angles, nv), base[(g, kk)] + i, base[(g, kk)] + j], -1))
+        blocks.append(len(set(blocks)))
         nv += 1
     vertices = np.concatenate(verts, axis=0)
+    block_of = np.concatenate([np.full(len(f), b) for f, b in zip(faces, blocks)])
     faces = np.concatenate(faces, axis=0).astype(np.int32)
-    # Orient every triangle outward: away from the link axis it was built around.
-    faces = _orient_outward(vertices, faces, positions, tips)
+    # Orient every strip and fan outward, away from the links, as a whole (by the vote of its
+    # triangles): a triangle alone can lie nearer another link than its own (the palm's near
+    # the thumb, a finger's in a crotch) and would be turned inward.
+    faces = _orient_outward(vertices, faces, positions, tips, block_of)
     report = {
         "n_sections": n_sections,
         "n_angles": n_angles,
@@ -542,7 +547,7 @@ def _paper_mesh(points, positions, tips, n_sections, n_angles, min_points):
     return vertices, faces, report
 
 
-def _orient_outward(vertices, faces, positions, tips):
+def _orient_outward(vertices, faces, positions, tips, blocks):
     starts, ends = _links_from_positions(positions, tips)
     tri = vertices[faces]
     c = tri.mean(axis=1)
@@ -550,7 +555,8 @@ def _orient_outward(vertices, faces, positions, tips):
     d, t = _segment_distances(c, starts, ends)
     j = np.argmin(d, axis=1)
     closest = starts[j] + t[np.arange(len(c)), j][:, None] * (ends[j] - starts[j])
-    flip = np.einsum("ni,ni->n", n, c - closest) < 0
+    inward = np.einsum("ni,ni->n", n, c - closest) < 0
+    flip = (np.bincount(blocks, inward) > 0.5 * np.bincount(blocks))[blocks]
     faces = faces.copy()
     faces[flip] = faces[flip][:, [0, 2, 1]]
     return faces

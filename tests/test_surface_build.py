@@ -226,3 +226,14 @@ def test_a_cloud_the_skeleton_does_not_sit_in_is_refused(cloud, skeleton, scans)
     palm, back = scans
     with pytest.raises(ValueError, match=r"`skeleton` does not lie in the cloud"):
         surface_from_scans(palm, back, skeleton, transform=palm.scanner_from_object)
+
+
+def test_paper_method_strips_are_oriented_as_a_whole(paper):
+    """Each triangle was turned outward alone, away from its nearest link: where that was
+    another link than its own (the palm's triangles near the thumb, a finger's in a crotch) it
+    was turned inward, against its neighbours (105 pairs of neighbours wound apart)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(paper.vertices, paper.faces, process=False)
+    assert mesh.is_winding_consistent
+    assert mesh.volume > 0  # outward
