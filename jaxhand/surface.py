@@ -62,6 +62,9 @@ class Surface(eqx.Module):
         faces_np = None
         if is_concrete(faces):
             faces_np = np.asarray(faces)  # range-checked below as given, before the int32 cast wraps 2**32 to 0
+            real = np.issubdtype(faces_np.dtype, np.integer) or np.issubdtype(faces_np.dtype, np.floating)
+            if faces_np.size and not real:  # a boolean mask indexed vertices 0 and 1; text failed in NumPy
+                raise ValueError(f"faces must hold integer vertex indices, got dtype {faces_np.dtype}")
             if faces_np.size and not np.issubdtype(faces_np.dtype, np.integer):
                 if not np.all(faces_np == np.round(faces_np)):
                     raise ValueError(f"faces must hold integer vertex indices, got dtype {faces_np.dtype}")

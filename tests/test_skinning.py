@@ -203,6 +203,9 @@ def test_face_indices_out_of_range_are_named_not_wrapped_or_clamped():
     args = dict(vertices=np.eye(4, 3), weights=np.eye(4, 20))
     with pytest.raises(ValueError, match=r"faces index vertices out of range \[0, 4\): min 1, max 4294967296"):
         Surface(faces=np.array([[1, 2, 2**32]], np.int64), **args)
+    for faces in (np.array([[True, False, True]]), np.array([["0", "1", "2"]])):  # taken as 1, 0, 1; a NumPy TypeError
+        with pytest.raises(ValueError, match=rf"faces must hold integer vertex indices, got dtype {faces.dtype}"):
+            Surface(faces=faces, **args)
     v = jnp.asarray(np.eye(4, 3))
     for bad, match in (([[0, 1, 4]], r"min 0, max 4$"), ([[0, 1, -1]], r"min -1, max 1$")):
         with pytest.raises(ValueError, match=r"faces index vertices out of range \[0, 4\): " + match):
