@@ -706,7 +706,7 @@ def _check_skeleton_in_cloud(points, positions, tips):
     weights would go to links centimetres away, and the mesh (normals oriented away from them)
     would be nonsense, without a word."""
     joints = np.concatenate([positions, tips])
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    lo, hi = np.percentile(points, [1, 99], axis=0)  # a few stray points do not count
     ratio = np.linalg.norm(hi - lo) / max(float(np.linalg.norm(joints.max(axis=0) - joints.min(axis=0))), 1e-12)
     if not 1 / 3 < ratio < 3:
         raise ValueError(

@@ -226,6 +226,10 @@ def test_a_cloud_the_skeleton_does_not_sit_in_is_refused(cloud, skeleton, scans)
     palm, back = scans
     with pytest.raises(ValueError, match=r"`skeleton` does not lie in the cloud"):
         surface_from_scans(palm, back, skeleton, transform=palm.scanner_from_object)
+    stray = np.concatenate([pts, [[5.0, 5.0, 5.0]] * 3])  # three points 8 m off do not make it a giant's hand
+    from jaxhand.surface_build import _check_skeleton_in_cloud, _rest_geometry
+
+    _check_skeleton_in_cloud(stray, *_rest_geometry(skeleton))
 
 
 def test_paper_method_strips_are_oriented_as_a_whole(paper):
