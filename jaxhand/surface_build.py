@@ -290,6 +290,9 @@ class _Field:
         return f, dist[:, 0]
 
 
+_MAX_VOXELS = 5e7  # the default hand's grid has about 1e5 (5e7: some 500,000 triangles)
+
+
 def _implicit_mesh(points, normals, voxel_size, k, sigma, band_voxels, smooth_iterations):
     import trimesh
     from scipy import ndimage
@@ -300,6 +303,11 @@ def _implicit_mesh(points, normals, voxel_size, k, sigma, band_voxels, smooth_it
     lo = points.min(axis=0) - pad
     hi = points.max(axis=0) + pad
     shape = np.ceil((hi - lo) / h).astype(int) + 1
+    if np.prod(shape.astype(float)) > _MAX_VOXELS:  # NumPy's MemoryError, or the machine's memory, otherwise
+        raise ValueError(
+            f"`cloud` spans {np.round(hi - lo - 2 * pad, 3).tolist()} m: a grid of {np.prod(shape.astype(float)):.3g} voxels "
+            f"of {h * 1000:.3g} mm, more than {_MAX_VOXELS:.0e}; remove stray points or choose a larger `voxel_size`"
+        )
     axes = [lo[i] + h * np.arange(shape[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     fld = _Field(points, normals, k, sigma)

@@ -241,3 +241,14 @@ def test_paper_method_strips_are_oriented_as_a_whole(paper):
     mesh = trimesh.Trimesh(paper.vertices, paper.faces, process=False)
     assert mesh.is_winding_consistent
     assert mesh.volume > 0  # outward
+
+
+def test_a_voxel_grid_past_memory_is_refused_by_name(cloud, skeleton):
+    """A tiny voxel size, or a few stray points metres away, asked NumPy for terabytes: a
+    MemoryError (or, below the machine's memory, a swapping machine), never naming the cause."""
+    pts, nrm = cloud
+    with pytest.raises(ValueError, match=r"`cloud` spans \[.*\] m: a grid of .* voxels of 0.01 mm, more than 5e\+07"):
+        build_surface(pts, skeleton, normals=nrm, voxel_size=1e-5)
+    stray = np.concatenate([pts, [[5.0, 5.0, 5.0]] * 3])
+    with pytest.raises(ValueError, match=r"remove stray points or choose a larger `voxel_size`"):
+        build_surface(stray, skeleton, normals=np.concatenate([nrm, [[0.0, 0.0, 1.0]] * 3]))
