@@ -809,7 +809,14 @@ def surface_error(
     import trimesh
     from trimesh.proximity import closest_point
 
-    rebuilt = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False)
+    n_samples = _check_int("n_samples", n_samples, 1)
+    far = _check_positive("far", far, " [m]")  # a NaN `far` reported no area far, as for a perfect surface
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or not np.isfinite(v).all():
+        raise ValueError(f"`vertices` must be a finite (V, 3) array, got shape {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or not len(f) or not np.issubdtype(f.dtype, np.integer) or f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"`faces` must be a non-empty (F, 3) integer array indexing the {len(v)} vertices, got shape {f.shape}")
+    rebuilt = trimesh.Trimesh(v, f, process=False)
     reference = reference if isinstance(reference, trimesh.Trimesh) else trimesh.Trimesh(*reference)
     a, _ = trimesh.sample.sample_surface(rebuilt, n_samples, seed=seed)
     b, _ = trimesh.sample.sample_surface(reference, n_samples, seed=seed + 1)

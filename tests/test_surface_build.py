@@ -252,3 +252,17 @@ def test_a_voxel_grid_past_memory_is_refused_by_name(cloud, skeleton):
     stray = np.concatenate([pts, [[5.0, 5.0, 5.0]] * 3])
     with pytest.raises(ValueError, match=r"remove stray points or choose a larger `voxel_size`"):
         build_surface(stray, skeleton, normals=np.concatenate([nrm, [[0.0, 0.0, 1.0]] * 3]))
+
+
+def test_surface_error_names_what_it_cannot_measure(implicit, replica):
+    """far=NaN reported share_far 0.0, as for a perfect surface; a fractional n_samples or
+    faces past the vertices failed inside trimesh."""
+    v, f = implicit.vertices, implicit.faces
+    for kwargs, match in [
+        (dict(far=float("nan")), r"`far` must be a finite number > 0 \[m\], got nan"),
+        (dict(n_samples=10.5), r"`n_samples` must be an integer, got 10.5"),
+        (dict(faces=f + len(v)), r"`faces` must be a non-empty \(F, 3\) integer array indexing the \d+ vertices"),
+        (dict(vertices=v[:, :2]), r"`vertices` must be a finite \(V, 3\) array, got shape \(\d+, 2\)"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            surface_error(**{"vertices": v, "faces": f, "reference": replica, "n_samples": 100, **kwargs})
