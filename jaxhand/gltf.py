@@ -15,8 +15,8 @@ a node that is its own child); NaN or infinite positions, normals, weights, inve
 matrices or node transforms; degenerate or mirroring node transforms. Buffer URIs of a
 ``.gltf`` may only be ``data:`` URIs or relative file names that resolve (symbolic links
 followed) inside the file's own folder: absolute paths, ``..`` escapes, links out of the folder
-and other schemes (``file:``, ``http:``, ...) are refused. Files and buffers are limited to
-`MAX_BYTES`.
+and other schemes (``file:``, ``http:``, ...) are refused. Files and buffers must be regular
+files (not pipes or devices) of at most `MAX_BYTES`.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import binascii
 import dataclasses
 import json
 import os
+import stat
 import struct
 import urllib.parse
 from pathlib import Path, PurePosixPath
@@ -149,13 +150,18 @@ def _numbers(doc: GltfDocument, value, n: int, where: str) -> np.ndarray:
 
 def _read_file(path: Path) -> bytes:
     try:
-        size = path.stat().st_size
-        if size > MAX_BYTES:
-            raise GltfError(f"glTF file {str(path)!r}: {size} bytes is larger than the limit of {MAX_BYTES}")
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):  # a FIFO blocked open() for ever, a device read up to the limit
+            raise GltfError(f"glTF file {str(path)!r}: not a regular file")
+        if info.st_size > MAX_BYTES:
+            raise GltfError(f"glTF file {str(path)!r}: {info.st_size} bytes is larger than the limit of {MAX_BYTES}")
         with open(path, "rb") as fh:
-            return fh.read(MAX_BYTES + 1)
+            data = fh.read(MAX_BYTES + 1)
     except OSError as err:
         raise GltfError(f"glTF file {str(path)!r}: cannot be read ({err.strerror or err})") from err
+    if len(data) > MAX_BYTES:  # it grew after the check
+        raise GltfError(f"glTF file {str(path)!r}: larger than the limit of {MAX_BYTES} bytes")
+    return data
 
 
 def _parse_json(path: Path, raw: bytes) -> dict:

@@ -1,6 +1,7 @@
 """Import of a rigged glTF hand with WebXR joint names (issue 3)."""
 
 import dataclasses
+import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -364,6 +365,12 @@ def test_relative_buffer_uris_inside_the_folder_load(tmp_path, uri):
 def test_missing_buffer_file(tmp_path):
     _, blob = glb_parts()
     _assert_clear(_gltf_with_buffer_uri(tmp_path, "nothing.bin", blob), r"does not exist beside the glTF file")
+
+
+def test_a_file_that_is_not_a_regular_file_is_refused(tmp_path):
+    """A named pipe as the glTF file blocked in open() for ever (no writer ever came)."""
+    os.mkfifo(tmp_path / "pipe.glb")
+    _assert_clear(tmp_path / "pipe.glb", r"not a regular file")
 
 
 def _truncations():
