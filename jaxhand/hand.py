@@ -152,6 +152,11 @@ class Hand(eqx.Module):
     def scaled(self, factor: float) -> Hand:
         """The same hand scaled by `factor` about its wrist (skeleton and surface together);
         differentiable in `factor` (traced, it is checked by `Skeleton.scaled` under jit)."""
+        # One hand, one surface: a (1,) factor made a batch of one skeleton under the one surface
+        # (its postures gained an axis), a bool or text failed in NumPy.
+        dtype = np.dtype(type(factor)) if isinstance(factor, (int, float)) else getattr(factor, "dtype", None)
+        if dtype is None or np.dtype(dtype).kind not in "iuf" or jnp.ndim(factor) != 0:
+            raise ValueError(f"scaled: factor must be a positive finite number, got {factor!r}")
         if is_concrete(factor) and not (np.isfinite(factor) and factor > 0):
             raise ValueError(f"scaled: factor must be positive and finite, got {factor}")
         verts, offsets = self.surface.vertices, self.skeleton.offsets

@@ -191,6 +191,11 @@ def test_scaled_hand(glb_hand):
     )
     with pytest.raises(ValueError, match="factor must be positive"):
         glb_hand.scaled(0.0)
+    # a (1,) factor made a batch of one skeleton under the one surface (postures gained an axis);
+    # text, None and arrays of two failed in NumPy, True scaled by 1
+    for factor in (jnp.array([1.5]), np.array([1.5, 2.0]), "2", None, True, 1 + 2j):
+        with pytest.raises(ValueError, match=r"^scaled: factor must be a positive finite number, got "):
+            glb_hand.scaled(factor)
 
 
 @pytest.mark.parametrize("ext", [".obj", ".ply", ".glb"])
