@@ -306,7 +306,8 @@ def _implicit_mesh(points, normals, voxel_size, k, sigma, band_voxels, smooth_it
     if np.prod(shape.astype(float)) > _MAX_VOXELS:  # NumPy's MemoryError, or the machine's memory, otherwise
         raise ValueError(
             f"`cloud` spans {np.round(hi - lo - 2 * pad, 3).tolist()} m: a grid of {np.prod(shape.astype(float)):.3g} voxels "
-            f"of {h * 1000:.3g} mm, more than {_MAX_VOXELS:.0e}; remove stray points or choose a larger `voxel_size`"
+            f"of {h * 1000:.3g} mm, more than {_MAX_VOXELS:.0e}; remove stray points or choose a larger `voxel_size` "
+            "(or fewer `target_triangles`)"
         )
     axes = [lo[i] + h * np.arange(shape[i]) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)

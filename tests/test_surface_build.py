@@ -249,8 +249,10 @@ def test_a_voxel_grid_past_memory_is_refused_by_name(cloud, skeleton):
     pts, nrm = cloud
     with pytest.raises(ValueError, match=r"`cloud` spans \[.*\] m: a grid of .* voxels of 0.01 mm, more than 5e\+07"):
         build_surface(pts, skeleton, normals=nrm, voxel_size=1e-5)
+    with pytest.raises(ValueError, match=r"choose a larger `voxel_size` \(or fewer `target_triangles`\)"):
+        build_surface(pts, skeleton, normals=nrm, target_triangles=1e9)  # the budget sets the voxel size
     stray = np.concatenate([pts, [[5.0, 5.0, 5.0]] * 3])
-    with pytest.raises(ValueError, match=r"remove stray points or choose a larger `voxel_size`"):
+    with pytest.raises(ValueError, match=r"remove stray points or choose a larger `voxel_size` \(or fewer `target_triangles`\)"):
         build_surface(stray, skeleton, normals=np.concatenate([nrm, [[0.0, 0.0, 1.0]] * 3]))
 
 
