@@ -61,9 +61,9 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         raise PermissionError(f"cannot write {str(path)!r}: {err}") from err
     try:
         yield tmp
+        _fsync(tmp)  # the data on disk before the name: else a crash can leave an empty file under it
         with contextlib.suppress(FileNotFoundError):  # a file replaced keeps its mode, as open() keeps it
             os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode))
-        _fsync(tmp)  # the data on disk before the name: else a crash can leave an empty file under it
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -73,7 +73,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         _fsync(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
 
 
-def _fsync(name: str | os.PathLike, flags: int = os.O_RDONLY) -> None:
+def _fsync(name: str | os.PathLike, flags: int = os.O_RDWR if os.name == "nt" else os.O_RDONLY) -> None:
+    # (Windows flushes only a handle open for writing; before the chmod, which may make it read-only)
     fd = os.open(name, flags | getattr(os, "O_CLOEXEC", 0))
     try:
         os.fsync(fd)
