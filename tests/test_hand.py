@@ -24,16 +24,14 @@ def glb_hand():
 
 @pytest.fixture(scope="module")
 def small_hand(glb_hand):
-    """The glb hand cut down to a few hundred vertices, for the gradient checks."""
-    keep = np.arange(0, glb_hand.surface.num_vertices, 7)
-    faces = np.asarray(glb_hand.faces)
+    """The glb hand cut down to every 12th face (about 190 faces on 500 vertices), for the
+    gradient checks: whole triangles, so its normals and silhouette mean something (keeping every
+    7th vertex instead left 2 faces)."""
+    faces = np.asarray(glb_hand.faces)[::12]
+    keep = np.unique(faces)
     remap = -np.ones(glb_hand.surface.num_vertices, int)
     remap[keep] = np.arange(len(keep))
-    f = remap[faces]
-    f = f[(f >= 0).all(1)]
-    if len(f) == 0:  # make sure there are some faces: chain consecutive kept vertices
-        f = np.stack([np.arange(len(keep) - 2), np.arange(1, len(keep) - 1), np.arange(2, len(keep))], 1)
-    s = Surface(glb_hand.surface.vertices[keep], f, glb_hand.surface.weights[keep])
+    s = Surface(glb_hand.surface.vertices[keep], remap[faces], glb_hand.surface.weights[keep])
     return Hand(glb_hand.skeleton, glb_hand.dynamics, glb_hand.limits, s)
 
 
