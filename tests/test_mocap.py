@@ -272,6 +272,26 @@ def test_missing_markers_give_missing_angles(session, subject):
     assert np.all(np.isnan(a2[:, DOF_NAMES.index("I3x")]))
 
 
+def test_coincident_markers_give_missing_angles(session, subject):
+    """The PIP marker found on the DIP's pixel: the segment between them has no direction, so
+    the PIP and DIP flexions are not measured (the plane and image methods read arctan2(0, 0)
+    as a direction: -0.3 and 1.35 rad against 0.8 and 0.5); the MCP's is unchanged."""
+    f = "I"
+    idx = session.frames_of(f)[:4]
+    uv = np.asarray(session.markers_uv[idx, : len(MARKERS[f])]).copy()
+    found = np.ones(uv.shape[:2], bool)
+    exact = {m: angles_from_markers(MarkerTracks(jnp.asarray(uv), jnp.asarray(found), finger=f), session.camera_of(f),
+                                    subject.skeleton, method=m)[0] for m in ("plane", "image")}
+    uv[:, 2] = uv[:, 3]
+    for method in ("plane", "image"):
+        a, mask = angles_from_markers(MarkerTracks(jnp.asarray(uv), jnp.asarray(found), finger=f), session.camera_of(f),
+                                      subject.skeleton, method=method)
+        for name in ("I3x", "I4x"):
+            assert not mask[:, DOF_NAMES.index(name)].any(), (method, name, a[:, DOF_NAMES.index(name)])
+        j = DOF_NAMES.index("I2x")
+        assert mask[:, j].all() and np.all(np.isfinite(exact[method][:, j]))
+
+
 def test_angles_bad_input(session, subject):
     cam = session.camera_of("I")
     tracks = MarkerTracks(jnp.zeros((2, 5, 2)), jnp.ones((2, 5), bool), finger="I")

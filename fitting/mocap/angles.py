@@ -33,9 +33,14 @@ def _backproject(camera, uv: np.ndarray, point: np.ndarray, normal: np.ndarray) 
 
 
 def _segment_angles(points2: np.ndarray) -> np.ndarray:
-    """(..., m, 2) points → (..., m - 2) signed turning angles at the interior points [rad]."""
+    """(..., m, 2) points → (..., m - 2) signed turning angles at the interior points [rad];
+    NaN at both ends of a segment whose two points coincide (a marker found on another's pixel:
+    no direction, where arctan2 would read 0)."""
     seg = np.diff(points2, axis=-2)
     phi = np.arctan2(seg[..., 1], seg[..., 0])
+    length = np.linalg.norm(seg, axis=-1)
+    longest = np.max(np.where(np.isfinite(length), length, 0.0), axis=-1, keepdims=True)
+    phi = np.where(length > 1e-9 * longest, phi, np.nan)
     turn = np.diff(phi, axis=-1)
     return (turn + np.pi) % (2 * np.pi) - np.pi
 
