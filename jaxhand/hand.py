@@ -386,8 +386,10 @@ def load_gltf_hand(
 
     if side not in (None, "right", "left"):
         raise ValueError(f"side must be 'right', 'left' or None, got {side!r}")
-    if isinstance(limits, str) and limits != "default":
-        raise ValueError(f"limits must be a JointLimits, None or 'default', got {limits!r}")
+    if not (limits is None or isinstance(limits, JointLimits) or (isinstance(limits, str) and limits == "default")):
+        raise ValueError(f"limits must be a JointLimits, None or 'default', got {limits!r:.80}")
+    if dynamics is not None and not isinstance(dynamics, Dynamics):
+        raise ValueError(f"dynamics must be a jaxhand Dynamics or None, got {type(dynamics).__name__}")
     if tips not in ("skin", "file"):
         raise ValueError(f"tips must be 'skin' or 'file', got {tips!r}")
     dtype = _model_dtype("load_gltf_hand", dtype)

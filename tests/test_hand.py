@@ -433,6 +433,16 @@ def test_default_hand_bad_options():
         default_hand(source="cad")
 
 
+def test_load_gltf_hand_names_dynamics_and_limits_of_the_wrong_kind():
+    """They were taken and failed only on use (hand.natural: an AttributeError)."""
+    path = default_data_path("right.glb")
+    with pytest.raises(ValueError, match="dynamics must be a jaxhand Dynamics or None, got dict"):
+        load_gltf_hand(path, dynamics={"stiffness": 1.0})
+    for bad in ((0.0, 1.0), 3.0, "none"):
+        with pytest.raises(ValueError, match="limits must be a JointLimits, None or 'default'"):
+            load_gltf_hand(path, limits=bad)
+
+
 def test_default_hand_from_scans(tmp_path, monkeypatch):
     pytest.importorskip("jaxhand.surface_build")
     monkeypatch.setenv("JAXHAND_CACHE_DIR", str(tmp_path))

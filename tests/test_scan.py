@@ -89,6 +89,13 @@ def test_container_shapes_checked():
         RangeScan(np.zeros((4, 4)), np.ones((4, 4), bool), np.zeros((4, 4)))
     with pytest.raises(ValueError, match="`mask` must have shape"):
         RangeScan(np.zeros((4, 4, 3)), np.ones((4, 5), bool), np.zeros((4, 4)))
+    # a mask of 0.5 was read as a return, a NaN intensity of a return written as an undefined grey
+    with pytest.raises(ValueError, match="`mask` must be boolean"):
+        RangeScan(np.zeros((4, 4, 3)), np.full((4, 4), 0.5), np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="`intensity` must be finite where `mask` is True"):
+        RangeScan(np.zeros((4, 4, 3)), np.ones((4, 4), bool), np.full((4, 4), np.nan))
+    ok = RangeScan(np.zeros((4, 4, 3)), np.eye(4), np.where(np.eye(4) > 0, 0.5, np.nan))  # 0/1 masks, no return: any value
+    assert ok.mask.dtype == np.bool_ and ok.mask.sum() == 4
 
 
 # ------------------------------------------------------------------ the simulator

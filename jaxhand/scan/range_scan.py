@@ -46,12 +46,17 @@ class RangeScan(eqx.Module):
         if points.ndim != 3 or points.shape[-1] != 3:
             raise ValueError(f"RangeScan: `points` must have shape (H, W, 3), got {points.shape}")
         h, w = points.shape[:2]
-        mask = np.asarray(mask, dtype=bool)
+        mask = np.asarray(mask)
+        if mask.dtype != np.bool_ and not (mask.dtype.kind in "iuf" and np.all((mask == 0) | (mask == 1))):
+            raise ValueError("RangeScan: `mask` must be boolean (or 0/1), True where the scanner got a return")
+        mask = mask.astype(bool)
         intensity = np.asarray(intensity, dtype=np.float64)
         if mask.shape != (h, w):
             raise ValueError(f"RangeScan: `mask` must have shape {(h, w)}, got {mask.shape}")
         if intensity.shape != (h, w):
             raise ValueError(f"RangeScan: `intensity` must have shape {(h, w)}, got {intensity.shape}")
+        if not np.all(np.isfinite(intensity[mask])):
+            raise ValueError("RangeScan: `intensity` must be finite where `mask` is True")
         if scanner_from_object is None:
             scanner_from_object = np.eye(4)
         scanner_from_object = np.asarray(scanner_from_object, dtype=np.float64)
