@@ -326,3 +326,22 @@ def test_simulator_and_processing_name_options_they_cannot_use(replica, scans):
         merge_scans(palm, back, threshold=float("nan"))
     with pytest.raises(ValueError, match=r"`collinear_tol` must be a number in \[0, 1\), got nan"):
         rigid_align(np.eye(3), np.eye(3), collinear_tol=float("nan"))
+
+
+def test_hand_normals_at_the_image_border_see_no_wrapped_neighbour():
+    """A hand that reaches the right edge of the scan, the platform at its left edge: the
+    neighbour filled in for the left column's platform pixel was the right edge's hand point
+    (np.roll), which tilted the normals of the hand's first column by 35 degrees on a curved
+    surface; now every normal is within a few degrees of the surface's own."""
+    from jaxhand.scan.registration import _hand_points
+
+    h, w, pitch = 16, 16, 1e-3
+    yy, xx = np.mgrid[0:h, 0:w] * pitch
+    z = np.where(xx >= pitch, 0.01 + 50.0 * xx**2, 0.0)  # a parabolic cylinder on columns 1..15; column 0 platform
+    scan = RangeScan(np.stack([xx, yy, z], -1), np.ones((h, w), bool), np.full((h, w), 0.35))
+    _, normals, keep = _hand_points(scan, 0.002, 0.9, 64, "scan")
+    assert keep[:, 1:].all() and not keep[:, 0].any()
+    slope = 100.0 * xx[keep]
+    want = np.stack([-slope, np.zeros_like(slope), np.ones_like(slope)], -1) / np.sqrt(1 + slope**2)[:, None]
+    angle = np.degrees(np.arccos(np.clip(np.sum(normals * want, -1), -1, 1)))
+    assert angle.max() < 4.0, angle.max()

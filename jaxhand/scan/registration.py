@@ -281,6 +281,17 @@ def _grid_normals(points, valid):
     return n
 
 
+def _shifted(a, shift, axis):
+    """`a` moved by `shift` (+-1) pixels along `axis`, NaN where it moved in from outside (not
+    np.roll's wrap: a pixel on one edge has no neighbour on the other)."""
+    out = np.full_like(a, np.nan)
+    src = [slice(None)] * a.ndim
+    dst = [slice(None)] * a.ndim
+    src[axis], dst[axis] = (slice(None, -1), slice(1, None)) if shift > 0 else (slice(1, None), slice(None, -1))
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
 def _hand_points(scan, threshold, intensity_threshold, min_region, name):
     """Hand points (markers excluded) and their normals; also the marker-free hand mask."""
     from scipy.ndimage import binary_dilation
@@ -293,7 +304,7 @@ def _hand_points(scan, threshold, intensity_threshold, min_region, name):
     filled = pts.copy()
     for axis in (0, 1):
         for shift in (1, -1):
-            nb = np.roll(pts, shift, axis=axis)
+            nb = _shifted(pts, shift, axis)
             hole = np.isnan(filled[..., 0]) & ~np.isnan(nb[..., 0])
             filled[hole] = nb[hole]
     filled = np.where(np.isnan(filled), 0.0, filled)
