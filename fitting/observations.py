@@ -53,7 +53,7 @@ def _check_weight(name: str, weight, dtype) -> Array:
     return on_device(w)
 
 
-def _float(x, name: str):
+def real_floats(x, name: str):
     """`x` as a floating array (jax.numpy's default float for integers and bools), on the host
     where it is concrete; a `ValueError` naming `name` for anything but real numbers."""
     if not is_concrete(x):
@@ -183,7 +183,7 @@ def checked_masks(name: str, masks):
     where concrete: anything but real numbers, NaN or a value outside [0, 1] is refused with a
     `ValueError` naming `name`; values within 1e-6 of the range are clipped (an interpolated
     mask may overshoot by rounding). Traced masks are not checked."""
-    masks = _float(masks, name)
+    masks = real_floats(masks, name)
     if not is_concrete(masks):
         return masks
     host = np.asarray(masks)
@@ -251,7 +251,7 @@ class Keypoints2DObs(eqx.Module):
         landmarks' noise level [px] (a scalar or broadcastable to (*batch, C, L); None: estimate)."""
         cams, _ = stack_views(cameras, "Keypoints2DObs.cameras")
         conv = keypoint_convention(convention)
-        pixels = _float(pixels, "Keypoints2DObs.pixels")
+        pixels = real_floats(pixels, "Keypoints2DObs.pixels")
         n, lm = cams.batch_shape[0], len(conv)
         if pixels.shape[-3:] != (n, lm, 2):
             if n == 1 and pixels.ndim >= 2 and pixels.shape[-2:] == (lm, 2):
@@ -329,7 +329,7 @@ class Keypoints3DObs(eqx.Module):
         """**Arguments:** `points` (*batch, L, 3) [m]; `visible` (*batch, L) bool; `weight`;
         `convention`; `confidence` (*batch, L) in [0, 1]; `noise` [m] (None: estimate)."""
         conv = keypoint_convention(convention)
-        points = _float(points, "Keypoints3DObs.points")
+        points = real_floats(points, "Keypoints3DObs.points")
         lm = len(conv)
         if points.ndim < 2 or points.shape[-2:] != (lm, 3):
             raise ValueError(f"Keypoints3DObs.points: expected shape (*batch, L={lm}, 3) for convention {conv.name!r}, got {points.shape}")
@@ -358,7 +358,7 @@ class Keypoints3DObs(eqx.Module):
 
 
 def _check_root(root) -> Array:
-    root = _float(root, "Observations.root")
+    root = real_floats(root, "Observations.root")
     if root.ndim < 2 or root.shape[-2:] != (4, 4):
         raise ValueError(f"Observations.root: expected shape (*batch, 4, 4), got {root.shape}")
     if is_concrete(root):
@@ -413,7 +413,7 @@ class Observations(eqx.Module):
             known_values = np.zeros(N_DOF)
         xp = array_module(known_mask, known_values)
         known_mask = xp.asarray(known_mask)
-        known_values = _float(known_values, "Observations.known_values")
+        known_values = real_floats(known_values, "Observations.known_values")
         if known_mask.ndim < 1 or known_mask.shape[-1] != N_DOF or known_mask.dtype != np.bool_:
             raise ValueError(f"Observations.known_mask: expected a bool array of shape (*batch, {N_DOF}), got {known_mask.shape} {known_mask.dtype}")
         if known_values.ndim < 1 or known_values.shape[-1] != N_DOF:

@@ -38,7 +38,7 @@ from jaxhand.silhouette import soft_silhouette
 from jaxhand.skeleton import DOF_NAMES, N_DOF
 
 from .identifiability import Identifiability, identifiability
-from .observations import _float, checked_masks
+from .observations import checked_masks, real_floats
 from .pose_stages import IOU_THRESHOLD
 from .silhouette_targets import REFERENCE_SIZE, calibrated_targets, pool_masks, silhouette_iou
 
@@ -81,12 +81,12 @@ class SilhouetteMotions(eqx.Module):
         if (known_mask is None) != (known_values is None):
             raise ValueError("SilhouetteMotions: known_mask and known_values must be given together")
         if tau_hat is not None:
-            tau_hat = jnp.asarray(_float(tau_hat, "SilhouetteMotions.tau_hat"), masks.dtype)
+            tau_hat = jnp.asarray(real_floats(tau_hat, "SilhouetteMotions.tau_hat"), masks.dtype)
             if tau_hat.shape != (n, N_DOF):
                 raise ValueError(f"SilhouetteMotions.tau_hat: expected shape ({n}, {N_DOF}), got {tau_hat.shape}")
         if known_mask is not None:
             known_mask = jnp.asarray(known_mask)
-            known_values = jnp.asarray(_float(known_values, "SilhouetteMotions.known_values"), masks.dtype)
+            known_values = jnp.asarray(real_floats(known_values, "SilhouetteMotions.known_values"), masks.dtype)
             if known_mask.shape != (n, N_DOF) or known_mask.dtype != jnp.bool_:
                 raise ValueError(f"SilhouetteMotions.known_mask: expected a bool array of shape ({n}, {N_DOF})")
             if known_values.shape != (n, N_DOF):

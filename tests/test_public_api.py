@@ -110,7 +110,6 @@ _RECEIVED_FROM = {
     "CouplingReport": "fit_prior",
     "FitResult": "fit_dynamics",
     "FlexionSession": "flexion_cycles",
-    "Identifiability": "fit_dynamics",  # its .report
     "PriorFit": "fit_prior",
     "SpreadCalibration": "calibrate_spread",
     "SilhouetteDynamicsFit": "fit_dynamics_silhouettes",
