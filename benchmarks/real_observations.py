@@ -627,17 +627,26 @@ def gesture_photos(hand) -> list[dict]:
     for label, theta in naive:
         rows.append({"row": f"photos: {label}", "frames": len(names), "fingers_right": _read_right(names, _finger_sums(theta)),
                      "of_fingers": 4 * len(names)})
-    world = np.array([data[k]["world"] for k in names])
-    bones = [(0, 5 + 4 * i, 6 + 4 * i, 7 + 4 * i, 8 + 4 * i) for i in range(4)]
-    def bend(a, b):  # noqa: E306
-        return np.degrees(np.arccos(np.clip(np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1), -1, 1)))
-    mp = np.stack([sum(bend(world[:, c[k]] - world[:, c[k - 1]], world[:, c[k + 1]] - world[:, c[k]]) for k in (1, 2, 3)) for c in bones], axis=1)
+    flexion = world_landmark_flexions(np.array([data[k]["world"] for k in names]))
+    mp = flexion.sum(-1)
     rows.append({"row": "photos: MediaPipe's world landmarks, angles between their bones (peer)", "frames": len(names),
                  "fingers_right": _read_right(names, mp), "of_fingers": 4 * len(names),
-                 "thumb_up_rotation_deg": float(np.abs(mp[pairs_[0][0]] - mp[pairs_[0][1]]).mean() / 3),
-                 "pointing_up_rotation_deg": float(np.abs(mp[pairs_[1][0]] - mp[pairs_[1][1]]).mean() / 3),
+                 "thumb_up_rotation_deg": float(np.abs(flexion[pairs_[0][0]] - flexion[pairs_[0][1]]).mean()),
+                 "pointing_up_rotation_deg": float(np.abs(flexion[pairs_[1][0]] - flexion[pairs_[1][1]]).mean()),
                  "finger_flexion_deg": _flexion_text(names, mp)})
     return rows
+
+
+def world_landmark_flexions(world: np.ndarray) -> np.ndarray:
+    """(n, 4, 3) [deg] the MCP, PIP and DIP flexion of the index, middle, ring and little finger
+    read from (n, 21, 3) MediaPipe world landmarks: the angle between a joint's two bones."""
+    chains = [(0, 5 + 4 * i, 6 + 4 * i, 7 + 4 * i, 8 + 4 * i) for i in range(4)]
+
+    def bend(a, b):
+        return np.degrees(np.arccos(np.clip(np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1), -1, 1)))
+
+    return np.stack([np.stack([bend(world[:, c[k]] - world[:, c[k - 1]], world[:, c[k + 1]] - world[:, c[k]]) for k in (1, 2, 3)], axis=-1)
+                     for c in chains], axis=1)
 
 
 def tracking(hand, single_frame_deg: float) -> list[dict]:
