@@ -68,7 +68,8 @@ Rows:
   bones; its rotation figure is per joint, over the 12 flexions).
 - **speed**: 256 frames (the found frames, cycled): MediaPipe's own detection of them (its
   static-image mode, one warm detector) against the batched fit of their landmarks (one call,
-  warm), and the fit's first-call compile time. Target: fit >= 10x faster; compile <= 10 s.
+  warm), each the best of 3 runs, and the fit's first-call compile time. Target: fit >= 10x
+  faster; compile <= 10 s.
 - **tracking**: a rendered video (`observation_pairs.flexion_video`: a slow flexion cycle of
   every finger, 24 frames each, 384 px, H.264) through ``jaxhand track`` (MediaPipe, one
   batched fit, the temporal smoothness term): mean angle error of the tracked angles against
@@ -466,16 +467,21 @@ def with_given_offset(hand, cam, data, idx) -> list[dict]:
     return rows
 
 
-def speed(hand, cam, data, idx) -> list[dict]:
-    """256 frames: MediaPipe's detection against the batched fit of its landmarks (its first
-    call, a new batch size, compiles)."""
+def speed(hand, cam, data, idx, detector=LandmarkDetector) -> list[dict]:
+    """256 frames: MediaPipe's detection (`detector`) against the batched fit of its landmarks
+    (its first call, a new batch size, compiles), each the best of 3 warm runs."""
     take = np.resize(idx, N_SPEED)
     images = pairs.render_images(data, take)
-    with LandmarkDetector() as det:
+    with detector() as det:
         det.detect_one(images[0])  # warm-up (model load, first inference)
         start = time.perf_counter()
         lms = det.detect(images)
-        mp_s = time.perf_counter() - start
+        mp_runs = [time.perf_counter() - start]
+        for _ in range(2):  # the best of 3, as the fit below: one run alone was set against the fit's best
+            start = time.perf_counter()
+            det.detect(images)
+            mp_runs.append(time.perf_counter() - start)
+    mp_s = min(mp_runs)
     ok = lms.found
     px, conf = lms.pixels[ok], lms.confidence[ok]
     px = np.resize(px, (N_SPEED, 21, 2)) if ok.sum() < N_SPEED else px

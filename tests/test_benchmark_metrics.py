@@ -3,7 +3,9 @@
 
 import importlib
 import sys
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -46,3 +48,35 @@ def test_photos_peer_reads_each_joint_of_mediapipes_world_landmarks():
     np.testing.assert_allclose(flexion[:, 1:], 0.0, atol=1e-6)
     np.testing.assert_allclose(flexion.sum(-1)[:, 0], 40.0, atol=1e-6)
     assert abs(np.abs(flexion[0] - flexion[1]).mean() - 40.0 / 12) < 1e-6
+
+
+def test_speed_times_mediapipe_as_it_times_the_fit(monkeypatch):
+    """Both sides of the speed row are the best of 3 warm runs: a detector whose first timed run
+    is slow (0.3 s) and later ones instant reports the instant time, as the fit does."""
+    import jax.numpy as jnp
+
+    ro = _benchmark("real_observations")
+    runs = []
+
+    class Detector:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            pass
+
+        def detect_one(self, image):
+            pass
+
+        def detect(self, images):
+            runs.append(len(images))
+            time.sleep(0.3 if len(runs) == 1 else 0.0)
+            n = len(images)
+            return SimpleNamespace(found=np.ones(n, bool), pixels=np.zeros((n, 21, 2)), confidence=np.ones((n, 21)))
+
+    monkeypatch.setattr(ro.pairs, "render_images", lambda data, take: np.zeros((len(take), 4, 4, 3), np.uint8))
+    monkeypatch.setattr(ro, "fit_batch", lambda *args, **kwargs: SimpleNamespace(theta=jnp.zeros(1)))
+    (row,) = ro.speed(None, None, None, np.arange(3), detector=Detector)
+    assert len(runs) == 3
+    assert row["mediapipe_s"] < 0.15, row
+    assert row["speedup"] == row["mediapipe_s"] / row["fit_s"]
