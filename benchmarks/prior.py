@@ -16,9 +16,10 @@ partial postures against the naive baselines, and the fit from postures alone.
    residual; ``--refit-iwer`` refits them from the poses vendored in
    ``tests/data/iwer_hand_poses.json``.
 3. `fit_prior` on 500 postures drawn from the calibrated prior: median relative error of K and
-   W, couplings found by the wide candidate graph, held-out completions against the truth's;
-   the fit's wall time (compile apart); the sampling error of maximum likelihood itself at 500
-   postures (Cramer-Rao bound and ten independent samples), against which those errors are read.
+   W, couplings found by the wide candidate graph, held-out completions against the truth's
+   (RMS over the unknown angles, as every completion figure here); the fit's wall time (compile
+   apart); the sampling error of maximum likelihood itself at 500 postures (Cramer-Rao bound and
+   ten independent samples), against which those errors are read.
 
 Run: ``python benchmarks/prior.py`` (CPU, float64); ``--calibrate`` reruns the calibration and
 prints the numbers stored in jaxhand/dynamics.py.
@@ -109,6 +110,12 @@ def iwer_angles(path: Path = IWER_FILE) -> dict:
     return out
 
 
+def unknown_rms_deg(predicted: np.ndarray, truth: np.ndarray) -> float:
+    """RMS difference [deg] of (n, 25) postures over the angles the paper's case leaves unknown
+    (the index, ring and little finger's): the known ones are held exactly by every completion."""
+    return float(np.degrees(np.sqrt(np.mean((np.asarray(predicted) - np.asarray(truth))[:, ~KNOWN] ** 2))))
+
+
 def copy_middle(theta: np.ndarray) -> np.ndarray:
     out = np.where(KNOWN, theta, 0.0)
     for f in "IRL":
@@ -167,8 +174,7 @@ def completion_rows(case: str, theta: np.ndarray, hand) -> list[dict]:
     rows = []
     for what, p in preds.items():
         err = np.linalg.norm(np.asarray(hand.posed_vertices(jnp.asarray(p))) - truth, axis=-1).mean()
-        rms = np.degrees(np.sqrt(np.mean((p - theta)[:, ~KNOWN] ** 2)))
-        rows.append({"case": case, "prediction": what, "vertex_mm": round(float(err * 1e3), 2), "angle_rms_deg": round(float(rms), 2)})
+        rows.append({"case": case, "prediction": what, "vertex_mm": round(float(err * 1e3), 2), "angle_rms_deg": round(unknown_rms_deg(p, theta), 2)})
     return rows
 
 
@@ -210,7 +216,7 @@ def tracked_completion_rows(hand) -> tuple[list[dict], dict]:
         rows.append({
             "case": case, "prediction": what,
             "vertex_mm": round(float(1e3 * np.linalg.norm(np.asarray(hand.posed_vertices(jnp.asarray(p))) - truth_v, axis=-1).mean()), 2),
-            "angle_rms_deg": round(float(np.degrees(np.sqrt(np.mean((p - theta)[:, ~KNOWN] ** 2)))), 2),
+            "angle_rms_deg": round(unknown_rms_deg(p, theta), 2),
             "tracked_joint_mm": round(float(1e3 * np.linalg.norm(kp[:, fingers] - points[:, fingers], axis=-1).mean()), 2),
         })
     info = {"poses": len(theta), "fit_mm": float(fit_mm.mean()), "fit_mm_right": float(fit_mm[:55].mean()),
@@ -300,19 +306,18 @@ def main() -> None:
     rw = np.abs(np.asarray(fit.dynamics.gains) / np.asarray(dyn.gains) - 1)
     held = np.asarray(jh.sample_prior(jax.random.key(7), dyn, 200))
     mask = jnp.broadcast_to(jnp.asarray(KNOWN), held.shape)
-    diff = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held)))
-    diff = diff - np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    truth_completion = np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
+    fit_completion = np.asarray(jh.complete_posture(fit.dynamics, mask, jnp.asarray(held)))
     fit_rows = [{
         "postures": 500, "median |K/K_true - 1|": round(float(np.median(rk)), 3), "median |W/W_true - 1|": round(float(np.median(rw)), 3),
         "median over K and W": round(float(np.median(np.r_[rk, rw])), 3),
-        "held-out completion vs truth's (deg RMS)": round(float(np.degrees(np.sqrt(np.mean(diff**2)))), 3),
+        "held-out completion vs truth's (deg RMS)": round(unknown_rms_deg(fit_completion, truth_completion), 3),
         "fit wall time (s, compiled)": round(fit_s, 2), "converged": fit.converged,
         "wide graph: strong couplings (partial > 0.15) found": f"{len(strong & found)}/{len(strong)}",
         "false strong couplings": ", ".join("-".join(k) for k in sorted(found - strong)) or "none",
     }]
-    wide_diff = np.asarray(jh.complete_posture(wide.dynamics, mask, jnp.asarray(held)))
-    wide_diff = wide_diff - np.asarray(jh.complete_posture(dyn, mask, jnp.asarray(held)))
-    fit_rows[0]["wide graph: held-out completion vs truth's (deg RMS)"] = round(float(np.degrees(np.sqrt(np.mean(wide_diff**2)))), 3)
+    wide_completion = np.asarray(jh.complete_posture(wide.dynamics, mask, jnp.asarray(held)))
+    fit_rows[0]["wide graph: held-out completion vs truth's (deg RMS)"] = round(unknown_rms_deg(wide_completion, truth_completion), 3)
     spread_rows = ml_sampling_error(dyn, 500)
     weak = sorted(((c.pair, c.partial_correlation, true_pc.get(c.pair, 0.0)) for c in wide.couplings if 0.05 <= c.partial_correlation <= 0.15), key=lambda t: -t[1])  # noqa: E501
     notes = (

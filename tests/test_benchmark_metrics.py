@@ -9,6 +9,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from jaxhand.skeleton import DOF_NAMES
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -80,3 +82,14 @@ def test_speed_times_mediapipe_as_it_times_the_fit(monkeypatch):
     assert len(runs) == 3
     assert row["mediapipe_s"] < 0.15, row
     assert row["speedup"] == row["mediapipe_s"] / row["fit_s"]
+
+
+def test_prior_completion_error_is_over_the_unknown_angles():
+    """Every completion holds the thumb's and middle finger's angles exactly, so the figure is
+    the RMS over the other 15: 1 deg off on each of them is 1 deg (over all 25, sqrt(15/25))."""
+    prior_bench = _benchmark("prior")
+    truth = np.zeros((3, 25))
+    unknown = np.array([n[0] in "IRL" for n in DOF_NAMES])
+    assert unknown.sum() == 15
+    predicted = truth + np.radians(1.0) * unknown
+    assert abs(prior_bench.unknown_rms_deg(predicted, truth) - 1.0) < 1e-12
