@@ -774,7 +774,6 @@ def _initial_root(hand, data: KeypointData, pd: _Prepared, cfg, theta0):
         return _or_fallback(n >= 3, rot, t, jnp.log(s), data) + (nan2, n)
     rest = data.model2[2] if data.model2 is not None else data.conv2.rest_landmarks(hand.skeleton)
     model = jnp.broadcast_to(jnp.asarray(rest, dtype), data.pixels.shape[:1] + data.pixels.shape[2:3] + (3,))
-    plane = None if data.model2 is None else data.model2[3]
     vis = (data.conf2 > 0).astype(dtype)  # (B, C, L)
     palm = jnp.asarray(data.conv2.palm, dtype)[None, None] * vis
     view = jnp.argmax(jnp.sum(palm, -1) + 1e-3 * jnp.sum(vis, -1), axis=-1)  # (B,)
@@ -784,6 +783,7 @@ def _initial_root(hand, data: KeypointData, pd: _Prepared, cfg, theta0):
     w = jnp.where(jnp.sum(pv, -1, keepdims=True) >= 4, pv, vv)
     pix = jnp.where(w[..., None] > 0, pix, 0.0)
     intr = data.cameras.intrinsics.astype(dtype)[view]
+    plane = _start_plane(model, w, None if data.model2 is None else data.model2[3])
     # no refinement here: the fit that follows refines the root with everything else
     r_hc, t_hc, rms = solve_pnp(model, pix, intr, w, refine_steps=0, plane=plane)
     c2w = rigid_inverse(data.cameras.world_to_camera.astype(dtype))[view]
@@ -791,6 +791,31 @@ def _initial_root(hand, data: KeypointData, pd: _Prepared, cfg, theta0):
     t = jnp.einsum("bij,bj->bi", c2w[:, :3, :3], t_hc) + c2w[:, :3, 3]
     n = jnp.sum(w, -1)
     return _or_fallback(n >= 4, rot, t, jnp.zeros(b, dtype), data) + (rms, n)
+
+
+PLANE_SPAN = 0.2
+"""The start's PnP takes the plane of the landmarks it uses where their second principal axis is
+at least this fraction of their first (RMS), else the model's palm plane (`_start_plane`)."""
+
+
+def _start_plane(model, w, palm_plane):
+    """The plane (centre (B, 3), basis (B, 3, 3), normal last) of the start's PnP: the weighted
+    PCA of the points it uses (weights `w` (B, L)), or `palm_plane` (the plane of every palm
+    landmark at rest) where those points lie along a line (a straight finger), which has none.
+
+    The palm plane is wrong for a part of the palm: the wrist and the bases of the four
+    metacarpals lie in a plane of their own, off the plane of all ten palm keypoints (the
+    thumb's CMC and the MCPs among them), and the first-order map onto the latter started the
+    root 62 deg off, on the other side of the planar two-fold ambiguity, where the fit stayed."""
+    ws = w / jnp.maximum(jnp.sum(w, -1, keepdims=True), jnp.finfo(model.dtype).tiny)
+    centre = jnp.sum(ws[..., None] * model, -2)
+    d = model - centre[..., None, :]
+    lam, axes = jnp.linalg.eigh(jnp.einsum("...n,...ni,...nj->...ij", ws, d, d))  # ascending: the normal first
+    basis = jnp.stack([axes[..., :, 2], axes[..., :, 1], jnp.cross(axes[..., :, 2], axes[..., :, 1])], -1)
+    if palm_plane is None:
+        return centre, basis
+    flat = lam[..., 1] > PLANE_SPAN**2 * lam[..., 2]
+    return (jnp.where(flat[..., None], centre, palm_plane[0]), jnp.where(flat[..., None, None], basis, palm_plane[1]))
 
 
 def _or_fallback(ok, rot, t, log_s, data: KeypointData):

@@ -90,6 +90,22 @@ def test_a_float32_hand_fits_with_x64_on(hand, cam, truth):
         fitting.fit_pose(h32, fitting.Observations(silhouettes=fitting.SilhouetteObs(masks, cam), root=root[0]))
 
 
+def test_the_root_from_a_part_of_the_palm(hand, cam, truth):
+    """A hand seen only by its wrist and the bases of its four metacarpals (the fingers and the
+    thumb hidden): the start's PnP took the plane of all ten palm keypoints, which these five do
+    not lie in (the thumb's CMC and the MCPs lie off it), and started the root on the other side
+    of the plane's two-fold ambiguity, where the fit stayed: 73 deg off, its reported spread
+    2.7 deg, 0.5 px from the landmarks, converged and consistent."""
+    theta, root = truth
+    px = _pixels(hand, cam, np.zeros((B, 25)), root, "webxr25")
+    visible = np.zeros((B, 1, 25), bool)
+    visible[..., [jh.skeleton.KEYPOINT_NAMES.index(n) for n in ("W", "I1", "M1", "R1", "L1")]] = True
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px[:, None], cam, visible=visible))
+    fit = fitting.fit_pose(hand, obs, root="estimate")
+    assert _rot_deg(fit.root, root).max() < 1.0, _rot_deg(fit.root, root)
+    assert np.max(np.asarray(fit.keypoint_rms_px)) < 0.1
+
+
 @pytest.mark.slow
 def test_bones_recover_joint_positions_within_a_millimetre(hand, truth):
     """3-D keypoints of a skeleton with bones up to 15% off the default: shape='bones' (the
