@@ -212,6 +212,11 @@ KEYPOINT_3D_THRESHOLD = 10.0  # [mm]
 OUTLIER_WEIGHT = 0.2  # a landmark whose robust weight falls below this is counted as rejected
 INLIER_WEIGHT = 0.5
 MIN_START_POINTS = {"2d": 4, "3d": 3}  # keypoints that the root's closed-form start needs (2-D: in one view)
+ROOT_SD_LIMIT_DEG = 30.0
+"""[deg] An estimated root whose rotation's posterior standard deviation about some axis exceeds
+this (its 95% interval wider than ±60 deg) is not determined by the keypoints: landmarks along
+a line (a straight finger alone) leave the turn about it to the start. Keypoint fits of a whole
+hand report 1 to 10 deg."""
 
 
 def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, data: KeypointData):
@@ -279,4 +284,12 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
         if plan.root == "estimate":
             few = np.asarray(kp.n_start_points) < MIN_START_POINTS["3d"]
             flag(few & (n3 > 0), f"root: fewer than {MIN_START_POINTS['3d']} 3-D keypoints; the root is not determined", unsupported=True)
+    if plan.root == "estimate" and obs.silhouettes is None:  # (silhouette stages refit the root)
+        cov = keypoint_solver.posterior_spread(kp.posterior_h, np.asarray(data.known_mask, bool), root="estimate", shape=plan.shape)[1]
+        assert cov is not None  # (root="estimate")
+        finite = np.all(np.isfinite(cov), axis=(-2, -1))
+        var = np.linalg.eigvalsh(np.where(finite[:, None, None], cov, 0.0))[:, -1]
+        sd = np.where(finite, np.degrees(np.sqrt(np.maximum(var, 0.0))), np.nan)
+        flag(supported & (n_data > 0) & ~(sd <= ROOT_SD_LIMIT_DEG), "root: the keypoints do not determine its rotation (posterior standard "
+             f"deviation over {ROOT_SD_LIMIT_DEG:g} deg about one axis: landmarks along a line?)", unsupported=True)
     return ok, supported, msgs, rms_px, rms_mm

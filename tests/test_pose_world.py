@@ -106,6 +106,22 @@ def test_the_root_from_a_part_of_the_palm(hand, cam, truth):
     assert np.max(np.asarray(fit.keypoint_rms_px)) < 0.1
 
 
+def test_landmarks_along_a_line_do_not_determine_the_root(hand, truth):
+    """Only a straight ring finger's four 3-D keypoints (within 0.4 mm of a line): the turn
+    about the finger is left to the start; the fit was 26 deg off, converged and consistent
+    (its spread said 76 deg). The same frame with every keypoint seen is determined."""
+    _, root = truth
+    points = np.asarray(hand.kinematics(jnp.zeros(25), jnp.asarray(root[0])).keypoints)
+    visible = np.ones((2, 25), bool)
+    visible[0] = [n in ("R2", "R3", "R4", "R_tip") for n in jh.skeleton.KEYPOINT_NAMES]
+    obs = fitting.Observations(keypoints_3d=fitting.Keypoints3DObs(np.stack([points, points]), visible=visible, noise=0.001))
+    fit = fitting.fit_pose(hand, obs, root="estimate")
+    assert np.asarray(fit.root_rotation_sd_deg)[0] > 30.0
+    assert not bool(fit.converged[0]) and not bool(fit.frame_consistent[0]) and not fit.consistent
+    assert any(m.startswith("root: the keypoints do not determine its rotation") and "(frame 0;" in m for m in fit.issues), fit.issues
+    assert bool(fit.converged[1]) and bool(fit.frame_consistent[1]) and _rot_deg(fit.root[1], root[0]) < 1.0
+
+
 @pytest.mark.slow
 def test_bones_recover_joint_positions_within_a_millimetre(hand, truth):
     """3-D keypoints of a skeleton with bones up to 15% off the default: shape='bones' (the
