@@ -231,7 +231,7 @@ class PoseFit(eqx.Module):
       data term ``"keypoints"`` and ``"prior"``; stages: ``"silhouette"``, ``"keypoints_2d"``,
       ``"keypoints_3d"``, ``"prior"``); `loss`: (*batch,) their sum.
     - `noise_px`, `noise_mm`: (*batch,) the 2-D [px] and 3-D [mm] noise levels the fit used
-      (estimated, or the mean of the given ones), or None.
+      (estimated, or the mean of the given or calibrated ones over the landmarks seen), or None.
     - `keypoint_weights_2d`: (*batch, C, L) the robust loss's final weight of each landmark (1 a
       full inlier, near 0 rejected), or None; `keypoint_weights_3d`: (*batch, L) or None.
     - `n_steps`: (*batch,) solver steps; `stage_steps`: static tuple per optimistix stage.
@@ -440,9 +440,9 @@ def fit_pose(
     flat = lambda x: None if x is None else on_device(np.asarray(x).reshape(tuple(batch) + x.shape[1:]))
     noise_px = noise_mm = None
     if kp is not None and kp.robust2 is not None:
-        noise_px = shaped(np.asarray(kp.noise2) * np.mean(np.asarray(data.noise2), axis=(1, 2)))
+        noise_px = shaped(np.asarray(kp.noise2) * _seen_mean(data.noise2, data.conf2))
     if kp is not None and kp.robust3 is not None:
-        noise_mm = shaped(np.asarray(kp.noise3) * np.mean(np.asarray(data.noise3), axis=1) / MM)
+        noise_mm = shaped(np.asarray(kp.noise3) * _seen_mean(data.noise3, data.conf3) / MM)
     posterior = None
     if kp is not None and data is not None and not plan.needs_stages:  # stages move the answer off the keypoint fit
         posterior = Posterior(hessian=np.asarray(kp.posterior_h), known=np.asarray(data.known_mask, bool),
@@ -475,6 +475,16 @@ def fit_pose(
         consistent=not out.issues,
         issues=tuple(out.issues + out.solver_issues),
     )
+
+
+def _seen_mean(levels, conf) -> np.ndarray:
+    """(B,) the mean noise level of each frame's landmarks seen (of all of them where none is):
+    an unseen landmark's level is a placeholder (in a view that does not see the hand, the
+    calibrated level's floor of 1e-3 px, which halved the level reported of two views)."""
+    levels, seen = np.asarray(levels), np.asarray(conf) > 0
+    axes = tuple(range(1, levels.ndim))
+    n = seen.sum(axis=axes)
+    return np.where(n > 0, np.sum(np.where(seen, levels, 0.0), axis=axes) / np.maximum(n, 1), np.mean(levels, axis=axes))
 
 
 def _spread_factors(obs: Observations) -> np.ndarray:

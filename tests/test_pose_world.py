@@ -106,6 +106,21 @@ def test_the_root_from_a_part_of_the_palm(hand, cam, truth):
     assert np.max(np.asarray(fit.keypoint_rms_px)) < 0.1
 
 
+def test_a_view_that_does_not_see_the_hand_leaves_the_noise_level_reported(hand, cam, truth):
+    """`noise_px` is the level over the landmarks seen: a second view without the hand gave its
+    landmarks the calibrated level's floor (1e-3 px), and the mean over both views halved it."""
+    theta, root = truth
+    px = _pixels(hand, cam, theta, root, "mediapipe21") + np.random.default_rng(1).normal(0.0, 1.0, (B, 21, 2))
+    one = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px[:, None], cam, convention="mediapipe21")),
+                           root="estimate")
+    visible = np.ones((B, 2, 21), bool)
+    visible[:, 1] = False
+    two = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(np.stack([px, px], 1), [cam, cam], visible=visible,
+                                                                                          convention="mediapipe21")), root="estimate")
+    np.testing.assert_allclose(np.asarray(two.theta), np.asarray(one.theta), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(two.noise_px), np.asarray(one.noise_px), rtol=1e-9)
+
+
 def test_landmarks_along_a_line_do_not_determine_the_root(hand, truth):
     """Only a straight ring finger's four 3-D keypoints (within 0.4 mm of a line): the turn
     about the finger is left to the start; the fit was 26 deg off, converged and consistent
