@@ -581,6 +581,8 @@ def cacheable_jit(fun=None, *, finite=None, cpu_compiler_options=None, **jit_opt
             return compiled(checks_deferred(), False, args, kwargs)
         hit = None if stored is None else stored(args, kwargs)
         out, finite_ = hit if hit is not None else compiled(True, True, args, kwargs)
+        if _staged([finite_]):  # inside the user's jax.jit, on constants only (no traced argument)
+            return compiled(False, False, args, kwargs)
         if bool(finite_):
             return out
         return compiled(False, False, args, kwargs)

@@ -325,6 +325,24 @@ def test_cacheable_jit_raises_like_jit_and_differentiates():
         jax.grad(f)(-x)
 
 
+def test_cacheable_jit_under_the_users_jit_on_constants_only():
+    """Inside the user's ``jax.jit``, a jaxhand function whose arguments are all constants (NumPy
+    data closed over, no tracer among them) is traced into that program with its checks raising
+    (it once took the eager path and failed with a TracerBoolConversionError on its NaN flag)."""
+    skel = default_skeleton()
+    theta = np.linspace(-0.3, 0.6, 25)
+
+    @jax.jit
+    def shifted(x):
+        return x + forward_kinematics(skel, theta).tips
+
+    np.testing.assert_allclose(np.asarray(shifted(1.0)), 1.0 + np.asarray(forward_kinematics(skel, theta).tips), rtol=1e-12)
+    bad = theta.copy()
+    bad[3] = np.nan
+    with pytest.raises(Exception, match="theta contains NaN or inf"):
+        jax.block_until_ready(jax.jit(lambda x: x + forward_kinematics(skel, bad).tips)(1.0))
+
+
 def test_cacheable_jit_program_holds_no_host_callback():
     seen = []
 
