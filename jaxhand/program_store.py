@@ -267,7 +267,8 @@ class StoredPrograms:
         try:
             avals = tuple(jax.typeof(leaves[i]) for i in arrays)
             taken = set(arrays)
-            memo = (treedef, tuple(x for i, x in enumerate(leaves) if i not in taken), avals, shardings)
+            # the settings too: under a new one (jax.default_matmul_precision(...), say) jax.jit traces again
+            memo = (treedef, tuple(x for i, x in enumerate(leaves) if i not in taken), avals, shardings, _settings())
             hash(memo)
         except TypeError:
             return None  # unhashable static arguments: filter_jit would refuse them too

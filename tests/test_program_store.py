@@ -167,3 +167,20 @@ def test_the_pose_editors_live_program_is_stored():
     ref = model._pinned_frame(*args)
     np.testing.assert_allclose(theta, ref[0], atol=1e-9)
     np.testing.assert_allclose(vertices, ref[1], atol=1e-6)
+
+
+def test_a_new_jax_setting_in_the_same_process_gets_its_own_program():
+    """Under ``jax.default_matmul_precision("highest")`` (as under any setting of the key), a
+    program already used in this process is exported again with that setting, as ``jax.jit``
+    traces again: the one in memory once answered, at the default precision (TF32 on a GPU)."""
+    from jaxhand.hand import Hand, default_hand
+
+    store, hand, theta = DictStore(), default_hand(), np.linspace(-0.4, 0.7, 25)
+    fun = Hand._posed_vertices
+    programs = StoredPrograms(fun.__wrapped__, fun.stored_programs.body, lambda: store)
+    programs((hand, theta, None), {})
+    with jax.default_matmul_precision("highest"):
+        programs((hand, theta, None), {})
+    texts = [jax.export.deserialize(bytearray(pickle.loads(blob)[0])).mlir_module() for blob in store.entries.values()]
+    assert len(texts) == 2 and all("dot_general" in t for t in texts)
+    assert sorted("HIGHEST" in t for t in texts) == [False, True]
