@@ -17,7 +17,8 @@ instead of tracing, and JAX's cache then supplies its executable.
 - the key holds the function's module and name, a digest of jaxhand's source files (of its
   layer and those below: the core, jaxhand.fitting, jaxhand.render), the
   versions of jax, jaxlib, equinox, optimistix and lineax, the JAX settings that change a trace
-  (64-bit mode, default matmul precision, dtype and rank promotion), the backend, the arrays'
+  (64-bit mode, default matmul precision, dtype and rank promotion, the PRNG's mode: every
+  setting JAX's own trace cache is keyed by), the backend, the arrays'
   shapes, dtypes and weak types, and the pickle of the non-array arguments.
 
 Everything else is traced as before. A process whose jaxhand modules were loaded through
@@ -136,12 +137,32 @@ def _library_versions() -> str:
 
 
 def _settings() -> str:
-    """The JAX settings that change what a function traces to, and the backend."""
+    """The JAX settings that change what a function traces to, and the backend: every setting
+    JAX's own trace cache is keyed by (the PRNG's threefry_partitionable mode changes the random
+    numbers a program draws, say), where JAX lists them."""
     import jax
 
     c = jax.config
-    names = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion")
-    return " ".join(f"{n}={getattr(c, n, None)}" for n in names) + f" backend={jax.default_backend()}"
+    names = ["jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion"]
+    try:
+        from jax._src import config as jax_config
+
+        config_states = jax_config.config_states
+        listed = jax_config.trace_context_names()  # NotImplementedError in older jaxlibs
+        names += sorted(n for n in listed if n in config_states and n not in names)  # pyright: ignore[reportGeneralTypeIssues]  (typed by the fallback)
+        values = [config_states[n].value if n in config_states else getattr(c, n, None) for n in names]
+    except (ImportError, AttributeError, NotImplementedError):
+        values = [getattr(c, n, None) for n in names]
+    return " ".join(f"{n}={v}" for n, v in zip(names, values)) + f" backend={jax.default_backend()}"
+
+
+def _trace_context():
+    """What ``jax.jit`` keys the traces of this process by (`_settings` where JAX does not say)."""
+    try:
+        from jax._src.config import trace_context
+    except ImportError:
+        return _settings()
+    return trace_context()
 
 
 def _root(module: str) -> str:
@@ -268,7 +289,7 @@ class StoredPrograms:
             avals = tuple(jax.typeof(leaves[i]) for i in arrays)
             taken = set(arrays)
             # the settings too: under a new one (jax.default_matmul_precision(...), say) jax.jit traces again
-            memo = (treedef, tuple(x for i, x in enumerate(leaves) if i not in taken), avals, shardings, _settings())
+            memo = (treedef, tuple(x for i, x in enumerate(leaves) if i not in taken), avals, shardings, _trace_context())
             hash(memo)
         except TypeError:
             return None  # unhashable static arguments: filter_jit would refuse them too

@@ -184,3 +184,27 @@ def test_a_new_jax_setting_in_the_same_process_gets_its_own_program():
     texts = [jax.export.deserialize(bytearray(pickle.loads(blob)[0])).mlir_module() for blob in store.entries.values()]
     assert len(texts) == 2 and all("dot_general" in t for t in texts)
     assert sorted("HIGHEST" in t for t in texts) == [False, True]
+
+
+def test_every_setting_jax_traces_by_is_in_the_key():
+    """A program stored under JAX's default PRNG mode is not loaded by a process that sets
+    ``jax_threefry_partitionable=False`` (it once was, and drew other random numbers than the
+    traced program does under that setting)."""
+    import jaxhand.prior as prior
+    from jaxhand.compilation_cache import cacheable_jit
+    from jaxhand.dynamics import handset_dynamics
+
+    fun = prior._sample_prior.__wrapped__
+    body = cacheable_jit(fun).stored_programs.body
+    store, args = DictStore(), (jax.random.key(1), handset_dynamics(), 3)
+    kwargs = {"temperature": None, "tau_hat": None, "limits": None}
+    StoredPrograms(fun, body, lambda: store)(args, kwargs)
+    with jax.threefry_partitionable(False):
+        drawn, _ = StoredPrograms(fun, body, lambda: store)(args, kwargs)  # a new process, the other mode
+        before = program_store.store_programs(False)
+        try:
+            traced = prior.sample_prior(*args)
+        finally:
+            program_store.store_programs(before)
+    np.testing.assert_allclose(np.asarray(drawn), np.asarray(traced), rtol=1e-12)
+    assert len(store.entries) == 2
