@@ -65,6 +65,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     import jax
 
 __all__ = [
@@ -475,11 +477,32 @@ def error_if(x, pred, msg: str):
     return eqx.error_if(x, pred, msg)
 
 
+_jit_key_lock = threading.Lock()
+_jit_key_context: Callable[[bool], contextlib.AbstractContextManager] | None = None  # made at first use
+_jit_key_made = False
+
+
+def _jit_key(on: bool) -> contextlib.AbstractContextManager:
+    """A context that puts `on` into the key of JAX's trace caches (``jax.make_user_context``):
+    a function jitted inside (``jax.jit``, a loop body, optimistix's solvers) traced with the
+    checks deferred is traced again with them on, instead of being reused without its checks."""
+    global _jit_key_context, _jit_key_made
+    import jax
+
+    with _jit_key_lock:
+        if not _jit_key_made:
+            make = getattr(jax, "make_user_context", None)
+            _jit_key_context, _jit_key_made = (make(False) if make is not None else None), True
+    context = _jit_key_context
+    return contextlib.nullcontext() if context is None else context(on)
+
+
 @contextlib.contextmanager
 def _deferring(on: bool):
     token = _DEFERRED.set(on)
     try:
-        yield
+        with _jit_key(on):
+            yield
     finally:
         _DEFERRED.reset(token)
 

@@ -343,6 +343,37 @@ def test_cacheable_jit_under_the_users_jit_on_constants_only():
         jax.block_until_ready(jax.jit(lambda x: x + forward_kinematics(skel, bad).tips)(1.0))
 
 
+@jax.jit
+def _doubled_checked(x):
+    return 2.0 * check_positive("x", x)
+
+
+def _scan_checked(carry, x):
+    return carry, check_positive("x", x)
+
+
+def test_cacheable_jit_checks_inside_a_cached_trace_still_raise():
+    """A check inside a function JAX caches the trace of (a ``jax.jit`` of its own, a loop's
+    body, optimistix's jitted solvers) raises from the checked re-run, and under the user's
+    ``jax.jit`` after it: the re-run once reused the trace made with the checks deferred and
+    returned the NaN."""
+
+    @cacheable_jit
+    def by_jit(x):
+        return _doubled_checked(x)
+
+    @cacheable_jit
+    def by_scan(x):
+        return jax.lax.scan(_scan_checked, 0.0, x)[1]
+
+    for f in (by_jit, by_scan):
+        assert np.all(np.isfinite(np.asarray(f(jnp.ones(3)))))
+        with pytest.raises(Exception, match="x must be positive"):
+            f(-jnp.ones(3))
+        with pytest.raises(Exception, match="x must be positive"):
+            jax.block_until_ready(jax.jit(f)(-jnp.ones(3)))
+
+
 def test_cacheable_jit_program_holds_no_host_callback():
     seen = []
 
