@@ -375,7 +375,8 @@ def _is_array(x) -> bool:
     import jax
     import numpy as np
 
-    return isinstance(x, jax.Array | np.ndarray)
+    # filter_jit's rule (equinox.is_array): NumPy scalars are traced too, not one program per value
+    return isinstance(x, jax.Array | np.ndarray | np.generic)
 
 
 def _fill(skeleton, values):

@@ -208,3 +208,20 @@ def test_every_setting_jax_traces_by_is_in_the_key():
             program_store.store_programs(before)
     np.testing.assert_allclose(np.asarray(drawn), np.asarray(traced), rtol=1e-12)
     assert len(store.entries) == 2
+
+
+def test_numpy_scalars_are_traced_not_keyed_by_value():
+    """A NumPy scalar among the arguments is an array to ``filter_jit`` (traced), so one stored
+    program serves every value, with each value's answer (each once exported a program of its
+    own: seconds of tracing and one entry per value, for a sweep over a temperature, say)."""
+    import jaxhand.prior as prior
+    from jaxhand.compilation_cache import cacheable_jit
+    from jaxhand.dynamics import handset_dynamics
+
+    fun = prior._sample_prior.__wrapped__
+    body = cacheable_jit(fun).stored_programs.body
+    store, dyn, key = DictStore(), handset_dynamics(), jax.random.key(2)
+    for t in np.linspace(0.5, 1.5, 3):
+        drawn, _ = StoredPrograms(fun, body, lambda: store)((key, dyn, 3), {"temperature": t, "tau_hat": None, "limits": None})
+        np.testing.assert_allclose(np.asarray(drawn), np.asarray(prior.sample_prior(key, dyn, 3, temperature=float(t))), rtol=1e-10)
+    assert len(store.entries) == 1
