@@ -16,8 +16,10 @@ are applied right after JAX's own import).
 
 **Control.** The environment variable ``JAXHAND_COMPILATION_CACHE`` is read when the cache is
 turned on:
-``off`` (or ``0``, ``false``, ``no``) leaves JAX's cache alone; a path moves jaxhand's cache
-under that directory (the versioned subdirectory is still added). At run time,
+``off`` (or ``0``, ``false``, ``no``) leaves JAX's cache alone; ``on`` (or ``1``, ``true``,
+``yes``) keeps the default directory; a path moves jaxhand's cache under that directory (the
+versioned subdirectory is still added; a relative path is taken from the working directory at
+that moment). At run time,
 `enable_compilation_cache` (optionally with a directory) and `disable_compilation_cache`.
 A cache the user configured already (``jax.config.update("jax_compilation_cache_dir", ...)``
 or ``JAX_COMPILATION_CACHE_DIR`` before jaxhand is imported, or
@@ -97,6 +99,7 @@ MAX_CACHE_BYTES = 2 * 1024**3
 deleted, down to three quarters of it (each load of an entry marks it used)."""
 
 _OFF_VALUES = ("off", "0", "false", "no", "none", "disable", "disabled")
+_ON_VALUES = ("on", "1", "true", "yes", "enable", "enabled", "default")
 _SUFFIX = ".jaxhand-xla"
 _MAGIC = b"JXHXLA1\n"
 _DIGEST_SIZE = 32
@@ -314,7 +317,8 @@ def _apply(root: Path, max_bytes: int | None = MAX_CACHE_BYTES) -> Path | None:
     global _active, _active_store
     import jax
 
-    directory = Path(os.path.expanduser(str(root))) / _versioned_name()
+    # absolute: a later os.chdir would move a relative store (and JAX's keys name the directory)
+    directory = Path(os.path.expanduser(str(root))).absolute() / _versioned_name()
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -393,7 +397,7 @@ def _enable_default() -> None:
     if jax.config.jax_compilation_cache_dir is not None or not jax.config.jax_enable_compilation_cache:
         return  # the user's own cache, or the user's choice of none
     with _state_lock:
-        _apply(Path(setting) if setting else _default_root())
+        _apply(Path(setting) if setting and setting.lower() not in _ON_VALUES else _default_root())
 
 
 def _enable_default_safely() -> None:

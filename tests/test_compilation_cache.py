@@ -90,11 +90,11 @@ def _same_cache_after():
     assert (cc.compilation_cache_dir(), jax.config.jax_compilation_cache_dir) == before, "the test moved the cache"
 
 
-def _run(home: Path, *args, prefix=(), background=False, **extra):
+def _run(home: Path, *args, prefix=(), background=False, cwd=None, **extra):
     cmd = [*prefix, sys.executable, "-c", WORKER, *args]
     if background:
         return subprocess.Popen(cmd, env=_env(home, **extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    out = subprocess.run(cmd, env=_env(home, **extra), capture_output=True, text=True, timeout=300)
+    out = subprocess.run(cmd, env=_env(home, **extra), capture_output=True, text=True, timeout=300, cwd=cwd)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -150,6 +150,21 @@ def test_environment_variable_and_user_config(tmp_path):
     assert moved["dir"] == moved["jax_dir"] == str(tmp_path / "elsewhere" / VERSIONED)
     users = _run(tmp_path, "import-only", JAX_COMPILATION_CACHE_DIR=str(tmp_path / "users"))
     assert users["dir"] is None and users["jax_dir"] == str(tmp_path / "users")  # left alone
+
+
+def test_environment_variable_on_and_relative_paths(tmp_path):
+    """``JAXHAND_COMPILATION_CACHE=1`` (or ``on``) keeps the default directory, and a relative
+    path is made absolute: both were taken as relative paths (a folder ``1`` in the working
+    directory, one a later ``os.chdir`` left behind)."""
+    work = tmp_path / "work"
+    work.mkdir()
+    default = str(tmp_path / ".cache" / "jaxhand" / VERSIONED)
+    for on in ("1", "on", "True"):
+        got = _run(tmp_path, "import-only", cwd=work, JAXHAND_COMPILATION_CACHE=on)
+        assert got["dir"] == got["jax_dir"] == default, on
+    relative = _run(tmp_path, "import-only", cwd=work, JAXHAND_COMPILATION_CACHE="rel")
+    assert relative["dir"] == relative["jax_dir"] == str(work / "rel" / VERSIONED)
+    assert not any(p.name in ("1", "on", "True") for p in work.iterdir())
 
 
 def test_enable_and_disable_in_process(tmp_path):
