@@ -405,10 +405,9 @@ def worker_batched(out):
 
         with Renderer(256, 256) as r:
             images = np.stack([r.rgb(np.asarray(hand.posed_vertices(thetas[i])), np.asarray(hand.faces), cam) for i in range(16)])
-        detect_landmarks(images[:1])  # the models load
-        t = time.perf_counter()
-        found = detect_landmarks(images).found
-        out["mediapipe_ms_per_frame"] = 1e3 * (time.perf_counter() - t) / len(images)
+        found = detect_landmarks(images).found  # the models load, and a first pass
+        # timed as the fit is: the best of 3 warm runs
+        out["mediapipe_ms_per_frame"] = 1e3 * best_time(lambda: detect_landmarks(images), repeat=3) / len(images)
         out["mediapipe_found_fraction"] = float(np.mean(found))
         out["fit_ms_per_frame"] = 1e3 / out["frames_per_s"]
     out.update(events)
