@@ -248,6 +248,9 @@ class _VerifiedFileCache:
             return
         entries = sorted(self._entries())
         total = sum(size for _, size, _ in entries)
+        if total <= self.max_bytes:  # the running count over-counts (a replaced entry, another process's deletions)
+            self._size = total
+            return
         for _, size, path in entries:
             if total <= 0.75 * self.max_bytes:
                 break

@@ -532,6 +532,19 @@ def test_the_store_keeps_within_its_size_bound_least_recently_used_first(tmp_pat
     assert len(list(tmp_path.iterdir())) == 9
 
 
+def test_rewriting_an_entry_evicts_nothing_while_the_store_is_within_its_bound(tmp_path):
+    """The running count added a replaced entry's bytes again: four entries rewritten twice
+    each were counted as twelve and evicted down to three quarters, though four fit."""
+    from jaxhand.compilation_cache import _VerifiedFileCache
+
+    store = _VerifiedFileCache(tmp_path, b"tag", max_bytes=10_000)
+    blob = b"x" * 1_900
+    for _ in range(3):
+        for i in range(4):
+            store.put(f"k{i}", blob)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"k{i}.jaxhand-xla" for i in range(4)]
+
+
 def test_enable_compilation_cache_checks_its_bound(tmp_path):
     from jaxhand import compilation_cache as cc
 
