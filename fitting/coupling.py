@@ -18,7 +18,6 @@ not differentiated. Refine the result end to end with `jaxhand.fitting.fit.fit_d
 from __future__ import annotations
 
 import math
-import numbers
 import os
 from collections.abc import Sequence
 from typing import Literal
@@ -28,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.dynamics import Dynamics
 from jaxhand.files import atomic_path
 from jaxhand.skeleton import DOF_NAMES, N_DOF
@@ -113,7 +113,7 @@ def _pair_indices(pairs) -> tuple[tuple[tuple[str, str], ...], np.ndarray]:
 
 def _check_number(name: str, value, bound: str) -> None:
     """A finite real `value` ``> 0`` or ``>= 0`` (`bound`), else a `ValueError` naming it."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    ok = is_real_number(value) and math.isfinite(value)
     if not ok or (value <= 0 if bound == "> 0" else value < 0):
         raise ValueError(f"{name}: expected a finite number {bound}, got {value!r}")
 
@@ -193,7 +193,7 @@ def estimate_coupling(
     """
     if weighting not in _WEIGHTINGS:
         raise ValueError(f"weighting: expected one of {_WEIGHTINGS}, got {weighting!r}")
-    if isinstance(min_frames, bool) or not isinstance(min_frames, numbers.Integral) or min_frames < 3:
+    if not is_integer(min_frames) or min_frames < 3:
         raise ValueError(f"min_frames: expected an integer of at least 3, got {min_frames!r}")
     _check_number("gain_scale", gain_scale, ">= 0")
     _check_number("min_spread", min_spread, ">= 0")

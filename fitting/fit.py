@@ -19,7 +19,6 @@ and noise estimate are those of the data's own residuals. Speed against scipy:
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -30,6 +29,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.compilation_cache import cacheable_jit
 from jaxhand.dynamics import Dynamics
 from jaxhand.skeleton import DOF_NAMES, N_DOF
@@ -179,15 +179,15 @@ def _batch_jit(initials, datas, noise_std, threshold, solver, settings):
 
 def _check_settings(rtol, atol, max_steps, noise_std, threshold) -> None:
     for name, v in (("rtol", rtol), ("atol", atol)):
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
+        if not is_real_number(v) or not math.isfinite(v) or v < 0:
             raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral) or max_steps < 1:
+    if not is_integer(max_steps) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
     if noise_std is not None and (
-        isinstance(noise_std, bool) or not isinstance(noise_std, numbers.Real) or not math.isfinite(noise_std) or noise_std <= 0
+        not is_real_number(noise_std) or not math.isfinite(noise_std) or noise_std <= 0
     ):
         raise ValueError(f"noise_std: expected a finite angle > 0 [rad] or None (estimate it), got {noise_std!r}")
-    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) or not math.isfinite(threshold) or threshold <= 0:
+    if not is_real_number(threshold) or not math.isfinite(threshold) or threshold <= 0:
         raise ValueError(f"threshold: expected a finite number > 0, got {threshold!r}")
 
 

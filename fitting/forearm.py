@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from jaxhand._checks import check_rigid, check_trailing_shape
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.camera import Camera
 from jaxhand.hand import Hand
 from jaxhand.skeleton import KEYPOINT_NAMES, Skeleton, default_skeleton
@@ -118,7 +119,7 @@ def forearm_cut(
     for name, cam in (("camera", camera), ("mask_camera", mask_camera)):
         if cam.batch_shape not in ((), (views,)):
             raise ValueError(f"{name}: expected one camera or one per view ({views}), got batch shape {cam.batch_shape}")
-    if isinstance(margin, bool) or not (isinstance(margin, (int, float, np.integer, np.floating)) and math.isfinite(margin)):
+    if not (is_real_number(margin) and math.isfinite(margin)):
         raise ValueError(f"margin: expected a finite number (wrist-to-knuckle lengths), got {margin!r}")
     if skeleton is not None and not isinstance(skeleton, Skeleton):
         raise ValueError(f"skeleton: expected a jaxhand Skeleton or None, got {type(skeleton).__name__}")
@@ -155,10 +156,10 @@ def forearm_mesh(hand: Hand, root=None, *, length: float = 0.25, taper: float = 
     """
     if not isinstance(hand, Hand):
         raise ValueError(f"hand: expected a jaxhand Hand, got {type(hand).__name__}")
-    number = lambda x: isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)  # noqa: E731
+    number = is_real_number
     if not (number(length) and number(taper) and math.isfinite(length) and length > 0 and math.isfinite(taper) and taper > 0):
         raise ValueError(f"length, taper: expected positive numbers, got {length!r}, {taper!r}")
-    if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 3:
+    if not is_integer(segments) or segments < 3:
         raise ValueError(f"segments: expected an integer >= 3, got {segments!r}")
     import jax.numpy as jnp
 

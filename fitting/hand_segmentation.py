@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.camera import Camera, crop_image
 
 from .forearm import forearm_cut
@@ -35,7 +36,7 @@ CROP_MARGIN = 0.8
 def hand_box(pixels, margin: float = CROP_MARGIN) -> tuple[float, float, float, float]:
     """``(x0, y0, side, side)`` [px]: the square about the landmarks `pixels` (L, 2) (NaN where
     unseen), centred on their bounding box, of side ``2 · margin`` times its larger extent."""
-    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not (math.isfinite(margin) and margin > 0):
+    if not is_real_number(margin) or not (math.isfinite(margin) and margin > 0):
         raise ValueError(f"margin: expected a finite number > 0 (the landmarks' extents), got {margin!r}")
     px = np.asarray(pixels, np.float64)
     seen = px[np.all(np.isfinite(px), axis=-1)] if px.ndim == 2 else px[:0]
@@ -66,7 +67,7 @@ class HandMasks:
 
     def camera(self, k: int, camera: Camera) -> Camera:
         """The camera of image `k`'s mask: `camera` (the images') cropped to its box."""
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not -len(self) <= k < len(self):
+        if not is_integer(k) or not -len(self) <= k < len(self):
             raise ValueError(f"k: expected the index of one of the {len(self)} images, got {k!r}")
         if not self.found[k]:
             raise ValueError(f"k: image {k} has no mask (no landmarks there)")
@@ -105,7 +106,7 @@ def segment_hands(images: Iterable | np.ndarray, pixels, *, fill: float | None =
 
     check_not_a_path(images)
     if fill is not None and (
-        isinstance(fill, bool) or not isinstance(fill, (int, float, np.integer, np.floating)) or not 0 <= fill <= 255
+        not is_real_number(fill) or not 0 <= fill <= 255
     ):
         raise ValueError(f"fill: expected None or a value in [0, 255], got {fill!r}")  # NaN fails too
     try:

@@ -156,6 +156,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from jaxhand._numbers import is_real_number
 from jaxhand.compilation_cache import on_device
 from jaxhand.hand import Hand
 from jaxhand.kinematics import rest_transforms, rigid_inverse
@@ -413,7 +414,7 @@ def fit_pose(
         noise_rounds=noise_rounds, solver=solver, schedule=schedule, max_steps=max_steps, calibrate=calibrate, prior_dof=prior_dof,
     )
     for name, v in (("rtol", rtol), ("atol", atol)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (math.isfinite(v) and v >= 0):
+        if not is_real_number(v) or not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
     dtype = jnp.result_type(hand.skeleton.offsets.dtype, float)
     if plan.needs_stages and dtype != jax.dtypes.canonicalize_dtype(np.float64):

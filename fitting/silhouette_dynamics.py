@@ -30,6 +30,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.camera import Camera, stack_views
 from jaxhand.dynamics import Dynamics
 from jaxhand.equilibrium import complete_posture, natural_posture
@@ -275,9 +276,9 @@ def fit_dynamics_silhouettes(
     big = (cams.height, cams.width)
     if size is None:
         size = big
-    elif isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+    elif is_integer(size):
         size = (int(size), int(size) * big[1] // big[0])
-    pixels = lambda s: isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0  # noqa: E731
+    pixels = lambda s: is_integer(s) and s > 0  # noqa: E731
     if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(pixels(s) for s in size)):
         raise ValueError(f"size: expected None, an int or (height, width) positive integers [px], got {size!r}")
     size = tuple(int(s) for s in size)
@@ -298,12 +299,12 @@ def fit_dynamics_silhouettes(
         [jnp.log(initial.stiffness[jnp.asarray(k_idx, int)]) if k_idx else jnp.zeros(0, dtype),
          jnp.log(initial.gains[jnp.asarray(w_idx, int)]) if w_idx else jnp.zeros(0, dtype)]
     ).astype(dtype)
-    if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
+    if not is_integer(rounds) or rounds < 1:
         raise ValueError(f"rounds: expected a positive integer, got {rounds!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+    if not is_integer(max_steps) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
     for name, v in (("rtol", rtol), ("atol", atol)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (math.isfinite(v) and v >= 0):
+        if not is_real_number(v) or not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
     if not np.any(np.asarray(data.masks) > 0):
         raise ValueError("data.masks: every mask is empty (no silhouette to fit)")

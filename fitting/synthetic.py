@@ -14,7 +14,6 @@ All draw from a `jax.random` key and return NumPy-free JAX arrays (float of the 
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -23,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from jaxhand._numbers import is_real_number
 from jaxhand.dynamics import Dynamics, coupling_pairs
 from jaxhand.equilibrium import natural_posture
 from jaxhand.limits import JointLimits
@@ -79,7 +79,7 @@ def _check_dynamics(dyn) -> None:
 def _check_settings(**values: float) -> None:
     """Each setting a finite number >= 0 (a NaN one made every angle NaN, silently)."""
     for name, v in values.items():
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
+        if not is_real_number(v) or not math.isfinite(v) or v < 0:
             raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
 
 

@@ -23,7 +23,6 @@ mapping, so the rasterizer and :func:`project` agree to floating-point precision
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -33,6 +32,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import compilation_cache  # noqa: F401  (jaxhand's first JAX module turns the persistent cache on)
 from ._checks import array_module, error_if, is_concrete
+from ._numbers import is_integer, is_real_number
 from .compilation_cache import on_device
 
 __all__ = [
@@ -214,7 +214,7 @@ def _crop_size(name: str, x0, y0, width, height, size) -> tuple[int, int]:
         raise ValueError(f"{name}: width and height must be positive, got {width!r}, {height!r}")
     if size is None:
         return max(1, round(height)), max(1, round(width))
-    if not (len(size) == 2 and all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 1 for n in size)):
+    if not (len(size) == 2 and all(is_integer(n) and n >= 1 for n in size)):
         raise ValueError(f"size: expected two positive integers (height, width), got {size!r}")
     return int(size[0]), int(size[1])
 
@@ -246,7 +246,7 @@ def crop_image(
     img = img.astype(np.float64)
     if not np.all(np.isfinite(img)):
         raise ValueError("image: expected finite values")
-    if isinstance(fill, bool) or not isinstance(fill, numbers.Real) or not math.isfinite(fill):
+    if not is_real_number(fill) or not math.isfinite(fill):
         raise ValueError(f"fill: expected a finite number (the value outside the image), got {fill!r}")
     out_h, out_w = _crop_size("crop_image", x0, y0, width, height, size)
     step_u, step_v = width / out_w, height / out_h  # input pixels per output pixel
@@ -417,7 +417,7 @@ def look_at(
         cx, cy = 0.5 * width, 0.5 * height
     else:
         pp = np.asarray(principal_point, dtype=object)
-        if pp.shape != (2,) or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) for v in pp):
+        if pp.shape != (2,) or not all(is_real_number(v) and math.isfinite(v) for v in pp):
             raise ValueError(f"principal_point must be two finite numbers (cx, cy) [px], got {principal_point!r}")
         cx, cy = float(pp[0]), float(pp[1])
     xp = array_module(eye, target, up)  # NumPy for concrete inputs: no eager op compiles

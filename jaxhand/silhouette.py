@@ -68,6 +68,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._checks import array_module, check_finite, error_if
+from ._numbers import is_integer
 from .camera import Camera, stack_views
 from .compilation_cache import cacheable_jit, on_device
 
@@ -95,14 +96,14 @@ _JACOBIAN_CHUNK = 1024  # kept pairs per iteration of `silhouette_jacobian`'s lo
 def _image_size(camera: Camera, size) -> tuple[int, int]:
     if size is None:
         return camera.height, camera.width
-    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+    if is_integer(size):
         hw = (int(size), int(size))
     else:
         try:
             hw = tuple(size)
         except TypeError:
             raise ValueError(f"size must be None, an int or (height, width), got {size!r}") from None
-        if len(hw) != 2 or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in hw):
+        if len(hw) != 2 or not all(is_integer(s) for s in hw):
             raise ValueError(f"size must be None, an int or (height, width) integers, got {size!r}")
         hw = (int(hw[0]), int(hw[1]))
     if hw[0] <= 0 or hw[1] <= 0:
@@ -533,14 +534,14 @@ def _dense(vertices, faces, cams, single, height, width, sigma, fast=True):
 
 def _tiling(faces, camera, size, sigma, tile_size, max_pairs):
     """The checked cameras, image size, tile size and pair capacity of a tiled silhouette."""
-    if isinstance(tile_size, bool) or not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
+    if not is_integer(tile_size) or tile_size < 1:
         raise ValueError(f"tile_size must be a positive integer [px], got {tile_size!r}")
     cams, single = _checked_views(camera)
     height, width = _image_size(cams, size)
     tile_size = int(min(tile_size, max(height, width)))
     if max_pairs is None:
         max_pairs = _default_max_pairs(max(faces.shape[0], 1), height, width, tile_size, sigma)
-    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
+    if not is_integer(max_pairs) or max_pairs < 1:
         raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
     return cams, single, height, width, tile_size, int(max_pairs)
 
@@ -704,7 +705,7 @@ def silhouette_jacobian(
         raise ValueError(f"rtol must be a float in (0, 1), got {rtol!r}")
     if max_active is None:
         max_active = max(1, int(max_pairs) // 2)
-    if isinstance(max_active, bool) or not isinstance(max_active, (int, np.integer)) or max_active < 1:
+    if not is_integer(max_active) or max_active < 1:
         raise ValueError(f"max_active must be a positive integer, got {max_active!r}")
     image, d_image = _jacobian(
         vertices.astype(dtype), vertex_jacobian.astype(dtype), faces, cams, height, width, sigma, tile_size, int(max_pairs),

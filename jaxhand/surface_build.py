@@ -47,6 +47,7 @@ from typing import Literal
 import numpy as np
 from jaxtyping import Float, Int
 
+from ._numbers import is_integer, is_real_number
 from .skeleton import JOINT_NAMES, PARENTS, TIP_PARENTS, Skeleton, rest_frames_numpy
 
 __all__ = [
@@ -138,7 +139,7 @@ def _long_axis(positions, tips):
 
 def _check_int(name, value, minimum):
     """`value` as an int >= `minimum`, or a ValueError naming the argument."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+    if not is_integer(value):
         raise ValueError(f"`{name}` must be an integer, got {value!r}")
     if value < minimum:
         raise ValueError(f"`{name}` must be >= {minimum}, got {value}")
@@ -147,7 +148,7 @@ def _check_int(name, value, minimum):
 
 def _check_positive(name, value, unit=""):
     """`value` as a finite float > 0, or a ValueError naming the argument."""
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    ok = is_real_number(value)
     if not (ok and np.isfinite(value) and value > 0):
         raise ValueError(f"`{name}` must be a finite number > 0{unit}, got {value!r}")
     return float(value)
@@ -207,7 +208,7 @@ def link_weights(
 def _check_weight_options(blend, max_influences, smooth, smooth_name):
     blend = _check_positive("blend", blend, " [m]")  # a NaN blend once gave NaN weights
     n = len(JOINT_NAMES)
-    if isinstance(max_influences, bool) or not isinstance(max_influences, (int, np.integer)) or not 1 <= max_influences <= n:
+    if not is_integer(max_influences) or not 1 <= max_influences <= n:
         raise ValueError(f"`max_influences` must be an integer in [1, {n}], got {max_influences!r}")
     return blend, int(max_influences), _check_int(smooth_name, smooth, 0)
 
@@ -640,7 +641,7 @@ def build_surface(
         min_points = _check_int("min_points", min_points, 1)
     if voxel_size is not None:
         voxel_size = _check_positive("voxel_size", voxel_size, " [m]")
-    elif not (isinstance(target_triangles, (int, float, np.integer, np.floating)) and not isinstance(target_triangles, bool)
+    elif not (is_real_number(target_triangles)
               and np.isfinite(target_triangles) and target_triangles >= 100):
         raise ValueError(f"`target_triangles` must be a finite number >= 100, got {target_triangles!r}")
     if normals is not None:

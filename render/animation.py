@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.files import atomic_path
 
 __all__ = ["write_png", "write_gif", "write_mp4", "check_destination", "check_output_folder", "folder_write_problem", "GIF_FPS", "MP4_FPS"]
@@ -141,7 +142,7 @@ def check_output_folder(out, name: str = "out", *, files: tuple[str, ...] = (), 
 
 def _check_fps(fps, bounds: tuple[float, float], what: str) -> None:
     lo, hi = bounds
-    if isinstance(fps, bool) or not isinstance(fps, (int, float, np.integer, np.floating)) or not (lo <= fps <= hi):
+    if not is_real_number(fps) or not (lo <= fps <= hi):
         raise ValueError(f"fps must be a number in [{lo:g}, {hi:g}] frames per second for {what}, got {fps!r}")
 
 
@@ -220,7 +221,7 @@ def write_gif(
     import imageio.v2 as iio2
 
     _check_fps(fps, GIF_FPS, "GIF")
-    if isinstance(loop, bool) or not isinstance(loop, (int, np.integer)) or not 0 <= loop <= 65535:
+    if not is_integer(loop) or not 0 <= loop <= 65535:
         # the GIF's loop count is 16 bits; Pillow failed only when closing the file, after the work
         raise ValueError(f"loop must be an integer in [0, 65535] (0: forever), got {loop!r}")
     frames, total = _frames_list(frames)
@@ -269,7 +270,7 @@ def write_mp4(
     import imageio.v2 as iio2
 
     _check_fps(fps, MP4_FPS, "MP4")
-    if isinstance(quality, bool) or not isinstance(quality, (int, float, np.integer, np.floating)) or not 0 <= quality <= 10:
+    if not is_real_number(quality) or not 0 <= quality <= 10:
         raise ValueError(f"quality must be a number in [0, 10], got {quality!r}")
     frames, total = _frames_list(frames)
     path = check_destination(path, ".mp4", "MP4")

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from jaxhand._numbers import is_integer, is_real_number
 from jaxhand.dynamics import Dynamics
 from jaxhand.fitting.coupling import estimate_coupling
 from jaxhand.fitting.mocap import MARKER_COLORS, MARKERS, check_finger, finger_camera, marker_positions, session_angles
@@ -179,14 +180,14 @@ def capture_session(
         raise ValueError(f"marker_diameter: expected a positive size [m], got {marker_diameter}")
     if not (blur_px >= 0 and noise >= 0 and np.isfinite(blur_px) and np.isfinite(noise)):  # NaN noise: black frames
         raise ValueError(f"blur_px and noise must be non-negative, finite numbers, got {blur_px} and {noise}")
-    if isinstance(min_area, bool) or not isinstance(min_area, (int, np.integer)) or min_area < 1:
+    if not is_integer(min_area) or min_area < 1:
         # min_area = 0 counted every marker visible, hidden ones included
         raise ValueError(f"min_area: expected a count of pixels >= 1, got {min_area!r}")
     if tilt is not None and not isinstance(tilt, dict):
         raise ValueError(f"tilt: expected a dict {{finger: tilt [rad]}}, got {type(tilt).__name__}")
     for f, angle in (tilt or {}).items():
         check_finger(f, "tilt")  # a key such as 'i' or 'index' was ignored silently
-        if isinstance(angle, bool) or not isinstance(angle, (int, float, np.integer, np.floating)) or not np.isfinite(angle):
+        if not is_real_number(angle) or not np.isfinite(angle):
             raise ValueError(f"tilt: the tilt of finger {f!r} must be a finite number [rad], got {angle!r}")
     k_motion, k_noise = jax.random.split(key)
     motion = flexion_cycles(

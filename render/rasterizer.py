@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from jaxhand._numbers import is_integer
 from jaxhand.camera import Camera, opengl_projection
 
 from . import shaders
@@ -226,11 +227,11 @@ class Renderer:
         culling: str = "auto",
     ):
         for name, x in (("width", width), ("height", height)):
-            if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+            if not is_integer(x):
                 raise ValueError(f"{name} must be an integer, got {x!r}")
         if width <= 0 or height <= 0:
             raise ValueError(f"image size must be positive: got width={width}, height={height} (zero-size image)")
-        if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:
+        if not is_integer(samples) or samples < 0:
             raise ValueError(f"samples must be a non-negative integer, got {samples!r}")
         if lighting not in ("vertex", "pixel"):
             raise ValueError(f"lighting must be 'vertex' or 'pixel', got {lighting!r}")

@@ -14,6 +14,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Bool, Float, Int
 
+from .._numbers import is_real_number
 from .range_scan import RangeScan
 
 __all__ = ["RigidTransform", "MergedScan", "remove_platform", "find_markers", "match_markers", "rigid_align", "merge_scans"]
@@ -69,7 +70,7 @@ class MergedScan(eqx.Module):
 
 
 def _is_finite_number(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and bool(np.isfinite(x))
+    return is_real_number(x) and bool(np.isfinite(x))
 
 
 def _check_scan(scan, name="scan"):

@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 from jaxtyping import Float
 
+from .._numbers import is_integer, is_real_number
 from .range_scan import RangeScan
 
 __all__ = ["principal_frame", "place_markers", "simulate_scan", "scan_replica"]
@@ -30,7 +31,7 @@ _MARKER_INTENSITY = 1.0
 
 def _check_number(name, value, minimum=0.0, *, above=False, unit=""):
     """`value` as a finite float >= `minimum` (> with `above`), or a ValueError naming it."""
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = is_real_number(value) and math.isfinite(value)
     if not (ok and (value > minimum if above else value >= minimum)):
         raise ValueError(f"`{name}` must be a finite number {'>' if above else '>='} {minimum:g}{unit}, got {value!r}")
     return float(value)
@@ -101,7 +102,7 @@ def place_markers(
     from scipy.spatial import ConvexHull
 
     mesh = _as_mesh(mesh)
-    if isinstance(n_markers, bool) or not isinstance(n_markers, (int, np.integer)) or n_markers < 1:
+    if not is_integer(n_markers) or n_markers < 1:
         raise ValueError(f"`n_markers` must be an integer >= 1, got {n_markers!r}")
     radius = _check_number("radius", radius, above=True, unit=" [m]")
     frame = principal_frame(mesh, palm_normal)
@@ -225,7 +226,7 @@ def simulate_scan(
     mesh = _as_mesh(mesh)
     if side not in ("palm", "back"):
         raise ValueError(f"`side` must be 'palm' or 'back', got {side!r}")
-    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 2:
+    if not is_integer(resolution) or resolution < 2:
         raise ValueError(f"`resolution` must be an integer >= 2, got {resolution!r}")
     if not (isinstance(noise, (int, float, np.number)) and math.isfinite(noise) and noise >= 0):
         raise ValueError(f"`noise` must be a finite number >= 0 [m], got {noise!r}")
