@@ -198,12 +198,16 @@ class Posterior(eqx.Module):
     batch: tuple[int, ...] = eqx.field(static=True)
     root: str = eqx.field(static=True)
     shape: str = eqx.field(static=True)
+    unwidened: tuple | None = None  # `keypoint_solver.posterior_spread`'s answer, where the report needed it already
 
     @functools.cached_property
     def spread(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """``(theta_sd (*batch, 25), root_rotation_cov (*batch, 3, 3) or None, scale_sd (*batch,)
         or None)``, widened; computed once, on first reading."""
-        sd, cov, log_s = keypoint_solver.posterior_spread(self.hessian, self.known, root=self.root, shape=self.shape)
+        raw = self.unwidened
+        if raw is None:
+            raw = keypoint_solver.posterior_spread(self.hessian, self.known, root=self.root, shape=self.shape)
+        sd, cov, log_s = raw
         b = tuple(self.batch)
         f_root, f_angles, f_size = (float(x) for x in self.widen)
         return (
@@ -426,10 +430,12 @@ def fit_pose(
         )
     start = initial_start(hand, obs, plan, init, dtype)
     out = _Outcome(plan.batch)
-    kp = data = None
+    kp = data = spread = None
     if plan.keypoints:
         kp, data = fit_keypoints(hand, obs, plan, *keypoint_start(plan, start, dtype), dtype)
-        out.keypoints(plan, kp, data, *keypoint_report(obs, plan, kp, data))
+        if plan.root == "estimate" and obs.silhouettes is None:  # the report checks the root's spread (stages refit the root)
+            spread = keypoint_solver.posterior_spread(kp.posterior_h, np.asarray(data.known_mask, bool), root=plan.root, shape=plan.shape)
+        out.keypoints(plan, kp, data, *keypoint_report(obs, plan, kp, data, None if spread is None else spread[1]))
     scale, bone_scales, skeleton = _shape_outputs(hand, plan, kp, plan.batch)
     if plan.needs_stages:
         _run_stages(out, hand, obs, plan, start, kp, data, skeleton, scale, dtype, init is not None, solver=solver, rtol=rtol, atol=atol,
@@ -448,7 +454,7 @@ def fit_pose(
     if kp is not None and data is not None and not plan.needs_stages:  # stages move the answer off the keypoint fit
         posterior = Posterior(hessian=np.asarray(kp.posterior_h), known=np.asarray(data.known_mask, bool),
                               scale=np.exp(np.asarray(kp.log_scale, np.float64)), widen=_spread_factors(obs), batch=tuple(batch),
-                              root=plan.root, shape=plan.shape)
+                              root=plan.root, shape=plan.shape, unwidened=spread)
     root_out = out.root if out.root is not None else (on_device(np.eye(4), dtype) if obs.root is None else obs.root.astype(dtype))
     return PoseFit(
         theta=out.theta,

@@ -219,7 +219,7 @@ a line (a straight finger alone) leave the turn about it to the start. Keypoint 
 hand report 1 to 10 deg."""
 
 
-def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, data: KeypointData):
+def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, data: KeypointData, root_cov=None):
     """Per-frame issues of the keypoint fit: (frame_ok (B,), supported (B,), messages, rms_px, rms_mm)."""
     b = kp.theta.shape[0]
     ok = np.ones(b, bool)
@@ -284,9 +284,8 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
         if plan.root == "estimate":
             few = np.asarray(kp.n_start_points) < MIN_START_POINTS["3d"]
             flag(few & (n3 > 0), f"root: fewer than {MIN_START_POINTS['3d']} 3-D keypoints; the root is not determined", unsupported=True)
-    if plan.root == "estimate" and obs.silhouettes is None:  # (silhouette stages refit the root)
-        cov = keypoint_solver.posterior_spread(kp.posterior_h, np.asarray(data.known_mask, bool), root="estimate", shape=plan.shape)[1]
-        assert cov is not None  # (root="estimate")
+    if root_cov is not None:  # (B, 3, 3) unwidened, given where the keypoints alone place the root
+        cov = np.asarray(root_cov)
         finite = np.all(np.isfinite(cov), axis=(-2, -1))
         var = np.linalg.eigvalsh(np.where(finite[:, None, None], cov, 0.0))[:, -1]
         sd = np.where(finite, np.degrees(np.sqrt(np.maximum(var, 0.0))), np.nan)
