@@ -1,0 +1,1 @@
+../../jaxhand/_numbers.py
