@@ -2,7 +2,8 @@
 
 `atomic_path` hands out a temporary name beside the target; the caller writes it, and only
 when that succeeds is it flushed to disk (fsync) and renamed onto the target (an atomic replace
-on POSIX), with the permissions an ordinary ``open()`` would have given (a replaced file keeps its own). On any failure the temporary file is
+on POSIX), with the permissions an ordinary ``open()`` would have given (a replaced file keeps its own; a
+symbolic link is written through, as by ``open()``: the file it points to is replaced). On any failure the temporary file is
 removed and the target is left as it was.
 
 The temporary file is created with ``os.open(..., O_CREAT | O_EXCL, 0o666)``, so the kernel
@@ -42,7 +43,9 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
 
     **Arguments:**
 
-    - `path`: the target file; its folder must exist (callers decide whether to create it).
+    - `path`: the target file; its folder must exist (callers decide whether to create it). A
+      symbolic link is written through, as ``open()`` writes: the file it points to is replaced
+      (its temporary beside it, in its folder) and the link is kept.
     - `suffix`: the temporary name's extension (default: `path`'s own), for writers that pick
       their format from the file name.
 
@@ -55,6 +58,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     """
     path = Path(path)
     suffix = path.suffix if suffix is None else suffix
+    if path.is_symlink():  # replacing the link itself would turn it into a regular file
+        path = Path(os.path.realpath(path))
     try:
         tmp = _create_temporary(path.parent, f".{path.name}.", f".tmp{suffix}")
     except OSError as err:

@@ -123,3 +123,27 @@ def test_the_data_reaches_the_disk_before_the_name(tmp_path, monkeypatch):
     assert events[0][0] == "fsync" and events[1][0] == "replace" and synced == renamed
     assert events[2:] == [("fsync", os.stat(tmp_path).st_ino)]  # then the folder, which holds the new name
     assert (tmp_path / "out.bin").read_bytes() == b"data"
+
+
+def test_a_symbolic_link_is_written_through(tmp_path):
+    """A link at the target was replaced by a regular file (the rename put the new file over the
+    link): an ordinary open() writes the file it points to and keeps the link, as now."""
+    (tmp_path / "real").mkdir()
+    target = tmp_path / "real" / "image.data"
+    target.write_bytes(b"old")
+    os.chmod(target, 0o600)
+    link = tmp_path / "out.png"
+    link.symlink_to(os.path.join("real", "image.data"))
+    suffixes = []
+    with atomic_path(link) as tmp, open(tmp, "wb") as fh:
+        suffixes.append(os.path.basename(tmp))
+        assert os.path.dirname(tmp) == str(target.parent)  # the rename stays within the target's folder
+        fh.write(b"new")
+    assert link.is_symlink() and os.readlink(link) == os.path.join("real", "image.data")
+    assert target.read_bytes() == b"new" and stat.S_IMODE(os.stat(target).st_mode) == 0o600
+    assert suffixes[0].endswith(".png")  # writers still see the name the caller gave
+    assert sorted(os.listdir(tmp_path / "real")) == ["image.data"]
+    dangling = tmp_path / "later.txt"  # a link to a file not yet there: open() creates it
+    dangling.symlink_to(tmp_path / "real" / "new.txt")
+    _write(dangling, b"made")
+    assert dangling.is_symlink() and (tmp_path / "real" / "new.txt").read_bytes() == b"made"
