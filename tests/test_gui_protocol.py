@@ -492,6 +492,53 @@ def test_mesh_exports_parse_back(client, model):
         np.testing.assert_allclose(np.asarray(mesh.vertices), v_expected, atol=1e-5)
 
 
+def test_a_download_is_sent_in_bounded_chunks(server, monkeypatch):
+    """A download was read whole into memory (and copied again into the response); it is read
+    and sent `DOWNLOAD_CHUNK` bytes at a time, with its length, and arrives byte for byte."""
+    from jaxhand.render.gui import exports as exports_module
+    from jaxhand.render.gui import server as server_module
+
+    chunk, reads = 4096, []
+
+    class Recorded:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def read(self, n=-1):
+            reads.append(n)
+            return self.fh.read(n)
+
+        def __getattr__(self, name):
+            return getattr(self.fh, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+    real_open = exports_module.Download.open
+    monkeypatch.setattr(server_module, "DOWNLOAD_CHUNK", chunk)
+    monkeypatch.setattr(exports_module.Download, "open", lambda self: Recorded(real_open(self)))
+    downloads = server.server._downloads
+    data = np.random.default_rng(0).integers(0, 256, 10 * chunk + 123, dtype=np.uint8).tobytes()
+    path = downloads.reserve("big.bin")
+    path.write_bytes(data)
+    url = downloads.add(path, "application/octet-stream")
+    with urllib.request.urlopen(server.origin + url, timeout=60) as r:
+        assert r.headers["Content-Length"] == str(len(data))
+        assert r.headers["Content-Disposition"] == 'attachment; filename="big.bin"'
+        got = r.read()
+    assert got == data
+    assert len(reads) == 11 and all(0 < n <= chunk for n in reads), reads
+    empty = downloads.reserve("empty.txt")
+    empty.write_bytes(b"")
+    with urllib.request.urlopen(server.origin + downloads.add(empty, "text/plain"), timeout=60) as r:
+        assert r.read() == b"" and r.headers["Content-Length"] == "0"
+    with pytest.raises(urllib.error.HTTPError, match="404"):  # the token and the name must both match
+        urllib.request.urlopen(server.origin + url.replace("big.bin", "other.bin"), timeout=30)
+
+
 def test_animation_exports_render_the_keyframes(client):
     iio = pytest.importorskip("imageio.v3")
     client.request({"type": "preset", "name": "open"})

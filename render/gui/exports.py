@@ -10,7 +10,7 @@ animation is written.
 `MAX_EXPORT_SECONDS` of animation, `MAX_EXPORT_FRAMES` frames and `MAX_EXPORT_PIXELS` pixels in
 all; one export at a time per page (the server checks); the files kept for download are bounded
 in number (`MAX_DOWNLOADS`) and bytes (`MAX_DOWNLOAD_BYTES`) and live in a private temporary
-folder, not in memory.
+folder, not in memory; a download is sent `DOWNLOAD_CHUNK` bytes at a time.
 
 **Streaming.** Animations are made `EXPORT_CHUNK` frames at a time (complete the postures, pose
 the mesh, render on the GL thread, encode) and each chunk goes to the encoder before the next is
@@ -33,7 +33,7 @@ from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -69,6 +69,8 @@ EXPORT_CHUNK = 8
 """Frames made (solved, posed, rendered) at a time, then handed to the encoder."""
 MAX_DOWNLOADS = 32
 MAX_DOWNLOAD_BYTES = 1 << 30
+DOWNLOAD_CHUNK = 1 << 20
+"""Bytes of a download read (and sent) at a time: a download never holds its whole file."""
 
 
 class ExportCancelled(Exception):
@@ -263,6 +265,10 @@ class Download:
     path: Path
     mime: str
     size: int
+
+    def open(self) -> BinaryIO:
+        """The file, open for reading (the server sends it a chunk at a time)."""
+        return self.path.open("rb")
 
 
 class Downloads:

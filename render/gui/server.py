@@ -32,12 +32,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
+import functools
 import gc
 import http
 import itertools
 import json
 import logging
 import mimetypes
+import os
 import socket
 import struct
 import sys
@@ -51,7 +53,18 @@ import numpy as np
 from jaxhand.skeleton import DOF_NAMES, KEYPOINT_NAMES, N_DOF
 
 from .access import AccessPolicy, exposure_warning, is_wildcard, new_token
-from .exports import EXPORT_FORMATS, MAX_EXPORT_FRAMES, MAX_EXPORT_SECONDS, MAX_EXPORT_SIZE, Downloads, ExportCancelled, Exporter, export_job
+from .exports import (
+    DOWNLOAD_CHUNK,
+    EXPORT_FORMATS,
+    MAX_EXPORT_FRAMES,
+    MAX_EXPORT_SECONDS,
+    MAX_EXPORT_SIZE,
+    Download,
+    Downloads,
+    ExportCancelled,
+    Exporter,
+    export_job,
+)
 from .fields import ProtocolError, short
 from .model import EditorModel, Posed, keypoint_bones
 from .session import MODES, PRESETS, SESSION_FORMAT, SESSION_VERSION, TAU_SLIDER, Session, dof_groups, dof_label
@@ -262,15 +275,7 @@ class EditorServer:
             item = self._downloads.get(parts[2]) if len(parts) == 4 else None
             if item is None or parts[3] != item.name:
                 return self._plain(404, "no such export (exports are kept for the last 32 requests)")
-            try:
-                body = await asyncio.to_thread(item.path.read_bytes)
-            except OSError:  # evicted meanwhile
-                return self._plain(404, "no such export (exports are kept for the last 32 requests)")
-            headers = Headers(
-                [("Content-Type", item.mime), ("Content-Disposition", f'attachment; filename="{item.name}"'),
-                 ("X-Content-Type-Options", "nosniff"), ("Cache-Control", "no-store")]
-            )
-            return Response(200, "OK", headers, body)
+            return await self._download(connection, item)
         name = path[1:]
         if name not in STATIC_FILES:
             if name == "favicon.ico":
@@ -284,6 +289,42 @@ class EditorServer:
             [("Content-Type", f"{mime}; charset=utf-8" if mime.startswith("text/") else mime)] + self.policy.page_headers()
         )
         return Response(200, "OK", headers, file.read_bytes())
+
+    async def _download(self, connection, item: Download):
+        """Send the export `item`, `DOWNLOAD_CHUNK` bytes at a time (an export may be hundreds of
+        MB: read whole, then joined to the headers, it took twice its size in memory).
+
+        The websockets handshake sends one `Response` whose body is bytes, so the headers and
+        every chunk but the last are written to the connection here, each after the one before
+        has drained; the last goes out as the handshake's own response, which ends it.
+        """
+        from websockets.datastructures import Headers
+        from websockets.http11 import Response
+
+        gone = "no such export (exports are kept for the last 32 requests)"
+        try:
+            file = await asyncio.to_thread(item.open)
+        except OSError:  # evicted meanwhile
+            return self._plain(404, gone)
+        with file:
+            size = os.fstat(file.fileno()).st_size
+            headers = Headers(
+                [("Content-Type", item.mime), ("Content-Disposition", f'attachment; filename="{item.name}"'),
+                 ("Content-Length", str(size)), ("X-Content-Type-Options", "nosniff"), ("Cache-Control", "no-store")]
+            )
+            piece, left = Response(200, "OK", headers, b"").serialize(), size
+            while left > 0:
+                chunk = await asyncio.to_thread(file.read, min(DOWNLOAD_CHUNK, left))
+                try:
+                    if not chunk or connection.transport.is_closing():
+                        raise ConnectionError("the file or the connection ended early")
+                    connection.transport.write(piece)
+                    await connection.drain()
+                except ConnectionError:  # the page left (a reset reaches drain as ConnectionResetError)
+                    connection.transport.abort()
+                    return self._plain(404, gone)
+                piece, left = chunk, left - len(chunk)
+        return _rest_response()(200, "OK", headers, piece)
 
     @staticmethod
     def _plain(status: int, text: str):
@@ -518,6 +559,20 @@ class EditorServer:
 
 
 # ---------------------------------------------------------------------------- running it
+
+
+@functools.cache
+def _rest_response() -> type:
+    from websockets.http11 import Response
+
+    class Rest(Response):
+        """The end of a response whose status line, headers and first bytes were written to the
+        connection already: it serializes to its body alone."""
+
+        def serialize(self) -> bytes:
+            return bytes(self.body)
+
+    return Rest
 
 
 class ServerThread:
