@@ -262,8 +262,11 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
             behind = np.any(vis[:, c] & (depth[:, c] <= near), axis=-1)
             flag(behind, f"keypoints_2d view {c}: the fitted hand lies behind the camera (the camera faces away from it)")
         if plan.root == "estimate" and data.points is None:
-            few = np.asarray(kp.n_start_points) < MIN_START_POINTS["2d"]
-            flag(few & (n2 > 0), f"root: fewer than {MIN_START_POINTS['2d']} keypoints in any one view; the root is not determined", unsupported=True)
+            # One view's 3 landmarks fit up to 4 roots exactly (P3P), each with a small local
+            # spread, so the count decides there. Where several views see the hand, together
+            # they may determine it with 3 or fewer in each: the spread's check below decides.
+            few = (np.asarray(kp.n_start_points) < MIN_START_POINTS["2d"]) & (vis.any(axis=2).sum(axis=1) == 1)
+            flag(few, f"root: fewer than {MIN_START_POINTS['2d']} keypoints, all in one view; the root is not determined", unsupported=True)
     if data.points is not None:
         conf = np.asarray(data.conf3)
         vis = conf > 0

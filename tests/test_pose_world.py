@@ -121,6 +121,39 @@ def test_a_view_that_does_not_see_the_hand_leaves_the_noise_level_reported(hand,
     np.testing.assert_allclose(np.asarray(two.noise_px), np.asarray(one.noise_px), rtol=1e-9)
 
 
+def _orbit_camera(cam, deg):
+    """`cam` turned by `deg` about the vertical axis through the hand's centre (0, 0, 0.4 m)."""
+    rot = Rotation.from_rotvec([0.0, np.radians(deg), 0.0]).as_matrix()  # camera to world
+    centre = np.array([0.0, 0.0, 0.4])
+    w2c = np.eye(4)
+    w2c[:3, :3], w2c[:3, 3] = rot.T, -rot.T @ (centre - rot @ centre)
+    return jh.Camera(cam.intrinsics, w2c, cam.width, cam.height, near=cam.near, far=cam.far)
+
+
+def test_three_views_of_three_landmarks_each_determine_the_root(hand, cam, truth):
+    """Three views, each seeing 3 other landmarks (9 in all): the root was flagged "fewer than 4
+    keypoints in any one view; not determined" though the views together determine it (fit
+    0.4 to 0.9 deg and 0.5 mm from the truth, its spread 1.3 to 2.8 deg). One view's 3 landmarks
+    alone are still flagged: the fit lies 180 deg off, behind the camera, with a spread of 7.5
+    and 23 deg (under the limit: P3P's other roots fit as exactly)."""
+    theta, root = truth
+    cams = [_orbit_camera(cam, deg) for deg in (0.0, 40.0, -40.0)]
+    px = np.stack([_pixels(hand, c, theta, root, "webxr25") for c in cams], 1)
+    seen = [("W", "I1", "M1"), ("R1", "L1", "T1"), ("I_tip", "M_tip", "L_tip")]
+    for views in ([0, 1, 2], [0]):
+        visible = np.zeros((B, 3, 25), bool)
+        for v in views:
+            visible[:, v, [jh.skeleton.KEYPOINT_NAMES.index(n) for n in seen[v]]] = True
+        fit = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cams, visible=visible)), root="estimate")
+        undetermined = [m for m in fit.issues if m.startswith("root:")]
+        if len(views) == 3:
+            assert bool(np.all(fit.converged)) and fit.consistent and not undetermined, fit.issues
+            assert _rot_deg(fit.root, root).max() < 2.0 and np.abs(np.asarray(fit.root)[:, :3, 3] - root[:, :3, 3]).max() < 0.002
+        else:
+            assert not np.any(fit.converged) and not fit.consistent
+            assert any(m.startswith("root: fewer than 4 keypoints, all in one view") for m in undetermined), fit.issues
+
+
 def test_landmarks_along_a_line_do_not_determine_the_root(hand, truth):
     """Only a straight ring finger's four 3-D keypoints (within 0.4 mm of a line): the turn
     about the finger is left to the start; the fit was 26 deg off, converged and consistent
