@@ -132,9 +132,10 @@ solver).
 **Consistency.** After the fit every observation is compared with the fitted posture (the IoU of
 the hard fitted silhouette with each target, keypoint errors, the depth of the fitted landmarks
 in each camera). Views whose camera does not see the hand, empty masks, frames without a visible
-keypoint, a root that too few keypoints determine, observations that contradict the model or the
-known angles, many rejected landmarks: each is listed in `PoseFit.issues` and flags the frame;
-they never raise. A frame with no data that can support its answer is never ``converged``.
+keypoint, observations that all have weight 0 (they do not enter the fit), a root that too few
+keypoints determine, observations that contradict the model or the known angles, many rejected
+landmarks: each is listed in `PoseFit.issues` and flags the frame; they never raise. A frame
+with no data that can support its answer is never ``converged``.
 
 **The steps**, each in its module: the options checked and resolved and the start
 (`jaxhand.fitting.pose_plan`), the keypoint fit of every frame (`jaxhand.fitting.pose_keypoints`),
@@ -559,9 +560,13 @@ def _run_stages(out: _Outcome, hand, obs, plan: PosePlan, start, kp, data, skele
     setup = stage_setup(plan)
     if obs.silhouettes is not None:
         issues, seen = silhouette_precheck(stage_hand, stage_obs, final_theta(y, stage_hand, stage_obs, setup))
-        out.issues += issues
-        if not seen and kp is None and (plan.free or setup.edge_views):
+        weighted = float(obs.silhouettes.weight) > 0  # (weight 0: the masks do not enter the fit)
+        keypoints = [k for k in (obs.keypoints_2d, obs.keypoints_3d) if k is not None and float(k.weight) > 0]
+        if not (seen and weighted) and not keypoints and (plan.free or setup.edge_views):
             out.supported[:] = False  # no view has a mask to fit: the answer is the prior's
+            if not weighted:
+                issues.append("silhouettes: weight 0; the masks do not enter the fit, whose answer is the prior's")
+        out.issues += issues
     if plan.free or setup.free_root or setup.edge_views:
         y, result, steps, out.stage_steps, ok, s_issues, out.losses, pairs = solve_stages(
             stage_hand, stage_obs, plan, y, dtype=dtype, **solve

@@ -287,6 +287,15 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
         if plan.root == "estimate":
             few = np.asarray(kp.n_start_points) < MIN_START_POINTS["3d"]
             flag(few & (n3 > 0), f"root: fewer than {MIN_START_POINTS['3d']} 3-D keypoints; the root is not determined", unsupported=True)
+    # A term of weight 0 does not enter the fit: where the keypoints all have it, and no
+    # silhouette of positive weight is given (the stages judge those), what is fitted (free
+    # angles, the root, the size) is the prior's or the start's.
+    zero = [name for name, w in (("keypoints_2d", data.weight2), ("keypoints_3d", data.weight3)) if w is not None and not float(w) > 0]
+    sil = obs.silhouettes
+    if len(zero) == (data.weight2 is not None) + (data.weight3 is not None) and (sil is None or not float(sil.weight) > 0):
+        fitted = ~np.asarray(data.known_mask, bool).all(axis=-1) | (plan.root == "estimate") | (plan.shape != "known")
+        flag((n_data > 0) & fitted, f"{', '.join(zero)}: weight 0; the keypoints do not enter the fit, whose answer is the prior's",
+             unsupported=True)
     if root_cov is not None:  # (B, 3, 3) unwidened, given where the keypoints alone place the root
         cov = np.asarray(root_cov)
         finite = np.all(np.isfinite(cov), axis=(-2, -1))

@@ -112,6 +112,19 @@ def test_masks_that_cannot_support_a_fit_are_never_converged(hand, truth, cams, 
         assert not fit.consistent and any("view 0: the target mask is empty" in m for m in fit.issues), fit.issues
 
 
+def test_masks_of_weight_0_do_not_support_a_fit(hand, truth, cams, renderer):
+    """`SilhouetteObs(weight=0)` as the only observation leaves the free angles to the prior:
+    such a fit was reported converged (and consistent). The compiled program of the test above."""
+    known = _known_except(["I2x", "M2x"])
+    init = truth + jnp.where(known, 0.0, 0.15)
+    solver = StageLevenbergMarquardt(1e-5, 1e-5, ftol=1.0, final_ftol=1.0)
+    masks = _masks(renderer, hand, truth, cams)
+    obs = Observations(known_mask=known, known_values=truth, silhouettes=SilhouetteObs(masks, cams, weight=0.0))
+    fit = fit_pose(hand, obs, init=init, schedule=[(S, 0.5), (S, 0.5)], max_steps=6, solver=solver)
+    assert not bool(fit.converged) and not fit.consistent, (fit.converged, fit.issues)
+    assert "silhouettes: weight 0; the masks do not enter the fit, whose answer is the prior's" in fit.issues, fit.issues
+
+
 def test_keypoints_3d_and_2d(hand, truth, cams):
     """Also the regression test of the solver path: Levenberg-Marquardt with the default
     forward-mode Jacobian, through the bounded angles ("angles") and through complete_posture
@@ -359,6 +372,24 @@ def test_keypoints_that_cannot_support_a_fit_are_never_consistent(hand, truth, c
     assert any(m.startswith("keypoints_3d: no visible keypoint (frame 1") for m in fit.issues), fit.issues
     assert any("view 0: the fitted hand lies behind the camera" in m for m in fit.issues), fit.issues
     assert any(m.startswith("keypoints_2d: no visible keypoint (frame 1") for m in fit.issues), fit.issues
+
+
+def test_keypoints_of_weight_0_do_not_support_a_fit(hand, truth, cams):
+    """Keypoints whose terms all have weight 0 leave the free angles to the prior: such a fit
+    (the root known) was reported converged and consistent. One of 3-D and 2-D keypoints of
+    positive weight is enough."""
+    kp = np.asarray(hand.kinematics(truth).keypoints)
+    uv = np.asarray(project(cams[0], jnp.asarray(kp))[0])
+    for w3, w2 in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)):
+        obs = Observations(keypoints_3d=Keypoints3DObs(np.stack([kp, kp]), weight=w3, noise=0.001),
+                           keypoints_2d=Keypoints2DObs(np.stack([uv, uv]), [cams[0]], weight=w2, noise=1.0))
+        fit = fit_pose(hand, obs, max_steps=10, noise_rounds=1)
+        if w3 == w2 == 0.0:
+            assert not np.any(fit.converged) and not fit.consistent, (fit.converged, fit.issues)
+            assert "keypoints_2d, keypoints_3d: weight 0; the keypoints do not enter the fit, whose answer is the prior's (frames 0, 1; 2 in all)" \
+                in fit.issues, fit.issues
+        else:
+            assert np.all(fit.converged) and fit.consistent, (w3, w2, fit.issues)
 
 
 @pytest.mark.parametrize("weight", [np.nan, -1.0, np.inf])
