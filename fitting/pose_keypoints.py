@@ -235,6 +235,7 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
 
     rms_px = rms_mm = None
     n_data = np.zeros(b)
+    fallback = np.zeros(b, bool)
     if data.pixels is not None:
         conf = np.asarray(data.conf2)
         vis = conf > 0
@@ -263,10 +264,14 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
             flag(behind, f"keypoints_2d view {c}: the fitted hand lies behind the camera (the camera faces away from it)")
         if plan.root == "estimate" and data.points is None:
             # One view's 3 landmarks fit up to 4 roots exactly (P3P), each with a small local
-            # spread, so the count decides there. Where several views see the hand, together
-            # they may determine it with 3 or fewer in each: the spread's check below decides.
-            few = (np.asarray(kp.n_start_points) < MIN_START_POINTS["2d"]) & (vis.any(axis=2).sum(axis=1) == 1)
-            flag(few, f"root: fewer than {MIN_START_POINTS['2d']} keypoints, all in one view; the root is not determined", unsupported=True)
+            # spread, so the count decides there. Several views may determine it together with
+            # 3 or fewer in each: the spread's check below decides, and the fit, which then
+            # starts from `Observations.root`, must explain the keypoints (`fallback`).
+            few = np.asarray(kp.n_start_points) < MIN_START_POINTS["2d"]
+            one = vis.any(axis=2).sum(axis=1) == 1
+            flag(few & one, f"root: fewer than {MIN_START_POINTS['2d']} keypoints, all in one view; the root is not determined",
+                 unsupported=True)
+            fallback = few & ~one & (n2 > 0)
     if data.points is not None:
         conf = np.asarray(data.conf3)
         vis = conf > 0
@@ -303,4 +308,6 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
         sd = np.where(finite, np.degrees(np.sqrt(np.maximum(var, 0.0))), np.nan)
         flag(supported & (n_data > 0) & ~(sd <= ROOT_SD_LIMIT_DEG), "root: the keypoints do not determine its rotation (posterior standard "
              f"deviation over {ROOT_SD_LIMIT_DEG:g} deg about one axis: landmarks along a line?)", unsupported=True)
+    flag(fallback & supported & ~ok, f"root: no view sees {MIN_START_POINTS['2d']} keypoints, and the fit from Observations.root does not "
+         "explain them (another minimum); the root is not determined", unsupported=True)
     return ok, supported, msgs, rms_px, rms_mm

@@ -135,23 +135,28 @@ def test_three_views_of_three_landmarks_each_determine_the_root(hand, cam, truth
     keypoints in any one view; not determined" though the views together determine it (fit
     0.4 to 0.9 deg and 0.5 mm from the truth, its spread 1.3 to 2.8 deg). One view's 3 landmarks
     alone are still flagged: the fit lies 180 deg off, behind the camera, with a spread of 7.5
-    and 23 deg (under the limit: P3P's other roots fit as exactly)."""
+    and 23 deg (under the limit: P3P's other roots fit as exactly). Where no view sees 4, the
+    fit starts from `Observations.root`: 3 palm landmarks in one view and 10 on the fingers in
+    another put frame 0 110 deg off, which the keypoints' residual flags; it is not converged."""
     theta, root = truth
     cams = [_orbit_camera(cam, deg) for deg in (0.0, 40.0, -40.0)]
     px = np.stack([_pixels(hand, c, theta, root, "webxr25") for c in cams], 1)
+    fingers = ("I3", "I4", "I_tip", "M3", "M4", "M_tip", "R3", "R4", "R_tip", "L3")
     seen = [("W", "I1", "M1"), ("R1", "L1", "T1"), ("I_tip", "M_tip", "L_tip")]
-    for views in ([0, 1, 2], [0]):
+    for case in ("three", "one", "palm and fingers"):
         visible = np.zeros((B, 3, 25), bool)
-        for v in views:
-            visible[:, v, [jh.skeleton.KEYPOINT_NAMES.index(n) for n in seen[v]]] = True
+        for v, names in {"three": enumerate(seen), "one": [(0, seen[0])], "palm and fingers": [(0, seen[0]), (1, fingers)]}[case]:
+            visible[:, v, [jh.skeleton.KEYPOINT_NAMES.index(n) for n in names]] = True
         fit = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cams, visible=visible)), root="estimate")
         undetermined = [m for m in fit.issues if m.startswith("root:")]
-        if len(views) == 3:
+        if case == "three":
             assert bool(np.all(fit.converged)) and fit.consistent and not undetermined, fit.issues
             assert _rot_deg(fit.root, root).max() < 2.0 and np.abs(np.asarray(fit.root)[:, :3, 3] - root[:, :3, 3]).max() < 0.002
-        else:
+        elif case == "one":
             assert not np.any(fit.converged) and not fit.consistent
             assert any(m.startswith("root: fewer than 4 keypoints, all in one view") for m in undetermined), fit.issues
+        else:  # never converged on a wrong root
+            assert np.all(~np.asarray(fit.converged) | (_rot_deg(fit.root, root) < 5.0)), (fit.converged, _rot_deg(fit.root, root))
 
 
 def test_landmarks_along_a_line_do_not_determine_the_root(hand, truth):
