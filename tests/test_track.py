@@ -78,6 +78,36 @@ def test_no_temporal_term_keeps_the_per_frame_fits(tracked):
     assert hand.skeleton.side == "right"
 
 
+def test_a_left_hand_is_tracked_as_the_mirror_image_of_a_right_hand():
+    """The right hand's exact ``"mediapipe21"`` landmarks seen in a mirror (u -> width - u, the
+    principal point at the image's centre) are a left hand's: with the side left to the vote,
+    the left hand is fitted, and its angles, roots and joints are the mirror images of the right
+    hand's. A left hand fitted with a right hand's conventions (the abduction sign of the keypoint
+    solver's kinematics, the calibrated offsets' x, the hand not mirrored) gives other angles."""
+    hand, cam, theta, root, _ = _sequence()
+    theta = theta[::2]  # 10 frames: a small batch compiles faster
+    n = len(theta)
+    conv = fitting.keypoint_convention("mediapipe21")
+    uv = np.asarray(jh.project(cam, conv.landmarks(hand.kinematics(jnp.asarray(theta), jnp.asarray(root)), hand.skeleton))[0])
+    tracks = {}
+    for side, pixels in (("right", uv), ("left", uv * [-1.0, 1.0] + [SIZE, 0.0])):
+        lm = Landmarks(pixels=pixels, confidence=np.full((n, 21), 0.9), score=np.full(n, 0.9), side=np.full(n, side),
+                       world=np.full((n, 21, 3), np.nan), found=np.ones(n, bool), image_size=np.tile([SIZE, SIZE], (n, 1)))
+        tracks[side] = fitting.track_landmarks(lm, hand, cam)
+    right, left = tracks["right"], tracks["left"]
+    assert (left.side, left.hand.skeleton.side, right.side) == ("left", "left", "right")
+    mirror = np.diag([-1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_allclose(left.frame_theta, right.frame_theta, atol=1e-6)
+    np.testing.assert_allclose(left.theta, right.theta, atol=1e-6)
+    np.testing.assert_allclose(left.root, mirror @ right.root @ mirror, atol=1e-8)
+    np.testing.assert_allclose(left.keypoints, right.keypoints * [-1.0, 1.0, 1.0], atol=1e-8)
+    assert abs(left.scale - right.scale) < 1e-9
+    # and the left hand's truth is the mirror image of the right's: the same angles
+    assert np.degrees(np.abs(left.theta - theta)).mean() < 5.0
+    true_left = mirror @ root @ mirror
+    assert np.linalg.norm(left.root[:, :3, 3] - true_left[:3, 3], axis=-1).max() < 0.02
+
+
 def test_bad_input_is_named(tracked):
     tr, theta, root, lm = tracked
     hand = jh.default_hand()
