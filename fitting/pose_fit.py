@@ -68,10 +68,11 @@ two observed ends. Several calibrated views determine them too (by triangulation
 with the root known determines the size (the distance is known). One view with the root
 estimated and the shape known determines the distance from the hand's apparent size. One view
 with both the root and the size unknown does not: a hand twice as large twice as far projects
-the same (to first order; perspective separates them only weakly), so only size / distance is
-determined, and the size prior (σ_s) settles the rest: the fitted depth is then off by the
-same factor as the size. Fingers that flex toward or away from a single camera are told apart
-by the prior and the joint limits only.
+to exactly the same pixels (it is the hand scaled about the camera's centre, every point on its
+own ray: perspective does not separate them), so only size / distance is determined, and the
+size prior (σ_s) alone settles the rest: ``shape="scale"`` returns the prior's size, 1, whatever
+the hand's size, and the fitted depth is off by the hand's size factor. Fingers that flex toward
+or away from a single camera are told apart by the prior and the joint limits only.
 
 **Silhouettes and direct inputs** (optimistix stages, as before keypoints had their own
 solver).
