@@ -224,6 +224,8 @@ class Keypoints2DObs(eqx.Module):
     - `cameras`: a Camera batched over the C views (shared by every frame).
     - `weight`: () weight of the term (finite, >= 0; 1 is the posterior).
     - `convention`: the `KeypointConvention` (L landmarks).
+    - `side`: ``"right"``, ``"left"`` or None (not said): the side of the hand the landmarks are
+      of (a detector's `Landmarks.side`); `fit_pose` refuses a hand of the other side.
     """
 
     pixels: Float[Array, "*batch C L 2"]
@@ -233,6 +235,7 @@ class Keypoints2DObs(eqx.Module):
     cameras: Camera
     weight: Float[Array, ""]
     convention: KeypointConvention
+    side: str | None = eqx.field(static=True)
 
     def __init__(
         self,
@@ -244,11 +247,14 @@ class Keypoints2DObs(eqx.Module):
         convention: str | KeypointConvention = "webxr25",
         confidence: ArrayLike | None = None,
         noise: ArrayLike | float | None = None,
+        side=None,
     ):
         """**Arguments:** `pixels` (*batch, C, L, 2) [px] (or (*batch, L, 2) with one camera);
         `cameras` a Camera or a list of C; `visible` (*batch, C, L) bool; `weight`; `convention`
         (a name or a `KeypointConvention`); `confidence` (*batch, C, L) in [0, 1]; `noise` the
-        landmarks' noise level [px] (a scalar or broadcastable to (*batch, C, L); None: estimate)."""
+        landmarks' noise level [px] (a scalar or broadcastable to (*batch, C, L); None: estimate);
+        `side` ``"right"``, ``"left"``, None, or a detector's per-frame sides (`Landmarks.side`,
+        which must agree)."""
         cams, _ = stack_views(cameras, "Keypoints2DObs.cameras")
         conv = keypoint_convention(convention)
         pixels = real_floats(pixels, "Keypoints2DObs.pixels")
@@ -290,6 +296,7 @@ class Keypoints2DObs(eqx.Module):
         self.cameras = cams
         self.weight = _check_weight("Keypoints2DObs.weight", weight, pixels.dtype)
         self.convention = conv
+        self.side = _check_side("Keypoints2DObs.side", side)
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -307,6 +314,8 @@ class Keypoints3DObs(eqx.Module):
     - `noise`: (*batch, L) noise level [m], or None (estimated by `fit_pose`).
     - `weight`: () weight of the term (finite, >= 0).
     - `convention`: the `KeypointConvention` (L landmarks).
+    - `side`: ``"right"``, ``"left"`` or None (not said): the side of the hand the keypoints are
+      of; `fit_pose` refuses a hand of the other side.
     """
 
     points: Float[Array, "*batch L 3"]
@@ -315,6 +324,7 @@ class Keypoints3DObs(eqx.Module):
     noise: Float[Array, "*batch L"] | None
     weight: Float[Array, ""]
     convention: KeypointConvention
+    side: str | None = eqx.field(static=True)
 
     def __init__(
         self,
@@ -325,9 +335,11 @@ class Keypoints3DObs(eqx.Module):
         convention: str | KeypointConvention = "webxr25",
         confidence: ArrayLike | None = None,
         noise: ArrayLike | float | None = None,
+        side=None,
     ):
         """**Arguments:** `points` (*batch, L, 3) [m]; `visible` (*batch, L) bool; `weight`;
-        `convention`; `confidence` (*batch, L) in [0, 1]; `noise` [m] (None: estimate)."""
+        `convention`; `confidence` (*batch, L) in [0, 1]; `noise` [m] (None: estimate); `side`
+        ``"right"``, ``"left"`` or None."""
         conv = keypoint_convention(convention)
         points = real_floats(points, "Keypoints3DObs.points")
         lm = len(conv)
@@ -351,10 +363,33 @@ class Keypoints3DObs(eqx.Module):
         self.noise = None if noise is None else on_device(_per_landmark("Keypoints3DObs.noise", noise, shape, points.dtype, "noise"))
         self.weight = _check_weight("Keypoints3DObs.weight", weight, points.dtype)
         self.convention = conv
+        self.side = _check_side("Keypoints3DObs.side", side)
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(self.points.shape[:-2])
+
+
+def _check_side(name: str, side) -> str | None:
+    """`side` as ``"right"``, ``"left"`` or None: a name, or a detector's per-frame sides
+    (`Landmarks.side`, ``""`` where no hand was found), which must agree."""
+    if side is None:
+        return None
+    if isinstance(side, str):
+        values = {side}
+    else:
+        a = np.asarray(side)
+        if a.dtype.kind not in "US":
+            raise ValueError(f"{name}: expected 'right', 'left', None or an array of them (a detector's Landmarks.side), got {side!r}")
+        values = {str(v) for v in np.unique(a)} - {""}
+        if not values:
+            return None
+    if not values <= {"right", "left"}:
+        raise ValueError(f"{name}: expected 'right', 'left' or None, got {sorted(values)}")
+    if len(values) > 1:
+        raise ValueError(f"{name}: the frames hold both right and left hands; fit each side with its own hand "
+                         "(`hand.mirrored()` for the left) and keypoints")
+    return values.pop()
 
 
 def _check_root(root) -> Array:

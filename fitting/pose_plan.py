@@ -104,6 +104,13 @@ def prepare_plan(hand, obs, *, parametrisation, root, shape, input_dofs, prior, 
         raise ValueError(f"root: expected 'known' or 'estimate', got {root!r}")
     if shape not in ("known", "scale", "bones"):
         raise ValueError(f"shape: expected 'known', 'scale' or 'bones', got {shape!r}")
+    for name, kp in (("keypoints_2d", obs.keypoints_2d), ("keypoints_3d", obs.keypoints_3d)):
+        if kp is not None and kp.side is not None and kp.side != hand.skeleton.side:
+            raise ValueError(
+                f"observations.{name}: the keypoints are of a {kp.side} hand, the hand is a {hand.skeleton.side} one "
+                f"(fitted, the {hand.skeleton.side} hand turns about to match them); pass "
+                + ("hand.mirrored()" if kp.side == "left" else "a right hand")
+            )
     check_loss(loss)
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")

@@ -58,7 +58,7 @@ def _pixels(hand, cam, theta, root, convention="joints21"):
 def test_root_and_size_from_one_view_of_exact_landmarks(hand, cam, truth):
     theta, root = truth
     px = _pixels(hand, cam, theta, root)
-    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21"))
+    obs = fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21", side="right"))
     fit = fitting.fit_pose(hand, obs, root="estimate", shape="scale")
     assert fit.theta.shape == (B, 25) and fit.root.shape == (B, 4, 4) and fit.scale.shape == (B,)
     assert bool(np.all(fit.converged))
@@ -295,6 +295,30 @@ def test_calibrate_convention_recovers_known_offsets(hand, truth):
     assert 1e3 * np.abs(np.asarray(res.convention.offsets) - offsets).max() < 0.1
     assert float(res.median_after) < 1e-5 < float(res.median_before)
     assert res.convention.noise is not None and res.convention.noise < 1e-3  # exact data: a tiny level
+
+
+def test_keypoints_of_the_other_side_are_refused(hand, cam, truth):
+    """A left hand's landmarks fitted with the (right) default hand fit the right hand turned
+    about, 45 deg off on a detector's landmarks, and said converged and consistent. Keypoints
+    that say their side (a detector's `Landmarks.side`) are refused by a hand of the other."""
+    theta, root = truth
+    px = _pixels(hand, cam, theta, root)
+    for kp in (fitting.Keypoints2DObs(px, cam, convention="joints21", side="left"),
+               fitting.Keypoints2DObs(px, cam, convention="joints21", side=np.array(["left", "", "left"])),
+               fitting.Keypoints3DObs(np.zeros((21, 3)), convention="joints21", side="left")):
+        obs = (fitting.Observations(keypoints_2d=kp) if isinstance(kp, fitting.Keypoints2DObs)
+               else fitting.Observations(keypoints_3d=kp))
+        with pytest.raises(ValueError, match=r"keypoints_[23]d: the keypoints are of a left hand, the hand is a right one.*hand.mirrored\(\)"):
+            fitting.fit_pose(hand, obs, root="estimate")
+    with pytest.raises(ValueError, match="a left hand, the hand is a right one"):
+        fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cam, convention="joints21", side="left")))
+    left = fitting.Keypoints2DObs(px, cam, convention="joints21", side=np.array(["left", "", "left"]))
+    assert left.side == "left" and fitting.Keypoints2DObs(px, cam, convention="joints21", side=np.array(["", ""])).side is None
+    with pytest.raises(ValueError, match="Keypoints2DObs.side: the frames hold both right and left hands"):
+        fitting.Keypoints2DObs(px, cam, convention="joints21", side=np.array(["left", "right"]))
+    for bad in ("Left", 1, np.array([0, 1])):
+        with pytest.raises(ValueError, match="Keypoints2DObs.side: expected 'right', 'left'"):
+            fitting.Keypoints2DObs(px, cam, convention="joints21", side=bad)
 
 
 def test_wrong_convention_length_is_named(cam):
