@@ -113,11 +113,12 @@ class _Settings(eqx.Module):
     options: tuple = eqx.field(static=True)
     compress: bool = eqx.field(static=True)
     sequential: bool = eqx.field(static=True)
+    anchor: float = eqx.field(static=True)
 
 
 def _residual_vector(y, args):
-    """The residuals the solver sees (flat, radians): compressed rows or the data's own."""
-    settings, template, rows = args
+    """The data's residuals (flat, radians): compressed rows or the data's own."""
+    settings, template, rows = args[:3]
     dyn = settings.parametrisation.unpack(y, template)
     if settings.compress:
         return compressed_residuals(dyn, rows).reshape(-1)
@@ -125,7 +126,12 @@ def _residual_vector(y, args):
 
 
 def _scaled_residuals(y, args):
-    return _SOLVER_SCALE * _residual_vector(y, args)
+    """What the solver sees: the data's residuals, then the anchor's ``anchor·(y − y₀)``."""
+    r = _SOLVER_SCALE * _residual_vector(y, args)
+    settings, y0 = args[0], args[3]
+    if settings.anchor:
+        r = jnp.concatenate([r, (_SOLVER_SCALE * settings.anchor) * (y - y0)])
+    return r
 
 
 def _fitted(result: FitResult):
@@ -137,7 +143,7 @@ def _fitted(result: FitResult):
 def _fit_one(y0, template, data, noise_std, threshold, solver, settings: _Settings) -> FitResult:
     param = settings.parametrisation
     rows = compress_postures(data) if settings.compress else data
-    args = (settings, template, rows)
+    args = (settings, template, rows, y0)
     sol = optx.least_squares(
         _scaled_residuals, solver, y0, args=args, options=dict(settings.options), max_steps=settings.max_steps, throw=settings.throw
     )
@@ -207,9 +213,11 @@ def _check_initial(initial: Dynamics) -> None:
 
 def _settings(
     initial, data, batched, solver, rtol, atol, progress, fit_coupling, fit_offset, fit_rest, gauge, max_steps, throw, options, noise_std, threshold,
-    sequential=False,
+    sequential=False, anchor=None,
 ):
     _check_settings(rtol, atol, max_steps, noise_std, threshold)
+    if anchor is not None and (not is_real_number(anchor) or not math.isfinite(anchor) or anchor < 0):
+        raise ValueError(f"anchor: expected a finite weight >= 0 [rad] or None, got {anchor!r}")
     _check_initial(initial)
     if not batched and np.ndim(initial.stiffness) != 1:
         raise ValueError(
@@ -234,7 +242,7 @@ def _settings(
     elif not isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
         raise ValueError(f"solver: expected an optimistix least-squares solver, got {type(solver).__name__}")
     options = () if options is None else tuple(sorted(dict(options).items()))
-    settings = _Settings(param, int(max_steps), bool(throw), options, can_compress(data), sequential)
+    settings = _Settings(param, int(max_steps), bool(throw), options, can_compress(data), sequential, float(anchor or 0.0))
     dtype = np.result_type(np.asarray(initial.stiffness).dtype, np.float32)
     noise = None if noise_std is None else np.asarray(noise_std, dtype)
     return settings, solver, noise, np.asarray(threshold, dtype)
@@ -261,6 +269,7 @@ def fit_dynamics(
     options: dict[str, Any] | None = None,
     noise_std: float | None = None,
     threshold: float = 0.1,
+    anchor: float | None = None,
 ) -> FitResult:
     """Fit K and W (and optionally A, c and θ₀) of one hand to observed postures.
 
@@ -284,6 +293,14 @@ def fit_dynamics(
     - `options`: passed to `optimistix.least_squares`, e.g. ``{"jac": "bwd"}``.
     - `noise_std`: angle noise > 0 [rad] for the identifiability report (default: estimated).
     - `threshold`: standard error (> 0) above which the report flags a parameter.
+    - `anchor`: None, or a weight >= 0 [rad] of a weak pull of the fitted parameters (y: log K,
+      log W, ..., as `parametrisation` packs them) toward their initial values: residuals
+      ``anchor·(y − y₀)`` beside the angles'. Along what the data do not see, the solver
+      otherwise wanders as far as the tiniest misfit pushes it (a coupling matrix rounded to
+      float32 sent a fit off by a factor of e^10 there), and the report is read at that
+      point; a small anchor (1e-3: a parameter off by a factor e weighs as an angle off by
+      0.06 deg) holds those at their start and moves the others by well under 1%. The report
+      and `FitResult.loss` are the data's alone.
 
     **Returns:** a `FitResult`; ``converged`` is False (``status == "not identifiable"``) when
     the data cannot determine the fitted parameters.
@@ -292,7 +309,8 @@ def fit_dynamics(
     wrong shape or type, no observed angles, or an invalid option.
     """
     settings, solver, noise, thr = _settings(
-        initial, data, False, solver, rtol, atol, progress, fit_coupling, fit_offset, fit_rest, gauge, max_steps, throw, options, noise_std, threshold
+        initial, data, False, solver, rtol, atol, progress, fit_coupling, fit_offset, fit_rest, gauge, max_steps, throw, options, noise_std,
+        threshold, anchor=anchor,
     )
     out = _fit_jit(initial, data, noise, thr, solver, settings)
     if progress:

@@ -481,6 +481,27 @@ def test_invalid_settings_are_refused(ref, kwargs, message):
         fit_dynamics_batch([ref, ref], [data, data], **kwargs)
 
 
+def test_the_anchor_is_a_weak_pull_and_bad_weights_are_refused(ref):
+    """`fit_dynamics(anchor=)` adds ``anchor·(y − y₀)`` to what the solver sees: on data that
+    determine every parameter, the track fit's anchor (`ANCHOR`) moves the fit by well under
+    1%, the loss and the report stay the data's; a weight that is not a finite number >= 0 is
+    named."""
+    from jaxhand.fitting.track_dynamics import ANCHOR
+
+    tau, theta, _ = sample_postures(ref, 40, jax.random.key(11))
+    truth = eqx.tree_at(lambda d: d.stiffness, ref, 1.3 * ref.stiffness)
+    data = PostureData(tau, natural_posture(truth, tau))
+    plain, anchored = fit_dynamics(ref, data), fit_dynamics(ref, data, anchor=ANCHOR)
+    ratio = np.asarray(anchored.dynamics.stiffness) / np.asarray(plain.dynamics.stiffness)
+    assert np.abs(ratio - 1).max() < 1e-2 and bool(anchored.converged)
+    assert float(anchored.loss) < 1e-8 and np.asarray(anchored.report.std_error).shape == np.asarray(plain.report.std_error).shape
+    strong = fit_dynamics(ref, data, anchor=10.0)  # a pull that outweighs the data keeps the start
+    assert np.abs(np.asarray(strong.dynamics.stiffness) / np.asarray(ref.stiffness) - 1).max() < 0.1
+    for bad in (-1e-3, float("nan"), float("inf"), "1e-3", True):
+        with pytest.raises(ValueError, match="anchor: expected a finite weight >= 0"):
+            fit_dynamics(ref, data, anchor=bad)
+
+
 def test_nan_inputs_or_driven_angles_raise_instead_of_a_nan_loss(ref):
     """Issue 13, item 15: NaN in tau_hat or in a driven angle is an error naming the field and
     the first bad entry (eagerly), or an eqx.error_if under jit; NaN where an angle is not
