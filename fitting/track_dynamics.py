@@ -17,8 +17,11 @@ holds each group's geometric mean of K at its initial value), and a stiffness wh
 always held or never moves is not determined at all. `TrackDynamics.determined` says which
 parameters the data do determine: from the singular value decomposition of the residual
 Jacobian (in log K, log W) at the fit, a parameter is determined when most of it lies in the
-Jacobian's row space (what the data see) and its standard error there, at the residuals' noise
-level, is below `threshold`. Compare determined parameters only, and only up to each group's
+Jacobian's row space (what the data see; numerical rank at 1e-6 of the largest singular value)
+and its standard error there, at the residuals' noise level (at least 0.1 deg), is below
+`threshold`.
+The fit runs in float64 with a small anchor (`ANCHOR`, `fit_dynamics`' ``anchor``) that holds
+what the data do not see at the initial values. Compare determined parameters only, and only up to each group's
 scale (`TrackDynamics.identifiable_difference`).
 """
 
@@ -38,7 +41,11 @@ from jaxhand.skeleton import DOF_NAMES, FINGERS, N_DOF
 from .fit import FitResult, PostureData, fit_dynamics, posture_residuals
 from .synthetic import FLEXION_DOF
 
-__all__ = ["TrackDynamics", "fit_track_dynamics", "BASE_DOF"]
+__all__ = ["TrackDynamics", "fit_track_dynamics", "BASE_DOF", "ANCHOR"]
+
+ANCHOR = 1e-3
+"""[rad] `fit_dynamics`' anchor here: a motion leaves many parameters unseen (a driven DOF's
+stiffness, the fingers the cycles barely move), which the anchor holds at the initial values."""
 
 BASE_DOF: dict[str, tuple[str, ...]] = {"T": ("T1x", "T1z"), **{f: (f"{f}2x", f"{f}2z") for f in "IMRL"}}
 """The base joint's DOF of each finger, held in a frame where it is the driven one."""
@@ -147,7 +154,9 @@ def fit_track_dynamics(
     - `min_flexion_deg`: a frame is used when its most flexed finger's mean flexion beyond the
       relaxed hand's exceeds this.
     - `threshold`: standard error (of the log) above which a parameter counts as undetermined.
-    - `fit_options`: passed to `fit_dynamics` (default gauge ``"geometric_mean"``).
+    - `fit_options`: passed to `fit_dynamics` (default gauge ``"geometric_mean"``, anchor
+      `ANCHOR`). The fit and its report run in float64 whatever JAX's default; the fitted
+      `Dynamics` comes back in `initial`'s dtype.
 
     **Returns:** a `TrackDynamics`.
 
@@ -179,8 +188,24 @@ def fit_track_dynamics(
         t, j = np.argwhere(corrupt)[0]
         raise ValueError(f"theta: contains inf ({int(corrupt.sum())} entries; the first at frame {t}, {DOF_NAMES[j]}); NaN marks a missing angle")
     valid = valid & np.all(np.isfinite(theta), axis=1)
+    dtype = initial.stiffness.dtype
+    # In float64 whatever JAX's default: in float32 the fit stops short along the weakly
+    # determined directions and the rank cutoff below lies under float32's rounding (on the
+    # flexion benchmark's true angles: 1 of 46 parameters determined, against 23 in float64).
+    with jax.enable_x64(True):
+        out = _fit_in_float64(theta, valid, _as_float(initial, jnp.float64), driven, float(min_flexion_deg), float(threshold), fit_options)
+    fit = out.fit if dtype == jnp.float64 else _as_float(out.fit, dtype)  # the caller's dtype back
+    return TrackDynamics(fit=fit, driven=out.driven, used=out.used, names=out.names, determined=out.determined,
+                         std_error=out.std_error, row_space=out.row_space, noise_deg=out.noise_deg)
+
+
+def _as_float(tree, dtype):
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype) if eqx.is_inexact_array(x) else x, tree)
+
+
+def _fit_in_float64(theta, valid, initial, driven, min_flexion_deg, threshold, fit_options) -> TrackDynamics:
     relaxed = np.asarray(natural_posture(initial, jnp.zeros(N_DOF, initial.stiffness.dtype)), np.float64)
-    finger, used, known = _driven_frames(theta, valid, driven, float(min_flexion_deg), relaxed)
+    finger, used, known = _driven_frames(theta, valid, driven, min_flexion_deg, relaxed)
     if used.sum() < 2:
         raise ValueError(
             f"no usable frames: {int(used.sum())} of {len(theta)} frames have a finger flexed by more than {min_flexion_deg} deg "
@@ -189,6 +214,7 @@ def fit_track_dynamics(
     th = jnp.asarray(theta[used], initial.stiffness.dtype)
     data = PostureData(None, th, jnp.ones(th.shape, bool), jnp.asarray(known[used]), th)
     fit_options.setdefault("gauge", "geometric_mean")
+    fit_options.setdefault("anchor", ANCHOR)
     fit = fit_dynamics(initial, data, **fit_options)
 
     # What the data determine: the SVD of the residual Jacobian in (log K, log W) at the fit.
@@ -200,7 +226,12 @@ def fit_track_dynamics(
     jac = np.asarray(jax.jacfwd(residual)(p))
     r = np.asarray(residual(p))
     _, s, vt = np.linalg.svd(jac, full_matrices=False)
-    keep = s > 1e-8 * s[0]
+    # The numerical rank: the model's exact symmetries (each group's scale, a DOF never moved)
+    # lie at ~1e-16 of the largest singular value in float64, but constants that carry float32's
+    # precision (a coupling matrix read in float32) break them to ~1e-8, and those directions'
+    # enormous standard errors, spread over every parameter in them, made 1 of 46 parameters
+    # determined where 23 are; the data's weakest real directions here lie at ~1e-4.
+    keep = s > 1e-6 * s[0]
     basis = vt[keep].T  # (q, r)
     n_res = max(int(np.sum(r != 0)), 1)
     noise = float(np.sqrt(np.sum(r**2) / max(n_res - int(keep.sum()), 1)))

@@ -112,12 +112,20 @@ def test_dynamics_needs_flexed_frames():
 
 
 @pytest.mark.slow
-def test_dynamics_from_driven_flexion_cycles():
+@pytest.mark.parametrize("x64", [True, False])
+def test_dynamics_from_driven_flexion_cycles(x64):
     """Base-joint driven cycles of every finger, exact angles: the parameters the motion
-    determines are recovered up to each coupled group's scale."""
+    determines are recovered up to each coupled group's scale; with JAX's float32 default too
+    (which ``jaxhand track --fit-dynamics`` runs in): the fit ran in float32 there, stopped
+    short and found its rank below float32's rounding, and determined 1 of 46 parameters."""
     from jaxhand.fitting.track_dynamics import BASE_DOF, fit_track_dynamics
     from jaxhand.skeleton import DOF_NAMES, FINGERS
 
+    with jax.enable_x64(x64):
+        _driven_flexion_cycles(BASE_DOF, fit_track_dynamics, DOF_NAMES, FINGERS)
+
+
+def _driven_flexion_cycles(BASE_DOF, fit_track_dynamics, DOF_NAMES, FINGERS):
     dyn0 = jh.default_dynamics()
     subject = jh.fitting.sample_dynamics(dyn0, jax.random.key(0), spread=0.2, slope_spread=0.0)
     k = np.asarray(subject.stiffness)
@@ -131,6 +139,7 @@ def test_dynamics_from_driven_flexion_cycles():
         taus.append(tau)
     theta = np.asarray(jh.natural_posture(subject, jnp.asarray(np.concatenate(taus))))
     res = fit_track_dynamics(theta, dyn0, max_steps=64)
+    assert res.dynamics.stiffness.dtype == dyn0.stiffness.dtype and res.fit.loss.dtype == dyn0.stiffness.dtype
     assert res.determined.sum() >= 20
     assert not res.determined[res.names.index("K[T1x]")]  # the thumb's CMC is always driven: never seen
     err = res.identifiable_difference(subject)
