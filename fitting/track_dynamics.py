@@ -116,6 +116,21 @@ def _log_params(dyn: Dynamics) -> np.ndarray:
     return np.log(np.concatenate([np.asarray(dyn.stiffness, np.float64), np.asarray(dyn.gains, np.float64)]))
 
 
+def _autocorrelation_inflation(res: np.ndarray, frames: np.ndarray) -> float:
+    """How much a video's residuals (n, 25), of frames `frames` in time order, widen the
+    standard errors: ``sqrt((1 + ρ) / (1 − ρ))`` for their pooled lag-1 autocorrelation ρ (an
+    AR(1) process's variance inflation; ρ clipped to [0, 0.99]). A tracker's errors follow the
+    posture from frame to frame (ρ ≈ 0.98): read as independent, 3000 tracked frames
+    'determined' 8 parameters, none within 10% of the truth, the worst 145% off."""
+    adjacent = np.flatnonzero(np.diff(frames) == 1)
+    den = float(np.sum(res**2))
+    if adjacent.size == 0 or den == 0.0:
+        return 1.0
+    rho = float(np.sum(res[adjacent] * res[adjacent + 1])) / den
+    rho = min(max(rho, 0.0), 0.99)
+    return float(np.sqrt((1.0 + rho) / (1.0 - rho)))
+
+
 def _driven_frames(theta: np.ndarray, valid: np.ndarray, driven: str, min_flexion_deg: float, relaxed: np.ndarray):
     # flexion beyond the relaxed hand's (the natural posture without input: a posture prior's
     # rest is curled, and every finger would count as flexed)
@@ -235,7 +250,8 @@ def _fit_in_float64(theta, valid, initial, driven, min_flexion_deg, threshold, f
     basis = vt[keep].T  # (q, r)
     n_res = max(int(np.sum(r != 0)), 1)
     noise = float(np.sqrt(np.sum(r**2) / max(n_res - int(keep.sum()), 1)))
-    se = np.sqrt(np.einsum("qr,r,qr->q", basis, 1.0 / s[keep] ** 2, basis)) * max(noise, np.deg2rad(0.1))
+    inflation = _autocorrelation_inflation(r.reshape(int(used.sum()), -1), np.flatnonzero(used))
+    se = np.sqrt(np.einsum("qr,r,qr->q", basis, 1.0 / s[keep] ** 2, basis)) * max(noise * inflation, np.deg2rad(0.1))
     seen = np.sum(basis**2, axis=1)  # the part of each parameter the data see
     names = tuple(f"K[{n}]" for n in DOF_NAMES) + tuple(f"W[{a}-{b}]" for a, b in initial.pair_names)
     return TrackDynamics(

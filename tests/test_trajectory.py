@@ -147,3 +147,34 @@ def _driven_flexion_cycles(BASE_DOF, fit_track_dynamics, DOF_NAMES, FINGERS):
     assert res.driven[res.used].tolist() == sorted(res.driven[res.used].tolist())  # one finger after the other
     doc = res.to_json()
     assert len(doc["parameters"]) == 25 + dyn0.n_couplings
+
+
+def test_a_trackers_correlated_errors_widen_what_the_motion_determines():
+    """A tracker's errors follow the posture from frame to frame; read as independent, 0.5 deg
+    of such errors (a moving average over 16 frames) 'determined' 5 parameters of these cycles,
+    3 of them more than 10% off. The standard errors now carry the residuals' lag-1
+    autocorrelation: what is still determined is within 10%, and independent errors are read
+    as before."""
+    from jaxhand.fitting.track_dynamics import BASE_DOF, fit_track_dynamics
+    from jaxhand.skeleton import DOF_NAMES, FINGERS
+
+    dyn0 = jh.default_dynamics()
+    subject = jh.fitting.sample_dynamics(dyn0, jax.random.key(0), spread=0.2, slope_spread=0.0)
+    response = np.diagonal(np.linalg.inv(np.asarray(subject.hessian(), np.float64)))
+    taus = []
+    for f in FINGERS:  # each base joint flexed 45 deg and swung 10 deg (the tracking benchmark's video)
+        phase = np.linspace(0.0, 1.0, 24)
+        tau = np.zeros((24, 25))
+        x, z = (DOF_NAMES.index(n) for n in BASE_DOF[f])
+        tau[:, x] = np.sin(np.pi * phase) * np.radians(45) / response[x]
+        tau[:, z] = np.sin(2 * np.pi * phase) * np.radians(10) / response[z]
+        taus.append(tau)
+    theta = np.asarray(jh.natural_posture(subject, jnp.asarray(np.concatenate(taus))), np.float64)
+    rng = np.random.default_rng(0)
+    white = rng.normal(size=(len(theta) + 16, 25))
+    smooth = np.stack([np.convolve(white[:, j], np.ones(16) / 4.0, mode="valid")[: len(theta)] for j in range(25)], axis=1)
+    res = fit_track_dynamics(theta + np.radians(0.5) * smooth, dyn0)
+    err = np.abs(np.expm1(res.identifiable_difference(subject)))
+    assert np.all(err[res.determined] <= 0.10), (res.determined.sum(), err[res.determined])
+    exact = fit_track_dynamics(theta, dyn0)  # no residual to correlate: as before (the 0.1 deg floor)
+    assert exact.determined.sum() >= 30
