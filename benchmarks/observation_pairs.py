@@ -251,15 +251,19 @@ def render_images(data: dict, indices) -> np.ndarray:
     return out
 
 
-def flexion_video(subject=None, frames_per_finger: int = 24, *, size: int = SIZE, distance: float = 0.4, seed: int = 0):
+def flexion_video(subject=None, frames_per_finger: int = 24, *, size: int = SIZE, distance: float = 0.4, seed: int = 0,
+                  peak_deg: float = 45.0, abduction_deg: float = 10.0):
     """A rendered video of a slow flexion cycle of every finger in turn (thumb first), the palm
     toward the camera, turned by a fixed 20-degree tilt.
 
     Each cycle drives the finger's base joint (`jaxhand.fitting.track_dynamics.BASE_DOF`: the
-    MCP of a finger, the CMC of the thumb) by a direct input ramping as ``sin(π·phase)`` to a
-    peak of 1.8 times the joint's stiffness (1 for the thumb), with a small abduction input;
-    the other angles are the subject's natural posture (no joint limits, so that the
-    driven-angle completion of the dynamics fit is exact).
+    MCP of a finger, the CMC of the thumb) by a direct input ramping as ``sin(π·phase)``, sized
+    by the joint's own response so that its flexion peaks `peak_deg` beyond the relaxed hand
+    (the MCPs from 45 to 90 deg), with an abduction input swinging it by ±`abduction_deg`; the
+    other angles are the subject's natural posture (no joint limits, so that the driven-angle
+    completion of the dynamics fit is exact). (An input of a fixed multiple of the joint's
+    stiffness moved the middle and ring fingers' MCPs by about 1 deg: their springs are weak
+    beside their couplings.)
 
     **Returns:** ``(frames (N, size, size, 3) uint8, theta (N, 25) [rad], root (4, 4), camera,
     subject)``; `subject` is the `Dynamics` (default: `jaxhand.default_dynamics()` with its
@@ -277,14 +281,15 @@ def flexion_video(subject=None, frames_per_finger: int = 24, *, size: int = SIZE
     hand = jh.default_hand()
     if subject is None:
         subject = sample_dynamics(hand.dynamics, jax.random.key(seed), spread=0.2, slope_spread=0.0)
-    k = np.asarray(subject.stiffness)
+    # the natural posture is linear in the input (no limits): θ = θ(0) + H⁻¹ τ̂
+    response = np.diagonal(np.linalg.inv(np.asarray(subject.hessian(), np.float64)))
     taus = []
     for f in FINGERS:
         phase = np.linspace(0.0, 1.0, frames_per_finger)
         tau = np.zeros((frames_per_finger, 25))
         x, z = (DOF_NAMES.index(n) for n in BASE_DOF[f])
-        tau[:, x] = np.sin(np.pi * phase) * k[x] * (1.0 if f == "T" else 1.8)
-        tau[:, z] = 0.2 * k[z] * np.sin(2 * np.pi * phase)
+        tau[:, x] = np.sin(np.pi * phase) * math.radians(peak_deg) / response[x]
+        tau[:, z] = np.sin(2 * np.pi * phase) * math.radians(abduction_deg) / response[z]
         taus.append(tau)
     theta = np.asarray(jh.natural_posture(subject, jnp.asarray(np.concatenate(taus))), np.float64)
     f = 0.5 * size / math.tan(math.radians(FOV_Y_DEG) / 2)

@@ -71,7 +71,8 @@ Rows:
   warm), each the best of 3 runs, and the fit's first-call compile time. Target: fit >= 10x
   faster; compile <= 10 s.
 - **tracking**: a rendered video (`observation_pairs.flexion_video`: a slow flexion cycle of
-  every finger, 24 frames each, 384 px, H.264) through ``jaxhand track`` (MediaPipe, one
+  every finger, its base joint flexed 45 deg beyond the relaxed hand and swung ±10 deg in
+  abduction, 24 frames each, 384 px, H.264) through ``jaxhand track`` (MediaPipe, one
   batched fit, the temporal smoothness term): mean angle error of the tracked angles against
   the truth, beside the same video's per-frame fits before smoothing and the single-frame
   figure above. Target: tracking within the single-frame figures.
