@@ -252,7 +252,9 @@ def keypoint_report(obs: Observations, plan: PosePlan, kp: KeypointSolution, dat
         centre = np.sum(np.where(vis[..., None], pix, 0.0), axis=2) / np.maximum(vis.sum(axis=2), 1)[..., None]
         spread = np.sqrt(np.sum(np.where(vis, np.sum((pix - centre[:, :, None]) ** 2, -1), 0.0), axis=(1, 2)) / np.maximum(n2, 1))
         limit = KEYPOINT_2D_SPREAD_FRACTION * spread
-        for i in np.flatnonzero((n2 > 0) & (rms_in > limit)):
+        # (one landmark in each view has no spread to measure against: the root's spread says
+        # what such a frame leaves undetermined)
+        for i in np.flatnonzero((n2 > 0) & (spread > 0) & (rms_in > limit)):
             flag(np.arange(b) == i, f"keypoints_2d: RMS error {rms_in[i]:.2f} px over the inliers at the optimum (> {limit[i]:.2f} px, "
                  f"{KEYPOINT_2D_SPREAD_FRACTION:.0%} of the landmarks' spread); the observations contradict the model or the known angles")
         rejected = (vis & (w < OUTLIER_WEIGHT)).sum(axis=(1, 2))

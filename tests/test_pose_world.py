@@ -157,6 +157,13 @@ def test_three_views_of_three_landmarks_each_determine_the_root(hand, cam, truth
             assert any(m.startswith("root: fewer than 4 keypoints, all in one view") for m in undetermined), fit.issues
         else:  # never converged on a wrong root
             assert np.all(~np.asarray(fit.converged) | (_rot_deg(fit.root, root) < 5.0)), (fit.converged, _rot_deg(fit.root, root))
+    # one landmark in each of two views: not determined, and not "contradicting the model" (the
+    # residual's limit, 15% of the landmarks' spread, was 0 px there)
+    visible = np.zeros((B, 3, 25), bool)
+    visible[:, 0, jh.skeleton.KEYPOINT_NAMES.index("W")] = visible[:, 1, jh.skeleton.KEYPOINT_NAMES.index("M_tip")] = True
+    fit = fitting.fit_pose(hand, fitting.Observations(keypoints_2d=fitting.Keypoints2DObs(px, cams, visible=visible)), root="estimate")
+    assert not np.any(fit.converged) and any(m.startswith("root:") for m in fit.issues), fit.issues
+    assert not any("contradict" in m for m in fit.issues), fit.issues
 
 
 def test_landmarks_along_a_line_do_not_determine_the_root(hand, truth):
