@@ -18,11 +18,13 @@ always held or never moves is not determined at all. `TrackDynamics.determined` 
 parameters the data do determine: from the singular value decomposition of the residual
 Jacobian (in log K, log W) at the fit, a parameter is determined when most of it lies in the
 Jacobian's row space (what the data see; numerical rank at 1e-6 of the largest singular value)
-and its standard error there, at the residuals' noise level (at least 0.1 deg), is below
-`threshold`.
-The fit runs in float64 with a small anchor (`ANCHOR`, `fit_dynamics`' ``anchor``) that holds
-what the data do not see at the initial values. Compare determined parameters only, and only up to each group's
-scale (`TrackDynamics.identifiable_difference`).
+and its standard error there is below `threshold`. The standard error is read at the residuals'
+noise level (at least 0.1 deg), widened by their lag-1 autocorrelation from frame to frame (a
+tracker's errors follow the posture: read as independent, they made wrong parameters look
+determined). Compare determined parameters only, and only up to each group's scale
+(`TrackDynamics.identifiable_difference`). The fit runs in float64, with a small anchor
+(`ANCHOR`, `fit_dynamics`' ``anchor``) that holds what the data do not see at the initial
+values.
 """
 
 from __future__ import annotations
