@@ -363,6 +363,7 @@ def fit_dynamics_batch(
     options: dict[str, Any] | None = None,
     noise_std: float | None = None,
     threshold: float = 0.1,
+    anchor: float | None = None,
 ) -> FitResult:
     """Fit many subjects at once: `fit_dynamics` vmapped over subjects, sharded over devices.
 
@@ -402,7 +403,7 @@ def fit_dynamics_batch(
     sharded = shard and nd > 1
     settings, solver, noise, thr = _settings(
         initials, datas, True, solver, rtol, atol, False, fit_coupling, fit_offset, fit_rest, gauge, max_steps, throw, options, noise_std, threshold,
-        sequential=sharded and devices[0].platform == "cpu",
+        sequential=sharded and devices[0].platform == "cpu", anchor=anchor,
     )
     if not sharded:
         return _batch_jit(initials, datas, noise, thr, solver, settings)

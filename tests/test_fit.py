@@ -500,6 +500,10 @@ def test_the_anchor_is_a_weak_pull_and_bad_weights_are_refused(ref):
     for bad in (-1e-3, float("nan"), float("inf"), "1e-3", True):
         with pytest.raises(ValueError, match="anchor: expected a finite weight >= 0"):
             fit_dynamics(ref, data, anchor=bad)
+        with pytest.raises(ValueError, match="anchor: expected a finite weight >= 0"):
+            fit_dynamics_batch([ref, ref], [data, data], anchor=bad)
+    batch = fit_dynamics_batch([ref, ref], [data, data], anchor=10.0, shard=False)  # each subject as its own fit
+    np.testing.assert_allclose(np.asarray(batch.dynamics.stiffness)[1], np.asarray(strong.dynamics.stiffness), rtol=1e-6)
 
 
 def test_nan_inputs_or_driven_angles_raise_instead_of_a_nan_loss(ref):
